@@ -1,0 +1,40 @@
+# pimpcs main config: data -> P -> train -> evaluate, tracked in MLflow.
+# Default controller: the paper's No. 7 (L1, L2, L3~ with the auxiliary set).
+defaults:
+  - dynamics: planar_quadrotor
+  - expert: nmpc
+  - dataset: grid
+  - loss_set: l1_l2_l3aux
+  - aux: box
+  - controller: no7      # sets loss_set and aux to Table I row 7
+  - model: mlp
+  - train: default
+  - eval: default
+  - tracking: mlflow
+  - _self_
+
+seed: 0
+n_jobs: 2                 # joblib workers for expert rollouts
+cache_dir: .cache/pimpcs  # relative paths are taken from the launch directory
+run_name: null
+
+# Closed-loop simulation: 15 s = 300 periods of dt_c, RK4 substeps of the true ODE per period.
+sim:
+  _target_: pimpcs.dynamics.SimSettings
+  steps: 300
+  substeps: 10
+
+# Weights of w1 L1 + w2 L2 + w3 L3 + w4 L4 (paper: [1, 1000, 1, 100]); a term is used only if
+# the loss set names it.
+weights:
+  l1: 1.0
+  l2: 1000.0
+  l3: 1.0
+  l4: 100.0
+
+lyapunov:
+  _target_: pimpcs.lyapunov.LyapunovSettings
+  trace: 6.0          # normalisation trace(P) = n: rules out the degenerate P -> 0
+  eps: 1.0e-3         # P >= eps I
+  decrease: 0.0       # require V(s+) <= (1 - decrease) V(s); 0 = the paper's criterion
+  solver: CLARABEL

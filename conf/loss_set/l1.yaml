@@ -1,0 +1,3 @@
+# Controller No. 1 (benchmark): control loss only.
+name: l1
+terms: [L1]

@@ -1,0 +1,6 @@
+# The paper's surrogate: 6-10-10-10-2 MLP (k = 4 linear layers), sigmoid, 312 parameters.
+_target_: pimpcs.model.ModelSettings
+hidden: 10
+depth: 3            # hidden layers; linear layers = depth + 1
+activation: sigmoid # sigmoid | tanh | relu | elu | softplus
+normalize: true     # standardise inputs and outputs with the statistics of D (inside the model)

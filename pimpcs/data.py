@@ -1,0 +1,245 @@
+"""Expert rollouts and the reference dataset ``D = {(s, u_c, s_plus)}``, generated and cached.
+
+Rollouts are computed in parallel with joblib (one MPC per worker chunk, warm-started along
+each trajectory) and cached by every setting that produces them: dynamics, expert, simulation
+and the initial states themselves. The same cached rollouts serve as training data (on the
+grid) and as MPC references for evaluation (on random initial states).
+
+``python -m pimpcs.data export_dir=DIR`` writes ``DIR/dataset.npz`` and ``DIR/system.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+from joblib import Parallel, delayed
+
+from pimpcs.cache import ArtifactCache
+from pimpcs.dynamics import NU, NX, QuadrotorParams, SimSettings
+from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.progress import progress
+from pimpcs.simulate import simulate
+
+log = logging.getLogger(__name__)
+ROLLOUT_FORMAT = 1  # bump when the generation logic changes, to invalidate old cache entries
+
+
+@dataclass(frozen=True)
+class InitialStateSet:
+    """Initial states: a grid over (x, y) or uniform samples in a box.
+
+    ``grid``: x and y from ``low`` to ``high`` with ``spacing`` (other components at ``low``,
+    zero by default): the paper's 21 x 13 = 273 starts. ``random``: ``n`` uniform samples in
+    ``[low, high]`` (6 components) with ``seed``, rejecting those whose (x, y) fall inside the
+    ``exclude_xy`` box ``[x_lo, x_hi, y_lo, y_hi]`` (used for out-of-distribution sets).
+    """
+
+    kind: str = "grid"
+    low: tuple[float, ...] = (-2.5, 3.5, 0.0, 0.0, 0.0, 0.0)
+    high: tuple[float, ...] = (2.5, 6.5, 0.0, 0.0, 0.0, 0.0)
+    spacing: float = 0.25
+    n: int = 100
+    seed: int = 0
+    exclude_xy: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("grid", "random"):
+            raise ValueError(f"initial state kind={self.kind!r} is not one of ['grid', 'random']")
+        if len(self.low) != NX or len(self.high) != NX:
+            raise ValueError(f"initial state low/high need {NX} components each")
+        if any(lo > hi for lo, hi in zip(self.low, self.high)):
+            raise ValueError(f"initial state low {self.low} exceeds high {self.high}")
+        if self.kind == "grid" and self.spacing <= 0:
+            raise ValueError(f"grid spacing must be > 0, got {self.spacing}")
+        if self.kind == "random" and self.n < 1:
+            raise ValueError(f"random initial states need n >= 1, got {self.n}")
+        for f in ("low", "high", "exclude_xy"):
+            v = getattr(self, f)
+            if v is not None:
+                object.__setattr__(self, f, tuple(float(x) for x in v))
+
+    def states(self) -> np.ndarray:
+        lo, hi = np.array(self.low), np.array(self.high)
+        if self.kind == "grid":
+            xs = np.arange(lo[0], hi[0] + 1e-9, self.spacing)
+            ys = np.arange(lo[1], hi[1] + 1e-9, self.spacing)
+            X, Y = np.meshgrid(xs, ys, indexing="ij")
+            s0 = np.tile(lo, (X.size, 1))
+            s0[:, 0], s0[:, 1] = X.ravel(), Y.ravel()
+            return s0
+        rng = np.random.default_rng(self.seed)
+        out: list[np.ndarray] = []
+        while sum(len(o) for o in out) < self.n:
+            cand = rng.uniform(lo, hi, size=(max(self.n, 64), NX))
+            if self.exclude_xy is not None:
+                x0, x1, y0, y1 = self.exclude_xy
+                inside = (cand[:, 0] >= x0) & (cand[:, 0] <= x1)
+                inside &= (cand[:, 1] >= y0) & (cand[:, 1] <= y1)
+                cand = cand[~inside]
+            out.append(cand)
+        return np.concatenate(out)[: self.n]
+
+
+@dataclass
+class ExpertRollouts:
+    """Closed-loop MPC trajectories with per-solve statistics.
+
+    ``states`` (n, T+1, 6), ``u_c`` (n, T, 2); ``solve_ms``, ``solve_ok``, ``iterations``,
+    ``fallback`` are (n, T). A trajectory with any failed solve is *flagged*, not dropped.
+    """
+
+    s0: np.ndarray
+    states: np.ndarray
+    u_c: np.ndarray
+    solve_ms: np.ndarray
+    solve_ok: np.ndarray
+    iterations: np.ndarray
+    fallback: np.ndarray
+
+    @property
+    def failed_trajectories(self) -> np.ndarray:
+        return np.flatnonzero(~self.solve_ok.all(1))
+
+    def save(self, path: Path) -> None:
+        np.savez(path / "rollouts.npz", **{f.name: getattr(self, f.name) for f in fields(self)})
+
+    @classmethod
+    def load(cls, path: Path) -> ExpertRollouts:
+        with np.load(path / "rollouts.npz") as z:
+            return cls(**{f.name: z[f.name] for f in fields(cls)})
+
+
+def _rollout_chunk(
+    p: QuadrotorParams, mpc: MPCSettings, sim: SimSettings, s0: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    expert = NMPC(p, mpc)
+    outs = []
+    for s in s0:
+        expert.reset()
+        expert.stats = []
+        r = simulate(expert, s[None, :], p, sim)
+        st = expert.stats
+        outs.append(
+            (
+                r.states[0],
+                r.u_c[0],
+                np.array([x.wall_s * 1e3 for x in st]),
+                np.array([x.success for x in st]),
+                np.array([x.iterations for x in st]),
+                np.array([x.fallback_used for x in st]),
+            )
+        )
+    return tuple(np.stack(a) for a in zip(*outs))
+
+
+def _indexed_chunk(i: np.ndarray, *args: object) -> tuple[np.ndarray, tuple]:
+    return i, _rollout_chunk(*args)  # type: ignore[arg-type]
+
+
+def generate_rollouts(
+    p: QuadrotorParams,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    s0: np.ndarray,
+    n_jobs: int = 2,
+    chunk: int = 4,
+    desc: str = "expert rollouts",
+) -> ExpertRollouts:
+    """MPC closed-loop rollouts from each initial state, in parallel, with progress."""
+    s0 = np.atleast_2d(np.asarray(s0, dtype=float))
+    idx = [np.arange(i, min(i + chunk, len(s0))) for i in range(0, len(s0), chunk)]
+    jobs = (delayed(_indexed_chunk)(i, p, mpc, sim, s0[i]) for i in idx)
+    parts: dict[int, tuple] = {}
+    par = Parallel(n_jobs=n_jobs, return_as="generator_unordered")
+    with progress(total=len(s0), desc=desc, unit="traj") as bar:
+        for i, res in par(jobs):
+            parts[int(i[0])] = res
+            bar.update(len(i))
+    cols = list(zip(*(parts[k] for k in sorted(parts))))
+    st, uc, ms, ok, it, fb = (np.concatenate(c) for c in cols)
+    out = ExpertRollouts(s0, st, uc, ms, ok, it, fb)
+    if len(out.failed_trajectories):
+        log.warning(
+            "%d of %d expert trajectories contain failed solves: %s",
+            len(out.failed_trajectories),
+            len(s0),
+            out.failed_trajectories.tolist(),
+        )
+    return out
+
+
+def expert_rollouts(
+    cache: ArtifactCache,
+    p: QuadrotorParams,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    s0: np.ndarray,
+    n_jobs: int = 2,
+    desc: str = "expert rollouts",
+) -> tuple[ExpertRollouts, Path, bool]:
+    """Cached :func:`generate_rollouts`; returns ``(rollouts, cache_dir, hit)``."""
+    s0 = np.atleast_2d(np.asarray(s0, dtype=float))
+    settings = {"format": ROLLOUT_FORMAT, "dynamics": p, "expert": mpc, "sim": sim, "s0": s0}
+    return cache.get_or_create(
+        "rollouts",
+        settings,
+        lambda: generate_rollouts(p, mpc, sim, s0, n_jobs=n_jobs, desc=desc),
+        ExpertRollouts.save,
+        ExpertRollouts.load,
+    )
+
+
+@dataclass
+class Dataset:
+    """Tuples ``(s, u_c, s_plus)`` with trajectory index ``traj`` and step index ``k``."""
+
+    s: np.ndarray
+    u_c: np.ndarray
+    s_plus: np.ndarray
+    traj: np.ndarray
+    k: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.s)
+
+    @classmethod
+    def from_rollouts(cls, r: ExpertRollouts) -> Dataset:
+        n, T = r.u_c.shape[:2]
+        return cls(
+            s=r.states[:, :-1].reshape(-1, NX),
+            u_c=r.u_c.reshape(-1, NU),
+            s_plus=r.states[:, 1:].reshape(-1, NX),
+            traj=np.repeat(np.arange(n), T),
+            k=np.tile(np.arange(T), n),
+        )
+
+    def save_npz(self, path: str | Path) -> None:
+        """Write the documented exchange format (arrays s, u_c, s_plus, traj, k)."""
+        np.savez(path, s=self.s, u_c=self.u_c, s_plus=self.s_plus, traj=self.traj, k=self.k)
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> Dataset:
+        with np.load(path) as z:
+            return cls(**{f.name: z[f.name] for f in fields(cls)})
+
+
+def export(dataset: Dataset, p: QuadrotorParams, out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``dataset.npz`` and ``system.json`` into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset.save_npz(out / "dataset.npz")
+    p.write_system_json(out / "system.json")
+    return out / "dataset.npz", out / "system.json"
+
+
+def main() -> None:  # pragma: no cover - thin Hydra wrapper, exercised by the CLI tests
+    from pimpcs.app import data_main
+
+    data_main()
+
+
+if __name__ == "__main__":
+    main()

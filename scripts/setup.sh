@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Set up .venv on a fresh machine: CPU torch first (pinned), then pimpcs and its dev tools.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+# torch==2.13.0 is the CPU build on this machine's disk; an unpinned torch would pull CUDA (GBs).
+.venv/bin/python -m pip install -q -c constraints.txt torch==2.13.0
+.venv/bin/python -m pip install -q -c constraints.txt -e ".[dev]"

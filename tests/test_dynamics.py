@@ -1,0 +1,69 @@
+import casadi as ca
+import numpy as np
+import torch
+
+from pimpcs.dynamics import NU, NX, QuadrotorParams, SimSettings, euler_step, f, total_thrust
+from pimpcs.simulate import simulate, zero_policy
+
+
+def _random(rng, n=50):
+    s = rng.normal(size=(n, NX)) * [2, 3, 0.8, 2, 2, 3]
+    u = rng.uniform(0, 10, size=(n, NU))
+    return s, u
+
+
+def test_numpy_torch_casadi_agree(params, rng):
+    s, u = _random(rng)
+    ref = f(s, u, params)
+    tor = f(torch.tensor(s), torch.tensor(u), params).numpy()
+    xs, us = ca.SX.sym("s", NX), ca.SX.sym("u", NU)
+    F = ca.Function("f", [xs, us], [f(xs, us, params)])
+    cas = np.stack([np.asarray(F(a, b)).ravel() for a, b in zip(s, u)])
+    np.testing.assert_allclose(tor, ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cas, ref, rtol=0, atol=1e-9)
+
+
+def test_total_thrust_and_euler_agree_across_backends(params, rng):
+    s, uc = _random(rng, 20)
+    ref = euler_step(s, uc, params)
+    tor = euler_step(torch.tensor(s), torch.tensor(uc), params).numpy()
+    np.testing.assert_allclose(tor, ref, atol=1e-9)
+    xs, us = ca.SX.sym("s", NX), ca.SX.sym("u", NU)
+    F = ca.Function("u", [xs, us], [total_thrust(xs, us, params)])
+    cas = np.stack([np.asarray(F(a, b)).ravel() for a, b in zip(s, uc)])
+    np.testing.assert_allclose(cas, total_thrust(s, uc, params), atol=1e-9)
+
+
+def test_y_equation_is_newton_euler(params):
+    # level, thrust 2 m g -> y acceleration +g (paper's printed form would give a different value)
+    s = np.zeros(NX)
+    u = np.array([params.m * params.g, params.m * params.g])
+    assert np.isclose(f(s, u, params)[4], params.g)
+
+
+def test_hover_is_equilibrium(params):
+    s = np.array([1.3, 4.0, 0, 0, 0, 0])  # any position, level and at rest
+    u = total_thrust(s, np.zeros(NU), params)
+    np.testing.assert_allclose(u, params.u_e)
+    np.testing.assert_allclose(f(s, u, params), 0, atol=1e-12)
+
+
+def test_stabilizer_gain_structure(params):
+    K = params.K
+    assert K.shape == (NU, NX)
+    np.testing.assert_array_equal(K[:, :2], 0)  # no position feedback
+
+
+def test_stabilizer_alone_recovers_from_tilt(params):
+    s0 = np.array([[0.0, 5.0, 0.2, 0.0, 0.0, 0.0], [0.0, 5.0, -0.3, 0.5, -0.5, 0.5]])
+    r = simulate(zero_policy, s0, params, SimSettings(steps=200))
+    final = r.states[:, -1]
+    assert np.abs(final[:, 2:]).max() < 1e-3  # level and at rest: hover again
+    assert np.all(r.states[:, :, 1] > 3.0)  # it holds altitude, it does not fall
+
+
+def test_invalid_params_rejected():
+    import pytest
+
+    with pytest.raises(ValueError, match="dt_c"):
+        QuadrotorParams(dt_c=0.0)
