@@ -9,7 +9,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from pimpcs.config import ConfigError, build_foundation
+from pimpcs.config import ConfigError, build_foundation, build_spec
 
 log = logging.getLogger("pimpcs")
 CONF = str(Path(__file__).resolve().parent.parent / "conf")
@@ -52,3 +52,125 @@ def data_main(cfg: DictConfig) -> None:
         f" {flagged.tolist()}" if len(flagged) else "",
     )
     log.info("wrote %s and %s", npz, sysjson)
+
+
+def _is_multirun() -> bool:
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        return HydraConfig.get().mode.name == "MULTIRUN"
+    except ValueError:
+        return False
+
+
+def _sweep_parent() -> dict[str, str] | None:
+    """The sweep's parent MLflow run, written by :class:`pimpcs.sweep.MLflowSweepCallback`."""
+    import json
+
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        f = Path(HydraConfig.get().sweep.dir) / "mlflow_parent.json"
+    except ValueError:
+        return None
+    return json.loads(f.read_text()) if _is_multirun() and f.exists() else None
+
+
+def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
+    """Run the pipeline inside an MLflow run and log everything the UI needs."""
+    import tempfile
+
+    import mlflow
+    import numpy as np
+    from hydra.utils import get_original_cwd
+    from omegaconf import OmegaConf
+
+    from pimpcs import pipeline
+    from pimpcs.cache import ArtifactCache
+    from pimpcs.evaluate import plot_case
+    from pimpcs.model import export_torchscript, n_parameters
+    from pimpcs.tracking import flatten, resolve_uri, tracked_run
+
+    try:
+        base = get_original_cwd()
+    except ValueError:
+        base = None
+    uri = resolve_uri(cfg.tracking.uri, base)
+    parent = _sweep_parent()
+    no = pipeline.controller_number(spec.loss_set.terms, spec.aux.enabled)
+    tags = {
+        "controller": str(no) if no else "custom",
+        "loss_set": spec.loss_set.name,
+        "aux": spec.aux.kind,
+        "seed": str(spec.seed),
+        **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
+    }
+    if parent:
+        tags["sweep_id"] = parent["sweep_id"]
+    name = cfg.run_name or f"no{no or 'x'}-{spec.loss_set.name}-{spec.aux.kind}-s{spec.seed}"
+    cache = ArtifactCache(spec.foundation.cache_dir)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    with tracked_run(
+        uri, cfg.tracking.experiment, name, tags, parent["run_id"] if parent else None
+    ) as run:
+        log.info(
+            "MLflow run %s in %s (experiment %s)", run.info.run_id, uri, cfg.tracking.experiment
+        )
+        mlflow.log_params(flatten(resolved))
+        mlflow.log_dict(resolved, "config.yaml")
+
+        def on_epoch(epoch: int, terms: dict[str, float]) -> None:
+            mlflow.log_metrics(
+                {f"train_{k.replace('~', '_aux')}": v for k, v in terms.items()}, step=epoch
+            )
+
+        stages, res, ev, summary = pipeline.run(spec, cache, on_epoch=on_epoch)
+        metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}
+        mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+        with tempfile.TemporaryDirectory() as tmp:
+            t = Path(tmp)
+            np.save(t / "P.npy", stages.fit.P)
+            (t / "P.json").write_text(__import__("json").dumps(stages.fit.P.tolist()))
+            mlflow.log_artifact(str(t / "P.npy"))
+            mlflow.log_artifact(str(t / "P.json"))
+            ctrl = t / "controller"
+            ctrl.mkdir()
+            export_torchscript(res.model, str(ctrl / "controller.pt"))
+            spec.foundation.dynamics.write_system_json(ctrl / "system.json")
+            mlflow.log_artifacts(str(ctrl), "controller")
+            if spec.eval.plots:
+                for i, (sur, ref) in enumerate(ev.cases):
+                    mlflow.log_artifact(
+                        str(plot_case(sur, ref, i, t / f"case{i + 1}.png")), "plots"
+                    )
+        shown = (
+            "success_rate",
+            "safe_rate",
+            "landing_time",
+            "tracking_error",
+            "ood_success_rate",
+            "ood_safe_rate",
+            "lyapunov_decrease_rate",
+            "surrogate_step_ms",
+            "mpc_step_ms",
+        )
+        log.info("metrics: %s", ", ".join(f"{k}={metrics[k]:.4g}" for k in shown if k in metrics))
+    return metrics
+
+
+@hydra.main(config_path=CONF, config_name="config")
+def main(cfg: DictConfig) -> float | None:
+    """``python -m pimpcs``: validate, then data -> P -> train -> evaluate in an MLflow run."""
+    try:
+        spec = build_spec(cfg)
+    except ConfigError as e:
+        _fail(e)
+    try:
+        metrics = run_tracked(cfg, spec)
+    except Exception as e:
+        if _is_multirun():  # a failed run is recorded as FAILED and the sweep goes on
+            log.error("run failed: %s: %s", type(e).__name__, e)
+            return None
+        print(f"pimpcs: run failed: {type(e).__name__}: {e}", file=sys.stderr)
+        sys.exit(1)
+    return metrics.get("success_rate")

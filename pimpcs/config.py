@@ -66,3 +66,87 @@ def build_foundation(cfg: DictConfig) -> Built:
         cache_dir=Path(to_absolute_path(str(cfg.cache_dir))),
         n_jobs=int(cfg.n_jobs),
     )
+
+
+@dataclass
+class RunSpec:
+    """Everything one tracked run needs, validated."""
+
+    foundation: Built
+    lyapunov: Any
+    loss_set: Any
+    aux: Any
+    model: Any
+    train: Any
+    eval: Any
+    seed: int
+
+
+def _choices(group: str) -> list[str]:
+    d = Path(__file__).resolve().parent.parent / "conf" / group
+    return sorted(p.stem for p in d.glob("*.yaml"))
+
+
+def build_spec(cfg: DictConfig) -> RunSpec:
+    """Validate the whole config and build the run's dataclasses (no side effects)."""
+    from pimpcs.auxiliary import AuxSettings
+    from pimpcs.evaluate import EvalSettings
+    from pimpcs.losses import LossSet
+
+    foundation = build_foundation(cfg)
+    seed = OmegaConf.select(cfg, "seed")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed={seed!r} is invalid: it must be a non-negative integer")
+    w = OmegaConf.select(cfg, "weights")
+    if w is None or set(w.keys()) != {"l1", "l2", "l3", "l4"}:
+        raise ConfigError(f"weights must have exactly the keys l1, l2, l3, l4, got {w}")
+    for k, v in w.items():
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0 or v == math.inf:
+            raise ConfigError(f"weights.{k}={v!r} is invalid: a weight must be finite and >= 0")
+    ls_node = OmegaConf.select(cfg, "loss_set")
+    if ls_node is None or "terms" not in ls_node:
+        raise ConfigError(f"loss_set must name its terms; valid loss sets: {_choices('loss_set')}")
+    try:
+        loss_set = LossSet(
+            name=str(ls_node.get("name", "custom")),
+            terms=tuple(ls_node.terms),
+            w1=float(w.l1),
+            w2=float(w.l2),
+            w3=float(w.l3),
+            w4=float(w.l4),
+        )
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    aux = _build(cfg, "aux")
+    if not isinstance(aux, AuxSettings):
+        raise ConfigError(f"aux must be an auxiliary sampler config; valid: {_choices('aux')}")
+    if loss_set.uses_aux and not aux.enabled:
+        raise ConfigError(
+            f"loss_set={loss_set.name} uses {[t for t in loss_set.terms if t.endswith('~')]} "
+            f"which need auxiliary states, but aux=none; pick aux from "
+            f"{[c for c in _choices('aux') if c != 'none']} or a loss set without '~' terms"
+        )
+    _check_positive(cfg, "train.epochs", integer=True)
+    _check_positive(cfg, "train.batch_size", integer=True)
+    _check_positive(cfg, "train.lr")
+    ev = OmegaConf.select(cfg, "eval")
+    try:
+        es = EvalSettings(
+            in_dist=_build(cfg, "eval.in_dist"),
+            ood=_build(cfg, "eval.ood") if ev.get("ood") is not None else None,
+            test_cases=tuple(tuple(c) for c in ev.get("test_cases", [])),
+            timing_runs=int(ev.get("timing_runs", 3)),
+            plots=bool(ev.get("plots", True)),
+        )
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"invalid 'eval': {e}") from None
+    return RunSpec(
+        foundation=foundation,
+        lyapunov=_build(cfg, "lyapunov"),
+        loss_set=loss_set,
+        aux=aux,
+        model=_build(cfg, "model"),
+        train=_build(cfg, "train"),
+        eval=es,
+        seed=int(seed),
+    )

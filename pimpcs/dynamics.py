@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -175,10 +175,17 @@ def total_thrust(s: Any, u_c: Any, p: QuadrotorParams) -> Any:
     if mod.startswith("torch"):
         import torch
 
-        K = torch.as_tensor(p.K, dtype=s.dtype, device=s.device)
-        u_e = torch.as_tensor(p.u_e, dtype=s.dtype, device=s.device)
-        return u_e + s @ K.T + u_c
+        K, u_e = _torch_consts(p, s.dtype)
+        return torch.addmm(u_e + u_c, s, K) if s.dim() == 2 else u_e + s @ K + u_c
     return p.u_e + s @ p.K.T + u_c
+
+
+@lru_cache(maxsize=16)
+def _torch_consts(p: QuadrotorParams, dtype: Any) -> tuple[Any, Any]:
+    """``K'`` and ``u_e`` as torch tensors, built once per (params, dtype)."""
+    import torch
+
+    return torch.as_tensor(p.K.T.copy(), dtype=dtype), torch.as_tensor(p.u_e, dtype=dtype)
 
 
 def rk4(s: Any, u: Any, p: QuadrotorParams, h: float) -> Any:

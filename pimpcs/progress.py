@@ -9,6 +9,6 @@ from typing import Any
 from tqdm.auto import tqdm
 
 
-def progress(**kwargs: Any) -> tqdm:
-    disable = os.environ.get("PIMPCS_PROGRESS", "1") == "0"
+def progress(disable: bool = False, **kwargs: Any) -> tqdm:
+    disable = disable or os.environ.get("PIMPCS_PROGRESS", "1") == "0"
     return tqdm(file=sys.stderr, disable=disable, mininterval=1.0, dynamic_ncols=True, **kwargs)

@@ -1,0 +1,92 @@
+"""The Lyapunov stability profile ``V(s) = s' P s`` fitted from the pairs ``(s, s_plus)`` of D.
+
+The paper's program ``min_P sum_i max(V(s+_i) - V(s_i), 0) s.t. P > 0`` is degenerate: the
+objective is homogeneous in P, so P -> 0 attains the infimum 0 and a solver returns P = 0 (or,
+with ``P >= eps I`` only, an objective that scales with eps). We make it well posed with a
+normalisation ``trace(P) = n`` plus ``P >= eps I``, which fixes the scale without preferring a
+direction. Optionally a required decrease rate ``delta`` (``V(s+) <= (1 - delta) V(s)``) makes the
+fit informative when many quadratic V decrease on every pair (as on clean expert data).
+
+Each hinge term is linear in P: with ``phi(s)`` the 21 monomials ``s_i s_j (i <= j)`` (off-diagonal
+ones doubled), ``V(s) = phi(s) . p`` where ``p`` is the upper triangle of P. The objective is
+built from an N x 21 feature matrix, not from N cvxpy expressions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from pimpcs.dynamics import NX
+
+_IU = np.triu_indices(NX)
+
+
+@dataclass(frozen=True)
+class LyapunovSettings:
+    trace: float = 6.0
+    eps: float = 1e-3
+    decrease: float = 0.0
+    solver: str = "CLARABEL"
+
+    def __post_init__(self) -> None:
+        if self.trace <= 0 or self.eps <= 0 or self.eps * NX > self.trace:
+            raise ValueError(
+                f"lyapunov needs trace > 0 and 0 < eps <= trace/{NX}, got trace={self.trace}, "
+                f"eps={self.eps}"
+            )
+        if not 0 <= self.decrease < 1:
+            raise ValueError(f"lyapunov.decrease must be in [0, 1), got {self.decrease}")
+        valid = cp.installed_solvers()
+        if self.solver not in valid:
+            raise ValueError(f"lyapunov.solver={self.solver!r} is not one of {valid}")
+
+
+@dataclass
+class LyapunovFit:
+    P: np.ndarray
+    objective: float  # mean hinge per pair
+    decrease_rate: float  # fraction of pairs with V(s+) < V(s)
+    solve_s: float
+    status: str
+
+
+def features(s: np.ndarray) -> np.ndarray:
+    """``phi(s)`` such that ``s' P s = phi(s) @ P[triu]`` for symmetric P, shape (N, 21)."""
+    i, j = _IU
+    return s[:, i] * s[:, j] * np.where(i == j, 1.0, 2.0)
+
+
+def V(s: np.ndarray, P: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,ij,...j->...", s, P, s)
+
+
+def decrease_rate(s: np.ndarray, s_plus: np.ndarray, P: np.ndarray) -> float:
+    return float(np.mean(V(s_plus, P) < V(s, P)))
+
+
+def fit_P(s: np.ndarray, s_plus: np.ndarray, st: LyapunovSettings = LyapunovSettings()):
+    """Solve the normalised profile program; returns a :class:`LyapunovFit`."""
+    Phi = features(s_plus) - (1.0 - st.decrease) * features(s)
+    scale = 1.0 / max(np.abs(Phi).max(), 1e-12)  # conditioning only; the argmin is unchanged
+    P = cp.Variable((NX, NX), symmetric=True)
+    p = cp.hstack([P[a, b] for a, b in zip(*_IU)])
+    objective = cp.Minimize(cp.sum(cp.pos((Phi * scale) @ p)) / len(s))
+    cons = [P >> st.eps * np.eye(NX), cp.trace(P) == st.trace]
+    prob = cp.Problem(objective, cons)
+    t0 = time.perf_counter()
+    prob.solve(solver=st.solver)
+    dt = time.perf_counter() - t0
+    if P.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
+        raise RuntimeError(f"Lyapunov profile fit failed: cvxpy status {prob.status}")
+    Pv = 0.5 * (P.value + P.value.T)
+    return LyapunovFit(
+        P=Pv,
+        objective=float(prob.value / scale),
+        decrease_rate=decrease_rate(s, s_plus, Pv),
+        solve_s=dt,
+        status=str(prob.status),
+    )

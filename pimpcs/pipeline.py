@@ -1,0 +1,132 @@
+"""One PI-MPCS run as pure stages: data -> P -> auxiliary states -> train -> evaluate.
+
+Stages take the validated :class:`~pimpcs.config.RunSpec` and an artifact cache; logging is
+injected as callbacks, so the pipeline knows nothing of MLflow or Hydra.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pimpcs.auxiliary import sample_aux
+from pimpcs.cache import ArtifactCache
+from pimpcs.config import RunSpec
+from pimpcs.data import Dataset, ExpertRollouts, expert_rollouts
+from pimpcs.evaluate import EvalResult, evaluate
+from pimpcs.lyapunov import LyapunovFit, fit_P
+from pimpcs.train import EpochCallback, TrainResult, train
+
+log = logging.getLogger(__name__)
+
+# Table I of the paper: controller number -> (loss terms, uses the auxiliary set)
+TABLE_I = {
+    1: (("L1",), False),
+    2: (("L1", "L2"), False),
+    3: (("L1", "L2", "L3", "L4"), False),
+    4: (("L1", "L2", "L3"), False),
+    5: (("L1", "L3"), False),
+    6: (("L1", "L2", "L3~", "L4~"), True),
+    7: (("L1", "L2", "L3~"), True),
+    8: (("L1", "L3~"), True),
+}
+
+
+def controller_number(terms: tuple[str, ...], aux_enabled: bool) -> int | None:
+    """The Table I row this loss set and sampler reproduce, if any."""
+    for no, (t, a) in TABLE_I.items():
+        if set(t) == set(terms) and a == aux_enabled:
+            return no
+    return None
+
+
+@dataclass
+class Stages:
+    rollouts: ExpertRollouts
+    dataset: Dataset
+    data_key: str
+    fit: LyapunovFit | None
+
+
+def load_data(spec: RunSpec, cache: ArtifactCache) -> tuple[ExpertRollouts, Dataset, str]:
+    f = spec.foundation
+    r, entry, hit = expert_rollouts(
+        cache, f.dynamics, f.expert, f.sim, f.dataset.states(), f.n_jobs, desc="dataset D"
+    )
+    log.info(
+        "dataset D: %d trajectories (%s cache %s)", len(r.s0), "from" if hit else "new", entry.name
+    )
+    if len(r.failed_trajectories):
+        log.warning("D has %d trajectories with failed solves", len(r.failed_trajectories))
+    return r, Dataset.from_rollouts(r), entry.name
+
+
+def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: str):
+    """P fitted on D, cached by the dataset's key and the fit settings."""
+
+    def save(fit: LyapunovFit, path: Path) -> None:
+        np.save(path / "P.npy", fit.P)
+        meta = {k: getattr(fit, k) for k in ("objective", "decrease_rate", "solve_s", "status")}
+        (path / "fit.json").write_text(json.dumps(meta))
+
+    def load(path: Path) -> LyapunovFit:
+        return LyapunovFit(P=np.load(path / "P.npy"), **json.loads((path / "fit.json").read_text()))
+
+    fit, entry, hit = cache.get_or_create(
+        "lyapunov",
+        {"data": data_key, "settings": spec.lyapunov},
+        lambda: fit_P(d.s, d.s_plus, spec.lyapunov),
+        save,
+        load,
+    )
+    log.info(
+        "Lyapunov profile P (%s cache): V decreases on %.4f of the pairs of D, objective %.3g",
+        "from" if hit else "new",
+        fit.decrease_rate,
+        fit.objective,
+    )
+    return fit
+
+
+def run(
+    spec: RunSpec,
+    cache: ArtifactCache,
+    on_epoch: EpochCallback | None = None,
+) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
+    """The whole run; returns the stages, the trained model, the evaluation and a summary."""
+    f = spec.foundation
+    rollouts, d, key = load_data(spec, cache)
+    fit = lyapunov_profile(spec, cache, d, key)
+    aux = sample_aux(d.s, spec.aux, spec.seed) if spec.loss_set.uses_aux else None
+    res = train(
+        d,
+        f.dynamics,
+        spec.loss_set,
+        spec.model,
+        spec.train,
+        spec.seed,
+        P=fit.P if spec.loss_set.needs_P else None,
+        aux=aux,
+        on_epoch=on_epoch,
+    )
+    log.info(
+        "trained %s in %.1f s: final %s",
+        spec.loss_set.name,
+        res.wall_s,
+        {k: f"{v:.4g}" for k, v in res.history[-1].items()},
+    )
+    ev = evaluate(res.model, fit.P, f.dynamics, f.sim, f.expert, spec.eval, cache, f.n_jobs)
+    summary = {
+        "lyapunov_fit_decrease_rate": fit.decrease_rate,
+        "lyapunov_fit_objective": fit.objective,
+        "train_wall_s": res.wall_s,
+        "n_aux": 0 if aux is None else len(aux),
+        "n_dataset": len(d),
+        "n_failed_expert_trajectories": len(rollouts.failed_trajectories),
+    }
+    return Stages(rollouts, d, key, fit), res, ev, summary
