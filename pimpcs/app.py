@@ -97,6 +97,13 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
         base = None
     uri = resolve_uri(cfg.tracking.uri, base)
     parent = _sweep_parent()
+    if cfg.tracking.get("parent_run_id"):  # e.g. an Optuna trial's run
+        parent = {
+            "run_id": cfg.tracking.parent_run_id,
+            "sweep_id": parent["sweep_id"]
+            if parent
+            else str(cfg.tracking.get("tags", {}).get("optuna_study", "tune")),
+        }
     no = pipeline.controller_number(spec.loss_set.terms, spec.aux.enabled)
     tags = {
         "controller": str(no) if no else "custom",
@@ -159,7 +166,7 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
 
 
 @hydra.main(config_path=CONF, config_name="config")
-def main(cfg: DictConfig) -> float | None:
+def main(cfg: DictConfig) -> dict[str, float] | None:
     """``python -m pimpcs``: validate, then data -> P -> train -> evaluate in an MLflow run."""
     try:
         spec = build_spec(cfg)
@@ -173,4 +180,4 @@ def main(cfg: DictConfig) -> float | None:
             return None
         print(f"pimpcs: run failed: {type(e).__name__}: {e}", file=sys.stderr)
         sys.exit(1)
-    return metrics.get("success_rate")
+    return {k: float(v) for k, v in metrics.items()}

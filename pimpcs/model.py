@@ -1,7 +1,7 @@
 """The surrogate ``h(s) -> u_c``: the paper's MLP (6-10-10-10-2, sigmoid, 312 parameters).
 
-Optional standardisation of inputs and whitening of outputs lives *inside* the module as buffers, so the
-exported TorchScript controller maps raw states to raw corrections with nothing else needed.
+Optional standardisation of inputs and whitening of outputs lives *inside* the module as
+buffers, so the exported TorchScript controller maps raw states to raw corrections.
 """
 
 from __future__ import annotations

@@ -2,4 +2,5 @@
 enabled: true
 uri: null
 experiment: pimpcs
+parent_run_id: null   # nest this run under another (set by the sweeps)
 tags: {}

@@ -1,0 +1,136 @@
+"""Hydra multirun support: one MLflow parent run per sweep, shared artifacts computed once.
+
+:class:`MLflowSweepCallback` runs in the launching process. Before any job starts it creates
+the MLflow experiment and a parent run, writes their ids to ``<sweep dir>/mlflow_parent.json``
+(each job reads it, tags itself with ``sweep_id`` and nests under the parent), and fills the
+artifact cache (dataset D, P, MPC reference rollouts) so parallel jobs only load them. At the
+end it writes the ablation report to the parent run. A sweep killed midway leaves the parent
+run KILLED, not RUNNING.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig
+
+log = logging.getLogger(__name__)
+
+
+class MLflowSweepCallback(Callback):
+    def __init__(self, report: bool = True, prewarm: bool = True) -> None:
+        self.report = report
+        self.prewarm = prewarm
+        self.uri: str | None = None
+        self.run_id: str | None = None
+        self.sweep_id: str | None = None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        import mlflow
+        from hydra.utils import to_absolute_path
+
+        from pimpcs.tracking import ensure_experiment, resolve_uri
+
+        if not config.tracking.enabled:
+            return
+        self.uri = resolve_uri(config.tracking.uri)
+        exp_id = ensure_experiment(self.uri, config.tracking.experiment)
+        self.sweep_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+        client = mlflow.MlflowClient(self.uri)
+        run = client.create_run(
+            exp_id,
+            run_name=f"sweep-{self.sweep_id}",
+            tags={"sweep_id": self.sweep_id, "role": "sweep_parent"},
+        )
+        self.run_id = run.info.run_id
+        atexit.register(self._end_if_open, "KILLED")
+        sweep_dir = Path(to_absolute_path(config.hydra.sweep.dir))
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        (sweep_dir / "mlflow_parent.json").write_text(
+            json.dumps({"run_id": self.run_id, "sweep_id": self.sweep_id, "uri": self.uri})
+        )
+        log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
+        if self.prewarm:
+            try:
+                prewarm(config)
+            except Exception as e:  # a bad base config: each job will report it too
+                log.warning("prewarm skipped: %s", e)
+
+    def _end_if_open(self, status: str) -> None:
+        if self.run_id is None:
+            return
+        import mlflow
+
+        client = mlflow.MlflowClient(self.uri)
+        if client.get_run(self.run_id).info.status == "RUNNING":
+            client.set_terminated(self.run_id, status)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        if self.run_id is None:
+            return
+        import mlflow
+
+        client = mlflow.MlflowClient(self.uri)
+        status = "FINISHED"
+        if self.report:
+            from hydra.utils import to_absolute_path
+
+            from pimpcs.report import build_report
+
+            out = Path(to_absolute_path(config.hydra.sweep.dir)) / "report"
+            try:
+                rep = build_report(self.uri, config.tracking.experiment, self.sweep_id, out)
+                for f in rep.files:
+                    client.log_artifact(self.run_id, str(f), "report")
+                log.info(
+                    "ablation report for sweep %s written to %s and logged to run %s",
+                    self.sweep_id,
+                    out,
+                    self.run_id,
+                )
+                print(rep.markdown)
+            except Exception as e:
+                log.error("report failed: %s", e)
+                client.set_tag(self.run_id, "failure_reason", f"report: {e}")
+                status = "FAILED"
+        client.set_terminated(self.run_id, status)
+        self.run_id = None
+
+
+def prewarm(config: DictConfig) -> None:
+    """Compute D, P and the MPC references once, in the parent, before parallel jobs."""
+    from pimpcs.cache import ArtifactCache
+    from pimpcs.config import build_spec
+    from pimpcs.data import expert_rollouts
+    from pimpcs.pipeline import load_data, lyapunov_profile
+
+    spec = build_spec(config)
+    f = spec.foundation
+    cache = ArtifactCache(f.cache_dir)
+    _, d, key = load_data(spec, cache)
+    lyapunov_profile(spec, cache, d, key)
+    es = spec.eval
+    for name, iss in (("id", es.in_dist), ("ood", es.ood)):
+        if iss is not None:
+            expert_rollouts(
+                cache,
+                f.dynamics,
+                f.expert,
+                f.sim,
+                iss.states(),
+                f.n_jobs,
+                desc=f"MPC references {name}",
+            )
+    if es.test_cases:
+        import numpy as np
+
+        expert_rollouts(
+            cache, f.dynamics, f.expert, f.sim, np.array(es.test_cases), 1, desc="MPC test cases"
+        )

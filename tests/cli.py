@@ -1,0 +1,47 @@
+"""Helpers to run the real command line on tiny settings."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+TINY = [
+    "dataset=random",
+    "dataset.n=3",
+    "sim.steps=100",
+    "train.epochs=3",
+    "train.threads=1",
+    "eval.in_dist.n=3",
+    "eval.ood.n=2",
+    "eval.timing_runs=1",
+    "aux.n_in=200",
+    "aux.n_origin=100",
+    "n_jobs=1",
+]
+
+
+def run_cli(
+    args: list[str], cwd: Path, module: str = "pimpcs", check: bool = False, timeout: int = 600
+) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=check,
+        timeout=timeout,
+    )
+
+
+def mlflow_runs(db: Path, experiment: str = "pimpcs"):
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{db}")
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return client, []
+    return client, client.search_runs([exp.experiment_id], max_results=1000)

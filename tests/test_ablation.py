@@ -1,0 +1,163 @@
+"""The ablation through the real command line, its MLflow records and the report."""
+
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pandas as pd
+import pytest
+
+from tests.cli import TINY, mlflow_runs, run_cli
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ablation")
+    p = run_cli(
+        [
+            "+experiment=ablation",
+            "-m",
+            "controller=no1,no7",
+            "seed=0,1",
+            *TINY,
+            "hydra.sweep.dir=multirun/tiny",
+        ],
+        d,
+        timeout=900,
+    )
+    assert p.returncode == 0, p.stderr[-4000:]
+    return d, p
+
+
+def test_every_run_is_in_mlflow_with_tags(sweep):
+    d, _ = sweep
+    _, runs = mlflow_runs(d / "mlflow.db", "ablation")
+    parents = [r for r in runs if r.data.tags.get("role") == "sweep_parent"]
+    children = [r for r in runs if r.data.tags.get("role") != "sweep_parent"]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    pid, sid = parents[0].info.run_id, parents[0].data.tags["sweep_id"]
+    assert len(children) == 4
+    got = sorted((r.data.tags["controller"], r.data.tags["seed"]) for r in children)
+    assert got == [("1", "0"), ("1", "1"), ("7", "0"), ("7", "1")]
+    for r in children:
+        assert r.info.status == "FINISHED"
+        assert r.data.tags["mlflow.parentRunId"] == pid
+        assert r.data.tags["sweep_id"] == sid
+        assert r.data.tags["loss_set"] in {"l1", "l1_l2_l3aux"}
+        assert r.data.tags["aux"] == ("none" if r.data.tags["controller"] == "1" else "box")
+        assert r.data.params["train.threads"] == "1"
+
+
+def test_shared_artifacts_generated_once(sweep):
+    d, p = sweep
+    text = p.stdout + p.stderr
+    # the parent fills the cache before the workers start; the 4 jobs only load it
+    assert text.count("cache miss: rollouts") == 4  # D, in-dist, ood, test-case references
+    assert text.count("cache miss: lyapunov") == 1
+    logs = list((d / "multirun" / "tiny").glob("*/*.log"))
+    assert len(logs) == 4 and not any("cache miss" in f.read_text() for f in logs)
+
+
+def test_report_from_sqlite(sweep):
+    d, _ = sweep
+    out = d / "report"
+    p = run_cli(
+        ["--tracking-uri", f"sqlite:///{d / 'mlflow.db'}", "--out", str(out)],
+        d,
+        module="pimpcs.report",
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    t = pd.read_csv(out / "table_I.csv", dtype={"controller": str})
+    assert list(t.controller) == ["1", "7"]
+    assert list(t.n_seeds) == [2, 2]
+    assert {"success_rate", "success_rate_ci95", "paper_success_rate"} <= set(t.columns)
+    assert t.paper_success_rate.tolist() == [0.76, 1.0]
+    md = (out / "table_I.md").read_text()
+    assert "| 1 | L1 |" in md and "| 7 | L1,L2,L3~ | Yes |" in md
+    assert "Out of distribution" in md and "physics-informed losses" in md
+    assert (out / "rates.png").stat().st_size > 1000
+    # the report and figure were also logged to the parent run
+    client, runs = mlflow_runs(d / "mlflow.db", "ablation")
+    parent = next(r for r in runs if r.data.tags.get("role") == "sweep_parent")
+    arts = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
+    assert {"report/table_I.md", "report/rates.png"} <= arts
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_report_from_tracking_server(sweep):
+    d, _ = sweep
+    port = _free_port()
+    srv = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--backend-store-uri",
+            f"sqlite:///{d / 'mlflow.db'}",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--workers",
+            "1",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        for _ in range(120):
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=1)
+                break
+            except OSError:
+                time.sleep(0.5)
+        else:
+            pytest.fail("mlflow server did not start")
+        a, b = d / "rep_sqlite", d / "rep_http"
+        for uri, out in ((f"sqlite:///{d / 'mlflow.db'}", a), (f"http://127.0.0.1:{port}", b)):
+            p = run_cli(
+                ["--tracking-uri", uri, "--out", str(out), "--no-log"], d, module="pimpcs.report"
+            )
+            assert p.returncode == 0, p.stderr[-3000:]
+        pd.testing.assert_frame_equal(
+            pd.read_csv(a / "table_I.csv"), pd.read_csv(b / "table_I.csv")
+        )
+        assert (a / "table_I.md").read_text() == (b / "table_I.md").read_text()
+    finally:
+        srv.terminate()
+        srv.wait(timeout=30)
+
+
+def test_failed_run_does_not_stop_the_sweep(tmp_path):
+    # w2 = 1e38 overflows float32 for No. 7 (uses L2); No. 1 ignores L2 and must still finish
+    p = run_cli(
+        [
+            "+experiment=ablation",
+            "-m",
+            "controller=no1,no7",
+            "seed=0",
+            *TINY,
+            "weights.l2=1e38",
+            "hydra.sweep.dir=multirun/fail",
+        ],
+        tmp_path,
+        timeout=900,
+    )
+    assert p.returncode == 0, p.stderr[-4000:]
+    _, runs = mlflow_runs(tmp_path / "mlflow.db", "ablation")
+    status = {
+        r.data.tags.get("controller"): r.info.status
+        for r in runs
+        if r.data.tags.get("role") != "sweep_parent"
+    }
+    assert status == {"1": "FINISHED", "7": "FAILED"}
