@@ -148,7 +148,23 @@ class OptunaSweeper(Sweeper):
         )
         return run.info.run_id
 
-    def _recover(self, study, client) -> None:  # noqa: ANN001
+    def _trial_run(self, client, exp_id: str, parent: str, t):  # noqa: ANN001, ANN202
+        run = client.create_run(
+            exp_id,
+            run_name=f"trial-{t.number}",
+            tags={
+                "mlflow.parentRunId": parent,
+                "role": "trial",
+                "optuna_trial": str(t.number),
+                "optuna_study": self.study_name,
+            },
+        )
+        for k, v in t.params.items():
+            client.log_param(run.info.run_id, k, v)
+        client.log_param(run.info.run_id, "optuna_trial", t.number)
+        return run
+
+    def _recover(self, study, client, exp_id: str, parent: str) -> None:  # noqa: ANN001
         """Trials left RUNNING by a killed process: FAIL + KILLED, parameters re-enqueued."""
         import optuna
 
@@ -156,17 +172,16 @@ class OptunaSweeper(Sweeper):
             study._storage.set_trial_user_attr(t._trial_id, "interrupted", True)
             study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
             rid = t.user_attrs.get("mlflow_run_id")
-            if rid:
-                for r in [
-                    client.get_run(rid),
-                    *client.search_runs(
-                        [client.get_run(rid).info.experiment_id],
-                        f"tags.mlflow.parentRunId = '{rid}'",
-                    ),
-                ]:
-                    if r.info.status == "RUNNING":
-                        client.set_terminated(r.info.run_id, "KILLED")
-            study.enqueue_trial(t.params, user_attrs={"retry_of": t.number})
+            if rid is None:  # killed before its run existed: record it, so MLflow mirrors Optuna
+                rid = self._trial_run(client, exp_id, parent, t).info.run_id
+            for r in [
+                client.get_run(rid),
+                *client.search_runs([exp_id], f"tags.mlflow.parentRunId = '{rid}'"),
+            ]:
+                if r.info.status == "RUNNING":
+                    client.set_terminated(r.info.run_id, "KILLED")
+            if t.params:  # killed after sampling: evaluate the same parameters again
+                study.enqueue_trial(t.params, user_attrs={"retry_of": t.number})
             log.warning("trial %d was interrupted: marked FAIL, parameters re-enqueued", t.number)
 
     def _counted(self, study) -> int:  # noqa: ANN001
@@ -193,7 +208,7 @@ class OptunaSweeper(Sweeper):
         study = self._study()
         parent = self._mlflow_parent(client, exp_id)
         atexit.register(_terminate_if_running, client, parent, "KILLED")
-        self._recover(study, client)
+        self._recover(study, client, exp_id, parent)
         sweep_dir = Path(cfg.hydra.sweep.dir)
         sweep_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, sweep_dir / "multirun.yaml")
@@ -244,7 +259,8 @@ class OptunaSweeper(Sweeper):
             job_idx += len(batch)
             for i, t in enumerate(trials):
                 per_seed = [
-                    _value(r) for r in results[i * len(self.seeds) : (i + 1) * len(self.seeds)]
+                    _value(r, self.objectives)
+                    for r in results[i * len(self.seeds) : (i + 1) * len(self.seeds)]
                 ]
                 self._tell(study, client, t, runs[t.number], per_seed)
         self._finish(study, client, parent, sweep_dir)
@@ -299,7 +315,7 @@ def _terminate_if_running(client, run_id: str, status: str) -> None:  # noqa: AN
         pass
 
 
-def _value(r: Any) -> dict[str, float] | None:
+def _value(r: Any, objectives: Sequence[str]) -> dict[str, float] | None:
     """A job's metrics, or None if it failed, diverged or returned non-finite objectives."""
     try:
         v = r.return_value
@@ -307,7 +323,8 @@ def _value(r: Any) -> dict[str, float] | None:
         return None
     if not isinstance(v, dict):
         return None
-    return v if all(isinstance(x, float) and math.isfinite(x) for x in v.values()) else None
+    ok = all(isinstance(v.get(k), float) and math.isfinite(v[k]) for k in objectives)
+    return v if ok else None
 
 
 def front_trials(study) -> list:  # noqa: ANN001

@@ -12,6 +12,7 @@ hydra:
   launcher:
     n_jobs: 2
     inner_max_num_threads: 1
+    verbose: 10     # joblib prints each finished job: progress on the 40 runs
   callbacks:
     mlflow_sweep:
       _target_: pimpcs.sweep.MLflowSweepCallback

@@ -1,0 +1,12 @@
+# pimpcs's Optuna ask-and-tell sweeper (pimpcs/tune.py); the study settings live in sweeps/.
+_target_: pimpcs.tune.OptunaSweeper
+study_name: pimpcs
+storage: null            # null = sqlite:///<launch dir>/optuna.db (separate from MLflow's store)
+n_trials: 30
+n_parallel: 2            # trials launched at once (each runs len(seeds) jobs)
+seeds: [0, 1, 2]
+objectives: [success_rate, safe_rate]
+directions: [maximize, maximize]
+weighted: null           # e.g. {success_rate: 1.0, safe_rate: 1.0} for one weighted objective
+sampler_seed: 0
+search_space: {}

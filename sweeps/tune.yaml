@@ -1,0 +1,39 @@
+# @package _global_
+# Tune loss weights and architecture of the full PI-MPCS loss (No. 6: L1, L2, L3~, L4~ with the
+# auxiliary set) for success and safe rate, each trial the mean over 3 seeds.
+#   python -m pimpcs +sweep=tune -m [hydra.sweeper.n_trials=60] [hydra.sweeper.study_name=NAME]
+#   narrow or widen a range: hydra.sweeper.search_space.w4.high=1e5
+defaults:
+  - override /controller: no6
+  - override /hydra/sweeper: pimpcs_optuna
+  - override /hydra/launcher: joblib
+
+hydra:
+  sweeper:
+    study_name: tune-no6
+    search_space:
+      w2: {key: weights.l2, type: float, low: 10.0, high: 1.0e4, log: true}
+      w3: {key: weights.l3, type: float, low: 1.0e-2, high: 1.0e3, log: true}
+      w4: {key: weights.l4, type: float, low: 1.0e-1, high: 1.0e5, log: true}
+      hidden: {key: model.hidden, type: int, low: 6, high: 24}
+      depth: {key: model.depth, type: int, low: 1, high: 4}
+      activation: {key: model.activation, type: categorical, choices: [sigmoid, tanh, elu]}
+      lr: {key: train.lr, type: float, low: 3.0e-4, high: 1.0e-2, log: true}
+      epochs: {key: train.epochs, type: int, low: 50, high: 200, step: 25}
+      n_aux: {key: aux.n_in, type: int, low: 5000, high: 40000, step: 5000}
+  launcher:
+    n_jobs: 2
+    inner_max_num_threads: 1
+  sweep:
+    dir: multirun/tune/${hydra.sweeper.study_name}
+    subdir: ${hydra.job.num}
+
+train:
+  threads: 1
+
+tracking:
+  experiment: tune
+
+eval:
+  timing_runs: 0     # compute time is not an objective; skip the MPC timing runs
+  plots: false

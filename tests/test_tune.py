@@ -1,0 +1,118 @@
+"""Optuna tuning through the real command line: kill, resume, and agreement with MLflow."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import optuna
+import pytest
+
+from tests.cli import TINY, mlflow_runs, run_cli
+
+pytestmark = pytest.mark.slow
+
+STUDY = [
+    "+sweep=tune", "-m", *TINY, "hydra.sweeper.n_trials=4", "hydra.sweeper.n_parallel=2",
+    "hydra.sweeper.seeds=[0,1]", "hydra.sweeper.search_space.epochs.low=2",
+    "hydra.sweeper.search_space.epochs.high=4", "hydra.sweeper.search_space.epochs.step=1",
+    "hydra.sweeper.search_space.n_aux.low=100", "hydra.sweeper.search_space.n_aux.high=300",
+    "hydra.sweeper.search_space.n_aux.step=100", "hydra.sweeper.study_name=t",
+]
+
+
+def _trials(d):
+    try:
+        return optuna.load_study(study_name="t", storage=f"sqlite:///{d / 'optuna.db'}").trials
+    except Exception:  # noqa: BLE001 - not created yet
+        return []
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tune")
+    env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
+    p = subprocess.Popen([sys.executable, "-m", "pimpcs", *STUDY], cwd=d, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    deadline = time.time() + 600
+    S = optuna.trial.TrialState
+    while time.time() < deadline and p.poll() is None:
+        t = _trials(d)
+        running = [x for x in t if x.state == S.RUNNING and "mlflow_run_id" in x.user_attrs]
+        if sum(x.state == S.COMPLETE for x in t) >= 2 and running:
+            break
+        time.sleep(0.2)
+    assert p.poll() is None, "the study finished before it could be killed"
+    os.killpg(p.pid, signal.SIGKILL)  # a crash: the driver and its workers die at once
+    p.wait()
+    before = _trials(d)
+    r = run_cli(STUDY, d, timeout=900)
+    assert r.returncode == 0, r.stderr[-4000:]
+    return d, before, _trials(d), r
+
+
+def test_resume_loses_and_duplicates_nothing(resumed):
+    d, before, after, _ = resumed
+    S = optuna.trial.TrialState
+    interrupted = [t for t in before if t.state == S.RUNNING]
+    assert interrupted, "the kill should have caught a trial running"
+    done_before = {t.number: t for t in before if t.state == S.COMPLETE}
+    complete = [t for t in after if t.state == S.COMPLETE]
+    assert len(complete) == 4  # the study's n_trials, no more, no fewer
+    for n, t in done_before.items():  # finished trials are kept, not redone
+        assert after[n].state == S.COMPLETE and after[n].values == t.values
+    failed = [t for t in after if t.state == S.FAIL]
+    assert {t.number for t in failed} == {t.number for t in interrupted}
+    assert all(t.user_attrs.get("interrupted") for t in failed)
+    retried = {t.user_attrs["retry_of"]: t for t in complete if "retry_of" in t.user_attrs}
+    for t in interrupted:  # the interrupted parameters were evaluated after all
+        if not t.params:
+            continue  # killed between ask and suggest: nothing had started
+        assert retried[t.number].params == t.params
+
+
+def test_optuna_and_mlflow_agree(resumed):
+    d, _, after, _ = resumed
+    S = optuna.trial.TrialState
+    client, runs = mlflow_runs(d / "mlflow.db", "tune")
+    assert not [r for r in runs if r.info.status == "RUNNING"]
+    parents = [r for r in runs if r.data.tags.get("role") == "study_parent"]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"  # one parent per study
+    trial_runs = {int(r.data.tags["optuna_trial"]): r for r in runs
+                  if r.data.tags.get("role") == "trial"}
+    assert set(trial_runs) == {t.number for t in after}
+    for t in after:
+        r = trial_runs[t.number]
+        assert r.data.tags["mlflow.parentRunId"] == parents[0].info.run_id
+        if t.state == S.COMPLETE:
+            assert r.info.status == "FINISHED"
+            assert [r.data.metrics["success_rate"], r.data.metrics["safe_rate"]] == t.values
+            for k, v in t.params.items():
+                assert r.data.params[k] == str(v)
+            for s in (0, 1):
+                assert f"seed{s}_success_rate" in r.data.metrics
+            seeds = [x for x in runs if x.data.tags.get("mlflow.parentRunId") == r.info.run_id]
+            assert sorted(x.data.tags["seed"] for x in seeds) == ["0", "1"]
+        else:
+            assert r.info.status == "KILLED"
+    arts = {a.path for a in client.list_artifacts(parents[0].info.run_id, "study")}
+    assert {"study/pareto.md", "study/pareto.png", "study/trials.csv"} <= arts
+
+
+def test_export_best_trial_runs_directly(resumed):
+    d, _, after, _ = resumed
+    out = d / "extra" / "experiment" / "tuned_t.yaml"
+    r = run_cli(["export", "--study", "t", "--storage", f"sqlite:///{d / 'optuna.db'}",
+                 "--out", str(out)], d, module="pimpcs.tune")
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    assert "# @package _global_" in text and "override /controller: no6" in text
+    r = run_cli(["+experiment=tuned_t", f"hydra.searchpath=[file://{d / 'extra'}]", *TINY,
+                 "tracking.experiment=tuned", "--cfg", "job", "--resolve"], d)
+    assert r.returncode == 0, r.stderr[-2000:]
+    best = max((t for t in after if t.state == optuna.trial.TrialState.COMPLETE),
+               key=lambda t: tuple(t.values))
+    assert f"hidden: {best.params['model.hidden']}" in r.stdout
+    assert "L4~" in r.stdout  # the No. 6 loss set the study tuned
