@@ -10,6 +10,7 @@ import hydra
 from omegaconf import DictConfig
 
 from pimpcs.config import ConfigError, build_foundation, build_spec
+from pimpcs.metrics import HEADLINE
 
 log = logging.getLogger("pimpcs")
 CONF = str(Path(__file__).resolve().parent.parent / "conf")
@@ -23,35 +24,29 @@ def _fail(e: Exception) -> None:
 @hydra.main(config_path=CONF, config_name="export")
 def data_main(cfg: DictConfig) -> None:
     from pimpcs.cache import ArtifactCache
-    from pimpcs.data import Dataset, expert_rollouts, export
+    from pimpcs.data import export
+    from pimpcs.pipeline import load_data
 
     try:
         b = build_foundation(cfg)
     except ConfigError as e:
         _fail(e)
-    s0 = b.dataset.states()
-    rollouts, entry, hit = expert_rollouts(
-        ArtifactCache(b.cache_dir),
-        b.dynamics,
-        b.expert,
-        b.sim,
-        s0,
-        n_jobs=b.n_jobs,
-        desc="dataset D",
-    )
-    d = Dataset.from_rollouts(rollouts)
+    rollouts, d, key = load_data(b, ArtifactCache(b.cache_dir))
     npz, sysjson = export(d, b.dynamics, hydra.utils.to_absolute_path(cfg.export_dir))
     flagged = rollouts.failed_trajectories
     log.info(
-        "D: %d trajectories, %d tuples (%s cache %s); %d trajectories with failed solves%s",
-        len(s0),
+        "D: %d trajectories, %d tuples (cache entry %s); %d trajectories with failed solves%s",
+        len(rollouts.s0),
         len(d),
-        "from" if hit else "new",
-        entry,
+        key,
         len(flagged),
         f" {flagged.tolist()}" if len(flagged) else "",
     )
     log.info("wrote %s and %s", npz, sysjson)
+
+
+def _log_metrics(metrics: dict[str, float]) -> None:
+    log.info("metrics: %s", ", ".join(f"{k}={metrics[k]:.4g}" for k in HEADLINE if k in metrics))
 
 
 def _is_multirun() -> bool:
@@ -150,18 +145,18 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
                     mlflow.log_artifact(
                         str(plot_case(sur, ref, i, t / f"case{i + 1}.png")), "plots"
                     )
-        shown = (
-            "success_rate",
-            "safe_rate",
-            "landing_time",
-            "tracking_error",
-            "ood_success_rate",
-            "ood_safe_rate",
-            "lyapunov_decrease_rate",
-            "surrogate_step_ms",
-            "mpc_step_ms",
-        )
-        log.info("metrics: %s", ", ".join(f"{k}={metrics[k]:.4g}" for k in shown if k in metrics))
+        _log_metrics(metrics)
+    return metrics
+
+
+def run_untracked(spec) -> dict[str, float]:  # noqa: ANN001
+    """``tracking.enabled=false``: the same pipeline, metrics to the log only."""
+    from pimpcs import pipeline
+    from pimpcs.cache import ArtifactCache
+
+    _, _, ev, summary = pipeline.run(spec, ArtifactCache(spec.foundation.cache_dir))
+    metrics = {**ev.metrics, **summary}
+    _log_metrics(metrics)
     return metrics
 
 
@@ -173,7 +168,7 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
     except ConfigError as e:
         _fail(e)
     try:
-        metrics = run_tracked(cfg, spec)
+        metrics = run_tracked(cfg, spec) if cfg.tracking.enabled else run_untracked(spec)
     except Exception as e:
         if _is_multirun():  # a failed run is recorded as FAILED and the sweep goes on
             log.error("run failed: %s: %s", type(e).__name__, e)

@@ -75,3 +75,17 @@ def landing_metrics(
         err = tracking_errors(states, reference)
         out["tracking_error"] = float(err[ok].mean()) if ok.any() else float("nan")
     return out
+
+
+# The headline metrics, in the order the logs and reports show them.
+HEADLINE = (
+    "success_rate",
+    "safe_rate",
+    "landing_time",
+    "tracking_error",
+    "ood_success_rate",
+    "ood_safe_rate",
+    "lyapunov_decrease_rate",
+    "surrogate_step_ms",
+    "mpc_step_ms",
+)

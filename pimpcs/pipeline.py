@@ -16,7 +16,7 @@ import numpy as np
 
 from pimpcs.auxiliary import sample_aux
 from pimpcs.cache import ArtifactCache
-from pimpcs.config import RunSpec
+from pimpcs.config import Built, RunSpec
 from pimpcs.data import Dataset, ExpertRollouts, expert_rollouts
 from pimpcs.evaluate import EvalResult, evaluate
 from pimpcs.lyapunov import LyapunovFit, fit_P
@@ -53,8 +53,8 @@ class Stages:
     fit: LyapunovFit | None
 
 
-def load_data(spec: RunSpec, cache: ArtifactCache) -> tuple[ExpertRollouts, Dataset, str]:
-    f = spec.foundation
+def load_data(f: Built, cache: ArtifactCache) -> tuple[ExpertRollouts, Dataset, str]:
+    """D for the composed dynamics, expert and initial states (from the cache when present)."""
     r, entry, hit = expert_rollouts(
         cache, f.dynamics, f.expert, f.sim, f.dataset.states(), f.n_jobs, desc="dataset D"
     )
@@ -100,7 +100,7 @@ def run(
 ) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
     """The whole run; returns the stages, the trained model, the evaluation and a summary."""
     f = spec.foundation
-    rollouts, d, key = load_data(spec, cache)
+    rollouts, d, key = load_data(f, cache)
     fit = lyapunov_profile(spec, cache, d, key)
     aux = sample_aux(d.s, spec.aux, spec.seed) if spec.loss_set.uses_aux else None
     res = train(

@@ -114,7 +114,7 @@ def prewarm(config: DictConfig) -> None:
     spec = build_spec(config)
     f = spec.foundation
     cache = ArtifactCache(f.cache_dir)
-    _, d, key = load_data(spec, cache)
+    _, d, key = load_data(f, cache)
     lyapunov_profile(spec, cache, d, key)
     es = spec.eval
     for name, iss in (("id", es.in_dist), ("ood", es.ood)):

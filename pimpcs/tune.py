@@ -228,21 +228,9 @@ class OptunaSweeper(Sweeper):
             trials = [study.ask(self.dists) for _ in range(min(self.n_parallel, remaining))]
             batch, runs = [], {}
             for t in trials:
-                run = client.create_run(
-                    exp_id,
-                    run_name=f"trial-{t.number}",
-                    tags={
-                        "mlflow.parentRunId": parent,
-                        "role": "trial",
-                        "optuna_trial": str(t.number),
-                        "optuna_study": self.study_name,
-                    },
-                )
+                run = self._trial_run(client, exp_id, parent, t)
                 runs[t.number] = run.info.run_id
                 t.set_user_attr("mlflow_run_id", run.info.run_id)
-                for k, v in t.params.items():
-                    client.log_param(run.info.run_id, k, v)
-                client.log_param(run.info.run_id, "optuna_trial", t.number)
                 for s in self.seeds:
                     batch.append(
                         [

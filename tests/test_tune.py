@@ -14,11 +14,19 @@ from tests.cli import TINY, mlflow_runs, run_cli
 pytestmark = pytest.mark.slow
 
 STUDY = [
-    "+sweep=tune", "-m", *TINY, "hydra.sweeper.n_trials=4", "hydra.sweeper.n_parallel=2",
-    "hydra.sweeper.seeds=[0,1]", "hydra.sweeper.search_space.epochs.low=2",
-    "hydra.sweeper.search_space.epochs.high=4", "hydra.sweeper.search_space.epochs.step=1",
-    "hydra.sweeper.search_space.n_aux.low=100", "hydra.sweeper.search_space.n_aux.high=300",
-    "hydra.sweeper.search_space.n_aux.step=100", "hydra.sweeper.study_name=t",
+    "+sweep=tune",
+    "-m",
+    *TINY,
+    "hydra.sweeper.n_trials=4",
+    "hydra.sweeper.n_parallel=2",
+    "hydra.sweeper.seeds=[0,1]",
+    "hydra.sweeper.search_space.epochs.low=2",
+    "hydra.sweeper.search_space.epochs.high=4",
+    "hydra.sweeper.search_space.epochs.step=1",
+    "hydra.sweeper.search_space.n_aux.low=100",
+    "hydra.sweeper.search_space.n_aux.high=300",
+    "hydra.sweeper.search_space.n_aux.step=100",
+    "hydra.sweeper.study_name=t",
 ]
 
 
@@ -33,9 +41,14 @@ def _trials(d):
 def resumed(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune")
     env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
-    p = subprocess.Popen([sys.executable, "-m", "pimpcs", *STUDY], cwd=d, env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                         start_new_session=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "pimpcs", *STUDY],
+        cwd=d,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.time() + 600
     S = optuna.trial.TrialState
     while time.time() < deadline and p.poll() is None:
@@ -80,8 +93,9 @@ def test_optuna_and_mlflow_agree(resumed):
     assert not [r for r in runs if r.info.status == "RUNNING"]
     parents = [r for r in runs if r.data.tags.get("role") == "study_parent"]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"  # one parent per study
-    trial_runs = {int(r.data.tags["optuna_trial"]): r for r in runs
-                  if r.data.tags.get("role") == "trial"}
+    trial_runs = {
+        int(r.data.tags["optuna_trial"]): r for r in runs if r.data.tags.get("role") == "trial"
+    }
     assert set(trial_runs) == {t.number for t in after}
     for t in after:
         r = trial_runs[t.number]
@@ -104,15 +118,30 @@ def test_optuna_and_mlflow_agree(resumed):
 def test_export_best_trial_runs_directly(resumed):
     d, _, after, _ = resumed
     out = d / "extra" / "experiment" / "tuned_t.yaml"
-    r = run_cli(["export", "--study", "t", "--storage", f"sqlite:///{d / 'optuna.db'}",
-                 "--out", str(out)], d, module="pimpcs.tune")
+    r = run_cli(
+        ["export", "--study", "t", "--storage", f"sqlite:///{d / 'optuna.db'}", "--out", str(out)],
+        d,
+        module="pimpcs.tune",
+    )
     assert r.returncode == 0, r.stderr
     text = out.read_text()
     assert "# @package _global_" in text and "override /controller: no6" in text
-    r = run_cli(["+experiment=tuned_t", f"hydra.searchpath=[file://{d / 'extra'}]", *TINY,
-                 "tracking.experiment=tuned", "--cfg", "job", "--resolve"], d)
+    r = run_cli(
+        [
+            "+experiment=tuned_t",
+            f"hydra.searchpath=[file://{d / 'extra'}]",
+            *TINY,
+            "tracking.experiment=tuned",
+            "--cfg",
+            "job",
+            "--resolve",
+        ],
+        d,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
-    best = max((t for t in after if t.state == optuna.trial.TrialState.COMPLETE),
-               key=lambda t: tuple(t.values))
+    best = max(
+        (t for t in after if t.state == optuna.trial.TrialState.COMPLETE),
+        key=lambda t: tuple(t.values),
+    )
     assert f"hidden: {best.params['model.hidden']}" in r.stdout
     assert "L4~" in r.stdout  # the No. 6 loss set the study tuned

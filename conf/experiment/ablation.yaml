@@ -18,7 +18,7 @@ hydra:
       _target_: pimpcs.sweep.MLflowSweepCallback
   sweep:
     dir: multirun/ablation/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}-${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}-${hydra.runtime.choices.controller}-seed${seed}
 
 train:
   threads: 1        # one torch thread per parallel worker (2 workers on 2 cores)

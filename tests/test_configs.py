@@ -1,0 +1,55 @@
+"""Every config composes and validates (the lightning-hydra-template habit)."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+from pimpcs.config import build_spec
+from pimpcs.pipeline import TABLE_I, controller_number
+
+CONF = Path(__file__).resolve().parent.parent / "conf"
+
+
+def _compose(overrides, return_hydra_config=False):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(str(CONF)):
+        return compose("config", overrides=overrides, return_hydra_config=return_hydra_config)
+
+
+@pytest.mark.parametrize("no", range(1, 9))
+def test_each_table_i_controller(no):
+    spec = build_spec(_compose([f"controller=no{no}"]))
+    assert controller_number(spec.loss_set.terms, spec.aux.enabled) == no
+    assert set(spec.loss_set.terms) == set(TABLE_I[no][0])
+
+
+def test_default_is_no7_with_papers_settings():
+    spec = build_spec(_compose([]))
+    assert controller_number(spec.loss_set.terms, spec.aux.enabled) == 7
+    ls = spec.loss_set
+    assert (ls.w1, ls.w2, ls.w3, ls.w4) == (1.0, 1000.0, 1.0, 100.0)
+    assert (spec.train.epochs, spec.train.lr) == (200, 1e-3)
+    assert spec.foundation.dynamics.dt_c == 0.05 and spec.foundation.sim.steps == 300
+    assert len(spec.foundation.dataset.states()) == 273
+    assert spec.eval.in_dist.n == 100
+
+
+@pytest.mark.parametrize("group", ["loss_set", "aux", "dataset", "expert", "model", "train"])
+def test_every_option_of_every_group_composes(group):
+    for f in sorted((CONF / group).glob("*.yaml")):
+        extra = ["aux=box"] if group == "loss_set" else []
+        if group == "aux" and f.stem == "none":
+            extra = ["loss_set=l1"]
+        build_spec(_compose([f"{group}={f.stem}", *extra]))
+
+
+def test_experiment_and_sweep_configs_compose():
+    cfg = _compose(["+experiment=ablation"], return_hydra_config=True)
+    assert cfg.hydra.sweeper.params.controller.count("no") == 8
+    assert cfg.train.threads == 1
+    cfg = _compose(["+sweep=tune"], return_hydra_config=True)
+    assert cfg.hydra.sweeper._target_ == "pimpcs.tune.OptunaSweeper"
+    assert "w4" in cfg.hydra.sweeper.search_space
+    build_spec(cfg)
