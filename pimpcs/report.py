@@ -235,7 +235,7 @@ def verdicts(df: pd.DataFrame) -> list[dict]:
                     n_for += 1
                 elif sig and d * sign < 0:
                     n_against += 1
-                pairs_txt.append(f"{metric} No.{a} - No.{b} = {d:+.3f} ± {h:.3f} (p={p:.2g})")
+                pairs_txt.append(f"{metric} No.{a} - No.{b} = {d:+.3g} ± {h:.3g} (p={p:.2g})")
         if n_pairs == 0:
             verdict = "not tested (controllers missing)"
         elif n_for > n_pairs / 2:
