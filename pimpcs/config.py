@@ -14,8 +14,6 @@ from typing import Any
 from hydra.utils import instantiate, to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 
-TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
-
 
 class ConfigError(ValueError):
     """A user-facing configuration error."""

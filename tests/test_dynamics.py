@@ -67,3 +67,16 @@ def test_invalid_params_rejected():
 
     with pytest.raises(ValueError, match="dt_c"):
         QuadrotorParams(dt_c=0.0)
+
+
+def test_compiled_plant_step_matches_numpy(params, rng):
+    from pimpcs.simulate import plant_step, plant_step_numpy
+
+    s, u = _random(rng, 30)
+    u = u - 3.0  # some totals saturate at u_min: the clip must agree too
+    a, ua = plant_step(s, u, params, 10)
+    b, ub = plant_step_numpy(s, u, params, 10)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_allclose(ua, ub, atol=1e-12)
+    a1, _ = plant_step(s[:1], u[:1], params, 10)
+    np.testing.assert_allclose(a1, b[:1], atol=1e-12)
