@@ -257,7 +257,8 @@ def verdicts(df: pd.DataFrame) -> list[dict]:
     return out
 
 
-def plot_rates(t: pd.DataFrame, path: Path) -> Path:
+def plot_rates(t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None) -> Path:
+    """Success and safe rate per controller: mean bars, 95% CI, each seed as a dot, paper's x."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -273,7 +274,20 @@ def plot_rates(t: pd.DataFrame, path: Path) -> Path:
             yerr=np.nan_to_num(t[m + "_ci95"]),
             capsize=3,
             label=lab,
+            alpha=0.8,
         )
+        if runs is not None and m in runs:
+            ok = runs[runs.status == "FINISHED"]
+            for i, c in enumerate(t.controller):
+                v = ok[ok.controller == c][m].to_numpy(float)
+                ax.scatter(
+                    np.full(len(v), i + (k - 0.5) * 0.38),
+                    v,
+                    s=10,
+                    color="0.15",
+                    zorder=4,
+                    label="seeds" if (i, k) == (0, 0) else None,
+                )
         if "paper_" + m in t:
             ax.scatter(
                 x + (k - 0.5) * 0.38,
@@ -284,7 +298,7 @@ def plot_rates(t: pd.DataFrame, path: Path) -> Path:
                 label="paper" if k == 0 else None,
             )
     ax.set_xticks(x, [f"No. {c}" for c in t.controller])
-    ax.set_ylim(0, 1.08)
+    ax.set_ylim(0, 1.1)
     ax.set_ylabel("rate (mean, 95% CI over seeds)")
     ax.legend(loc="lower right")
     fig.tight_layout()
@@ -326,7 +340,7 @@ def build_report(uri: str, experiment: str, sweep_id: str | None, out: Path) -> 
     t.to_csv(files[1], index=False)
     tood.to_csv(files[2], index=False)
     df.to_csv(files[3], index=False)
-    files.append(plot_rates(t, out / "rates.png"))
+    files.append(plot_rates(t, out / "rates.png", df))
     return Report(t, tood, v, text, files)
 
 
