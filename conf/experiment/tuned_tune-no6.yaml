@@ -1,0 +1,17 @@
+# @package _global_
+# Trial 0 of Optuna study tune-no6 (sqlite:////work/runs/tune/optuna.db); values [1.0, 1.0]
+defaults:
+  - override /controller: no6
+weights:
+  l2: 156.7667719550607
+  l3: 141871.01103672135
+  l4: 26599.31083868192
+model:
+  hidden: 16
+  depth: 2
+  activation: elu
+train:
+  lr: 0.008803650445861911
+  epochs: 100
+aux:
+  n_in: 35000
