@@ -121,6 +121,33 @@ def time_controllers(
     return out
 
 
+def mpc_references(
+    p: QuadrotorParams,
+    sim: SimSettings,
+    mpc: MPCSettings,
+    es: EvalSettings,
+    cache: ArtifactCache,
+    n_jobs: int = 2,
+) -> dict[str, ExpertRollouts]:
+    """The MPC rollouts evaluation compares against, from the cache (computed on a miss).
+
+    Keys: ``""`` (in distribution), ``"ood_"`` (if configured), ``"cases"`` (test cases, if
+    any). The one place that decides which references an evaluation needs, so a sweep can
+    compute them all before its parallel jobs start.
+    """
+    refs: dict[str, ExpertRollouts] = {}
+    sets = [("", es.in_dist)] + ([("ood_", es.ood)] if es.ood is not None else [])
+    for prefix, iss in sets:
+        refs[prefix], _, _ = expert_rollouts(
+            cache, p, mpc, sim, iss.states(), n_jobs, desc=f"MPC references {prefix or 'id_'}"
+        )
+    if es.test_cases:
+        refs["cases"], _, _ = expert_rollouts(
+            cache, p, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
+        )
+    return refs
+
+
 def evaluate(
     model: torch.nn.Module,
     P: np.ndarray | None,
@@ -132,22 +159,20 @@ def evaluate(
     n_jobs: int = 2,
 ) -> EvalResult:
     policy = SurrogatePolicy(model)
+    refs = mpc_references(p, sim, mpc, es, cache, n_jobs)
     metrics: dict[str, float] = {}
-    sets = [("", es.in_dist)] + ([("ood_", es.ood)] if es.ood is not None else [])
-    for prefix, iss in sets:
-        ref, _, _ = expert_rollouts(
-            cache, p, mpc, sim, iss.states(), n_jobs, desc=f"MPC references {prefix or 'id_'}"
-        )
+    for prefix in ("", "ood_"):
+        if prefix not in refs:
+            continue
+        ref = refs[prefix]
         m, roll = _set_metrics(policy, ref, p, sim)
         metrics |= {prefix + k: v for k, v in m.items()}
         if prefix == "" and P is not None:
             metrics["lyapunov_decrease_rate"] = lyapunov_decrease_rate(roll.states, P)
             metrics["mpc_lyapunov_decrease_rate"] = lyapunov_decrease_rate(ref.states, P)
     cases = []
-    if es.test_cases:
-        ref, _, _ = expert_rollouts(
-            cache, p, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
-        )
+    if "cases" in refs:
+        ref = refs["cases"]
         roll = simulate(policy, ref.s0, p, sim)
         cases = [
             (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), ref)

@@ -108,7 +108,7 @@ def prewarm(config: DictConfig) -> None:
     """Compute D, P and the MPC references once, in the parent, before parallel jobs."""
     from pimpcs.cache import ArtifactCache
     from pimpcs.config import build_spec
-    from pimpcs.data import expert_rollouts
+    from pimpcs.evaluate import mpc_references
     from pimpcs.pipeline import load_data, lyapunov_profile
 
     spec = build_spec(config)
@@ -116,21 +116,4 @@ def prewarm(config: DictConfig) -> None:
     cache = ArtifactCache(f.cache_dir)
     _, d, key = load_data(f, cache)
     lyapunov_profile(spec, cache, d, key)
-    es = spec.eval
-    for name, iss in (("id", es.in_dist), ("ood", es.ood)):
-        if iss is not None:
-            expert_rollouts(
-                cache,
-                f.dynamics,
-                f.expert,
-                f.sim,
-                iss.states(),
-                f.n_jobs,
-                desc=f"MPC references {name}",
-            )
-    if es.test_cases:
-        import numpy as np
-
-        expert_rollouts(
-            cache, f.dynamics, f.expert, f.sim, np.array(es.test_cases), 1, desc="MPC test cases"
-        )
+    mpc_references(f.dynamics, f.sim, f.expert, spec.eval, cache, f.n_jobs)
