@@ -165,24 +165,47 @@ class OptunaSweeper(Sweeper):
         return run
 
     def _recover(self, study, client, exp_id: str, parent: str) -> None:  # noqa: ANN001
-        """Trials left RUNNING by a killed process: FAIL + KILLED, parameters re-enqueued."""
+        """Undo what a killed process left behind, whichever line it died on.
+
+        Trials left RUNNING become FAIL (user attr ``interrupted``) with their parameters
+        re-enqueued. Then every MLflow run of this study still RUNNING is closed with the status
+        its Optuna trial has: FINISHED (COMPLETE), FAILED (a told failure) or KILLED
+        (interrupted). Runs are found by their tags, not by the trial's ``mlflow_run_id``
+        attribute: a kill can fall between creating a run and recording its id in Optuna, or
+        between telling Optuna and closing the run.
+        """
         import optuna
 
-        for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        S = optuna.trial.TrialState
+        for t in study.get_trials(deepcopy=False, states=(S.RUNNING,)):
             study._storage.set_trial_user_attr(t._trial_id, "interrupted", True)
-            study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
-            rid = t.user_attrs.get("mlflow_run_id")
-            if rid is None:  # killed before its run existed: record it, so MLflow mirrors Optuna
-                rid = self._trial_run(client, exp_id, parent, t).info.run_id
-            for r in [
-                client.get_run(rid),
-                *client.search_runs([exp_id], f"tags.mlflow.parentRunId = '{rid}'"),
-            ]:
-                if r.info.status == "RUNNING":
-                    client.set_terminated(r.info.run_id, "KILLED")
+            study._storage.set_trial_state_values(t._trial_id, S.FAIL)
+            has_run = client.search_runs(
+                [exp_id],
+                f"tags.optuna_study = '{self.study_name}' and tags.optuna_trial = '{t.number}'"
+                " and tags.role = 'trial'",
+            )
+            if not has_run:  # killed before its run existed: record it, so MLflow mirrors Optuna
+                self._trial_run(client, exp_id, parent, t)  # closed KILLED below
             if t.params:  # killed after sampling: evaluate the same parameters again
                 study.enqueue_trial(t.params, user_attrs={"retry_of": t.number})
             log.warning("trial %d was interrupted: marked FAIL, parameters re-enqueued", t.number)
+        trials = {t.number: t for t in study.get_trials(deepcopy=False)}
+        for r in client.search_runs(
+            [exp_id],
+            f"tags.optuna_study = '{self.study_name}' and attributes.status = 'RUNNING'",
+            max_results=10_000,
+        ):
+            if r.info.run_id == parent or "optuna_trial" not in r.data.tags:
+                continue
+            t = trials.get(int(r.data.tags["optuna_trial"]))
+            if t is not None and t.state == S.COMPLETE:
+                status = "FINISHED"
+            elif t is not None and t.state == S.FAIL and not t.user_attrs.get("interrupted"):
+                status = "FAILED"
+            else:
+                status = "KILLED"
+            client.set_terminated(r.info.run_id, status)
 
     def _counted(self, study) -> int:  # noqa: ANN001
         import optuna

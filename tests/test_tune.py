@@ -145,3 +145,50 @@ def test_export_best_trial_runs_directly(resumed):
     )
     assert f"hidden: {best.params['model.hidden']}" in r.stdout
     assert "L4~" in r.stdout  # the No. 6 loss set the study tuned
+
+
+@pytest.mark.parametrize("stage", ["asked", "run_created", "params_logged", "seed_started", "told"])
+def test_recover_closes_what_any_kill_left(tmp_path, stage):
+    """Wherever the driver dies (before a trial's run exists, between creating it and storing
+    its id in Optuna -- the window CI once hit -- or between telling Optuna and closing the run),
+    resuming leaves no run RUNNING, one run per trial, and MLflow's status mirroring Optuna's."""
+    import mlflow
+
+    from pimpcs.tracking import ensure_experiment
+    from pimpcs.tune import OptunaSweeper
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    sw = OptunaSweeper(
+        study_name="w",
+        n_trials=2,
+        search_space={"w2": {"key": "weights.l2", "type": "float", "low": 1, "high": 10}},
+        storage=f"sqlite:///{tmp_path / 'optuna.db'}",
+        seeds=[0],
+    )
+    study = sw._study()
+    exp_id = ensure_experiment(uri, "tune")
+    client = mlflow.MlflowClient(uri)
+    parent = sw._mlflow_parent(client, exp_id)
+    t = study.ask(sw.dists)
+    tags = {"optuna_trial": str(t.number), "optuna_study": "w"}
+    if stage != "asked":
+        run = client.create_run(
+            exp_id, tags={"mlflow.parentRunId": parent, "role": "trial", **tags}
+        )
+    if stage in ("params_logged", "seed_started", "told"):
+        client.log_param(run.info.run_id, "weights.l2", t.params["weights.l2"])
+    if stage in ("seed_started", "told"):
+        seed = client.create_run(exp_id, tags={"mlflow.parentRunId": run.info.run_id, **tags})
+    if stage == "told":
+        client.set_terminated(seed.info.run_id, "FINISHED")
+        study.tell(t, [0.5, 1.0])
+    # ... killed here
+    sw._recover(study, client, exp_id, parent)
+    runs = [r for r in client.search_runs([exp_id]) if r.info.run_id != parent]
+    expect = "FINISHED" if stage == "told" else "KILLED"
+    assert [r.info.status for r in runs] == [expect] * len(runs)
+    assert len([r for r in runs if r.data.tags.get("role") == "trial"]) == 1
+    S = optuna.trial.TrialState
+    assert study.trials[0].state == (S.COMPLETE if stage == "told" else S.FAIL)
+    if stage != "told":
+        assert study.ask(sw.dists).params == t.params  # re-enqueued: asked next
