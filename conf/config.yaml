@@ -10,6 +10,8 @@ defaults:
   - model: mlp
   - train: default
   - eval: default
+  # The scenario benchmark (conf/scenario): every selected scenario is evaluated on both splits.
+  - scenario: [nominal, ood, wind, gust, mismatch, noise, rotor_fault, lag, delay, low_fast]
   - tracking: mlflow
   - _self_
 

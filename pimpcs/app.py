@@ -45,6 +45,23 @@ def data_main(cfg: DictConfig) -> None:
     log.info("wrote %s and %s", npz, sysjson)
 
 
+@hydra.main(config_path=CONF, config_name="benchmark")
+def benchmark_main(cfg: DictConfig) -> None:
+    """``python -m pimpcs.benchmark controller_dir=DIR``: see :mod:`pimpcs.benchmark`."""
+    from pimpcs.benchmark import run_benchmark
+    from pimpcs.config import build_benchmark
+
+    try:
+        build_benchmark(cfg)  # validate everything before any cache entry is written
+    except ConfigError as e:
+        _fail(e)
+    try:
+        run_benchmark(cfg)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"pimpcs.benchmark: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
 def _log_metrics(metrics: dict[str, float]) -> None:
     log.info("metrics: %s", ", ".join(f"{k}={metrics[k]:.4g}" for k in HEADLINE if k in metrics))
 
@@ -73,6 +90,7 @@ def _sweep_parent() -> dict[str, str] | None:
 
 def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
     """Run the pipeline inside an MLflow run and log everything the UI needs."""
+    import json
     import tempfile
 
     import mlflow
@@ -132,7 +150,7 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
         with tempfile.TemporaryDirectory() as tmp:
             t = Path(tmp)
             np.save(t / "P.npy", stages.fit.P)
-            (t / "P.json").write_text(__import__("json").dumps(stages.fit.P.tolist()))
+            (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
             mlflow.log_artifact(str(t / "P.npy"))
             mlflow.log_artifact(str(t / "P.json"))
             ctrl = t / "controller"
@@ -140,6 +158,12 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
             export_torchscript(res.model, str(ctrl / "controller.pt"))
             spec.foundation.dynamics.write_system_json(ctrl / "system.json")
             mlflow.log_artifacts(str(ctrl), "controller")
+            from pimpcs.benchmark import markdown, to_json
+
+            (t / "benchmark.json").write_text(to_json(ev.benchmark))
+            (t / "benchmark.md").write_text(markdown(ev.benchmark) + "\n")
+            mlflow.log_artifact(str(t / "benchmark.json"))
+            mlflow.log_artifact(str(t / "benchmark.md"))
             if spec.eval.plots:
                 for i, (sur, ref) in enumerate(ev.cases):
                     mlflow.log_artifact(

@@ -88,7 +88,6 @@ def _choices(group: str) -> list[str]:
 def build_spec(cfg: DictConfig) -> RunSpec:
     """Validate the whole config and build the run's dataclasses (no side effects)."""
     from pimpcs.auxiliary import AuxSettings
-    from pimpcs.evaluate import EvalSettings
     from pimpcs.losses import LossSet
 
     foundation = build_foundation(cfg)
@@ -127,17 +126,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     _check_positive(cfg, "train.epochs", integer=True)
     _check_positive(cfg, "train.batch_size", integer=True)
     _check_positive(cfg, "train.lr")
-    ev = OmegaConf.select(cfg, "eval")
-    try:
-        es = EvalSettings(
-            in_dist=_build(cfg, "eval.in_dist"),
-            ood=_build(cfg, "eval.ood") if ev.get("ood") is not None else None,
-            test_cases=tuple(tuple(c) for c in ev.get("test_cases", [])),
-            timing_runs=int(ev.get("timing_runs", 3)),
-            plots=bool(ev.get("plots", True)),
-        )
-    except (ValueError, TypeError) as e:
-        raise ConfigError(f"invalid 'eval': {e}") from None
+    es = build_eval(cfg)
     return RunSpec(
         foundation=foundation,
         lyapunov=_build(cfg, "lyapunov"),
@@ -148,3 +137,83 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         eval=es,
         seed=int(seed),
     )
+
+
+def build_scenarios(cfg: DictConfig) -> tuple[Any, ...]:
+    """The selected scenarios (``scenario=[nominal,wind,...]``), in the order selected."""
+    from pimpcs.scenarios import Scenario
+
+    node = OmegaConf.select(cfg, "scenario")
+    if not node:
+        raise ConfigError(
+            f"scenario is empty: select at least one of {_choices('scenario')}, "
+            f"e.g. scenario=[nominal,wind]"
+        )
+    out = []
+    for name, sc in node.items():
+        d = OmegaConf.to_container(sc, resolve=True)
+        if not isinstance(d, dict):
+            raise ConfigError(f"scenario.{name} must be a mapping of settings, got {d!r}")
+        d.setdefault("name", name)
+        if d["name"] != name:
+            raise ConfigError(f"scenario.{name}.name={d['name']!r} must equal its key {name!r}")
+        try:
+            out.append(Scenario(**d))
+        except TypeError as e:
+            raise ConfigError(f"invalid 'scenario.{name}': {e}") from None
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    return tuple(out)
+
+
+def build_eval(cfg: DictConfig) -> Any:
+    """Evaluation settings: scenarios, the val/test splits, test cases, timing and plots."""
+    from pimpcs.evaluate import EvalSettings
+    from pimpcs.scenarios import SplitSettings
+
+    ev = OmegaConf.select(cfg, "eval")
+    if ev is None:
+        raise ConfigError("missing config key 'eval'")
+    scenarios = build_scenarios(cfg)
+    splits = {}
+    for split in ("val", "test"):
+        node = ev.get(split)
+        if node is None or set(node.keys()) - {"n", "seed"}:
+            raise ConfigError(f"eval.{split} must be {{n: <int>, seed: <int>}}, got {node}")
+        for k in ("n", "seed"):
+            v = node.get(k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < (1 if k == "n" else 0):
+                valid = "an integer >= 1" if k == "n" else "an integer >= 0"
+                raise ConfigError(f"eval.{split}.{k}={v!r} is invalid: it must be {valid}")
+        splits[split] = SplitSettings(n=int(node.n), seed=int(node.seed))
+    try:
+        return EvalSettings(
+            scenarios=scenarios,
+            val=splits["val"],
+            test=splits["test"],
+            test_cases=tuple(tuple(c) for c in ev.get("test_cases", [])),
+            timing_runs=int(ev.get("timing_runs", 3)),
+            plots=bool(ev.get("plots", True)),
+        )
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"invalid 'eval': {e}") from None
+
+
+def build_benchmark(cfg: DictConfig) -> tuple[RunSpec, Path, Path, str]:
+    """``python -m pimpcs.benchmark``: the run spec, the controller folder, the output, split."""
+    spec = build_spec(cfg)
+    raw = OmegaConf.select(cfg, "controller_dir")
+    if raw is None:
+        raise ConfigError(
+            "controller_dir is required: controller_dir=DIR (controller.pt + system.json)"
+        )
+    d = Path(to_absolute_path(str(raw)))
+    for f in ("controller.pt", "system.json"):
+        if not (d / f).is_file():
+            raise ConfigError(f"controller_dir={raw}: {d / f} does not exist")
+    split = OmegaConf.select(cfg, "split")
+    if split not in ("val", "test"):
+        raise ConfigError(f"split={split!r} is not one of ['val', 'test']")
+    out = OmegaConf.select(cfg, "out")
+    out = Path(to_absolute_path(str(out))) if out else d / "benchmark.json"
+    return spec, d, out, str(split)

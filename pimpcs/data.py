@@ -21,10 +21,11 @@ from pimpcs.cache import ArtifactCache
 from pimpcs.dynamics import NU, NX, QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.progress import progress
+from pimpcs.scenarios import Realization
 from pimpcs.simulate import simulate
 
 log = logging.getLogger(__name__)
-ROLLOUT_FORMAT = 1  # bump when the generation logic changes, to invalidate old cache entries
+ROLLOUT_FORMAT = 2  # bump when the generation logic changes, to invalidate old cache entries
 
 
 @dataclass(frozen=True)
@@ -87,13 +88,15 @@ class InitialStateSet:
 class ExpertRollouts:
     """Closed-loop MPC trajectories with per-solve statistics.
 
-    ``states`` (n, T+1, 6), ``u_c`` (n, T, 2); ``solve_ms``, ``solve_ok``, ``iterations``,
-    ``fallback`` are (n, T). A trajectory with any failed solve is *flagged*, not dropped.
+    ``states`` (n, T+1, 6), ``u_c`` (n, T, 2), ``u`` (n, T, 2) the thrust the rotors produced;
+    ``solve_ms``, ``solve_ok``, ``iterations``, ``fallback`` are (n, T). A trajectory with any
+    failed solve is *flagged*, not dropped.
     """
 
     s0: np.ndarray
     states: np.ndarray
     u_c: np.ndarray
+    u: np.ndarray
     solve_ms: np.ndarray
     solve_ok: np.ndarray
     iterations: np.ndarray
@@ -113,23 +116,29 @@ class ExpertRollouts:
 
 
 def _rollout_chunk(
-    p: QuadrotorParams, mpc: MPCSettings, sim: SimSettings, s0: np.ndarray
+    p: QuadrotorParams,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    s0: np.ndarray,
+    real: Realization | None = None,
 ) -> tuple[np.ndarray, ...]:
     expert = NMPC(p, mpc)
     outs = []
-    for s in s0:
+    for i, s in enumerate(s0):
         expert.reset()
         expert.stats = []
-        r = simulate(expert, s[None, :], p, sim)
+        r = simulate(expert, s[None, :], p, sim, None if real is None else real.take([i]))
         st = expert.stats
+        pad = sim.steps - len(st)  # periods after a crash: no solve (see SimSettings)
         outs.append(
             (
                 r.states[0],
                 r.u_c[0],
-                np.array([x.wall_s * 1e3 for x in st]),
-                np.array([x.success for x in st]),
-                np.array([x.iterations for x in st]),
-                np.array([x.fallback_used for x in st]),
+                r.u[0],
+                np.array([x.wall_s * 1e3 for x in st] + [0.0] * pad),
+                np.array([x.success for x in st] + [True] * pad),
+                np.array([x.iterations for x in st] + [0] * pad),
+                np.array([x.fallback_used for x in st] + [False] * pad),
             )
         )
     return tuple(np.stack(a) for a in zip(*outs))
@@ -147,11 +156,19 @@ def generate_rollouts(
     n_jobs: int = 2,
     chunk: int = 4,
     desc: str = "expert rollouts",
+    real: Realization | None = None,
 ) -> ExpertRollouts:
-    """MPC closed-loop rollouts from each initial state, in parallel, with progress."""
+    """MPC closed-loop rollouts from each initial state, in parallel, with progress.
+
+    With ``real`` each episode runs under its perturbations (a scenario); the MPC plans with
+    the nominal model on the measured states.
+    """
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
     idx = [np.arange(i, min(i + chunk, len(s0))) for i in range(0, len(s0), chunk)]
-    jobs = (delayed(_indexed_chunk)(i, p, mpc, sim, s0[i]) for i in idx)
+    jobs = (
+        delayed(_indexed_chunk)(i, p, mpc, sim, s0[i], None if real is None else real.take(i))
+        for i in idx
+    )
     parts: dict[int, tuple] = {}
     par = Parallel(n_jobs=n_jobs, return_as="generator_unordered")
     with progress(total=len(s0), desc=desc, unit="traj") as bar:
@@ -159,8 +176,8 @@ def generate_rollouts(
             parts[int(i[0])] = res
             bar.update(len(i))
     cols = list(zip(*(parts[k] for k in sorted(parts))))
-    st, uc, ms, ok, it, fb = (np.concatenate(c) for c in cols)
-    out = ExpertRollouts(s0, st, uc, ms, ok, it, fb)
+    st, uc, u, ms, ok, it, fb = (np.concatenate(c) for c in cols)
+    out = ExpertRollouts(s0, st, uc, u, ms, ok, it, fb)
     if len(out.failed_trajectories):
         log.warning(
             "%d of %d expert trajectories contain failed solves: %s",
@@ -179,14 +196,17 @@ def expert_rollouts(
     s0: np.ndarray,
     n_jobs: int = 2,
     desc: str = "expert rollouts",
+    real: Realization | None = None,
 ) -> tuple[ExpertRollouts, Path, bool]:
     """Cached :func:`generate_rollouts`; returns ``(rollouts, cache_dir, hit)``."""
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
     settings = {"format": ROLLOUT_FORMAT, "dynamics": p, "expert": mpc, "sim": sim, "s0": s0}
+    if real is not None:
+        settings["realization"] = real.digest()
     return cache.get_or_create(
         "rollouts",
         settings,
-        lambda: generate_rollouts(p, mpc, sim, s0, n_jobs=n_jobs, desc=desc),
+        lambda: generate_rollouts(p, mpc, sim, s0, n_jobs=n_jobs, desc=desc, real=real),
         ExpertRollouts.save,
         ExpertRollouts.load,
     )

@@ -142,27 +142,26 @@ def _backend(s: Any) -> tuple[Any, Any, Any, Any]:
     return np.sin, np.cos, (lambda a, i: a[..., i]), (lambda xs: np.stack(xs, -1))
 
 
-def f(s: Any, u: Any, p: QuadrotorParams) -> Any:
+def f(s: Any, u: Any, p: QuadrotorParams, w: Any = None) -> Any:
     """State derivative ``ds/dt`` for total rotor thrusts ``u = [u_R, u_L]``.
 
     Batched over leading axes for numpy/torch (``s[..., 6]``, ``u[..., 2]``); column vectors
-    for CasADi. Note: the paper prints ``ydd = (cos(theta)(u_R+u_L) - g)/m``, which is
-    dimensionally wrong (it subtracts an acceleration from a force); we use the Newton-Euler
-    form ``cos(theta)(u_R+u_L)/m - g``.
+    for CasADi. ``w = [F_x, F_y]`` is an optional external force in N (wind), which only the
+    simulated plant feels. ``p`` only needs ``m``, ``L``, ``J`` and ``g`` attributes, so the
+    evaluation can pass per-episode (symbolic) parameters for model-mismatch scenarios. Note:
+    the paper prints ``ydd = (cos(theta)(u_R+u_L) - g)/m``, which is dimensionally wrong (it
+    subtracts an acceleration from a force); we use the Newton-Euler form
+    ``cos(theta)(u_R+u_L)/m - g``.
     """
     sin, cos, c, stack = _backend(s)
     th = c(s, 2)
     thrust = c(u, 0) + c(u, 1)
-    return stack(
-        [
-            c(s, 3),
-            c(s, 4),
-            c(s, 5),
-            -sin(th) * thrust / p.m,
-            cos(th) * thrust / p.m - p.g,
-            p.L * (c(u, 0) - c(u, 1)) / p.J,
-        ]
-    )
+    ax = -sin(th) * thrust / p.m
+    ay = cos(th) * thrust / p.m - p.g
+    if w is not None:
+        ax = ax + c(w, 0) / p.m
+        ay = ay + c(w, 1) / p.m
+    return stack([c(s, 3), c(s, 4), c(s, 5), ax, ay, p.L * (c(u, 0) - c(u, 1)) / p.J])
 
 
 def total_thrust(s: Any, u_c: Any, p: QuadrotorParams) -> Any:
@@ -188,30 +187,62 @@ def _torch_consts(p: QuadrotorParams, dtype: Any) -> tuple[Any, Any]:
     return torch.as_tensor(p.K.T.copy(), dtype=dtype), torch.as_tensor(p.u_e, dtype=dtype)
 
 
-def rk4(s: Any, u: Any, p: QuadrotorParams, h: float) -> Any:
-    """One classical Runge-Kutta step of length ``h`` with ``u`` held constant."""
-    k1 = f(s, u, p)
-    k2 = f(s + 0.5 * h * k1, u, p)
-    k3 = f(s + 0.5 * h * k2, u, p)
-    k4 = f(s + h * k3, u, p)
+def rk4(s: Any, u: Any, p: QuadrotorParams, h: float, w: Any = None) -> Any:
+    """One classical Runge-Kutta step of length ``h`` with ``u`` (and force ``w``) held."""
+    k1 = f(s, u, p, w)
+    k2 = f(s + 0.5 * h * k1, u, p, w)
+    k3 = f(s + 0.5 * h * k2, u, p, w)
+    k4 = f(s + h * k3, u, p, w)
     return s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def saturate(u: Any, p: QuadrotorParams) -> Any:
+    """The rotor limits ``clip(u, u_min, u_max)`` the plant applies, for any backend.
+
+    In torch it is a straight-through clamp: the forward value is exactly the plant's clip, so
+    the losses predict the successor the plant produces, while the gradient passes as if
+    unclamped. An exact clamp has zero gradient once a rotor saturates, so a network whose
+    output drives a rotor past its limit would get no signal from L2/L3/L4 pulling it back.
+    """
+    mod = type(u).__module__
+    if mod.startswith("torch"):
+        return u + (u.clamp(p.u_min, p.u_max) - u).detach()
+    if mod.startswith("casadi"):
+        import casadi as ca
+
+        return ca.fmin(ca.fmax(u, p.u_min), p.u_max)
+    return np.clip(u, p.u_min, p.u_max)
+
+
 def euler_step(s: Any, u_c: Any, p: QuadrotorParams) -> Any:
-    """The paper's one-step Euler prediction ``s + dt_c f(s, u_e + K s + u_c)`` (eq. 4)."""
-    return s + p.dt_c * f(s, total_thrust(s, u_c, p), p)
+    """The paper's one-step Euler prediction ``s + dt_c f(s, sat(u_e + K s + u_c))`` (eq. 4).
+
+    The thrust is saturated to the rotor limits as in the plant (the paper leaves it
+    unsaturated, so L2-L4 would predict successors the plant can never produce).
+    """
+    return s + p.dt_c * f(s, saturate(total_thrust(s, u_c, p), p), p)
 
 
 @dataclass(frozen=True)
 class SimSettings:
-    """Closed-loop simulation: ``steps`` control periods, ``substeps`` RK4 steps in each."""
+    """Closed-loop simulation: ``steps`` control periods, ``substeps`` RK4 steps in each.
+
+    In perturbed (scenario) episodes a drone flipped past 90 degrees of tilt has lost control:
+    its rotors are cut and it falls; one more than ``crash_depth`` below the ground has
+    crashed: its state is frozen for the rest of the episode. Neither calls its controller
+    again (the model knows no ground; an MPC chasing a diverged state would also burn seconds
+    per solve).
+    """
 
     steps: int = 300
     substeps: int = 10
+    crash_depth: float = 0.5
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.substeps < 1:
             raise ValueError(f"sim.steps and sim.substeps must be >= 1, got {self}")
+        if not self.crash_depth > 0:
+            raise ValueError(f"sim.crash_depth={self.crash_depth!r} must be > 0")
 
 
 __all__ = [
@@ -222,6 +253,7 @@ __all__ = [
     "SimSettings",
     "f",
     "total_thrust",
+    "saturate",
     "rk4",
     "euler_step",
 ]

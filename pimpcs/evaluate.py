@@ -14,31 +14,54 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pimpcs.benchmark import baselines, benchmark_policy, mpc_rollouts
 from pimpcs.cache import ArtifactCache
-from pimpcs.data import ExpertRollouts, InitialStateSet, expert_rollouts
+from pimpcs.data import ExpertRollouts, expert_rollouts
 from pimpcs.dynamics import QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.lyapunov import V
-from pimpcs.metrics import landing_metrics
+from pimpcs.scenarios import Case, Scenario, SplitSettings, draw_splits
 from pimpcs.simulate import Rollout, simulate
 
 
 @dataclass(frozen=True)
 class EvalSettings:
-    in_dist: InitialStateSet = field(
-        default_factory=lambda: InitialStateSet(kind="random", n=100, seed=2024)
-    )
-    ood: InitialStateSet | None = None
+    """The scenario suite, its two splits, the plotted test cases and the timing runs.
+
+    ``val`` episodes serve early stopping and the tuning objective; ``test`` episodes every
+    reported number. Both are drawn from the same scenarios with different seeds.
+    """
+
+    scenarios: tuple[Scenario, ...] = (Scenario(),)
+    val: SplitSettings = field(default_factory=lambda: SplitSettings(n=50, seed=1))
+    test: SplitSettings = field(default_factory=lambda: SplitSettings(n=100, seed=2))
     test_cases: tuple[tuple[float, ...], ...] = ((2.0, 6.0, 0, 0, 0, 0), (0.0, 5.0, 0, 0, 0, 0))
     timing_runs: int = 3
     plots: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "test_cases", tuple(tuple(map(float, c)) for c in self.test_cases))
+        object.__setattr__(self, "scenarios", tuple(self.scenarios))
         if any(len(c) != 6 for c in self.test_cases):
             raise ValueError("eval.test_cases must be 6-component states")
         if self.timing_runs < 0:
             raise ValueError(f"eval.timing_runs must be >= 0, got {self.timing_runs}")
+        if not self.scenarios:
+            raise ValueError("the scenario list is empty: select at least one, e.g. [nominal]")
+        names = [sc.name for sc in self.scenarios]
+        if len(set(names)) != len(names):
+            raise ValueError(f"scenario names must be unique, got {names}")
+        if self.val.seed == self.test.seed:
+            raise ValueError(
+                f"eval.val.seed and eval.test.seed are both {self.val.seed}: the splits must differ"
+            )
+
+    def draw(
+        self, p: QuadrotorParams, sim: SimSettings, hull_points: np.ndarray
+    ) -> dict[str, list[Case]]:
+        """Both splits of every scenario (the OOD test against the hull of ``hull_points``)."""
+        splits = {"val": self.val, "test": self.test}
+        return draw_splits(self.scenarios, splits, sim.steps, p.dt_c, hull_points)
 
 
 class SurrogatePolicy:
@@ -57,22 +80,13 @@ class SurrogatePolicy:
 class EvalResult:
     metrics: dict[str, float]
     cases: list[tuple[Rollout, ExpertRollouts]]  # surrogate and MPC rollouts per test case
+    benchmark: dict  # the benchmark JSON of the test split: scenarios and baselines
 
 
 def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
     """Fraction of closed-loop steps with ``V(s_{k+1}) < V(s_k)``."""
     v = V(states, P)
     return float(np.mean(v[:, 1:] < v[:, :-1]))
-
-
-def _set_metrics(
-    policy: SurrogatePolicy, ref: ExpertRollouts, p: QuadrotorParams, sim: SimSettings
-) -> tuple[dict[str, float], Rollout]:
-    roll = simulate(policy, ref.s0, p, sim)
-    m = landing_metrics(roll.states, p.dt_c, reference=ref.states)
-    mpc = landing_metrics(ref.states, p.dt_c)
-    m |= {f"mpc_{k}": v for k, v in mpc.items()}
-    return m, roll
 
 
 def time_controllers(
@@ -127,25 +141,30 @@ def mpc_references(
     mpc: MPCSettings,
     es: EvalSettings,
     cache: ArtifactCache,
+    hull_points: np.ndarray,
     n_jobs: int = 2,
-) -> dict[str, ExpertRollouts]:
-    """The MPC rollouts evaluation compares against, from the cache (computed on a miss).
+    P: np.ndarray | None = None,
+) -> tuple[dict[str, ExpertRollouts], ExpertRollouts | None]:
+    """The MPC rollouts an evaluation compares against, from the cache (computed on a miss).
 
-    Keys: ``""`` (in distribution), ``"ood_"`` (if configured), ``"cases"`` (test cases, if
-    any). The one place that decides which references an evaluation needs, so a sweep can
-    compute them all before its parallel jobs start.
+    Returns ``({scenario: test-split rollouts}, test-case rollouts)``; with ``P`` the
+    baselines of the test split are computed (and cached) too. The one place that decides
+    which references an evaluation needs, so a sweep can compute them before its jobs start.
     """
-    refs: dict[str, ExpertRollouts] = {}
-    sets = [("", es.in_dist)] + ([("ood_", es.ood)] if es.ood is not None else [])
-    for prefix, iss in sets:
-        refs[prefix], _, _ = expert_rollouts(
-            cache, p, mpc, sim, iss.states(), n_jobs, desc=f"MPC references {prefix or 'id_'}"
-        )
+    cases = es.draw(p, sim, hull_points)["test"]
+    refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
+    if P is not None:
+        baselines(cache, p, mpc, sim, cases, P, n_jobs)
+    tc = None
     if es.test_cases:
-        refs["cases"], _, _ = expert_rollouts(
+        tc, _, _ = expert_rollouts(
             cache, p, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
         )
-    return refs
+    return refs, tc
+
+
+def _mean(per: dict[str, dict[str, float]], metric: str) -> float:
+    return float(np.mean([m[metric] for m in per.values()]))
 
 
 def evaluate(
@@ -156,31 +175,49 @@ def evaluate(
     mpc: MPCSettings,
     es: EvalSettings,
     cache: ArtifactCache,
+    hull_points: np.ndarray,
     n_jobs: int = 2,
 ) -> EvalResult:
+    """The surrogate on both splits of the scenario suite, the baselines, plots and timing.
+
+    Metric names: ``<scenario>/<metric>`` (test split), ``val/<scenario>/<metric>`` (validation
+    split), ``all/`` and ``val/`` means over scenarios of the rates; the nominal scenario also
+    under today's plain names and ``ood`` under ``ood_*``, with ``mpc_*`` for the MPC beside.
+    """
     policy = SurrogatePolicy(model)
-    refs = mpc_references(p, sim, mpc, es, cache, n_jobs)
+    splits = es.draw(p, sim, hull_points)
+    refs, tc = mpc_references(p, sim, mpc, es, cache, hull_points, n_jobs)
+    test, rolls = benchmark_policy(policy, splits["test"], p, mpc, sim, refs, P)
+    val, _ = benchmark_policy(policy, splits["val"], p, mpc, sim, None, P)
+    base = baselines(cache, p, mpc, sim, splits["test"], P, n_jobs)
     metrics: dict[str, float] = {}
-    for prefix in ("", "ood_"):
-        if prefix not in refs:
-            continue
-        ref = refs[prefix]
-        m, roll = _set_metrics(policy, ref, p, sim)
-        metrics |= {prefix + k: v for k, v in m.items()}
-        if prefix == "" and P is not None:
-            metrics["lyapunov_decrease_rate"] = lyapunov_decrease_rate(roll.states, P)
-            metrics["mpc_lyapunov_decrease_rate"] = lyapunov_decrease_rate(ref.states, P)
+    for name, m in test.items():
+        metrics |= {f"{name}/{k}": v for k, v in m.items()}
+    for name, m in val.items():
+        metrics |= {f"val/{name}/{k}": v for k, v in m.items()}
+    for k in ("success_rate", "safe_rate"):
+        metrics[f"all/{k}"] = _mean(test, k)
+        metrics[f"val/{k}"] = _mean(val, k)
+    legacy = ("success_rate", "safe_rate", "landing_time", "tracking_error")
+    for name, prefix in (("nominal", ""), ("ood", "ood_")):
+        if name in test:
+            metrics |= {prefix + k: test[name][k] for k in legacy}
+            metrics |= {f"mpc_{prefix}{k}": base["mpc"][name][k] for k in legacy[:3]}
+    if P is not None and "nominal" in test:
+        i = [c.name for c in splits["test"]].index("nominal")
+        metrics["lyapunov_decrease_rate"] = lyapunov_decrease_rate(rolls[i].states, P)
+        metrics["mpc_lyapunov_decrease_rate"] = lyapunov_decrease_rate(refs["nominal"].states, P)
     cases = []
-    if "cases" in refs:
-        ref = refs["cases"]
-        roll = simulate(policy, ref.s0, p, sim)
+    if tc is not None:
+        roll = simulate(policy, tc.s0, p, sim)
         cases = [
-            (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), ref)
-            for i in range(len(ref.s0))
+            (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), tc)
+            for i in range(len(tc.s0))
         ]
-    timing_starts = np.array(es.test_cases) if es.test_cases else es.in_dist.states()
+    timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
     metrics |= time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
-    return EvalResult(metrics=metrics, cases=cases)
+    bench = {"split": "test", "scenarios": test, "baselines": base}
+    return EvalResult(metrics=metrics, cases=cases, benchmark=bench)
 
 
 def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path) -> Path:

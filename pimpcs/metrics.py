@@ -77,6 +77,56 @@ def landing_metrics(
     return out
 
 
+def episode_cost(
+    states: np.ndarray, u_c: np.ndarray, q: tuple[float, ...], r: tuple[float, ...]
+) -> np.ndarray:
+    """The MPC's stage cost summed over the closed loop, ``sum_k s_k'Q s_k + u_c,k'R u_c,k``."""
+    s = states[:, :-1]
+    return (s**2 @ np.asarray(q)).sum(-1) + (u_c**2 @ np.asarray(r)).sum(-1)
+
+
+def scenario_metrics(
+    states: np.ndarray,
+    u_c: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    u_e: np.ndarray,
+    q: tuple[float, ...],
+    r: tuple[float, ...],
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+    P: np.ndarray | None = None,
+    region: LandingRegion = LandingRegion(),
+) -> dict[str, float]:
+    """The rates of :func:`landing_metrics` and continuous metrics beside them.
+
+    - ``landing_time_p50`` / ``_p90``: percentiles of the first entry over successful runs;
+    - ``max_violation``: deepest violation of ``y >= 0`` over all runs and samples (m);
+    - ``final_error``: mean distance of the final (x, y) to the target (0, 0) (m);
+    - ``control_effort``: mean over runs of the RMS deviation of the rotor thrusts from hover (N);
+    - with ``reference = (states, u_c)`` of the MPC from the same starts under the same
+      perturbations: ``tracking_error`` and ``cost_ratio``, the mean over runs of the closed-loop
+      cost (:func:`episode_cost`) divided by the MPC's;
+    - with ``P``: ``v_nondecrease``, the fraction of steps where ``V = s'Ps`` does not decrease.
+    """
+    ref_states = None if reference is None else reference[0]
+    out = landing_metrics(states, dt, ref_states, region)
+    ok = successes(states, region)
+    t = first_entry_time(states, dt, region)[ok]
+    for pct in (50, 90):
+        out[f"landing_time_p{pct}"] = float(np.percentile(t, pct)) if ok.any() else float("nan")
+    out["max_violation"] = float(max(0.0, -float(states[..., 1].min())))
+    out["final_error"] = float(np.linalg.norm(states[:, -1, :2], axis=-1).mean())
+    out["control_effort"] = float(np.sqrt(((u - u_e) ** 2).sum(-1).mean(-1)).mean())
+    if reference is not None:
+        j = episode_cost(states, u_c, q, r)
+        j_ref = episode_cost(reference[0], reference[1], q, r)
+        out["cost_ratio"] = float(np.mean(j / np.maximum(j_ref, 1e-12)))
+    if P is not None:
+        v = np.einsum("...i,ij,...j->...", states, P, states)
+        out["v_nondecrease"] = float(np.mean(v[:, 1:] >= v[:, :-1]))
+    return out
+
+
 # The headline metrics, in the order the logs and reports show them.
 HEADLINE = (
     "success_rate",
@@ -86,6 +136,24 @@ HEADLINE = (
     "ood_success_rate",
     "ood_safe_rate",
     "lyapunov_decrease_rate",
+    "all/success_rate",
+    "all/safe_rate",
+    "val/success_rate",
+    "val/safe_rate",
     "surrogate_step_ms",
     "mpc_step_ms",
+)
+# Per-scenario metrics in the order the benchmark tables show them.
+SCENARIO_METRICS = (
+    "success_rate",
+    "safe_rate",
+    "cost_ratio",
+    "max_violation",
+    "final_error",
+    "control_effort",
+    "landing_time",
+    "landing_time_p50",
+    "landing_time_p90",
+    "tracking_error",
+    "v_nondecrease",
 )

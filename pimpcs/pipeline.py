@@ -120,7 +120,7 @@ def run(
         res.wall_s,
         {k: f"{v:.4g}" for k, v in res.history[-1].items()},
     )
-    ev = evaluate(res.model, fit.P, f.dynamics, f.sim, f.expert, spec.eval, cache, f.n_jobs)
+    ev = evaluate(res.model, fit.P, f.dynamics, f.sim, f.expert, spec.eval, cache, d.s, f.n_jobs)
     summary = {
         "lyapunov_fit_decrease_rate": fit.decrease_rate,
         "lyapunov_fit_objective": fit.objective,

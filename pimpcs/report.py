@@ -141,9 +141,10 @@ def load_runs(
         }
         row |= {k: v for k, v in r.data.metrics.items()}
         rows.append(row)
+    df = pd.DataFrame(rows)
     if not rows:
         raise SystemExit(f"pimpcs.report: sweep {sweep_id} has no runs")
-    return pd.DataFrame(rows), sweep_id, parent
+    return df, sweep_id, parent
 
 
 @dataclass
@@ -156,9 +157,10 @@ class Report:
 
 
 def _fmt(m: float, h: float, prec: int) -> str:
+    """``mean ± half-width``; a single seed has no interval: ``mean ± n/a (1 seed)``."""
     if math.isnan(m):
         return "n/a"
-    return f"{m:.{prec}f} ± {h:.{prec}f}" if not math.isnan(h) else f"{m:.{prec}f}"
+    return f"{m:.{prec}f} ± {h:.{prec}f}" if not math.isnan(h) else f"{m:.{prec}f} ± n/a (1 seed)"
 
 
 def summarise(df: pd.DataFrame, prefix: str = "") -> pd.DataFrame:
@@ -169,7 +171,7 @@ def summarise(df: pd.DataFrame, prefix: str = "") -> pd.DataFrame:
         row = {
             "controller": c,
             "losses": LOSSES.get(int(c), "") if c.isdigit() else c,
-            "aux": "Yes" if int(c) >= 6 else "" if c.isdigit() else "",
+            "aux": "Yes" if c.isdigit() and int(c) >= 6 else "",
             "n_seeds": len(sub),
             "n_failed": int((df[df.controller == c].status != "FINISHED").sum()),
         }
@@ -235,7 +237,8 @@ def verdicts(df: pd.DataFrame) -> list[dict]:
                     n_for += 1
                 elif sig and d * sign < 0:
                     n_against += 1
-                pairs_txt.append(f"{metric} No.{a} - No.{b} = {d:+.3g} ± {h:.3g} (p={p:.2g})")
+                ci = "n/a (1 seed)" if math.isnan(h) else f"{h:.3g} (p={p:.2g})"
+                pairs_txt.append(f"{metric} No.{a} - No.{b} = {d:+.3g} ± {ci}")
         if n_pairs == 0:
             verdict = "not tested (controllers missing)"
         elif n_for > n_pairs / 2:
@@ -307,22 +310,89 @@ def plot_rates(t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None) ->
     return path
 
 
+SCENARIO_COLUMNS = ("success_rate", "safe_rate", "cost_ratio", "max_violation", "final_error")
+
+
+def scenario_names(df: pd.DataFrame) -> list[str]:
+    """Scenarios the runs were benchmarked on, from their ``<scenario>/success_rate`` metrics."""
+    return [
+        c.split("/")[0]
+        for c in df.columns
+        if c.endswith("/success_rate") and c.count("/") == 1 and not c.startswith(("all/", "val/"))
+    ]
+
+
+def load_baselines(uri: str, parent: str | None) -> dict[str, dict[str, dict[str, float]]]:
+    """``{baseline: {scenario: {metric: value}}}`` from the parent's ``baseline/...`` metrics."""
+    import mlflow
+
+    if parent is None:
+        return {}
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for k, v in mlflow.MlflowClient(uri).get_run(parent).data.metrics.items():
+        parts = k.split("/")
+        if len(parts) == 4 and parts[0] == "baseline":
+            out.setdefault(parts[1], {}).setdefault(parts[2], {})[parts[3]] = v
+    return out
+
+
+def scenario_tables(df: pd.DataFrame, base: dict) -> tuple[str, pd.DataFrame]:
+    """One table per scenario (test split): controllers (mean ± CI over seeds), then baselines."""
+    ok = df[df.status == "FINISHED"]
+    prec = {"success_rate": 2, "safe_rate": 2}
+    md, rows = [], []
+    for sc in scenario_names(df):
+        head = ["controller", "seeds", *SCENARIO_COLUMNS]
+        md += [f"### {sc}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        ctrls = sorted(ok.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3)))
+        for c in ctrls:
+            sub = ok[ok.controller == c]
+            cells, row = [f"No. {c}" if c.isdigit() else c, str(len(sub))], {"scenario": sc}
+            row |= {"controller": c, "n_seeds": len(sub)}
+            for m in SCENARIO_COLUMNS:
+                col = f"{sc}/{m}"
+                vals = sub[col].to_numpy(float) if col in sub else np.array([])
+                mean, h = ci95(vals)
+                row[m], row[m + "_ci95"] = mean, h
+                cells.append(_fmt(mean, h, prec.get(m, 3)))
+            rows.append(row)
+            md.append("| " + " | ".join(cells) + " |")
+        for b, per in base.items():
+            mm = per.get(sc, {})
+            cells = [f"{b} (baseline)", "-"]
+            for m in SCENARIO_COLUMNS:
+                v = mm.get(m, math.nan)
+                cells.append("n/a" if math.isnan(v) else f"{v:.{prec.get(m, 3)}f}")
+            rows.append(
+                {"scenario": sc, "controller": b, **{m: mm.get(m) for m in SCENARIO_COLUMNS}}
+            )
+            md.append("| " + " | ".join(cells) + " |")
+        md.append("")
+    return "\n".join(md), pd.DataFrame(rows)
+
+
 def build_report(uri: str, experiment: str, sweep_id: str | None, out: Path) -> Report:
-    df, sweep_id, _ = load_runs(uri, experiment, sweep_id)
+    df, sweep_id, parent = load_runs(uri, experiment, sweep_id)
     out.mkdir(parents=True, exist_ok=True)
     t, tood = summarise(df), summarise(df, "ood_")
     v = verdicts(df)
+    scen_md, scen = scenario_tables(df, load_baselines(uri, parent))
     md = [
         f"# Table I regenerated (sweep {sweep_id}, experiment {experiment})",
         "",
-        "Mean ± 95% CI (t) over seeds; best per column in bold; the paper's single-model "
-        "values beside ours.",
+        "Every number is from the **test split** (episodes never used for training, tuning or "
+        "early stopping). Mean ± 95% CI (t) over seeds; best per column in bold; the paper's "
+        "single-model values beside ours. Nominal scenario:",
         "",
         markdown_table(t, paper=True),
         "",
-        "## Out of distribution",
+        "## Out of distribution (starts outside the convex hull of D)",
         "",
         markdown_table(tood, paper=False),
+        "",
+        "## Scenarios (test split; baselines: the MPC expert, a full-state LQR, no correction)",
+        "",
+        scen_md,
         "",
         "## The paper's conclusions",
         "",
@@ -336,6 +406,8 @@ def build_report(uri: str, experiment: str, sweep_id: str | None, out: Path) -> 
         md += [f"  - {e}" for e in x["evidence"]]
     text = "\n".join(md) + "\n"
     files = [out / "table_I.md", out / "table_I.csv", out / "table_I_ood.csv", out / "runs.csv"]
+    files.append(out / "scenarios.csv")
+    scen.to_csv(files[-1], index=False)
     files[0].write_text(text)
     t.to_csv(files[1], index=False)
     tood.to_csv(files[2], index=False)

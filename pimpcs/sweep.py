@@ -59,7 +59,17 @@ class MLflowSweepCallback(Callback):
         log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
         if self.prewarm:
             try:
-                prewarm(config)
+                base = prewarm(config)
+                client.log_batch(
+                    self.run_id,
+                    metrics=[
+                        mlflow.entities.Metric(f"baseline/{b}/{sc}/{k}", v, 0, 0)
+                        for b, per in base.items()
+                        for sc, mm in per.items()
+                        for k, v in mm.items()
+                        if v == v  # MLflow cannot store NaN portably; absent means n/a
+                    ],
+                )
             except Exception as e:  # a bad base config: each job will report it too
                 log.warning("prewarm skipped: %s", e)
 
@@ -104,8 +114,12 @@ class MLflowSweepCallback(Callback):
         self.run_id = None
 
 
-def prewarm(config: DictConfig) -> None:
-    """Compute D, P and the MPC references once, in the parent, before parallel jobs."""
+def prewarm(config: DictConfig) -> dict:
+    """D, P, the MPC references and the baselines, once, in the parent, before any job.
+
+    Returns the baselines of the test split ``{baseline: {scenario: metrics}}``.
+    """
+    from pimpcs.benchmark import baselines
     from pimpcs.cache import ArtifactCache
     from pimpcs.config import build_spec
     from pimpcs.evaluate import mpc_references
@@ -115,5 +129,7 @@ def prewarm(config: DictConfig) -> None:
     f = spec.foundation
     cache = ArtifactCache(f.cache_dir)
     _, d, key = load_data(f, cache)
-    lyapunov_profile(spec, cache, d, key)
-    mpc_references(f.dynamics, f.sim, f.expert, spec.eval, cache, f.n_jobs)
+    fit = lyapunov_profile(spec, cache, d, key)
+    mpc_references(f.dynamics, f.sim, f.expert, spec.eval, cache, d.s, f.n_jobs, fit.P)
+    cases = spec.eval.draw(f.dynamics, f.sim, d.s)["test"]
+    return baselines(cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs)

@@ -33,7 +33,21 @@ def test_default_is_no7_with_papers_settings():
     assert (spec.train.epochs, spec.train.lr) == (200, 1e-3)
     assert spec.foundation.dynamics.dt_c == 0.05 and spec.foundation.sim.steps == 300
     assert len(spec.foundation.dataset.states()) == 273
-    assert spec.eval.in_dist.n == 100
+    assert spec.eval.test.n == 100 and spec.eval.val.n == 50
+    assert spec.eval.test.seed != spec.eval.val.seed
+    names = [sc.name for sc in spec.eval.scenarios]
+    assert names[:2] == ["nominal", "ood"] and len(names) == 10
+    for need in ("wind", "gust", "mismatch", "noise", "rotor_fault", "lag", "delay", "low_fast"):
+        assert need in names
+
+
+def test_every_scenario_composes_alone_and_overrides_apply():
+    for f in sorted((CONF / "scenario").glob("*.yaml")):
+        spec = build_spec(_compose([f"scenario=[{f.stem}]"]))
+        assert [sc.name for sc in spec.eval.scenarios] == [f.stem]
+    spec = build_spec(_compose(["scenario=[wind,nominal]", "scenario.wind.wind=[0.3,0]"]))
+    assert [sc.name for sc in spec.eval.scenarios] == ["wind", "nominal"]
+    assert spec.eval.scenarios[0].wind == (0.3, 0.0)
 
 
 @pytest.mark.parametrize("group", ["loss_set", "aux", "dataset", "expert", "model", "train"])

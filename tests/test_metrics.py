@@ -47,3 +47,52 @@ def test_tracking_error_over_successful_runs_only():
     m = landing_metrics(sur, DT, reference=ref)
     assert m["success_rate"] == 0.5
     assert m["tracking_error"] == pytest.approx(0.3)
+
+
+# ---- continuous scenario metrics on hand-made trajectories ---------------------------------
+
+
+def test_scenario_metrics_on_hand_made_runs():
+    from pimpcs.metrics import episode_cost, scenario_metrics
+
+    dt, T = 0.5, 4
+    u_e = np.array([2.0, 2.0])
+    # run 0 lands at t = 1.0 and stays; run 1 dips to y = -0.3 and ends at (3, 4)
+    s = np.zeros((2, T + 1, 6))
+    s[0, :, 1] = [3.0, 1.0, 0.4, 0.3, 0.2]
+    s[1, :, 0] = [0, 1, 2, 3, 3]
+    s[1, :, 1] = [1.0, -0.3, 2.0, 4.0, 4.0]
+    u_c = np.ones((2, T, 2))
+    u = np.tile(u_e, (2, T, 1))
+    u[1] += [3.0, 4.0]  # run 1 deviates from hover by |(3, 4)| = 5 N at every step
+    q, r = (1.0, 2.0, 0, 0, 0, 0), (0.5, 0.5)
+    ref_s = s.copy()
+    ref_s[1, :, :] = 0.0
+    ref_s[1, :, 1] = 1.0
+    ref_u = np.zeros((2, T, 2))
+    m = scenario_metrics(s, u_c, u, dt, u_e, q, r, reference=(ref_s, ref_u))
+    assert m["success_rate"] == 0.5 and m["safe_rate"] == 0.5
+    assert m["landing_time"] == 1.0 and m["landing_time_p50"] == 1.0
+    assert np.isclose(m["max_violation"], 0.3)
+    assert np.isclose(m["final_error"], (0.2 + 5.0) / 2)
+    assert np.isclose(m["control_effort"], (0.0 + 5.0) / 2)
+    # costs by hand: run 0 J = 2 (y^2 over k<T) + 4 * 0.5 * 2; its reference is itself but
+    # with u_c = 0; run 1 against y = 1 held with u_c = 0
+    j0 = 2 * (9 + 1 + 0.16 + 0.09) + 4.0
+    j0_ref = 2 * (9 + 1 + 0.16 + 0.09)
+    j1 = (0 + 1 + 4 + 9) + 2 * (1 + 0.09 + 4 + 16) + 4.0
+    j1_ref = 2 * 4
+    np.testing.assert_allclose(episode_cost(s, u_c, q, r), [j0, j1])
+    assert np.isclose(m["cost_ratio"], (j0 / j0_ref + j1 / j1_ref) / 2)
+
+
+def test_v_nondecrease_counts_steps():
+    from pimpcs.metrics import scenario_metrics
+
+    s = np.zeros((1, 5, 6))
+    s[0, :, 0] = [4, 3, 3, 1, 2]  # V = x^2 with P = e1 e1': down, equal, down, up
+    P = np.zeros((6, 6))
+    P[0, 0] = 1
+    z = np.zeros((1, 4, 2))
+    m = scenario_metrics(s, z, z, 0.1, np.zeros(2), (1,) * 6, (1, 1), P=P)
+    assert m["v_nondecrease"] == 0.5

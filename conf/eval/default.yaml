@@ -1,20 +1,9 @@
-# Closed-loop evaluation: 100 random initial states in the initial box (fixed seed), an
-# out-of-distribution set outside it (wider, higher, tilted and moving), the paper's two test cases.
-in_dist:
-  _target_: pimpcs.data.InitialStateSet
-  kind: random
-  low: [-2.5, 3.5, 0.0, 0.0, 0.0, 0.0]
-  high: [2.5, 6.5, 0.0, 0.0, 0.0, 0.0]
-  n: 100
-  seed: 2024
-ood:
-  _target_: pimpcs.data.InitialStateSet
-  kind: random
-  low: [-4.0, 2.5, -0.3, -1.0, -1.0, -0.5]
-  high: [4.0, 9.0, 0.3, 1.0, 1.0, 0.5]
-  exclude_xy: [-2.5, 2.5, 3.5, 6.5]
-  n: 100
-  seed: 2025
+# Closed-loop evaluation on the scenario suite (top-level group `scenario`, e.g.
+# scenario=[nominal,wind]). Each scenario draws two disjoint splits with their own seeds:
+# `val` (early stopping, the tuning objective) and `test` (every reported number).
+val: {n: 50, seed: 1}
+test: {n: 100, seed: 2}
+# The paper's two plotted test cases (nominal plant).
 test_cases:
   - [2.0, 6.0, 0.0, 0.0, 0.0, 0.0]
   - [0.0, 5.0, 0.0, 0.0, 0.0, 0.0]

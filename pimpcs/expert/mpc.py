@@ -33,7 +33,12 @@ class MPCSettings:
     q: tuple[float, ...] = (1.0, 1.0, 10.0, 5.0, 5.0, 0.5)
     r: tuple[float, ...] = (5.0, 5.0)
     terminal_lqr: bool = True
-    y_nonneg: bool = True  # state constraint y >= 0 on predicted states
+    y_nonneg: bool = True  # state constraint y >= y_margin on predicted states
+    # Constraint tightening: the plant integrates between the prediction nodes and meets
+    # disturbances the model lacks, so a plan that touches y = 0 exactly dips a few mm below
+    # it in closed loop. Keeping the predicted height y_margin above ground keeps the real one
+    # >= 0 (and the drone settles y_margin above the pad, inside the landing region).
+    y_margin: float = 0.05
     solver: str = "sqpmethod"
     fallback: str | None = "ipopt"  # retried when the main solver fails; None disables
     max_iter: int = 50
@@ -47,6 +52,8 @@ class MPCSettings:
             raise ValueError(f"expert.horizon must be >= 1, got {self.horizon}")
         if len(self.q) != NX or len(self.r) != NU:
             raise ValueError(f"expert.q needs {NX} and expert.r {NU} weights")
+        if not 0 <= self.y_margin < 0.5:
+            raise ValueError(f"expert.y_margin={self.y_margin!r} is invalid: must be in [0, 0.5)")
         if min(self.q) < 0 or min(self.r) <= 0:
             raise ValueError(f"expert.q must be >= 0 and expert.r > 0, got {self.q}, {self.r}")
         object.__setattr__(self, "q", tuple(float(v) for v in self.q))
@@ -88,6 +95,8 @@ def _solver_options(name: str, max_iter: int) -> tuple[str, dict[str, Any]]:
                 "max_iter": max(max_iter, 200),
                 "sb": "yes",
                 "warm_start_init_point": "yes",
+                # A fallback from a diverged state can take seconds; a normal solve ~5 ms.
+                "max_wall_time": 0.25,
             }
         }
     raise ValueError(f"unknown solver {name!r}; valid: {list(SOLVERS)}")
@@ -147,7 +156,7 @@ class NMPC:
         ubx = np.full(self._nw, np.inf)
         if st.y_nonneg:
             for k in range(1, N + 1):
-                lbx[k * (NX + NU) + 1] = 0.0
+                lbx[k * (NX + NU) + 1] = st.y_margin
         self._lbx, self._ubx = lbx, ubx
         self._solvers = {}
         for name in {st.solver, st.fallback} - {None}:

@@ -1,0 +1,264 @@
+"""The scenario benchmark: any controller and the baselines on the same episodes.
+
+    python -m pimpcs.benchmark controller_dir=DIR [out=FILE] [split=test] [scenario=[...]]
+
+benchmarks an exported controller folder (``controller.pt`` TorchScript + ``system.json``, from
+pimpcs or not) on every scenario of the suite, prints a markdown table and writes JSON shaped
+``{"scenarios": {name: {metric: value}}, "baselines": {baseline: {name: {metric: value}}}}``
+(default ``DIR/benchmark.json``). Baselines (MPC, LQR, zero correction) are computed once per
+suite and cached, like the MPC's reference rollouts each scenario's ``cost_ratio`` needs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pimpcs.baselines import BASELINES, batch_baseline
+from pimpcs.cache import ArtifactCache
+from pimpcs.data import ExpertRollouts, expert_rollouts
+from pimpcs.dynamics import QuadrotorParams, SimSettings
+from pimpcs.expert import MPCSettings
+from pimpcs.metrics import SCENARIO_METRICS, scenario_metrics
+from pimpcs.scenarios import Case, Realization
+from pimpcs.simulate import Policy, Rollout, simulate
+
+log = logging.getLogger(__name__)
+
+
+def run_cases(policy: Policy, cases: list[Case], p: QuadrotorParams, sim: SimSettings):
+    """Simulate a batch policy on every case at once (one batch of all episodes)."""
+    s0 = np.concatenate([c.s0 for c in cases])
+    real = Realization.concat([c.real for c in cases])
+    roll = simulate(policy, s0, p, sim, real)
+    out, i = [], 0
+    for c in cases:
+        j = i + len(c.s0)
+        out.append(Rollout(roll.states[i:j], roll.u_c[i:j], roll.u[i:j], roll.dt))
+        i = j
+    return out
+
+
+def mpc_rollouts(
+    cache: ArtifactCache,
+    p: QuadrotorParams,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    case: Case,
+    n_jobs: int = 2,
+) -> ExpertRollouts:
+    """The MPC expert on a case's episodes (cached by the realization's digest)."""
+    r, _, _ = expert_rollouts(
+        cache, p, mpc, sim, case.s0, n_jobs, desc=f"MPC {case.split}/{case.name}", real=case.real
+    )
+    return r
+
+
+def case_metrics(
+    roll: Rollout | ExpertRollouts,
+    p: QuadrotorParams,
+    mpc: MPCSettings,
+    ref: ExpertRollouts | None = None,
+    P: np.ndarray | None = None,
+) -> dict[str, float]:
+    return scenario_metrics(
+        roll.states,
+        roll.u_c,
+        roll.u,
+        p.dt_c,
+        p.u_e,
+        mpc.q,
+        mpc.r,
+        reference=None if ref is None else (ref.states, ref.u_c),
+        P=P,
+    )
+
+
+def baselines(
+    cache: ArtifactCache,
+    p: QuadrotorParams,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    cases: list[Case],
+    P: np.ndarray | None,
+    n_jobs: int = 2,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """``{baseline: {scenario: metrics}}`` for MPC, LQR and zero correction, cached."""
+    refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
+
+    def produce() -> dict:
+        out: dict[str, dict[str, dict[str, float]]] = {
+            "mpc": {c.name: case_metrics(refs[c.name], p, mpc, refs[c.name], P) for c in cases}
+        }
+        for b in BASELINES[1:]:
+            rolls = run_cases(batch_baseline(b, p, mpc.q, mpc.r), cases, p, sim)
+            out[b] = {
+                c.name: case_metrics(r, p, mpc, refs[c.name], P) for c, r in zip(cases, rolls)
+            }
+        return out
+
+    settings = {
+        "format": 1,
+        "dynamics": p,
+        "expert": mpc,
+        "sim": sim,
+        "cases": [[c.name, c.split, c.s0, c.real.digest()] for c in cases],
+        "P": P,
+    }
+    value, _, _ = cache.get_or_create(
+        "baselines",
+        settings,
+        produce,
+        lambda v, d: (d / "baselines.json").write_text(json.dumps(v, indent=1)),
+        lambda d: json.loads((d / "baselines.json").read_text()),
+    )
+    return value
+
+
+def benchmark_policy(
+    policy: Policy,
+    cases: list[Case],
+    p: QuadrotorParams,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    refs: dict[str, ExpertRollouts] | None = None,
+    P: np.ndarray | None = None,
+) -> tuple[dict[str, dict[str, float]], list[Rollout]]:
+    """``{scenario: metrics}`` of a batch policy (against the MPC's episodes where given)."""
+    rolls = run_cases(policy, cases, p, sim)
+    refs = refs or {}
+    return {
+        c.name: case_metrics(r, p, mpc, refs.get(c.name), P) for c, r in zip(cases, rolls)
+    }, rolls
+
+
+def to_json(result: dict[str, Any]) -> str:
+    """JSON with NaN (a rate's landing time when nothing landed) written as null."""
+
+    def clean(o: Any) -> Any:
+        if isinstance(o, dict):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, float) and not math.isfinite(o):
+            return None
+        return o
+
+    return json.dumps(clean(result), indent=1)
+
+
+def _fmt(v: float | None, metric: str) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    return f"{v:.2f}" if metric.endswith("rate") or "time" in metric else f"{v:.3g}"
+
+
+TABLE_METRICS = (
+    "success_rate",
+    "safe_rate",
+    "cost_ratio",
+    "max_violation",
+    "final_error",
+    "control_effort",
+    "landing_time_p50",
+    "landing_time_p90",
+    "v_nondecrease",
+)
+
+
+def markdown(result: dict[str, Any], label: str = "controller", split: str = "test") -> str:
+    """One row per (scenario, controller): the controller first, then each baseline."""
+    cols = [m for m in TABLE_METRICS if m in SCENARIO_METRICS]
+    head = ["scenario", "controller", *cols]
+    lines = [
+        f"Scenario benchmark, {split} split (episodes never used for training, tuning or "
+        f"early stopping)"
+        if split == "test"
+        else f"Scenario benchmark, {split} split",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    for name, m in result["scenarios"].items():
+        rows = [(label, m)] + [
+            (b, result["baselines"][b].get(name, {})) for b in result["baselines"]
+        ]
+        for who, mm in rows:
+            cells = [name, who] + [_fmt(mm.get(c), c) for c in cols]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def load_controller(controller_dir: Path, p: QuadrotorParams) -> Policy:
+    """The TorchScript controller of an exported folder, checked against ``system.json``.
+
+    The folder's system must be the configured plant (same control law constants), or the
+    benchmark would simulate a different closed loop than the one the controller was made for.
+    """
+    import torch
+
+    pt, sj = controller_dir / "controller.pt", controller_dir / "system.json"
+    for f in (pt, sj):
+        if not f.is_file():
+            raise FileNotFoundError(f"controller_dir={controller_dir}: missing {f.name}")
+    sysd = json.loads(sj.read_text())
+    ours = p.system_dict()
+    for k in ("dt_c", "u_min", "u_max", "u_e", "K", "m", "L", "J", "g"):
+        if k not in sysd:
+            raise ValueError(f"{sj}: missing key {k!r}")
+        if not np.allclose(np.asarray(sysd[k], float), np.asarray(ours[k], float), rtol=1e-6):
+            raise ValueError(
+                f"{sj}: {k}={sysd[k]} differs from the configured dynamics ({ours[k]}); "
+                f"benchmark it with matching dynamics.* overrides"
+            )
+    model = torch.jit.load(str(pt)).eval()
+
+    def policy(s: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return model(torch.as_tensor(s, dtype=torch.float32)).double().numpy()
+
+    return policy
+
+
+def main() -> None:  # pragma: no cover - thin wrapper, exercised by the CLI tests
+    from pimpcs.app import benchmark_main
+
+    benchmark_main()
+
+
+def run_benchmark(cfg: Any) -> dict[str, Any]:
+    """The benchmark command once the config is validated (see :func:`pimpcs.app`)."""
+    from pimpcs.config import build_benchmark
+    from pimpcs.pipeline import load_data, lyapunov_profile
+
+    t0 = time.perf_counter()
+    spec, controller_dir, out, split = build_benchmark(cfg)
+    f = spec.foundation
+    cache = ArtifactCache(f.cache_dir)
+    policy = load_controller(controller_dir, f.dynamics)
+    _, d, key = load_data(f, cache)
+    fit = lyapunov_profile(spec, cache, d, key)
+    cases = spec.eval.draw(f.dynamics, f.sim, d.s)[split]
+    refs = {c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases}
+    res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P)
+    result = {
+        "split": split,
+        "controller_dir": str(controller_dir),
+        "scenarios": res,
+        "baselines": baselines(cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs),
+    }
+    result["wall_s"] = time.perf_counter() - t0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(to_json(result))
+    print(markdown(result, split=split))
+    print(f"wrote {out} in {result['wall_s']:.1f} s", file=sys.stderr)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,322 @@
+"""Evaluation scenarios: where the starts come from and how the simulated plant is perturbed.
+
+A :class:`Scenario` is a distribution over episodes: an initial-state box (optionally only the
+part outside the convex hull of D) and the plant perturbations the expert is expected to ride
+out: constant and gusty wind, model mismatch, sensor noise, a weak rotor, actuator lag and
+measurement delay. The perturbation is applied in the simulator only; the controller never sees
+it (it gets measured states and its commands are altered downstream).
+
+:func:`draw` turns a scenario and a split (``val`` or ``test``, each with its own seed) into a
+:class:`Case`: concrete starts and a :class:`Realization` of every random quantity, drawn once,
+so that every controller (surrogate, MPC, LQR, zero) meets exactly the same episodes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linprog
+
+from pimpcs.dynamics import NU, NX
+
+SPLITS = ("val", "test")
+
+
+def _tuple(v: object, n: int | None, key: str) -> tuple[float, ...]:
+    t = tuple(float(x) for x in v)  # type: ignore[union-attr]
+    if n is not None and len(t) != n:
+        raise ValueError(f"{key} needs {n} values, got {list(t)}")
+    if not all(math.isfinite(x) for x in t):
+        raise ValueError(f"{key}={list(t)} must be finite")
+    return t
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One scenario of the benchmark; every magnitude is a config value (``conf/scenario``).
+
+    Ranges ``(lo, hi)`` are drawn uniformly per episode. ``outside_hull`` keeps only starts
+    outside the convex hull of the states of D (the paper's definition of out of distribution),
+    checked by linear programming, not by a box.
+    """
+
+    name: str = "nominal"
+    low: tuple[float, ...] = (-2.5, 3.5, 0.0, 0.0, 0.0, 0.0)
+    high: tuple[float, ...] = (2.5, 6.5, 0.0, 0.0, 0.0, 0.0)
+    outside_hull: bool = False
+    seed: int = 0
+    wind: tuple[float, float] = (0.0, 0.0)  # constant external force [F_x, F_y], N
+    gust_std: float = 0.0  # N, stationary std of an Ornstein-Uhlenbeck gust on each axis
+    gust_tau: float = 0.5  # s, gust correlation time
+    mass_scale: tuple[float, float] = (1.0, 1.0)  # plant m / nominal m
+    inertia_scale: tuple[float, float] = (1.0, 1.0)  # plant J / nominal J
+    arm_scale: tuple[float, float] = (1.0, 1.0)  # plant L / nominal L
+    noise_std: tuple[float, ...] = (0.0,) * NX  # measurement noise std per state component
+    rotor_loss: float = 0.0  # fraction of thrust lost on one rotor (side drawn per episode)
+    lag_tau: float = 0.0  # s, first-order actuator lag; 0 = none
+    delay: int = 0  # control periods between measurement and action
+
+    def __post_init__(self) -> None:
+        k = f"scenario.{self.name}"
+        object.__setattr__(self, "low", _tuple(self.low, NX, f"{k}.low"))
+        object.__setattr__(self, "high", _tuple(self.high, NX, f"{k}.high"))
+        if any(lo > hi for lo, hi in zip(self.low, self.high)):
+            raise ValueError(f"{k}.low={list(self.low)} exceeds {k}.high={list(self.high)}")
+        object.__setattr__(self, "wind", _tuple(self.wind, 2, f"{k}.wind"))
+        object.__setattr__(self, "noise_std", _tuple(self.noise_std, NX, f"{k}.noise_std"))
+        for r in ("mass_scale", "inertia_scale", "arm_scale"):
+            v = _tuple(getattr(self, r), 2, f"{k}.{r}")
+            if not 0 < v[0] <= v[1]:
+                raise ValueError(f"{k}.{r}={list(v)} must be a range 0 < lo <= hi")
+            object.__setattr__(self, r, v)
+        checks = {
+            "gust_std": self.gust_std >= 0,
+            "gust_tau": self.gust_tau > 0,
+            "rotor_loss": 0 <= self.rotor_loss < 1,
+            "lag_tau": self.lag_tau >= 0,
+            "delay": isinstance(self.delay, int) and self.delay >= 0,
+            "seed": isinstance(self.seed, int) and self.seed >= 0,
+        }
+        valid = {
+            "gust_std": ">= 0",
+            "gust_tau": "> 0",
+            "rotor_loss": "in [0, 1)",
+            "lag_tau": ">= 0",
+            "delay": "an integer >= 0",
+            "seed": "an integer >= 0",
+        }
+        for key, ok in checks.items():
+            if not ok or not math.isfinite(float(getattr(self, key))):
+                raise ValueError(
+                    f"{k}.{key}={getattr(self, key)!r} is invalid: must be {valid[key]}"
+                )
+        if min(self.noise_std) < 0:
+            raise ValueError(f"{k}.noise_std={list(self.noise_std)} must be >= 0")
+
+
+@dataclass(frozen=True)
+class SplitSettings:
+    """How many episodes a split draws per scenario, and the seed that makes it its own."""
+
+    n: int = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n, int) or self.n < 1:
+            raise ValueError(f"split n={self.n!r} is invalid: must be an integer >= 1")
+
+
+@dataclass
+class Realization:
+    """Every random quantity of a batch of episodes, drawn before any controller runs.
+
+    ``scale`` (n, 3): plant m, J, L over nominal; ``eff`` (n, 2): thrust efficiency of each
+    rotor; ``wind`` (n, T, 2): external force per control period (N); ``noise`` (n, T, 6):
+    measurement noise; ``delay`` (n,): periods of measurement delay; ``lag`` (n,): discrete
+    first-order lag coefficient ``exp(-dt/tau)`` of the actuators (0: none).
+    """
+
+    scale: np.ndarray
+    eff: np.ndarray
+    wind: np.ndarray
+    noise: np.ndarray
+    delay: np.ndarray
+    lag: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scale)
+
+    @property
+    def steps(self) -> int:
+        return self.wind.shape[1]
+
+    def take(self, idx: np.ndarray | slice) -> Realization:
+        return Realization(*(getattr(self, f)[idx] for f in _REAL_FIELDS))
+
+    def digest(self) -> str:
+        """sha256 of every array: the cache key of rollouts made under this realization."""
+        h = hashlib.sha256()
+        for f in _REAL_FIELDS:
+            a = np.ascontiguousarray(getattr(self, f))
+            h.update(f"{f}{a.shape}{a.dtype}".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
+    @classmethod
+    def concat(cls, parts: list[Realization]) -> Realization:
+        return cls(*(np.concatenate([getattr(r, f) for r in parts]) for f in _REAL_FIELDS))
+
+    @classmethod
+    def nominal(cls, n: int, steps: int) -> Realization:
+        return cls(
+            scale=np.ones((n, 3)),
+            eff=np.ones((n, NU)),
+            wind=np.zeros((n, steps, 2)),
+            noise=np.zeros((n, steps, NX)),
+            delay=np.zeros(n, dtype=int),
+            lag=np.zeros(n),
+        )
+
+
+_REAL_FIELDS = ("scale", "eff", "wind", "noise", "delay", "lag")
+
+
+@dataclass
+class Case:
+    """A scenario drawn for one split: its starts and their realization."""
+
+    scenario: Scenario
+    split: str
+    s0: np.ndarray
+    real: Realization = field(repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.scenario.name
+
+
+def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Which ``queries`` lie outside the convex hull of ``points`` (bool, exact up to ``tol``).
+
+    ``q`` is outside iff a hyperplane separates it: ``max_{w, b} w.q - b`` subject to
+    ``w.p_i <= b`` for every point and ``|w|_inf <= 1`` is positive. Solved by constraint
+    generation, because an LP over all ~82,000 points of D costs ~0.6 s per query: solve on a
+    few points (the extremes along the axes and random directions), add the points the
+    hyperplane violates most, repeat until it violates none (then the restricted optimum is
+    the full one). Exact, and a few ms per query.
+    """
+    P = np.asarray(points, dtype=float)
+    d = P.shape[1]
+    rng = np.random.default_rng(0)
+    dirs = np.vstack([np.eye(d), -np.eye(d), rng.normal(size=(4 * d, d))])
+    base = np.unique(np.argmax(P @ dirs.T, axis=0))
+    out = np.empty(len(queries), dtype=bool)
+    for i, q in enumerate(np.asarray(queries, dtype=float)):
+        active = base
+        for _ in range(200):
+            A = np.hstack([P[active], -np.ones((len(active), 1))])  # w.p - b <= 0
+            res = linprog(
+                -np.append(q, -1.0),  # maximise w.q - b
+                A_ub=A,
+                b_ub=np.zeros(len(active)),
+                bounds=[(-1.0, 1.0)] * d + [(None, None)],
+                method="highs",
+            )
+            if res.status != 0:
+                raise RuntimeError(f"hull test LP ended with status {res.status}: {res.message}")
+            w, b = res.x[:d], res.x[d]
+            if -res.fun <= tol:  # q inside the hull of a subset, hence of all points
+                out[i] = False
+                break
+            viol = P @ w - b
+            worst = np.argsort(viol)[-2 * d :]
+            worst = worst[viol[worst] > tol]
+            if len(worst) == 0:  # the hyperplane separates q from every point
+                out[i] = True
+                break
+            active = np.union1d(active, worst)
+        else:
+            raise RuntimeError("hull test did not converge in 200 rounds")
+    return out
+
+
+def _ou(rng: np.random.Generator, n: int, steps: int, std: float, a: float) -> np.ndarray:
+    """Stationary Ornstein-Uhlenbeck samples (n, steps, 2) with correlation ``a`` per period."""
+    g = np.empty((n, steps, 2))
+    g[:, 0] = rng.normal(0.0, std, (n, 2))
+    kick = math.sqrt(1.0 - a * a) * std
+    for k in range(1, steps):
+        g[:, k] = a * g[:, k - 1] + kick * rng.normal(0.0, 1.0, (n, 2))
+    return g
+
+
+def realize(sc: Scenario, n: int, steps: int, dt: float, rng: np.random.Generator) -> Realization:
+    """Draw the perturbations of ``n`` episodes of ``steps`` periods of ``dt`` seconds."""
+    scale = np.stack(
+        [
+            rng.uniform(*getattr(sc, r), size=n)
+            for r in ("mass_scale", "inertia_scale", "arm_scale")
+        ],
+        axis=1,
+    )
+    eff = np.ones((n, NU))
+    if sc.rotor_loss > 0:
+        eff[np.arange(n), rng.integers(0, NU, n)] = 1.0 - sc.rotor_loss
+    wind = np.broadcast_to(np.array(sc.wind), (n, steps, 2)).copy()
+    if sc.gust_std > 0:
+        wind += _ou(rng, n, steps, sc.gust_std, math.exp(-dt / sc.gust_tau))
+    noise = rng.normal(0.0, 1.0, (n, steps, NX)) * np.array(sc.noise_std)
+    lag = math.exp(-dt / sc.lag_tau) if sc.lag_tau > 0 else 0.0
+    return Realization(
+        scale=scale,
+        eff=eff,
+        wind=wind,
+        noise=noise,
+        delay=np.full(n, sc.delay, dtype=int),
+        lag=np.full(n, lag),
+    )
+
+
+def draw(
+    sc: Scenario,
+    split: str,
+    st: SplitSettings,
+    steps: int,
+    dt: float,
+    hull_points: np.ndarray | None = None,
+) -> Case:
+    """The episodes of ``sc`` for ``split``: seeded by (scenario seed, split seed) only.
+
+    Starts are uniform in the scenario's box; with ``outside_hull`` candidates inside the hull
+    of ``hull_points`` (the states of D) are rejected until ``st.n`` remain.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split={split!r} is not one of {list(SPLITS)}")
+    rng = np.random.default_rng([sc.seed, st.seed])
+    lo, hi = np.array(sc.low), np.array(sc.high)
+    if sc.outside_hull:
+        if hull_points is None:
+            raise ValueError(f"scenario {sc.name} needs the states of D for its hull test")
+        keep: list[np.ndarray] = []
+        for _ in range(100):
+            cand = rng.uniform(lo, hi, size=(max(2 * st.n, 16), NX))
+            keep += list(cand[outside_hull(hull_points, cand)])
+            if len(keep) >= st.n:
+                break
+        else:
+            raise ValueError(
+                f"scenario {sc.name}: fewer than {st.n} of its starts lie outside the hull of D; "
+                f"widen scenario.{sc.name}.low/high"
+            )
+        s0 = np.array(keep[: st.n])
+    else:
+        s0 = rng.uniform(lo, hi, size=(st.n, NX))
+    return Case(sc, split, s0, realize(sc, st.n, steps, dt, rng))
+
+
+def draw_splits(
+    scenarios: tuple[Scenario, ...],
+    splits: dict[str, SplitSettings],
+    steps: int,
+    dt: float,
+    hull_points: np.ndarray | None = None,
+) -> dict[str, list[Case]]:
+    """Both splits of every scenario; raises if any start of one split appears in another."""
+    out = {
+        name: [draw(sc, name, st, steps, dt, hull_points) for sc in scenarios]
+        for name, st in splits.items()
+    }
+    names = list(out)
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            for ca, cb in zip(out[names[a]], out[names[b]]):
+                common = (ca.s0[:, None, :] == cb.s0[None, :, :]).all(-1)
+                if common.any():
+                    raise ValueError(
+                        f"scenario {ca.name}: splits {names[a]} and {names[b]} share "
+                        f"{int(common.sum())} starts; give the splits different seeds"
+                    )
+    return out

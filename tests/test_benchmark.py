@@ -1,0 +1,128 @@
+"""``python -m pimpcs.benchmark`` on controllers made in the test, and the baselines."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pimpcs.baselines import LQRPolicy
+from pimpcs.dynamics import QuadrotorParams
+from pimpcs.expert import MPCSettings
+from tests.cli import run_cli
+
+pytestmark = pytest.mark.slow
+
+# tiny suite: three scenarios, a few short episodes
+SUITE = [
+    "dataset=random",
+    "dataset.n=3",
+    "sim.steps=60",
+    "eval.test.n=4",
+    "eval.val.n=2",
+    "n_jobs=1",
+    "scenario=[nominal,ood,wind]",
+]
+
+
+class Zero(torch.nn.Module):
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(s.shape[0], 2, dtype=s.dtype)
+
+
+class Linear(torch.nn.Module):
+    """``u_c = -K (s - s_ref)``: the LQR baseline written as a TorchScript controller."""
+
+    def __init__(self, K: np.ndarray, s_ref: np.ndarray) -> None:
+        super().__init__()
+        self.register_buffer("K", torch.tensor(K, dtype=torch.float32))
+        self.register_buffer("s_ref", torch.tensor(s_ref, dtype=torch.float32))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return -(s - self.s_ref) @ self.K.T
+
+
+def _export(module: torch.nn.Module, d):
+    d.mkdir()
+    torch.jit.save(torch.jit.script(module), str(d / "controller.pt"))
+    QuadrotorParams().write_system_json(d / "system.json")
+    return d
+
+
+@pytest.fixture(scope="module")
+def zero_bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    d = _export(Zero(), root / "zero")
+    p = run_cli([*SUITE, f"controller_dir={d}"], root, module="pimpcs.benchmark")
+    assert p.returncode == 0, p.stderr[-3000:]
+    return root, d, p
+
+
+def test_json_has_every_scenario_and_baseline(zero_bench):
+    _, d, p = zero_bench
+    res = json.loads((d / "benchmark.json").read_text())
+    assert set(res["scenarios"]) == {"nominal", "ood", "wind"}
+    assert set(res["baselines"]) == {"mpc", "lqr", "zero"}
+    for name, m in res["scenarios"].items():
+        assert 0 <= m["success_rate"] <= 1 and 0 <= m["safe_rate"] <= 1
+        for b in ("mpc", "lqr", "zero"):
+            assert set(res["baselines"][b][name]) >= {"success_rate", "safe_rate", "cost_ratio"}
+    assert "| nominal | controller |" in p.stdout and "| wind | mpc |" in p.stdout
+
+
+def test_zero_controller_is_the_zero_baseline(zero_bench):
+    # an independent check of the plumbing: the same closed loop gives the same numbers
+    _, d, _ = zero_bench
+    res = json.loads((d / "benchmark.json").read_text())
+    for name, m in res["scenarios"].items():
+        for k, v in m.items():
+            assert v == pytest.approx(res["baselines"]["zero"][name][k], abs=1e-9), (name, k)
+    # and the MPC against itself costs exactly 1
+    assert all(m["cost_ratio"] == 1.0 for m in res["baselines"]["mpc"].values())
+
+
+def test_linear_controller_is_the_lqr_baseline_and_cache_is_reused(zero_bench):
+    root, _, _ = zero_bench
+    p = QuadrotorParams()
+    mpc = MPCSettings()
+    lqr = LQRPolicy(p, mpc.q, mpc.r)
+    d = _export(Linear(lqr.K, lqr.s_ref), root / "linear")
+    out = root / "lin.json"
+    r = run_cli([*SUITE, f"controller_dir={d}", f"out={out}"], root, module="pimpcs.benchmark")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "cache miss" not in r.stderr  # D, P, MPC episodes and baselines all reused
+    res = json.loads(out.read_text())
+    for name, m in res["scenarios"].items():
+        b = res["baselines"]["lqr"][name]
+        assert m["success_rate"] == b["success_rate"] and m["safe_rate"] == b["safe_rate"]
+        assert m["cost_ratio"] == pytest.approx(b["cost_ratio"], rel=1e-3)
+
+
+@pytest.mark.parametrize(
+    "args,expect",
+    [
+        (["controller_dir=/nonexistent"], ["controller_dir", "does not exist"]),
+        (["split=train"], ["split", "train", "val"]),
+        (["scenario=[]"], ["scenario", "nominal"]),
+        (["eval.test.n=0"], ["eval.test.n", "0"]),
+    ],
+)
+def test_bad_benchmark_input(zero_bench, tmp_path, args, expect):
+    _, d, _ = zero_bench
+    p = run_cli([*SUITE, f"controller_dir={d}", *args], tmp_path, module="pimpcs.benchmark")
+    assert p.returncode == 2, p.stderr[-2000:]
+    for e in expect:
+        assert e in p.stderr, (e, p.stderr[-2000:])
+    assert not (tmp_path / ".cache").exists()
+
+
+def test_mismatched_system_is_refused(zero_bench, tmp_path):
+    _, d, _ = zero_bench
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "controller.pt").write_bytes((d / "controller.pt").read_bytes())
+    sysd = json.loads((d / "system.json").read_text())
+    sysd["m"] = 0.6
+    (bad / "system.json").write_text(json.dumps(sysd))
+    p = run_cli([*SUITE, f"controller_dir={bad}"], tmp_path, module="pimpcs.benchmark")
+    assert p.returncode == 2 and "m=0.6" in p.stderr, p.stderr[-2000:]
