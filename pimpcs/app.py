@@ -100,8 +100,9 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
 
     from pimpcs import pipeline
     from pimpcs.cache import ArtifactCache
+    from pimpcs.deploy import export_all
     from pimpcs.evaluate import plot_case
-    from pimpcs.model import export_torchscript, n_parameters
+    from pimpcs.model import n_parameters
     from pimpcs.tracking import flatten, resolve_uri, tracked_run
 
     try:
@@ -155,7 +156,7 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
             mlflow.log_artifact(str(t / "P.json"))
             ctrl = t / "controller"
             ctrl.mkdir()
-            export_torchscript(res.model, str(ctrl / "controller.pt"))
+            export_all(res.model, ctrl)  # TorchScript, ONNX, dependency-free C
             spec.foundation.dynamics.write_system_json(ctrl / "system.json")
             mlflow.log_artifacts(str(ctrl), "controller")
             from pimpcs.benchmark import markdown, to_json

@@ -78,7 +78,7 @@ class OptunaSweeper(Sweeper):
         storage: str | None = None,
         seeds: Sequence[int] = (0, 1, 2),
         n_parallel: int = 2,
-        objectives: Sequence[str] = ("success_rate", "safe_rate"),
+        objectives: Sequence[str] = ("val/success_rate", "val/safe_rate"),
         directions: Sequence[str] = ("maximize", "maximize"),
         weighted: dict[str, float] | None = None,
         sampler_seed: int = 0,

@@ -56,8 +56,10 @@ def test_shared_artifacts_generated_once(sweep):
     d, p = sweep
     text = p.stdout + p.stderr
     # the parent fills the cache before the workers start; the 4 jobs only load it
-    assert text.count("cache miss: rollouts") == 4  # D, in-dist, ood, test-case references
+    # D, the MPC on the test split of each of the 10 scenarios, the plotted test cases
+    assert text.count("cache miss: rollouts") == 12
     assert text.count("cache miss: lyapunov") == 1
+    assert text.count("cache miss: baselines") == 1
     logs = list((d / "multirun" / "tiny").glob("*/*.log"))
     assert len(logs) == 4 and not any("cache miss" in f.read_text() for f in logs)
 
@@ -79,6 +81,15 @@ def test_report_from_sqlite(sweep):
     md = (out / "table_I.md").read_text()
     assert "| 1 | L1 |" in md and "| 7 | L1,L2,L3~ | Yes |" in md
     assert "Out of distribution" in md and "physics-informed losses" in md
+    assert "test split" in md
+    # one table per scenario, the sweep's controllers then the three baselines as rows
+    for sc in ("nominal", "ood", "wind", "low_fast"):
+        block = md.split(f"### {sc}\n")[1].split("###")[0]
+        rows = [r.split("|")[1].strip() for r in block.splitlines() if r.startswith("| ")][1:]
+        assert rows == ["No. 1", "No. 7", "mpc (baseline)", "lqr (baseline)", "zero (baseline)"]
+    sc = pd.read_csv(out / "scenarios.csv", dtype={"controller": str})
+    mpc = sc[(sc.scenario == "nominal") & (sc.controller == "mpc")]
+    assert mpc.cost_ratio.tolist() == [1.0]
     assert (out / "rates.png").stat().st_size > 1000
     # the report and figure were also logged to the parent run
     client, runs = mlflow_runs(d / "mlflow.db", "ablation")

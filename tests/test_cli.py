@@ -45,7 +45,11 @@ def test_tracked_run_logs_everything(tiny_run):
     arts = {a.path for a in client.list_artifacts(r.info.run_id)}
     assert {"config.yaml", "P.npy", "controller", "plots"} <= arts
     ctrl = {a.path for a in client.list_artifacts(r.info.run_id, "controller")}
-    assert ctrl == {"controller/controller.pt", "controller/system.json"}
+    assert ctrl == {
+        f"controller/{f}"
+        for f in ("controller.pt", "controller.onnx", "controller.c", "controller.h", "system.json")
+    }
+    assert {"benchmark.json", "benchmark.md"} <= arts
     plots = {a.path for a in client.list_artifacts(r.info.run_id, "plots")}
     assert plots == {"plots/case1.png", "plots/case2.png"}
 

@@ -106,3 +106,19 @@ def test_negative_weight_rejected():
 def test_torch_euler_matches_numpy(params):
     s, u, sp = _batch(params)
     np.testing.assert_allclose(sp.numpy(), euler_step(s.numpy(), u.numpy(), QuadrotorParams()))
+
+
+def test_euler_prediction_saturates_like_the_plant_with_a_straight_through_gradient(params):
+    from pimpcs.dynamics import euler_step
+
+    p = params
+    s = torch.tensor([[0.0, 5.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    u_c = torch.tensor([[50.0, -50.0]], dtype=torch.float64, requires_grad=True)
+    sp = euler_step(s, u_c, p)
+    # by hand: the rotors are clipped to [u_max, u_min] = [2mg, 0]; theta = 0
+    u_r, u_l = 2 * p.m * p.g, 0.0
+    expect = [0, 5.0, 0, 0, p.dt_c * ((u_r + u_l) / p.m - p.g), p.dt_c * p.L * (u_r - u_l) / p.J]
+    np.testing.assert_allclose(sp.detach().numpy()[0], expect, rtol=1e-12)
+    # an exact clamp would give zero gradient here; straight-through keeps the signal
+    sp[0, 5].backward()
+    np.testing.assert_allclose(u_c.grad.numpy()[0], [p.dt_c * p.L / p.J, -p.dt_c * p.L / p.J])

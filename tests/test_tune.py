@@ -102,11 +102,11 @@ def test_optuna_and_mlflow_agree(resumed):
         assert r.data.tags["mlflow.parentRunId"] == parents[0].info.run_id
         if t.state == S.COMPLETE:
             assert r.info.status == "FINISHED"
-            assert [r.data.metrics["success_rate"], r.data.metrics["safe_rate"]] == t.values
+            assert [r.data.metrics["val/success_rate"], r.data.metrics["val/safe_rate"]] == t.values
             for k, v in t.params.items():
                 assert r.data.params[k] == str(v)
             for s in (0, 1):
-                assert f"seed{s}_success_rate" in r.data.metrics
+                assert f"seed{s}_val/success_rate" in r.data.metrics
             seeds = [x for x in runs if x.data.tags.get("mlflow.parentRunId") == r.info.run_id]
             assert sorted(x.data.tags["seed"] for x in seeds) == ["0", "1"]
         else:

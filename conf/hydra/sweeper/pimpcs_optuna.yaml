@@ -5,8 +5,8 @@ storage: null            # null = sqlite:///<launch dir>/optuna.db (separate fro
 n_trials: 30
 n_parallel: 2            # trials launched at once (each runs len(seeds) jobs)
 seeds: [0, 1, 2]
-objectives: [success_rate, safe_rate]
+objectives: [val/success_rate, val/safe_rate]   # validation split, mean over the scenarios
 directions: [maximize, maximize]
-weighted: null           # e.g. {success_rate: 1.0, safe_rate: 1.0} for one weighted objective
+weighted: null           # e.g. {val/success_rate: 1.0, val/safe_rate: 1.0}: one weighted objective
 sampler_seed: 0
 search_space: {}
