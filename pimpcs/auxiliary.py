@@ -14,32 +14,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from pimpcs.dynamics import NX
+from pimpcs.schema import setting, validate
 
 KINDS = ("none", "box", "hull")
 
 
 @dataclass(frozen=True)
 class AuxSettings:
-    kind: str = "box"
-    n_in: int = 20000
-    n_origin: int = 10000
-    origin_halfwidth: tuple[float, ...] = (0.5, 0.5, 0.1, 0.2, 0.2, 0.2)
-    hull_k: int = 3
+    kind: str = setting("box", choices=KINDS)
+    n_in: int = setting(20000, ge=0)
+    n_origin: int = setting(10000, ge=0)
+    origin_halfwidth: tuple[float, ...] = setting((0.5, 0.5, 0.1, 0.2, 0.2, 0.2), ge=0, length=NX)
+    hull_k: int = setting(3, ge=2)
 
     def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise ValueError(f"aux.kind={self.kind!r} is not one of {list(KINDS)}")
-        if self.n_in < 0 or self.n_origin < 0:
-            raise ValueError(
-                f"aux.n_in and aux.n_origin must be >= 0, got {self.n_in}, {self.n_origin}"
-            )
+        validate(self, "aux")
         if self.kind != "none" and self.n_in + self.n_origin == 0:
-            raise ValueError(f"aux.kind={self.kind!r} needs n_in + n_origin > 0")
-        if len(self.origin_halfwidth) != NX or min(self.origin_halfwidth) < 0:
-            raise ValueError(f"aux.origin_halfwidth needs {NX} non-negative values")
-        if self.hull_k < 2:
-            raise ValueError(f"aux.hull_k must be >= 2, got {self.hull_k}")
-        object.__setattr__(self, "origin_halfwidth", tuple(map(float, self.origin_halfwidth)))
+            raise ValueError(f"aux.kind={self.kind!r} needs aux.n_in + aux.n_origin > 0")
 
     @property
     def enabled(self) -> bool:

@@ -6,13 +6,15 @@ before any run is opened or any cache entry is written.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 from hydra.utils import instantiate, to_absolute_path
 from omegaconf import DictConfig, OmegaConf
+
+from pimpcs.schema import check, setting
 
 
 class ConfigError(ValueError):
@@ -30,14 +32,74 @@ def _build(cfg: DictConfig, key: str) -> Any:
         raise ConfigError(f"invalid '{key}': {cause}") from None
 
 
-def _check_positive(cfg: DictConfig, key: str, integer: bool = False) -> None:
-    v = OmegaConf.select(cfg, key)
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-    if integer:
-        ok = ok and float(v).is_integer()
-    if not ok:
-        kind = "a positive integer" if integer else "a positive number"
-        raise ConfigError(f"{key}={v!r} is invalid: it must be {kind}")
+@dataclass(frozen=True)
+class Top:
+    """The top-level settings of ``conf/config.yaml``."""
+
+    seed: int = setting(0, ge=0)
+    n_jobs: int = setting(2, ge=1)
+    cache_dir: str = ".cache/pimpcs"
+    run_name: str | None = None
+
+
+@dataclass(frozen=True)
+class Weights:
+    """``w1 L1 + w2 L2 + w3 L3 + w4 L4``; a term is used only if the loss set names it."""
+
+    l1: float = setting(1.0, ge=0)
+    l2: float = setting(1000.0, ge=0)
+    l3: float = setting(1.0, ge=0)
+    l4: float = setting(100.0, ge=0)
+
+
+TRACKING_SCHEMES = ("sqlite", "http", "https", "postgresql", "postgresql+psycopg2", "mysql")
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """MLflow tracking; the URI is checked here so a bad one fails before any run exists."""
+
+    enabled: bool = True
+    uri: str | None = None
+    experiment: str = "pimpcs"
+    parent_run_id: str | None = None
+
+
+def _section(cfg: DictConfig, key: str | None, cls: type, skip: tuple[str, ...] = ()) -> Any:
+    """Validate a config node against a schema dataclass and build it."""
+    if key is None:  # top-level keys only (never resolve the whole config, e.g. hydra.*)
+        values = {f.name: cfg[f.name] for f in fields(cls) if f.name in cfg}
+    else:
+        node = OmegaConf.select(cfg, key)
+        if node is None:
+            raise ConfigError(f"missing config key '{key}'")
+        values = OmegaConf.to_container(node, resolve=True)
+    values = {k: v for k, v in values.items() if k not in skip}
+    try:
+        return cls(**check(cls, values, key or "config"))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def check_tracking(t: Tracking) -> None:
+    """A URI MLflow can use, and for SQLite a directory that exists and is writable."""
+    if t.uri is None:
+        return
+    scheme = t.uri.split("://", 1)[0] if "://" in t.uri else ""
+    if scheme not in TRACKING_SCHEMES:
+        raise ConfigError(
+            f"tracking.uri={t.uri!r} is invalid: its scheme must be one of "
+            f"{list(TRACKING_SCHEMES)} (e.g. sqlite:////abs/path/mlflow.db or http://host:5000)"
+        )
+    if scheme == "sqlite":
+        path = Path(to_absolute_path(t.uri[len("sqlite:///") :]))
+        if path.exists() and not path.is_file():
+            raise ConfigError(f"tracking.uri={t.uri!r} is invalid: {path} is not a file")
+        if not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
+            raise ConfigError(
+                f"tracking.uri={t.uri!r} is invalid: the directory {path.parent} does not exist "
+                f"or is not writable"
+            )
 
 
 @dataclass
@@ -54,15 +116,17 @@ class Built:
 
 def build_foundation(cfg: DictConfig) -> Built:
     """Validate and build dynamics, expert, dataset, simulation and cache settings."""
-    _check_positive(cfg, "dynamics.dt_c")
-    _check_positive(cfg, "n_jobs", integer=True)
+    top = _section(cfg, None, Top)
+    cache_dir = Path(to_absolute_path(top.cache_dir))
+    if cache_dir.exists() and not cache_dir.is_dir():
+        raise ConfigError(f"cache_dir={top.cache_dir!r} is invalid: {cache_dir} is not a directory")
     return Built(
         dynamics=_build(cfg, "dynamics"),
         expert=_build(cfg, "expert"),
         dataset=_build(cfg, "dataset"),
         sim=_build(cfg, "sim"),
-        cache_dir=Path(to_absolute_path(str(cfg.cache_dir))),
-        n_jobs=int(cfg.n_jobs),
+        cache_dir=cache_dir,
+        n_jobs=top.n_jobs,
     )
 
 
@@ -91,15 +155,9 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     from pimpcs.losses import LossSet
 
     foundation = build_foundation(cfg)
-    seed = OmegaConf.select(cfg, "seed")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"seed={seed!r} is invalid: it must be a non-negative integer")
-    w = OmegaConf.select(cfg, "weights")
-    if w is None or set(w.keys()) != {"l1", "l2", "l3", "l4"}:
-        raise ConfigError(f"weights must have exactly the keys l1, l2, l3, l4, got {w}")
-    for k, v in w.items():
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0 or v == math.inf:
-            raise ConfigError(f"weights.{k}={v!r} is invalid: a weight must be finite and >= 0")
+    seed = _section(cfg, None, Top).seed
+    w = _section(cfg, "weights", Weights)
+    check_tracking(_section(cfg, "tracking", Tracking, skip=("tags",)))
     ls_node = OmegaConf.select(cfg, "loss_set")
     if ls_node is None or "terms" not in ls_node:
         raise ConfigError(f"loss_set must name its terms; valid loss sets: {_choices('loss_set')}")
@@ -107,10 +165,10 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         loss_set = LossSet(
             name=str(ls_node.get("name", "custom")),
             terms=tuple(ls_node.terms),
-            w1=float(w.l1),
-            w2=float(w.l2),
-            w3=float(w.l3),
-            w4=float(w.l4),
+            w1=w.l1,
+            w2=w.l2,
+            w3=w.l3,
+            w4=w.l4,
         )
     except ValueError as e:
         raise ConfigError(str(e)) from None
@@ -123,9 +181,6 @@ def build_spec(cfg: DictConfig) -> RunSpec:
             f"which need auxiliary states, but aux=none; pick aux from "
             f"{[c for c in _choices('aux') if c != 'none']} or a loss set without '~' terms"
         )
-    _check_positive(cfg, "train.epochs", integer=True)
-    _check_positive(cfg, "train.batch_size", integer=True)
-    _check_positive(cfg, "train.lr")
     es = build_eval(cfg)
     return RunSpec(
         foundation=foundation,
@@ -135,7 +190,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         model=_build(cfg, "model"),
         train=_build(cfg, "train"),
         eval=es,
-        seed=int(seed),
+        seed=seed,
     )
 
 
@@ -175,28 +230,20 @@ def build_eval(cfg: DictConfig) -> Any:
     if ev is None:
         raise ConfigError("missing config key 'eval'")
     scenarios = build_scenarios(cfg)
-    splits = {}
-    for split in ("val", "test"):
-        node = ev.get(split)
-        if node is None or set(node.keys()) - {"n", "seed"}:
-            raise ConfigError(f"eval.{split} must be {{n: <int>, seed: <int>}}, got {node}")
-        for k in ("n", "seed"):
-            v = node.get(k)
-            if not isinstance(v, int) or isinstance(v, bool) or v < (1 if k == "n" else 0):
-                valid = "an integer >= 1" if k == "n" else "an integer >= 0"
-                raise ConfigError(f"eval.{split}.{k}={v!r} is invalid: it must be {valid}")
-        splits[split] = SplitSettings(n=int(node.n), seed=int(node.seed))
+    raw = OmegaConf.to_container(ev, resolve=True)
     try:
-        return EvalSettings(
-            scenarios=scenarios,
-            val=splits["val"],
-            test=splits["test"],
-            test_cases=tuple(tuple(c) for c in ev.get("test_cases", [])),
-            timing_runs=int(ev.get("timing_runs", 3)),
-            plots=bool(ev.get("plots", True)),
-        )
-    except (ValueError, TypeError) as e:
+        splits = {}
+        for split in ("val", "test"):
+            node = raw.pop(split, None)
+            if not isinstance(node, dict):
+                raise ConfigError(f"eval.{split} must be {{n: <int>, seed: <int>}}, got {node!r}")
+            key = f"eval.{split}"
+            splits[split] = SplitSettings(**check(SplitSettings, node, key), key=key)
+        return EvalSettings(scenarios=scenarios, **splits, **raw)
+    except TypeError as e:
         raise ConfigError(f"invalid 'eval': {e}") from None
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 def build_benchmark(cfg: DictConfig) -> tuple[RunSpec, Path, Path, str]:

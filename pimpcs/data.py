@@ -22,6 +22,7 @@ from pimpcs.dynamics import NU, NX, QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.progress import progress
 from pimpcs.scenarios import Realization
+from pimpcs.schema import setting, validate
 from pimpcs.simulate import simulate
 
 log = logging.getLogger(__name__)
@@ -38,29 +39,18 @@ class InitialStateSet:
     ``exclude_xy`` box ``[x_lo, x_hi, y_lo, y_hi]`` (used for out-of-distribution sets).
     """
 
-    kind: str = "grid"
-    low: tuple[float, ...] = (-2.5, 3.5, 0.0, 0.0, 0.0, 0.0)
-    high: tuple[float, ...] = (2.5, 6.5, 0.0, 0.0, 0.0, 0.0)
-    spacing: float = 0.25
-    n: int = 100
-    seed: int = 0
-    exclude_xy: tuple[float, ...] | None = None
+    kind: str = setting("grid", choices=("grid", "random"))
+    low: tuple[float, ...] = setting((-2.5, 3.5, 0.0, 0.0, 0.0, 0.0), length=NX)
+    high: tuple[float, ...] = setting((2.5, 6.5, 0.0, 0.0, 0.0, 0.0), length=NX)
+    spacing: float = setting(0.25, gt=0)
+    n: int = setting(100, ge=1)
+    seed: int = setting(0, ge=0)
+    exclude_xy: tuple[float, ...] | None = setting(None, length=4)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("grid", "random"):
-            raise ValueError(f"initial state kind={self.kind!r} is not one of ['grid', 'random']")
-        if len(self.low) != NX or len(self.high) != NX:
-            raise ValueError(f"initial state low/high need {NX} components each")
+        validate(self, "dataset")
         if any(lo > hi for lo, hi in zip(self.low, self.high)):
-            raise ValueError(f"initial state low {self.low} exceeds high {self.high}")
-        if self.kind == "grid" and self.spacing <= 0:
-            raise ValueError(f"grid spacing must be > 0, got {self.spacing}")
-        if self.kind == "random" and self.n < 1:
-            raise ValueError(f"random initial states need n >= 1, got {self.n}")
-        for f in ("low", "high", "exclude_xy"):
-            v = getattr(self, f)
-            if v is not None:
-                object.__setattr__(self, f, tuple(float(x) for x in v))
+            raise ValueError(f"dataset.low={list(self.low)} exceeds dataset.high={list(self.high)}")
 
     def states(self) -> np.ndarray:
         lo, hi = np.array(self.low), np.array(self.high)
@@ -111,8 +101,16 @@ class ExpertRollouts:
 
     @classmethod
     def load(cls, path: Path) -> ExpertRollouts:
-        with np.load(path / "rollouts.npz") as z:
-            return cls(**{f.name: z[f.name] for f in fields(cls)})
+        """Read ``rollouts.npz``; ValueError if its arrays do not fit together (a damaged file)."""
+        with np.load(path / "rollouts.npz", allow_pickle=False) as z:
+            r = cls(**{f.name: z[f.name] for f in fields(cls)})
+        n, T = r.u_c.shape[:2] if r.u_c.ndim == 3 else (-1, -1)
+        want = {"s0": (n, NX), "states": (n, T + 1, NX), "u_c": (n, T, NU), "u": (n, T, NU)}
+        want |= {k: (n, T) for k in ("solve_ms", "solve_ok", "iterations", "fallback")}
+        bad = {k: getattr(r, k).shape for k, v in want.items() if getattr(r, k).shape != v}
+        if n < 0 or bad:
+            raise ValueError(f"rollouts.npz arrays do not fit together: u_c {r.u_c.shape}, {bad}")
+        return r
 
 
 def _rollout_chunk(

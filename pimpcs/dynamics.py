@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from pimpcs.schema import setting, validate
+
 NX = 6
 NU = 2
 STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
@@ -32,28 +34,24 @@ class QuadrotorParams:
     simulator saturates to them (actuator limits) and the MPC constrains them.
     """
 
-    m: float = 0.486  # kg
-    L: float = 0.25  # m, half-length (rotor arm)
-    J: float = 0.00383  # kg m^2
-    g: float = 9.81  # m/s^2
-    dt_c: float = 0.05  # s, zero-order-hold control period (20 Hz)
-    u_min: float = 0.0  # N per rotor
-    u_max_factor: float = 2.0  # u_max = u_max_factor * m * g per rotor
+    m: float = setting(0.486, gt=0)  # kg
+    L: float = setting(0.25, gt=0)  # m, half-length (rotor arm)
+    J: float = setting(0.00383, gt=0)  # kg m^2
+    g: float = setting(9.81, gt=0)  # m/s^2
+    dt_c: float = setting(0.05, gt=0)  # s, zero-order-hold control period (20 Hz)
+    u_min: float = setting(0.0, ge=0)  # N per rotor
+    u_max_factor: float = setting(2.0, gt=0)  # u_max = u_max_factor * m * g per rotor
     # Discrete LQR weights of the stabilizer on [theta, xdot, ydot, thetadot] and its input.
-    stab_q: tuple[float, ...] = (10.0, 1.0, 1.0, 0.5)
-    stab_r: float = 10.0
+    stab_q: tuple[float, ...] = setting((10.0, 1.0, 1.0, 0.5), gt=0, length=4)
+    stab_r: float = setting(10.0, gt=0)
 
     def __post_init__(self) -> None:
-        for name in ("m", "L", "J", "g", "dt_c", "u_max_factor", "stab_r"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"dynamics.{name} must be a positive number, got {value!r}")
-        if len(self.stab_q) != 4 or min(self.stab_q) <= 0:
+        validate(self, "dynamics")
+        if not self.u_min < self.u_max:
             raise ValueError(
-                f"dynamics.stab_q must be 4 positive weights on [theta, xdot, ydot, thetadot], "
-                f"got {self.stab_q!r}"
+                f"dynamics.u_min={self.u_min} must be below u_max = u_max_factor * m * g = "
+                f"{self.u_max:g}"
             )
-        object.__setattr__(self, "stab_q", tuple(float(q) for q in self.stab_q))
 
     @property
     def u_max(self) -> float:
@@ -234,15 +232,12 @@ class SimSettings:
     per solve).
     """
 
-    steps: int = 300
-    substeps: int = 10
-    crash_depth: float = 0.5
+    steps: int = setting(300, ge=1)
+    substeps: int = setting(10, ge=1)
+    crash_depth: float = setting(0.5, gt=0)
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.substeps < 1:
-            raise ValueError(f"sim.steps and sim.substeps must be >= 1, got {self}")
-        if not self.crash_depth > 0:
-            raise ValueError(f"sim.crash_depth={self.crash_depth!r} must be > 0")
+        validate(self, "sim")
 
 
 __all__ = [

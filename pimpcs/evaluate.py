@@ -17,10 +17,11 @@ import torch
 from pimpcs.benchmark import baselines, benchmark_policy, mpc_rollouts
 from pimpcs.cache import ArtifactCache
 from pimpcs.data import ExpertRollouts, expert_rollouts
-from pimpcs.dynamics import QuadrotorParams, SimSettings
+from pimpcs.dynamics import NX, QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.lyapunov import V
 from pimpcs.scenarios import Case, Scenario, SplitSettings, draw_splits
+from pimpcs.schema import setting, validate
 from pimpcs.simulate import Rollout, simulate
 
 
@@ -33,19 +34,16 @@ class EvalSettings:
     """
 
     scenarios: tuple[Scenario, ...] = (Scenario(),)
-    val: SplitSettings = field(default_factory=lambda: SplitSettings(n=50, seed=1))
-    test: SplitSettings = field(default_factory=lambda: SplitSettings(n=100, seed=2))
+    val: SplitSettings = field(default_factory=lambda: SplitSettings(50, 1, "eval.val"))
+    test: SplitSettings = field(default_factory=lambda: SplitSettings(100, 2, "eval.test"))
     test_cases: tuple[tuple[float, ...], ...] = ((2.0, 6.0, 0, 0, 0, 0), (0.0, 5.0, 0, 0, 0, 0))
-    timing_runs: int = 3
+    timing_runs: int = setting(3, ge=0)
     plots: bool = True
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "test_cases", tuple(tuple(map(float, c)) for c in self.test_cases))
-        object.__setattr__(self, "scenarios", tuple(self.scenarios))
-        if any(len(c) != 6 for c in self.test_cases):
-            raise ValueError("eval.test_cases must be 6-component states")
-        if self.timing_runs < 0:
-            raise ValueError(f"eval.timing_runs must be >= 0, got {self.timing_runs}")
+        validate(self, "eval")
+        if any(len(c) != NX for c in self.test_cases):
+            raise ValueError(f"eval.test_cases={self.test_cases} must be {NX}-component states")
         if not self.scenarios:
             raise ValueError("the scenario list is empty: select at least one, e.g. [nominal]")
         names = [sc.name for sc in self.scenarios]

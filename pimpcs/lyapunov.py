@@ -21,25 +21,25 @@ import cvxpy as cp
 import numpy as np
 
 from pimpcs.dynamics import NX
+from pimpcs.schema import setting, validate
 
 _IU = np.triu_indices(NX)
 
 
 @dataclass(frozen=True)
 class LyapunovSettings:
-    trace: float = 6.0
-    eps: float = 1e-3
-    decrease: float = 0.0
+    trace: float = setting(6.0, gt=0)
+    eps: float = setting(1e-3, gt=0)
+    decrease: float = setting(0.0, ge=0, lt=1)
     solver: str = "CLARABEL"
 
     def __post_init__(self) -> None:
-        if self.trace <= 0 or self.eps <= 0 or self.eps * NX > self.trace:
+        validate(self, "lyapunov")
+        if self.eps * NX > self.trace:
             raise ValueError(
-                f"lyapunov needs trace > 0 and 0 < eps <= trace/{NX}, got trace={self.trace}, "
-                f"eps={self.eps}"
+                f"lyapunov.eps={self.eps} is invalid: P >= eps I needs eps <= trace/{NX} = "
+                f"{self.trace / NX:g}"
             )
-        if not 0 <= self.decrease < 1:
-            raise ValueError(f"lyapunov.decrease must be in [0, 1), got {self.decrease}")
         valid = cp.installed_solvers()
         if self.solver not in valid:
             raise ValueError(f"lyapunov.solver={self.solver!r} is not one of {valid}")

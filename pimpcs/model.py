@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from pimpcs.dynamics import NU, NX
+from pimpcs.schema import setting, validate
 
 ACTIVATIONS = {
     "sigmoid": nn.Sigmoid,
@@ -26,18 +27,13 @@ ACTIVATIONS = {
 
 @dataclass(frozen=True)
 class ModelSettings:
-    hidden: int = 10
-    depth: int = 3  # hidden layers: linear layers k = depth + 1
-    activation: str = "sigmoid"
+    hidden: int = setting(10, ge=1)
+    depth: int = setting(3, ge=1)  # hidden layers: linear layers k = depth + 1
+    activation: str = setting("sigmoid", choices=tuple(ACTIVATIONS))
     normalize: bool = True
 
     def __post_init__(self) -> None:
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(
-                f"model.activation={self.activation!r} is not one of {list(ACTIVATIONS)}"
-            )
-        if self.hidden < 1 or self.depth < 1:
-            raise ValueError(f"model.hidden and model.depth must be >= 1, got {self}")
+        validate(self, "model")
 
 
 class MLP(nn.Module):

@@ -77,12 +77,29 @@ def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: 
     def load(path: Path) -> LyapunovFit:
         return LyapunovFit(P=np.load(path / "P.npy"), **json.loads((path / "fit.json").read_text()))
 
+    def validate(fit: LyapunovFit) -> None:
+        """A damaged P (bytes intact or not) must not reach training: V = s'Ps needs P > 0."""
+        P = np.asarray(fit.P)
+        if P.ndim != 2 or P.shape[0] != P.shape[1] or not np.issubdtype(P.dtype, np.floating):
+            raise ValueError(f"P has shape {P.shape}, dtype {P.dtype}: not a square float matrix")
+        if not np.isfinite(P).all():
+            raise ValueError("P has non-finite entries")
+        if np.abs(P - P.T).max() > 1e-9 * np.abs(P).max():
+            raise ValueError("P is not symmetric")
+        try:
+            np.linalg.cholesky(P)
+        except np.linalg.LinAlgError:
+            raise ValueError("P is not positive definite (Cholesky failed)") from None
+        if np.linalg.eigvalsh(P).min() <= 0:
+            raise ValueError("P is not positive definite (smallest eigenvalue <= 0)")
+
     fit, entry, hit = cache.get_or_create(
         "lyapunov",
         {"data": data_key, "settings": spec.lyapunov},
         lambda: fit_P(d.s, d.s_plus, spec.lyapunov),
         save,
         load,
+        validate,
     )
     log.info(
         "Lyapunov profile P (%s cache): V decreases on %.4f of the pairs of D, objective %.3g",

@@ -21,17 +21,9 @@ import numpy as np
 from scipy.optimize import linprog
 
 from pimpcs.dynamics import NU, NX
+from pimpcs.schema import setting, validate
 
 SPLITS = ("val", "test")
-
-
-def _tuple(v: object, n: int | None, key: str) -> tuple[float, ...]:
-    t = tuple(float(x) for x in v)  # type: ignore[union-attr]
-    if n is not None and len(t) != n:
-        raise ValueError(f"{key} needs {n} values, got {list(t)}")
-    if not all(math.isfinite(x) for x in t):
-        raise ValueError(f"{key}={list(t)} must be finite")
-    return t
 
 
 @dataclass(frozen=True)
@@ -44,69 +36,44 @@ class Scenario:
     """
 
     name: str = "nominal"
-    low: tuple[float, ...] = (-2.5, 3.5, 0.0, 0.0, 0.0, 0.0)
-    high: tuple[float, ...] = (2.5, 6.5, 0.0, 0.0, 0.0, 0.0)
+    low: tuple[float, ...] = setting((-2.5, 3.5, 0.0, 0.0, 0.0, 0.0), length=NX)
+    high: tuple[float, ...] = setting((2.5, 6.5, 0.0, 0.0, 0.0, 0.0), length=NX)
     outside_hull: bool = False
-    seed: int = 0
+    seed: int = setting(0, ge=0)
     wind: tuple[float, float] = (0.0, 0.0)  # constant external force [F_x, F_y], N
-    gust_std: float = 0.0  # N, stationary std of an Ornstein-Uhlenbeck gust on each axis
-    gust_tau: float = 0.5  # s, gust correlation time
-    mass_scale: tuple[float, float] = (1.0, 1.0)  # plant m / nominal m
-    inertia_scale: tuple[float, float] = (1.0, 1.0)  # plant J / nominal J
-    arm_scale: tuple[float, float] = (1.0, 1.0)  # plant L / nominal L
-    noise_std: tuple[float, ...] = (0.0,) * NX  # measurement noise std per state component
-    rotor_loss: float = 0.0  # fraction of thrust lost on one rotor (side drawn per episode)
-    lag_tau: float = 0.0  # s, first-order actuator lag; 0 = none
-    delay: int = 0  # control periods between measurement and action
+    gust_std: float = setting(0.0, ge=0)  # N, stationary std of an OU gust on each axis
+    gust_tau: float = setting(0.5, gt=0)  # s, gust correlation time
+    mass_scale: tuple[float, float] = setting((1.0, 1.0), gt=0)  # plant m / nominal m
+    inertia_scale: tuple[float, float] = setting((1.0, 1.0), gt=0)  # plant J / nominal J
+    arm_scale: tuple[float, float] = setting((1.0, 1.0), gt=0)  # plant L / nominal L
+    # measurement noise std per state component
+    noise_std: tuple[float, ...] = setting((0.0,) * NX, ge=0, length=NX)
+    # fraction of thrust lost on one rotor (side drawn per episode)
+    rotor_loss: float = setting(0.0, ge=0, lt=1)
+    lag_tau: float = setting(0.0, ge=0)  # s, first-order actuator lag; 0 = none
+    delay: int = setting(0, ge=0)  # control periods between measurement and action
 
     def __post_init__(self) -> None:
         k = f"scenario.{self.name}"
-        object.__setattr__(self, "low", _tuple(self.low, NX, f"{k}.low"))
-        object.__setattr__(self, "high", _tuple(self.high, NX, f"{k}.high"))
+        validate(self, k)
         if any(lo > hi for lo, hi in zip(self.low, self.high)):
             raise ValueError(f"{k}.low={list(self.low)} exceeds {k}.high={list(self.high)}")
-        object.__setattr__(self, "wind", _tuple(self.wind, 2, f"{k}.wind"))
-        object.__setattr__(self, "noise_std", _tuple(self.noise_std, NX, f"{k}.noise_std"))
         for r in ("mass_scale", "inertia_scale", "arm_scale"):
-            v = _tuple(getattr(self, r), 2, f"{k}.{r}")
-            if not 0 < v[0] <= v[1]:
-                raise ValueError(f"{k}.{r}={list(v)} must be a range 0 < lo <= hi")
-            object.__setattr__(self, r, v)
-        checks = {
-            "gust_std": self.gust_std >= 0,
-            "gust_tau": self.gust_tau > 0,
-            "rotor_loss": 0 <= self.rotor_loss < 1,
-            "lag_tau": self.lag_tau >= 0,
-            "delay": isinstance(self.delay, int) and self.delay >= 0,
-            "seed": isinstance(self.seed, int) and self.seed >= 0,
-        }
-        valid = {
-            "gust_std": ">= 0",
-            "gust_tau": "> 0",
-            "rotor_loss": "in [0, 1)",
-            "lag_tau": ">= 0",
-            "delay": "an integer >= 0",
-            "seed": "an integer >= 0",
-        }
-        for key, ok in checks.items():
-            if not ok or not math.isfinite(float(getattr(self, key))):
-                raise ValueError(
-                    f"{k}.{key}={getattr(self, key)!r} is invalid: must be {valid[key]}"
-                )
-        if min(self.noise_std) < 0:
-            raise ValueError(f"{k}.noise_std={list(self.noise_std)} must be >= 0")
+            lo, hi = getattr(self, r)
+            if lo > hi:
+                raise ValueError(f"{k}.{r}={[lo, hi]} must be a range lo <= hi")
 
 
 @dataclass(frozen=True)
 class SplitSettings:
     """How many episodes a split draws per scenario, and the seed that makes it its own."""
 
-    n: int = 100
-    seed: int = 0
+    n: int = setting(100, ge=1)
+    seed: int = setting(0, ge=0)
+    key: str = "eval.split"  # the config key the messages name
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n, int) or self.n < 1:
-            raise ValueError(f"split n={self.n!r} is invalid: must be an integer >= 1")
+        validate(self, self.key)
 
 
 @dataclass

@@ -15,6 +15,7 @@ from pimpcs.dynamics import QuadrotorParams
 from pimpcs.losses import LossSet, loss_terms, total_loss
 from pimpcs.model import MLP, ModelSettings
 from pimpcs.progress import progress
+from pimpcs.schema import setting, validate
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -25,30 +26,18 @@ class TrainingDiverged(RuntimeError):
 
 @dataclass(frozen=True)
 class TrainSettings:
-    epochs: int = 200
-    batch_size: int = 1024
-    lr: float = 1e-3
-    dtype: str = "float32"  # the exported controller is float32: train in it
-    threads: int = 2
+    epochs: int = setting(200, ge=1)
+    batch_size: int = setting(1024, ge=1)
+    lr: float = setting(1e-3, gt=0)
+    # the exported controller is float32: train in it
+    dtype: str = setting("float32", choices=tuple(DTYPES))
+    threads: int = setting(2, ge=1)
     # L2 residual units: "physical" (the paper's) or "increments" (each state component divided
     # by the std of its one-step increment s+ - s over D, so the loss does not depend on units)
-    l2_scaling: str = "increments"
+    l2_scaling: str = setting("increments", choices=("physical", "increments"))
 
     def __post_init__(self) -> None:
-        if self.epochs < 1:
-            raise ValueError(f"train.epochs={self.epochs!r} is invalid: must be >= 1")
-        if self.batch_size < 1:
-            raise ValueError(f"train.batch_size={self.batch_size!r} is invalid: must be >= 1")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"train.lr={self.lr!r} is invalid: must be > 0")
-        if self.dtype not in DTYPES:
-            raise ValueError(f"train.dtype={self.dtype!r} is not one of {list(DTYPES)}")
-        if self.l2_scaling not in ("physical", "increments"):
-            raise ValueError(
-                f"train.l2_scaling={self.l2_scaling!r} is not one of ['physical', 'increments']"
-            )
-        if self.threads < 1:
-            raise ValueError(f"train.threads must be >= 1, got {self.threads}")
+        validate(self, "train")
 
 
 @dataclass

@@ -222,3 +222,23 @@ def test_splits_with_one_seed_are_refused():
 def test_bad_scenario_settings_name_the_key(kw, key):
     with pytest.raises(ValueError, match=key):
         Scenario(name="x", **kw)
+
+
+def test_low_fast_needs_the_ground_constraint(params):
+    """The constraint-critical starts: the stabilizer alone crashes from every one of them,
+    and each can still stop above ground at full thrust (so a controller could be safe)."""
+    from pathlib import Path
+
+    import yaml
+
+    p = params
+    node = yaml.safe_load(
+        (Path(__file__).parent.parent / "conf/scenario/low_fast.yaml").read_text()
+    )
+    sc = Scenario(name="low_fast", **node)
+    case = draw(sc, "test", SplitSettings(n=30, seed=2), 60, p.dt_c)
+    r = simulate(lambda y: np.zeros((len(y), 2)), case.s0, p, SimSettings(steps=60), case.real)
+    assert (r.states[..., 1] < 0).any(1).all()
+    a_up = 2 * p.u_max / p.m - p.g  # both rotors at full thrust, level
+    stop = case.s0[:, 4] ** 2 / (2 * a_up)
+    assert np.all(stop < case.s0[:, 1]) and np.all(stop > 0.25)

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.linalg
 
 from pimpcs.dynamics import NU, NX, QuadrotorParams, rk4, total_thrust
+from pimpcs.schema import setting, validate
 
 SOLVERS = ("sqpmethod", "fatrop", "ipopt")
 
@@ -29,35 +30,23 @@ SOLVERS = ("sqpmethod", "fatrop", "ipopt")
 class MPCSettings:
     """Horizon, weights, constraints and the NLP solver of the expert."""
 
-    horizon: int = 20
-    q: tuple[float, ...] = (1.0, 1.0, 10.0, 5.0, 5.0, 0.5)
-    r: tuple[float, ...] = (5.0, 5.0)
+    horizon: int = setting(20, ge=1)
+    q: tuple[float, ...] = setting((1.0, 1.0, 10.0, 5.0, 5.0, 0.5), ge=0, length=NX)
+    r: tuple[float, ...] = setting((5.0, 5.0), gt=0, length=NU)
     terminal_lqr: bool = True
     y_nonneg: bool = True  # state constraint y >= y_margin on predicted states
     # Constraint tightening: the plant integrates between the prediction nodes and meets
     # disturbances the model lacks, so a plan that touches y = 0 exactly dips a few mm below
     # it in closed loop. Keeping the predicted height y_margin above ground keeps the real one
     # >= 0 (and the drone settles y_margin above the pad, inside the landing region).
-    y_margin: float = 0.05
-    solver: str = "sqpmethod"
-    fallback: str | None = "ipopt"  # retried when the main solver fails; None disables
-    max_iter: int = 50
+    y_margin: float = setting(0.05, ge=0, lt=0.5)
+    solver: str = setting("sqpmethod", choices=SOLVERS)
+    # retried when the main solver fails; null disables
+    fallback: str | None = setting("ipopt", choices=SOLVERS)
+    max_iter: int = setting(50, ge=1)
 
     def __post_init__(self) -> None:
-        if self.solver not in SOLVERS:
-            raise ValueError(f"expert.solver={self.solver!r} is not one of {list(SOLVERS)}")
-        if self.fallback not in (*SOLVERS, None):
-            raise ValueError(f"expert.fallback={self.fallback!r} is not one of {[*SOLVERS, None]}")
-        if self.horizon < 1:
-            raise ValueError(f"expert.horizon must be >= 1, got {self.horizon}")
-        if len(self.q) != NX or len(self.r) != NU:
-            raise ValueError(f"expert.q needs {NX} and expert.r {NU} weights")
-        if not 0 <= self.y_margin < 0.5:
-            raise ValueError(f"expert.y_margin={self.y_margin!r} is invalid: must be in [0, 0.5)")
-        if min(self.q) < 0 or min(self.r) <= 0:
-            raise ValueError(f"expert.q must be >= 0 and expert.r > 0, got {self.q}, {self.r}")
-        object.__setattr__(self, "q", tuple(float(v) for v in self.q))
-        object.__setattr__(self, "r", tuple(float(v) for v in self.r))
+        validate(self, "expert")
 
 
 @dataclass
