@@ -6,12 +6,12 @@ before any run is opened or any cache entry is written.
 
 from __future__ import annotations
 
-import os
+import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from hydra.utils import instantiate, to_absolute_path
+from hydra.utils import get_class, to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.schema import check, setting
@@ -22,14 +22,20 @@ class ConfigError(ValueError):
 
 
 def _build(cfg: DictConfig, key: str) -> Any:
+    """The dataclass a node's ``_target_`` names, built from its settings checked against the
+    declared schema (:mod:`pimpcs.schema`)."""
     node = OmegaConf.select(cfg, key)
     if node is None:
         raise ConfigError(f"missing config key '{key}'")
+    raw = OmegaConf.to_container(node, resolve=True)
+    target = raw.pop("_target_", None) if isinstance(raw, dict) else None
+    if not isinstance(target, str) or not target.startswith("pimpcs."):
+        raise ConfigError(f"'{key}' must name a pimpcs settings class in _target_, got {target!r}")
+    cls = get_class(target)
     try:
-        return instantiate(node, _convert_="all", _execution_whitelist_="pimpcs.*")
-    except Exception as e:  # instantiate wraps the dataclass's own ValueError
-        cause = e.__cause__ or e
-        raise ConfigError(f"invalid '{key}': {cause}") from None
+        return cls(**check(cls, raw, key))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 @dataclass(frozen=True)
@@ -95,11 +101,14 @@ def check_tracking(t: Tracking) -> None:
         path = Path(to_absolute_path(t.uri[len("sqlite:///") :]))
         if path.exists() and not path.is_file():
             raise ConfigError(f"tracking.uri={t.uri!r} is invalid: {path} is not a file")
-        if not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
+        try:  # the real test of a writable directory (root passes os.access on /proc)
+            with tempfile.TemporaryFile(dir=path.parent):
+                pass
+        except OSError as e:
             raise ConfigError(
-                f"tracking.uri={t.uri!r} is invalid: the directory {path.parent} does not exist "
-                f"or is not writable"
-            )
+                f"tracking.uri={t.uri!r} is invalid: cannot create files in {path.parent} "
+                f"({e.strerror}); give a writable path, e.g. sqlite:////abs/dir/mlflow.db"
+            ) from None
 
 
 @dataclass
