@@ -1,10 +1,13 @@
 """Optuna tuning through the real command line: kill, resume, and agreement with MLflow."""
 
+import multiprocessing as mp
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
+from contextlib import closing
 
 import optuna
 import pytest
@@ -27,7 +30,11 @@ STUDY = [
     "hydra.sweeper.search_space.n_aux.high=300",
     "hydra.sweeper.search_space.n_aux.step=100",
     "hydra.sweeper.study_name=t",
+    # short heartbeats: the resume right after the kill waits for them to go stale
+    "+hydra.sweeper.heartbeat_interval=1",
+    "+hydra.sweeper.grace_period=3",
 ]
+SPACE = {"w2": {"key": "weights.l2", "type": "float", "low": 1, "high": 10}}
 
 
 def _trials(d):
@@ -147,48 +154,101 @@ def test_export_best_trial_runs_directly(resumed):
     assert "L4~" in r.stdout  # the No. 6 loss set the study tuned
 
 
-@pytest.mark.parametrize("stage", ["asked", "run_created", "params_logged", "seed_started", "told"])
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage")
+@pytest.mark.parametrize(
+    "stage",
+    ["asked", "beating", "run_created", "params_logged", "seed_started", "told", "told_fail"],
+)
 def test_recover_closes_what_any_kill_left(tmp_path, stage):
     """Wherever the driver dies (before a trial's run exists, between creating it and storing
     its id in Optuna -- the window CI once hit -- or between telling Optuna and closing the run),
-    resuming leaves no run RUNNING, one run per trial, and MLflow's status mirroring Optuna's."""
+    resuming leaves no run RUNNING, one run per trial, and MLflow's status mirroring Optuna's.
+
+    The kill is simulated by the heartbeat stopping: ``asked`` dies inside ``study.ask`` before
+    the first heartbeat, every later stage after the driver's ``_ask`` recorded one. Optuna's
+    ``fail_stale_trials`` fails the trial and its retry callback re-enqueues the parameters."""
     import mlflow
 
     from pimpcs.tracking import ensure_experiment
-    from pimpcs.tune import OptunaSweeper
+    from pimpcs.tune import OptunaSweeper, _retry_class
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     sw = OptunaSweeper(
         study_name="w",
         n_trials=2,
-        search_space={"w2": {"key": "weights.l2", "type": "float", "low": 1, "high": 10}},
+        search_space=SPACE,
         storage=f"sqlite:///{tmp_path / 'optuna.db'}",
         seeds=[0],
+        heartbeat_interval=1,
+        grace_period=2,
     )
     study = sw._study()
     exp_id = ensure_experiment(uri, "tune")
     client = mlflow.MlflowClient(uri)
     parent = sw._mlflow_parent(client, exp_id)
-    t = study.ask(sw.dists)
+    t = study.ask(sw.dists) if stage == "asked" else sw._ask(study)
     tags = {"optuna_trial": str(t.number), "optuna_study": "w"}
-    if stage != "asked":
+    if stage not in ("asked", "beating"):
         run = client.create_run(
             exp_id, tags={"mlflow.parentRunId": parent, "role": "trial", **tags}
         )
-    if stage in ("params_logged", "seed_started", "told"):
+    if stage in ("params_logged", "seed_started", "told", "told_fail"):
         client.log_param(run.info.run_id, "weights.l2", t.params["weights.l2"])
-    if stage in ("seed_started", "told"):
+    if stage in ("seed_started", "told", "told_fail"):
         seed = client.create_run(exp_id, tags={"mlflow.parentRunId": run.info.run_id, **tags})
     if stage == "told":
         client.set_terminated(seed.info.run_id, "FINISHED")
-        study.tell(t, [0.5, 1.0])
+        assert sw._tell_optuna(study, t, [0.5, 1.0])
+    if stage == "told_fail":  # a told failure (a seed diverged) is FAILED, not retried
+        client.set_terminated(seed.info.run_id, "FAILED")
+        assert sw._tell_optuna(study, t, state=optuna.trial.TrialState.FAIL)
     # ... killed here
     sw._recover(study, client, exp_id, parent)
+    sw._recover(study, client, exp_id, parent)  # a second resume changes nothing
     runs = [r for r in client.search_runs([exp_id]) if r.info.run_id != parent]
-    expect = "FINISHED" if stage == "told" else "KILLED"
+    expect = {"told": "FINISHED", "told_fail": "FAILED"}.get(stage, "KILLED")
     assert [r.info.status for r in runs] == [expect] * len(runs)
     assert len([r for r in runs if r.data.tags.get("role") == "trial"]) == 1
     S = optuna.trial.TrialState
     assert study.trials[0].state == (S.COMPLETE if stage == "told" else S.FAIL)
-    if stage != "told":
+    interrupted = stage not in ("told", "told_fail")
+    assert sw._counted(study) == (0 if interrupted else 1)
+    assert len(study.trials) == (2 if interrupted else 1)  # the retry, once
+    if interrupted:
+        retry = study.trials[1]
+        assert retry.state == S.WAITING and retry.user_attrs == {"retry_of": 0}
+        assert _retry_class().retried_trial_number(retry) == 0
+        assert _retry_class().retry_history(retry) == [0]
         assert study.ask(sw.dists).params == t.params  # re-enqueued: asked next
+
+
+def _first_use(storage: str, barrier) -> None:
+    """One of four tuning drivers that open a new study at the same instant."""
+    from pimpcs.tune import OptunaSweeper
+
+    sw = OptunaSweeper(study_name="c", n_trials=4, search_space=SPACE, storage=storage, seeds=[0])
+    barrier.wait()
+    study = sw._study()
+    t = sw._ask(study)
+    assert sw._tell_optuna(study, t, [0.5, 1.0])
+
+
+def test_concurrent_first_use_of_a_new_sqlite_storage(tmp_path):
+    """Four processes create the schema and the study of a fresh ``optuna.db`` at once (Optuna
+    alone fails with 'table already exists' or a UNIQUE constraint); each adds a trial."""
+    db = tmp_path / "optuna.db"
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(4)
+    procs = [ctx.Process(target=_first_use, args=(f"sqlite:///{db}", barrier)) for _ in range(4)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(300)
+    assert [p.exitcode for p in procs] == [0] * 4
+    with closing(sqlite3.connect(db)) as con:
+        assert con.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+    assert optuna.get_all_study_names(f"sqlite:///{db}") == ["c"]
+    study = optuna.load_study(study_name="c", storage=f"sqlite:///{db}")
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 4
+    assert sorted(t.number for t in study.trials) == [0, 1, 2, 3]
