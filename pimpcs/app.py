@@ -192,8 +192,14 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
         spec = build_spec(cfg)
     except ConfigError as e:
         _fail(e)
+    from pimpcs.signals import Interrupted, interruptible
+
     try:
-        metrics = run_tracked(cfg, spec) if cfg.tracking.enabled else run_untracked(spec)
+        with interruptible():  # SIGINT/SIGTERM end the run KILLED and stop the workers
+            metrics = run_tracked(cfg, spec) if cfg.tracking.enabled else run_untracked(spec)
+    except Interrupted as e:  # also in a sweep: a signal stops it, it does not skip a job
+        print(f"pimpcs: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
     except Exception as e:
         if _is_multirun():  # a failed run is recorded as FAILED and the sweep goes on
             log.error("run failed: %s: %s", type(e).__name__, e)

@@ -11,6 +11,7 @@ grid) and as MPC references for evaluation (on random initial states).
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.progress import progress
 from pimpcs.scenarios import Realization
 from pimpcs.schema import setting, validate
+from pimpcs.signals import worker_init
 from pimpcs.simulate import simulate
 
 log = logging.getLogger(__name__)
@@ -168,7 +170,13 @@ def generate_rollouts(
         for i in idx
     )
     parts: dict[int, tuple] = {}
-    par = Parallel(n_jobs=n_jobs, return_as="generator_unordered")
+    # workers die with this process, even on SIGKILL (pimpcs.signals.worker_init)
+    par = Parallel(
+        n_jobs=n_jobs,
+        return_as="generator_unordered",
+        initializer=worker_init,
+        initargs=(os.getpid(),),
+    )
     with progress(total=len(s0), desc=desc, unit="traj") as bar:
         for i, res in par(jobs):
             parts[int(i[0])] = res

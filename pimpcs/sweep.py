@@ -5,7 +5,9 @@ the MLflow experiment and a parent run, writes their ids to ``<sweep dir>/mlflow
 (each job reads it, tags itself with ``sweep_id`` and nests under the parent), and fills the
 artifact cache (dataset D, P, MPC reference rollouts) so parallel jobs only load them. At the
 end it writes the ablation report to the parent run. A sweep killed midway leaves the parent
-run KILLED, not RUNNING.
+run KILLED, not RUNNING: SIGINT/SIGTERM become ``SystemExit`` (so the ``atexit`` hook runs; on a
+default SIGTERM it would not), the hook also closes the jobs' runs whose processes joblib killed,
+and after a SIGKILL the parent run's ``host``/``pid`` tags let the next run close it.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import atexit
 import json
 import logging
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -31,23 +34,27 @@ class MLflowSweepCallback(Callback):
         self.uri: str | None = None
         self.run_id: str | None = None
         self.sweep_id: str | None = None
+        self.exp_id: str | None = None
+        self._handlers: dict[int, object] = {}
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         import mlflow
         from hydra.utils import to_absolute_path
 
-        from pimpcs.tracking import ensure_experiment, resolve_uri
+        from pimpcs import signals
+        from pimpcs.tracking import ensure_experiment, process_tags, resolve_uri
 
         if not config.tracking.enabled:
             return
+        self._handlers = signals.install_exit_handlers()  # so that atexit runs on SIGTERM
         self.uri = resolve_uri(config.tracking.uri)
-        exp_id = ensure_experiment(self.uri, config.tracking.experiment)
+        exp_id = self.exp_id = ensure_experiment(self.uri, config.tracking.experiment)
         self.sweep_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
         client = mlflow.MlflowClient(self.uri)
         run = client.create_run(
             exp_id,
             run_name=f"sweep-{self.sweep_id}",
-            tags={"sweep_id": self.sweep_id, "role": "sweep_parent"},
+            tags={"sweep_id": self.sweep_id, "role": "sweep_parent", **process_tags()},
         )
         self.run_id = run.info.run_id
         atexit.register(self._end_if_open, "KILLED")
@@ -59,7 +66,8 @@ class MLflowSweepCallback(Callback):
         log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
         if self.prewarm:
             try:
-                base = prewarm(config)
+                with signals.worker_watchdog():  # its rollout workers die with this process
+                    base = prewarm(config)
                 client.log_batch(
                     self.run_id,
                     metrics=[
@@ -73,20 +81,49 @@ class MLflowSweepCallback(Callback):
             except Exception as e:  # a bad base config: each job will report it too
                 log.warning("prewarm skipped: %s", e)
 
-    def _end_if_open(self, status: str) -> None:
+    def _end_if_open(self, status: str, signum: int | None = None) -> None:
+        """atexit (or a sweep unwound by a signal): close the parent run, and the runs of the jobs
+        that were killed with the sweep (their processes are gone; live jobs end their own)."""
         if self.run_id is None:
             return
         import mlflow
 
+        from pimpcs import signals
+        from pimpcs.tracking import close_stale_runs
+
         client = mlflow.MlflowClient(self.uri)
+        signum = signals.last_signal if signum is None else signum
         if client.get_run(self.run_id).info.status == "RUNNING":
+            if signum is not None:
+                reason = f"interrupted by {signals.signal_name(signum)}"
+                client.set_tag(self.run_id, "failure_reason", reason)
             client.set_terminated(self.run_id, status)
+        if self.exp_id is None:
+            return
+        jobs = f"attributes.status = 'RUNNING' and tags.sweep_id = '{self.sweep_id}'"
+        t_end = time.monotonic() + 3.0  # joblib has just SIGKILLed its workers: let them go
+        while True:
+            close_stale_runs(self.uri, self.exp_id)
+            left = client.search_runs([self.exp_id], jobs, max_results=100)
+            if not left or time.monotonic() > t_end:
+                break
+            time.sleep(0.2)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         if self.run_id is None:
             return
         import mlflow
 
+        from pimpcs import signals
+
+        # Hydra calls this from a `finally`: a sweep stopped by a signal (here, or in a job that
+        # exited 130/143) is being unwound; it gets no report and ends KILLED, with its jobs.
+        signum = signals.stopping_signal(sys.exc_info()[1])
+        if signum is not None:
+            self._end_if_open("KILLED", signum)
+            self.run_id = None
+            signals.restore_handlers(self._handlers)
+            return
         client = mlflow.MlflowClient(self.uri)
         status = "FINISHED"
         if self.report:
@@ -112,6 +149,7 @@ class MLflowSweepCallback(Callback):
                 status = "FAILED"
         client.set_terminated(self.run_id, status)
         self.run_id = None
+        signals.restore_handlers(self._handlers)  # a signal until here still ends the parent run
 
 
 def prewarm(config: DictConfig) -> dict:

@@ -1,0 +1,295 @@
+"""Signals through the real command line: a run stopped by SIGINT/SIGTERM ends KILLED with exit
+130/143 and no process left behind; one stopped by SIGKILL is closed KILLED by the next run, and
+its loky workers do not outlive it."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from tests.cli import TINY, mlflow_runs
+
+pytestmark = pytest.mark.slow
+
+STOPS = [signal.SIGINT, signal.SIGTERM]
+# data, evaluation: long enough and on 2 workers, so the signal meets busy workers
+DATA = ["dataset.n=12", "dataset.seed=7", "n_jobs=2"]
+EVAL = ["eval.test.n=6", "eval.val.n=4", "n_jobs=2"]
+TRAIN = ["train.epochs=2000"]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One cache per module: data generated once where data is not the stage under test."""
+    return tmp_path_factory.mktemp("cache")
+
+
+class Cli:
+    """``python -m pimpcs`` in its own session (process group), its log read line by line."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "pimpcs", *args],
+            cwd=cwd,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,  # Hydra logs to stdout, errors go to stderr
+            text=True,
+            start_new_session=True,
+        )
+        self.lines: list[str] = []
+
+    def wait_for(self, pattern: str, timeout: float = 120, after: int = 0) -> int:
+        """Read until a line (index >= ``after``) matches; returns its index."""
+        rx = re.compile(pattern)
+        for i, line in enumerate(self.lines[after:], after):
+            if rx.search(line):
+                return i
+        t_end = time.monotonic() + timeout
+        assert self.p.stdout is not None
+        while time.monotonic() < t_end:
+            line = self.p.stdout.readline()
+            if not line:
+                break
+            self.lines.append(line)
+            if rx.search(line) and len(self.lines) - 1 >= after:
+                return len(self.lines) - 1
+        raise AssertionError(f"no line matching {pattern!r}:\n{self.log()[-3000:]}")
+
+    def finish(self, timeout: float = 120) -> int:
+        out, _ = self.p.communicate(timeout=timeout)
+        self.lines += out.splitlines(keepends=True)
+        return self.p.returncode
+
+    def log(self) -> str:
+        return "".join(self.lines)
+
+    def run_id(self) -> str:
+        m = re.search(r"MLflow run ([0-9a-f]{32})", self.log())
+        assert m, self.log()[-3000:]
+        return m.group(1)
+
+
+def _procs() -> dict[int, tuple[int, int, str, str]]:
+    """pid -> (ppid, process group, state, start time) of every process, from /proc."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        f = stat[stat.rindex(")") + 2 :].split()
+        out[int(d.name)] = (int(f[1]), int(f[2]), f[0], f[19])
+    return out
+
+
+def _alive_in_group(pgid: int) -> list[int]:
+    return [pid for pid, (_, g, st, _) in _procs().items() if g == pgid and st not in "ZX"]
+
+
+def _workers(pid: int) -> dict[int, str]:
+    """The loky workers (children running popen_loky_posix) of ``pid``, with their start times."""
+    out = {}
+    for c, (ppid, _, _, start) in _procs().items():
+        if ppid != pid:
+            continue
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"popen_loky_posix" in cmd:
+            out[c] = start
+    return out
+
+
+def _eventually(cond: Callable[[], bool], timeout: float) -> bool:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.25)
+    return cond()
+
+
+def _wait_busy_workers(cli: Cli, n: int = 2, timeout: float = 60) -> dict[int, str]:
+    assert _eventually(lambda: len(_workers(cli.p.pid)) >= n, timeout), cli.log()[-3000:]
+    time.sleep(1.0)  # let them import and start solving
+    return _workers(cli.p.pid)
+
+
+def _reach(stage: str, cli: Cli, db: Path) -> None:
+    """Block until ``cli`` is inside ``stage``."""
+    if stage == "data":
+        cli.wait_for(r"cache miss: rollouts/")
+        if [a for a in cli.p.args if a.startswith("n_jobs=")][-1] == "n_jobs=1":
+            # solving in this process: the signal meets CasADi
+            time.sleep(1.5)
+        else:
+            _wait_busy_workers(cli)
+    elif stage == "train":
+        cli.wait_for(r"Lyapunov profile P")
+        run_id = cli.run_id()
+        client, _ = mlflow_runs(db)
+        assert _eventually(lambda: client.get_metric_history(run_id, "train_loss"), 60)
+    elif stage == "eval":
+        i = cli.wait_for(r"trained l1_l2_l3aux")
+        cli.wait_for(r"cache miss: rollouts/", after=i)  # the MPC references, on the workers
+        _wait_busy_workers(cli)
+    else:
+        raise ValueError(stage)
+
+
+def _status(db: Path, run_id: str) -> tuple[str, dict[str, str]]:
+    client, _ = mlflow_runs(db)
+    r = client.get_run(run_id)
+    return r.info.status, r.data.tags
+
+
+def _stop(stage: str, sig: signal.Signals, args: list[str], cwd: Path) -> Cli:
+    """Start the command, signal it inside ``stage``, check exit code, run status, leftovers.
+
+    SIGINT goes to the whole process group, as Ctrl-C in a terminal does (the workers get it
+    too); SIGTERM and SIGKILL to the process only, as ``kill``, ``timeout`` or Slurm send them.
+    """
+    db = cwd / "mlflow.db"
+    cli = Cli(args, cwd)
+    try:
+        _reach(stage, cli, db)
+        workers = _workers(cli.p.pid)
+        t0 = time.monotonic()
+        if sig == signal.SIGINT:
+            os.killpg(cli.p.pid, sig)
+        else:
+            cli.p.send_signal(sig)
+        rc = cli.finish(timeout=60)
+    finally:
+        if cli.p.poll() is None:
+            os.killpg(cli.p.pid, signal.SIGKILL)
+    took = time.monotonic() - t0
+    pgid = cli.p.pid
+    if sig == signal.SIGKILL:
+        assert rc == -signal.SIGKILL
+        assert _status(db, cli.run_id())[0] == "RUNNING"  # nobody could end it
+
+        def workers_gone() -> bool:
+            now = _procs()
+            return not any(
+                w in now and now[w][2] not in "ZX" and now[w][3] == t for w, t in workers.items()
+            )
+
+        assert workers, "no loky worker to watch"
+        assert _eventually(workers_gone, 15), workers
+        gone = time.monotonic() - t0
+        assert _eventually(lambda: not _alive_in_group(pgid), 15), _alive_in_group(pgid)
+        print(
+            f"{stage} {sig.name}: run RUNNING, its {len(workers)} workers gone after {gone:.1f} s"
+        )
+        return cli
+    assert rc == 128 + sig, (sig.name, rc, cli.log()[-3000:])
+    assert f"interrupted by {sig.name}" in cli.log()
+    status, tags = _status(db, cli.run_id())
+    assert status == "KILLED", (sig.name, status, tags.get("failure_reason"))
+    assert tags["failure_reason"].startswith(f"interrupted by {sig.name}")
+    assert _eventually(lambda: not _alive_in_group(pgid), 10), _alive_in_group(pgid)
+    print(f"{stage} {sig.name}: exit {rc} {took:.1f} s after the signal, run {status}:", end=" ")
+    print(tags["failure_reason"][:90])
+    return cli
+
+
+def _rerun(args: list[str], cwd: Path) -> Cli:
+    cli = Cli(args, cwd)
+    assert cli.finish(timeout=300) == 0, cli.log()[-3000:]
+    assert _status(cwd / "mlflow.db", cli.run_id())[0] == "FINISHED"
+    return cli
+
+
+def test_data_stage(cache_dir: Path, tmp_path: Path) -> None:
+    """SIGINT (solving in-process), SIGTERM, then SIGKILL while the workers generate D (no
+    worker outlives the SIGKILLed parent 15 s); the same command then succeeds and closes the
+    SIGKILLed run."""
+    args = [*TINY, *DATA, f"cache_dir={cache_dir}"]
+    # Ctrl-C during an MPC solve in this process (n_jobs=1): CasADi turns the KeyboardInterrupt
+    # into a RuntimeError; it must still be KILLED, exit 130
+    _stop("data", signal.SIGINT, [*args, "n_jobs=1"], tmp_path)
+    _stop("data", signal.SIGTERM, args, tmp_path)
+    killed = _stop("data", signal.SIGKILL, args, tmp_path)
+    _rerun([*args, "train.epochs=1"], tmp_path)  # the next command on the store
+    status, tags = _status(tmp_path / "mlflow.db", killed.run_id())
+    assert status == "KILLED"
+    assert tags["failure_reason"] == (
+        f"process {killed.p.pid} on {tags['host']} is gone (found by a later run)"
+    )
+    _, runs = mlflow_runs(tmp_path / "mlflow.db")
+    assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED", "KILLED", "KILLED"]
+
+
+def test_train_and_eval_stages(cache_dir: Path, tmp_path: Path) -> None:
+    """SIGINT and SIGTERM in training, then in evaluation (MPC references on the workers); the
+    evaluation command then succeeds on what the kills left in the cache."""
+    base = [*TINY, *DATA, f"cache_dir={cache_dir}"]  # D and P from test_data_stage's cache
+    for sig in STOPS:
+        _stop("train", sig, [*base, *TRAIN], tmp_path)
+    for sig in STOPS:
+        _stop("eval", sig, [*base, *EVAL], tmp_path)
+    _rerun([*base, *EVAL], tmp_path)
+    _, runs = mlflow_runs(tmp_path / "mlflow.db")
+    assert sorted(r.info.status for r in runs) == ["FINISHED"] + ["KILLED"] * 4
+
+
+def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
+    """SIGTERM to a sweep's launcher (Hydra joblib launcher, both jobs training): exit 143, the
+    parent run and the jobs' runs KILLED, no process left."""
+    args = [
+        *TINY,
+        *DATA,  # D, P and the references from test_data_stage's cache: prewarm only loads
+        *TRAIN,
+        f"cache_dir={cache_dir}",
+        "+experiment=ablation",
+        "controller=no7",
+        "seed=0,1",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        "-m",
+    ]
+    db = tmp_path / "mlflow.db"
+    cli = Cli(args, tmp_path)
+    try:
+        i = cli.wait_for(r"MLflow run [0-9a-f]{32}")
+        cli.wait_for(r"MLflow run [0-9a-f]{32}", after=i + 1)
+        client, _ = mlflow_runs(db, "ablation")
+
+        def both_training() -> bool:
+            ids = re.findall(r"MLflow run ([0-9a-f]{32})", cli.log())
+            return all(client.get_metric_history(r, "train_loss") for r in ids)
+
+        assert _eventually(both_training, 60)
+        cli.p.send_signal(signal.SIGTERM)
+        rc = cli.finish(timeout=60)
+    finally:
+        if cli.p.poll() is None:
+            os.killpg(cli.p.pid, signal.SIGKILL)
+    assert rc == 143, cli.log()[-3000:]
+    _, runs = mlflow_runs(db, "ablation")
+    by_role = {r.data.tags.get("role", "job"): [] for r in runs}
+    for r in runs:
+        by_role[r.data.tags.get("role", "job")].append(r)
+    (parent,) = by_role["sweep_parent"]
+    assert parent.info.status == "KILLED"
+    assert parent.data.tags["failure_reason"] == "interrupted by SIGTERM"
+    assert [r.info.status for r in by_role["job"]] == ["KILLED", "KILLED"]
+    pgid = cli.p.pid
+    assert _eventually(lambda: not _alive_in_group(pgid), 10), _alive_in_group(pgid)
+    print(
+        "sweep SIGTERM: exit 143, parent and jobs KILLED:",
+        [r.data.tags["failure_reason"] for r in runs],
+    )
