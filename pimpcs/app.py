@@ -146,6 +146,7 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
             )
 
         stages, res, ev, summary = pipeline.run(spec, cache, on_epoch=on_epoch)
+        log.info("logging metrics and artifacts to run %s", run.info.run_id)
         metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}
         mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
         with tempfile.TemporaryDirectory() as tmp:
@@ -192,13 +193,15 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
         spec = build_spec(cfg)
     except ConfigError as e:
         _fail(e)
-    from pimpcs.signals import Interrupted, interruptible
+    from pimpcs.signals import Interrupted, exit_now_if_abandoned, interruptible
 
     try:
         with interruptible():  # SIGINT/SIGTERM end the run KILLED and stop the workers
             metrics = run_tracked(cfg, spec) if cfg.tracking.enabled else run_untracked(spec)
     except Interrupted as e:  # also in a sweep: a signal stops it, it does not skip a job
         print(f"pimpcs: {e}", file=sys.stderr)
+        if not _is_multirun():
+            exit_now_if_abandoned(e.exit_code)
         sys.exit(e.exit_code)
     except Exception as e:
         if _is_multirun():  # a failed run is recorded as FAILED and the sweep goes on

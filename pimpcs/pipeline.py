@@ -20,6 +20,7 @@ from pimpcs.config import Built, RunSpec
 from pimpcs.data import Dataset, ExpertRollouts, expert_rollouts
 from pimpcs.evaluate import EvalResult, evaluate
 from pimpcs.lyapunov import LyapunovFit, fit_P
+from pimpcs.signals import call_interruptibly
 from pimpcs.train import EpochCallback, TrainResult, train
 
 log = logging.getLogger(__name__)
@@ -96,7 +97,7 @@ def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: 
     fit, entry, hit = cache.get_or_create(
         "lyapunov",
         {"data": data_key, "settings": spec.lyapunov},
-        lambda: fit_P(d.s, d.s_plus, spec.lyapunov),
+        lambda: call_interruptibly(fit_P, d.s, d.s_plus, spec.lyapunov),
         save,
         load,
         validate,

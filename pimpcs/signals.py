@@ -29,14 +29,18 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import FrameType
+from typing import Any, TypeVar
 
 log = logging.getLogger(__name__)
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 POLL_S = 0.5  # how often a worker looks for its parent
+
+
+T = TypeVar("T")
 
 
 class Interrupted(BaseException):
@@ -214,6 +218,54 @@ def interruptible() -> Iterator[None]:
             signal.signal(s, h)
         _state.received, _state.pending, _state.shield, _state.redeliveries = None, None, 0, 0
         _state.detail = None
+
+
+_ABANDONED: list[threading.Thread] = []
+
+
+def exit_now_if_abandoned(code: int) -> None:
+    """Exit with ``code`` at once if a call was interrupted in its thread (the Lyapunov fit).
+
+    Interpreter finalization after interrupting the solver's thread crashed: SIGSEGV while
+    the thread was still inside the solver, and glibc's "FATAL: exception not rethrown" abort
+    after it had ended (native solver threads unwinding at exit). The run is already closed
+    by then, so flush and leave without finalizing. Single runs only: a sweep's parent in the
+    same process needs its atexit hooks.
+    """
+    if _ABANDONED:
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
+def call_interruptibly(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` in a daemon thread while the main thread waits in short slices.
+
+    Python runs signal handlers in the main thread between bytecodes only, so a long C call
+    (the Clarabel solve of the Lyapunov fit) would hold a SIGINT/SIGTERM back until it returns;
+    waiting here instead lets the handler raise at once. The abandoned thread dies with the
+    process.
+    """
+    out: dict[str, Any] = {}
+
+    def work() -> None:
+        try:
+            out["value"] = fn(*args)
+        except BaseException as e:  # handed to the caller below
+            out["error"] = e
+
+    t = threading.Thread(target=work, daemon=True, name=f"pimpcs-{getattr(fn, '__name__', 'call')}")
+    t.start()
+    try:
+        while t.is_alive():
+            t.join(0.05)
+    except BaseException:
+        _ABANDONED.append(t)  # still inside C code: the process must not finalize around it
+        raise
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
 
 
 def stop_workers() -> None:

@@ -142,6 +142,11 @@ def _reach(stage: str, cli: Cli, db: Path) -> None:
         run_id = cli.run_id()
         client, _ = mlflow_runs(db)
         assert _eventually(lambda: client.get_metric_history(run_id, "train_loss"), 60)
+    elif stage == "lyapunov":
+        cli.wait_for(r"cache miss: lyapunov/")
+        time.sleep(0.3)  # inside the Clarabel solve (it takes seconds on this data)
+    elif stage == "logging":
+        cli.wait_for(r"logging metrics and artifacts")
     elif stage == "eval":
         i = cli.wait_for(r"trained l1_l2_l3aux")
         cli.wait_for(r"cache miss: rollouts/", after=i)  # the MPC references, on the workers
@@ -293,3 +298,20 @@ def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
         "sweep SIGTERM: exit 143, parent and jobs KILLED:",
         [r.data.tags["failure_reason"] for r in runs],
     )
+
+
+# The Lyapunov fit on 16 trajectories of 300 steps (4,800 pairs) with a required decrease
+# takes a few seconds: long enough to be signalled inside the solve.
+FIT = ["dataset.n=16", "dataset.seed=11", "sim.steps=300", "lyapunov.decrease=0.05", "n_jobs=2"]
+
+
+def test_lyapunov_and_logging_stages(cache_dir: Path, tmp_path: Path) -> None:
+    """SIGTERM inside the P fit (a C call that never yields to Python: served by waiting on it
+    in a thread) and SIGINT while metrics and artifacts are logged; then clean reruns."""
+    fit = [*TINY, f"cache_dir={cache_dir}", *FIT]
+    cli = _stop("lyapunov", signal.SIGTERM, fit, tmp_path)
+    assert "Lyapunov profile P (" not in cli.log()  # the fit had not finished
+    _rerun(fit, tmp_path)
+    base = [*TINY, f"cache_dir={cache_dir}"]
+    _stop("logging", signal.SIGINT, base, tmp_path)
+    _rerun(base, tmp_path)
