@@ -158,22 +158,14 @@ def _fmt(v: float | None, metric: str) -> str:
     return f"{v:.2f}" if metric.endswith("rate") or "time" in metric else f"{v:.3g}"
 
 
-TABLE_METRICS = (
-    "success_rate",
-    "safe_rate",
-    "cost_ratio",
-    "max_violation",
-    "final_error",
-    "control_effort",
-    "landing_time_p50",
-    "landing_time_p90",
-    "v_nondecrease",
-)
+# The printed table: the per-scenario metrics less the means that the percentiles and
+# cost_ratio already say (landing_time, tracking_error stay in the JSON).
+TABLE_METRICS = tuple(m for m in SCENARIO_METRICS if m not in ("landing_time", "tracking_error"))
 
 
 def markdown(result: dict[str, Any], label: str = "controller", split: str = "test") -> str:
     """One row per (scenario, controller): the controller first, then each baseline."""
-    cols = [m for m in TABLE_METRICS if m in SCENARIO_METRICS]
+    cols = list(TABLE_METRICS)
     head = ["scenario", "controller", *cols]
     lines = [
         f"Scenario benchmark, {split} split (episodes never used for training, tuning or "
