@@ -139,26 +139,24 @@ def mpc_references(
     mpc: MPCSettings,
     es: EvalSettings,
     cache: ArtifactCache,
-    hull_points: np.ndarray,
+    cases: list[Case],
     n_jobs: int = 2,
     P: np.ndarray | None = None,
-) -> tuple[dict[str, ExpertRollouts], ExpertRollouts | None]:
-    """The MPC rollouts an evaluation compares against, from the cache (computed on a miss).
+) -> tuple[dict[str, ExpertRollouts], ExpertRollouts | None, dict]:
+    """What an evaluation compares against, from the cache (computed on a miss).
 
-    Returns ``({scenario: test-split rollouts}, test-case rollouts)``; with ``P`` the
-    baselines of the test split are computed (and cached) too. The one place that decides
-    which references an evaluation needs, so a sweep can compute them before its jobs start.
+    Returns ``({scenario: MPC rollouts on the test-split cases}, test-case rollouts,
+    baselines)``. The one place that decides which references an evaluation needs, so a sweep
+    can compute them before its jobs start.
     """
-    cases = es.draw(p, sim, hull_points)["test"]
     refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
-    if P is not None:
-        baselines(cache, p, mpc, sim, cases, P, n_jobs)
+    base = baselines(cache, p, mpc, sim, cases, P, n_jobs)
     tc = None
     if es.test_cases:
         tc, _, _ = expert_rollouts(
             cache, p, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
         )
-    return refs, tc
+    return refs, tc, base
 
 
 def _mean(per: dict[str, dict[str, float]], metric: str) -> float:
@@ -184,10 +182,9 @@ def evaluate(
     """
     policy = SurrogatePolicy(model)
     splits = es.draw(p, sim, hull_points)
-    refs, tc = mpc_references(p, sim, mpc, es, cache, hull_points, n_jobs)
+    refs, tc, base = mpc_references(p, sim, mpc, es, cache, splits["test"], n_jobs, P)
     test, rolls = benchmark_policy(policy, splits["test"], p, mpc, sim, refs, P)
     val, _ = benchmark_policy(policy, splits["val"], p, mpc, sim, None, P)
-    base = baselines(cache, p, mpc, sim, splits["test"], P, n_jobs)
     metrics: dict[str, float] = {}
     for name, m in test.items():
         metrics |= {f"{name}/{k}": v for k, v in m.items()}

@@ -157,7 +157,6 @@ def prewarm(config: DictConfig) -> dict:
 
     Returns the baselines of the test split ``{baseline: {scenario: metrics}}``.
     """
-    from pimpcs.benchmark import baselines
     from pimpcs.cache import ArtifactCache
     from pimpcs.config import build_spec
     from pimpcs.evaluate import mpc_references
@@ -168,6 +167,8 @@ def prewarm(config: DictConfig) -> dict:
     cache = ArtifactCache(f.cache_dir)
     _, d, key = load_data(f, cache)
     fit = lyapunov_profile(spec, cache, d, key)
-    mpc_references(f.dynamics, f.sim, f.expert, spec.eval, cache, d.s, f.n_jobs, fit.P)
     cases = spec.eval.draw(f.dynamics, f.sim, d.s)["test"]
-    return baselines(cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs)
+    _, _, base = mpc_references(
+        f.dynamics, f.sim, f.expert, spec.eval, cache, cases, f.n_jobs, fit.P
+    )
+    return base
