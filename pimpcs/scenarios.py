@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.optimize import linprog
@@ -128,7 +128,7 @@ class Realization:
         )
 
 
-_REAL_FIELDS = ("scale", "eff", "wind", "noise", "delay", "lag")
+_REAL_FIELDS = tuple(f.name for f in fields(Realization))
 
 
 @dataclass
