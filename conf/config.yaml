@@ -4,6 +4,7 @@ defaults:
   - dynamics: planar_quadrotor
   - expert: nmpc
   - dataset: grid
+  - data: plain          # how D grows: plain | dagger | dart (conf/data)
   - loss_set: l1_l2_l3aux
   - aux: box
   - controller: no7      # sets loss_set and aux to Table I row 7

@@ -151,6 +151,8 @@ class RunSpec:
     train: Any
     eval: Any
     seed: int
+    data: Any = None  # pimpcs.aggregate.DataSettings: DAgger, DART, domain randomisation
+    data_scenarios: tuple[Any, ...] = ()  # the training-time perturbations it names
 
 
 def _choices(group: str) -> list[str]:
@@ -191,6 +193,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
             f"{[c for c in _choices('aux') if c != 'none']} or a loss set without '~' terms"
         )
     es = build_eval(cfg)
+    data, data_scenarios = build_data(cfg)
     return RunSpec(
         foundation=foundation,
         lyapunov=_build(cfg, "lyapunov"),
@@ -200,7 +203,42 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         train=_build(cfg, "train"),
         eval=es,
         seed=seed,
+        data=data,
+        data_scenarios=data_scenarios,
     )
+
+
+def build_data(cfg: DictConfig) -> tuple[Any, tuple[Any, ...]]:
+    """``data``: how D is grown, and the scenarios (``conf/scenario``) it draws training-time
+    perturbations from: a scenario of the selected suite, or any file of that group."""
+    from pimpcs.aggregate import DataSettings
+    from pimpcs.scenarios import Scenario
+
+    if OmegaConf.select(cfg, "data") is None:
+        return DataSettings(), (Scenario(),)
+    ds = _build(cfg, "data")
+    if not isinstance(ds, DataSettings):
+        raise ConfigError(f"data must be a data settings config; valid: {_choices('data')}")
+    suite = OmegaConf.select(cfg, "scenario") or {}
+    out = []
+    for name in ds.scenarios:
+        if name in suite:
+            node = OmegaConf.to_container(suite[name], resolve=True)
+        elif name in _choices("scenario"):
+            f = Path(__file__).resolve().parent.parent / "conf" / "scenario" / f"{name}.yaml"
+            node = OmegaConf.to_container(OmegaConf.load(f), resolve=True)
+        else:
+            raise ConfigError(
+                f"data.scenarios names {name!r}, which is not a scenario; valid: "
+                f"{sorted(set(_choices('scenario')) | set(suite))}"
+            )
+        node = dict(node or {})
+        node.setdefault("name", name)
+        try:
+            out.append(Scenario(**node))
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"data.scenarios: scenario {name!r}: {e}") from None
+    return ds, tuple(out)
 
 
 def build_scenarios(cfg: DictConfig) -> tuple[Any, ...]:

@@ -121,19 +121,33 @@ def _rollout_chunk(
     sim: SimSettings,
     s0: np.ndarray,
     real: Realization | None = None,
+    dart: tuple[tuple[float, float], int, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, ...]:
+    """Rollouts of one MPC; with ``dart = (std, seed, episode ids)`` its executed correction
+    carries Gaussian noise (DART) while ``u_c`` records the clean one (the label)."""
     expert = NMPC(p, mpc)
     outs = []
     for i, s in enumerate(s0):
         expert.reset()
         expert.stats = []
-        r = simulate(expert, s[None, :], p, sim, None if real is None else real.take([i]))
+        policy, clean = expert, []
+        if dart is not None:
+            std, seed, ids = dart
+            rng = np.random.default_rng([seed, int(ids[i])])
+
+            def policy(y: np.ndarray, rng=rng, clean=clean) -> np.ndarray:  # noqa: ANN001
+                u = expert(y)
+                clean.append(u[0])
+                return u + rng.normal(0.0, std, size=u.shape)
+
+        r = simulate(policy, s[None, :], p, sim, None if real is None else real.take([i]))
         st = expert.stats
         pad = sim.steps - len(st)  # periods after a crash: no solve (see SimSettings)
+        u_c = r.u_c[0] if dart is None else np.array(clean + [np.zeros(NU)] * pad)
         outs.append(
             (
                 r.states[0],
-                r.u_c[0],
+                u_c.reshape(sim.steps, NU),
                 r.u[0],
                 np.array([x.wall_s * 1e3 for x in st] + [0.0] * pad),
                 np.array([x.success for x in st] + [True] * pad),
@@ -157,16 +171,28 @@ def generate_rollouts(
     chunk: int = 4,
     desc: str = "expert rollouts",
     real: Realization | None = None,
+    dart_std: tuple[float, float] | None = None,
+    dart_seed: int = 0,
 ) -> ExpertRollouts:
     """MPC closed-loop rollouts from each initial state, in parallel, with progress.
 
     With ``real`` each episode runs under its perturbations (a scenario); the MPC plans with
-    the nominal model on the measured states.
+    the nominal model on the measured states. With ``dart_std`` (N, per input) the executed
+    correction is the expert's plus Gaussian noise and ``u_c`` holds the clean one.
     """
+    dart = None if dart_std is None or not any(dart_std) else (tuple(dart_std), dart_seed)
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
     idx = [np.arange(i, min(i + chunk, len(s0))) for i in range(0, len(s0), chunk)]
     jobs = (
-        delayed(_indexed_chunk)(i, p, mpc, sim, s0[i], None if real is None else real.take(i))
+        delayed(_indexed_chunk)(
+            i,
+            p,
+            mpc,
+            sim,
+            s0[i],
+            None if real is None else real.take(i),
+            None if dart is None else (*dart, i),
+        )
         for i in idx
     )
     parts: dict[int, tuple] = {}
@@ -203,16 +229,30 @@ def expert_rollouts(
     n_jobs: int = 2,
     desc: str = "expert rollouts",
     real: Realization | None = None,
+    dart_std: tuple[float, float] | None = None,
+    dart_seed: int = 0,
 ) -> tuple[ExpertRollouts, Path, bool]:
     """Cached :func:`generate_rollouts`; returns ``(rollouts, cache_dir, hit)``."""
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
     settings = {"format": ROLLOUT_FORMAT, "dynamics": p, "expert": mpc, "sim": sim, "s0": s0}
     if real is not None:
         settings["realization"] = real.digest()
+    if dart_std is not None and any(dart_std):
+        settings["dart"] = [list(dart_std), dart_seed]
     return cache.get_or_create(
         "rollouts",
         settings,
-        lambda: generate_rollouts(p, mpc, sim, s0, n_jobs=n_jobs, desc=desc, real=real),
+        lambda: generate_rollouts(
+            p,
+            mpc,
+            sim,
+            s0,
+            n_jobs=n_jobs,
+            desc=desc,
+            real=real,
+            dart_std=dart_std,
+            dart_seed=dart_seed,
+        ),
         ExpertRollouts.save,
         ExpertRollouts.load,
     )

@@ -14,11 +14,12 @@ from typing import Any
 
 import numpy as np
 
+from pimpcs.aggregate import RoundCallback, aggregate
 from pimpcs.auxiliary import sample_aux
 from pimpcs.cache import ArtifactCache
 from pimpcs.config import Built, RunSpec
 from pimpcs.data import Dataset, ExpertRollouts, expert_rollouts
-from pimpcs.evaluate import EvalResult, evaluate
+from pimpcs.evaluate import EvalResult, SurrogatePolicy, evaluate
 from pimpcs.lyapunov import LyapunovFit, fit_P
 from pimpcs.signals import call_interruptibly
 from pimpcs.train import EpochCallback, TrainResult, train
@@ -52,6 +53,7 @@ class Stages:
     dataset: Dataset
     data_key: str
     fit: LyapunovFit | None
+    rounds: list[dict[str, float]]  # per aggregation round: growth and expert cost
 
 
 def load_data(f: Built, cache: ArtifactCache) -> tuple[ExpertRollouts, Dataset, str]:
@@ -111,34 +113,76 @@ def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: 
     return fit
 
 
-def run(
-    spec: RunSpec,
-    cache: ArtifactCache,
-    on_epoch: EpochCallback | None = None,
-) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
-    """The whole run; returns the stages, the trained model, the evaluation and a summary."""
-    f = spec.foundation
-    rollouts, d, key = load_data(f, cache)
-    fit = lyapunov_profile(spec, cache, d, key)
+def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=None, quiet=False):  # noqa: ANN001, ANN202
+    """The run's training on ``d`` (its aux states drawn from ``d``'s box)."""
+    from dataclasses import replace
+
+    ts = spec.train if epochs is None else replace(spec.train, epochs=epochs)
     aux = sample_aux(d.s, spec.aux, spec.seed) if spec.loss_set.uses_aux else None
     res = train(
         d,
-        f.dynamics,
+        spec.foundation.dynamics,
         spec.loss_set,
         spec.model,
-        spec.train,
+        ts,
         spec.seed,
         P=fit.P if spec.loss_set.needs_P else None,
         aux=aux,
         on_epoch=on_epoch,
+        show_progress=not quiet,
     )
+    return res, aux
+
+
+def robust_data(
+    spec: RunSpec,
+    cache: ArtifactCache,
+    d: Dataset,
+    key: str,
+    fit: LyapunovFit,
+    on_round: RoundCallback | None = None,
+) -> tuple[Dataset, list[dict[str, float]]]:
+    """D grown by perturbed expert rollouts and DAgger rounds (:mod:`pimpcs.aggregate`)."""
+    f, ds = spec.foundation, spec.data
+    if not ds.robust:
+        return d, []
+    learner = {
+        "loss_set": spec.loss_set,
+        "model": spec.model,
+        "train": {k: v for k, v in vars(spec.train).items() if k not in ("threads", "epochs")},
+        "aux": spec.aux,
+        "seed": spec.seed,
+        "lyapunov": spec.lyapunov,
+    }
+
+    def fit_policy(data: Dataset, epochs: int) -> SurrogatePolicy:
+        return SurrogatePolicy(_train(spec, data, fit, epochs=epochs, quiet=True)[0].model)
+
+    return aggregate(
+        cache, d, key, f.dynamics, f.expert, f.sim, ds, spec.data_scenarios, learner,
+        fit_policy, f.n_jobs, on_round,
+    )  # fmt: skip
+
+
+def run(
+    spec: RunSpec,
+    cache: ArtifactCache,
+    on_epoch: EpochCallback | None = None,
+    on_round: RoundCallback | None = None,
+) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
+    """The whole run; returns the stages, the trained model, the evaluation and a summary."""
+    f = spec.foundation
+    rollouts, d0, key = load_data(f, cache)
+    fit = lyapunov_profile(spec, cache, d0, key)
+    d, rounds = robust_data(spec, cache, d0, key, fit, on_round)
+    res, aux = _train(spec, d, fit, on_epoch)
     log.info(
         "trained %s in %.1f s: final %s",
         spec.loss_set.name,
         res.wall_s,
         {k: f"{v:.4g}" for k, v in res.history[-1].items()},
     )
-    ev = evaluate(res.model, fit.P, f.dynamics, f.sim, f.expert, spec.eval, cache, d.s, f.n_jobs)
+    ev = evaluate(res.model, fit.P, f.dynamics, f.sim, f.expert, spec.eval, cache, d0.s, f.n_jobs)
     summary = {
         "lyapunov_fit_decrease_rate": fit.decrease_rate,
         "lyapunov_fit_objective": fit.objective,
@@ -147,4 +191,8 @@ def run(
         "n_dataset": len(d),
         "n_failed_expert_trajectories": len(rollouts.failed_trajectories),
     }
-    return Stages(rollouts, d, key, fit), res, ev, summary
+    if rounds:
+        summary["dagger_rounds"] = sum(r["round"] > 0 for r in rounds)
+        summary["dagger_expert_queries"] = sum(r["expert_queries"] for r in rounds)
+        summary["dagger_wall_s"] = sum(r["wall_s"] for r in rounds)
+    return Stages(rollouts, d, key, fit, rounds), res, ev, summary

@@ -227,6 +227,41 @@ def realize(sc: Scenario, n: int, steps: int, dt: float, rng: np.random.Generato
     )
 
 
+def draw_starts(
+    sc: Scenario,
+    n: int,
+    seed: list[int],
+    steps: int,
+    dt: float,
+    hull_points: np.ndarray | None = None,
+) -> tuple[np.ndarray, Realization]:
+    """``n`` starts of ``sc`` and their realization, from ``np.random.default_rng(seed)``.
+
+    Starts are uniform in the scenario's box; with ``outside_hull`` candidates inside the hull
+    of ``hull_points`` (the states of D) are rejected until ``n`` remain.
+    """
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(sc.low), np.array(sc.high)
+    if sc.outside_hull:
+        if hull_points is None:
+            raise ValueError(f"scenario {sc.name} needs the states of D for its hull test")
+        keep: list[np.ndarray] = []
+        for _ in range(100):
+            cand = rng.uniform(lo, hi, size=(max(2 * n, 16), NX))
+            keep += list(cand[outside_hull(hull_points, cand)])
+            if len(keep) >= n:
+                break
+        else:
+            raise ValueError(
+                f"scenario {sc.name}: fewer than {n} of its starts lie outside the hull of D; "
+                f"widen scenario.{sc.name}.low/high"
+            )
+        s0 = np.array(keep[:n])
+    else:
+        s0 = rng.uniform(lo, hi, size=(n, NX))
+    return s0, realize(sc, n, steps, dt, rng)
+
+
 def draw(
     sc: Scenario,
     split: str,
@@ -235,33 +270,11 @@ def draw(
     dt: float,
     hull_points: np.ndarray | None = None,
 ) -> Case:
-    """The episodes of ``sc`` for ``split``: seeded by (scenario seed, split seed) only.
-
-    Starts are uniform in the scenario's box; with ``outside_hull`` candidates inside the hull
-    of ``hull_points`` (the states of D) are rejected until ``st.n`` remain.
-    """
+    """The episodes of ``sc`` for ``split``: seeded by (scenario seed, split seed) only."""
     if split not in SPLITS:
         raise ValueError(f"split={split!r} is not one of {list(SPLITS)}")
-    rng = np.random.default_rng([sc.seed, st.seed])
-    lo, hi = np.array(sc.low), np.array(sc.high)
-    if sc.outside_hull:
-        if hull_points is None:
-            raise ValueError(f"scenario {sc.name} needs the states of D for its hull test")
-        keep: list[np.ndarray] = []
-        for _ in range(100):
-            cand = rng.uniform(lo, hi, size=(max(2 * st.n, 16), NX))
-            keep += list(cand[outside_hull(hull_points, cand)])
-            if len(keep) >= st.n:
-                break
-        else:
-            raise ValueError(
-                f"scenario {sc.name}: fewer than {st.n} of its starts lie outside the hull of D; "
-                f"widen scenario.{sc.name}.low/high"
-            )
-        s0 = np.array(keep[: st.n])
-    else:
-        s0 = rng.uniform(lo, hi, size=(st.n, NX))
-    return Case(sc, split, s0, realize(sc, st.n, steps, dt, rng))
+    s0, real = draw_starts(sc, st.n, [sc.seed, st.seed], steps, dt, hull_points)
+    return Case(sc, split, s0, real)
 
 
 def draw_splits(
