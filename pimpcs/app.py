@@ -31,7 +31,7 @@ def data_main(cfg: DictConfig) -> None:
         b = build_foundation(cfg)
     except ConfigError as e:
         _fail(e)
-    rollouts, d, key = load_data(b, ArtifactCache(b.cache_dir))
+    rollouts, d, key, _ = load_data(b, ArtifactCache(b.cache_dir))
     npz, sysjson = export(d, b.dynamics, hydra.utils.to_absolute_path(cfg.export_dir))
     flagged = rollouts.failed_trajectories
     log.info(
@@ -145,7 +145,11 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
                 {f"train_{k.replace('~', '_aux')}": v for k, v in terms.items()}, step=epoch
             )
 
-        stages, res, ev, summary = pipeline.run(spec, cache, on_epoch=on_epoch)
+        def on_round(r: int, rec: dict[str, float]) -> None:
+            """Dataset growth and expert cost per aggregation round (0: perturbed rollouts)."""
+            mlflow.log_metrics({f"dagger/{k}": v for k, v in rec.items()}, step=r)
+
+        stages, res, ev, summary = pipeline.run(spec, cache, on_epoch=on_epoch, on_round=on_round)
         log.info("logging metrics and artifacts to run %s", run.info.run_id)
         metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}
         mlflow.log_metrics({k: float(v) for k, v in metrics.items()})

@@ -226,16 +226,16 @@ def main() -> None:  # pragma: no cover - thin wrapper, exercised by the CLI tes
 def run_benchmark(cfg: Any) -> dict[str, Any]:
     """The benchmark command once the config is validated (see :func:`pimpcs.app`)."""
     from pimpcs.config import build_benchmark
-    from pimpcs.pipeline import load_data, lyapunov_profile
+    from pimpcs.pipeline import hull_points, load_data, lyapunov_profile
 
     t0 = time.perf_counter()
     spec, controller_dir, out, split = build_benchmark(cfg)
     f = spec.foundation
     cache = ArtifactCache(f.cache_dir)
     policy = load_controller(controller_dir, f.dynamics)
-    _, d, key = load_data(f, cache)
+    r, d, key, _ = load_data(f, cache)
     fit = lyapunov_profile(spec, cache, d, key)
-    cases = spec.eval.draw(f.dynamics, f.sim, d.s)[split]
+    cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))[split]
     refs = {c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases}
     res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P)
     result = {

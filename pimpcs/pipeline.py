@@ -20,6 +20,7 @@ from pimpcs.cache import ArtifactCache
 from pimpcs.config import Built, RunSpec
 from pimpcs.data import Dataset, ExpertRollouts, expert_rollouts
 from pimpcs.evaluate import EvalResult, SurrogatePolicy, evaluate
+from pimpcs.feasibility import filter_dataset
 from pimpcs.lyapunov import LyapunovFit, fit_P
 from pimpcs.signals import call_interruptibly
 from pimpcs.train import EpochCallback, TrainResult, train
@@ -56,8 +57,14 @@ class Stages:
     rounds: list[dict[str, float]]  # per aggregation round: growth and expert cost
 
 
-def load_data(f: Built, cache: ArtifactCache) -> tuple[ExpertRollouts, Dataset, str]:
-    """D for the composed dynamics, expert and initial states (from the cache when present)."""
+def load_data(
+    f: Built, cache: ArtifactCache, filter: str = "none"
+) -> tuple[ExpertRollouts, Dataset, str, dict[str, float]]:
+    """D for the composed dynamics, expert and initial states (from the cache when present),
+    its infeasible successors handled by ``filter`` (:mod:`pimpcs.feasibility`).
+
+    Returns the rollouts, D, D's key (the cache entry, plus the filter) and the filter report.
+    """
     r, entry, hit = expert_rollouts(
         cache, f.dynamics, f.expert, f.sim, f.dataset.states(), f.n_jobs, desc="dataset D"
     )
@@ -66,7 +73,14 @@ def load_data(f: Built, cache: ArtifactCache) -> tuple[ExpertRollouts, Dataset, 
     )
     if len(r.failed_trajectories):
         log.warning("D has %d trajectories with failed solves", len(r.failed_trajectories))
-    return r, Dataset.from_rollouts(r), entry.name
+    d, report = filter_dataset(r, filter, cache, f.dynamics, f.expert, f.sim, f.n_jobs)
+    key = entry.name if filter == "none" else f"{entry.name}-{filter}"
+    return r, d, key, report
+
+
+def hull_points(r: ExpertRollouts) -> np.ndarray:
+    """The states of the unfiltered D: what the benchmark's OOD scenarios are outside of."""
+    return r.states[:, :-1].reshape(-1, r.states.shape[-1])
 
 
 def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: str):
@@ -172,7 +186,7 @@ def run(
 ) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
     """The whole run; returns the stages, the trained model, the evaluation and a summary."""
     f = spec.foundation
-    rollouts, d0, key = load_data(f, cache)
+    rollouts, d0, key, report = load_data(f, cache, spec.data.filter)
     fit = lyapunov_profile(spec, cache, d0, key)
     d, rounds = robust_data(spec, cache, d0, key, fit, on_round)
     res, aux = _train(spec, d, fit, on_epoch)
@@ -182,7 +196,17 @@ def run(
         res.wall_s,
         {k: f"{v:.4g}" for k, v in res.history[-1].items()},
     )
-    ev = evaluate(res.model, fit.P, f.dynamics, f.sim, f.expert, spec.eval, cache, d0.s, f.n_jobs)
+    ev = evaluate(
+        res.model,
+        fit.P,
+        f.dynamics,
+        f.sim,
+        f.expert,
+        spec.eval,
+        cache,
+        hull_points(rollouts),
+        f.n_jobs,
+    )
     summary = {
         "lyapunov_fit_decrease_rate": fit.decrease_rate,
         "lyapunov_fit_objective": fit.objective,
@@ -190,6 +214,7 @@ def run(
         "n_aux": 0 if aux is None else len(aux),
         "n_dataset": len(d),
         "n_failed_expert_trajectories": len(rollouts.failed_trajectories),
+        **{f"data_{k}": v for k, v in report.items()},
     }
     if rounds:
         summary["dagger_rounds"] = sum(r["round"] > 0 for r in rounds)

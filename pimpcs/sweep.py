@@ -160,14 +160,14 @@ def prewarm(config: DictConfig) -> dict:
     from pimpcs.cache import ArtifactCache
     from pimpcs.config import build_spec
     from pimpcs.evaluate import mpc_references
-    from pimpcs.pipeline import load_data, lyapunov_profile
+    from pimpcs.pipeline import hull_points, load_data, lyapunov_profile
 
     spec = build_spec(config)
     f = spec.foundation
     cache = ArtifactCache(f.cache_dir)
-    _, d, key = load_data(f, cache)
+    r, d, key, _ = load_data(f, cache, spec.data.filter)
     fit = lyapunov_profile(spec, cache, d, key)
-    cases = spec.eval.draw(f.dynamics, f.sim, d.s)["test"]
+    cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))["test"]
     _, _, base = mpc_references(
         f.dynamics, f.sim, f.expert, spec.eval, cache, cases, f.n_jobs, fit.P
     )
