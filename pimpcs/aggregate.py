@@ -184,9 +184,14 @@ def training_draws(
     return np.concatenate(s0s), Realization.concat(reals)
 
 
-def _alive(states: np.ndarray, sim: SimSettings) -> np.ndarray:
-    """(B, T+1) samples before a crash or a flip: the states worth an expert label."""
-    bad = (states[..., 1] < -sim.crash_depth) | (np.abs(states[..., 2]) > np.pi / 2)
+def _alive(states: np.ndarray) -> np.ndarray:
+    """(B, T+1) samples before the first one below the ground or flipped past 90 degrees.
+
+    Those are the states worth an expert label: below the ground the expert's problem
+    (``y >= 0`` on its predictions) is infeasible, every solve fails after the fallback's
+    full time budget, and the episode has failed anyway.
+    """
+    bad = (states[..., 1] < 0) | (np.abs(states[..., 2]) > np.pi / 2)
     return ~np.logical_or.accumulate(bad, axis=1)
 
 
@@ -225,7 +230,7 @@ def label_rollouts(
     """Expert labels on the visited states of rollouts ``(B, T+1, 6)`` (every ``stride``-th
     period before a crash or flip, at most ``budget`` in all)."""
     t0 = time.perf_counter()
-    alive = _alive(states[:, :-1], sim)
+    alive = _alive(states[:, :-1])
     seqs, idx = [], []
     left = np.inf if budget is None else budget
     for e in range(len(states)):
@@ -261,7 +266,7 @@ def perturbed_expert_data(
         cache, p, mpc, sim, s0, n_jobs, desc="perturbed expert rollouts", real=real,
         dart_std=ds.dart_std, dart_seed=ds.seed,
     )  # fmt: skip
-    alive = _alive(r.states[:, :-1], sim) & r.solve_ok
+    alive = _alive(r.states[:, :-1]) & r.solve_ok
     e, k = np.nonzero(alive)
     s = r.states[e, k]
     u = r.u_c[e, k]
