@@ -50,7 +50,9 @@ def test_every_scenario_composes_alone_and_overrides_apply():
     assert spec.eval.scenarios[0].wind == (0.3, 0.0)
 
 
-@pytest.mark.parametrize("group", ["loss_set", "aux", "dataset", "expert", "model", "train"])
+@pytest.mark.parametrize(
+    "group", ["loss_set", "aux", "dataset", "data", "expert", "model", "train"]
+)
 def test_every_option_of_every_group_composes(group):
     for f in sorted((CONF / group).glob("*.yaml")):
         extra = ["aux=box"] if group == "loss_set" else []
@@ -67,3 +69,24 @@ def test_experiment_and_sweep_configs_compose():
     assert cfg.hydra.sweeper._target_ == "pimpcs.tune.OptunaSweeper"
     assert "w4" in cfg.hydra.sweeper.search_space
     build_spec(cfg)
+
+
+def test_every_experiment_composes_and_validates():
+    for f in sorted((CONF / "experiment").glob("*.yaml")):
+        build_spec(_compose([f"+experiment={f.stem}"]))
+
+
+def test_data_scenarios_come_from_the_scenario_group_and_bad_names_are_named():
+    from pimpcs.config import ConfigError
+
+    spec = build_spec(_compose(["data=dagger", "scenario=[nominal]", "data.scenarios=[wind]"]))
+    assert [s.name for s in spec.data_scenarios] == ["wind"]
+    assert spec.data_scenarios[0].wind == (0.2, 0.0)  # conf/scenario/wind.yaml, not selected
+    with pytest.raises(ConfigError, match="data.scenarios names 'storm'.*valid"):
+        build_spec(_compose(["data=dagger", "data.scenarios=[storm]"]))
+
+
+def test_paper_regime_expert_has_no_ground_constraint():
+    spec = build_spec(_compose(["+experiment=ablation_paper"]))
+    assert spec.foundation.expert.y_nonneg is False
+    assert [s.name for s in spec.eval.scenarios] == ["nominal", "ood"]
