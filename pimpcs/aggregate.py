@@ -66,6 +66,9 @@ class DataSettings:
     stride: int = setting(1, ge=1)  # label every stride-th visited state
     max_queries: int | None = setting(None, ge=1)  # budget of expert solves over all rounds
     round_epochs: int = setting(50, ge=1)  # epochs of the intermediate trainings
+    # the rounds' learner: null = the run's own loss set; a Table I number fixes it, so that
+    # every controller of an ablation trains on the same aggregated data
+    learner: int | None = setting(None, choices=(1, 2, 3, 4, 5, 6, 7, 8))
     seed: int = setting(0, ge=0)
     # infeasible successors (y < 0) in the expert data: see pimpcs.feasibility
     filter: str = setting("none", choices=FILTERS)

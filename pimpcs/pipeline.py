@@ -157,20 +157,32 @@ def robust_data(
     on_round: RoundCallback | None = None,
 ) -> tuple[Dataset, list[dict[str, float]]]:
     """D grown by perturbed expert rollouts and DAgger rounds (:mod:`pimpcs.aggregate`)."""
+    from dataclasses import replace
+
+    from pimpcs.auxiliary import AuxSettings
+    from pimpcs.losses import LossSet
+
     f, ds = spec.foundation, spec.data
     if not ds.robust:
         return d, []
+    lspec = spec
+    if ds.learner is not None:  # a fixed learner: every controller trains on the same rounds
+        terms, uses_aux = TABLE_I[ds.learner]
+        ls = spec.loss_set
+        w = {"w1": ls.w1, "w2": ls.w2, "w3": ls.w3, "w4": ls.w4}
+        aux = (spec.aux if spec.aux.enabled else AuxSettings()) if uses_aux else spec.aux
+        lspec = replace(spec, loss_set=LossSet(f"no{ds.learner}", terms, **w), aux=aux)
     learner = {
-        "loss_set": spec.loss_set,
+        "loss_set": lspec.loss_set,
         "model": spec.model,
         "train": {k: v for k, v in vars(spec.train).items() if k not in ("threads", "epochs")},
-        "aux": spec.aux,
+        "aux": lspec.aux if lspec.loss_set.uses_aux else None,
         "seed": spec.seed,
-        "lyapunov": spec.lyapunov,
+        "lyapunov": spec.lyapunov if lspec.loss_set.needs_P else None,
     }
 
     def fit_policy(data: Dataset, epochs: int) -> SurrogatePolicy:
-        return SurrogatePolicy(_train(spec, data, fit, epochs=epochs, quiet=True)[0].model)
+        return SurrogatePolicy(_train(lspec, data, fit, epochs=epochs, quiet=True)[0].model)
 
     return aggregate(
         cache, d, key, f.dynamics, f.expert, f.sim, ds, spec.data_scenarios, learner,

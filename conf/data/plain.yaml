@@ -8,5 +8,6 @@ starts_per_round: 100
 stride: 1
 max_queries: null
 round_epochs: 50
+learner: null
 seed: 0
 filter: none
