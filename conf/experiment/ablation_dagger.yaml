@@ -1,11 +1,16 @@
 # @package _global_
-# Table I on DAgger data: each of the 8 controllers x 5 seeds runs its own aggregation
-# (conf/data/dagger.yaml: its learner is the run's own loss set, model and seed).
+# Table I on DAgger data: the 8 controllers x 5 seeds trained on the same aggregated D per
+# seed, the one +experiment=robust builds (data=dagger, learner No. 8; its rounds are cached,
+# so after the robust study this costs training only). Same data for every controller: the
+# comparison isolates the loss terms.
 #   python -m pimpcs +experiment=ablation_dagger -m
 defaults:
   - ablation
   - override /data: dagger
   - _self_
+
+data:
+  learner: 8
 
 hydra:
   sweep:
