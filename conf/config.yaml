@@ -13,6 +13,7 @@ defaults:
   - eval: default
   # The scenario benchmark (conf/scenario): every selected scenario is evaluated on both splits.
   - scenario: [nominal, ood, wind, gust, mismatch, noise, rotor_fault, lag, delay, low_fast]
+  - safety: none         # none | filter: runtime safety filter with MPC fallback (conf/safety)
   - tracking: mlflow
   - _self_
 
@@ -20,6 +21,12 @@ seed: 0
 n_jobs: 2                 # joblib workers for expert rollouts
 cache_dir: .cache/pimpcs  # relative paths are taken from the launch directory
 run_name: null
+
+# Statistical certificate: exact (Clopper-Pearson) lower bounds on each scenario's success and
+# safe probabilities from its test episodes, holding with confidence 1 - delta.
+cert:
+  delta: 0.05
+  target: 0.95       # the bound the printed episode counts are sized for
 
 # Closed-loop simulation: 15 s = 300 periods of dt_c, RK4 substeps of the true ODE per period.
 sim:

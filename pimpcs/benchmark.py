@@ -26,7 +26,8 @@ from pimpcs.cache import ArtifactCache
 from pimpcs.data import ExpertRollouts, expert_rollouts
 from pimpcs.dynamics import QuadrotorParams, SimSettings
 from pimpcs.expert import MPCSettings
-from pimpcs.metrics import SCENARIO_METRICS, scenario_metrics
+from pimpcs.metrics import SCENARIO_METRICS, safes, scenario_metrics, successes
+from pimpcs.safety import SafetyFilter, certificate, filter_latency
 from pimpcs.scenarios import Case, Realization
 from pimpcs.simulate import Policy, Rollout, simulate
 
@@ -67,8 +68,10 @@ def case_metrics(
     mpc: MPCSettings,
     ref: ExpertRollouts | None = None,
     P: np.ndarray | None = None,
+    delta: float = 0.05,
 ) -> dict[str, float]:
-    return scenario_metrics(
+    """The scenario metrics of a batch of episodes and their certificate at ``1 - delta``."""
+    m = scenario_metrics(
         roll.states,
         roll.u_c,
         roll.u,
@@ -79,6 +82,7 @@ def case_metrics(
         reference=None if ref is None else (ref.states, ref.u_c),
         P=P,
     )
+    return m | certificate(successes(roll.states), safes(roll.states), delta)
 
 
 def baselines(
@@ -89,23 +93,28 @@ def baselines(
     cases: list[Case],
     P: np.ndarray | None,
     n_jobs: int = 2,
+    delta: float = 0.05,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """``{baseline: {scenario: metrics}}`` for MPC, LQR and zero correction, cached."""
     refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
 
     def produce() -> dict:
         out: dict[str, dict[str, dict[str, float]]] = {
-            "mpc": {c.name: case_metrics(refs[c.name], p, mpc, refs[c.name], P) for c in cases}
+            "mpc": {
+                c.name: case_metrics(refs[c.name], p, mpc, refs[c.name], P, delta) for c in cases
+            }
         }
         for b in BASELINES[1:]:
             rolls = run_cases(batch_baseline(b, p, mpc.q, mpc.r), cases, p, sim)
             out[b] = {
-                c.name: case_metrics(r, p, mpc, refs[c.name], P) for c, r in zip(cases, rolls)
+                c.name: case_metrics(r, p, mpc, refs[c.name], P, delta)
+                for c, r in zip(cases, rolls)
             }
         return out
 
     settings = {
-        "format": 1,
+        "format": 2,
+        "delta": delta,
         "dynamics": p,
         "expert": mpc,
         "sim": sim,
@@ -130,13 +139,42 @@ def benchmark_policy(
     sim: SimSettings,
     refs: dict[str, ExpertRollouts] | None = None,
     P: np.ndarray | None = None,
+    delta: float = 0.05,
 ) -> tuple[dict[str, dict[str, float]], list[Rollout]]:
     """``{scenario: metrics}`` of a batch policy (against the MPC's episodes where given)."""
     rolls = run_cases(policy, cases, p, sim)
     refs = refs or {}
     return {
-        c.name: case_metrics(r, p, mpc, refs.get(c.name), P) for c, r in zip(cases, rolls)
+        c.name: case_metrics(r, p, mpc, refs.get(c.name), P, delta) for c, r in zip(cases, rolls)
     }, rolls
+
+
+def benchmark_filtered(
+    filt: SafetyFilter,
+    cases: list[Case],
+    mpc: MPCSettings,
+    sim: SimSettings,
+    refs: dict[str, ExpertRollouts] | None = None,
+    delta: float = 0.05,
+) -> tuple[dict[str, dict[str, float]], list[Rollout]]:
+    """The filtered controller on every case: its metrics, ``fallback_rate`` (fraction of the
+    flying steps at which the MPC acted) and per-step latency on single episodes."""
+    filt.reset()
+    p = filt.p
+    res, rolls = benchmark_policy(filt, cases, p, mpc, sim, refs, filt.P, delta)
+    fb, chk = np.array(filt.fallbacks), np.array(filt.checks)  # (T, all episodes)
+    i = 0
+    for c in cases:
+        j = i + len(c.s0)
+        n = int((fb[:, i:j] | chk[:, i:j]).sum())
+        res[c.name]["fallback_rate"] = float(fb[:, i:j].sum() / n) if n else 0.0
+        i = j
+    for c in cases:
+        k = min(filt.st.timing_episodes, len(c.s0))
+        if k:
+            res[c.name] |= filter_latency(filt, c.s0[:k], c.real.take(np.arange(k)), sim)
+    filt.reset()
+    return res, rolls
 
 
 def to_json(result: dict[str, Any]) -> str:
@@ -165,7 +203,9 @@ TABLE_METRICS = tuple(m for m in SCENARIO_METRICS if m not in ("landing_time", "
 
 def markdown(result: dict[str, Any], label: str = "controller", split: str = "test") -> str:
     """One row per (scenario, controller): the controller first, then each baseline."""
+    extra = ("fallback_rate", "filter_step_ms_mean", "filter_step_ms_p99")
     cols = list(TABLE_METRICS)
+    cols += [e for e in extra if any(e in m for m in result["scenarios"].values())]
     head = ["scenario", "controller", *cols]
     lines = [
         f"Scenario benchmark, {split} split (episodes never used for training, tuning or "
@@ -177,12 +217,33 @@ def markdown(result: dict[str, Any], label: str = "controller", split: str = "te
         "|" + "---|" * len(head),
     ]
     for name, m in result["scenarios"].items():
-        rows = [(label, m)] + [
-            (b, result["baselines"][b].get(name, {})) for b in result["baselines"]
-        ]
+        rows = [(label, m)]
+        if "unfiltered" in result:  # the same controller without its safety filter
+            rows.append((f"{label}, unfiltered", result["unfiltered"].get(name, {})))
+        rows += [(b, result["baselines"][b].get(name, {})) for b in result["baselines"]]
         for who, mm in rows:
             cells = [name, who] + [_fmt(mm.get(c), c) for c in cols]
             lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def certificate_summary(result: dict[str, Any], delta: float, target: float) -> str:
+    """Per scenario: the bounds at ``1 - delta`` and the episodes a bound of ``target`` needs
+    at the observed rate (``-`` where the observed rate is at or below the target)."""
+    from pimpcs.safety import episodes_needed
+
+    lines = [
+        f"Certificate (exact Clopper-Pearson, confidence {1 - delta:.2f}): lower bounds on the "
+        f"success and safe probabilities; episodes for a bound of {target}",
+    ]
+    for name, m in result["scenarios"].items():
+        n = int(m.get("n_episodes", 0))
+        need = [episodes_needed(target, delta, m[k]) for k in ("success_rate", "safe_rate")]
+        need_s = ["-" if x < 0 else str(x) for x in need]
+        lines.append(
+            f"  {name}: success >= {m['success_lcb']:.3f}, safe >= {m['safe_lcb']:.3f} "
+            f"from {n} episodes; for {target}: {need_s[0]} (success), {need_s[1]} (safe)"
+        )
     return "\n".join(lines)
 
 
@@ -236,18 +297,26 @@ def run_benchmark(cfg: Any) -> dict[str, Any]:
     r, d, key, _ = load_data(f, cache)
     fit = lyapunov_profile(spec, cache, d, key)
     cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))[split]
+    es = spec.eval
     refs = {c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases}
-    res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P)
-    result = {
-        "split": split,
-        "controller_dir": str(controller_dir),
-        "scenarios": res,
-        "baselines": baselines(cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs),
-    }
+    res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P, es.delta)
+    result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
+    result["safety"] = spec.safety.kind
+    if spec.safety.enabled:
+        filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety, f.sim.substeps)
+        result["scenarios"], _ = benchmark_filtered(filt, cases, f.expert, f.sim, refs, es.delta)
+        result["unfiltered"] = res
+    else:
+        result["scenarios"] = res
+    result["baselines"] = baselines(
+        cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs, es.delta
+    )
+    result["delta"] = es.delta
     result["wall_s"] = time.perf_counter() - t0
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(to_json(result))
     print(markdown(result, split=split))
+    print(certificate_summary(result, es.delta, es.cert_target))
     print(f"wrote {out} in {result['wall_s']:.1f} s", file=sys.stderr)
     return result
 

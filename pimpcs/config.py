@@ -111,6 +111,14 @@ def check_tracking(t: Tracking) -> None:
             ) from None
 
 
+@dataclass(frozen=True)
+class Cert:
+    """``cert``: the statistical certificate's confidence and the bound to size a test for."""
+
+    delta: float = setting(0.05, gt=0, lt=1)
+    target: float = setting(0.95, gt=0, lt=1)
+
+
 @dataclass
 class Built:
     """The core objects the pipeline needs, built from a validated config."""
@@ -151,6 +159,7 @@ class RunSpec:
     train: Any
     eval: Any
     seed: int
+    safety: Any = None  # pimpcs.safety.SafetySettings: the runtime filter
     data: Any = None  # pimpcs.aggregate.DataSettings: DAgger, DART, domain randomisation
     data_scenarios: tuple[Any, ...] = ()  # the training-time perturbations it names
 
@@ -205,7 +214,20 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         seed=seed,
         data=data,
         data_scenarios=data_scenarios,
+        safety=build_safety(cfg),
     )
+
+
+def build_safety(cfg: DictConfig) -> Any:
+    """``safety=none|filter`` (conf/safety)."""
+    from pimpcs.safety import SafetySettings
+
+    if OmegaConf.select(cfg, "safety") is None:
+        return SafetySettings()
+    st = _build(cfg, "safety")
+    if not isinstance(st, SafetySettings):
+        raise ConfigError(f"safety must be a safety config; valid: {_choices('safety')}")
+    return st
 
 
 def build_data(cfg: DictConfig) -> tuple[Any, tuple[Any, ...]]:
@@ -286,7 +308,10 @@ def build_eval(cfg: DictConfig) -> Any:
                 raise ConfigError(f"eval.{split} must be {{n: <int>, seed: <int>}}, got {node!r}")
             key = f"eval.{split}"
             splits[split] = SplitSettings(**check(SplitSettings, node, key), key=key)
-        return EvalSettings(scenarios=scenarios, **splits, **raw)
+        cert = _section(cfg, "cert", Cert) if OmegaConf.select(cfg, "cert") else Cert()
+        return EvalSettings(
+            scenarios=scenarios, **splits, **raw, delta=cert.delta, cert_target=cert.target
+        )
     except TypeError as e:
         raise ConfigError(f"invalid 'eval': {e}") from None
     except ValueError as e:

@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pimpcs.benchmark import baselines, benchmark_policy, mpc_rollouts
+from pimpcs.benchmark import baselines, benchmark_filtered, benchmark_policy, mpc_rollouts
 from pimpcs.cache import ArtifactCache
 from pimpcs.data import ExpertRollouts, expert_rollouts
 from pimpcs.dynamics import NX, QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.lyapunov import V
+from pimpcs.safety import SafetyFilter, SafetySettings
 from pimpcs.scenarios import Case, Scenario, SplitSettings, draw_splits
 from pimpcs.schema import setting, validate
 from pimpcs.simulate import Rollout, simulate
@@ -39,6 +40,8 @@ class EvalSettings:
     test_cases: tuple[tuple[float, ...], ...] = ((2.0, 6.0, 0, 0, 0, 0), (0.0, 5.0, 0, 0, 0, 0))
     timing_runs: int = setting(3, ge=0)
     plots: bool = True
+    delta: float = setting(0.05, gt=0, lt=1)  # cert.delta: bounds hold at confidence 1 - delta
+    cert_target: float = setting(0.95, gt=0, lt=1)  # cert.target: bound to size the test for
 
     def __post_init__(self) -> None:
         validate(self, "eval")
@@ -150,7 +153,7 @@ def mpc_references(
     can compute them before its jobs start.
     """
     refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
-    base = baselines(cache, p, mpc, sim, cases, P, n_jobs)
+    base = baselines(cache, p, mpc, sim, cases, P, n_jobs, es.delta)
     tc = None
     if es.test_cases:
         tc, _, _ = expert_rollouts(
@@ -173,6 +176,7 @@ def evaluate(
     cache: ArtifactCache,
     hull_points: np.ndarray,
     n_jobs: int = 2,
+    safety: SafetySettings | None = None,
 ) -> EvalResult:
     """The surrogate on both splits of the scenario suite, the baselines, plots and timing.
 
@@ -183,9 +187,20 @@ def evaluate(
     policy = SurrogatePolicy(model)
     splits = es.draw(p, sim, hull_points)
     refs, tc, base = mpc_references(p, sim, mpc, es, cache, splits["test"], n_jobs, P)
-    test, rolls = benchmark_policy(policy, splits["test"], p, mpc, sim, refs, P)
-    val, _ = benchmark_policy(policy, splits["val"], p, mpc, sim, None, P)
+    test, rolls = benchmark_policy(policy, splits["test"], p, mpc, sim, refs, P, es.delta)
+    val, _ = benchmark_policy(policy, splits["val"], p, mpc, sim, None, P, es.delta)
     metrics: dict[str, float] = {}
+    unfiltered = None
+    if safety is not None and safety.enabled:
+        if P is None:
+            raise ValueError("safety=filter needs the Lyapunov profile P")
+        # the run's controller is the filtered one; the network alone is logged beside it
+        unfiltered = test
+        filt = SafetyFilter(policy, p, mpc, P, safety, sim.substeps)
+        test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, es.delta)
+        for name, m in unfiltered.items():
+            metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
+        metrics["all/fallback_rate"] = _mean(test, "fallback_rate")
     for name, m in test.items():
         metrics |= {f"{name}/{k}": v for k, v in m.items()}
     for name, m in val.items():
@@ -211,7 +226,9 @@ def evaluate(
         ]
     timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
     metrics |= time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
-    bench = {"split": "test", "scenarios": test, "baselines": base}
+    bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
+    if unfiltered is not None:
+        bench["unfiltered"] = unfiltered
     return EvalResult(metrics=metrics, cases=cases, benchmark=bench)
 
 

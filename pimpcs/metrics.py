@@ -147,6 +147,8 @@ HEADLINE = (
 SCENARIO_METRICS = (
     "success_rate",
     "safe_rate",
+    "success_lcb",
+    "safe_lcb",
     "cost_ratio",
     "max_violation",
     "final_error",

@@ -218,6 +218,7 @@ def run(
         cache,
         hull_points(rollouts),
         f.n_jobs,
+        spec.safety,
     )
     summary = {
         "lyapunov_fit_decrease_rate": fit.decrease_rate,

@@ -143,6 +143,8 @@ def simulate_perturbed(
         done = crashed | lost
         uc = np.zeros((B, NU))
         if not done.all():
+            if hasattr(policy, "set_active"):  # e.g. the safety filter: skip finished rows
+                policy.set_active(~done)
             uc = np.asarray(policy(y), dtype=float).reshape(B, NU)
             uc[done] = 0.0
         u_cmd = saturate(total_thrust(y, uc, p), p)

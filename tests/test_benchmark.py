@@ -98,10 +98,44 @@ def test_linear_controller_is_the_lqr_baseline_and_cache_is_reused(zero_bench):
         assert m["cost_ratio"] == pytest.approx(b["cost_ratio"], rel=1e-3)
 
 
+class Wild(torch.nn.Module):
+    """Commands far past the thrust limits: the safety filter rejects every step."""
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return torch.full((s.shape[0], 2), 50.0, dtype=s.dtype)
+
+
+def test_filtered_always_failing_controller_is_the_mpc_with_bounds(zero_bench):
+    root, _, _ = zero_bench
+    d = _export(Wild(), root / "wild")
+    out = root / "wild.json"
+    args = [*SUITE, f"controller_dir={d}", f"out={out}", "safety=filter", "cert.delta=0.1"]
+    r = run_cli(args, root, module="pimpcs.benchmark")
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    from scipy.stats import binomtest
+
+    for name, m in res["scenarios"].items():
+        assert m["fallback_rate"] == 1.0
+        mpc = res["baselines"]["mpc"][name]
+        assert (m["success_rate"], m["safe_rate"]) == (mpc["success_rate"], mpc["safe_rate"])
+        assert m["n_episodes"] == 4 and m["filter_step_ms_p99"] >= m["filter_step_ms_mean"] > 0
+        k = round(m["success_rate"] * 4)
+        ci = binomtest(k, 4, alternative="greater").proportion_ci(0.9, method="exact")
+        assert m["success_lcb"] == pytest.approx(ci.low)
+        # without the filter the controller crashes or flies off: reported beside it
+        raw = res["unfiltered"][name]
+        assert raw["success_rate"] == 0 and "success_lcb" in raw and "fallback_rate" not in raw
+    assert "Certificate (exact Clopper-Pearson, confidence 0.90)" in r.stdout
+    assert "| nominal | controller, unfiltered |" in r.stdout
+
+
 @pytest.mark.parametrize(
     "args,expect",
     [
         (["controller_dir=/nonexistent"], ["controller_dir", "does not exist"]),
+        (["cert.delta=1.5"], ["cert.delta", "1.5"]),
+        (["safety=filter", "safety.horizon=0"], ["safety.horizon", "0"]),
         (["split=train"], ["split", "train", "val"]),
         (["scenario=[]"], ["scenario", "nominal"]),
         (["eval.test.n=0"], ["eval.test.n", "0"]),

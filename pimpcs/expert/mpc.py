@@ -160,6 +160,14 @@ class NMPC:
         self._lam_g0: np.ndarray | None = None
         self._lam_x0: np.ndarray | None = None
 
+    def warm_state(self) -> tuple:
+        """The warm start the next solve uses (last plan and multipliers), to save and restore
+        when one MPC serves several episodes (the safety filter's fallback)."""
+        return self._w0, self._lam_g0, self._lam_x0
+
+    def set_warm_state(self, state: tuple) -> None:
+        self._w0, self._lam_g0, self._lam_x0 = state
+
     def _guess(self, s0: np.ndarray) -> np.ndarray:
         """Shift the previous plan one stage (warm start), or hold ``s0`` with ``u_c = 0``."""
         n = NX + NU

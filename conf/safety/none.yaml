@@ -1,0 +1,3 @@
+# The surrogate alone.
+_target_: pimpcs.safety.SafetySettings
+kind: none

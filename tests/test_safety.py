@@ -1,0 +1,133 @@
+"""The runtime safety filter and the Clopper-Pearson certificate."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import beta, binomtest
+
+from pimpcs.cache import ArtifactCache
+from pimpcs.data import expert_rollouts
+from pimpcs.dynamics import NU, SimSettings
+from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.lyapunov import V
+from pimpcs.metrics import safes, successes
+from pimpcs.safety import (
+    SafetyFilter,
+    SafetySettings,
+    certificate,
+    episodes_needed,
+    lower_bound,
+)
+from pimpcs.scenarios import Realization, Scenario, draw_starts
+from pimpcs.simulate import plant_step_numpy, simulate
+
+P = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("k,n", [(95, 100), (100, 100), (0, 30), (37, 50)])
+@pytest.mark.parametrize("delta", [0.05, 0.01])
+def test_bound_is_scipys_exact_one_sided_interval(k, n, delta):
+    want = binomtest(k, n, alternative="greater").proportion_ci(1 - delta, method="exact").low
+    assert lower_bound(k, n, delta) == pytest.approx(want, abs=1e-12)
+    # and the textbook form: the delta quantile of Beta(k, n - k + 1)
+    closed = 0.0 if k == 0 else beta.ppf(delta, k, n - k + 1)
+    assert lower_bound(k, n, delta) == pytest.approx(closed, abs=1e-9)
+
+
+def test_episodes_needed_matches_the_closed_form():
+    # all successes: delta^(1/n) >= target  <=>  n >= ln(delta) / ln(target); 59 for 95%/5%
+    assert episodes_needed(0.95, 0.05) == 59 == math.ceil(math.log(0.05) / math.log(0.95))
+    n = episodes_needed(0.9, 0.05, rate=0.97)
+    assert lower_bound(math.floor(0.97 * n), n, 0.05) >= 0.9
+    assert lower_bound(math.floor(0.97 * (n - 1)), n - 1, 0.05) < 0.9
+    assert episodes_needed(0.9, 0.05, rate=0.85) == -1
+
+
+def test_certificate_counts_outcomes():
+    c = certificate(np.array([1] * 98 + [0, 0], bool), np.ones(100, bool), 0.05)
+    assert c["n_episodes"] == 100
+    assert c["success_lcb"] == pytest.approx(lower_bound(98, 100, 0.05))
+    assert c["safe_lcb"] == pytest.approx(0.05 ** (1 / 100))
+
+
+class Biased:
+    """An LQR-like policy with a downward push: its actions fail the checks now and then."""
+
+    def __init__(self, p, push):
+        self.p, self.push = p, push
+
+    def __call__(self, s):
+        s = np.atleast_2d(s)
+        u = -0.3 * s[:, [1]] - 0.5 * s[:, [4]] + self.push
+        return np.hstack([u, u])
+
+
+def _episodes(n=3, steps=40):
+    sc = Scenario(low=(-1, 0.6, 0, 0, -1.5, 0), high=(1, 1.2, 0, 0, -0.5, 0))
+    return draw_starts(sc, n, [5, 6], steps, 0.05)
+
+
+def test_fallback_exactly_where_the_check_fails_and_never_a_rejected_step(params):
+    sim = SimSettings(steps=40)
+    st = SafetySettings(kind="filter", horizon=5)
+    mpc = MPCSettings()
+    s0, real = _episodes()
+    inner = Biased(params, -0.8)
+    filt = SafetyFilter(inner, params, mpc, P, st, sim.substeps)
+    seen = []
+
+    class Spy:
+        def set_active(self, a):
+            filt.set_active(a)
+
+        def __call__(self, y):
+            u = filt(y)
+            seen.append((y.copy(), inner(y), u.copy()))
+            return u
+
+    simulate(Spy(), s0, params, sim, real)
+    checks, fbs = np.array(filt.checks), np.array(filt.fallbacks)
+    assert fbs.any() and checks.any()  # both paths were exercised
+    assert not (checks & fbs).any()  # never both
+    for (y, prop, u), ok, fb in zip(seen, checks, fbs):
+        active = ok | fb
+        assert (fb == (active & ~filt.check(y, prop))).all()  # fallback <=> check fails
+        np.testing.assert_array_equal(u[ok], prop[ok])  # a passed step is the surrogate's
+        assert (np.abs(u[fb] - prop[fb]).max(1, initial=0) > 1e-9).all()  # a rejected: never
+        for i in np.flatnonzero(ok):  # independent recheck of what was let through
+            uu = params.u_e + params.K @ y[i] + prop[i]
+            tol = st.thrust_tol * (params.u_max - params.u_min)
+            assert (uu >= params.u_min - tol).all() and (uu <= params.u_max + tol).all()
+            s1, _ = plant_step_numpy(y[i][None], prop[i][None], params, sim.substeps)
+            assert s1[0, 1] >= 0
+            assert V(s1[0], P) <= V(y[i], P) or V(y[i], P) <= filt.goal_v
+        for i in np.flatnonzero(fb):  # the MPC's action at that state
+            direct, _ = NMPC(params, mpc).solve(y[i])
+            np.testing.assert_allclose(u[i], direct, atol=2e-3)
+    assert filt.fallback_rate() == pytest.approx(fbs.sum() / (checks | fbs).sum())
+
+
+def test_always_failing_controller_falls_back_always_and_gets_the_mpcs_rates(params, tmp_path):
+    sim = SimSettings(steps=60)
+    mpc = MPCSettings()
+    s0 = np.array([[1.0, 3.0, 0, 0, 0, 0], [-0.5, 2.0, 0, 0, 0, 0]])
+    real = Realization.nominal(2, sim.steps)
+
+    def wild(s):
+        return np.full((len(s), NU), 50.0)  # far past the thrust limits: every check fails
+
+    filt = SafetyFilter(wild, params, mpc, P, SafetySettings(kind="filter"), sim.substeps)
+    r = simulate(filt, s0, params, sim, real)
+    assert filt.fallback_rate() == 1.0
+    ref, _, _ = expert_rollouts(ArtifactCache(tmp_path), params, mpc, sim, s0, 1, real=real)
+    np.testing.assert_allclose(r.states, ref.states, atol=1e-6)
+    np.testing.assert_array_equal(successes(r.states), successes(ref.states))
+    np.testing.assert_array_equal(safes(r.states), safes(ref.states))
+
+
+def test_bad_safety_settings_name_the_key():
+    with pytest.raises(ValueError, match="safety.kind"):
+        SafetySettings(kind="shield")
+    with pytest.raises(ValueError, match="safety.horizon"):
+        SafetySettings(horizon=0)
