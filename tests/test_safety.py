@@ -131,3 +131,22 @@ def test_bad_safety_settings_name_the_key():
         SafetySettings(kind="shield")
     with pytest.raises(ValueError, match="safety.horizon"):
         SafetySettings(horizon=0)
+
+
+@pytest.mark.slow
+def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
+    from tests.cli import TINY, mlflow_runs, run_cli
+
+    p = run_cli([*TINY, "scenario=[nominal,wind]", "safety=filter"], tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    _, runs = mlflow_runs(tmp_path / "mlflow.db")
+    m = runs[0].data.metrics
+    for sc in ("nominal", "wind"):
+        assert 0 <= m[f"{sc}/fallback_rate"] <= 1
+        assert m[f"{sc}/filter_step_ms_p99"] >= m[f"{sc}/filter_step_ms_mean"] > 0
+        for k in ("success_rate", "safe_rate", "success_lcb", "safe_lcb"):
+            assert f"unfiltered/{sc}/{k}" in m
+        n = m[f"{sc}/n_episodes"]
+        k = round(m[f"{sc}/safe_rate"] * n)
+        assert m[f"{sc}/safe_lcb"] == pytest.approx(lower_bound(k, int(n), 0.05))
+    assert 0 <= m["all/fallback_rate"] <= 1
