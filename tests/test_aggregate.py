@@ -102,3 +102,22 @@ def test_dart_labels_are_clean_while_the_executed_action_is_noisy(params, tmp_pa
 def test_bad_data_settings_name_the_key(bad):
     with pytest.raises(ValueError, match="data"):
         DataSettings(**bad)
+
+
+def test_perturbed_expert_data_labels_and_nominal_successors(params, tmp_path):
+    from pimpcs.aggregate import perturbed_expert_data
+
+    sim = SimSettings(steps=20)
+    sc = Scenario(name="mismatch", mass_scale=(0.9, 1.1), wind=(0.2, 0.0), seed=3)
+    ds = DataSettings(scenarios=("mismatch",), expert_starts=2, dart_std=(0.2, 0.2))
+    lab = perturbed_expert_data(
+        ArtifactCache(tmp_path), params, MPCSettings(), sim, ds, (sc,), None, 1
+    )
+    assert len(lab.s) == 2 * sim.steps and set(lab.episode.tolist()) == {0, 1}
+    # the visited states come from the perturbed plant under the noisy actions ...
+    sp, _ = plant_step_numpy(lab.s, lab.u_c, params, sim.substeps)
+    np.testing.assert_allclose(lab.s_plus, sp, atol=1e-9)  # ... the successors are nominal
+    nxt = lab.s[1:][lab.episode[1:] == lab.episode[:-1]]
+    assert np.abs(nxt - lab.s_plus[:-1][lab.episode[1:] == lab.episode[:-1]]).max() > 1e-3
+    direct, _ = NMPC(params, MPCSettings()).solve(lab.s[7])
+    np.testing.assert_allclose(lab.u_c[7], direct, atol=1e-3)  # the clean label
