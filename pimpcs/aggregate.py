@@ -144,7 +144,11 @@ def label_states(
     chunk = max(1, min(8, len(seqs) // max(1, 2 * n_jobs)))
     groups = [list(range(i, min(i + chunk, len(seqs)))) for i in range(0, len(seqs), chunk)]
     par = Parallel(
-        n_jobs=n_jobs, return_as="generator", initializer=worker_init, initargs=(os.getpid(),)
+        n_jobs=n_jobs,
+        backend="loky",
+        return_as="generator",
+        initializer=worker_init,
+        initargs=(os.getpid(),),
     )
     res: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     total = sum(len(s) for s in seqs)

@@ -199,6 +199,7 @@ def generate_rollouts(
     # workers die with this process, even on SIGKILL (pimpcs.signals.worker_init)
     par = Parallel(
         n_jobs=n_jobs,
+        backend="loky",  # never threads: CasADi objects are not thread-safe
         return_as="generator_unordered",
         initializer=worker_init,
         initargs=(os.getpid(),),

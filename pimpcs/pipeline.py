@@ -171,7 +171,8 @@ def robust_data(
         ls = spec.loss_set
         w = {"w1": ls.w1, "w2": ls.w2, "w3": ls.w3, "w4": ls.w4}
         aux = (spec.aux if spec.aux.enabled else AuxSettings()) if uses_aux else spec.aux
-        lspec = replace(spec, loss_set=LossSet(f"no{ds.learner}", terms, **w), aux=aux)
+        name = "_".join(x.lower().replace("~", "aux") for x in terms)  # conf/loss_set's name
+        lspec = replace(spec, loss_set=LossSet(name, terms, **w), aux=aux)
     learner = {
         "loss_set": lspec.loss_set,
         "model": spec.model,
