@@ -303,7 +303,7 @@ def run_benchmark(cfg: Any) -> dict[str, Any]:
     result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
     result["safety"] = spec.safety.kind
     if spec.safety.enabled:
-        filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety, f.sim.substeps)
+        filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety)
         result["scenarios"], _ = benchmark_filtered(filt, cases, f.expert, f.sim, refs, es.delta)
         result["unfiltered"] = res
     else:

@@ -196,7 +196,7 @@ def evaluate(
             raise ValueError("safety=filter needs the Lyapunov profile P")
         # the run's controller is the filtered one; the network alone is logged beside it
         unfiltered = test
-        filt = SafetyFilter(policy, p, mpc, P, safety, sim.substeps)
+        filt = SafetyFilter(policy, p, mpc, P, safety)
         test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, es.delta)
         for name, m in unfiltered.items():
             metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}

@@ -48,6 +48,9 @@ class SafetySettings:
     margin: float = setting(0.0, ge=0, lt=1)  # required relative decrease of V per step
     goal_v: float | None = setting(None, ge=0)  # V below which no decrease is required
     thrust_tol: float = setting(0.02, ge=0)  # fraction of u_max - u_min allowed past a limit
+    # RK4 steps per period of the check's predictions: 1 is the MPC's own prediction model
+    # (10, the simulator's, costs ~10x per step for the same verdict up to O(dt^4))
+    substeps: int = setting(1, ge=1)
     timing_episodes: int = setting(3, ge=0)  # single-episode runs per scenario for latency
 
     def __post_init__(self) -> None:
@@ -82,9 +85,9 @@ class SafetyFilter:
         mpc: MPCSettings,
         P: np.ndarray,
         st: SafetySettings,
-        substeps: int,
     ) -> None:
-        self.policy, self.p, self.P, self.st, self.substeps = policy, p, np.asarray(P), st, substeps
+        self.policy, self.p, self.P, self.st = policy, p, np.asarray(P), st
+        self.substeps = st.substeps
         self.goal_v = default_goal_v(self.P) if st.goal_v is None else st.goal_v
         self.expert = NMPC(p, replace(mpc, fallback=None))
         self.reset()

@@ -74,7 +74,7 @@ def test_fallback_exactly_where_the_check_fails_and_never_a_rejected_step(params
     mpc = MPCSettings()
     s0, real = _episodes()
     inner = Biased(params, -0.8)
-    filt = SafetyFilter(inner, params, mpc, P, st, sim.substeps)
+    filt = SafetyFilter(inner, params, mpc, P, st)
     seen = []
 
     class Spy:
@@ -99,7 +99,7 @@ def test_fallback_exactly_where_the_check_fails_and_never_a_rejected_step(params
             uu = params.u_e + params.K @ y[i] + prop[i]
             tol = st.thrust_tol * (params.u_max - params.u_min)
             assert (uu >= params.u_min - tol).all() and (uu <= params.u_max + tol).all()
-            s1, _ = plant_step_numpy(y[i][None], prop[i][None], params, sim.substeps)
+            s1, _ = plant_step_numpy(y[i][None], prop[i][None], params, st.substeps)
             assert s1[0, 1] >= 0
             assert V(s1[0], P) <= V(y[i], P) or V(y[i], P) <= filt.goal_v
         for i in np.flatnonzero(fb):  # the MPC's action at that state
@@ -117,7 +117,7 @@ def test_always_failing_controller_falls_back_always_and_gets_the_mpcs_rates(par
     def wild(s):
         return np.full((len(s), NU), 50.0)  # far past the thrust limits: every check fails
 
-    filt = SafetyFilter(wild, params, mpc, P, SafetySettings(kind="filter"), sim.substeps)
+    filt = SafetyFilter(wild, params, mpc, P, SafetySettings(kind="filter"))
     r = simulate(filt, s0, params, sim, real)
     assert filt.fallback_rate() == 1.0
     ref, _, _ = expert_rollouts(ArtifactCache(tmp_path), params, mpc, sim, s0, 1, real=real)
