@@ -218,18 +218,23 @@ def markdown_table(t: pd.DataFrame, paper: bool) -> str:
     return "\n".join(lines)
 
 
-def verdicts(df: pd.DataFrame) -> list[dict]:
+def verdicts(df: pd.DataFrame, prefix: str = "") -> list[dict]:
+    """The paper's conclusions tested on ``prefix + metric`` (``all/``: the suite's means);
+    a metric the runs do not have is left out of the comparisons."""
     ok = df[df.status == "FINISHED"]
     present = set(ok.controller.dropna())
     out = []
     for claim, parts in CONCLUSIONS:
         pairs_txt, n_for, n_against, n_pairs = [], 0, 0, 0
         for metric, sign, pairs in parts:
+            col = prefix + metric
+            if col not in ok.columns:
+                continue
             for a, b in pairs:
                 if str(a) not in present or str(b) not in present:
                     continue
-                va = ok[ok.controller == str(a)][metric].to_numpy(float)
-                vb = ok[ok.controller == str(b)][metric].to_numpy(float)
+                va = ok[ok.controller == str(a)][col].to_numpy(float)
+                vb = ok[ok.controller == str(b)][col].to_numpy(float)
                 d, h, p = welch(va, vb)
                 n_pairs += 1
                 sig = not math.isnan(h) and abs(d) > h
@@ -238,7 +243,7 @@ def verdicts(df: pd.DataFrame) -> list[dict]:
                 elif sig and d * sign < 0:
                     n_against += 1
                 ci = "n/a (1 seed)" if math.isnan(h) else f"{h:.3g} (p={p:.2g})"
-                pairs_txt.append(f"{metric} No.{a} - No.{b} = {d:+.3g} ± {ci}")
+                pairs_txt.append(f"{col} No.{a} - No.{b} = {d:+.3g} ± {ci}")
         if n_pairs == 0:
             verdict = "not tested (controllers missing)"
         elif n_for > n_pairs / 2:
@@ -397,13 +402,22 @@ def build_report(uri: str, experiment: str, sweep_id: str | None, out: Path) -> 
         "## The paper's conclusions",
         "",
     ]
-    for x in v:
-        md.append(
-            f"- **{x['claim']}**: {x['verdict']} ({x['significant_for']} of "
-            f"{x['comparisons']} comparisons significantly in the claimed direction, "
-            f"{x['significant_against']} against)"
-        )
-        md += [f"  - {e}" for e in x["evidence"]]
+    v_all = verdicts(df, "all/")
+
+    def verdict_lines(vs: list[dict]) -> list[str]:
+        lines = []
+        for x in vs:
+            lines.append(
+                f"- **{x['claim']}**: {x['verdict']} ({x['significant_for']} of "
+                f"{x['comparisons']} comparisons significantly in the claimed direction, "
+                f"{x['significant_against']} against)"
+            )
+            lines += [f"  - {e}" for e in x["evidence"]]
+        return lines
+
+    md += ["On the nominal scenario (the paper's evaluation):", ""] + verdict_lines(v)
+    md += ["", "On the whole suite (`all/`: the mean over the scenarios of each run):", ""]
+    md += verdict_lines(v_all)
     text = "\n".join(md) + "\n"
     files = [out / "table_I.md", out / "table_I.csv", out / "table_I_ood.csv", out / "runs.csv"]
     files.append(out / "scenarios.csv")
