@@ -37,6 +37,7 @@ from pimpcs.cache import ArtifactCache
 from pimpcs.data import Dataset, expert_rollouts
 from pimpcs.dynamics import NU, NX, QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.metrics import safes, successes
 from pimpcs.progress import progress
 from pimpcs.scenarios import Realization, Scenario, draw_starts
 from pimpcs.schema import setting, validate
@@ -202,28 +203,6 @@ def _alive(states: np.ndarray) -> np.ndarray:
     return ~np.logical_or.accumulate(bad, axis=1)
 
 
-def _tuples(
-    p: QuadrotorParams, sim: SimSettings, seqs, idx, labels, oks, ms
-) -> tuple[Labelled, dict[str, float]]:
-    s = np.concatenate(seqs) if seqs else np.empty((0, NX))
-    u = np.concatenate(labels) if labels else np.empty((0, NU))
-    ok = np.concatenate(oks) if oks else np.empty(0, dtype=bool)
-    ep = np.concatenate([np.full(len(q), e) for q, (e, _) in zip(seqs, idx)]) if seqs else ok
-    kk = np.concatenate([k for _, k in idx]) if seqs else ok
-    sp = plant_step(s, u, p, sim.substeps)[0] if len(s) else s
-    stats = {
-        "expert_queries": float(len(s)),
-        "failed_solves": float((~ok).sum()),
-        "solve_ms_median": float(np.median(np.concatenate(ms))) if seqs else 0.0,
-        "solve_s_total": float(np.concatenate(ms).sum() / 1e3) if seqs else 0.0,
-    }
-    keep = ok  # a failed solve is no label
-    return (
-        Labelled(s[keep], u[keep], sp[keep], ep[keep].astype(int), kk[keep].astype(int), stats),
-        stats,
-    )
-
-
 def label_rollouts(
     states: np.ndarray,
     p: QuadrotorParams,
@@ -248,10 +227,24 @@ def label_rollouts(
         seqs.append(states[e, ks])
         idx.append((e, ks))
         left -= len(ks)
-    labels, oks, ms = label_states(p, mpc, seqs, n_jobs, desc) if seqs else ([], [], [])
-    out, stats = _tuples(p, sim, seqs, idx, labels, oks, ms)
-    stats["wall_s"] = time.perf_counter() - t0
-    return out
+    if not seqs:
+        z = np.empty(0, dtype=int)
+        stats = {"expert_queries": 0.0, "failed_solves": 0.0, "solve_s_total": 0.0}
+        return Labelled(np.empty((0, NX)), np.empty((0, NU)), np.empty((0, NX)), z, z, stats)
+    labels, oks, ms = label_states(p, mpc, seqs, n_jobs, desc)
+    s, u, ok, ms_all = (np.concatenate(a) for a in (seqs, labels, oks, ms))
+    ep = np.concatenate([np.full(len(ks), e) for e, ks in idx])
+    kk = np.concatenate([ks for _, ks in idx])
+    sp = plant_step(s, u, p, sim.substeps)[0]
+    stats = {
+        "expert_queries": float(len(s)),
+        "failed_solves": float((~ok).sum()),
+        "solve_ms_median": float(np.median(ms_all)),
+        "solve_s_total": float(ms_all.sum() / 1e3),
+        "wall_s": time.perf_counter() - t0,
+    }
+    # a failed solve is no label
+    return Labelled(s[ok], u[ok], sp[ok], ep[ok].astype(int), kk[ok].astype(int), stats)
 
 
 def perturbed_expert_data(
@@ -381,8 +374,6 @@ def aggregate(
                 scenarios, ds.starts_per_round, ds.seed, r, sim.steps, p.dt_c, hull
             )
             roll = simulate(policy, s0, p, sim, real)
-            from pimpcs.metrics import safes, successes
-
             lab = label_rollouts(
                 roll.states, p, mpc, sim, ds.stride, budget, n_jobs, f"DAgger round {r} labels"
             )
