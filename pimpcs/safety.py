@@ -30,12 +30,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import binomtest
 
-from pimpcs.dynamics import NU, NX, QuadrotorParams
+from pimpcs.dynamics import NU, NX, QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.lyapunov import V
 from pimpcs.metrics import LandingRegion
+from pimpcs.scenarios import Realization
 from pimpcs.schema import setting, validate
-from pimpcs.simulate import Policy, plant_step
+from pimpcs.simulate import Policy, plant_step, simulate
 
 
 @dataclass(frozen=True)
@@ -153,11 +154,11 @@ class SafetyFilter:
         return float(fb.sum() / n) if n else 0.0
 
 
-def filter_latency(filt: SafetyFilter, s0: np.ndarray, real, sim) -> dict[str, float]:  # noqa: ANN001
+def filter_latency(
+    filt: SafetyFilter, s0: np.ndarray, real: Realization, sim: SimSettings
+) -> dict[str, float]:
     """Per-step wall time of the filtered controller on single episodes (B = 1, as deployed):
     mean and p99 over every step of ``len(s0)`` episodes."""
-    from pimpcs.simulate import simulate
-
     lat: list[float] = []
 
     class Timed:
