@@ -162,13 +162,10 @@ def benchmark_filtered(
     filt.reset()
     p = filt.p
     res, rolls = benchmark_policy(filt, cases, p, mpc, sim, refs, filt.P, delta)
-    fb, chk = np.array(filt.fallbacks), np.array(filt.checks)  # (T, all episodes)
     i = 0
-    for c in cases:
-        j = i + len(c.s0)
-        n = int((fb[:, i:j] | chk[:, i:j]).sum())
-        res[c.name]["fallback_rate"] = float(fb[:, i:j].sum() / n) if n else 0.0
-        i = j
+    for c in cases:  # the episodes of each case are consecutive rows of the one batch
+        res[c.name]["fallback_rate"] = filt.fallback_rate(slice(i, i + len(c.s0)))
+        i += len(c.s0)
     for c in cases:
         k = min(filt.st.timing_episodes, len(c.s0))
         if k:

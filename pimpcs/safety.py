@@ -147,10 +147,10 @@ class SafetyFilter:
         self.active = None
         return u
 
-    def fallback_rate(self) -> float:
-        """Fraction of the active steps at which the MPC acted."""
-        fb = np.array(self.fallbacks)
-        n = sum(int((c | f).sum()) for c, f in zip(self.checks, self.fallbacks))
+    def fallback_rate(self, rows: slice = slice(None)) -> float:
+        """Fraction of the active steps (of episodes ``rows``) at which the MPC acted."""
+        fb, chk = np.array(self.fallbacks)[:, rows], np.array(self.checks)[:, rows]
+        n = int((fb | chk).sum())
         return float(fb.sum() / n) if n else 0.0
 
 
