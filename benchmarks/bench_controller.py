@@ -28,7 +28,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from pimpcs.deploy import (
+from pimpcs.deploy.export import (
     c_loop_latency,
     compile_c,
     export_c,
@@ -36,10 +36,10 @@ from pimpcs.deploy import (
     load_c_controller,
     numpy_forward,
 )
-from pimpcs.dynamics import QuadrotorParams, SimSettings
 from pimpcs.expert import NMPC
-from pimpcs.model import MLP, ModelSettings, export_torchscript
-from pimpcs.simulate import simulate
+from pimpcs.learn.model import MLP, ModelSettings, export_torchscript
+from pimpcs.simulation.simulate import SimSettings, simulate
+from pimpcs.systems.planar_quadrotor import QuadrotorParams
 
 
 def states(n: int, seed: int = 0) -> np.ndarray:

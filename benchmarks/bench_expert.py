@@ -16,12 +16,13 @@ import time
 
 import numpy as np
 
-from pimpcs.cache import ArtifactCache
-from pimpcs.data import Dataset, InitialStateSet, expert_rollouts, generate_rollouts
-from pimpcs.dynamics import QuadrotorParams, SimSettings
 from pimpcs.expert import MPCSettings
+from pimpcs.expert.data import Dataset, InitialStateSet, expert_rollouts, generate_rollouts
 from pimpcs.expert.mpc import SOLVERS
-from pimpcs.metrics import first_entry_time, safes, successes
+from pimpcs.simulation.metrics import first_entry_time, safes, successes
+from pimpcs.simulation.simulate import SimSettings
+from pimpcs.systems.planar_quadrotor import QuadrotorParams
+from pimpcs.util.cache import ArtifactCache
 
 
 def main() -> None:
@@ -58,12 +59,12 @@ def main() -> None:
         d = Dataset.from_rollouts(r2)
         warm = time.perf_counter() - t0
         assert hit and np.array_equal(r.states, r2.states)
-    ok = successes(r.states)
-    t_land = first_entry_time(r.states, p.dt_c)
+    ok = successes(r.states, p)
+    t_land = first_entry_time(r.states, p.dt_c, p)
     print(f"== full dataset: {len(grid)} trajectories x {sim.steps} = {len(d)} tuples")
     print(f"generation with {a.n_jobs} workers (cold cache): {cold:.1f} s")
     print(f"load from cache:                    {warm:.2f} s")
-    print(f"expert landings: {int(ok.sum())}/{len(grid)}; safe: {int(safes(r.states).sum())}")
+    print(f"expert landings: {int(ok.sum())}/{len(grid)}; safe: {int(safes(r.states, p).sum())}")
     print(f"first entry into the landing region: {np.nanmin(t_land):.2f}-{np.nanmax(t_land):.2f} s")
     print(
         f"minimum y in D: {d.s_plus[:, 1].min():.4f} m; final y: "

@@ -1,7 +1,6 @@
 # pimpcs main config: data -> P -> train -> evaluate, tracked in MLflow.
 # Default controller: the paper's No. 7 (L1, L2, L3~ with the auxiliary set).
 defaults:
-  - dynamics: planar_quadrotor
   - expert: nmpc
   - dataset: grid
   - data: plain          # how D grows: plain | dagger | dart (conf/data)
@@ -15,6 +14,9 @@ defaults:
   - scenario: [nominal, ood, wind, gust, mismatch, noise, rotor_fault, lag, delay, low_fast]
   - safety: none         # none | filter: runtime safety filter with MPC fallback (conf/safety)
   - tracking: mlflow
+  # the plant (conf/dynamics); last, so that a system's file can select its own scenario suite
+  # and data grid (overrides of the groups above)
+  - dynamics: planar_quadrotor
   - _self_
 
 seed: 0
@@ -30,7 +32,7 @@ cert:
 
 # Closed-loop simulation: 15 s = 300 periods of dt_c, RK4 substeps of the true ODE per period.
 sim:
-  _target_: pimpcs.dynamics.SimSettings
+  _target_: pimpcs.simulation.simulate.SimSettings
   steps: 300
   substeps: 10
 
@@ -43,8 +45,8 @@ weights:
   l4: 100.0
 
 lyapunov:
-  _target_: pimpcs.lyapunov.LyapunovSettings
-  trace: 6.0          # normalisation trace(P) = n: rules out the degenerate P -> 0
+  _target_: pimpcs.learn.lyapunov.LyapunovSettings
+  trace: null         # normalisation trace(P) (null: n, the number of states): rules out P -> 0
   eps: 1.0e-3         # P >= eps I
   decrease: 0.0       # require V(s+) <= (1 - decrease) V(s); 0 = the paper's criterion
   solver: CLARABEL

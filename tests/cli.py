@@ -23,9 +23,14 @@ TINY = [
 
 
 def run_cli(
-    args: list[str], cwd: Path, module: str = "pimpcs", check: bool = False, timeout: int = 600
+    args: list[str],
+    cwd: Path,
+    module: str = "pimpcs",
+    check: bool = False,
+    timeout: int = 600,
+    extra_env: dict[str, str] | None = None,
 ) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
+    env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore", **(extra_env or {}))
     return subprocess.run(
         [sys.executable, "-m", module, *args],
         cwd=cwd,

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from pimpcs.aggregate import DataSettings, label_rollouts, to_dataset, training_draws
-from pimpcs.cache import ArtifactCache
-from pimpcs.data import expert_rollouts
-from pimpcs.dynamics import SimSettings, total_thrust
 from pimpcs.expert import NMPC, MPCSettings
-from pimpcs.scenarios import Scenario, SplitSettings, draw
-from pimpcs.simulate import plant_step_numpy
+from pimpcs.expert.data import expert_rollouts
+from pimpcs.learn.aggregate import DataSettings, label_rollouts, to_dataset, training_draws
+from pimpcs.simulation.scenarios import Scenario, SplitSettings, draw
+from pimpcs.simulation.simulate import SimSettings, plant_step_numpy
+from pimpcs.systems.planar_quadrotor import total_thrust
+from pimpcs.util.cache import ArtifactCache
 
 SIM = SimSettings(steps=30)
 
@@ -58,23 +58,23 @@ def test_added_tuples_get_new_trajectory_indices(params):
     np.testing.assert_array_equal(d.k[d.traj == 8], [0, 3])
 
 
-def test_training_draws_never_meet_the_val_or_test_split():
+def test_training_draws_never_meet_the_val_or_test_split(params):
     sc = Scenario(name="wind", wind=(0.2, 0.0), seed=102)
-    s0, real = training_draws((sc,), 50, seed=0, stream=1, steps=10, dt=0.05, hull_points=None)
+    s0, real = training_draws((sc,), 50, seed=0, stream=1, steps=10, sys=params, hull_points=None)
     assert s0.shape == (50, 6) and len(real) == 50
     for split, seed in (("val", 0), ("val", 1), ("test", 2)):
-        c = draw(sc, split, SplitSettings(50, seed), 10, 0.05)
+        c = draw(sc, split, SplitSettings(50, seed), 10, params)
         assert not (c.s0[:, None, :] == s0[None]).all(-1).any()
     # another round is another draw; the same round the same one
-    s1, _ = training_draws((sc,), 50, 0, 2, 10, 0.05, None)
-    s1b, _ = training_draws((sc,), 50, 0, 2, 10, 0.05, None)
+    s1, _ = training_draws((sc,), 50, 0, 2, 10, params, None)
+    s1b, _ = training_draws((sc,), 50, 0, 2, 10, params, None)
     assert not np.allclose(s0, s1) and np.array_equal(s1, s1b)
     np.testing.assert_array_equal(real.wind[..., 0], 0.2)
 
 
-def test_plant_only_draws_drop_sensor_noise_and_delay():
+def test_plant_only_draws_drop_sensor_noise_and_delay(params):
     sc = Scenario(name="noise", noise_std=(0.1,) * 6, delay=2)
-    _, real = training_draws((sc,), 4, 0, 0, 10, 0.05, None, plant_only=True)
+    _, real = training_draws((sc,), 4, 0, 0, 10, params, None, plant_only=True)
     assert not real.noise.any() and not real.delay.any()
 
 
@@ -97,18 +97,18 @@ def test_dart_labels_are_clean_while_the_executed_action_is_noisy(params, tmp_pa
 
 
 @pytest.mark.parametrize(
-    "bad", [{"rounds": -1}, {"filter": "clip"}, {"scenarios": ()}, {"dart_std": (0.1,)}]
+    "bad", [{"rounds": -1}, {"filter": "clip"}, {"scenarios": ()}, {"dart_std": (0.1,) * 3}]
 )
-def test_bad_data_settings_name_the_key(bad):
+def test_bad_data_settings_name_the_key(params, bad):
     with pytest.raises(ValueError, match="data"):
-        DataSettings(**bad)
+        DataSettings(**bad).for_system(params)  # dart_std: 0, 1 or nu = 2 entries
 
 
 def test_perturbed_expert_data_labels_and_nominal_successors(params, tmp_path):
-    from pimpcs.aggregate import perturbed_expert_data
+    from pimpcs.learn.aggregate import perturbed_expert_data
 
     sim = SimSettings(steps=20)
-    sc = Scenario(name="mismatch", mass_scale=(0.9, 1.1), wind=(0.2, 0.0), seed=3)
+    sc = Scenario(name="mismatch", param_scale={"m": (0.9, 1.1)}, wind=(0.2, 0.0), seed=3)
     ds = DataSettings(scenarios=("mismatch",), expert_starts=2, dart_std=(0.2, 0.2))
     lab = perturbed_expert_data(
         ArtifactCache(tmp_path), params, MPCSettings(), sim, ds, (sc,), None, 1

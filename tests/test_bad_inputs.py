@@ -45,7 +45,7 @@ CASES = [
     ("train.batch_size=0", ["train.batch_size", "0", ">= 1"]),
     ("model.depth=0", ["model.depth", "0", ">= 1"]),
     ("expert.horizon=0", ["expert.horizon", "0", ">= 1"]),
-    ("expert.y_margin=0.6", ["expert.y_margin", "0.6", "< 0.5"]),
+    ("expert.constraint_margin=0.6", ["expert.constraint_margin", "0.6", "< 0.5"]),
     ("dynamics.m=0", ["dynamics.m", "0", "> 0"]),
     ("dynamics.J=-1", ["dynamics.J", "-1", "> 0"]),
     ("aux.n_in=-5", ["aux.n_in", "-5", ">= 0"]),
@@ -55,14 +55,14 @@ CASES = [
     ("lyapunov.eps=2", ["lyapunov.eps", "2", "trace"]),
     ("eval.val.n=0", ["eval.val.n", "0", ">= 1"]),
     ("scenario.lag.lag_tau=-0.1", ["scenario.lag.lag_tau", "-0.1", ">= 0"]),
-    ("scenario.rotor_fault.rotor_loss=1.0", ["scenario.rotor_fault.rotor_loss", "< 1"]),
-    ("scenario.mismatch.mass_scale=[1.2,0.8]", ["scenario.mismatch.mass_scale", "lo <= hi"]),
+    ("scenario.rotor_fault.input_loss=1.0", ["scenario.rotor_fault.input_loss", "< 1"]),
+    ("scenario.mismatch.param_scale.m=[1.2,0.8]", ["scenario.mismatch.param_scale.m", "lo <= hi"]),
     ("eval.val.seed=2", ["eval.val.seed", "eval.test.seed"]),
     # lengths, types, choices
-    ("expert.r=[1.0]", ["expert.r", "list of 2"]),
+    ("expert.r=[1.0]", ["expert.r", "2 entries"]),
     ("dynamics.stab_q=[1,2,3]", ["dynamics.stab_q", "list of 4"]),
-    ("dataset.low=[0,0,0]", ["dataset.low", "list of 6"]),
-    ("scenario.noise.noise_std=[0.1]", ["scenario.noise.noise_std", "list of 6"]),
+    ("dataset.low=[0,0,0]", ["dataset.low", "6 entries"]),
+    ("scenario.noise.noise_std=[0.1]", ["scenario.noise.noise_std", "6 entries"]),
     ("eval.plots=nope", ["eval.plots", "nope", "true or false"]),
     ("model.normalize=maybe", ["model.normalize", "maybe", "true or false"]),
     ("train.dtype=float16", ["train.dtype", "float16", "float32"]),
@@ -81,7 +81,7 @@ CASES = [
 def _main_in_process(args: list[str], cwd, monkeypatch, capsys) -> tuple[int, str]:
     from hydra.core.global_hydra import GlobalHydra
 
-    from pimpcs.app import main
+    from pimpcs.experiments.app import main
 
     monkeypatch.chdir(cwd)
     monkeypatch.setattr(sys, "argv", ["pimpcs", *args])

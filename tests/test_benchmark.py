@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from pimpcs.baselines import LQRPolicy
-from pimpcs.dynamics import QuadrotorParams
+from pimpcs.evaluation.baselines import LQRPolicy
 from pimpcs.expert import MPCSettings
+from pimpcs.systems.planar_quadrotor import QuadrotorParams
 from tests.cli import run_cli
 
 pytestmark = pytest.mark.slow

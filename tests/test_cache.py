@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pimpcs.cache import CORRUPT_DIR, MANIFEST, ArtifactCache, verify_entry, write_manifest
-from pimpcs.data import Dataset, ExpertRollouts
-from pimpcs.lyapunov import LyapunovSettings
-from pimpcs.pipeline import lyapunov_profile
+from pimpcs.experiments.pipeline import lyapunov_profile
+from pimpcs.expert.data import Dataset, ExpertRollouts
+from pimpcs.learn.lyapunov import LyapunovSettings
+from pimpcs.util.cache import CORRUPT_DIR, MANIFEST, ArtifactCache, verify_entry, write_manifest
 
 SETTINGS = {"a": 1}
 
@@ -65,7 +65,7 @@ def _assert_regenerated(
     validate=None,
 ) -> None:
     calls = produce.calls
-    with caplog.at_level(logging.WARNING, logger="pimpcs.cache"):
+    with caplog.at_level(logging.WARNING, logger="pimpcs.util.cache"):
         v, entry2, hit = cache.get_or_create(
             "x", SETTINGS, produce, save_array, load_array, validate
         )
@@ -173,7 +173,7 @@ def test_damaged_P_is_refitted(tmp_path, caplog, damage):
     else:  # symmetric, indefinite, and the manifest agrees: only validate can catch it
         np.save(entry / "P.npy", np.diag([1.0, 1.0, 1.0, 1.0, 1.0, -1.0]))
         write_manifest(entry)
-    with caplog.at_level(logging.WARNING, logger="pimpcs.cache"):
+    with caplog.at_level(logging.WARNING, logger="pimpcs.util.cache"):
         fit2 = lyapunov_profile(spec, cache, d, "toy")
     msg = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(msg) == 1 and str(entry) in msg[0]
@@ -222,7 +222,7 @@ def test_rollouts_round_trip_and_truncated_npz_is_regenerated(tmp_path, caplog):
         assert a.dtype == b.dtype
         np.testing.assert_array_equal(a, b)
     _truncate(entry / "rollouts.npz")
-    with caplog.at_level(logging.WARNING, logger="pimpcs.cache"):
+    with caplog.at_level(logging.WARNING, logger="pimpcs.util.cache"):
         r2, _, hit2 = get()
     assert not hit2 and len(calls) == 2
     np.testing.assert_array_equal(r2.states, r0.states)

@@ -6,8 +6,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from pimpcs.config import build_spec
-from pimpcs.pipeline import TABLE_I, controller_number
+from pimpcs.experiments.config import build_spec
+from pimpcs.experiments.pipeline import TABLE_I, controller_number
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
@@ -66,7 +66,7 @@ def test_experiment_and_sweep_configs_compose():
     assert cfg.hydra.sweeper.params.controller.count("no") == 8
     assert cfg.train.threads == 1
     cfg = _compose(["+sweep=tune"], return_hydra_config=True)
-    assert cfg.hydra.sweeper._target_ == "pimpcs.tune.OptunaSweeper"
+    assert cfg.hydra.sweeper._target_ == "pimpcs.experiments.tune.OptunaSweeper"
     assert "w4" in cfg.hydra.sweeper.search_space
     build_spec(cfg)
 
@@ -77,7 +77,7 @@ def test_every_experiment_composes_and_validates():
 
 
 def test_data_scenarios_come_from_the_scenario_group_and_bad_names_are_named():
-    from pimpcs.config import ConfigError
+    from pimpcs.experiments.config import ConfigError
 
     spec = build_spec(_compose(["data=dagger", "scenario=[nominal]", "data.scenarios=[wind]"]))
     assert [s.name for s in spec.data_scenarios] == ["wind"]
@@ -88,5 +88,5 @@ def test_data_scenarios_come_from_the_scenario_group_and_bad_names_are_named():
 
 def test_paper_regime_expert_has_no_ground_constraint():
     spec = build_spec(_compose(["+experiment=ablation_paper"]))
-    assert spec.foundation.expert.y_nonneg is False
+    assert spec.foundation.expert.state_constraints is False
     assert [s.name for s in spec.eval.scenarios] == ["nominal", "ood"]

@@ -8,16 +8,17 @@ import time
 import numpy as np
 import pytest
 
-from pimpcs.cache import ArtifactCache
-from pimpcs.data import Dataset, InitialStateSet, expert_rollouts, export
-from pimpcs.dynamics import SimSettings
 from pimpcs.expert import MPCSettings
+from pimpcs.expert.data import Dataset, InitialStateSet, expert_rollouts, export
+from pimpcs.simulation.simulate import SimSettings, simulate
+from pimpcs.systems.planar_quadrotor import QuadrotorParams
+from pimpcs.util.cache import ArtifactCache
 
 SIM = SimSettings(steps=40)
 
 
 def _s0():
-    return InitialStateSet(kind="random", n=2, seed=3).states()
+    return InitialStateSet(kind="random", n=2, seed=3).for_system(QuadrotorParams()).states()
 
 
 def test_cache_returns_identical_arrays(params, tmp_path):
@@ -55,13 +56,69 @@ def test_npz_and_system_json_round_trip(params, tmp_path):
     sysd = json.loads(sj.read_text())
     assert np.allclose(sysd["K"], params.K) and sysd["dt_c"] == params.dt_c
     assert np.isclose(sysd["u_e"][0], params.m * params.g / 2)
-    assert {"m", "L", "J", "g", "u_min", "u_max"} <= sysd.keys()
+    assert {"m", "L", "J", "g", "u_min"} <= sysd["params"].keys()
+    assert sysd["params"]["m"] == params.m and sysd["params"]["u_min"] == params.u_min
+    assert sysd["u_lower"] == [params.u_min] * 2 and sysd["u_upper"] == [params.u_max] * 2
+    assert sysd["state"] == ["x", "y", "theta", "xdot", "ydot", "thetadot"]
+    assert sysd["nx"] == 6 and sysd["nu"] == 2
+
+
+def test_closed_loop_re_simulates_from_system_json_alone(params, tmp_path):
+    """A user with only system.json (no pimpcs) reproduces the simulator: deserialize the
+    vector field, apply the documented control law, hold it for dt_c with RK4 substeps."""
+    import casadi as ca
+
+    params.write_system_json(tmp_path / "system.json")
+    sysd = json.loads((tmp_path / "system.json").read_text())
+    F = ca.Function.deserialize(sysd["f_casadi"])
+    nx, nu, nw, dt = sysd["nx"], sysd["nu"], len(sysd["disturbance"]), sysd["dt_c"]
+    u_e, K = np.array(sysd["u_e"]), np.array(sysd["K"])
+    inf = float("inf")
+    lo = np.array([-inf if v is None else v for v in sysd["u_lower"]])
+    hi = np.array([inf if v is None else v for v in sysd["u_upper"]])
+
+    sim = SimSettings(steps=40, substeps=10)
+    T = sim.steps
+    k = np.arange(T)[:, None]
+    u_c = np.stack([0.4 * np.sin(0.3 * k + [0.0, 1.0]), -0.3 * np.cos(0.2 * k + [0.5, 0.0])])
+    u_c[0, 5:8] = [-4.0, 3.0]  # saturates one rotor at u_min while the other pushes
+    u_c[1, 20:22] = [9.0, 9.0]  # both at u_max
+    s0 = np.array([[1.0, 4.0, 0.1, 0.0, -0.5, 0.0], [-2.0, 6.0, -0.05, 0.3, 0.0, 0.2]])
+
+    step = iter(range(T))
+
+    def policy(s):
+        return u_c[:, next(step)]
+
+    ref = simulate(policy, s0, params, sim)
+
+    def f(s, u):
+        return np.array(F(s, u, np.zeros(nw))).reshape(nx)
+
+    h = dt / sim.substeps
+    for b in range(len(s0)):
+        s = s0[b].copy()
+        states, applied = [s.copy()], []
+        for t in range(T):
+            u = np.clip(u_e + K @ s + u_c[b, t], lo, hi)
+            for _ in range(sim.substeps):
+                k1 = f(s, u)
+                k2 = f(s + 0.5 * h * k1, u)
+                k3 = f(s + 0.5 * h * k2, u)
+                k4 = f(s + h * k3, u)
+                s = s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            states.append(s.copy())
+            applied.append(u)
+        np.testing.assert_allclose(np.array(states), ref.states[b], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.array(applied), ref.u[b], rtol=0, atol=1e-9)
+    # the saturations were exercised
+    assert (ref.u[0, 5:8] == params.u_min).any() and (ref.u[1, 20:22] == params.u_max).all()
 
 
 def test_killed_producer_leaves_no_entry(tmp_path):
     code = (
         "import time\n"
-        "from pimpcs.cache import ArtifactCache\n"
+        "from pimpcs.util.cache import ArtifactCache\n"
         "def produce():\n"
         "    time.sleep(30)\n"
         "ArtifactCache(%r).get_or_create('x', {'a': 1}, produce, None, None)\n" % str(tmp_path)

@@ -18,7 +18,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from pimpcs.deploy import (
+from pimpcs.deploy.export import (
     c_loop_latency,
     compile_c,
     export_all,
@@ -27,7 +27,7 @@ from pimpcs.deploy import (
     load_c_controller,
     numpy_forward,
 )
-from pimpcs.model import MLP, ModelSettings, export_torchscript
+from pimpcs.learn.model import MLP, ModelSettings, export_torchscript
 
 N_STATES = 1000
 STRICT = ("-Wall", "-Wextra", "-pedantic", "-Werror")

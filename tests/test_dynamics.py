@@ -2,8 +2,8 @@ import casadi as ca
 import numpy as np
 import torch
 
-from pimpcs.dynamics import NU, NX, QuadrotorParams, SimSettings, euler_step, f, total_thrust
-from pimpcs.simulate import simulate, zero_policy
+from pimpcs.simulation.simulate import SimSettings, simulate, zero_policy
+from pimpcs.systems.planar_quadrotor import NU, NX, QuadrotorParams, euler_step, f, total_thrust
 
 
 def _random(rng, n=50):
@@ -56,7 +56,7 @@ def test_stabilizer_gain_structure(params):
 
 def test_stabilizer_alone_recovers_from_tilt(params):
     s0 = np.array([[0.0, 5.0, 0.2, 0.0, 0.0, 0.0], [0.0, 5.0, -0.3, 0.5, -0.5, 0.5]])
-    r = simulate(zero_policy, s0, params, SimSettings(steps=200))
+    r = simulate(zero_policy(2), s0, params, SimSettings(steps=200))
     final = r.states[:, -1]
     assert np.abs(final[:, 2:]).max() < 1e-3  # level and at rest: hover again
     assert np.all(r.states[:, :, 1] > 3.0)  # it holds altitude, it does not fall
@@ -70,7 +70,7 @@ def test_invalid_params_rejected():
 
 
 def test_compiled_plant_step_matches_numpy(params, rng):
-    from pimpcs.simulate import plant_step, plant_step_numpy
+    from pimpcs.simulation.simulate import plant_step, plant_step_numpy
 
     s, u = _random(rng, 30)
     u = u - 3.0  # some totals saturate at u_min: the clip must agree too

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from pimpcs.data import InitialStateSet, generate_rollouts
-from pimpcs.dynamics import SimSettings
 from pimpcs.expert import NMPC, MPCSettings
-from pimpcs.metrics import safes, successes
+from pimpcs.expert.data import InitialStateSet, generate_rollouts
+from pimpcs.simulation.metrics import safes, successes
+from pimpcs.simulation.simulate import SimSettings
 
 CORNERS_AND_CENTRE = np.array([[-2.5, 3.5], [-2.5, 6.5], [2.5, 3.5], [2.5, 6.5], [0.0, 5.0]])
 
@@ -17,8 +17,8 @@ def _starts(xy):
 
 def test_mpc_lands_from_corners_and_centre(params):
     r = generate_rollouts(params, MPCSettings(), SimSettings(), _starts(CORNERS_AND_CENTRE), 2)
-    assert successes(r.states).all(), r.states[:, -1, :2]
-    assert safes(r.states).all()
+    assert successes(r.states, params).all(), r.states[:, -1, :2]
+    assert safes(r.states, params).all()
     assert r.solve_ok.all()
     assert np.all(r.iterations >= 1)
     assert np.all(r.solve_ms > 0)
@@ -51,8 +51,8 @@ def test_bad_solver_name_lists_choices():
         MPCSettings(solver="snopt")
 
 
-def test_grid_is_papers():
-    s0 = InitialStateSet().states()
+def test_grid_is_papers(params):
+    s0 = InitialStateSet().for_system(params).states()
     assert s0.shape == (273, 6)
     assert np.isclose(s0[:, 0].min(), -2.5) and np.isclose(s0[:, 1].max(), 6.5)
     np.testing.assert_array_equal(s0[:, 2:], 0)

@@ -3,11 +3,14 @@
 import numpy as np
 import pytest
 
-from pimpcs.cache import ArtifactCache
-from pimpcs.data import ExpertRollouts, expert_rollouts
-from pimpcs.dynamics import SimSettings
 from pimpcs.expert import MPCSettings
-from pimpcs.feasibility import filter_dataset, infeasible_successors
+from pimpcs.expert.data import ExpertRollouts, expert_rollouts
+from pimpcs.expert.feasibility import filter_dataset, infeasible_successors
+from pimpcs.simulation.simulate import SimSettings
+from pimpcs.systems.planar_quadrotor import PlanarQuadrotor
+from pimpcs.util.cache import ArtifactCache
+
+QUAD = PlanarQuadrotor()
 
 
 def _rollouts(states: np.ndarray) -> ExpertRollouts:
@@ -39,14 +42,14 @@ def _check_indices(r: ExpertRollouts, d, states: np.ndarray) -> None:
 
 def test_none_keeps_and_counts_the_infeasible_successors():
     r = _hand_made()
-    d, rep = filter_dataset(r, "none")
+    d, rep = filter_dataset(r, "none", QUAD)
     assert rep["infeasible_successors"] == 4 and rep["infeasible_trajectories"] == 2
     assert rep["infeasible_left"] == 4 and len(d) == 30
 
 
 def test_drop_removes_exactly_the_infeasible_successors():
     r = _hand_made()
-    d, rep = filter_dataset(r, "drop")
+    d, rep = filter_dataset(r, "drop", QUAD)
     assert (d.s_plus[:, 1] >= 0).all() and rep["infeasible_left"] == 0
     removed = {(0, 3), (0, 4), (0, 5), (2, 2)}  # the steps whose successor is below ground
     kept = set(zip(d.traj.tolist(), d.k.tolist()))
@@ -56,7 +59,7 @@ def test_drop_removes_exactly_the_infeasible_successors():
 
 def test_project_keeps_every_trajectory_continuous():
     r = _hand_made()
-    d, rep = filter_dataset(r, "project")
+    d, rep = filter_dataset(r, "project", QUAD)
     assert len(d) == 30 and rep["infeasible_left"] == 0 and (d.s[:, 1] >= 0).all()
     same = d.traj[1:] == d.traj[:-1]
     np.testing.assert_array_equal(d.s[1:][same], d.s_plus[:-1][same])  # continuous
@@ -70,13 +73,13 @@ def test_resolve_continues_with_the_constrained_expert(params, tmp_path):
     """A real aggressive expert without the constraint, then the filter re-solves."""
     cache = ArtifactCache(tmp_path)
     sim = SimSettings(steps=30)
-    paper = MPCSettings(q=(1, 20, 10, 1, 0.5, 0.5), r=(0.5, 0.5), y_nonneg=False)
+    paper = MPCSettings(q=(1, 20, 10, 1, 0.5, 0.5), r=(0.5, 0.5), state_constraints=False)
     s0 = np.array([[0.0, 0.6, 0.0, 0.0, -2.0, 0.0], [0.5, 6.0, 0.0, 0.0, 0.0, 0.0]])
     r, _, _ = expert_rollouts(cache, params, paper, sim, s0, 1)
-    bad = infeasible_successors(r)
+    bad = infeasible_successors(r, params)
     assert bad[0].any() and not bad[1].any()  # the fast low start overshoots below ground
     k0 = int(bad[0].argmax())
-    d, rep = filter_dataset(r, "resolve", cache, params, paper, sim, 1)
+    d, rep = filter_dataset(r, "resolve", params, cache, paper, sim, 1)
     assert rep["infeasible_left"] == 0 and (d.s_plus[:, 1] >= 0).all()
     t0 = d.traj == 0
     # before the first infeasible successor: the original tuples, untouched
@@ -96,4 +99,4 @@ def test_resolve_continues_with_the_constrained_expert(params, tmp_path):
 
 def test_unknown_filter_lists_the_choices():
     with pytest.raises(ValueError, match="none, drop, project, resolve"):
-        filter_dataset(_hand_made(), "clip")
+        filter_dataset(_hand_made(), "clip", QUAD)

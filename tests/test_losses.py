@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from pimpcs.dynamics import NX, QuadrotorParams, euler_step
-from pimpcs.losses import (
+from pimpcs.learn.losses import (
     LossSet,
     control_loss,
     dynamics_loss,
@@ -12,6 +11,7 @@ from pimpcs.losses import (
     lyapunov_loss,
     total_loss,
 )
+from pimpcs.systems.planar_quadrotor import NX, QuadrotorParams, euler_step
 
 P_ID = torch.eye(NX, dtype=torch.float64)
 
@@ -64,12 +64,12 @@ def test_lyapunov_loss_zero_when_decreasing_positive_when_increasing():
     assert lyapunov_loss(s, 2 * s, P_ID).item() == pytest.approx(225.0)
 
 
-def test_feasibility_penalises_negative_height_only():
+def test_feasibility_penalises_negative_height_only(params):
     sp = torch.zeros(3, NX)
     sp[:, 1] = torch.tensor([1.0, 0.0, 2.0])
-    assert feasibility_loss(sp) == 0  # flying and on the ground are fine
+    assert feasibility_loss(sp, params) == 0  # flying and on the ground are fine
     sp[0, 1] = -0.3
-    assert feasibility_loss(sp).item() == pytest.approx(0.09 / 3)
+    assert feasibility_loss(sp, params).item() == pytest.approx(0.09 / 3)
 
 
 def test_aux_terms_use_aux_states_plain_terms_do_not(params):
@@ -109,7 +109,7 @@ def test_torch_euler_matches_numpy(params):
 
 
 def test_euler_prediction_saturates_like_the_plant_with_a_straight_through_gradient(params):
-    from pimpcs.dynamics import euler_step
+    from pimpcs.systems.planar_quadrotor import euler_step
 
     p = params
     s = torch.tensor([[0.0, 5.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pimpcs.lyapunov import LyapunovSettings, V, decrease_rate, features, fit_P
+from pimpcs.learn.lyapunov import LyapunovSettings, V, decrease_rate, features, fit_P
 
 
 def _stable_linear(n_traj=40, T=60, noise=0.0, seed=0):
@@ -56,6 +56,6 @@ def test_normalisation_prevents_degenerate_solution():
 
 def test_bad_settings():
     with pytest.raises(ValueError, match="eps"):
-        LyapunovSettings(eps=2.0)
+        LyapunovSettings(eps=2.0).for_states(6)  # eps vs trace (= n by default) needs n
     with pytest.raises(ValueError, match="solver"):
         LyapunovSettings(solver="NOPE")

@@ -1,9 +1,17 @@
 import numpy as np
 import pytest
 
-from pimpcs.metrics import first_entry_time, landing_metrics, safes, successes, tracking_errors
+from pimpcs.simulation.metrics import (
+    first_entry_time,
+    landing_metrics,
+    safes,
+    successes,
+    tracking_errors,
+)
+from pimpcs.systems.planar_quadrotor import PlanarQuadrotor
 
 DT = 0.05
+SYS = PlanarQuadrotor(dt_c=DT)
 
 
 def _traj(ys, xs=None):
@@ -20,11 +28,11 @@ def test_hand_made_trajectories():
     dips = _traj([2.0, 1.0, 0.4, -0.1, 0.2, 0.1])  # below ground at k=3, then back
     never = _traj([2.0, 1.9, 1.8, 1.7, 1.6, 1.5])
     states = np.stack([lands, dips, never])
-    np.testing.assert_array_equal(successes(states), [True, True, False])
-    np.testing.assert_array_equal(safes(states), [True, False, True])
-    t = first_entry_time(states, DT)
+    np.testing.assert_array_equal(successes(states, SYS), [True, True, False])
+    np.testing.assert_array_equal(safes(states, SYS), [True, False, True])
+    t = first_entry_time(states, DT, SYS)
     assert t[0] == pytest.approx(0.10) and t[1] == pytest.approx(0.10) and np.isnan(t[2])
-    m = landing_metrics(states, DT)
+    m = landing_metrics(states, DT, SYS)
     assert m["success_rate"] == pytest.approx(2 / 3)
     assert m["safe_rate"] == pytest.approx(2 / 3)
     assert m["landing_time"] == pytest.approx(0.10)
@@ -34,8 +42,8 @@ def test_leaving_the_region_is_not_a_success():
     bounce = _traj([1.0, 0.3, 0.2, 0.8, 0.9, 1.0])
     drift = _traj([0.3] * 6, xs=[0, 0.2, 0.4, 0.6, 0.7, 0.8])
     states = np.stack([bounce, drift])
-    assert not successes(states).any()
-    assert np.isnan(landing_metrics(states, DT)["landing_time"])
+    assert not successes(states, SYS).any()
+    assert np.isnan(landing_metrics(states, DT, SYS)["landing_time"])
 
 
 def test_tracking_error_over_successful_runs_only():
@@ -43,8 +51,8 @@ def test_tracking_error_over_successful_runs_only():
     sur = ref.copy()
     sur[0, :, 0] += 0.3  # constant 0.3 m offset in x, still lands (|x| <= 0.5)
     sur[1, :, 1] += 5.0  # never lands
-    np.testing.assert_allclose(tracking_errors(sur, ref), [0.3, 5.0])
-    m = landing_metrics(sur, DT, reference=ref)
+    np.testing.assert_allclose(tracking_errors(sur, ref, SYS), [0.3, 5.0])
+    m = landing_metrics(sur, DT, SYS, reference=ref)
     assert m["success_rate"] == 0.5
     assert m["tracking_error"] == pytest.approx(0.3)
 
@@ -53,7 +61,7 @@ def test_tracking_error_over_successful_runs_only():
 
 
 def test_scenario_metrics_on_hand_made_runs():
-    from pimpcs.metrics import episode_cost, scenario_metrics
+    from pimpcs.simulation.metrics import episode_cost, scenario_metrics
 
     dt, T = 0.5, 4
     u_e = np.array([2.0, 2.0])
@@ -70,7 +78,9 @@ def test_scenario_metrics_on_hand_made_runs():
     ref_s[1, :, :] = 0.0
     ref_s[1, :, 1] = 1.0
     ref_u = np.zeros((2, T, 2))
-    m = scenario_metrics(s, u_c, u, dt, u_e, q, r, reference=(ref_s, ref_u))
+    sys = PlanarQuadrotor(m=0.4, g=10.0, dt_c=dt)  # u_e = m g / 2 = 2 N per rotor
+    np.testing.assert_array_equal(sys.u_e, u_e)
+    m = scenario_metrics(s, u_c, u, sys, q, r, reference=(ref_s, ref_u))
     assert m["success_rate"] == 0.5 and m["safe_rate"] == 0.5
     assert m["landing_time"] == 1.0 and m["landing_time_p50"] == 1.0
     assert np.isclose(m["max_violation"], 0.3)
@@ -87,12 +97,12 @@ def test_scenario_metrics_on_hand_made_runs():
 
 
 def test_v_nondecrease_counts_steps():
-    from pimpcs.metrics import scenario_metrics
+    from pimpcs.simulation.metrics import scenario_metrics
 
     s = np.zeros((1, 5, 6))
     s[0, :, 0] = [4, 3, 3, 1, 2]  # V = x^2 with P = e1 e1': down, equal, down, up
     P = np.zeros((6, 6))
     P[0, 0] = 1
     z = np.zeros((1, 4, 2))
-    m = scenario_metrics(s, z, z, 0.1, np.zeros(2), (1,) * 6, (1, 1), P=P)
+    m = scenario_metrics(s, z, z, PlanarQuadrotor(dt_c=0.1), (1,) * 6, (1, 1), P=P)
     assert m["v_nondecrease"] == 0.5

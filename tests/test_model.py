@@ -2,14 +2,14 @@ import numpy as np
 import pytest
 import torch
 
-from pimpcs.data import Dataset
-from pimpcs.losses import LossSet
-from pimpcs.model import MLP, ModelSettings, export_torchscript, n_parameters
-from pimpcs.train import TrainingDiverged, TrainSettings, train
+from pimpcs.expert.data import Dataset
+from pimpcs.learn.losses import LossSet
+from pimpcs.learn.model import MLP, ModelSettings, export_torchscript, n_parameters
+from pimpcs.learn.train import TrainingDiverged, TrainSettings, train
 
 
 def test_paper_architecture_has_312_parameters():
-    m = MLP(ModelSettings())
+    m = MLP(ModelSettings(), 6, 2)
     assert n_parameters(m) == 312
     linears = [x for x in m.net if isinstance(x, torch.nn.Linear)]
     assert [lin.out_features for lin in linears] == [10, 10, 10, 2]
@@ -17,7 +17,7 @@ def test_paper_architecture_has_312_parameters():
 
 
 def test_configurable_architecture():
-    m = MLP(ModelSettings(hidden=16, depth=2, activation="tanh"))
+    m = MLP(ModelSettings(hidden=16, depth=2, activation="tanh"), 6, 2)
     assert n_parameters(m) == 6 * 16 + 16 + 16 * 16 + 16 + 16 * 2 + 2
     with pytest.raises(ValueError, match="sigmoid"):
         ModelSettings(activation="gelu6")
@@ -26,7 +26,7 @@ def test_configurable_architecture():
 def test_normalisation_maps_raw_units(rng):
     s = rng.normal(size=(500, 6)) * 3 + 1
     u = rng.normal(size=(500, 2)) @ np.array([[1.0, 0.9], [0.0, 0.2]]) + 0.5
-    m = MLP(ModelSettings()).double()
+    m = MLP(ModelSettings(), 6, 2).double()
     m.set_normalization(s, u)
     scale = m.u_scale.numpy()
     np.testing.assert_allclose(scale @ scale.T, np.cov(u.T), rtol=1e-8)  # whitening of u

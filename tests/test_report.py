@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from pimpcs.report import _fmt, scenario_tables, summarise, verdicts
+from pimpcs.experiments.report import _fmt, scenario_tables, summarise, verdicts
 
 
 def _runs(rows):

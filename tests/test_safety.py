@@ -6,21 +6,21 @@ import numpy as np
 import pytest
 from scipy.stats import beta, binomtest
 
-from pimpcs.cache import ArtifactCache
-from pimpcs.data import expert_rollouts
-from pimpcs.dynamics import NU, SimSettings
-from pimpcs.expert import NMPC, MPCSettings
-from pimpcs.lyapunov import V
-from pimpcs.metrics import safes, successes
-from pimpcs.safety import (
+from pimpcs.evaluation.safety import (
     SafetyFilter,
     SafetySettings,
     certificate,
     episodes_needed,
     lower_bound,
 )
-from pimpcs.scenarios import Realization, Scenario, draw_starts
-from pimpcs.simulate import plant_step_numpy, simulate
+from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.expert.data import expert_rollouts
+from pimpcs.learn.lyapunov import V
+from pimpcs.simulation.metrics import safes, successes
+from pimpcs.simulation.scenarios import Realization, Scenario, draw_starts
+from pimpcs.simulation.simulate import SimSettings, plant_step_numpy, simulate
+from pimpcs.systems.planar_quadrotor import NU
+from pimpcs.util.cache import ArtifactCache
 
 P = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
 
@@ -63,16 +63,16 @@ class Biased:
         return np.hstack([u, u])
 
 
-def _episodes(n=3, steps=40):
+def _episodes(sys, n=3, steps=40):
     sc = Scenario(low=(-1, 0.6, 0, 0, -1.5, 0), high=(1, 1.2, 0, 0, -0.5, 0))
-    return draw_starts(sc, n, [5, 6], steps, 0.05)
+    return draw_starts(sc, n, [5, 6], steps, sys)
 
 
 def test_fallback_exactly_where_the_check_fails_and_never_a_rejected_step(params):
     sim = SimSettings(steps=40)
     st = SafetySettings(kind="filter", horizon=5)
     mpc = MPCSettings()
-    s0, real = _episodes()
+    s0, real = _episodes(params)
     inner = Biased(params, -0.8)
     filt = SafetyFilter(inner, params, mpc, P, st)
     seen = []
@@ -97,7 +97,7 @@ def test_fallback_exactly_where_the_check_fails_and_never_a_rejected_step(params
         assert (np.abs(u[fb] - prop[fb]).max(1, initial=0) > 1e-9).all()  # a rejected: never
         for i in np.flatnonzero(ok):  # independent recheck of what was let through
             uu = params.u_e + params.K @ y[i] + prop[i]
-            tol = st.thrust_tol * (params.u_max - params.u_min)
+            tol = st.input_tol * (params.u_max - params.u_min)
             assert (uu >= params.u_min - tol).all() and (uu <= params.u_max + tol).all()
             s1, _ = plant_step_numpy(y[i][None], prop[i][None], params, st.substeps)
             assert s1[0, 1] >= 0
@@ -112,7 +112,7 @@ def test_always_failing_controller_falls_back_always_and_gets_the_mpcs_rates(par
     sim = SimSettings(steps=60)
     mpc = MPCSettings()
     s0 = np.array([[1.0, 3.0, 0, 0, 0, 0], [-0.5, 2.0, 0, 0, 0, 0]])
-    real = Realization.nominal(2, sim.steps)
+    real = Realization.nominal(2, sim.steps, params)
 
     def wild(s):
         return np.full((len(s), NU), 50.0)  # far past the thrust limits: every check fails
@@ -122,8 +122,8 @@ def test_always_failing_controller_falls_back_always_and_gets_the_mpcs_rates(par
     assert filt.fallback_rate() == 1.0
     ref, _, _ = expert_rollouts(ArtifactCache(tmp_path), params, mpc, sim, s0, 1, real=real)
     np.testing.assert_allclose(r.states, ref.states, atol=1e-6)
-    np.testing.assert_array_equal(successes(r.states), successes(ref.states))
-    np.testing.assert_array_equal(safes(r.states), safes(ref.states))
+    np.testing.assert_array_equal(successes(r.states, params), successes(ref.states, params))
+    np.testing.assert_array_equal(safes(r.states, params), safes(ref.states, params))
 
 
 def test_bad_safety_settings_name_the_key():

@@ -7,8 +7,7 @@ import pytest
 from scipy.optimize import linprog
 from scipy.spatial import Delaunay
 
-from pimpcs.dynamics import SimSettings
-from pimpcs.scenarios import (
+from pimpcs.simulation.scenarios import (
     Realization,
     Scenario,
     SplitSettings,
@@ -17,7 +16,7 @@ from pimpcs.scenarios import (
     outside_hull,
     realize,
 )
-from pimpcs.simulate import simulate
+from pimpcs.simulation.simulate import SimSettings, simulate
 
 
 def _hold_hover(p):
@@ -26,7 +25,7 @@ def _hold_hover(p):
 
 
 def _one(sc: Scenario, p, steps: int, n: int = 1, seed: int = 0) -> Realization:
-    return realize(sc, n, steps, p.dt_c, np.random.default_rng(seed))
+    return realize(sc, n, steps, p.dt_c, np.random.default_rng(seed), p)
 
 
 def test_constant_wind_pushes_a_hovering_drone_downwind_by_f_over_2m_t2(params):
@@ -38,7 +37,7 @@ def test_constant_wind_pushes_a_hovering_drone_downwind_by_f_over_2m_t2(params):
     np.testing.assert_allclose(r.states[0, :, 0], F / (2 * p.m) * t**2, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(r.states[0, :, 1], 5.0, atol=1e-9)  # hover thrust holds height
     # the nominal plant with the same open loop does not move
-    r0 = simulate(_hold_hover(p), s0, p, SimSettings(steps=T), Realization.nominal(1, T))
+    r0 = simulate(_hold_hover(p), s0, p, SimSettings(steps=T), Realization.nominal(1, T, p))
     np.testing.assert_allclose(r0.states[0, :, :2], [[0.0, 5.0]] * (T + 1), atol=1e-12)
 
 
@@ -46,7 +45,7 @@ def test_constant_wind_pushes_a_hovering_drone_downwind_by_f_over_2m_t2(params):
 def test_mass_mismatch_changes_the_hover_thrust_needed(params, scale):
     # nominal hover thrust on a plant of mass scale*m: ydd = g/scale - g, constant
     p, T = params, 30
-    sc = Scenario(name="m", mass_scale=(scale, scale))
+    sc = Scenario(name="m", param_scale={"m": (scale, scale)})
     r = simulate(_hold_hover(p), [[0, 5.0, 0, 0, 0, 0]], p, SimSettings(steps=T), _one(sc, p, T))
     a = p.g / scale - p.g
     np.testing.assert_allclose(r.states[0, :, 1], 5.0 + 0.5 * a * r.t**2, rtol=1e-9)
@@ -61,7 +60,7 @@ def test_mass_mismatch_changes_the_hover_thrust_needed(params, scale):
 
 def test_inertia_and_arm_mismatch_scale_the_angular_acceleration(params):
     p, T, d = params, 4, 0.05  # a small differential thrust dN on top of hover
-    sc = Scenario(name="m", inertia_scale=(1.25, 1.25), arm_scale=(0.8, 0.8))
+    sc = Scenario(name="m", param_scale={"J": (1.25, 1.25), "L": (0.8, 0.8)})
 
     def diff(y):
         return np.array([[d, -d]]) - y @ p.K.T
@@ -105,7 +104,7 @@ def test_one_period_delay_shows_the_previous_state(params):
 
 def test_first_order_lag_and_rotor_loss_shape_the_applied_thrust(params):
     p, T, tau, loss = params, 4, 0.1, 0.2  # short: the imbalance flips it after ~5 periods
-    sc = Scenario(name="a", lag_tau=tau, rotor_loss=loss)
+    sc = Scenario(name="a", lag_tau=tau, input_loss=loss)
     real = _one(sc, p, T, n=4, seed=3)
     step = np.array([1.0, 0.5])
 
@@ -124,9 +123,9 @@ def test_first_order_lag_and_rotor_loss_shape_the_applied_thrust(params):
     assert set(np.argmin(real.eff, 1)) <= {0, 1}
 
 
-def test_gust_has_its_std_and_correlation_time():
+def test_gust_has_its_std_and_correlation_time(params):
     sc = Scenario(name="g", wind=(0.2, 0.0), gust_std=0.4, gust_tau=0.5)
-    real = realize(sc, 400, 300, 0.05, np.random.default_rng(1))
+    real = realize(sc, 400, 300, 0.05, np.random.default_rng(1), params)
     g = real.wind - np.array([0.2, 0.0])
     assert abs(g.std() - 0.4) < 0.02
     rho = np.mean(g[:, 1:] * g[:, :-1]) / g.var()
@@ -142,7 +141,7 @@ def test_perturbed_plant_equals_the_nominal_one_without_perturbation(params):
         return np.column_stack([-0.2 * (y[:, 1] - 4) + 0.05 * y[:, 0]] * 2) * [1, 0.9]
 
     a = simulate(pol, s0, p, SimSettings(steps=T))
-    b = simulate(pol, s0, p, SimSettings(steps=T), Realization.nominal(5, T))
+    b = simulate(pol, s0, p, SimSettings(steps=T), Realization.nominal(5, T, p))
     np.testing.assert_allclose(a.states, b.states, atol=1e-9)
 
 
@@ -171,11 +170,11 @@ def test_hull_of_the_6d_cube():
     assert outside_hull(simplex, q).all() and not outside_hull(simplex, q / 2).any()
 
 
-def test_ood_starts_lie_outside_the_hull_by_a_direct_lp():
+def test_ood_starts_lie_outside_the_hull_by_a_direct_lp(params):
     rng = np.random.default_rng(2)
     pts = rng.uniform(-1, 1, (500, 6))
     sc = Scenario(name="ood", low=(-1.5,) * 6, high=(1.5,) * 6, outside_hull=True, seed=4)
-    case = draw(sc, "test", SplitSettings(n=20, seed=2), 10, 0.05, pts)
+    case = draw(sc, "test", SplitSettings(n=20, seed=2), 10, params, pts)
     A = np.vstack([pts.T, np.ones(len(pts))])
     for q in case.s0:
         res = linprog(np.zeros(len(pts)), A_eq=A, b_eq=np.append(q, 1), bounds=(0, None))
@@ -185,11 +184,11 @@ def test_ood_starts_lie_outside_the_hull_by_a_direct_lp():
 # ---- splits --------------------------------------------------------------------------------
 
 
-def test_val_and_test_splits_are_disjoint_and_reproducible():
+def test_val_and_test_splits_are_disjoint_and_reproducible(params):
     scs = (Scenario(name="nominal", seed=1), Scenario(name="wind", wind=(0.3, 0), seed=2))
     splits = {"val": SplitSettings(n=30, seed=1), "test": SplitSettings(n=40, seed=2)}
-    a = draw_splits(scs, splits, 20, 0.05)
-    b = draw_splits(scs, splits, 20, 0.05)
+    a = draw_splits(scs, splits, 20, params)
+    b = draw_splits(scs, splits, 20, params)
     for ca, cb in zip(a["test"], b["test"]):
         np.testing.assert_array_equal(ca.s0, cb.s0)
         assert ca.real.digest() == cb.real.digest()
@@ -201,27 +200,27 @@ def test_val_and_test_splits_are_disjoint_and_reproducible():
     assert not np.allclose(a["test"][0].s0, a["test"][1].s0)
 
 
-def test_splits_with_one_seed_are_refused():
+def test_splits_with_one_seed_are_refused(params):
     sc = (Scenario(name="nominal"),)
     with pytest.raises(ValueError, match="share"):
-        draw_splits(sc, {"val": SplitSettings(5, 3), "test": SplitSettings(5, 3)}, 5, 0.05)
+        draw_splits(sc, {"val": SplitSettings(5, 3), "test": SplitSettings(5, 3)}, 5, params)
 
 
 @pytest.mark.parametrize(
     "kw,key",
     [
-        ({"rotor_loss": 1.0}, "rotor_loss"),
+        ({"input_loss": 1.0}, "input_loss"),
         ({"delay": -1}, "delay"),
         ({"gust_tau": 0.0}, "gust_tau"),
-        ({"mass_scale": (1.2, 0.8)}, "mass_scale"),
+        ({"param_scale": {"m": (1.2, 0.8)}}, "param_scale"),
         ({"noise_std": (0.1,) * 5}, "noise_std"),
         ({"low": (0.0,) * 6, "high": (-1.0,) * 6}, "low"),
         ({"wind": (float("nan"), 0.0)}, "wind"),
     ],
 )
-def test_bad_scenario_settings_name_the_key(kw, key):
+def test_bad_scenario_settings_name_the_key(params, kw, key):
     with pytest.raises(ValueError, match=key):
-        Scenario(name="x", **kw)
+        Scenario(name="x", **kw).check(params)  # sizes are checked against the system
 
 
 def test_low_fast_needs_the_ground_constraint(params):
@@ -236,7 +235,7 @@ def test_low_fast_needs_the_ground_constraint(params):
         (Path(__file__).parent.parent / "conf/scenario/low_fast.yaml").read_text()
     )
     sc = Scenario(name="low_fast", **node)
-    case = draw(sc, "test", SplitSettings(n=30, seed=2), 60, p.dt_c)
+    case = draw(sc, "test", SplitSettings(n=30, seed=2), 60, p)
     r = simulate(lambda y: np.zeros((len(y), 2)), case.s0, p, SimSettings(steps=60), case.real)
     assert (r.states[..., 1] < 0).any(1).all()
     a_up = 2 * p.u_max / p.m - p.g  # both rotors at full thrust, level

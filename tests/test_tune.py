@@ -170,8 +170,8 @@ def test_recover_closes_what_any_kill_left(tmp_path, stage):
     ``fail_stale_trials`` fails the trial and its retry callback re-enqueues the parameters."""
     import mlflow
 
-    from pimpcs.tracking import ensure_experiment
-    from pimpcs.tune import OptunaSweeper, _retry_class
+    from pimpcs.experiments.tracking import ensure_experiment
+    from pimpcs.experiments.tune import OptunaSweeper, _retry_class
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     sw = OptunaSweeper(
@@ -225,7 +225,7 @@ def test_recover_closes_what_any_kill_left(tmp_path, stage):
 
 def _first_use(storage: str, barrier) -> None:
     """One of four tuning drivers that open a new study at the same instant."""
-    from pimpcs.tune import OptunaSweeper
+    from pimpcs.experiments.tune import OptunaSweeper
 
     sw = OptunaSweeper(study_name="c", n_trials=4, search_space=SPACE, storage=storage, seeds=[0])
     barrier.wait()

@@ -7,4 +7,4 @@ defaults:
   - _self_
 scenarios: [nominal, wind, mismatch, rotor_fault, lag, low_fast, ood]
 expert_starts: 280
-dart_std: [0.3, 0.3]
+dart_std: [0.3]

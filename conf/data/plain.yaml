@@ -1,8 +1,8 @@
 # The paper's D only: MPC rollouts from the grid of dataset, nothing added.
-_target_: pimpcs.aggregate.DataSettings
+_target_: pimpcs.learn.aggregate.DataSettings
 scenarios: [nominal]
 expert_starts: 0
-dart_std: [0.0, 0.0]
+dart_std: []        # std of the executed-action noise on u_c: one value (every input) or one per input
 rounds: 0
 starts_per_round: 100
 stride: 1

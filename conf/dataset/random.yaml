@@ -1,7 +1,7 @@
-# n uniform initial states in the paper's initial box, seeded.
-_target_: pimpcs.data.InitialStateSet
+# n uniform initial states in the start box (null: the system's), seeded.
+_target_: pimpcs.expert.data.InitialStateSet
 kind: random
-low: [-2.5, 3.5, 0.0, 0.0, 0.0, 0.0]
-high: [2.5, 6.5, 0.0, 0.0, 0.0, 0.0]
+low: null       # null: the system's start box
+high: null
 n: 273
 seed: 0

@@ -1,5 +1,5 @@
 # Planar quadrotor of the paper (SI units). Thrust limits are per rotor, on the total thrust.
-_target_: pimpcs.dynamics.QuadrotorParams
+_target_: pimpcs.systems.planar_quadrotor.PlanarQuadrotor
 m: 0.486         # kg
 L: 0.25          # m, half-length
 J: 0.00383       # kg m^2

@@ -3,9 +3,8 @@
 # `val` (early stopping, the tuning objective) and `test` (every reported number).
 val: {n: 50, seed: 1}
 test: {n: 100, seed: 2}
-# The paper's two plotted test cases (nominal plant).
-test_cases:
-  - [2.0, 6.0, 0.0, 0.0, 0.0, 0.0]
-  - [0.0, 5.0, 0.0, 0.0, 0.0, 0.0]
+# The plotted test cases (nominal plant); null: the system's (the quadrotor's are the paper's
+# two, [2, 6, 0, 0, 0, 0] and [0, 5, 0, 0, 0, 0]).
+test_cases: null
 timing_runs: 3   # closed-loop 15 s runs timed per controller (CPU time)
 plots: true

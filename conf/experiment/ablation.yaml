@@ -15,7 +15,7 @@ hydra:
     verbose: 10     # joblib prints each finished job: progress on the 40 runs
   callbacks:
     mlflow_sweep:
-      _target_: pimpcs.sweep.MLflowSweepCallback
+      _target_: pimpcs.experiments.sweep.MLflowSweepCallback
   sweep:
     dir: multirun/ablation/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}-${hydra.runtime.choices.controller}-seed${seed}

@@ -1,11 +1,11 @@
-# Nonlinear MPC expert (CasADi multiple shooting, one RK4 step per period, ZOH).
+# Nonlinear MPC expert of any system (CasADi multiple shooting, one RK4 step per period, ZOH).
 _target_: pimpcs.expert.MPCSettings
 horizon: 20
-q: [1.0, 1.0, 10.0, 5.0, 5.0, 0.5]   # stage weights on s
-r: [5.0, 5.0]                        # stage weights on u_c
+q: null                              # stage weights on s (null: the system's default_q)
+r: null                              # stage weights on u_c (null: the system's default_r)
 terminal_lqr: true                   # terminal cost = LQR cost-to-go
-y_nonneg: true                       # predicted y >= y_margin
-y_margin: 0.05                       # m, constraint tightening (README: why)
+state_constraints: true              # predicted states in the system's constraint box
+constraint_margin: 0.05              # tightening of every state bound (README: why)
 solver: sqpmethod                    # sqpmethod (qrqp) | fatrop | ipopt
 fallback: ipopt                      # retried on a failed solve; null disables
 max_iter: 50

@@ -7,4 +7,4 @@ defaults:
   - _self_
 q: [1.0, 20.0, 10.0, 1.0, 0.5, 0.5]
 r: [0.5, 0.5]
-y_nonneg: false
+state_constraints: false

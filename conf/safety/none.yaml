@@ -1,3 +1,3 @@
 # The surrogate alone.
-_target_: pimpcs.safety.SafetySettings
+_target_: pimpcs.evaluation.safety.SafetySettings
 kind: none

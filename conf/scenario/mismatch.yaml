@@ -3,7 +3,8 @@
 # controllers (and the MPC) were built for, drawn per episode in the stated ranges.
 low: [-2.5, 3.5, 0.0, 0.0, 0.0, 0.0]
 high: [2.5, 6.5, 0.0, 0.0, 0.0, 0.0]
-mass_scale: [0.95, 1.05]
-inertia_scale: [0.8, 1.2]
-arm_scale: [0.9, 1.1]
+param_scale:        # plant parameter / nominal, per episode
+  m: [0.95, 1.05]
+  J: [0.8, 1.2]
+  L: [0.9, 1.1]
 seed: 104

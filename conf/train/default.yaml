@@ -1,5 +1,5 @@
 # Adam, lr 1e-3, 200 epochs (paper). Deterministic on CPU for a given seed.
-_target_: pimpcs.train.TrainSettings
+_target_: pimpcs.learn.train.TrainSettings
 epochs: 200
 batch_size: 1024  # not given by the paper; 256 lands as well but takes ~4x longer
 lr: 1.0e-3

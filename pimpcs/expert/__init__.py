@@ -1,4 +1,4 @@
-"""The expert: a nonlinear MPC in CasADi that lands the drone."""
+"""The expert: a nonlinear MPC in CasADi for any system, and the data it produces."""
 
 from pimpcs.expert.mpc import NMPC, MPCSettings, SolveStats
 

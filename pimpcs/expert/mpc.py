@@ -1,10 +1,11 @@
-"""Nonlinear MPC for the planar quadrotor (CasADi, multiple shooting, warm-started).
+"""Nonlinear MPC expert for any system (CasADi, multiple shooting, warm-started).
 
-The decision variables are the correction ``u_c`` per stage and the states; the applied thrust
-``u_e + K s_k + u_c,k`` is held over each period (zero-order hold) and constrained to the rotor
-limits. The prediction model is one RK4 step per period of :func:`pimpcs.dynamics.f` (the same
-definition the simulator integrates). The terminal cost is the LQR cost-to-go of the stabilised
-linearisation, so a short horizon still lands.
+The decision variables are the correction ``u_c`` per stage and the states; the applied input
+``u_e + K s_k + u_c,k`` is held over each period (zero-order hold) and constrained to the input
+limits; the predicted states keep the system's state constraints, tightened by a margin. The
+prediction model is one RK4 step per period of the system's ``f`` (the same definition the
+simulator integrates). The terminal cost is the LQR cost-to-go of the stabilised
+linearisation, so a short horizon still reaches the goal.
 
 Variables are ordered ``x0, u0, x1, u1, ..., xN`` and constraints per stage "dynamics, then path"
 with the initial state fixed by variable bounds: the layout fatrop's structure detection needs.
@@ -13,15 +14,15 @@ with the initial state fixed by variable bounds: the layout fatrop's structure d
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from pimpcs.dynamics import NU, NX, QuadrotorParams, rk4, total_thrust
-from pimpcs.schema import setting, validate
+from pimpcs.systems.base import System, check_length, rk4, total_input
+from pimpcs.util.schema import setting, validate
 
 SOLVERS = ("sqpmethod", "fatrop", "ipopt")
 
@@ -31,15 +32,16 @@ class MPCSettings:
     """Horizon, weights, constraints and the NLP solver of the expert."""
 
     horizon: int = setting(20, ge=1)
-    q: tuple[float, ...] = setting((1.0, 1.0, 10.0, 5.0, 5.0, 0.5), ge=0, length=NX)
-    r: tuple[float, ...] = setting((5.0, 5.0), gt=0, length=NU)
+    # stage weights on s and u_c; null: the system's defaults (:meth:`for_system` fills them)
+    q: tuple[float, ...] | None = setting(None, ge=0)
+    r: tuple[float, ...] | None = setting(None, gt=0)
     terminal_lqr: bool = True
-    y_nonneg: bool = True  # state constraint y >= y_margin on predicted states
+    state_constraints: bool = True  # the system's state box on the predicted states
     # Constraint tightening: the plant integrates between the prediction nodes and meets
-    # disturbances the model lacks, so a plan that touches y = 0 exactly dips a few mm below
-    # it in closed loop. Keeping the predicted height y_margin above ground keeps the real one
-    # >= 0 (and the drone settles y_margin above the pad, inside the landing region).
-    y_margin: float = setting(0.05, ge=0, lt=0.5)
+    # disturbances the model lacks, so a plan that touches a bound exactly crosses it by a few
+    # mm in closed loop. Keeping the predictions constraint_margin inside the box keeps the
+    # real states in it (a plant at a bound at its goal settles the margin inside it).
+    constraint_margin: float = setting(0.05, ge=0, lt=0.5)
     solver: str = setting("sqpmethod", choices=SOLVERS)
     # retried when the main solver fails; null disables
     fallback: str | None = setting("ipopt", choices=SOLVERS)
@@ -47,6 +49,14 @@ class MPCSettings:
 
     def __post_init__(self) -> None:
         validate(self, "expert")
+
+    def for_system(self, sys: System) -> MPCSettings:
+        """These settings with null weights set to the system's defaults, sizes checked."""
+        q = self.q if self.q is not None else sys.default_q
+        r = self.r if self.r is not None else sys.default_r
+        check_length("expert.q", q, sys.nx, f"one per state of {sys.name}")
+        check_length("expert.r", r, sys.nu, f"one per input of {sys.name}")
+        return replace(self, q=tuple(q), r=tuple(r))
 
 
 @dataclass
@@ -95,7 +105,7 @@ def _solver_options(name: str, max_iter: int) -> tuple[str, dict[str, Any]]:
 class NMPC:
     """A stateful MPC policy for one trajectory: call :meth:`reset`, then the instance."""
 
-    params: QuadrotorParams
+    params: System
     settings: MPCSettings = field(default_factory=MPCSettings)
 
     def __post_init__(self) -> None:
@@ -113,39 +123,44 @@ class NMPC:
         return scipy.linalg.solve_discrete_are(Acl, Bd, Q, R)
 
     def _build(self) -> None:
-        p, st = self.params, self.settings
+        p, st = self.params, self.settings.for_system(self.params)
+        self.settings = st
         N = st.horizon
-        xs = ca.SX.sym("s", NX)
-        us = ca.SX.sym("uc", NU)
-        u_tot = total_thrust(xs, us, p)
+        nx, nu = p.nx, p.nu
+        xs = ca.SX.sym("s", nx)
+        us = ca.SX.sym("uc", nu)
+        u_tot = total_input(xs, us, p)
         step = ca.Function("step", [xs, us], [rk4(xs, u_tot, p, p.dt_c)])
-        thrust = ca.Function("thrust", [xs, us], [u_tot])
+        u_fun = ca.Function("u", [xs, us], [u_tot])
         Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
         Pf = ca.DM(self.terminal_weight() if st.terminal_lqr else np.diag(st.q))
 
-        X = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
-        U = [ca.SX.sym(f"u{k}", NU) for k in range(N)]
+        X = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
+        U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
         w, g, lbg, ubg = [], [], [], []
         J = 0
         for k in range(N):
             w += [X[k], U[k]]
             J += ca.bilin(Q, X[k], X[k]) + ca.bilin(R, U[k], U[k])
             g.append(X[k + 1] - step(X[k], U[k]))
-            lbg += [0.0] * NX
-            ubg += [0.0] * NX
-            g.append(thrust(X[k], U[k]))
-            lbg += [p.u_min] * NU
-            ubg += [p.u_max] * NU
+            lbg += [0.0] * nx
+            ubg += [0.0] * nx
+            g.append(u_fun(X[k], U[k]))
+            lbg += list(p.u_lower)
+            ubg += list(p.u_upper)
         w.append(X[N])
         J += ca.bilin(Pf, X[N], X[N])
         nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._nw = (NX + NU) * N + NX
+        self._nw = (nx + nu) * N + nx
         lbx = np.full(self._nw, -np.inf)
         ubx = np.full(self._nw, np.inf)
-        if st.y_nonneg:
+        if st.state_constraints:
+            lo, hi = p.state_lower, p.state_upper
             for k in range(1, N + 1):
-                lbx[k * (NX + NU) + 1] = st.y_margin
+                i = k * (nx + nu)
+                lbx[i : i + nx] = np.where(np.isfinite(lo), lo + st.constraint_margin, -np.inf)
+                ubx[i : i + nx] = np.where(np.isfinite(hi), hi - st.constraint_margin, np.inf)
         self._lbx, self._ubx = lbx, ubx
         self._solvers = {}
         for name in {st.solver, st.fallback} - {None}:
@@ -170,20 +185,21 @@ class NMPC:
 
     def _guess(self, s0: np.ndarray) -> np.ndarray:
         """Shift the previous plan one stage (warm start), or hold ``s0`` with ``u_c = 0``."""
-        n = NX + NU
+        nx = self.params.nx
+        n = nx + self.params.nu
         if self._w0 is None:
             w = np.zeros(self._nw)
             for k in range(self.settings.horizon + 1):
-                w[k * n : k * n + NX] = s0
+                w[k * n : k * n + nx] = s0
             return w
         w = np.concatenate([self._w0[n:], self._w0[-n:]])
-        w[-NX:] = self._w0[-NX:]
-        w[:NX] = s0
+        w[-nx:] = self._w0[-nx:]
+        w[:nx] = s0
         return w
 
     def _solve_with(self, name: str, s0: np.ndarray, w0: np.ndarray) -> tuple[Any, SolveStats]:
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
-        lbx[:NX] = ubx[:NX] = s0
+        lbx[: self.params.nx] = ubx[: self.params.nx] = s0
         args: dict[str, Any] = dict(x0=w0, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
         if self._lam_g0 is not None:
             args["lam_g0"], args["lam_x0"] = self._lam_g0, self._lam_x0
@@ -207,7 +223,8 @@ class NMPC:
         A failed solve is retried once with the fallback solver from a cold start; if that
         fails too the returned stats say so (``success=False``) and the caller must flag it.
         """
-        s0 = np.asarray(s0, dtype=float).reshape(NX)
+        nx, nu = self.params.nx, self.params.nu
+        s0 = np.asarray(s0, dtype=float).reshape(nx)
         st = self.settings
         sol, stats = self._solve_with(st.solver, s0, self._guess(s0))
         if not stats.success and st.fallback is not None:
@@ -225,10 +242,10 @@ class NMPC:
             self.reset()
             w = self._guess(s0)
         self.stats.append(stats)
-        return w[NX : NX + NU].copy(), stats
+        return w[nx : nx + nu].copy(), stats
 
     def __call__(self, s: np.ndarray) -> np.ndarray:
-        """Policy interface of :func:`pimpcs.simulate.simulate` (batch of one state)."""
+        """Policy interface of :func:`pimpcs.simulation.simulate.simulate` (batch of one state)."""
         s = np.atleast_2d(s)
         if s.shape[0] != 1:
             raise ValueError("NMPC is a single-trajectory policy; simulate one state at a time")

@@ -1,0 +1,285 @@
+"""Closed-loop evaluation of a surrogate against the MPC (paper's Table I metrics and more).
+
+The surrogate replaces the MPC in the same simulator, all initial states at once. MPC reference
+rollouts come from the artifact cache (keyed by dynamics, expert, simulation and initial
+states), so sweeps compute them once.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pimpcs.evaluation.benchmark import (
+    baselines,
+    benchmark_filtered,
+    benchmark_policy,
+    mpc_rollouts,
+)
+from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
+from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.expert.data import ExpertRollouts, expert_rollouts
+from pimpcs.learn.lyapunov import V
+from pimpcs.simulation.scenarios import Case, Scenario, SplitSettings, draw_splits
+from pimpcs.simulation.simulate import Rollout, SimSettings, simulate
+from pimpcs.systems.base import System
+from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.schema import setting, validate
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """The scenario suite, its two splits, the plotted test cases and the timing runs.
+
+    ``val`` episodes serve early stopping and the tuning objective; ``test`` episodes every
+    reported number. Both are drawn from the same scenarios with different seeds.
+    """
+
+    scenarios: tuple[Scenario, ...] = (Scenario(),)
+    val: SplitSettings = field(default_factory=lambda: SplitSettings(50, 1, "eval.val"))
+    test: SplitSettings = field(default_factory=lambda: SplitSettings(100, 2, "eval.test"))
+    # the plotted starts (nominal plant); null: the system's test_cases
+    test_cases: tuple[tuple[float, ...], ...] | None = None
+    timing_runs: int = setting(3, ge=0)
+    plots: bool = True
+    delta: float = setting(0.05, gt=0, lt=1)  # cert.delta: bounds hold at confidence 1 - delta
+    cert_target: float = setting(0.95, gt=0, lt=1)  # cert.target: bound to size the test for
+
+    def __post_init__(self) -> None:
+        validate(self, "eval")
+        if not self.scenarios:
+            raise ValueError("the scenario list is empty: select at least one, e.g. [nominal]")
+        names = [sc.name for sc in self.scenarios]
+        if len(set(names)) != len(names):
+            raise ValueError(f"scenario names must be unique, got {names}")
+        if self.val.seed == self.test.seed:
+            raise ValueError(
+                f"eval.val.seed and eval.test.seed are both {self.val.seed}: the splits must differ"
+            )
+
+    def for_system(self, sys: System) -> EvalSettings:
+        """Null test cases set to the system's; their sizes checked."""
+        tc = self.test_cases if self.test_cases is not None else sys.test_cases
+        if any(len(c) != sys.nx for c in tc):
+            raise ValueError(
+                f"eval.test_cases={[list(c) for c in tc]} must be {sys.nx}-component states "
+                f"of {sys.name}: {list(sys.state_names)}"
+            )
+        return replace(self, test_cases=tuple(tuple(map(float, c)) for c in tc))
+
+    def draw(self, p: System, sim: SimSettings, hull_points: np.ndarray) -> dict[str, list[Case]]:
+        """Both splits of every scenario (the OOD test against the hull of ``hull_points``)."""
+        splits = {"val": self.val, "test": self.test}
+        return draw_splits(self.scenarios, splits, sim.steps, p, hull_points)
+
+
+class SurrogatePolicy:
+    """Batch policy ``(B, nx) -> (B, nu)`` from a torch model (inference mode, model dtype)."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.model = model.eval()
+        self.dtype = next(model.parameters()).dtype
+
+    def __call__(self, s: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return self.model(torch.as_tensor(s, dtype=self.dtype)).double().numpy()
+
+
+@dataclass
+class EvalResult:
+    metrics: dict[str, float]
+    cases: list[tuple[Rollout, ExpertRollouts]]  # surrogate and MPC rollouts per test case
+    benchmark: dict  # the benchmark JSON of the test split: scenarios and baselines
+
+
+def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
+    """Fraction of closed-loop steps with ``V(s_{k+1}) < V(s_k)``."""
+    v = V(states, P)
+    return float(np.mean(v[:, 1:] < v[:, :-1]))
+
+
+def time_controllers(
+    policy: SurrogatePolicy,
+    p: System,
+    sim: SimSettings,
+    mpc: MPCSettings,
+    s0s: np.ndarray,
+    runs: int,
+) -> dict[str, float]:
+    """Per-step latency and CPU time of whole 15 s closed-loop runs, surrogate vs MPC.
+
+    Both run the same simulator from the same single initial state, one after the other, so
+    the ratio is meaningful on a noisy machine even where absolute numbers are not.
+    """
+    expert = NMPC(p, mpc)
+    lat: dict[str, list[float]] = {"surrogate": [], "mpc": []}
+    cpu: dict[str, list[float]] = {"surrogate": [], "mpc": []}
+
+    def timed(name: str, fn):  # noqa: ANN001, ANN202
+        def call(s: np.ndarray) -> np.ndarray:
+            t0 = time.perf_counter()
+            out = fn(s)
+            lat[name].append(time.perf_counter() - t0)
+            return out
+
+        return call
+
+    for i in range(runs):
+        s0 = s0s[i % len(s0s)][None, :]
+        for name, fn in (("surrogate", policy), ("mpc", expert)):
+            if name == "mpc":
+                expert.reset()
+            c0 = time.process_time()
+            simulate(timed(name, fn), s0, p, sim)
+            cpu[name].append(time.process_time() - c0)
+    if not runs:
+        return {}
+    out = {
+        "surrogate_step_ms": 1e3 * float(np.median(lat["surrogate"])),
+        "mpc_step_ms": 1e3 * float(np.median(lat["mpc"])),
+        "surrogate_run_cpu_s": float(np.mean(cpu["surrogate"])),
+        "mpc_run_cpu_s": float(np.mean(cpu["mpc"])),
+    }
+    out["cpu_time_ratio"] = out["surrogate_run_cpu_s"] / out["mpc_run_cpu_s"]
+    return out
+
+
+def mpc_references(
+    p: System,
+    sim: SimSettings,
+    mpc: MPCSettings,
+    es: EvalSettings,
+    cache: ArtifactCache,
+    cases: list[Case],
+    n_jobs: int = 2,
+    P: np.ndarray | None = None,
+) -> tuple[dict[str, ExpertRollouts], ExpertRollouts | None, dict]:
+    """What an evaluation compares against, from the cache (computed on a miss).
+
+    Returns ``({scenario: MPC rollouts on the test-split cases}, test-case rollouts,
+    baselines)``. The one place that decides which references an evaluation needs, so a sweep
+    can compute them before its jobs start.
+    """
+    refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
+    base = baselines(cache, p, mpc, sim, cases, P, n_jobs, es.delta)
+    tc = None
+    if es.test_cases:
+        tc, _, _ = expert_rollouts(
+            cache, p, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
+        )
+    return refs, tc, base
+
+
+def _mean(per: dict[str, dict[str, float]], metric: str) -> float:
+    return float(np.mean([m[metric] for m in per.values()]))
+
+
+def evaluate(
+    model: torch.nn.Module,
+    P: np.ndarray | None,
+    p: System,
+    sim: SimSettings,
+    mpc: MPCSettings,
+    es: EvalSettings,
+    cache: ArtifactCache,
+    hull_points: np.ndarray,
+    n_jobs: int = 2,
+    safety: SafetySettings | None = None,
+) -> EvalResult:
+    """The surrogate on both splits of the scenario suite, the baselines, plots and timing.
+
+    Metric names: ``<scenario>/<metric>`` (test split), ``val/<scenario>/<metric>`` (validation
+    split), ``all/`` and ``val/`` means over scenarios of the rates; the nominal scenario also
+    under today's plain names and ``ood`` under ``ood_*``, with ``mpc_*`` for the MPC beside.
+    """
+    policy = SurrogatePolicy(model)
+    splits = es.draw(p, sim, hull_points)
+    refs, tc, base = mpc_references(p, sim, mpc, es, cache, splits["test"], n_jobs, P)
+    test, rolls = benchmark_policy(policy, splits["test"], p, mpc, sim, refs, P, es.delta)
+    val, _ = benchmark_policy(policy, splits["val"], p, mpc, sim, None, P, es.delta)
+    metrics: dict[str, float] = {}
+    unfiltered = None
+    if safety is not None and safety.enabled:
+        if P is None:
+            raise ValueError("safety=filter needs the Lyapunov profile P")
+        # the run's controller is the filtered one; the network alone is logged beside it
+        unfiltered = test
+        filt = SafetyFilter(policy, p, mpc, P, safety)
+        test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, es.delta)
+        for name, m in unfiltered.items():
+            metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
+        metrics["all/fallback_rate"] = _mean(test, "fallback_rate")
+    for name, m in test.items():
+        metrics |= {f"{name}/{k}": v for k, v in m.items()}
+    for name, m in val.items():
+        metrics |= {f"val/{name}/{k}": v for k, v in m.items()}
+    for k in ("success_rate", "safe_rate"):
+        metrics[f"all/{k}"] = _mean(test, k)
+        metrics[f"val/{k}"] = _mean(val, k)
+    legacy = ("success_rate", "safe_rate", "landing_time", "tracking_error")
+    for name, prefix in (("nominal", ""), ("ood", "ood_")):
+        if name in test:
+            metrics |= {prefix + k: test[name][k] for k in legacy}
+            metrics |= {f"mpc_{prefix}{k}": base["mpc"][name][k] for k in legacy[:3]}
+    if P is not None and "nominal" in test:
+        i = [c.name for c in splits["test"]].index("nominal")
+        metrics["lyapunov_decrease_rate"] = lyapunov_decrease_rate(rolls[i].states, P)
+        metrics["mpc_lyapunov_decrease_rate"] = lyapunov_decrease_rate(refs["nominal"].states, P)
+    cases = []
+    if tc is not None:
+        roll = simulate(policy, tc.s0, p, sim)
+        cases = [
+            (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), tc)
+            for i in range(len(tc.s0))
+        ]
+    timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
+    metrics |= time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
+    bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
+    if unfiltered is not None:
+        bench["unfiltered"] = unfiltered
+    return EvalResult(metrics=metrics, cases=cases, benchmark=bench)
+
+
+def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, sys: System) -> Path:
+    """The system's plotted states over time and its phase plane (``plot_components``) with
+    the goal box and the state constraints, surrogate vs MPC, for test case ``i``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s, r = sur.states[0], ref.states[i]
+    t = sur.t
+    series = sys.plot_series
+    fig, ax = plt.subplots(1, len(series) + 1, figsize=(4 * (len(series) + 1), 3.6))
+    lo, hi = sys.goal_lower, sys.goal_upper
+    for k, j in enumerate(series):
+        ax[k].plot(t, r[:, j], "k-", label="MPC")
+        ax[k].plot(t, s[:, j], "C1--", label="surrogate")
+        ax[k].set_xlabel("t [s]")
+        ax[k].set_ylabel(sys.state_names[j])
+        if np.isfinite(lo[j]) and np.isfinite(hi[j]):
+            ax[k].axhspan(lo[j], hi[j], color="g", alpha=0.1, label="goal")
+    a, b = sys.plot_components
+    ph = ax[-1]
+    ph.plot(r[:, a], r[:, b], "k-", label="MPC")
+    ph.plot(s[:, a], s[:, b], "C1--", label="surrogate")
+    gx = [np.nan_to_num(v, posinf=1e3, neginf=-1e3) for v in (lo[a], hi[a], lo[b], hi[b])]
+    ph.add_patch(plt.Rectangle((gx[0], gx[2]), gx[1] - gx[0], gx[3] - gx[2], color="g", alpha=0.2))
+    for j, line in ((a, ph.axvline), (b, ph.axhline)):
+        for v in (sys.state_lower[j], sys.state_upper[j]):
+            if np.isfinite(v):
+                line(v, color="brown", lw=1)
+    ph.set_xlabel(sys.state_names[a])
+    ph.set_ylabel(sys.state_names[b])
+    ph.legend(loc="upper right")
+    s0 = ", ".join(f"{v:g}" for v in ref.s0[i])
+    fig.suptitle(f"{sys.name}, test case {i + 1}: s0 = [{s0}]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,218 @@
+"""Safe by construction: a runtime safety filter with MPC fallback, and a statistical certificate.
+
+**Filter** (``safety=filter``). At every step the surrogate proposes ``u_c``; the filter checks it
+with the nominal model, batched over all episodes:
+
+1. input limits: the commanded input ``u_e + K y + u_c`` within the system's limits (up to
+   ``input_tol`` of each input's range where it is finite: the plant clips, but a command far
+   outside is a network that left its data);
+2. state constraints over ``horizon`` periods: the nominal plant under the surrogate in closed
+   loop stays inside the system's constraint box, tightened by ``state_margin`` (every predicted
+   ``g(s) <= -state_margin``);
+3. Lyapunov decrease: ``V(s+) <= (1 - margin) V(s)`` for the one-step nominal successor, outside
+   the goal set ``V(s) <= goal_v`` (default: the largest ``V`` at the corners of the system's
+   goal box at rest, so resting inside the goal needs no decrease).
+
+Where the check fails the MPC acts for that step (warm-started from its own plan of the previous
+step when it acted then, cold otherwise, without the slow ipopt retry: a fallback must be
+quick). Steps of episodes that already crashed are neither checked nor counted.
+
+**Certificate.** From ``n`` independent episodes of a scenario with ``k`` successes, the exact
+(Clopper-Pearson) one-sided lower bound ``p_lcb`` with ``P(p >= p_lcb) >= 1 - delta``:
+``scipy.stats.binomtest(k, n, alternative="greater").proportion_ci(1 - delta, "exact").low``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import binomtest
+
+from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.learn.lyapunov import V
+from pimpcs.simulation.scenarios import Realization
+from pimpcs.simulation.simulate import Policy, SimSettings, plant_step, simulate
+from pimpcs.systems.base import System, total_input, violation
+from pimpcs.util.schema import setting, validate
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    """``conf/safety``: ``none`` runs the surrogate alone, ``filter`` wraps it."""
+
+    kind: str = setting("none", choices=("none", "filter"))
+    horizon: int = setting(10, ge=1)  # periods forward-simulated with the nominal model
+    state_margin: float = 0.0  # tightening of the state constraints checked on the predictions
+    margin: float = setting(0.0, ge=0, lt=1)  # required relative decrease of V per step
+    goal_v: float | None = setting(None, ge=0)  # V below which no decrease is required
+    input_tol: float = setting(0.02, ge=0)  # fraction of an input's range allowed past a limit
+    # RK4 steps per period of the check's predictions: 1 is the MPC's own prediction model
+    # (10, the simulator's, costs ~10x per step for the same verdict up to O(dt^4))
+    substeps: int = setting(1, ge=1)
+    timing_episodes: int = setting(3, ge=0)  # single-episode runs per scenario for latency
+
+    def __post_init__(self) -> None:
+        validate(self, "safety")
+
+    @property
+    def enabled(self) -> bool:
+        return self.kind == "filter"
+
+
+def default_goal_v(P: np.ndarray, sys: System) -> float:
+    """The largest ``V`` over the goal box's corners at rest (``V`` is convex)."""
+    return float(V(sys.goal_corners(), P).max())
+
+
+class SafetyFilter:
+    """Batch policy ``(B, nx) -> (B, nu)``: the surrogate where its action passes the check, the
+    MPC where it does not. Row ``i`` of every call is episode ``i``; call :meth:`reset` between
+    batches of episodes.
+
+    ``checks`` and ``fallbacks`` record, per call, the check result and where the MPC acted
+    (both over the active rows only; inactive rows are ``False`` in both).
+    """
+
+    def __init__(
+        self,
+        policy: Policy,
+        p: System,
+        mpc: MPCSettings,
+        P: np.ndarray,
+        st: SafetySettings,
+    ) -> None:
+        self.policy, self.p, self.P, self.st = policy, p, np.asarray(P), st
+        self.substeps = st.substeps
+        self.goal_v = default_goal_v(self.P, p) if st.goal_v is None else st.goal_v
+        self.expert = NMPC(p, replace(mpc, fallback=None))
+        self.reset()
+
+    def reset(self) -> None:
+        self.step = 0
+        self.active: np.ndarray | None = None
+        self.checks: list[np.ndarray] = []
+        self.fallbacks: list[np.ndarray] = []
+        self._warm: dict[int, tuple[int, tuple]] = {}  # row -> (step, MPC warm-start state)
+
+    def set_active(self, active: np.ndarray) -> None:
+        """Rows still flying (set by the simulator before each call)."""
+        self.active = np.asarray(active, dtype=bool)
+
+    def check(self, y: np.ndarray, u_c: np.ndarray) -> np.ndarray:
+        """(B,) True where the proposed corrections ``u_c`` at states ``y`` pass all checks."""
+        p, st = self.p, self.st
+        u = total_input(y, u_c, p)
+        span = p.u_upper - p.u_lower
+        tol = np.where(np.isfinite(span), st.input_tol * np.nan_to_num(span, posinf=0.0), 0.0)
+        ok = ((u >= p.u_lower - tol) & (u <= p.u_upper + tol)).all(1)
+        s1, _ = plant_step(y, u_c, p, self.substeps)
+        v0, v1 = V(y, self.P), V(s1, self.P)
+        ok &= (v1 <= (1.0 - st.margin) * v0) | (v0 <= self.goal_v)
+        s = s1
+        for k in range(st.horizon):
+            ok &= violation(s, p) <= -st.state_margin
+            if k + 1 < st.horizon:
+                uc = np.asarray(self.policy(s)).reshape(-1, p.nu)
+                s, _ = plant_step(s, uc, p, self.substeps)
+        return ok
+
+    def _fallback(self, i: int, y: np.ndarray) -> np.ndarray:
+        ex = self.expert
+        prev = self._warm.get(i)
+        if prev is not None and prev[0] == self.step - 1:
+            ex.set_warm_state(prev[1])
+        else:
+            ex.reset()
+        u, _ = ex.solve(y)
+        self._warm[i] = (self.step, ex.warm_state())
+        return u
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        y = np.atleast_2d(np.asarray(y, dtype=float))
+        act = np.ones(len(y), dtype=bool) if self.active is None else self.active
+        u = np.asarray(self.policy(y), dtype=float).reshape(len(y), self.p.nu).copy()
+        ok = np.zeros(len(y), dtype=bool)
+        if act.any():
+            ok[act] = self.check(y[act], u[act])
+        fb = act & ~ok
+        for i in np.flatnonzero(fb):
+            u[i] = self._fallback(int(i), y[i])
+        self.checks.append(ok & act)
+        self.fallbacks.append(fb)
+        self.step += 1
+        self.active = None
+        return u
+
+    def fallback_rate(self, rows: slice = slice(None)) -> float:
+        """Fraction of the active steps (of episodes ``rows``) at which the MPC acted."""
+        fb, chk = np.array(self.fallbacks)[:, rows], np.array(self.checks)[:, rows]
+        n = int((fb | chk).sum())
+        return float(fb.sum() / n) if n else 0.0
+
+
+def filter_latency(
+    filt: SafetyFilter, s0: np.ndarray, real: Realization, sim: SimSettings
+) -> dict[str, float]:
+    """Per-step wall time of the filtered controller on single episodes (B = 1, as deployed):
+    mean and p99 over every step of ``len(s0)`` episodes."""
+    lat: list[float] = []
+
+    class Timed:
+        def set_active(self, a: np.ndarray) -> None:
+            filt.set_active(a)
+
+        def __call__(self, y: np.ndarray) -> np.ndarray:
+            t0 = time.perf_counter()
+            out = filt(y)
+            lat.append(time.perf_counter() - t0)
+            return out
+
+    for i in range(len(s0)):
+        filt.reset()
+        simulate(Timed(), s0[i : i + 1], filt.p, sim, real.take([i]))
+    a = np.array(lat) * 1e3
+    return {
+        "filter_step_ms_mean": float(a.mean()),
+        "filter_step_ms_p99": float(np.percentile(a, 99)),
+    }
+
+
+def lower_bound(k: int, n: int, delta: float) -> float:
+    """Exact one-sided Clopper-Pearson bound, ``P(p >= bound) >= 1 - delta``, from k of n."""
+    if n <= 0:
+        return 0.0
+    return float(
+        binomtest(int(k), int(n), alternative="greater").proportion_ci(1 - delta, "exact").low
+    )
+
+
+def episodes_needed(target: float, delta: float, rate: float = 1.0, n_max: int = 10**6) -> int:
+    """Fewest episodes whose bound reaches ``target`` if a fraction ``rate`` of them succeed
+    (with ``rate = 1``: ``n >= ln(delta) / ln(target)``); ``-1`` if ``rate`` is too low."""
+    if rate <= target:
+        return -1
+    if rate >= 1.0:
+        return max(1, math.ceil(math.log(delta) / math.log(target)))
+    lo, hi = 1, n_max
+    if lower_bound(math.floor(rate * hi), hi, delta) < target:
+        return -1
+    while lo < hi:  # the bound grows with n at a fixed rate (up to rounding of k)
+        mid = (lo + hi) // 2
+        if lower_bound(math.floor(rate * mid), mid, delta) >= target:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+def certificate(successes: np.ndarray, safes: np.ndarray, delta: float) -> dict[str, float]:
+    """``success_lcb``, ``safe_lcb`` and ``n_episodes`` from per-episode outcomes."""
+    n = len(successes)
+    return {
+        "success_lcb": lower_bound(int(np.sum(successes)), n, delta),
+        "safe_lcb": lower_bound(int(np.sum(safes)), n, delta),
+        "n_episodes": float(n),
+    }

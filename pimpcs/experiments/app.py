@@ -1,0 +1,266 @@
+"""Hydra entry points: ``python -m pimpcs`` (one tracked run) and ``python -m pimpcs.data``."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig
+
+from pimpcs.experiments.config import ConfigError, build_foundation, build_spec
+from pimpcs.simulation.metrics import HEADLINE
+
+log = logging.getLogger("pimpcs")
+CONF = str(Path(__file__).resolve().parents[2] / "conf")
+
+
+def _fail(e: Exception) -> None:
+    print(f"pimpcs: configuration error: {e}", file=sys.stderr)
+    sys.exit(2)
+
+
+@hydra.main(config_path=CONF, config_name="export")
+def data_main(cfg: DictConfig) -> None:
+    from pimpcs.experiments.pipeline import load_data
+    from pimpcs.expert.data import export
+    from pimpcs.util.cache import ArtifactCache
+
+    try:
+        b = build_foundation(cfg)
+    except ConfigError as e:
+        _fail(e)
+    rollouts, d, key, _ = load_data(b, ArtifactCache(b.cache_dir))
+    npz, sysjson = export(d, b.dynamics, hydra.utils.to_absolute_path(cfg.export_dir))
+    flagged = rollouts.failed_trajectories
+    log.info(
+        "D: %d trajectories, %d tuples (cache entry %s); %d trajectories with failed solves%s",
+        len(rollouts.s0),
+        len(d),
+        key,
+        len(flagged),
+        f" {flagged.tolist()}" if len(flagged) else "",
+    )
+    log.info("wrote %s and %s", npz, sysjson)
+
+
+@hydra.main(config_path=CONF, config_name="benchmark")
+def benchmark_main(cfg: DictConfig) -> None:
+    """``python -m pimpcs.benchmark controller_dir=DIR``: see :mod:`pimpcs.evaluation.benchmark`."""
+    from pimpcs.experiments.config import build_benchmark
+
+    try:
+        build_benchmark(cfg)  # validate everything before any cache entry is written
+    except ConfigError as e:
+        _fail(e)
+    try:
+        run_benchmark(cfg)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"pimpcs.evaluation.benchmark: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _log_metrics(metrics: dict[str, float]) -> None:
+    log.info("metrics: %s", ", ".join(f"{k}={metrics[k]:.4g}" for k in HEADLINE if k in metrics))
+
+
+def _is_multirun() -> bool:
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        return HydraConfig.get().mode.name == "MULTIRUN"
+    except ValueError:
+        return False
+
+
+def _sweep_parent() -> dict[str, str] | None:
+    """The sweep's parent MLflow run, written by :class:`pimpcs.experiments.sweep.MLflowSweepCallback`."""
+    import json
+
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        f = Path(HydraConfig.get().sweep.dir) / "mlflow_parent.json"
+    except ValueError:
+        return None
+    return json.loads(f.read_text()) if _is_multirun() and f.exists() else None
+
+
+def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
+    """Run the pipeline inside an MLflow run and log everything the UI needs."""
+    import json
+    import tempfile
+
+    import mlflow
+    import numpy as np
+    from hydra.utils import get_original_cwd
+    from omegaconf import OmegaConf
+
+    from pimpcs.deploy.export import export_all
+    from pimpcs.evaluation.evaluate import plot_case
+    from pimpcs.experiments import pipeline
+    from pimpcs.experiments.tracking import flatten, resolve_uri, tracked_run
+    from pimpcs.learn.model import n_parameters
+    from pimpcs.util.cache import ArtifactCache
+
+    try:
+        base = get_original_cwd()
+    except ValueError:
+        base = None
+    uri = resolve_uri(cfg.tracking.uri, base)
+    parent = _sweep_parent()
+    if cfg.tracking.get("parent_run_id"):  # e.g. an Optuna trial's run
+        parent = {
+            "run_id": cfg.tracking.parent_run_id,
+            "sweep_id": parent["sweep_id"]
+            if parent
+            else str(cfg.tracking.get("tags", {}).get("optuna_study", "tune")),
+        }
+    no = pipeline.controller_number(spec.loss_set.terms, spec.aux.enabled)
+    tags = {
+        "controller": str(no) if no else "custom",
+        "loss_set": spec.loss_set.name,
+        "aux": spec.aux.kind,
+        "seed": str(spec.seed),
+        **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
+    }
+    if parent:
+        tags["sweep_id"] = parent["sweep_id"]
+    name = cfg.run_name or f"no{no or 'x'}-{spec.loss_set.name}-{spec.aux.kind}-s{spec.seed}"
+    cache = ArtifactCache(spec.foundation.cache_dir)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    with tracked_run(
+        uri, cfg.tracking.experiment, name, tags, parent["run_id"] if parent else None
+    ) as run:
+        log.info(
+            "MLflow run %s in %s (experiment %s)", run.info.run_id, uri, cfg.tracking.experiment
+        )
+        mlflow.log_params(flatten(resolved))
+        mlflow.log_dict(resolved, "config.yaml")
+
+        def on_epoch(epoch: int, terms: dict[str, float]) -> None:
+            mlflow.log_metrics(
+                {f"train_{k.replace('~', '_aux')}": v for k, v in terms.items()}, step=epoch
+            )
+
+        def on_round(r: int, rec: dict[str, float]) -> None:
+            """Dataset growth and expert cost per aggregation round (0: perturbed rollouts)."""
+            mlflow.log_metrics({f"dagger/{k}": v for k, v in rec.items()}, step=r)
+
+        stages, res, ev, summary = pipeline.run(spec, cache, on_epoch=on_epoch, on_round=on_round)
+        log.info("logging metrics and artifacts to run %s", run.info.run_id)
+        metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}
+        mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+        with tempfile.TemporaryDirectory() as tmp:
+            t = Path(tmp)
+            np.save(t / "P.npy", stages.fit.P)
+            (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
+            mlflow.log_artifact(str(t / "P.npy"))
+            mlflow.log_artifact(str(t / "P.json"))
+            ctrl = t / "controller"
+            ctrl.mkdir()
+            export_all(res.model, ctrl)  # TorchScript, ONNX, dependency-free C
+            spec.foundation.dynamics.write_system_json(ctrl / "system.json")
+            mlflow.log_artifacts(str(ctrl), "controller")
+            from pimpcs.evaluation.benchmark import markdown, to_json
+
+            (t / "benchmark.json").write_text(to_json(ev.benchmark))
+            (t / "benchmark.md").write_text(markdown(ev.benchmark) + "\n")
+            mlflow.log_artifact(str(t / "benchmark.json"))
+            mlflow.log_artifact(str(t / "benchmark.md"))
+            if spec.eval.plots:
+                for i, (sur, ref) in enumerate(ev.cases):
+                    mlflow.log_artifact(
+                        str(plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.dynamics)), "plots"
+                    )
+        _log_metrics(metrics)
+    return metrics
+
+
+def run_untracked(spec) -> dict[str, float]:  # noqa: ANN001
+    """``tracking.enabled=false``: the same pipeline, metrics to the log only."""
+    from pimpcs.experiments import pipeline
+    from pimpcs.util.cache import ArtifactCache
+
+    _, _, ev, summary = pipeline.run(spec, ArtifactCache(spec.foundation.cache_dir))
+    metrics = {**ev.metrics, **summary}
+    _log_metrics(metrics)
+    return metrics
+
+
+@hydra.main(config_path=CONF, config_name="config")
+def main(cfg: DictConfig) -> dict[str, float] | None:
+    """``python -m pimpcs``: validate, then data -> P -> train -> evaluate in an MLflow run."""
+    try:
+        spec = build_spec(cfg)
+    except ConfigError as e:
+        _fail(e)
+    from pimpcs.util.signals import Interrupted, exit_now_if_abandoned, interruptible
+
+    try:
+        with interruptible():  # SIGINT/SIGTERM end the run KILLED and stop the workers
+            metrics = run_tracked(cfg, spec) if cfg.tracking.enabled else run_untracked(spec)
+    except Interrupted as e:  # also in a sweep: a signal stops it, it does not skip a job
+        print(f"pimpcs: {e}", file=sys.stderr)
+        if not _is_multirun():
+            exit_now_if_abandoned(e.exit_code)
+        sys.exit(e.exit_code)
+    except Exception as e:
+        if _is_multirun():  # a failed run is recorded as FAILED and the sweep goes on
+            log.error("run failed: %s: %s", type(e).__name__, e)
+            return None
+        print(f"pimpcs: run failed: {type(e).__name__}: {e}", file=sys.stderr)
+        sys.exit(1)
+    return {k: float(v) for k, v in metrics.items()}
+
+
+def run_benchmark(cfg: DictConfig) -> dict:
+    """The benchmark command once the config is validated (see :func:`pimpcs.experiments.app`)."""
+    from pimpcs.evaluation.benchmark import (
+        baselines,
+        benchmark_filtered,
+        benchmark_policy,
+        certificate_summary,
+        load_controller,
+        markdown,
+        mpc_rollouts,
+        to_json,
+    )
+    from pimpcs.evaluation.safety import SafetyFilter
+    from pimpcs.experiments.config import build_benchmark
+    from pimpcs.experiments.pipeline import hull_points, load_data, lyapunov_profile
+    from pimpcs.util.cache import ArtifactCache
+
+    t0 = time.perf_counter()
+    spec, controller_dir, out, split = build_benchmark(cfg)
+    f = spec.foundation
+    cache = ArtifactCache(f.cache_dir)
+    policy = load_controller(controller_dir, f.dynamics)
+    r, d, key, _ = load_data(f, cache)
+    fit = lyapunov_profile(spec, cache, d, key)
+    cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))[split]
+    es = spec.eval
+    refs = {c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases}
+    res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P, es.delta)
+    result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
+    result["safety"] = spec.safety.kind
+    if spec.safety.enabled:
+        filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety)
+        result["scenarios"], _ = benchmark_filtered(filt, cases, f.expert, f.sim, refs, es.delta)
+        result["unfiltered"] = res
+    else:
+        result["scenarios"] = res
+    result["baselines"] = baselines(
+        cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs, es.delta
+    )
+    result["delta"] = es.delta
+    result["wall_s"] = time.perf_counter() - t0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(to_json(result))
+    print(markdown(result, split=split))
+    print(certificate_summary(result, es.delta, es.cert_target))
+    print(f"wrote {out} in {result['wall_s']:.1f} s", file=sys.stderr)
+    return result

@@ -1,0 +1,382 @@
+"""Config at the edge: validate the composed Hydra config and build the core dataclasses.
+
+Every check names the key, the bad value and the valid choices, so a bad config fails at start,
+before any run is opened or any cache entry is written.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from hydra.utils import get_class, to_absolute_path
+from omegaconf import DictConfig, OmegaConf
+
+from pimpcs.util.schema import check, setting
+
+
+class ConfigError(ValueError):
+    """A user-facing configuration error."""
+
+
+def _build(cfg: DictConfig, key: str) -> Any:
+    """The dataclass a node's ``_target_`` names, built from its settings checked against the
+    declared schema (:mod:`pimpcs.util.schema`)."""
+    node = OmegaConf.select(cfg, key)
+    if node is None:
+        raise ConfigError(f"missing config key '{key}'")
+    raw = OmegaConf.to_container(node, resolve=True)
+    target = raw.pop("_target_", None) if isinstance(raw, dict) else None
+    if not isinstance(target, str) or not target.startswith("pimpcs."):
+        raise ConfigError(f"'{key}' must name a pimpcs settings class in _target_, got {target!r}")
+    cls = get_class(target)
+    try:
+        return cls(**check(cls, raw, key))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+@dataclass(frozen=True)
+class Top:
+    """The top-level settings of ``conf/config.yaml``."""
+
+    seed: int = setting(0, ge=0)
+    n_jobs: int = setting(2, ge=1)
+    cache_dir: str = ".cache/pimpcs"
+    run_name: str | None = None
+
+
+@dataclass(frozen=True)
+class Weights:
+    """``w1 L1 + w2 L2 + w3 L3 + w4 L4``; a term is used only if the loss set names it."""
+
+    l1: float = setting(1.0, ge=0)
+    l2: float = setting(1000.0, ge=0)
+    l3: float = setting(1.0, ge=0)
+    l4: float = setting(100.0, ge=0)
+
+
+TRACKING_SCHEMES = ("sqlite", "http", "https", "postgresql", "postgresql+psycopg2", "mysql")
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """MLflow tracking; the URI is checked here so a bad one fails before any run exists."""
+
+    enabled: bool = True
+    uri: str | None = None
+    experiment: str = "pimpcs"
+    parent_run_id: str | None = None
+
+
+def _section(cfg: DictConfig, key: str | None, cls: type, skip: tuple[str, ...] = ()) -> Any:
+    """Validate a config node against a schema dataclass and build it."""
+    if key is None:  # top-level keys only (never resolve the whole config, e.g. hydra.*)
+        values = {f.name: cfg[f.name] for f in fields(cls) if f.name in cfg}
+    else:
+        node = OmegaConf.select(cfg, key)
+        if node is None:
+            raise ConfigError(f"missing config key '{key}'")
+        values = OmegaConf.to_container(node, resolve=True)
+    values = {k: v for k, v in values.items() if k not in skip}
+    try:
+        return cls(**check(cls, values, key or "config"))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def check_tracking(t: Tracking) -> None:
+    """A URI MLflow can use, and for SQLite a directory that exists and is writable."""
+    if t.uri is None:
+        return
+    scheme = t.uri.split("://", 1)[0] if "://" in t.uri else ""
+    if scheme not in TRACKING_SCHEMES:
+        raise ConfigError(
+            f"tracking.uri={t.uri!r} is invalid: its scheme must be one of "
+            f"{list(TRACKING_SCHEMES)} (e.g. sqlite:////abs/path/mlflow.db or http://host:5000)"
+        )
+    if scheme == "sqlite":
+        path = Path(to_absolute_path(t.uri[len("sqlite:///") :]))
+        if path.exists() and not path.is_file():
+            raise ConfigError(f"tracking.uri={t.uri!r} is invalid: {path} is not a file")
+        try:  # the real test of a writable directory (root passes os.access on /proc)
+            with tempfile.TemporaryFile(dir=path.parent):
+                pass
+        except OSError as e:
+            raise ConfigError(
+                f"tracking.uri={t.uri!r} is invalid: cannot create files in {path.parent} "
+                f"({e.strerror}); give a writable path, e.g. sqlite:////abs/dir/mlflow.db"
+            ) from None
+
+
+@dataclass(frozen=True)
+class Cert:
+    """``cert``: the statistical certificate's confidence and the bound to size a test for."""
+
+    delta: float = setting(0.05, gt=0, lt=1)
+    target: float = setting(0.95, gt=0, lt=1)
+
+
+@dataclass
+class Built:
+    """The core objects the pipeline needs, built from a validated config."""
+
+    dynamics: Any
+    expert: Any
+    dataset: Any
+    sim: Any
+    cache_dir: Path
+    n_jobs: int
+
+
+def build_foundation(cfg: DictConfig) -> Built:
+    """Validate and build dynamics, expert, dataset, simulation and cache settings."""
+    top = _section(cfg, None, Top)
+    cache_dir = Path(to_absolute_path(top.cache_dir))
+    if cache_dir.exists() and not cache_dir.is_dir():
+        raise ConfigError(f"cache_dir={top.cache_dir!r} is invalid: {cache_dir} is not a directory")
+    system = build_system(cfg)
+    try:
+        expert = _build(cfg, "expert").for_system(system)
+        dataset = _build(cfg, "dataset").for_system(system)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return Built(
+        dynamics=system,
+        expert=expert,
+        dataset=dataset,
+        sim=_build(cfg, "sim"),
+        cache_dir=cache_dir,
+        n_jobs=top.n_jobs,
+    )
+
+
+def build_system(cfg: DictConfig) -> Any:
+    """``dynamics=<name>``: the plant, any :class:`~pimpcs.systems.base.System` subclass."""
+    from pimpcs.systems.base import System
+
+    node = OmegaConf.select(cfg, "dynamics")
+    target = node.get("_target_") if node is not None else None
+    if isinstance(target, str) and not target.startswith("pimpcs."):
+        # a user's own system (README: bring your own system): any importable System subclass
+        raw = OmegaConf.to_container(node, resolve=True)
+        raw.pop("_target_")
+        try:
+            cls = get_class(target)
+        except Exception as e:  # noqa: BLE001 - import errors of user code, reported as such
+            raise ConfigError(f"dynamics._target_={target!r} cannot be imported: {e}") from None
+        if not (isinstance(cls, type) and issubclass(cls, System)):
+            raise ConfigError(f"dynamics._target_={target!r} is not a pimpcs System subclass")
+        try:
+            return cls(**check(cls, raw, "dynamics"))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    sys = _build(cfg, "dynamics")
+    if not isinstance(sys, System):
+        raise ConfigError(f"dynamics must be a system config; valid: {_choices('dynamics')}")
+    return sys
+
+
+@dataclass
+class RunSpec:
+    """Everything one tracked run needs, validated."""
+
+    foundation: Built
+    lyapunov: Any
+    loss_set: Any
+    aux: Any
+    model: Any
+    train: Any
+    eval: Any
+    seed: int
+    safety: Any = None  # pimpcs.evaluation.safety.SafetySettings: the runtime filter
+    data: Any = None  # pimpcs.learn.aggregate.DataSettings: DAgger, DART, domain randomisation
+    data_scenarios: tuple[Any, ...] = ()  # the training-time perturbations it names
+
+
+def _choices(group: str) -> list[str]:
+    d = Path(__file__).resolve().parents[2] / "conf" / group
+    return sorted(p.relative_to(d).with_suffix("").as_posix() for p in d.rglob("*.yaml"))
+
+
+def build_spec(cfg: DictConfig) -> RunSpec:
+    """Validate the whole config and build the run's dataclasses (no side effects)."""
+    from pimpcs.learn.auxiliary import AuxSettings
+    from pimpcs.learn.losses import LossSet
+
+    foundation = build_foundation(cfg)
+    seed = _section(cfg, None, Top).seed
+    w = _section(cfg, "weights", Weights)
+    check_tracking(_section(cfg, "tracking", Tracking, skip=("tags",)))
+    ls_node = OmegaConf.select(cfg, "loss_set")
+    if ls_node is None or "terms" not in ls_node:
+        raise ConfigError(f"loss_set must name its terms; valid loss sets: {_choices('loss_set')}")
+    try:
+        loss_set = LossSet(
+            name=str(ls_node.get("name", "custom")),
+            terms=tuple(ls_node.terms),
+            w1=w.l1,
+            w2=w.l2,
+            w3=w.l3,
+            w4=w.l4,
+        )
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    aux = _build(cfg, "aux")
+    if not isinstance(aux, AuxSettings):
+        raise ConfigError(f"aux must be an auxiliary sampler config; valid: {_choices('aux')}")
+    try:
+        aux.for_system(foundation.dynamics)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    if loss_set.uses_aux and not aux.enabled:
+        raise ConfigError(
+            f"loss_set={loss_set.name} uses {[t for t in loss_set.terms if t.endswith('~')]} "
+            f"which need auxiliary states, but aux=none; pick aux from "
+            f"{[c for c in _choices('aux') if c != 'none']} or a loss set without '~' terms"
+        )
+    es = build_eval(cfg)
+    data, data_scenarios = build_data(cfg)
+    try:
+        lyap = _build(cfg, "lyapunov").for_states(foundation.dynamics.nx)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return RunSpec(
+        foundation=foundation,
+        lyapunov=lyap,
+        loss_set=loss_set,
+        aux=aux,
+        model=_build(cfg, "model"),
+        train=_build(cfg, "train"),
+        eval=es,
+        seed=seed,
+        data=data,
+        data_scenarios=data_scenarios,
+        safety=build_safety(cfg),
+    )
+
+
+def build_safety(cfg: DictConfig) -> Any:
+    """``safety=none|filter`` (conf/safety)."""
+    from pimpcs.evaluation.safety import SafetySettings
+
+    if OmegaConf.select(cfg, "safety") is None:
+        return SafetySettings()
+    st = _build(cfg, "safety")
+    if not isinstance(st, SafetySettings):
+        raise ConfigError(f"safety must be a safety config; valid: {_choices('safety')}")
+    return st
+
+
+def build_data(cfg: DictConfig) -> tuple[Any, tuple[Any, ...]]:
+    """``data``: how D is grown, and the scenarios (``conf/scenario``) it draws training-time
+    perturbations from: a scenario of the selected suite, or any file of that group."""
+    from pimpcs.learn.aggregate import DataSettings
+    from pimpcs.simulation.scenarios import Scenario
+
+    if OmegaConf.select(cfg, "data") is None:
+        return DataSettings(), (Scenario(),)
+    ds = _build(cfg, "data")
+    if not isinstance(ds, DataSettings):
+        raise ConfigError(f"data must be a data settings config; valid: {_choices('data')}")
+    try:
+        ds = ds.for_system(build_system(cfg))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    suite = OmegaConf.select(cfg, "scenario") or {}
+    out = []
+    for name in ds.scenarios:
+        if name in suite:
+            node = OmegaConf.to_container(suite[name], resolve=True)
+        elif name in _choices("scenario"):
+            f = Path(__file__).resolve().parents[2] / "conf" / "scenario" / f"{name}.yaml"
+            node = OmegaConf.to_container(OmegaConf.load(f), resolve=True)
+        else:
+            raise ConfigError(
+                f"data.scenarios names {name!r}, which is not a scenario; valid: "
+                f"{sorted(set(_choices('scenario')) | set(suite))}"
+            )
+        node = dict(node or {})
+        node.setdefault("name", name)
+        try:
+            out.append(Scenario(**node).check(build_system(cfg)))
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"data.scenarios: scenario {name!r}: {e}") from None
+    return ds, tuple(out)
+
+
+def build_scenarios(cfg: DictConfig) -> tuple[Any, ...]:
+    """The selected scenarios (``scenario=[nominal,wind,...]``), in the order selected."""
+    from pimpcs.simulation.scenarios import Scenario
+
+    node = OmegaConf.select(cfg, "scenario")
+    if not node:
+        raise ConfigError(
+            f"scenario is empty: select at least one of {_choices('scenario')}, "
+            f"e.g. scenario=[nominal,wind]"
+        )
+    out = []
+    for name, sc in node.items():
+        d = OmegaConf.to_container(sc, resolve=True)
+        if not isinstance(d, dict):
+            raise ConfigError(f"scenario.{name} must be a mapping of settings, got {d!r}")
+        d.setdefault("name", name)
+        if d["name"] != name:
+            raise ConfigError(f"scenario.{name}.name={d['name']!r} must equal its key {name!r}")
+        try:
+            out.append(Scenario(**d).check(build_system(cfg)))
+        except TypeError as e:
+            raise ConfigError(f"invalid 'scenario.{name}': {e}") from None
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    return tuple(out)
+
+
+def build_eval(cfg: DictConfig) -> Any:
+    """Evaluation settings: scenarios, the val/test splits, test cases, timing and plots."""
+    from pimpcs.evaluation.evaluate import EvalSettings
+    from pimpcs.simulation.scenarios import SplitSettings
+
+    ev = OmegaConf.select(cfg, "eval")
+    if ev is None:
+        raise ConfigError("missing config key 'eval'")
+    scenarios = build_scenarios(cfg)
+    raw = OmegaConf.to_container(ev, resolve=True)
+    try:
+        splits = {}
+        for split in ("val", "test"):
+            node = raw.pop(split, None)
+            if not isinstance(node, dict):
+                raise ConfigError(f"eval.{split} must be {{n: <int>, seed: <int>}}, got {node!r}")
+            key = f"eval.{split}"
+            splits[split] = SplitSettings(**check(SplitSettings, node, key), key=key)
+        cert = _section(cfg, "cert", Cert) if OmegaConf.select(cfg, "cert") else Cert()
+        return EvalSettings(
+            scenarios=scenarios, **splits, **raw, delta=cert.delta, cert_target=cert.target
+        ).for_system(build_system(cfg))
+    except TypeError as e:
+        raise ConfigError(f"invalid 'eval': {e}") from None
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def build_benchmark(cfg: DictConfig) -> tuple[RunSpec, Path, Path, str]:
+    """``python -m pimpcs.benchmark``: the run spec, the controller folder, the output, split."""
+    spec = build_spec(cfg)
+    raw = OmegaConf.select(cfg, "controller_dir")
+    if raw is None:
+        raise ConfigError(
+            "controller_dir is required: controller_dir=DIR (controller.pt + system.json)"
+        )
+    d = Path(to_absolute_path(str(raw)))
+    for f in ("controller.pt", "system.json"):
+        if not (d / f).is_file():
+            raise ConfigError(f"controller_dir={raw}: {d / f} does not exist")
+    split = OmegaConf.select(cfg, "split")
+    if split not in ("val", "test"):
+        raise ConfigError(f"split={split!r} is not one of ['val', 'test']")
+    out = OmegaConf.select(cfg, "out")
+    out = Path(to_absolute_path(str(out))) if out else d / "benchmark.json"
+    return spec, d, out, str(split)

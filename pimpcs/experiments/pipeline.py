@@ -1,0 +1,237 @@
+"""One PI-MPCS run as pure stages: data -> P -> auxiliary states -> train -> evaluate.
+
+Stages take the validated :class:`~pimpcs.experiments.config.RunSpec` and an artifact cache; logging is
+injected as callbacks, so the pipeline knows nothing of MLflow or Hydra.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pimpcs.evaluation.evaluate import EvalResult, SurrogatePolicy, evaluate
+from pimpcs.experiments.config import Built, RunSpec
+from pimpcs.expert.data import Dataset, ExpertRollouts, expert_rollouts
+from pimpcs.expert.feasibility import filter_dataset
+from pimpcs.learn.aggregate import RoundCallback, aggregate
+from pimpcs.learn.auxiliary import sample_aux
+from pimpcs.learn.lyapunov import LyapunovFit, fit_P
+from pimpcs.learn.train import EpochCallback, TrainResult, train
+from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.signals import call_interruptibly
+
+log = logging.getLogger(__name__)
+
+# Table I of the paper: controller number -> (loss terms, uses the auxiliary set)
+TABLE_I = {
+    1: (("L1",), False),
+    2: (("L1", "L2"), False),
+    3: (("L1", "L2", "L3", "L4"), False),
+    4: (("L1", "L2", "L3"), False),
+    5: (("L1", "L3"), False),
+    6: (("L1", "L2", "L3~", "L4~"), True),
+    7: (("L1", "L2", "L3~"), True),
+    8: (("L1", "L3~"), True),
+}
+
+
+def controller_number(terms: tuple[str, ...], aux_enabled: bool) -> int | None:
+    """The Table I row this loss set and sampler reproduce, if any."""
+    for no, (t, a) in TABLE_I.items():
+        if set(t) == set(terms) and a == aux_enabled:
+            return no
+    return None
+
+
+@dataclass
+class Stages:
+    rollouts: ExpertRollouts
+    dataset: Dataset
+    data_key: str
+    fit: LyapunovFit | None
+    rounds: list[dict[str, float]]  # per aggregation round: growth and expert cost
+
+
+def load_data(
+    f: Built, cache: ArtifactCache, filter: str = "none"
+) -> tuple[ExpertRollouts, Dataset, str, dict[str, float]]:
+    """D for the composed dynamics, expert and initial states (from the cache when present),
+    its infeasible successors handled by ``filter`` (:mod:`pimpcs.expert.feasibility`).
+
+    Returns the rollouts, D, D's key (the cache entry, plus the filter) and the filter report.
+    """
+    r, entry, hit = expert_rollouts(
+        cache, f.dynamics, f.expert, f.sim, f.dataset.states(), f.n_jobs, desc="dataset D"
+    )
+    log.info(
+        "dataset D: %d trajectories (%s cache %s)", len(r.s0), "from" if hit else "new", entry.name
+    )
+    if len(r.failed_trajectories):
+        log.warning("D has %d trajectories with failed solves", len(r.failed_trajectories))
+    d, report = filter_dataset(r, filter, f.dynamics, cache, f.expert, f.sim, f.n_jobs)
+    key = entry.name if filter == "none" else f"{entry.name}-{filter}"
+    return r, d, key, report
+
+
+def hull_points(r: ExpertRollouts) -> np.ndarray:
+    """The states of the unfiltered D: what the benchmark's OOD scenarios are outside of."""
+    return r.states[:, :-1].reshape(-1, r.states.shape[-1])
+
+
+def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: str):
+    """P fitted on D, cached by the dataset's key and the fit settings."""
+
+    def save(fit: LyapunovFit, path: Path) -> None:
+        np.save(path / "P.npy", fit.P)
+        meta = {k: getattr(fit, k) for k in ("objective", "decrease_rate", "solve_s", "status")}
+        (path / "fit.json").write_text(json.dumps(meta))
+
+    def load(path: Path) -> LyapunovFit:
+        return LyapunovFit(P=np.load(path / "P.npy"), **json.loads((path / "fit.json").read_text()))
+
+    def validate(fit: LyapunovFit) -> None:
+        """A damaged P (bytes intact or not) must not reach training: V = s'Ps needs P > 0."""
+        P = np.asarray(fit.P)
+        if P.ndim != 2 or P.shape[0] != P.shape[1] or not np.issubdtype(P.dtype, np.floating):
+            raise ValueError(f"P has shape {P.shape}, dtype {P.dtype}: not a square float matrix")
+        if not np.isfinite(P).all():
+            raise ValueError("P has non-finite entries")
+        if np.abs(P - P.T).max() > 1e-9 * np.abs(P).max():
+            raise ValueError("P is not symmetric")
+        try:
+            np.linalg.cholesky(P)
+        except np.linalg.LinAlgError:
+            raise ValueError("P is not positive definite (Cholesky failed)") from None
+        if np.linalg.eigvalsh(P).min() <= 0:
+            raise ValueError("P is not positive definite (smallest eigenvalue <= 0)")
+
+    fit, entry, hit = cache.get_or_create(
+        "lyapunov",
+        {"data": data_key, "settings": spec.lyapunov},
+        lambda: call_interruptibly(fit_P, d.s, d.s_plus, spec.lyapunov),
+        save,
+        load,
+        validate,
+    )
+    log.info(
+        "Lyapunov profile P (%s cache): V decreases on %.4f of the pairs of D, objective %.3g",
+        "from" if hit else "new",
+        fit.decrease_rate,
+        fit.objective,
+    )
+    return fit
+
+
+def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=None, quiet=False):  # noqa: ANN001, ANN202
+    """The run's training on ``d`` (its aux states drawn from ``d``'s box)."""
+    from dataclasses import replace
+
+    ts = spec.train if epochs is None else replace(spec.train, epochs=epochs)
+    aux = sample_aux(d.s, spec.aux, spec.seed, spec.foundation.dynamics) if spec.loss_set.uses_aux else None
+    res = train(
+        d,
+        spec.foundation.dynamics,
+        spec.loss_set,
+        spec.model,
+        ts,
+        spec.seed,
+        P=fit.P if spec.loss_set.needs_P else None,
+        aux=aux,
+        on_epoch=on_epoch,
+        show_progress=not quiet,
+    )
+    return res, aux
+
+
+def robust_data(
+    spec: RunSpec,
+    cache: ArtifactCache,
+    d: Dataset,
+    key: str,
+    fit: LyapunovFit,
+    on_round: RoundCallback | None = None,
+) -> tuple[Dataset, list[dict[str, float]]]:
+    """D grown by perturbed expert rollouts and DAgger rounds (:mod:`pimpcs.learn.aggregate`)."""
+    from dataclasses import replace
+
+    from pimpcs.learn.auxiliary import AuxSettings
+    from pimpcs.learn.losses import LossSet
+
+    f, ds = spec.foundation, spec.data
+    if not ds.robust:
+        return d, []
+    lspec = spec
+    if ds.learner is not None:  # a fixed learner: every controller trains on the same rounds
+        terms, uses_aux = TABLE_I[ds.learner]
+        ls = spec.loss_set
+        w = {"w1": ls.w1, "w2": ls.w2, "w3": ls.w3, "w4": ls.w4}
+        aux = (spec.aux if spec.aux.enabled else AuxSettings()) if uses_aux else spec.aux
+        name = "_".join(x.lower().replace("~", "aux") for x in terms)  # conf/loss_set's name
+        lspec = replace(spec, loss_set=LossSet(name, terms, **w), aux=aux)
+    learner = {
+        "loss_set": lspec.loss_set,
+        "model": spec.model,
+        "train": {k: v for k, v in vars(spec.train).items() if k not in ("threads", "epochs")},
+        "aux": lspec.aux if lspec.loss_set.uses_aux else None,
+        "seed": spec.seed,
+        "lyapunov": spec.lyapunov if lspec.loss_set.needs_P else None,
+    }
+
+    def fit_policy(data: Dataset, epochs: int) -> SurrogatePolicy:
+        return SurrogatePolicy(_train(lspec, data, fit, epochs=epochs, quiet=True)[0].model)
+
+    return aggregate(
+        cache, d, key, f.dynamics, f.expert, f.sim, ds, spec.data_scenarios, learner,
+        fit_policy, f.n_jobs, on_round,
+    )  # fmt: skip
+
+
+def run(
+    spec: RunSpec,
+    cache: ArtifactCache,
+    on_epoch: EpochCallback | None = None,
+    on_round: RoundCallback | None = None,
+) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
+    """The whole run; returns the stages, the trained model, the evaluation and a summary."""
+    f = spec.foundation
+    rollouts, d0, key, report = load_data(f, cache, spec.data.filter)
+    fit = lyapunov_profile(spec, cache, d0, key)
+    d, rounds = robust_data(spec, cache, d0, key, fit, on_round)
+    res, aux = _train(spec, d, fit, on_epoch)
+    log.info(
+        "trained %s in %.1f s: final %s",
+        spec.loss_set.name,
+        res.wall_s,
+        {k: f"{v:.4g}" for k, v in res.history[-1].items()},
+    )
+    ev = evaluate(
+        res.model,
+        fit.P,
+        f.dynamics,
+        f.sim,
+        f.expert,
+        spec.eval,
+        cache,
+        hull_points(rollouts),
+        f.n_jobs,
+        spec.safety,
+    )
+    summary = {
+        "lyapunov_fit_decrease_rate": fit.decrease_rate,
+        "lyapunov_fit_objective": fit.objective,
+        "train_wall_s": res.wall_s,
+        "n_aux": 0 if aux is None else len(aux),
+        "n_dataset": len(d),
+        "n_failed_expert_trajectories": len(rollouts.failed_trajectories),
+        **{f"data_{k}": v for k, v in report.items()},
+    }
+    if rounds:
+        summary["dagger_rounds"] = sum(r["round"] > 0 for r in rounds)
+        summary["dagger_expert_queries"] = sum(r["expert_queries"] for r in rounds)
+        summary["dagger_wall_s"] = sum(r["wall_s"] for r in rounds)
+    return Stages(rollouts, d, key, fit, rounds), res, ev, summary

@@ -1,0 +1,174 @@
+"""Hydra multirun support: one MLflow parent run per sweep, shared artifacts computed once.
+
+:class:`MLflowSweepCallback` runs in the launching process. Before any job starts it creates
+the MLflow experiment and a parent run, writes their ids to ``<sweep dir>/mlflow_parent.json``
+(each job reads it, tags itself with ``sweep_id`` and nests under the parent), and fills the
+artifact cache (dataset D, P, MPC reference rollouts) so parallel jobs only load them. At the
+end it writes the ablation report to the parent run. A sweep killed midway leaves the parent
+run KILLED, not RUNNING: SIGINT/SIGTERM become ``SystemExit`` (so the ``atexit`` hook runs; on a
+default SIGTERM it would not), the hook also closes the jobs' runs whose processes joblib killed,
+and after a SIGKILL the parent run's ``host``/``pid`` tags let the next run close it.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig
+
+log = logging.getLogger(__name__)
+
+
+class MLflowSweepCallback(Callback):
+    def __init__(self, report: bool = True, prewarm: bool = True) -> None:
+        self.report = report
+        self.prewarm = prewarm
+        self.uri: str | None = None
+        self.run_id: str | None = None
+        self.sweep_id: str | None = None
+        self.exp_id: str | None = None
+        self._handlers: dict[int, object] = {}
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        import mlflow
+        from hydra.utils import to_absolute_path
+
+        from pimpcs.experiments.tracking import ensure_experiment, process_tags, resolve_uri
+        from pimpcs.util import signals
+
+        if not config.tracking.enabled:
+            return
+        self._handlers = signals.install_exit_handlers()  # so that atexit runs on SIGTERM
+        self.uri = resolve_uri(config.tracking.uri)
+        exp_id = self.exp_id = ensure_experiment(self.uri, config.tracking.experiment)
+        self.sweep_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+        client = mlflow.MlflowClient(self.uri)
+        run = client.create_run(
+            exp_id,
+            run_name=f"sweep-{self.sweep_id}",
+            tags={"sweep_id": self.sweep_id, "role": "sweep_parent", **process_tags()},
+        )
+        self.run_id = run.info.run_id
+        atexit.register(self._end_if_open, "KILLED")
+        sweep_dir = Path(to_absolute_path(config.hydra.sweep.dir))
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        (sweep_dir / "mlflow_parent.json").write_text(
+            json.dumps({"run_id": self.run_id, "sweep_id": self.sweep_id, "uri": self.uri})
+        )
+        log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
+        if self.prewarm:
+            try:
+                with signals.worker_watchdog():  # its rollout workers die with this process
+                    base = prewarm(config)
+                client.log_batch(
+                    self.run_id,
+                    metrics=[
+                        mlflow.entities.Metric(f"baseline/{b}/{sc}/{k}", v, 0, 0)
+                        for b, per in base.items()
+                        for sc, mm in per.items()
+                        for k, v in mm.items()
+                        if v == v  # MLflow cannot store NaN portably; absent means n/a
+                    ],
+                )
+            except Exception as e:  # a bad base config: each job will report it too
+                log.warning("prewarm skipped: %s", e)
+
+    def _end_if_open(self, status: str, signum: int | None = None) -> None:
+        """atexit (or a sweep unwound by a signal): close the parent run, and the runs of the jobs
+        that were killed with the sweep (their processes are gone; live jobs end their own)."""
+        if self.run_id is None:
+            return
+        import mlflow
+
+        from pimpcs.experiments.tracking import close_stale_runs
+        from pimpcs.util import signals
+
+        client = mlflow.MlflowClient(self.uri)
+        signum = signals.last_signal if signum is None else signum
+        if client.get_run(self.run_id).info.status == "RUNNING":
+            if signum is not None:
+                reason = f"interrupted by {signals.signal_name(signum)}"
+                client.set_tag(self.run_id, "failure_reason", reason)
+            client.set_terminated(self.run_id, status)
+        if self.exp_id is None:
+            return
+        jobs = f"attributes.status = 'RUNNING' and tags.sweep_id = '{self.sweep_id}'"
+        t_end = time.monotonic() + 3.0  # joblib has just SIGKILLed its workers: let them go
+        while True:
+            close_stale_runs(self.uri, self.exp_id)
+            left = client.search_runs([self.exp_id], jobs, max_results=100)
+            if not left or time.monotonic() > t_end:
+                break
+            time.sleep(0.2)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        if self.run_id is None:
+            return
+        import mlflow
+
+        from pimpcs.util import signals
+
+        # Hydra calls this from a `finally`: a sweep stopped by a signal (here, or in a job that
+        # exited 130/143) is being unwound; it gets no report and ends KILLED, with its jobs.
+        signum = signals.stopping_signal(sys.exc_info()[1])
+        if signum is not None:
+            self._end_if_open("KILLED", signum)
+            self.run_id = None
+            signals.restore_handlers(self._handlers)
+            return
+        client = mlflow.MlflowClient(self.uri)
+        status = "FINISHED"
+        if self.report:
+            from hydra.utils import to_absolute_path
+
+            from pimpcs.experiments.report import build_report
+
+            out = Path(to_absolute_path(config.hydra.sweep.dir)) / "report"
+            try:
+                rep = build_report(self.uri, config.tracking.experiment, self.sweep_id, out)
+                for f in rep.files:
+                    client.log_artifact(self.run_id, str(f), "report")
+                log.info(
+                    "ablation report for sweep %s written to %s and logged to run %s",
+                    self.sweep_id,
+                    out,
+                    self.run_id,
+                )
+                print(rep.markdown)
+            except Exception as e:
+                log.error("report failed: %s", e)
+                client.set_tag(self.run_id, "failure_reason", f"report: {e}")
+                status = "FAILED"
+        client.set_terminated(self.run_id, status)
+        self.run_id = None
+        signals.restore_handlers(self._handlers)  # a signal until here still ends the parent run
+
+
+def prewarm(config: DictConfig) -> dict:
+    """D, P, the MPC references and the baselines, once, in the parent, before any job.
+
+    Returns the baselines of the test split ``{baseline: {scenario: metrics}}``.
+    """
+    from pimpcs.evaluation.evaluate import mpc_references
+    from pimpcs.experiments.config import build_spec
+    from pimpcs.experiments.pipeline import hull_points, load_data, lyapunov_profile
+    from pimpcs.util.cache import ArtifactCache
+
+    spec = build_spec(config)
+    f = spec.foundation
+    cache = ArtifactCache(f.cache_dir)
+    r, d, key, _ = load_data(f, cache, spec.data.filter)
+    fit = lyapunov_profile(spec, cache, d, key)
+    cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))["test"]
+    _, _, base = mpc_references(
+        f.dynamics, f.sim, f.expert, spec.eval, cache, cases, f.n_jobs, fit.P
+    )
+    return base

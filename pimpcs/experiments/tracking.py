@@ -1,0 +1,255 @@
+"""MLflow at the edge: store resolution, experiment creation, run lifecycle, flattening.
+
+The default store is SQLite (MLflow 3 refuses the old ``./mlruns`` file store) at an absolute
+path; artifacts go to ``mlartifacts/`` beside the database. The experiment is created once by
+the parent process before parallel workers start, avoiding creation races.
+
+Every run is tagged with the process that owns it (``host``, ``pid``, ``pid_start``, ``pid_ns``):
+a run whose process was SIGKILLed (or lost with its machine) cannot end itself, so the next run
+on the same host closes it KILLED (:func:`close_stale_runs`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import logging
+import os
+import socket
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+def resolve_uri(uri: str | None, base: str | os.PathLike | None = None) -> str:
+    """``None`` -> ``sqlite:///<base>/mlflow.db``; relative sqlite paths are made absolute."""
+    base = Path(base or os.getcwd())
+    if uri is None:
+        return f"sqlite:///{(base / 'mlflow.db').resolve()}"
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        path = Path(uri[len("sqlite:///") :])
+        if not path.is_absolute():
+            return f"sqlite:///{(base / path).resolve()}"
+    return uri
+
+
+def artifact_root(uri: str) -> str | None:
+    if uri.startswith("sqlite:///"):
+        return (Path(uri[len("sqlite:///") :]).parent / "mlartifacts").as_uri()
+    return None  # a tracking server decides
+
+
+@contextlib.contextmanager
+def _store_lock(uri: str) -> Iterator[None]:
+    """An exclusive lock beside a SQLite store (``<db>.lock``); a no-op for servers."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    db = Path(uri[len("sqlite:///") :])
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{db}.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        yield
+
+
+def ensure_experiment(uri: str, name: str) -> str:
+    """Create (once) or fetch the experiment; returns its id.
+
+    Every writer (run, sweep, tuning driver) comes through here first, so this is where a new
+    SQLite store is created: under an exclusive file lock, because MLflow creates and migrates
+    its schema without one and two processes starting together on a new file leave it
+    half-migrated ("Online migration expected to match one row") for good.
+    """
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    with _store_lock(uri):
+        client = mlflow.MlflowClient(tracking_uri=uri)
+        exp = client.get_experiment_by_name(name)  # the first call creates/migrates the schema
+    if exp is not None:
+        return exp.experiment_id
+    root = artifact_root(uri)
+    try:
+        return client.create_experiment(name, artifact_location=f"{root}/{name}" if root else None)
+    except MlflowException:  # created concurrently by another process
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def flatten(d: Any, prefix: str = "") -> dict[str, str]:
+    """Nested dict/list -> ``{"a.b": "value"}`` for MLflow params (values capped at 500 chars)."""
+    out: dict[str, str] = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            if str(k).startswith("_"):
+                continue
+            out |= flatten(v, f"{prefix}{k}.")
+        return out
+    out[prefix[:-1]] = str(d)[:500]
+    return out
+
+
+# ---- which process owns a run ---------------------------------------------------------------
+
+
+def _read(path: str) -> str | None:
+    try:
+        return Path(path).read_text().strip()
+    except OSError:
+        return None
+
+
+def _proc_stat(pid: int) -> tuple[str, str] | None:
+    """``(state, start time in clock ticks since boot)`` from ``/proc/<pid>/stat`` (Linux)."""
+    stat = _read(f"/proc/{pid}/stat")
+    if stat is None:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()  # the name may hold spaces and parentheses
+    return fields[0], fields[19]
+
+
+def _pid_ns() -> str | None:
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return None
+
+
+def _start_id(pid: int) -> str | None:
+    """When ``pid`` started, as ``<boot id>:<ticks since boot>``: a pid with another start id is
+    another process (pids are reused), and another boot id means the machine rebooted."""
+    boot, stat = _read("/proc/sys/kernel/random/boot_id"), _proc_stat(pid)
+    return f"{boot}:{stat[1]}" if boot and stat else None
+
+
+def process_tags(pid: int | None = None) -> dict[str, str]:
+    """Tags naming the process that owns a run: ``host``, ``pid`` and where known (Linux) its
+    start (``pid_start``) and pid namespace (``pid_ns``: containers sharing a hostname)."""
+    pid = os.getpid() if pid is None else pid
+    tags = {"host": socket.gethostname(), "pid": str(pid)}
+    start, ns = _start_id(pid), _pid_ns()
+    if start:
+        tags["pid_start"] = start
+    if ns:
+        tags["pid_ns"] = ns
+    return tags
+
+
+def process_gone(tags: Mapping[str, str]) -> bool:
+    """Whether the process named by :func:`process_tags` on *this* host has certainly ended.
+
+    Unknown means alive: another host, another pid namespace or no pid leaves a run alone.
+    """
+    if tags.get("host") != socket.gethostname():
+        return False
+    ns = _pid_ns()
+    if tags.get("pid_ns") and ns and tags["pid_ns"] != ns:
+        return False  # another container with our hostname: its pids are not ours to judge
+    try:
+        pid = int(tags["pid"])
+    except (KeyError, ValueError):
+        return False
+    recorded, now = tags.get("pid_start"), _start_id(pid)
+    boot = _read("/proc/sys/kernel/random/boot_id")
+    if recorded and boot and not recorded.startswith(f"{boot}:"):
+        return True  # the machine rebooted since
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        pass  # alive, another user's
+    stat = _proc_stat(pid)
+    if stat is not None and stat[0] in ("Z", "X"):
+        return True  # exited, not yet reaped
+    return bool(recorded and now and recorded != now)  # the pid now belongs to another process
+
+
+def close_stale_runs(uri: str, experiment_id: str) -> list[str]:
+    """Mark KILLED the runs of the experiment left RUNNING by a process of this host that is
+    gone (SIGKILL, OOM killer, power loss); returns their ids. Other hosts' runs are left alone."""
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    host = socket.gethostname()
+    query = f"attributes.status = 'RUNNING' and tags.host = '{host}'"
+    closed: list[str] = []
+    token = None
+    while True:
+        page = client.search_runs([experiment_id], query, max_results=1000, page_token=token)
+        for r in page:
+            tags = r.data.tags
+            if r.info.status != "RUNNING" or not process_gone(tags):
+                continue
+            reason = (
+                f"process {tags.get('pid')} on {tags.get('host')} is gone (found by a later run)"
+            )
+            try:
+                client.set_tag(r.info.run_id, "failure_reason", reason)
+                client.set_terminated(r.info.run_id, "KILLED")
+            except Exception as e:  # closed concurrently by another command: fine
+                log.debug("closing stale run %s: %s", r.info.run_id, e)
+                continue
+            log.warning("run %s was left RUNNING: %s; marked KILLED", r.info.run_id, reason)
+            closed.append(r.info.run_id)
+        token = page.token
+        if not token:
+            return closed
+
+
+@contextlib.contextmanager
+def tracked_run(
+    uri: str,
+    experiment: str,
+    run_name: str | None = None,
+    tags: dict[str, str] | None = None,
+    parent_run_id: str | None = None,
+) -> Iterator[Any]:
+    """An MLflow run that ends FINISHED, FAILED with ``failure_reason`` on an exception, or KILLED
+    when a signal stopped it (:class:`pimpcs.util.signals.Interrupted`, KeyboardInterrupt, or any
+    exception escaping after a signal arrived); never left RUNNING by this process.
+
+    Before the run starts, runs that dead processes of this host left RUNNING are closed KILLED.
+    Creating and ending the run are shielded from signals (held back, raised right after), so a
+    signal cannot leave a run created but not yet guarded.
+    """
+    import mlflow
+
+    from pimpcs.util import signals
+
+    mlflow.set_tracking_uri(uri)
+    exp_id = ensure_experiment(uri, experiment)
+    try:
+        close_stale_runs(uri, exp_id)
+    except Exception as e:  # best effort: repairing others' runs must not stop this one
+        log.warning("could not look for runs left RUNNING by dead processes: %s", e)
+    all_tags = {**(tags or {}), **process_tags()}
+    if parent_run_id:
+        all_tags["mlflow.parentRunId"] = parent_run_id
+    with signals.shielded():
+        run = mlflow.start_run(experiment_id=exp_id, run_name=run_name, tags=all_tags)
+    try:
+        signals.check()  # a signal held back while the run was being created
+        yield run
+    except BaseException as e:
+        signum = signals.signal_of(e)
+        if signum is None:
+            status, reason = "FAILED", f"{type(e).__name__}: {e}"
+        elif isinstance(e, signals.Interrupted):
+            status, reason = "KILLED", str(e)
+        else:
+            status, reason = "KILLED", f"interrupted by {signals.signal_name(signum)}"
+            if not isinstance(e, KeyboardInterrupt):  # e.g. what CasADi made of it
+                reason += f" (surfaced as {type(e).__name__}: {e})"
+        with signals.shielded():
+            with contextlib.suppress(Exception):
+                mlflow.set_tag("failure_reason", reason[:5000])
+            mlflow.end_run(status=status)
+        raise
+    else:
+        with signals.shielded():
+            mlflow.end_run(status="FINISHED")

@@ -1,0 +1,429 @@
+"""Robust data: expert labels on the states the learner visits (DAgger), perturbed expert
+rollouts (DART and domain randomisation of the plant), each cached.
+
+Pure imitation of expert trajectories compounds errors off the expert's path: under a steady
+wind the surrogate drifts into states D never shows, and nothing there tells it what the expert
+would do. The remedies:
+
+* **DAgger** (Ross et al. 2011): train, roll the surrogate out (under training-time
+  perturbations drawn from scenario configs), ask the MPC what it would do at every visited
+  state, add those tuples to D and retrain. A round is cached by everything that produces it,
+  so an interrupted run resumes from its last finished round.
+* **DART** (Laskey et al. 2017): the expert acts under injected actuator noise; the label is its
+  clean action at the state it reached.
+* **Domain randomisation**: the expert plans with the nominal model while the visited states
+  come from a perturbed plant (parameters, wind, a weak actuator, lag of a scenario).
+
+Every added tuple ``(s, u_c, s+)`` carries the expert's first correction at ``s`` and, since L2
+needs a successor, the *nominal* model's one-period successor under that correction: the
+perturbed plant's own successor would teach L2 a model the controller is not told about.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from joblib import Parallel, delayed
+
+from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.expert.data import Dataset, expert_rollouts
+from pimpcs.simulation.metrics import safes, successes
+from pimpcs.simulation.scenarios import Realization, Scenario, draw_starts
+from pimpcs.simulation.simulate import SimSettings, plant_step, simulate
+from pimpcs.systems.base import System, satisfied
+from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.progress import progress
+from pimpcs.util.schema import setting, validate
+from pimpcs.util.signals import worker_init
+
+log = logging.getLogger(__name__)
+AGGREGATE_FORMAT = 1  # bump when the logic below changes, to invalidate cached rounds
+FILTERS = ("none", "drop", "project", "resolve")
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    """How D is collected beyond the paper's grid of expert rollouts (``conf/data``).
+
+    ``scenarios`` name the training-time perturbation distributions (``conf/scenario``) that
+    the perturbed expert rollouts and the learner's DAgger rollouts run under; their starts
+    and realizations are drawn with ``seed`` and the round, never with a val/test seed.
+    """
+
+    scenarios: tuple[str, ...] = ("nominal",)
+    # extra expert rollouts (domain randomisation under the scenarios' plant perturbations)
+    expert_starts: int = setting(0, ge=0)
+    # std of the executed-action noise on u_c: one value for every input, or one per input
+    dart_std: tuple[float, ...] = setting((), ge=0)
+    rounds: int = setting(0, ge=0)  # DAgger rounds
+    starts_per_round: int = setting(100, ge=1)
+    stride: int = setting(1, ge=1)  # label every stride-th visited state
+    max_queries: int | None = setting(None, ge=1)  # budget of expert solves over all rounds
+    round_epochs: int = setting(50, ge=1)  # epochs of the intermediate trainings
+    # the rounds' learner: null = the run's own loss set; a Table I number fixes it, so that
+    # every controller of an ablation trains on the same aggregated data
+    learner: int | None = setting(None, choices=(1, 2, 3, 4, 5, 6, 7, 8))
+    seed: int = setting(0, ge=0)
+    # infeasible successors (y < 0) in the expert data: see pimpcs.expert.feasibility
+    filter: str = setting("none", choices=FILTERS)
+
+    def __post_init__(self) -> None:
+        validate(self, "data")
+        if not self.scenarios:
+            raise ValueError("data.scenarios is empty: name at least one, e.g. [nominal]")
+
+    def for_system(self, sys: System) -> DataSettings:
+        """``dart_std`` broadcast to the system's inputs (one value, one per input, or none)."""
+        d = self.dart_std
+        if len(d) not in (0, 1, sys.nu):
+            raise ValueError(
+                f"data.dart_std={list(d)} must have 0, 1 or {sys.nu} entries (inputs of {sys.name}: "
+                f"{list(sys.input_names)})"
+            )
+        return replace(self, dart_std=tuple(d) * (sys.nu if len(d) == 1 else 1) if d else ())
+
+    @property
+    def robust(self) -> bool:
+        return self.rounds > 0 or self.expert_starts > 0
+
+
+@dataclass
+class Labelled:
+    """Expert-labelled tuples added to D, with where they came from and what they cost."""
+
+    s: np.ndarray  # (n, nx) visited states
+    u_c: np.ndarray  # (n, nu) the expert's first correction there
+    s_plus: np.ndarray  # (n, nx) nominal successor under it
+    episode: np.ndarray  # (n,) which rollout of the round
+    k: np.ndarray  # (n,) step index in that rollout
+    stats: dict[str, float]
+
+    def save(self, path: Path) -> None:
+        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "stats"}
+        np.savez(path / "labelled.npz", **arrays)
+        (path / "stats.json").write_text(json.dumps(self.stats))
+
+    @classmethod
+    def load(cls, path: Path) -> Labelled:
+        with np.load(path / "labelled.npz", allow_pickle=False) as z:
+            arrays = {f.name: z[f.name] for f in fields(cls) if f.name != "stats"}
+        out = cls(**arrays, stats=json.loads((path / "stats.json").read_text()))
+        n = len(out.s)
+        nx = out.s.shape[-1] if out.s.ndim == 2 else -1
+        if out.s.ndim != 2 or out.u_c.shape[0] != n or out.s_plus.shape != (n, nx):
+            raise ValueError(f"labelled.npz arrays do not fit together: {out.s.shape}")
+        return out
+
+
+def _label_chunk(
+    p: System, mpc: MPCSettings, seqs: list[np.ndarray]
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Expert corrections along each state sequence, warm-started along it (one MPC)."""
+    expert = NMPC(p, mpc)
+    out = []
+    for seq in seqs:
+        expert.reset()
+        u = np.empty((len(seq), p.nu))
+        ok = np.empty(len(seq), dtype=bool)
+        ms = np.empty(len(seq))
+        for i, s in enumerate(seq):
+            u[i], st = expert.solve(s)
+            ok[i], ms[i] = st.success, st.wall_s * 1e3
+        out.append((u, ok, ms))
+    return out
+
+
+def label_states(
+    p: System,
+    mpc: MPCSettings,
+    seqs: list[np.ndarray],
+    n_jobs: int = 2,
+    desc: str = "expert labels",
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """The MPC's first correction at every state of each sequence ``(m_i, 6)``.
+
+    Consecutive states of a sequence are close (a rollout), so each solve is warm-started from
+    the previous one's shifted plan, as in closed loop; sequences run in parallel (joblib).
+    Returns per sequence ``(u_c (m_i, 2), ok (m_i,), solve_ms (m_i,))``.
+    """
+    chunk = max(1, min(8, len(seqs) // max(1, 2 * n_jobs)))
+    groups = [list(range(i, min(i + chunk, len(seqs)))) for i in range(0, len(seqs), chunk)]
+    par = Parallel(
+        n_jobs=n_jobs,
+        backend="loky",
+        return_as="generator",
+        initializer=worker_init,
+        initargs=(os.getpid(),),
+    )
+    res: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    total = sum(len(s) for s in seqs)
+    with progress(total=total, desc=desc, unit="solve") as bar:
+        for part, g in zip(
+            par(delayed(_label_chunk)(p, mpc, [seqs[i] for i in g]) for g in groups), groups
+        ):
+            res += part
+            bar.update(sum(len(seqs[i]) for i in g))
+    return [r[0] for r in res], [r[1] for r in res], [r[2] for r in res]
+
+
+def training_draws(
+    scenarios: tuple[Scenario, ...],
+    n: int,
+    seed: int,
+    stream: int,
+    steps: int,
+    sys: System,
+    hull_points: np.ndarray | None,
+    plant_only: bool = False,
+) -> tuple[np.ndarray, Realization]:
+    """``n`` training-time episodes spread over ``scenarios`` (round robin).
+
+    Seeded by ``(scenario seed, data seed, stream)``: a three-entry seed that no val/test
+    split (two entries) shares. ``plant_only`` zeroes sensor noise and delay, for rollouts of
+    the expert whose labels must belong to the true state.
+    """
+    counts = [n // len(scenarios) + (i < n % len(scenarios)) for i in range(len(scenarios))]
+    s0s, reals = [], []
+    for sc, m in zip(scenarios, counts):
+        if m == 0:
+            continue
+        s0, real = draw_starts(sc, m, [sc.seed, seed, 7919 + stream], steps, sys, hull_points)
+        if plant_only:
+            real.noise[:] = 0.0
+            real.delay[:] = 0
+        s0s.append(s0)
+        reals.append(real)
+    return np.concatenate(s0s), Realization.concat(reals)
+
+
+def _alive(states: np.ndarray, sys: System) -> np.ndarray:
+    """(B, T+1) samples before the first one outside the constraint box or with control lost.
+
+    Those are the states worth an expert label: outside the box the expert's problem (the box
+    on its predictions) is infeasible, every solve fails after the fallback's full time
+    budget, and the episode has failed anyway.
+    """
+    bad = ~satisfied(states, sys) | sys.lost(states)
+    return ~np.logical_or.accumulate(bad, axis=1)
+
+
+def label_rollouts(
+    states: np.ndarray,
+    p: System,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    stride: int,
+    budget: int | None,
+    n_jobs: int,
+    desc: str,
+) -> Labelled:
+    """Expert labels on the visited states of rollouts ``(B, T+1, nx)`` (every ``stride``-th
+    period before a crash or flip, at most ``budget`` in all)."""
+    t0 = time.perf_counter()
+    alive = _alive(states[:, :-1], p)
+    seqs, idx = [], []
+    left = np.inf if budget is None else budget
+    for e in range(len(states)):
+        ks = np.flatnonzero(alive[e])[::stride]
+        ks = ks[: int(min(len(ks), left))]
+        if len(ks) == 0:
+            continue
+        seqs.append(states[e, ks])
+        idx.append((e, ks))
+        left -= len(ks)
+    if not seqs:
+        z = np.empty(0, dtype=int)
+        stats = {"expert_queries": 0.0, "failed_solves": 0.0, "solve_s_total": 0.0}
+        nx, nu = p.nx, p.nu
+        return Labelled(np.empty((0, nx)), np.empty((0, nu)), np.empty((0, nx)), z, z, stats)
+    labels, oks, ms = label_states(p, mpc, seqs, n_jobs, desc)
+    s, u, ok, ms_all = (np.concatenate(a) for a in (seqs, labels, oks, ms))
+    ep = np.concatenate([np.full(len(ks), e) for e, ks in idx])
+    kk = np.concatenate([ks for _, ks in idx])
+    sp = plant_step(s, u, p, sim.substeps)[0]
+    stats = {
+        "expert_queries": float(len(s)),
+        "failed_solves": float((~ok).sum()),
+        "solve_ms_median": float(np.median(ms_all)),
+        "solve_s_total": float(ms_all.sum() / 1e3),
+        "wall_s": time.perf_counter() - t0,
+    }
+    # a failed solve is no label
+    return Labelled(s[ok], u[ok], sp[ok], ep[ok].astype(int), kk[ok].astype(int), stats)
+
+
+def perturbed_expert_data(
+    cache: ArtifactCache,
+    p: System,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    ds: DataSettings,
+    scenarios: tuple[Scenario, ...],
+    hull_points: np.ndarray,
+    n_jobs: int,
+) -> Labelled:
+    """DART and domain randomisation: expert rollouts under the scenarios' plant perturbations
+    and actuator noise; labels are the expert's clean corrections at the states reached."""
+    s0, real = training_draws(
+        scenarios, ds.expert_starts, ds.seed, 0, sim.steps, p, hull_points, plant_only=True
+    )
+    r, _, _ = expert_rollouts(
+        cache, p, mpc, sim, s0, n_jobs, desc="perturbed expert rollouts", real=real,
+        dart_std=ds.dart_std, dart_seed=ds.seed,
+    )  # fmt: skip
+    alive = _alive(r.states[:, :-1], p) & r.solve_ok
+    e, k = np.nonzero(alive)
+    s = r.states[e, k]
+    u = r.u_c[e, k]
+    sp = plant_step(s, u, p, sim.substeps)[0]
+    stats = {
+        "expert_queries": float(r.solve_ok.size),
+        "failed_solves": float((~r.solve_ok).sum()),
+        "solve_s_total": float(r.solve_ms.sum() / 1e3),
+    }
+    return Labelled(s, u, sp, e, k, stats)
+
+
+def to_dataset(parts: list[Labelled], first_traj: int) -> Dataset:
+    """Labelled tuples as D-shaped tuples; each rollout its own trajectory index."""
+    s, u, sp, tr, kk = [], [], [], [], []
+    nxt = first_traj
+    for part in parts:
+        if not len(part.s):
+            continue
+        _, inv = np.unique(part.episode, return_inverse=True)
+        s.append(part.s)
+        u.append(part.u_c)
+        sp.append(part.s_plus)
+        tr.append(nxt + inv)
+        kk.append(part.k)
+        nxt += int(inv.max()) + 1
+    if not s:
+        return Dataset(
+            *(np.empty((0, a.shape[1])) for a in (parts[0].s, parts[0].u_c, parts[0].s_plus)),
+            np.empty(0, int),
+            np.empty(0, int),
+        )
+    return Dataset(*(np.concatenate(a) for a in (s, u, sp, tr, kk)))
+
+
+def concat(a: Dataset, b: Dataset) -> Dataset:
+    return Dataset(*(np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(a)))
+
+
+RoundCallback = Callable[[int, dict[str, float]], None]
+Trainer = Callable[[Dataset, int], Any]  # (data, epochs) -> a batch policy (B, 6) -> (B, 2)
+
+
+def aggregate(
+    cache: ArtifactCache,
+    d: Dataset,
+    data_key: str,
+    p: System,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    ds: DataSettings,
+    scenarios: tuple[Scenario, ...],
+    learner_key: dict[str, Any],
+    fit_policy: Trainer,
+    n_jobs: int = 2,
+    on_round: RoundCallback | None = None,
+) -> tuple[Dataset, list[dict[str, float]]]:
+    """D grown by perturbed expert rollouts and ``ds.rounds`` DAgger rounds.
+
+    ``fit_policy(data, epochs)`` trains the learner of a round (the same loss, model and seed
+    as the final training); ``learner_key`` holds every setting it depends on, so that a round
+    is cached by (base data, data settings, learner settings, round) and a rerun resumes from
+    the rounds already done. Returns the grown D and one record per round (round 0: the
+    perturbed expert rollouts) of dataset size, expert solves, failures and wall time.
+    """
+    base = {"format": AGGREGATE_FORMAT, "data": data_key, "sim": sim, "expert": mpc}
+    base |= {"scenarios": scenarios, "dart_std": ds.dart_std, "seed": ds.seed}
+    hull = d.s
+    records: list[dict[str, float]] = []
+    n_traj = int(d.traj.max()) + 1 if len(d) else 0
+    if ds.expert_starts:
+        t0 = time.perf_counter()
+        extra = perturbed_expert_data(cache, p, mpc, sim, ds, scenarios, hull, n_jobs)
+        add = to_dataset([extra], n_traj)
+        n_traj += len(np.unique(add.traj))
+        d = concat(d, add)
+        rec = {"round": 0.0, "n_dataset": float(len(d)), "added": float(len(add))}
+        rec |= extra.stats | {"wall_s": time.perf_counter() - t0}
+        records.append(rec)
+        if on_round:
+            on_round(0, rec)
+    used = 0
+    for r in range(1, ds.rounds + 1):
+        budget = None if ds.max_queries is None else ds.max_queries - used
+        if budget is not None and budget <= 0:
+            log.info(
+                "DAgger: expert budget of %d solves spent after round %d", ds.max_queries, r - 1
+            )
+            break
+        settings = base | {
+            "round": r,
+            "expert_starts": ds.expert_starts,
+            "starts_per_round": ds.starts_per_round,
+            "stride": ds.stride,
+            "max_queries": ds.max_queries,
+            "round_epochs": ds.round_epochs,
+            "learner": learner_key,
+        }
+        t0 = time.perf_counter()
+        cur = d
+
+        def produce(cur: Dataset = cur, r: int = r, budget: int | None = budget) -> Labelled:
+            t1 = time.perf_counter()
+            policy = fit_policy(cur, ds.round_epochs)
+            train_s = time.perf_counter() - t1
+            s0, real = training_draws(
+                scenarios, ds.starts_per_round, ds.seed, r, sim.steps, p, hull
+            )
+            roll = simulate(policy, s0, p, sim, real)
+            lab = label_rollouts(
+                roll.states, p, mpc, sim, ds.stride, budget, n_jobs, f"DAgger round {r} labels"
+            )
+            lab.stats |= {
+                "learner_train_s": train_s,
+                "learner_success": float(successes(roll.states, p).mean()),
+                "learner_safe": float(safes(roll.states, p).mean()),
+            }
+            return lab
+
+        lab, entry, hit = cache.get_or_create(
+            "dagger_round", settings, produce, Labelled.save, Labelled.load
+        )
+        add = to_dataset([lab], n_traj)
+        n_traj += len(np.unique(add.traj))
+        d = concat(d, add)
+        used += int(lab.stats["expert_queries"])
+        rec = {"round": float(r), "n_dataset": float(len(d)), "added": float(len(add))}
+        rec |= {k: float(v) for k, v in lab.stats.items()}
+        rec["wall_s"] = time.perf_counter() - t0
+        rec["cached"] = float(hit)
+        records.append(rec)
+        log.info(
+            "DAgger round %d (%s cache %s): learner lands %.2f / safe %.2f on its training "
+            "rollouts; +%d tuples -> %d; %d expert solves (%d failed)",
+            r,
+            "from" if hit else "new",
+            entry.name,
+            rec["learner_success"],
+            rec["learner_safe"],
+            len(add),
+            len(d),
+            rec["expert_queries"],
+            rec["failed_solves"],
+        )
+        if on_round:
+            on_round(r, rec)
+    return d, records

@@ -1,0 +1,93 @@
+"""The surrogate ``h(s) -> u_c``: the paper's MLP (6-10-10-10-2, sigmoid, 312 parameters).
+
+Optional standardisation of inputs and whitening of outputs lives *inside* the module as
+buffers, so the exported TorchScript controller maps raw states to raw corrections.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from pimpcs.util.schema import setting, validate
+
+ACTIVATIONS = {
+    "sigmoid": nn.Sigmoid,
+    "tanh": nn.Tanh,
+    "relu": nn.ReLU,
+    "elu": nn.ELU,
+    "softplus": nn.Softplus,
+}
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    hidden: int = setting(10, ge=1)
+    depth: int = setting(3, ge=1)  # hidden layers: linear layers k = depth + 1
+    activation: str = setting("sigmoid", choices=tuple(ACTIVATIONS))
+    normalize: bool = True
+
+    def __post_init__(self) -> None:
+        validate(self, "model")
+
+
+class MLP(nn.Module):
+    """``h_k o sigma o ... o sigma o h_1`` with affine input/output standardisation."""
+
+    def __init__(self, st: ModelSettings, n_in: int, n_out: int) -> None:
+        super().__init__()
+        widths = [n_in] + [st.hidden] * st.depth + [n_out]
+        layers: list[nn.Module] = []
+        for a, b in zip(widths[:-1], widths[1:]):
+            lin = nn.Linear(a, b)
+            # Kaiming-uniform (PyTorch's default scheme, stated explicitly for reproducibility)
+            nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5))
+            bound = 1 / math.sqrt(a)
+            nn.init.uniform_(lin.bias, -bound, bound)
+            layers += [lin, ACTIVATIONS[st.activation]()]
+        self.net = nn.Sequential(*layers[:-1])
+        self.register_buffer("s_mean", torch.zeros(n_in))
+        self.register_buffer("s_std", torch.ones(n_in))
+        self.register_buffer("u_mean", torch.zeros(n_out))
+        self.register_buffer("u_scale", torch.eye(n_out))
+
+    def set_normalization(self, s: np.ndarray, u: np.ndarray) -> None:
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(a, dtype=self.s_mean.dtype)
+
+        self.s_mean.copy_(t(s.mean(0)))
+        self.s_std.copy_(t(np.maximum(s.std(0), 1e-6)))
+        self.u_mean.copy_(t(u.mean(0)))
+        # Whitening of the controls: u = u_mean + C^(1/2) z. Inputs of a plant are often strongly
+        # correlated (e.g. a common mode and a small differential); per-input scaling leaves
+        # the differential mode, to which L2 is ~500x more sensitive through L/J, badly
+        # conditioned and the MLP then learns the common mode extremely slowly.
+        w, Q = np.linalg.eigh(np.cov(u.T).reshape(u.shape[1], u.shape[1]))
+        self.u_scale.copy_(t(Q * np.sqrt(np.maximum(w, 1e-12))))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        z = (s - self.s_mean) / self.s_std
+        return self.net(z) @ self.u_scale.T + self.u_mean
+
+
+def n_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def export_torchscript(model: MLP, path: str) -> None:
+    """Save ``model`` as TorchScript mapping float32 states (N, 6) to ``u_c`` (N, 2).
+
+    The exported module is a float32 copy; it equals the in-process model exactly when that
+    was trained in float32 (the default), up to rounding otherwise.
+    """
+    import copy
+    import warnings
+
+    m = copy.deepcopy(model).float().eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # TorchScript is deprecated in torch 2.13 but works
+        torch.jit.save(torch.jit.script(m), path)

@@ -1,0 +1,149 @@
+"""The paper's closed-loop metrics, defined once, on batches of trajectories of any system.
+
+``states`` arrays are (B, T+1, nx) sampled every ``dt`` seconds, sample 0 at t = 0. Success
+is the system's goal set (reached and kept to the end), safety its state constraints; the
+names keep the paper's words (``landing_time`` is the first entry into the goal set).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pimpcs.systems.base import System, satisfied, violation
+
+
+def successes(states: np.ndarray, sys: System) -> np.ndarray:
+    """Reached the goal set within the horizon and stayed in it to the end (bool, (B,))."""
+    inside = sys.in_goal(states)
+    # Stays to the end <=> every sample from some k on is inside <=> the final sample is inside
+    # and the last outside sample comes before it; a suffix-all over the boolean array.
+    suffix_all = np.flip(np.logical_and.accumulate(np.flip(inside, -1), -1), -1)
+    return suffix_all.any(-1)
+
+
+def safes(states: np.ndarray, sys: System) -> np.ndarray:
+    """No sample outside the state constraints in the whole run (bool, (B,))."""
+    return satisfied(states, sys).all(-1)
+
+
+def first_entry_time(states: np.ndarray, dt: float, sys: System) -> np.ndarray:
+    """Time of the first sample in the goal set (NaN where never inside), (B,)."""
+    inside = sys.in_goal(states)
+    t = np.argmax(inside, -1).astype(float) * dt
+    t[~inside.any(-1)] = np.nan
+    return t
+
+
+def tracking_errors(states: np.ndarray, reference: np.ndarray, sys: System) -> np.ndarray:
+    """Per-run time-averaged distance of the error components to the MPC's, (B,)."""
+    if states.shape != reference.shape:
+        raise ValueError(f"shape mismatch {states.shape} vs reference {reference.shape}")
+    idx = list(sys.error_components)
+    return np.linalg.norm(states[..., idx] - reference[..., idx], axis=-1).mean(-1)
+
+
+def landing_metrics(
+    states: np.ndarray,
+    dt: float,
+    sys: System,
+    reference: np.ndarray | None = None,
+) -> dict[str, float]:
+    """Success rate, safe rate, mean landing time and mean tracking error (paper's Table I).
+
+    Landing time and tracking error are averaged over successful runs only (NaN if none).
+    """
+    ok = successes(states, sys)
+    out = {
+        "success_rate": float(ok.mean()),
+        "safe_rate": float(safes(states, sys).mean()),
+        "landing_time": float(np.nanmean(first_entry_time(states, dt, sys)[ok]))
+        if ok.any()
+        else float("nan"),
+    }
+    if reference is not None:
+        err = tracking_errors(states, reference, sys)
+        out["tracking_error"] = float(err[ok].mean()) if ok.any() else float("nan")
+    return out
+
+
+def episode_cost(
+    states: np.ndarray, u_c: np.ndarray, q: tuple[float, ...], r: tuple[float, ...]
+) -> np.ndarray:
+    """The MPC's stage cost summed over the closed loop, ``sum_k s_k'Q s_k + u_c,k'R u_c,k``."""
+    s = states[:, :-1]
+    return (s**2 @ np.asarray(q)).sum(-1) + (u_c**2 @ np.asarray(r)).sum(-1)
+
+
+def scenario_metrics(
+    states: np.ndarray,
+    u_c: np.ndarray,
+    u: np.ndarray,
+    sys: System,
+    q: tuple[float, ...],
+    r: tuple[float, ...],
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+    P: np.ndarray | None = None,
+) -> dict[str, float]:
+    """The rates of :func:`landing_metrics` and continuous metrics beside them.
+
+    - ``landing_time_p50`` / ``_p90``: percentiles of the first entry over successful runs;
+    - ``max_violation``: the largest violation of a state constraint over all runs and samples;
+    - ``final_error``: mean distance of the final error components to the origin (the goal);
+    - ``control_effort``: mean over runs of the RMS deviation of the inputs from ``u_e``;
+    - with ``reference = (states, u_c)`` of the MPC from the same starts under the same
+      perturbations: ``tracking_error`` and ``cost_ratio``, the mean over runs of the closed-loop
+      cost (:func:`episode_cost`) divided by the MPC's;
+    - with ``P``: ``v_nondecrease``, the fraction of steps where ``V = s'Ps`` does not decrease.
+    """
+    ref_states = None if reference is None else reference[0]
+    dt = sys.dt_c
+    out = landing_metrics(states, dt, sys, ref_states)
+    ok = successes(states, sys)
+    t = first_entry_time(states, dt, sys)[ok]
+    for pct in (50, 90):
+        out[f"landing_time_p{pct}"] = float(np.percentile(t, pct)) if ok.any() else float("nan")
+    out["max_violation"] = float(max(0.0, float(violation(states, sys).max())))
+    out["final_error"] = float(sys.error(states[:, -1]).mean())
+    out["control_effort"] = float(np.sqrt(((u - sys.u_e) ** 2).sum(-1).mean(-1)).mean())
+    if reference is not None:
+        j = episode_cost(states, u_c, q, r)
+        j_ref = episode_cost(reference[0], reference[1], q, r)
+        out["cost_ratio"] = float(np.mean(j / np.maximum(j_ref, 1e-12)))
+    if P is not None:
+        v = np.einsum("...i,ij,...j->...", states, P, states)
+        out["v_nondecrease"] = float(np.mean(v[:, 1:] >= v[:, :-1]))
+    return out
+
+
+# The headline metrics, in the order the logs and reports show them.
+HEADLINE = (
+    "success_rate",
+    "safe_rate",
+    "landing_time",
+    "tracking_error",
+    "ood_success_rate",
+    "ood_safe_rate",
+    "lyapunov_decrease_rate",
+    "all/success_rate",
+    "all/safe_rate",
+    "val/success_rate",
+    "val/safe_rate",
+    "surrogate_step_ms",
+    "mpc_step_ms",
+)
+# Per-scenario metrics in the order the benchmark tables show them.
+SCENARIO_METRICS = (
+    "success_rate",
+    "safe_rate",
+    "success_lcb",
+    "safe_lcb",
+    "cost_ratio",
+    "max_violation",
+    "final_error",
+    "control_effort",
+    "landing_time",
+    "landing_time_p50",
+    "landing_time_p90",
+    "tracking_error",
+    "v_nondecrease",
+)
