@@ -1,4 +1,5 @@
-"""``python -m pimpcs.report``: the ablation report from MLflow (:mod:`pimpcs.experiments.report`)."""
+"""``python -m pimpcs.report``: the ablation report from MLflow
+(:mod:`pimpcs.experiments.report`)."""
 
 import sys
 

@@ -84,7 +84,7 @@ def test_zero_controller_is_the_zero_baseline(zero_bench):
 def test_linear_controller_is_the_lqr_baseline_and_cache_is_reused(zero_bench):
     root, _, _ = zero_bench
     p = QuadrotorParams()
-    mpc = MPCSettings()
+    mpc = MPCSettings().for_system(p)  # q, r: the system's defaults, as the CLI resolves them
     lqr = LQRPolicy(p, mpc.q, mpc.r)
     d = _export(Linear(lqr.K, lqr.s_ref), root / "linear")
     out = root / "lin.json"
@@ -156,7 +156,7 @@ def test_mismatched_system_is_refused(zero_bench, tmp_path):
     bad.mkdir()
     (bad / "controller.pt").write_bytes((d / "controller.pt").read_bytes())
     sysd = json.loads((d / "system.json").read_text())
-    sysd["m"] = 0.6
+    sysd["params"]["m"] = 0.6  # system.json keeps the parameters under "params"
     (bad / "system.json").write_text(json.dumps(sysd))
     p = run_cli([*SUITE, f"controller_dir={bad}"], tmp_path, module="pimpcs.benchmark")
     assert p.returncode == 2 and "m=0.6" in p.stderr, p.stderr[-2000:]

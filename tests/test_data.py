@@ -84,6 +84,7 @@ def test_closed_loop_re_simulates_from_system_json_alone(params, tmp_path):
     u_c[0, 5:8] = [-4.0, 3.0]  # saturates one rotor at u_min while the other pushes
     u_c[1, 20:22] = [9.0, 9.0]  # both at u_max
     s0 = np.array([[1.0, 4.0, 0.1, 0.0, -0.5, 0.0], [-2.0, 6.0, -0.05, 0.3, 0.0, 0.2]])
+    assert u_c.shape == (len(s0), T, nu) and s0.shape[1] == nx
 
     step = iter(range(T))
 

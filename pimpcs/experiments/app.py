@@ -77,7 +77,8 @@ def _is_multirun() -> bool:
 
 
 def _sweep_parent() -> dict[str, str] | None:
-    """The sweep's parent MLflow run, written by :class:`pimpcs.experiments.sweep.MLflowSweepCallback`."""
+    """The sweep's parent MLflow run, written by
+    :class:`pimpcs.experiments.sweep.MLflowSweepCallback`."""
     import json
 
     from hydra.core.hydra_config import HydraConfig
@@ -174,7 +175,10 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
             if spec.eval.plots:
                 for i, (sur, ref) in enumerate(ev.cases):
                     mlflow.log_artifact(
-                        str(plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.dynamics)), "plots"
+                        str(
+                            plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.dynamics)
+                        ),
+                        "plots",
                     )
         _log_metrics(metrics)
     return metrics

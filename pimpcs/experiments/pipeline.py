@@ -1,8 +1,7 @@
 """One PI-MPCS run as pure stages: data -> P -> auxiliary states -> train -> evaluate.
 
-Stages take the validated :class:`~pimpcs.experiments.config.RunSpec` and an artifact cache; logging is
-injected as callbacks, so the pipeline knows nothing of MLflow or Hydra.
-"""
+Stages take the validated :class:`~pimpcs.experiments.config.RunSpec` and an artifact cache;
+logging is injected as callbacks, so the pipeline knows nothing of MLflow or Hydra."""
 
 from __future__ import annotations
 
@@ -132,7 +131,11 @@ def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=No
     from dataclasses import replace
 
     ts = spec.train if epochs is None else replace(spec.train, epochs=epochs)
-    aux = sample_aux(d.s, spec.aux, spec.seed, spec.foundation.dynamics) if spec.loss_set.uses_aux else None
+    aux = (
+        sample_aux(d.s, spec.aux, spec.seed, spec.foundation.dynamics)
+        if spec.loss_set.uses_aux
+        else None
+    )
     res = train(
         d,
         spec.foundation.dynamics,

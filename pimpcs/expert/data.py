@@ -52,11 +52,9 @@ class InitialStateSet:
 
     def __post_init__(self) -> None:
         validate(self, "dataset")
-        if self.low is not None and self.high is not None:
-            if any(lo > hi for lo, hi in zip(self.low, self.high)):
-                raise ValueError(
-                    f"dataset.low={list(self.low)} exceeds dataset.high={list(self.high)}"
-                )
+        lo, hi = self.low, self.high
+        if lo is not None and hi is not None and any(a > b for a, b in zip(lo, hi)):
+            raise ValueError(f"dataset.low={list(lo)} exceeds dataset.high={list(hi)}")
         if (self.exclude_low is None) != (self.exclude_high is None):
             raise ValueError("dataset.exclude_low and dataset.exclude_high go together")
 

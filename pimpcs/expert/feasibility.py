@@ -3,8 +3,9 @@
 The paper explains its low safe rates by tuples of D whose successor violates the state
 constraints (in the paper, ``y < 0``): L2 then teaches the network to reproduce a crash
 and L3 to call it a decrease. An expert without the constraints and with an aggressive cost
-produces them (``expert=paper``). Each filter keeps trajectory indices meaningful: a kept tuple ``(traj, k)``
-is still step ``k`` of rollout ``traj``, and ``s_plus`` of step ``k`` is ``s`` of step ``k + 1``
+produces them (``expert=paper``). Each filter keeps trajectory indices meaningful: a kept
+tuple ``(traj, k)`` is still step ``k`` of rollout ``traj``, and ``s_plus`` of step ``k`` is
+``s`` of step ``k + 1``
 wherever both are kept.
 
 * ``drop``: remove every tuple whose successor is infeasible (from every loss term).

@@ -85,8 +85,8 @@ class DataSettings:
         d = self.dart_std
         if len(d) not in (0, 1, sys.nu):
             raise ValueError(
-                f"data.dart_std={list(d)} must have 0, 1 or {sys.nu} entries (inputs of {sys.name}: "
-                f"{list(sys.input_names)})"
+                f"data.dart_std={list(d)} must have 0, 1 or {sys.nu} entries (inputs of "
+                f"{sys.name}: {list(sys.input_names)})"
             )
         return replace(self, dart_std=tuple(d) * (sys.nu if len(d) == 1 else 1) if d else ())
 

@@ -66,9 +66,7 @@ class Scenario:
             raise ValueError(f"{k}.noise_std={list(self.noise_std)} must be >= 0")
         for name, r in self.param_scale.items():
             if len(r) != 2 or not 0 < r[0] <= r[1]:
-                raise ValueError(
-                    f"{k}.param_scale.{name}={list(r)} must be a range 0 < lo <= hi"
-                )
+                raise ValueError(f"{k}.param_scale.{name}={list(r)} must be a range 0 < lo <= hi")
         object.__setattr__(
             self, "param_scale", {n: tuple(map(float, r)) for n, r in self.param_scale.items()}
         )
@@ -91,8 +89,10 @@ class Scenario:
             check_length(f"{k}.noise_std", self.noise_std, sys.nx, what)
         if self.wind:
             check_length(
-                f"{k}.wind", self.wind, sys.nw, f"one per disturbance axis of {sys.name}: "
-                f"{list(sys.disturbance_names)}"
+                f"{k}.wind",
+                self.wind,
+                sys.nw,
+                f"one per disturbance axis of {sys.name}: {list(sys.disturbance_names)}",
             )
         if self.gust_std > 0 and not sys.nw:
             raise ValueError(f"{k}.gust_std={self.gust_std}: {sys.name} has no disturbance axes")

@@ -5,7 +5,7 @@ upright, positive leaning towards +x) and the input is the horizontal force ``F`
 There is no fixed stabilizer (``K = 0``: the network commands the whole force) and the
 equilibrium force is 0. The state constraint is the track ``|x| <= x_max``; success is the pole
 within ``goal_theta`` of upright with the cart within ``goal_x`` of the centre, kept to the end
-of the episode. Starts are tilted (up to 0.3 rad) anywhere on most of the track, so a start
+of the episode. Starts are tilted (up to 0.2 rad) anywhere on 70% of the track, so a start
 near an end, leaning outwards, needs the track constraint: a controller that ignores it
 (the LQR baseline) runs into the end stop.
 
@@ -13,7 +13,8 @@ Equations of a uniform pole of mass ``m`` and half-length ``l`` on a cart of mas
 (frictionless; Barto, Sutton and Anderson 1983, corrected by Florian 2007), with an external
 horizontal force ``w`` on the cart:
 
-    thdd = (g sin th - cos th (F + w + m l thd^2 sin th) / (M + m)) / (l (4/3 - m cos^2 th / (M + m)))
+    thdd = (g sin th - cos th (F + w + m l thd^2 sin th) / (M + m))
+           / (l (4/3 - m cos^2 th / (M + m)))
     xdd  = (F + w + m l (thd^2 sin th - thdd cos th)) / (M + m)
 """
 
@@ -106,18 +107,20 @@ class CartPole(System):
 
     @property
     def start_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        a = 0.8 * self.x_max
-        return (-a, -0.3, 0.0, 0.0), (a, 0.3, 0.0, 0.0)
+        # 0.7 x_max leaning 0.2 rad outwards is about the worst start the MPC still catches
+        # inside its tightened track (0.95 m) with 10 N: there the track constraint binds
+        a = 0.7 * self.x_max
+        return (-a, -0.2, 0.0, 0.0), (a, 0.2, 0.0, 0.0)
 
     @property
     def ood_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        a = 0.9 * self.x_max
-        return (-a, -0.45, -0.5, -0.5), (a, 0.45, 0.5, 0.5)
+        a = 0.7 * self.x_max
+        return (-a, -0.25, -0.3, -0.3), (a, 0.25, 0.3, 0.3)
 
     @property
     def test_cases(self) -> tuple[tuple[float, ...], ...]:
         # leaning outwards near the end of the track (the constraint binds), and centred
-        return (0.8 * self.x_max, 0.3, 0.0, 0.0), (0.0, -0.2, 0.0, 0.0)
+        return (0.7 * self.x_max, 0.2, 0.0, 0.0), (0.0, -0.15, 0.0, 0.0)
 
     @property
     def aux_halfwidth(self) -> tuple[float, ...]:
