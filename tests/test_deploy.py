@@ -265,3 +265,19 @@ def test_compile_errors_are_reported(tmp_path):
     bad.write_text("this is not C\n")
     with pytest.raises(RuntimeError, match="failed"):
         compile_c(bad, tmp_path / "bad.so")
+
+
+def test_runtime_latencies_cover_every_runtime_and_the_ratio_to_the_mpc() -> None:
+    """Every deployable runtime is timed on single-state calls; the evaluation's ratio is the
+    MPC's median step over the runtime's median call (no threshold: speed lives in benchmarks)."""
+    from pimpcs.deploy.latency import RUNTIMES, runtime_latencies
+    from pimpcs.evaluation.evaluate import runtime_metrics
+
+    m = MLP(ModelSettings(hidden=8, depth=2), 6, 2).eval()
+    s = np.random.default_rng(0).normal(size=(16, 6))
+    lat = runtime_latencies(m, s, n_calls=50)
+    assert set(lat) == set(RUNTIMES)
+    assert all(np.isfinite(v) and v > 0 for v in lat.values())
+    met = runtime_metrics(m, s, mpc_step_ms=2.0)
+    for r in RUNTIMES:
+        assert met[f"latency/{r}_vs_mpc"] == pytest.approx(2000.0 / met[f"latency/{r}_us"])

@@ -10,3 +10,9 @@ threads: 2        # torch threads; the ablation sets 1 per parallel worker
 # large) and the sigmoid MLP then barely learns the common thrust mode (No. 7: 19% success at
 # 200 epochs); with increments it lands 100% (see README).
 l2_scaling: increments
+# Early stopping on a held-out fraction of D's trajectories (never the evaluation's val/test
+# episodes) and a learning-rate schedule; off by default (the paper: 200 epochs, constant lr).
+val_fraction: 0.0
+patience: null        # epochs without a better held-out loss before stopping (needs val_fraction)
+lr_schedule: constant # constant | cosine | plateau
+min_lr_factor: 0.01   # cosine / plateau floor: lr * min_lr_factor

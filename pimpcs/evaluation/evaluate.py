@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pimpcs.deploy.latency import runtime_latencies
 from pimpcs.evaluation.benchmark import (
     baselines,
     benchmark_filtered,
@@ -148,6 +149,17 @@ def time_controllers(
     return out
 
 
+def runtime_metrics(model: torch.nn.Module, states: np.ndarray, mpc_step_ms: float) -> dict:
+    """``latency/<runtime>_us`` (median per single-state call) of every deployable runtime and
+    ``latency/<runtime>_vs_mpc``, how many times faster than the MPC's median step measured in
+    the same process (:func:`pimpcs.deploy.latency.runtime_latencies`)."""
+    out = {}
+    for name, us in runtime_latencies(model, states, n_calls=500).items():
+        out[f"latency/{name}_us"] = us
+        out[f"latency/{name}_vs_mpc"] = mpc_step_ms * 1e3 / us
+    return out
+
+
 def mpc_references(
     p: System,
     sim: SimSettings,
@@ -238,6 +250,8 @@ def evaluate(
         ]
     timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
     metrics |= time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
+    if es.timing_runs and "mpc_step_ms" in metrics:
+        metrics |= runtime_metrics(model, splits["test"][0].s0, metrics["mpc_step_ms"])
     bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
     if unfiltered is not None:
         bench["unfiltered"] = unfiltered

@@ -126,6 +126,7 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
         "loss_set": spec.loss_set.name,
         "aux": spec.aux.kind,
         "seed": str(spec.seed),
+        "system": spec.foundation.dynamics.name,  # the plant: runs of systems side by side
         **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
     }
     if parent:

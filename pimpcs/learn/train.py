@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,9 +37,25 @@ class TrainSettings:
     # L2 residual units: "physical" (the paper's) or "increments" (each state component divided
     # by the std of its one-step increment s+ - s over D, so the loss does not depend on units)
     l2_scaling: str = setting("increments", choices=("physical", "increments"))
+    # Early stopping: hold out this fraction of D's trajectories (whole trajectories, seeded)
+    # and stop once their loss has not improved for `patience` epochs, keeping the best weights.
+    # 0 / null: train all `epochs` on all of D (the paper's protocol).
+    val_fraction: float = setting(0.0, ge=0, lt=1)
+    patience: int | None = setting(None, ge=1)
+    # learning-rate schedule over `epochs`: constant (paper), cosine (to lr * min_lr_factor), or
+    # plateau (x0.5 after patience // 2 epochs without improvement of the held-out loss)
+    lr_schedule: str = setting("constant", choices=("constant", "cosine", "plateau"))
+    min_lr_factor: float = setting(0.01, gt=0, le=1)
 
     def __post_init__(self) -> None:
         validate(self, "train")
+        if self.patience is not None and self.val_fraction == 0:
+            raise ValueError(
+                f"train.patience={self.patience} needs a held-out loss: set train.val_fraction "
+                f"(e.g. 0.1)"
+            )
+        if self.lr_schedule == "plateau" and (self.patience is None or self.patience < 2):
+            raise ValueError("train.lr_schedule=plateau needs train.patience >= 2")
 
 
 @dataclass
@@ -45,6 +63,8 @@ class TrainResult:
     model: MLP
     history: list[dict[str, float]] = field(default_factory=list)  # per-epoch mean terms
     wall_s: float = 0.0
+    epochs: int = 0  # epochs trained
+    best_epoch: int | None = None  # epoch of the kept weights (early stopping), else None
 
 
 EpochCallback = Callable[[int, dict[str, float]], None]
@@ -77,6 +97,14 @@ def train(
         return torch.as_tensor(a, dtype=dt)
 
     s, u, sp = T(data.s), T(data.u_c), T(data.s_plus)
+    held = np.zeros(len(data.s), dtype=bool)
+    if ts.val_fraction > 0:
+        trajs = np.unique(data.traj)
+        k = max(1, round(ts.val_fraction * len(trajs)))
+        pick = np.random.default_rng([seed, 2718]).choice(trajs, size=k, replace=False)
+        held = np.isin(data.traj, pick)
+    sv, uv, spv = s[held], u[held], sp[held]
+    s, u, sp = s[~held], u[~held], sp[~held]
     Pt = T(P) if P is not None else None
     l2_scale = None
     if ts.l2_scaling == "increments":
@@ -86,7 +114,25 @@ def train(
     n = len(s)
     n_batches = max(1, math.ceil(n / ts.batch_size))
     opt = torch.optim.Adam(model.parameters(), lr=ts.lr, fused=True)
+    sched: Any = None
+    if ts.lr_schedule == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+            opt, T_max=ts.epochs, eta_min=ts.lr * ts.min_lr_factor
+        )
+    elif ts.lr_schedule == "plateau":
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt,
+            factor=0.5,
+            patience=max(1, (ts.patience or 2) // 2),
+            min_lr=ts.lr * ts.min_lr_factor,
+        )
     res = TrainResult(model=model)
+    best, best_state, since = math.inf, None, 0
+
+    def held_out_loss() -> float:
+        with torch.no_grad():
+            return total_loss(ls, loss_terms(model, p, ls, sv, uv, spv, None, Pt, l2_scale)).item()
+
     t0 = time.perf_counter()
     with progress(
         total=ts.epochs, desc=f"train {ls.name}", unit="epoch", disable=not show_progress
@@ -115,11 +161,31 @@ def train(
                     sums[k] = sums.get(k, 0.0) + v.item()
                 sums["loss"] = sums.get("loss", 0.0) + loss.item()
             means = {k: v / n_batches for k, v in sums.items()}
+            stop = False
+            if len(sv):
+                means["val_loss"] = vl = held_out_loss()
+                if vl < best:
+                    best, since, res.best_epoch = vl, 0, epoch
+                    best_state = copy.deepcopy(model.state_dict())
+                else:
+                    since += 1
+                    stop = ts.patience is not None and since >= ts.patience
+            if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
+                sched.step(means["val_loss"])
+            elif sched is not None:
+                sched.step()
+            if sched is not None:
+                means["lr"] = opt.param_groups[0]["lr"]
             res.history.append(means)
+            res.epochs = epoch + 1
             if on_epoch is not None:
                 on_epoch(epoch, means)
             bar.update(1)
             bar.set_postfix(loss=f"{means['loss']:.3g}")
+            if stop:
+                break
+    if best_state is not None and ts.patience is not None:
+        model.load_state_dict(best_state)  # the weights of the best held-out loss
     res.wall_s = time.perf_counter() - t0
     model.eval()
     return res

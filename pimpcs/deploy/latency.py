@@ -1,0 +1,84 @@
+"""Per-call latency of a trained controller in each deployable runtime, measured in one process.
+
+``runtime_latencies`` exports the model to every runtime (TorchScript, ONNX Runtime, the numpy
+forward, the C export through ctypes and in a C loop) and times single-state calls, the way a
+controller runs in closed loop (B = 1, each call waits for the previous one). Medians, in
+microseconds; the evaluation puts them beside the MPC's median solve of the same process, so
+the ratios hold on a noisy machine where absolute numbers do not.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pimpcs.deploy.export import (
+    c_loop_latency,
+    compile_c,
+    export_c,
+    export_onnx,
+    load_c_controller,
+    numpy_forward,
+)
+from pimpcs.learn.model import MLP, export_torchscript
+
+RUNTIMES = ("torchscript", "onnx", "numpy", "c_ctypes", "c_loop")
+
+
+def _median_us(fn: Callable[[np.ndarray], object], states: np.ndarray, n: int) -> float:
+    """Median wall time of ``n`` one-state calls (after 20 warm-up calls), in microseconds."""
+    k = len(states)
+    for i in range(20):
+        fn(states[i % k : i % k + 1])
+    t = np.empty(n)
+    for i in range(n):
+        s = states[i % k : i % k + 1]
+        t0 = time.perf_counter()
+        fn(s)
+        t[i] = time.perf_counter() - t0
+    return float(np.median(t) * 1e6)
+
+
+def runtime_latencies(model: MLP, states: np.ndarray, n_calls: int = 2000) -> dict[str, float]:
+    """``{runtime: median microseconds per single-state call}`` for every runtime in
+    :data:`RUNTIMES` (those whose tool is missing, e.g. no C compiler, are left out)."""
+    import onnxruntime as ort
+
+    states = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
+    nx = states.shape[1]
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        export_torchscript(model, str(d / "controller.pt"))
+        ts = torch.jit.load(str(d / "controller.pt")).eval()
+        s32 = torch.zeros(1, nx)
+
+        def torchscript(s: np.ndarray) -> np.ndarray:
+            with torch.inference_mode():
+                s32.copy_(torch.from_numpy(s))
+                return ts(s32).numpy()
+
+        out["torchscript"] = _median_us(torchscript, states, n_calls)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+        sess = ort.InferenceSession(
+            str(export_onnx(model, d / "controller.onnx")), opts, ["CPUExecutionProvider"]
+        )
+        out["onnx"] = _median_us(
+            lambda s: sess.run(None, {"s": s.astype(np.float32)}), states, n_calls
+        )
+        out["numpy"] = _median_us(numpy_forward(model), states, n_calls)
+        try:
+            _, c = export_c(model, d)
+            nu = int(model.u_mean.shape[0])
+            fn = load_c_controller(compile_c(c, d / "controller.so"), nx, nu)
+            out["c_ctypes"] = _median_us(fn, states, n_calls)
+            out["c_loop"] = c_loop_latency(c, max(100_000, 50 * n_calls)) / 1e3
+        except RuntimeError:  # no C compiler on this machine
+            pass
+    return out
