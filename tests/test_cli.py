@@ -54,6 +54,35 @@ def test_tracked_run_logs_everything(tiny_run):
     assert plots == {"plots/case1.png", "plots/case2.png"}
 
 
+def test_mlflow_model_dataset_input_and_ui_view(tiny_run):
+    """The controller is an MLflow pyfunc model giving controller.pt's output, D is the run's
+    training input with a digest, and the experiment opens on the model-training view."""
+    import mlflow
+    import numpy as np
+
+    d, _ = tiny_run
+    uri = f"sqlite:///{d / 'mlflow.db'}"
+    client, runs = mlflow_runs(d / "mlflow.db")
+    r = runs[0]
+    exp = client.get_experiment(r.info.experiment_id)
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    (inp,) = r.inputs.dataset_inputs
+    assert inp.dataset.name.startswith("D-planar_quadrotor-") and inp.dataset.digest
+    assert {t.key: t.value for t in inp.tags}["mlflow.data.context"] == "training"
+    mlflow.set_tracking_uri(uri)
+    (lm,) = mlflow.search_logged_models(experiment_ids=[exp.experiment_id], output_format="list")
+    assert lm.source_run_id == r.info.run_id and lm.name == "controller_model"
+    model = mlflow.pyfunc.load_model(lm.model_uri)
+    sig = model.metadata.signature.to_dict()
+    assert "[-1, 6]" in sig["inputs"] and "[-1, 2]" in sig["outputs"]
+    local = mlflow.artifacts.download_artifacts(
+        run_id=r.info.run_id, artifact_path="controller", dst_path=str(d / "dl_model")
+    )
+    ts = torch.jit.load(str(Path(local) / "controller.pt"))
+    s = np.random.default_rng(0).normal(size=(16, 6)).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(s), ts(torch.from_numpy(s)).detach().numpy())
+
+
 def test_exported_controller_runs_without_pimpcs(tiny_run):
     import mlflow
 

@@ -97,12 +97,14 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
 
     import mlflow
     import numpy as np
+    import torch
     from hydra.utils import get_original_cwd
     from omegaconf import OmegaConf
 
     from pimpcs.deploy.export import export_all
     from pimpcs.evaluation.evaluate import plot_case
     from pimpcs.experiments import pipeline
+    from pimpcs.experiments.mlflow_model import log_controller_model, log_dataset
     from pimpcs.experiments.tracking import flatten, resolve_uri, tracked_run
     from pimpcs.learn.model import n_parameters
     from pimpcs.util.cache import ArtifactCache
@@ -167,6 +169,14 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
             export_all(res.model, ctrl)  # TorchScript, ONNX, dependency-free C
             spec.foundation.dynamics.write_system_json(ctrl / "system.json")
             mlflow.log_artifacts(str(ctrl), "controller")
+            ex = stages.dataset.s[:5]
+            with torch.inference_mode():
+                u_ex = res.model(torch.as_tensor(ex, dtype=torch.float32)).numpy()
+            log_controller_model(ctrl, ex, u_ex)
+            f = spec.foundation
+            key = stages.data_key
+            src = f.cache_dir / "rollouts" / key.split("-")[0]
+            log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.dynamics.name, src)
             from pimpcs.evaluation.benchmark import markdown, to_json
 
             (t / "benchmark.json").write_text(to_json(ev.benchmark))

@@ -54,6 +54,11 @@ def _store_lock(uri: str) -> Iterator[None]:
         yield
 
 
+# The MLflow 3 UI opens an experiment without this tag on its GenAI page ("send your first
+# trace"); with it, on the model-training view (the runs table).
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+
+
 def ensure_experiment(uri: str, name: str) -> str:
     """Create (once) or fetch the experiment; returns its id.
 
@@ -69,10 +74,16 @@ def ensure_experiment(uri: str, name: str) -> str:
         client = mlflow.MlflowClient(tracking_uri=uri)
         exp = client.get_experiment_by_name(name)  # the first call creates/migrates the schema
     if exp is not None:
+        if EXPERIMENT_KIND[0] not in exp.tags:  # an experiment made before the tag was set
+            client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
         return exp.experiment_id
     root = artifact_root(uri)
     try:
-        return client.create_experiment(name, artifact_location=f"{root}/{name}" if root else None)
+        return client.create_experiment(
+            name,
+            artifact_location=f"{root}/{name}" if root else None,
+            tags=dict([EXPERIMENT_KIND]),
+        )
     except MlflowException:  # created concurrently by another process
         exp = client.get_experiment_by_name(name)
         if exp is None:

@@ -1,0 +1,72 @@
+"""The controller as an MLflow model (pyfunc) and D as a run input: what the MLflow UI shows
+under a run's "Models" and "Datasets used".
+
+``mlflow.pyfunc.load_model(<model uri>).predict(states)`` returns the exported TorchScript
+controller's corrections for a batch of states: ``(B, nx)`` float32 in, ``(B, nu)`` out, the
+signature and an input example logged with it.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import mlflow
+import numpy as np
+
+
+class ControllerModel(mlflow.pyfunc.PythonModel):
+    """``u_c = h(s)`` from the run's ``controller.pt`` (TorchScript, float32)."""
+
+    def load_context(self, context: Any) -> None:
+        import torch
+
+        self._torch = torch
+        self._model = torch.jit.load(context.artifacts["torchscript"]).eval()
+
+    def predict(self, context, model_input, params=None):  # noqa: ANN001, ANN201 - see below
+        # (unannotated: MLflow would otherwise derive a signature from the hints and warn)
+        s = np.asarray(model_input, dtype=np.float32)
+        with self._torch.inference_mode():
+            return self._model(self._torch.from_numpy(np.atleast_2d(s))).numpy()
+
+
+def log_controller_model(ctrl_dir: Path, example: np.ndarray, u_example: np.ndarray) -> str:
+    """Log the controller folder's TorchScript and system.json as the run's pyfunc model
+    ``controller_model``; returns its model URI."""
+    x = np.ascontiguousarray(example, dtype=np.float32)
+    with warnings.catch_warnings():  # "add type hints to predict": the signature is explicit
+        warnings.simplefilter("ignore")
+        info = _log(x, u_example, ctrl_dir)
+    return info.model_uri
+
+
+def _log(x: np.ndarray, u_example: np.ndarray, ctrl_dir: Path) -> Any:
+    import torch
+    from mlflow.models import infer_signature
+
+    return mlflow.pyfunc.log_model(
+        name="controller_model",
+        python_model=ControllerModel(),
+        artifacts={
+            "torchscript": str(ctrl_dir / "controller.pt"),
+            "system": str(ctrl_dir / "system.json"),
+        },
+        signature=infer_signature(x, np.asarray(u_example, dtype=np.float32)),
+        input_example=x,
+        # named, not inferred: inference imports and inspects the whole environment per run
+        pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", "numpy", "mlflow"],
+    )
+
+
+def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, source: Path) -> None:
+    """D as the run's training input (MLflow computes its digest from the arrays); ``source``
+    is the cache entry it was built from."""
+    with warnings.catch_warnings():  # a local path "can be interpreted in multiple ways"
+        warnings.simplefilter("ignore")
+        ds = mlflow.data.from_numpy(
+            features=np.asarray(states), targets=np.asarray(u_c), name=f"D-{system}-{key}",
+            source=str(source),
+        )  # fmt: skip
+    mlflow.log_input(ds, context="training", tags={"cache_key": key, "system": system})
