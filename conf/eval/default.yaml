@@ -7,4 +7,5 @@ test: {n: 100, seed: 2}
 # two, [2, 6, 0, 0, 0, 0] and [0, 5, 0, 0, 0, 0]).
 test_cases: null
 timing_runs: 3   # closed-loop 15 s runs timed per controller (CPU time)
+runtime_latency: true  # latency/<runtime>_us of TorchScript, ONNX, numpy, C (~3 s per run)
 plots: true

@@ -28,3 +28,4 @@ tracking:
 
 eval:
   timing_runs: 1
+  runtime_latency: false   # the same network architecture in every run: measured once elsewhere

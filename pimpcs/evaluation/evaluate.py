@@ -46,6 +46,8 @@ class EvalSettings:
     # the plotted starts (nominal plant); null: the system's test_cases
     test_cases: tuple[tuple[float, ...], ...] | None = None
     timing_runs: int = setting(3, ge=0)
+    # latency of every deployable runtime beside the MPC (~3 s per run: exports, gcc, timing)
+    runtime_latency: bool = True
     plots: bool = True
     delta: float = setting(0.05, gt=0, lt=1)  # cert.delta: bounds hold at confidence 1 - delta
     cert_target: float = setting(0.95, gt=0, lt=1)  # cert.target: bound to size the test for
@@ -250,7 +252,7 @@ def evaluate(
         ]
     timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
     metrics |= time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
-    if es.timing_runs and "mpc_step_ms" in metrics:
+    if es.runtime_latency and es.timing_runs and "mpc_step_ms" in metrics:
         metrics |= runtime_metrics(model, splits["test"][0].s0, metrics["mpc_step_ms"])
     bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
     if unfiltered is not None:
