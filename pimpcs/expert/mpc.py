@@ -22,6 +22,7 @@ import numpy as np
 import scipy.linalg
 
 from pimpcs.systems.base import System, check_length, rk4, total_input
+from pimpcs.util import signals
 from pimpcs.util.schema import setting, validate
 
 SOLVERS = ("sqpmethod", "fatrop", "ipopt")
@@ -207,6 +208,7 @@ class NMPC:
         t0 = time.perf_counter()
         sol = solver(**args)
         wall = time.perf_counter() - t0
+        signals.check_swallowed()  # a Ctrl-C the solver turned into a failed status
         st = solver.stats()
         stats = SolveStats(
             solver=name,

@@ -78,6 +78,7 @@ class _State:
     pending: int | None = None  # a signal held back (shielded, or in a database call)
     shield: int = 0  # nesting depth of shielded()
     redeliveries: int = 0  # held-back signals re-sent to the main thread, not yet handled
+    raised: bool = False  # the handler raised Interrupted (it may be swallowed by C code)
     detail: str | None = None  # why, when we signalled ourselves (the launcher died)
 
 
@@ -132,6 +133,7 @@ def _handler(signum: int, frame: FrameType | None) -> None:
             t.start()
         return
     _state.pending = None
+    _state.raised = True
     raise Interrupted(_state.received, _state.detail)
 
 
@@ -174,6 +176,18 @@ def shielded() -> Iterator[None]:
         _state.shield -= 1
 
 
+def check_swallowed() -> None:
+    """Raise again a signal whose :class:`Interrupted` was swallowed on its way up.
+
+    CasADi checks for Ctrl-C inside a solve; the handler raises there, and the solver can turn
+    the exception into a failed status instead of passing it on, so the run would go on as if
+    nothing happened. Code that calls such a library (the MPC after every solve) calls this:
+    reached in normal flow after the handler raised, the exception was lost.
+    """
+    if _state.active and _state.raised and _state.received is not None and not _state.shield:
+        raise Interrupted(_state.received, _state.detail)
+
+
 def check() -> None:
     """Raise the signal held back (by :func:`shielded` or a database call), if any (once)."""
     if _state.pending is not None and not _state.shield:
@@ -193,7 +207,7 @@ def interruptible() -> Iterator[None]:
         return
     previous = {s: signal.getsignal(s) for s in SIGNALS}
     _state.active, _state.received, _state.pending, _state.shield = True, None, None, 0
-    _state.redeliveries, _state.detail = 0, None
+    _state.redeliveries, _state.detail, _state.raised = 0, None, False
     try:
         for s in SIGNALS:
             signal.signal(s, _handler)
@@ -217,7 +231,7 @@ def interruptible() -> Iterator[None]:
         for s, h in previous.items():
             signal.signal(s, h)
         _state.received, _state.pending, _state.shield, _state.redeliveries = None, None, 0, 0
-        _state.detail = None
+        _state.detail, _state.raised = None, False
 
 
 _ABANDONED: list[threading.Thread] = []
