@@ -50,3 +50,19 @@ def mlflow_runs(db: Path, experiment: str = "pimpcs"):
     if exp is None:
         return client, []
     return client, client.search_runs([exp.experiment_id], max_results=1000)
+
+
+def linear_controller(K, s_ref):  # noqa: ANN001, ANN201
+    """``u_c = -K (s - s_ref)``: the LQR baseline written as a TorchScript-able module."""
+    import torch
+
+    class Linear(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.register_buffer("K", torch.tensor(K, dtype=torch.float32))
+            self.register_buffer("s_ref", torch.tensor(s_ref, dtype=torch.float32))
+
+        def forward(self, s: torch.Tensor) -> torch.Tensor:
+            return -(s - self.s_ref) @ self.K.T
+
+    return Linear()

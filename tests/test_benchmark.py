@@ -2,14 +2,13 @@
 
 import json
 
-import numpy as np
 import pytest
 import torch
 
 from pimpcs.evaluation.baselines import LQRPolicy
 from pimpcs.expert import MPCSettings
 from pimpcs.systems.planar_quadrotor import QuadrotorParams
-from tests.cli import run_cli
+from tests.cli import linear_controller, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -28,18 +27,6 @@ SUITE = [
 class Zero(torch.nn.Module):
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         return torch.zeros(s.shape[0], 2, dtype=s.dtype)
-
-
-class Linear(torch.nn.Module):
-    """``u_c = -K (s - s_ref)``: the LQR baseline written as a TorchScript controller."""
-
-    def __init__(self, K: np.ndarray, s_ref: np.ndarray) -> None:
-        super().__init__()
-        self.register_buffer("K", torch.tensor(K, dtype=torch.float32))
-        self.register_buffer("s_ref", torch.tensor(s_ref, dtype=torch.float32))
-
-    def forward(self, s: torch.Tensor) -> torch.Tensor:
-        return -(s - self.s_ref) @ self.K.T
 
 
 def _export(module: torch.nn.Module, d):
@@ -86,7 +73,7 @@ def test_linear_controller_is_the_lqr_baseline_and_cache_is_reused(zero_bench):
     p = QuadrotorParams()
     mpc = MPCSettings().for_system(p)  # q, r: the system's defaults, as the CLI resolves them
     lqr = LQRPolicy(p, mpc.q, mpc.r)
-    d = _export(Linear(lqr.K, lqr.s_ref), root / "linear")
+    d = _export(linear_controller(lqr.K, lqr.s_ref), root / "linear")
     out = root / "lin.json"
     r = run_cli([*SUITE, f"controller_dir={d}", f"out={out}"], root, module="pimpcs.benchmark")
     assert r.returncode == 0, r.stderr[-3000:]

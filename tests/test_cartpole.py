@@ -15,7 +15,7 @@ from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.simulate import SimSettings, plant_step, simulate, zero_policy
 from pimpcs.systems.base import constraint_values
 from pimpcs.systems.cartpole import CartPole
-from tests.cli import TINY, mlflow_runs, run_cli
+from tests.cli import TINY, linear_controller, mlflow_runs, run_cli
 
 P = CartPole()
 
@@ -68,16 +68,6 @@ def test_mpc_respects_the_track_where_the_lqr_does_not() -> None:
     np.testing.assert_allclose(x1, r.states[:, 1], atol=1e-12)
 
 
-class Linear(torch.nn.Module):
-    def __init__(self, K: np.ndarray, s_ref: np.ndarray) -> None:
-        super().__init__()
-        self.register_buffer("K", torch.tensor(K, dtype=torch.float32))
-        self.register_buffer("s_ref", torch.tensor(s_ref, dtype=torch.float32))
-
-    def forward(self, s: torch.Tensor) -> torch.Tensor:
-        return -(s - self.s_ref) @ self.K.T
-
-
 @pytest.mark.slow
 def test_cartpole_run_and_benchmark_through_the_command_line(tmp_path) -> None:
     p = run_cli(["dynamics=cartpole", *TINY, "seed=3"], tmp_path)
@@ -95,7 +85,7 @@ def test_cartpole_run_and_benchmark_through_the_command_line(tmp_path) -> None:
     lqr = LQRPolicy(P, mpc.q, mpc.r)
     d = tmp_path / "linear"
     d.mkdir()
-    torch.jit.save(torch.jit.script(Linear(lqr.K, lqr.s_ref)), str(d / "controller.pt"))
+    torch.jit.save(torch.jit.script(linear_controller(lqr.K, lqr.s_ref)), str(d / "controller.pt"))
     P.write_system_json(d / "system.json")
     suite = ["dataset=random", "dataset.n=3", "sim.steps=60", "eval.test.n=4", "eval.val.n=2"]
     args = ["dynamics=cartpole", *suite, "n_jobs=1", "scenario=[cartpole/nominal,cartpole/wind]"]

@@ -282,7 +282,8 @@ def build_data(cfg: DictConfig) -> tuple[Any, tuple[Any, ...]]:
     if not isinstance(ds, DataSettings):
         raise ConfigError(f"data must be a data settings config; valid: {_choices('data')}")
     try:
-        ds = ds.for_system(build_system(cfg))
+        system = build_system(cfg)
+        ds = ds.for_system(system)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     suite = OmegaConf.select(cfg, "scenario") or {}
@@ -301,7 +302,7 @@ def build_data(cfg: DictConfig) -> tuple[Any, tuple[Any, ...]]:
         node = dict(node or {})
         node.setdefault("name", name)
         try:
-            out.append(Scenario(**node).check(build_system(cfg)))
+            out.append(Scenario(**node).check(system))
         except (TypeError, ValueError) as e:
             raise ConfigError(f"data.scenarios: scenario {name!r}: {e}") from None
     return ds, tuple(out)
@@ -317,6 +318,7 @@ def build_scenarios(cfg: DictConfig) -> tuple[Any, ...]:
             f"scenario is empty: select at least one of {_choices('scenario')}, "
             f"e.g. scenario=[nominal,wind]"
         )
+    system = build_system(cfg)  # once: every scenario's sizes are checked against it
     out = []
     for name, sc in node.items():
         d = OmegaConf.to_container(sc, resolve=True)
@@ -326,7 +328,7 @@ def build_scenarios(cfg: DictConfig) -> tuple[Any, ...]:
         if d["name"] != name:
             raise ConfigError(f"scenario.{name}.name={d['name']!r} must equal its key {name!r}")
         try:
-            out.append(Scenario(**d).check(build_system(cfg)))
+            out.append(Scenario(**d).check(system))
         except TypeError as e:
             raise ConfigError(f"invalid 'scenario.{name}': {e}") from None
         except ValueError as e:
