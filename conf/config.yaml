@@ -20,7 +20,9 @@ defaults:
   - _self_
 
 seed: 0
-n_jobs: 2                 # joblib workers for expert rollouts
+n_jobs: 2                 # parallel expert rollouts (loky processes, or Ray tasks at once)
+backend: loky             # loky (this machine) | ray: rollouts and labels as Ray tasks
+ray_address: auto         # backend=ray: auto (this machine's cluster or $RAY_ADDRESS) | host:port
 cache_dir: .cache/pimpcs  # relative paths are taken from the launch directory
 run_name: null
 

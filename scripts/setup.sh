@@ -8,3 +8,10 @@ PY=${PYTHON:-python3}
 # torch==2.13.0 is the CPU build on this machine's disk; an unpinned torch would pull CUDA (GBs).
 .venv/bin/python -m pip install -q -c constraints.txt torch==2.13.0
 .venv/bin/python -m pip install -q -c constraints.txt -e ".[dev]"
+# PostgreSQL server binaries (initdb, pg_ctl) for the scale-out tests, which start their own
+# server on 127.0.0.1 (tests/servers.py); Debian's package where they are missing.
+if ! command -v initdb >/dev/null 2>&1 && ! compgen -G "/usr/lib/postgresql/*/bin/initdb" >/dev/null; then
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq postgresql >/dev/null
+fi

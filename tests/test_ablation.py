@@ -1,11 +1,13 @@
 """The ablation through the real command line, its MLflow records and the report."""
 
+import re
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -31,6 +33,102 @@ def sweep(tmp_path_factory):
     )
     assert p.returncode == 0, p.stderr[-4000:]
     return d, p
+
+
+TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency/)")  # differ run to run
+
+
+@pytest.fixture(scope="module")
+def ray_sweep(sweep, ray_head, mlflow_pg):
+    """Seed 0 of the same sweep on a Ray cluster, tracked in an MLflow server on PostgreSQL
+    (served artifacts), from the same launch directory (the cache D, P and MPC references came
+    from the joblib sweep)."""
+    d, _ = sweep
+    p = run_cli(
+        [
+            "+experiment=ablation",
+            "-m",
+            "controller=no1,no7",
+            "seed=0",
+            *TINY,
+            "hydra.sweep.dir=multirun/ray",
+            "hydra/launcher=pimpcs_ray",
+            f"hydra.launcher.address={ray_head.address}",
+            f"tracking.uri={mlflow_pg.uri}",
+        ],
+        d,
+        timeout=900,
+    )
+    assert p.returncode == 0, p.stderr[-4000:]
+    import mlflow
+
+    client = mlflow.MlflowClient(mlflow_pg.uri)
+    exp = client.get_experiment_by_name("ablation")
+    return d, p, client, client.search_runs([exp.experiment_id], max_results=100)
+
+
+def test_ray_launcher_gives_the_joblib_results(sweep, ray_sweep):
+    d, _ = sweep
+    _, p, _, ray_runs = ray_sweep
+    assert "Ray launcher: 2 jobs" in p.stdout + p.stderr
+    _, local = mlflow_runs(d / "mlflow.db", "ablation")
+    by_key = {
+        (r.data.tags["controller"], r.data.tags["seed"]): r.data.metrics
+        for r in local
+        if r.data.tags.get("role") != "sweep_parent"
+    }
+    jobs = [r for r in ray_runs if r.data.tags.get("role") != "sweep_parent"]
+    assert sorted(r.data.tags["controller"] for r in jobs) == ["1", "7"]
+    for r in jobs:
+        assert r.info.status == "FINISHED"
+        want = by_key[(r.data.tags["controller"], "0")]
+        got = r.data.metrics
+        assert set(got) == set(want)
+        same = {k for k in got if not TIMING.search(k)}
+        assert len(same) > 250
+        diff = {k: (got[k], want[k]) for k in same if not np.isclose(got[k], want[k], 0, 0, True)}
+        assert not diff, diff
+
+
+def test_server_on_postgres_holds_runs_artifacts_models_and_report(ray_sweep, mlflow_pg):
+    import mlflow
+    import torch
+
+    d, p, client, runs = ray_sweep
+    parent = next(r for r in runs if r.data.tags.get("role") == "sweep_parent")
+    jobs = [r for r in runs if r.data.tags.get("role") != "sweep_parent"]
+    assert parent.info.status == "FINISHED"
+    # the parent's summary metrics, against the jobs' own values
+    m = parent.data.metrics
+    assert m["runs_finished"] == 2 and m["runs_not_finished"] == 0
+    vals = {r.data.tags["controller"]: r.data.metrics["all/success_rate"] for r in jobs}
+    assert m["mean/all/success_rate"] == pytest.approx(sum(vals.values()) / 2)
+    assert m["7/all/success_rate"] == pytest.approx(vals["7"])
+    # artifacts went through the server into its artifact store on disk
+    job = next(r for r in jobs if r.data.tags["controller"] == "7")
+    assert job.info.artifact_uri.startswith("mlflow-artifacts:")
+    on_disk = {
+        f.relative_to(mlflow_pg.artifacts).parts[1] for f in mlflow_pg.artifacts.rglob("*.pt")
+    }
+    assert {r.info.run_id for r in jobs} <= on_disk  # each run's own, beside the models' copies
+    pt = client.download_artifacts(job.info.run_id, "controller.pt", str(d / "dl"))
+    mlflow.set_tracking_uri(mlflow_pg.uri)
+    try:
+        model = mlflow.pyfunc.load_model(f"runs:/{job.info.run_id}/controller_model")
+    finally:
+        mlflow.set_tracking_uri(None)
+    s = np.random.default_rng(0).uniform(-1, 1, (50, 6)).astype(np.float32)
+    with torch.inference_mode():
+        want = torch.jit.load(pt)(torch.from_numpy(s)).numpy()
+    np.testing.assert_array_equal(np.asarray(model.predict(s)), want)
+    # the report reads the sweep back from the server
+    out = d / "report_pg"
+    r = run_cli(
+        ["--tracking-uri", mlflow_pg.uri, "--out", str(out), "--no-log"], d, module="pimpcs.report"
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    t = pd.read_csv(out / "table_I.csv", dtype={"controller": str})
+    assert list(t.controller) == ["1", "7"] and list(t.n_seeds) == [1, 1]
 
 
 def test_every_run_is_in_mlflow_with_tags(sweep):

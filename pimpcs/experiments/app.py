@@ -33,7 +33,8 @@ def data_main(cfg: DictConfig) -> None:
         b = build_foundation(cfg)
     except ConfigError as e:
         _fail(e)
-    rollouts, d, key, _ = load_data(b, ArtifactCache(b.cache_dir))
+    with b.parallel():
+        rollouts, d, key, _ = load_data(b, ArtifactCache(b.cache_dir))
     npz, sysjson = export(d, b.dynamics, hydra.utils.to_absolute_path(cfg.export_dir))
     flagged = rollouts.failed_trajectories
     log.info(
@@ -57,7 +58,8 @@ def benchmark_main(cfg: DictConfig) -> None:
     except ConfigError as e:
         _fail(e)
     try:
-        run_benchmark(cfg)
+        with build_foundation(cfg).parallel():
+            run_benchmark(cfg)
     except (FileNotFoundError, ValueError) as e:
         print(f"pimpcs.evaluation.benchmark: {e}", file=sys.stderr)
         sys.exit(2)
@@ -216,7 +218,8 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
     from pimpcs.util.signals import Interrupted, exit_now_if_abandoned, interruptible
 
     try:
-        with interruptible():  # SIGINT/SIGTERM end the run KILLED and stop the workers
+        # SIGINT/SIGTERM end the run KILLED and stop the workers
+        with interruptible(), spec.foundation.parallel():
             metrics = run_tracked(cfg, spec) if cfg.tracking.enabled else run_untracked(spec)
     except Interrupted as e:  # also in a sweep: a signal stops it, it does not skip a job
         print(f"pimpcs: {e}", file=sys.stderr)

@@ -44,6 +44,8 @@ class Top:
 
     seed: int = setting(0, ge=0)
     n_jobs: int = setting(2, ge=1)
+    backend: str = setting("loky", choices=("loky", "ray"))
+    ray_address: str | None = "auto"
     cache_dir: str = ".cache/pimpcs"
     run_name: str | None = None
 
@@ -129,6 +131,14 @@ class Built:
     sim: Any
     cache_dir: Path
     n_jobs: int
+    backend: str = "loky"
+    ray_address: str | None = "auto"
+
+    def parallel(self):  # noqa: ANN201 - a context manager
+        """The process pool the expert's rollouts use inside (``backend``: loky or Ray)."""
+        from pimpcs.util.parallel import backend
+
+        return backend(self.backend, self.ray_address)
 
 
 def build_foundation(cfg: DictConfig) -> Built:
@@ -150,6 +160,8 @@ def build_foundation(cfg: DictConfig) -> Built:
         sim=_build(cfg, "sim"),
         cache_dir=cache_dir,
         n_jobs=top.n_jobs,
+        backend=top.backend,
+        ray_address=top.ray_address,
     )
 
 

@@ -149,6 +149,26 @@ def load_runs(
     return df, sweep_id, parent
 
 
+SUMMARY = ("all/success_rate", "all/safe_rate", "success_rate", "safe_rate", "tracking_error")
+
+
+def summary_metrics(df: pd.DataFrame) -> dict[str, float]:
+    """What a sweep's parent run carries, so the MLflow runs table says it at a glance: the
+    number of FINISHED and other runs, and per controller (``<controller>/<metric>``) and over
+    all runs (``mean/<metric>``) the mean of the headline test-split metrics of its FINISHED
+    runs."""
+    done = df[df.status == "FINISHED"] if "status" in df else df
+    out = {"runs_finished": float(len(done)), "runs_not_finished": float(len(df) - len(done))}
+    for k in SUMMARY:
+        if k not in done or done[k].isna().all():
+            continue
+        out[f"mean/{k}"] = float(done[k].mean())
+        for c, g in done.groupby("controller", dropna=True):
+            if g[k].notna().any():
+                out[f"{c}/{k}"] = float(g[k].mean())
+    return out
+
+
 @dataclass
 class Report:
     table: pd.DataFrame

@@ -125,7 +125,15 @@ class MLflowSweepCallback(Callback):
             signals.restore_handlers(self._handlers)
             return
         client = mlflow.MlflowClient(self.uri)
+        error = sys.exc_info()[1]
+        if error is not None:  # the sweep itself failed (launcher, sweeper): no report
+            client.set_tag(self.run_id, "failure_reason", f"{type(error).__name__}: {error}")
+            client.set_terminated(self.run_id, "FAILED")
+            self.run_id = None
+            signals.restore_handlers(self._handlers)
+            return
         status = "FINISHED"
+        self._log_summary(client, config)
         if self.report:
             from hydra.utils import to_absolute_path
 
@@ -143,13 +151,28 @@ class MLflowSweepCallback(Callback):
                     self.run_id,
                 )
                 print(rep.markdown)
-            except Exception as e:
+            except (Exception, SystemExit) as e:  # no runs: SystemExit from load_runs
                 log.error("report failed: %s", e)
                 client.set_tag(self.run_id, "failure_reason", f"report: {e}")
                 status = "FAILED"
         client.set_terminated(self.run_id, status)
         self.run_id = None
         signals.restore_handlers(self._handlers)  # a signal until here still ends the parent run
+
+    def _log_summary(self, client, config: DictConfig) -> None:  # noqa: ANN001
+        """Counts and per-controller means of the jobs' metrics on the parent run."""
+        import mlflow
+
+        from pimpcs.experiments.report import load_runs, summary_metrics
+
+        try:
+            df, _, _ = load_runs(self.uri, config.tracking.experiment, self.sweep_id)
+        except SystemExit as e:  # no runs: nothing to summarise (the report says so too)
+            log.warning("no summary metrics: %s", e)
+            return
+        now = int(time.time() * 1000)
+        metrics = [mlflow.entities.Metric(k, v, now, 0) for k, v in summary_metrics(df).items()]
+        client.log_batch(self.run_id, metrics=metrics)
 
 
 def prewarm(config: DictConfig) -> dict:
@@ -165,10 +188,11 @@ def prewarm(config: DictConfig) -> dict:
     spec = build_spec(config)
     f = spec.foundation
     cache = ArtifactCache(f.cache_dir)
-    r, d, key, _ = load_data(f, cache, spec.data.filter)
-    fit = lyapunov_profile(spec, cache, d, key)
-    cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))["test"]
-    _, _, base = mpc_references(
-        f.dynamics, f.sim, f.expert, spec.eval, cache, cases, f.n_jobs, fit.P
-    )
+    with f.parallel():
+        r, d, key, _ = load_data(f, cache, spec.data.filter)
+        fit = lyapunov_profile(spec, cache, d, key)
+        cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))["test"]
+        _, _, base = mpc_references(
+            f.dynamics, f.sim, f.expert, spec.eval, cache, cases, f.n_jobs, fit.P
+        )
     return base

@@ -83,9 +83,16 @@ def first_use_lock(url: str) -> Iterator[None]:
     The lock is a separate file because closing any descriptor of the database file itself
     would drop SQLite's own POSIX locks in this process. A new file is switched to WAL, so the
     drivers' heartbeats and reads do not block each other (SQLite is for one machine anyway).
-    No-op for other databases (their servers handle concurrent DDL) and where ``fcntl`` is
-    missing.
+    PostgreSQL fails the same way on concurrent ``CREATE TABLE`` (a unique violation in its
+    catalog): there a session-level advisory lock on the server does what ``flock`` does here.
+    No-op for other databases and where ``fcntl`` is missing.
     """
+    from sqlalchemy.engine import make_url
+
+    if make_url(url).get_backend_name() == "postgresql":
+        with _pg_advisory_lock(url):
+            yield
+        return
     path = sqlite_path(url)
     try:
         import fcntl
@@ -104,6 +111,27 @@ def first_use_lock(url: str) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+PG_LOCK_KEY = 0x70696D7063  # "pimpc": the advisory lock id of a study storage's first use
+
+
+@contextlib.contextmanager
+def _pg_advisory_lock(url: str) -> Iterator[None]:
+    """Hold PostgreSQL's advisory lock ``PG_LOCK_KEY`` on the storage's database meanwhile."""
+    import sqlalchemy as sa
+    from sqlalchemy.pool import NullPool
+
+    engine = sa.create_engine(url, poolclass=NullPool)
+    try:
+        with engine.connect() as con:
+            con.execute(sa.text("SELECT pg_advisory_lock(:k)"), {"k": PG_LOCK_KEY})
+            try:
+                yield
+            finally:
+                con.execute(sa.text("SELECT pg_advisory_unlock(:k)"), {"k": PG_LOCK_KEY})
+    finally:
+        engine.dispose()
 
 
 @contextlib.contextmanager
@@ -509,6 +537,13 @@ class OptunaSweeper(Sweeper):
         trials = study.get_trials(deepcopy=False)  # all: a retry names what it retries
         return sum(t.state in done for t in trials) - len(interrupted_trials(trials))
 
+    def _running(self, study) -> int:  # noqa: ANN001
+        """Trials RUNNING now (between batches: those of other drivers, or stale ones that
+        ``fail_stale_trials`` will fail and re-enqueue once their heartbeat is old enough)."""
+        import optuna
+
+        return len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)))
+
     # ---- the sweep ------------------------------------------------------------------------
     def sweep(self, arguments: list[str]) -> Any:
         import mlflow
@@ -541,7 +576,14 @@ class OptunaSweeper(Sweeper):
         job_idx = len(study.trials) * len(self.seeds)
         with self.beat:
             while (remaining := self.n_trials - self._counted(study)) > 0:
-                trials = [self._ask(study) for _ in range(min(self.n_parallel, remaining))]
+                # trials another live driver runs count as asked: drivers sharing a study
+                # stop together at n_trials instead of each adding n_parallel more
+                n_ask = min(self.n_parallel, remaining - self._running(study))
+                if n_ask <= 0:
+                    time.sleep(self.heartbeat_interval)
+                    self._recover(study, client, exp_id, parent, wait=False)
+                    continue
+                trials = [self._ask(study) for _ in range(n_ask)]
                 batch, runs = [], {}
                 for t in trials:
                     run = self._trial_run(client, exp_id, parent, t)
@@ -625,6 +667,8 @@ class OptunaSweeper(Sweeper):
         files = write_front(study, self.objectives, out)
         for f in files:
             client.log_artifact(parent, str(f), "study")
+        for k, v in study_summary(study, self.objectives, self.directions).items():
+            client.log_metric(parent, k, v)
         client.set_terminated(parent, "FINISHED")
         print((out / "pareto.md").read_text())
 
@@ -658,6 +702,26 @@ def _value(r: Any, objectives: Sequence[str]) -> dict[str, float] | None:
         return None
     ok = all(isinstance(v.get(k), float) and math.isfinite(v[k]) for k in objectives)
     return v if ok else None
+
+
+def study_summary(study, objectives: Sequence[str], directions: Sequence[str]) -> dict:  # noqa: ANN001
+    """The study parent run's metrics: trial counts by state and, per objective, the best value
+    of a COMPLETE trial (``best/<objective>``; one weighted objective: ``best/objective``)."""
+    import optuna
+
+    S = optuna.trial.TrialState
+    trials = study.get_trials(deepcopy=False)
+    out = {f"trials_{s.name.lower()}": float(sum(t.state == s for t in trials)) for s in S}
+    done = [t for t in trials if t.state == S.COMPLETE and t.values]
+    if not done:
+        return out
+    if len(done[0].values) == 1 and len(objectives) != 1:
+        out["best/objective"] = float(max(t.values[0] for t in done))
+        return out
+    for i, (k, d) in enumerate(zip(objectives, directions)):
+        vals = [t.values[i] for t in done]
+        out[f"best/{k}"] = float(max(vals) if d == "maximize" else min(vals))
+    return out
 
 
 def front_trials(study) -> list:  # noqa: ANN001

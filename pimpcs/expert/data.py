@@ -11,21 +11,20 @@ grid) and as MPC references for evaluation (on random initial states).
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
-from joblib import Parallel, delayed
+from joblib import delayed
 
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.simulation.scenarios import Realization
 from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.base import System, check_length
 from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.parallel import pool
 from pimpcs.util.progress import progress
 from pimpcs.util.schema import setting, validate
-from pimpcs.util.signals import worker_init
 
 log = logging.getLogger(__name__)
 ROLLOUT_FORMAT = 2  # bump when the generation logic changes, to invalidate old cache entries
@@ -217,13 +216,7 @@ def generate_rollouts(
     )
     parts: dict[int, tuple] = {}
     # workers die with this process, even on SIGKILL (pimpcs.util.signals.worker_init)
-    par = Parallel(
-        n_jobs=n_jobs,
-        backend="loky",  # never threads: CasADi objects are not thread-safe
-        return_as="generator_unordered",
-        initializer=worker_init,
-        initargs=(os.getpid(),),
-    )
+    par = pool(n_jobs, return_as="generator_unordered")  # loky processes, or Ray tasks
     with progress(total=len(s0), desc=desc, unit="traj") as bar:
         for i, res in par(jobs):
             parts[int(i[0])] = res

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
@@ -31,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from joblib import Parallel, delayed
+from joblib import delayed
 
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import Dataset, expert_rollouts
@@ -40,9 +39,9 @@ from pimpcs.simulation.scenarios import Realization, Scenario, draw_starts
 from pimpcs.simulation.simulate import SimSettings, plant_step, simulate
 from pimpcs.systems.base import System, satisfied
 from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.parallel import pool
 from pimpcs.util.progress import progress
 from pimpcs.util.schema import setting, validate
-from pimpcs.util.signals import worker_init
 
 log = logging.getLogger(__name__)
 AGGREGATE_FORMAT = 1  # bump when the logic below changes, to invalidate cached rounds
@@ -156,13 +155,7 @@ def label_states(
     """
     chunk = max(1, min(8, len(seqs) // max(1, 2 * n_jobs)))
     groups = [list(range(i, min(i + chunk, len(seqs)))) for i in range(0, len(seqs), chunk)]
-    par = Parallel(
-        n_jobs=n_jobs,
-        backend="loky",
-        return_as="generator",
-        initializer=worker_init,
-        initargs=(os.getpid(),),
-    )
+    par = pool(n_jobs, return_as="generator")  # loky processes, or Ray tasks
     res: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     total = sum(len(s) for s in seqs)
     with progress(total=total, desc=desc, unit="solve") as bar:

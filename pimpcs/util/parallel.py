@@ -1,0 +1,65 @@
+"""The process pool of the expert's rollouts and labels: loky here, or Ray on a cluster.
+
+Core code calls :func:`pool` and never names a backend: ``loky`` processes by default (never
+threads: CasADi objects are not thread-safe), each running :func:`~pimpcs.util.signals.
+worker_init` so it dies with this process; inside ``with ray_backend(address)`` (the commands'
+``backend=ray``) the same ``Parallel`` calls become Ray tasks through joblib's Ray backend
+(``ray.util.joblib``), spread over the cluster's CPUs. Results are the same either way: each
+chunk is computed alone from its inputs, and the chunks are put back in order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterator
+from typing import Any
+
+from joblib import Parallel, parallel_config
+
+from pimpcs.util.signals import worker_init
+
+log = logging.getLogger(__name__)
+BACKENDS = ("loky", "ray")
+_active: list[str] = []  # the backends of the enclosing ray_backend() blocks
+
+
+def pool(n_jobs: int, **kwargs: Any) -> Parallel:
+    """A joblib ``Parallel`` of ``n_jobs`` workers on the active backend (loky or Ray)."""
+    if _active and _active[-1] == "ray":
+        return Parallel(n_jobs=n_jobs, backend="ray", **kwargs)
+    return Parallel(
+        n_jobs=n_jobs,
+        backend="loky",
+        initializer=worker_init,
+        initargs=(os.getpid(),),
+        **kwargs,
+    )
+
+
+@contextlib.contextmanager
+def ray_backend(address: str | None = "auto") -> Iterator[None]:
+    """Run the pools opened inside on Ray: the cluster at ``address`` (``auto``: this machine's
+    or ``$RAY_ADDRESS``; null: a local one), joined here unless this process is already in one
+    (a Ray launcher's job)."""
+    import ray
+    from ray.util.joblib import register_ray
+
+    if not ray.is_initialized():
+        log.info("rollouts on Ray at %s", address or "a new local cluster")
+        ray.init(address=address, log_to_driver=False)
+    register_ray()
+    _active.append("ray")
+    try:
+        with parallel_config(backend="ray"):
+            yield
+    finally:
+        _active.pop()
+
+
+def backend(name: str, address: str | None = "auto") -> contextlib.AbstractContextManager:
+    """``loky`` (nothing to do) or :func:`ray_backend`; ValueError for anything else."""
+    if name not in BACKENDS:
+        raise ValueError(f"backend={name!r} is invalid: one of {list(BACKENDS)}")
+    return ray_backend(address) if name == "ray" else contextlib.nullcontext()

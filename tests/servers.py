@@ -1,0 +1,151 @@
+"""Real servers on 127.0.0.1 for the scale-out tests, started and stopped here.
+
+PostgreSQL from its own binaries (``initdb`` / ``pg_ctl`` in a temporary directory, trust
+authentication on loopback; as root the server runs as the ``postgres`` user, since PostgreSQL
+refuses root), an ``mlflow server`` on PostgreSQL with served artifacts, and a Ray head node
+(``ray start --head``, 2 CPUs). Missing binaries fail the test (CI installs them: they are not
+optional here).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pg_bin(name: str) -> str:
+    found = shutil.which(name) or next(
+        iter(sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"))), None
+    )
+    if not found:
+        pytest.fail(f"PostgreSQL's {name} not found: scripts/setup.sh installs Debian's postgresql")
+    return found
+
+
+@dataclass
+class Postgres:
+    port: int
+    user: str = "postgres"
+
+    def url(self, db: str) -> str:
+        return f"postgresql://{self.user}@127.0.0.1:{self.port}/{db}"
+
+    def createdb(self, db: str) -> str:
+        subprocess.run(
+            [_pg_bin("createdb"), "-h", "127.0.0.1", "-p", str(self.port), "-U", self.user, db],
+            check=True,
+        )
+        return self.url(db)
+
+
+@contextlib.contextmanager
+def postgres_server() -> Iterator[Postgres]:
+    as_root = os.geteuid() == 0
+    run_as = ["runuser", "-u", "postgres", "--"] if as_root else []
+    d = Path(tempfile.mkdtemp(prefix="pimpcs-pg-"))  # /tmp: the postgres user can reach it
+    if as_root:
+        shutil.chown(d, "postgres")
+    data, port = d / "data", free_port()
+    subprocess.run(
+        [*run_as, _pg_bin("initdb"), "-D", str(data), "-U", "postgres", "-A", "trust",
+         "-E", "UTF8", "--no-sync"],
+        check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    opts = f"-p {port} -k {d} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=200"
+    ctl = [*run_as, _pg_bin("pg_ctl"), "-D", str(data), "-l", str(d / "log"), "-w"]
+    subprocess.run([*ctl, "-o", opts, "start"], check=True, stdout=subprocess.DEVNULL)
+    try:
+        yield Postgres(port)
+    finally:
+        subprocess.run([*ctl, "-m", "fast", "stop"], stdout=subprocess.DEVNULL)
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _wait_http(url: str, proc: subprocess.Popen, timeout: float, log: Path) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            pytest.fail(f"{url}: server exited {proc.returncode}:\n{log.read_text()[-3000:]}")
+        with contextlib.suppress(OSError), urllib.request.urlopen(url, timeout=2) as r:
+            if r.status == 200:
+                return
+        time.sleep(0.5)
+    pytest.fail(f"{url} did not answer in {timeout} s:\n{log.read_text()[-3000:]}")
+
+
+@dataclass
+class MlflowServer:
+    uri: str
+    backend: str
+    artifacts: Path
+
+
+@contextlib.contextmanager
+def mlflow_server(backend: str, workdir: Path) -> Iterator[MlflowServer]:
+    """``mlflow server`` on ``backend`` serving artifacts from ``workdir/artifacts``."""
+    port, art = free_port(), workdir / "artifacts"
+    art.mkdir(parents=True, exist_ok=True)
+    log = workdir / "mlflow-server.log"
+    cmd = [
+        sys.executable, "-m", "mlflow", "server", "--backend-store-uri", backend,
+        "--artifacts-destination", str(art), "--host", "127.0.0.1", "--port", str(port),
+        "--workers", "1",
+    ]  # fmt: skip
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        _wait_http(f"http://127.0.0.1:{port}/health", proc, 120, log)
+        yield MlflowServer(f"http://127.0.0.1:{port}", backend, art)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, 15)
+        proc.wait(timeout=30)
+
+
+@dataclass
+class RayCluster:
+    address: str
+    temp_dir: Path
+
+
+@contextlib.contextmanager
+def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
+    """A Ray head node on 127.0.0.1 with ``num_cpus`` CPUs (``ray stop`` at the end)."""
+    port = free_port()
+    tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # short: Ray's socket paths
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PIMPCS_PROGRESS="0")
+    ray = [str(BIN / "ray")]
+    cmd = [
+        *ray, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
+        f"--num-cpus={num_cpus}", "--include-dashboard=false", "--disable-usage-stats",
+        f"--temp-dir={tmp}", "--object-store-memory=200000000",
+    ]  # fmt: skip
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    if r.returncode != 0:
+        pytest.fail(f"ray start failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+    try:
+        yield RayCluster(f"127.0.0.1:{port}", tmp)
+    finally:
+        subprocess.run([*ray, "stop", "--force"], env=env, capture_output=True, timeout=120)
+        shutil.rmtree(tmp, ignore_errors=True)
