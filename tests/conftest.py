@@ -29,7 +29,7 @@ def pg():
 
 @pytest.fixture(scope="session")
 def mlflow_pg(pg, tmp_path_factory):
-    """``mlflow server`` on a PostgreSQL database, serving artifacts (``--artifacts-destination``)."""
+    """``mlflow server`` on a PostgreSQL database, serving artifacts (--artifacts-destination)."""
     from tests.servers import mlflow_server
 
     with mlflow_server(pg.createdb("mlflow"), tmp_path_factory.mktemp("mlflow-server")) as srv:

@@ -111,7 +111,7 @@ def test_server_on_postgres_holds_runs_artifacts_models_and_report(ray_sweep, ml
         f.relative_to(mlflow_pg.artifacts).parts[1] for f in mlflow_pg.artifacts.rglob("*.pt")
     }
     assert {r.info.run_id for r in jobs} <= on_disk  # each run's own, beside the models' copies
-    pt = client.download_artifacts(job.info.run_id, "controller.pt", str(d / "dl"))
+    pt = client.download_artifacts(job.info.run_id, "controller/controller.pt", str(d / "dl"))
     mlflow.set_tracking_uri(mlflow_pg.uri)
     try:
         model = mlflow.pyfunc.load_model(f"runs:/{job.info.run_id}/controller_model")

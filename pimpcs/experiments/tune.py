@@ -32,6 +32,8 @@ import inspect
 import json
 import logging
 import math
+import os
+import socket
 import sqlite3
 import sys
 import threading
@@ -384,11 +386,12 @@ class OptunaSweeper(Sweeper):
 
         self.storage = self.storage or default_storage()
         directions = ["maximize"] if self.weighted else self.directions
-        sampler = (
-            optuna.samplers.TPESampler(seed=self.sampler_seed)
-            if len(directions) == 1
-            else optuna.samplers.NSGAIISampler(seed=self.sampler_seed, population_size=8)
-        )
+
+        def sampler(seed: int) -> optuna.samplers.BaseSampler:
+            if len(directions) == 1:
+                return optuna.samplers.TPESampler(seed=seed)
+            return optuna.samplers.NSGAIISampler(seed=seed, population_size=8)
+
         with first_use_lock(self.storage):
             self.rdb = rdb_storage(
                 self.storage,
@@ -400,9 +403,13 @@ class OptunaSweeper(Sweeper):
                 study_name=self.study_name,
                 storage=self.rdb,
                 directions=directions,
-                sampler=sampler,
+                sampler=sampler(self.sampler_seed),
                 load_if_exists=True,
             )
+        if n0 := len(study.get_trials(deepcopy=False)):
+            # resumed (or joined): a sampler seeded as at the start would propose the first
+            # trials' parameters again; a new study with one driver stays reproducible
+            study.sampler = sampler(self.sampler_seed + n0)
         self.study_id = self.rdb.get_study_id_from_name(self.study_name)
         self.beat = _Heartbeat(self.rdb, self.heartbeat_interval)
         return study
@@ -416,10 +423,27 @@ class OptunaSweeper(Sweeper):
         ``interrupted`` is written True now and False just before the trial is told, so a trial
         whose driver dies in between still says so once Optuna has failed it.
         """
+        import optuna
+
         with _quiet():
             t = study.ask(self.dists)
         self.beat.add(self._trial_id(t.number))
         t.set_user_attr("interrupted", True)
+        t.set_user_attr("driver", f"{socket.gethostname()}:{os.getpid()}")  # who runs it
+        if "retry_of" not in t.user_attrs:
+            FAIL = optuna.trial.TrialState.FAIL
+            same = [
+                o.number
+                for o in study.get_trials(deepcopy=False)
+                if o.number != t.number and o.state != FAIL and o.params == t.params
+            ]
+            if same:
+                log.warning(
+                    "trial %d has the parameters of trial %s: drivers started together on one "
+                    "study need different hydra.sweeper.sampler_seed",
+                    t.number,
+                    same,
+                )
         return t
 
     def _fail_stale(self, study: optuna.Study, wait: bool) -> None:
@@ -556,7 +580,8 @@ class OptunaSweeper(Sweeper):
         exp_id = ensure_experiment(uri, cfg.tracking.experiment)
         client = mlflow.MlflowClient(uri)
         study = self._study()
-        parent = self._mlflow_parent(client, exp_id)
+        with first_use_lock(self.storage):  # drivers starting together make one parent run
+            parent = self._mlflow_parent(client, exp_id)
         atexit.register(_terminate_if_running, client, parent, "KILLED")
         self._recover(study, client, exp_id, parent)
         sweep_dir = Path(cfg.hydra.sweep.dir)

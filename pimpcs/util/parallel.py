@@ -28,6 +28,8 @@ _active: list[str] = []  # the backends of the enclosing ray_backend() blocks
 def pool(n_jobs: int, **kwargs: Any) -> Parallel:
     """A joblib ``Parallel`` of ``n_jobs`` workers on the active backend (loky or Ray)."""
     if _active and _active[-1] == "ray":
+        # joblib's Ray backend returns lists only: the progress bar then moves at the end
+        kwargs["return_as"] = "list"
         return Parallel(n_jobs=n_jobs, backend="ray", **kwargs)
     return Parallel(
         n_jobs=n_jobs,

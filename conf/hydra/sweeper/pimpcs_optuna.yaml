@@ -8,5 +8,5 @@ seeds: [0, 1, 2]
 objectives: [val/success_rate, val/safe_rate]   # validation split, mean over the scenarios
 directions: [maximize, maximize]
 weighted: null           # e.g. {val/success_rate: 1.0, val/safe_rate: 1.0}: one weighted objective
-sampler_seed: 0
+sampler_seed: 0          # drivers started together on one study: a different seed each
 search_space: {}

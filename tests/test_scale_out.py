@@ -1,0 +1,175 @@
+"""Many machines on one: a study shared by two drivers on PostgreSQL, jobs on a Ray cluster,
+tracking in an MLflow server on PostgreSQL, and the expert's rollouts as Ray tasks.
+
+The servers are real and local (tests/servers.py, fixtures in tests/conftest.py); the "two
+machines" are two driver processes that share nothing but the URLs.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import optuna
+import pytest
+
+from tests.cli import TINY, run_cli
+
+pytestmark = pytest.mark.slow
+
+
+def _study_args(pg_url: str, mlflow_uri: str, ray_address: str, name: str) -> list[str]:
+    return [
+        "+sweep=tune",
+        "-m",
+        *TINY,
+        "hydra.sweeper.n_trials=4",
+        "hydra.sweeper.n_parallel=1",
+        "hydra.sweeper.seeds=[0]",
+        "hydra.sweeper.search_space.epochs.low=2",
+        "hydra.sweeper.search_space.epochs.high=4",
+        "hydra.sweeper.search_space.epochs.step=1",
+        "hydra.sweeper.search_space.n_aux.low=100",
+        "hydra.sweeper.search_space.n_aux.high=300",
+        "hydra.sweeper.search_space.n_aux.step=100",
+        f"hydra.sweeper.study_name={name}",
+        f"hydra.sweeper.storage={pg_url}",
+        "+hydra.sweeper.heartbeat_interval=1",
+        "+hydra.sweeper.grace_period=3",
+        "hydra/launcher=pimpcs_ray",
+        f"hydra.launcher.address={ray_address}",
+        f"tracking.uri={mlflow_uri}",
+    ]
+
+
+def _driver(args: list[str], cwd, sweep_dir: str, log) -> subprocess.Popen:  # noqa: ANN001
+    env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
+    return subprocess.Popen(
+        [sys.executable, "-m", "pimpcs", *args, f"hydra.sweep.dir={sweep_dir}"],
+        cwd=cwd,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+@pytest.fixture(scope="module")
+def shared_study(tmp_path_factory, pg, mlflow_pg, ray_head):
+    """Drivers A and B start at the same instant on a new PostgreSQL study; A is killed
+    (SIGKILL, its whole process group) while it runs a trial, then started again."""
+    d = tmp_path_factory.mktemp("shared_study")
+    url = pg.createdb("optuna")
+    args = _study_args(url, mlflow_pg.uri, ray_head.address, "shared")
+    logs = {k: open(d / f"driver_{k}.log", "w") for k in ("A", "B", "A2")}  # noqa: SIM115
+    a = _driver(args, d, "multirun/A", logs["A"])
+    # drivers started together need their own sampler seeds (else both propose the same)
+    b = _driver([*args, "hydra.sweeper.sampler_seed=1"], d, "multirun/B", logs["B"])
+    S = optuna.trial.TrialState
+
+    def trials() -> list:
+        try:
+            return optuna.load_study(study_name="shared", storage=url).trials
+        except Exception:  # noqa: BLE001 - not created yet
+            return []
+
+    deadline, killed = time.time() + 600, None
+    while time.time() < deadline and a.poll() is None:
+        t = trials()
+        a_runs = [
+            x
+            for x in t
+            if x.state == S.RUNNING
+            and x.user_attrs.get("driver", "").endswith(f":{a.pid}")
+            and "mlflow_run_id" in x.user_attrs
+            and time.time() - x.datetime_start.timestamp() > 2  # its job is under way
+        ]
+        if sum(x.state == S.COMPLETE for x in t) >= 1 and a_runs:
+            killed = True
+            break
+        time.sleep(0.2)
+    assert killed and a.poll() is None, "driver A finished before it could be killed"
+    os.killpg(a.pid, signal.SIGKILL)
+    a.wait()
+    before = trials()
+    t0 = time.time()
+    a2 = _driver(args, d, "multirun/A", logs["A2"])
+    assert a2.wait(timeout=900) == 0, (d / "driver_A2.log").read_text()[-4000:]
+    assert b.wait(timeout=900) == 0, (d / "driver_B.log").read_text()[-4000:]
+    for f in logs.values():
+        f.close()
+    return d, url, before, trials(), time.time() - t0
+
+
+def test_no_trial_lost_or_duplicated(shared_study):
+    d, _, before, after, _ = shared_study
+    S = optuna.trial.TrialState
+    complete = [t for t in after if t.state == S.COMPLETE]
+    failed = [t for t in after if t.state == S.FAIL]
+    assert len(complete) == 4, [(t.number, t.state) for t in after]  # n_trials, not 4 + extras
+    # exactly the trial A was running when killed failed, as interrupted, and was retried once
+    running_at_kill = {t.number for t in before if t.state == S.RUNNING}
+    assert len(failed) == 1 and failed[0].number in running_at_kill
+    assert failed[0].user_attrs["driver"] == before[failed[0].number].user_attrs["driver"]
+    assert failed[0].user_attrs["interrupted"] is True
+    retries = [t for t in after if t.user_attrs.get("retry_of") == failed[0].number]
+    assert len(retries) == 1 and retries[0].state == S.COMPLETE
+    assert retries[0].params == failed[0].params
+    # no parameter set was run twice to completion; nothing left RUNNING or WAITING
+    assert len({tuple(sorted(t.params.items())) for t in complete}) == 4
+    assert {t.state for t in after} <= {S.COMPLETE, S.FAIL}
+    # each driver ran jobs on the Ray cluster
+    for k in ("A", "B", "A2"):
+        text = (d / f"driver_{k}.log").read_text()
+        assert "Ray launcher: 1 jobs" in text, k
+
+
+def test_mlflow_server_mirrors_the_study(shared_study, mlflow_pg):
+    import mlflow
+
+    _, _, _, after, _ = shared_study
+    client = mlflow.MlflowClient(mlflow_pg.uri)
+    exp = client.get_experiment_by_name("tune")
+    runs = client.search_runs([exp.experiment_id], "tags.optuna_study = 'shared'", max_results=500)
+    assert runs and not [r for r in runs if r.info.status == "RUNNING"]
+    trial_runs = {}
+    for r in runs:
+        if r.data.tags.get("role") == "trial":
+            n = int(r.data.tags["optuna_trial"])
+            assert n not in trial_runs, f"two MLflow runs for trial {n}"
+            trial_runs[n] = r
+    S = optuna.trial.TrialState
+    want = {S.COMPLETE: "FINISHED", S.FAIL: "KILLED"}
+    assert {n: r.info.status for n, r in trial_runs.items()} == {
+        t.number: want[t.state] for t in after
+    }
+    parents = [r for r in runs if r.data.tags.get("role") == "study_parent"]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    m = parents[0].data.metrics
+    assert m["trials_complete"] == 4 and m["trials_fail"] == 1
+    best = max(t.values[0] for t in after if t.state == S.COMPLETE)
+    assert m["best/val/success_rate"] == pytest.approx(best)
+
+
+def test_rollouts_on_ray_equal_loky(tmp_path, ray_head):
+    """D generated as Ray tasks (joblib's Ray backend) is the same array for array as with
+    loky processes; each from its own empty cache."""
+    args = ["dataset=random", "dataset.n=4", "sim.steps=60", "n_jobs=2"]
+    out = {}
+    for b in ("loky", "ray"):
+        r = run_cli(
+            [*args, f"backend={b}", f"ray_address={ray_head.address}",
+             f"cache_dir={tmp_path / b / 'cache'}", f"export_dir={tmp_path / b}"],
+            tmp_path,
+            module="pimpcs.data",
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert ("rollouts on Ray" in r.stdout + r.stderr) == (b == "ray")
+        out[b] = np.load(next((tmp_path / b).glob("*.npz")))
+    assert set(out["loky"].files) == set(out["ray"].files)
+    for k in out["loky"].files:
+        np.testing.assert_array_equal(out["loky"][k], out["ray"][k], err_msg=k)
