@@ -3,8 +3,8 @@
 PostgreSQL from its own binaries (``initdb`` / ``pg_ctl`` in a temporary directory, trust
 authentication on loopback; as root the server runs as the ``postgres`` user, since PostgreSQL
 refuses root), an ``mlflow server`` on PostgreSQL with served artifacts, and a Ray head node
-(``ray start --head``, 2 CPUs). Missing binaries fail the test (CI installs them: they are not
-optional here).
+(``ray start --head``, 2 CPUs, stopped by killing the processes of its temp dir). Missing
+binaries fail the test (CI installs them: they are not optional here).
 """
 
 from __future__ import annotations
@@ -147,5 +147,28 @@ def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
     try:
         yield RayCluster(f"127.0.0.1:{port}", tmp)
     finally:
-        subprocess.run([*ray, "stop", "--force"], env=env, capture_output=True, timeout=120)
+        _stop_processes_naming(str(tmp))
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _stop_processes_naming(marker: str, grace: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL, the processes whose command line names ``marker``: this cluster's
+    GCS, raylet and workers (they all carry its temp dir). ``ray stop`` would stop every Ray
+    cluster on the machine, a developer's own included."""
+
+    def pids() -> list[int]:
+        out = []
+        for p in Path("/proc").iterdir():
+            if p.name.isdigit() and int(p.name) != os.getpid():
+                with contextlib.suppress(OSError):
+                    if marker in (p / "cmdline").read_bytes().decode(errors="replace"):
+                        out.append(int(p.name))
+        return out
+
+    for sig, wait in ((15, grace), (9, 5.0)):
+        for pid in pids():
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, sig)
+        t_end = time.monotonic() + wait
+        while pids() and time.monotonic() < t_end:
+            time.sleep(0.2)

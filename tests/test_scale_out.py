@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import optuna
@@ -122,10 +123,11 @@ def test_no_trial_lost_or_duplicated(shared_study):
     # no parameter set was run twice to completion; nothing left RUNNING or WAITING
     assert len({tuple(sorted(t.params.items())) for t in complete}) == 4
     assert {t.state for t in after} <= {S.COMPLETE, S.FAIL}
-    # each driver ran jobs on the Ray cluster
-    for k in ("A", "B", "A2"):
-        text = (d / f"driver_{k}.log").read_text()
-        assert "Ray launcher: 1 jobs" in text, k
+    # both drivers ran jobs on the Ray cluster (the restarted A only if B left it some: B may
+    # take the retry and the last trials itself)
+    for k in ("A", "B"):
+        assert "Ray launcher: 1 jobs" in (d / f"driver_{k}.log").read_text(), k
+    assert "of 4 trials done" in (d / "driver_A2.log").read_text()
 
 
 def test_mlflow_server_mirrors_the_study(shared_study, mlflow_pg):
@@ -147,6 +149,15 @@ def test_mlflow_server_mirrors_the_study(shared_study, mlflow_pg):
     assert {n: r.info.status for n, r in trial_runs.items()} == {
         t.number: want[t.state] for t in after
     }
+    # the killed trial's job did not go on after its driver died: Ray killed the task with its
+    # owner, and the resumed driver closed the job's run KILLED
+    killed = next(t.number for t in after if t.state == S.FAIL)
+    seed_runs = [
+        r
+        for r in runs
+        if r.data.tags.get("optuna_trial") == str(killed) and r.data.tags.get("role") is None
+    ]
+    assert [r.info.status for r in seed_runs] == ["KILLED"]
     parents = [r for r in runs if r.data.tags.get("role") == "study_parent"]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     m = parents[0].data.metrics
@@ -173,3 +184,39 @@ def test_rollouts_on_ray_equal_loky(tmp_path, ray_head):
     assert set(out["loky"].files) == set(out["ray"].files)
     for k in out["loky"].files:
         np.testing.assert_array_equal(out["loky"][k], out["ray"][k], err_msg=k)
+
+
+def test_optuna_dashboard_reads_the_study(shared_study):
+    """``optuna-dashboard <storage URL>`` lists the shared study and its trials."""
+    import json
+    import urllib.request
+
+    from tests.servers import free_port
+
+    _, url, _, after, _ = shared_study
+    port = free_port()
+    p = subprocess.Popen(
+        [str(Path(sys.executable).parent / "optuna-dashboard"), url, "--port", str(port),
+         "--host", "127.0.0.1", "--server", "wsgiref", "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        studies = None
+        for _ in range(120):
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=2) as r:
+                    studies = json.load(r)["study_summaries"]
+                break
+            except OSError:
+                time.sleep(0.5)
+        assert studies is not None, "optuna-dashboard did not answer"
+        (s,) = [x for x in studies if x["study_name"] == "shared"]
+        with urllib.request.urlopen(
+            f"http://127.0.0.1:{port}/api/studies/{s['study_id']}?after=0", timeout=10
+        ) as r:
+            trials = json.load(r)["trials"]
+        assert len(trials) == len(after)
+    finally:
+        p.terminate()
+        p.wait(timeout=30)
