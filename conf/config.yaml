@@ -25,6 +25,7 @@ backend: loky             # loky (this machine) | ray: rollouts and labels as Ra
 ray_address: auto         # backend=ray: auto (this machine's cluster or $RAY_ADDRESS) | host:port
 cache_dir: .cache/pimpcs  # relative paths are taken from the launch directory
 run_name: null
+ensemble_seeds: null      # e.g. [0,1,2]: these seeds trained as one stacked ensemble, one MLflow run each
 
 # Statistical certificate: exact (Clopper-Pearson) lower bounds on each scenario's success and
 # safe probabilities from its test episodes, holding with confidence 1 - delta.

@@ -92,8 +92,37 @@ def _sweep_parent() -> dict[str, str] | None:
     return json.loads(f.read_text()) if _is_multirun() and f.exists() else None
 
 
-def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
-    """Run the pipeline inside an MLflow run and log everything the UI needs."""
+def run_ensemble(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
+    """``ensemble_seeds=[...]``: D and P once, the seeds trained as one stacked ensemble, then
+    each seed evaluated and logged as its own run. Returns ``seed<s>/<metric>`` for each."""
+    from dataclasses import replace
+
+    from omegaconf import OmegaConf, open_dict
+
+    from pimpcs.experiments import pipeline
+    from pimpcs.util.cache import ArtifactCache
+
+    specs = [replace(spec, seed=s) for s in spec.ensemble_seeds]
+    cache = ArtifactCache(spec.foundation.cache_dir)
+    prep = pipeline.prepare(spec, cache)
+    out: dict[str, float] = {}
+    for sp, trained in zip(specs, pipeline.train_together(specs, prep)):
+        c = OmegaConf.create(OmegaConf.to_container(cfg))  # without hydra: it is not resolvable
+        with open_dict(c):
+            c.seed = sp.seed
+            if cfg.run_name:
+                c.run_name = f"{cfg.run_name}-seed{sp.seed}"
+        if cfg.tracking.enabled:
+            m = run_tracked(c, sp, prep, trained)
+        else:
+            m = run_untracked(sp, prep, trained)
+        out |= {f"seed{sp.seed}/{k}": float(v) for k, v in m.items()}
+    return out
+
+
+def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str, float]:  # noqa: ANN001
+    """Run the pipeline inside an MLflow run and log everything the UI needs (``prepared`` /
+    ``trained``: an ensemble's shared stages and this run's member)."""
     import json
     import tempfile
 
@@ -156,7 +185,9 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
             """Dataset growth and expert cost per aggregation round (0: perturbed rollouts)."""
             mlflow.log_metrics({f"dagger/{k}": v for k, v in rec.items()}, step=r)
 
-        stages, res, ev, summary = pipeline.run(spec, cache, on_epoch=on_epoch, on_round=on_round)
+        stages, res, ev, summary = pipeline.run(
+            spec, cache, on_epoch=on_epoch, on_round=on_round, prepared=prepared, trained=trained
+        )
         log.info("logging metrics and artifacts to run %s", run.info.run_id)
         metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}
         mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
@@ -197,12 +228,13 @@ def run_tracked(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
     return metrics
 
 
-def run_untracked(spec) -> dict[str, float]:  # noqa: ANN001
+def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:  # noqa: ANN001
     """``tracking.enabled=false``: the same pipeline, metrics to the log only."""
     from pimpcs.experiments import pipeline
     from pimpcs.util.cache import ArtifactCache
 
-    _, _, ev, summary = pipeline.run(spec, ArtifactCache(spec.foundation.cache_dir))
+    cache = ArtifactCache(spec.foundation.cache_dir)
+    _, _, ev, summary = pipeline.run(spec, cache, prepared=prepared, trained=trained)
     metrics = {**ev.metrics, **summary}
     _log_metrics(metrics)
     return metrics
@@ -220,7 +252,12 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
     try:
         # SIGINT/SIGTERM end the run KILLED and stop the workers
         with interruptible(), spec.foundation.parallel():
-            metrics = run_tracked(cfg, spec) if cfg.tracking.enabled else run_untracked(spec)
+            if spec.ensemble_seeds:
+                metrics = run_ensemble(cfg, spec)
+            elif cfg.tracking.enabled:
+                metrics = run_tracked(cfg, spec)
+            else:
+                metrics = run_untracked(spec)
     except Interrupted as e:  # also in a sweep: a signal stops it, it does not skip a job
         print(f"pimpcs: {e}", file=sys.stderr)
         if not _is_multirun():

@@ -7,12 +7,12 @@ before any run is opened or any cache entry is written.
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 from hydra.utils import get_class, to_absolute_path
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from pimpcs.util.schema import check, setting
 
@@ -206,6 +206,7 @@ class RunSpec:
     safety: Any = None  # pimpcs.evaluation.safety.SafetySettings: the runtime filter
     data: Any = None  # pimpcs.learn.aggregate.DataSettings: DAgger, DART, domain randomisation
     data_scenarios: tuple[Any, ...] = ()  # the training-time perturbations it names
+    ensemble_seeds: tuple[int, ...] = ()  # train these seeds together (pimpcs.learn.train)
 
 
 def _choices(group: str) -> list[str]:
@@ -255,7 +256,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         lyap = _build(cfg, "lyapunov").for_states(foundation.dynamics.nx)
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    return RunSpec(
+    spec = RunSpec(
         foundation=foundation,
         lyapunov=lyap,
         loss_set=loss_set,
@@ -268,6 +269,35 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         data_scenarios=data_scenarios,
         safety=build_safety(cfg),
     )
+    return replace(spec, ensemble_seeds=build_ensemble(cfg, spec))
+
+
+def build_ensemble(cfg: DictConfig, spec: RunSpec) -> tuple[int, ...]:
+    """``ensemble_seeds``: null, or the seeds trained together as one stacked ensemble (one
+    MLflow run each); only where that equals training them one by one."""
+    raw = OmegaConf.select(cfg, "ensemble_seeds")
+    if raw is None:
+        return ()
+    seeds = list(raw) if isinstance(raw, ListConfig | list | tuple) else None
+    if not seeds or any(type(x) is not int or x < 0 for x in seeds) or len(set(seeds)) < len(seeds):
+        raise ConfigError(
+            f"ensemble_seeds={raw!r} is invalid: a non-empty list of distinct integer seeds "
+            ">= 0, or null"
+        )
+    t = spec.train
+    if (
+        spec.data.robust
+        or t.val_fraction > 0
+        or t.patience is not None
+        or (t.lr_schedule == "plateau")
+    ):
+        raise ConfigError(
+            f"ensemble_seeds={list(seeds)} needs plain data and no early stopping "
+            f"(data.robust={spec.data.robust}, train.val_fraction={t.val_fraction}, "
+            f"train.patience={t.patience}, train.lr_schedule={t.lr_schedule}): the seeds would "
+            "no longer train alike; leave ensemble_seeds null"
+        )
+    return tuple(seeds)
 
 
 def build_safety(cfg: DictConfig) -> Any:

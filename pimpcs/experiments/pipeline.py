@@ -20,7 +20,7 @@ from pimpcs.expert.feasibility import filter_dataset
 from pimpcs.learn.aggregate import RoundCallback, aggregate
 from pimpcs.learn.auxiliary import sample_aux
 from pimpcs.learn.lyapunov import LyapunovFit, fit_P
-from pimpcs.learn.train import EpochCallback, TrainResult, train
+from pimpcs.learn.train import EpochCallback, TrainResult, train, train_ensemble
 from pimpcs.util.cache import ArtifactCache
 from pimpcs.util.signals import call_interruptibly
 
@@ -194,21 +194,69 @@ def robust_data(
     )  # fmt: skip
 
 
-def run(
-    spec: RunSpec,
-    cache: ArtifactCache,
-    on_epoch: EpochCallback | None = None,
-    on_round: RoundCallback | None = None,
-) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
-    """The whole run; returns the stages, the trained model, the evaluation and a summary."""
+@dataclass
+class Prepared:
+    """What every seed of a run shares before training: D (grown, if robust), P, the report."""
+
+    rollouts: ExpertRollouts
+    d: Dataset
+    key: str
+    report: dict[str, float]
+    fit: LyapunovFit
+    rounds: list[dict[str, float]]
+
+
+def prepare(spec: RunSpec, cache: ArtifactCache, on_round: RoundCallback | None = None) -> Prepared:
     f = spec.foundation
     rollouts, d0, key, report = load_data(f, cache, spec.data.filter)
     fit = lyapunov_profile(spec, cache, d0, key)
     d, rounds = robust_data(spec, cache, d0, key, fit, on_round)
-    res, aux = _train(spec, d, fit, on_epoch)
+    return Prepared(rollouts, d, key, report, fit, rounds)
+
+
+def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResult, Any]]:
+    """The runs ``specs`` (equal but for the seed) trained as one stacked ensemble.
+
+    ValueError where that is not the same as training each alone: robust data (D then depends
+    on the seed), or settings that differ in more than the seed.
+    """
+    from dataclasses import replace
+
+    s0 = specs[0]
+    if any(replace(sp, seed=s0.seed) != s0 for sp in specs[1:]):
+        raise ValueError("ensemble_seeds: the runs differ in more than their seed")
+    if s0.data.robust:
+        raise ValueError(
+            "ensemble_seeds: robust data (DAgger, DART, perturbed rollouts) depends on the seed; "
+            "train those runs one by one"
+        )
+    p = s0.foundation.dynamics
+    auxs = None
+    if s0.loss_set.uses_aux:  # each seed's own auxiliary states, as _train draws them
+        auxs = [sample_aux(prep.d.s, sp.aux, sp.seed, p) for sp in specs]
+    res = train_ensemble(
+        prep.d,
+        p,
+        s0.loss_set,
+        s0.model,
+        s0.train,
+        [sp.seed for sp in specs],
+        P=prep.fit.P if s0.loss_set.needs_P else None,
+        aux=auxs,
+    )
+    return [(r, None if auxs is None else auxs[i]) for i, r in enumerate(res)]
+
+
+def finish(
+    spec: RunSpec, cache: ArtifactCache, prep: Prepared, res: TrainResult, aux: Any
+) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
+    """Evaluate a trained run and summarise it."""
+    f = spec.foundation
+    rollouts, d, fit, rounds, report = prep.rollouts, prep.d, prep.fit, prep.rounds, prep.report
     log.info(
-        "trained %s in %.1f s: final %s",
+        "trained %s (seed %d) in %.1f s: final %s",
         spec.loss_set.name,
+        spec.seed,
         res.wall_s,
         {k: f"{v:.4g}" for k, v in res.history[-1].items()},
     )
@@ -240,4 +288,28 @@ def run(
         summary["dagger_rounds"] = sum(r["round"] > 0 for r in rounds)
         summary["dagger_expert_queries"] = sum(r["expert_queries"] for r in rounds)
         summary["dagger_wall_s"] = sum(r["wall_s"] for r in rounds)
-    return Stages(rollouts, d, key, fit, rounds), res, ev, summary
+    return Stages(rollouts, d, prep.key, fit, rounds), res, ev, summary
+
+
+def run(
+    spec: RunSpec,
+    cache: ArtifactCache,
+    on_epoch: EpochCallback | None = None,
+    on_round: RoundCallback | None = None,
+    prepared: Prepared | None = None,
+    trained: tuple[TrainResult, Any] | None = None,
+) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
+    """The whole run; returns the stages, the trained model, the evaluation and a summary.
+
+    ``prepared`` / ``trained``: stages already done elsewhere (an ensemble's shared D and P,
+    its member's training); ``on_epoch`` then replays the member's history.
+    """
+    prep = prepared or prepare(spec, cache, on_round)
+    if trained is None:
+        res, aux = _train(spec, prep.d, prep.fit, on_epoch)
+    else:
+        res, aux = trained
+        for epoch, terms in enumerate(res.history):
+            if on_epoch is not None:
+                on_epoch(epoch, terms)
+    return finish(spec, cache, prep, res, aux)

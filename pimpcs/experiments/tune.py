@@ -343,6 +343,7 @@ class OptunaSweeper(Sweeper):
         heartbeat_interval: int = 10,
         grace_period: int = 30,
         max_retry: int | None = 3,
+        ensemble: bool = False,
     ) -> None:
         super().__init__()
         if n_trials < 1 or n_parallel < 1 or not seeds:
@@ -366,6 +367,8 @@ class OptunaSweeper(Sweeper):
         self.sampler_seed = sampler_seed
         self.heartbeat_interval, self.grace_period = int(heartbeat_interval), int(grace_period)
         self.max_retry = None if max_retry is None else int(max_retry)
+        # one job per trial training its seeds as one stacked ensemble (ensemble_seeds)
+        self.ensemble = bool(ensemble)
         if len(self.objectives) != len(self.directions):
             raise ValueError("hydra.sweeper: objectives and directions differ in length")
 
@@ -598,7 +601,7 @@ class OptunaSweeper(Sweeper):
             self.n_trials,
             parent,
         )
-        job_idx = len(study.trials) * len(self.seeds)
+        job_idx = len(study.trials) * (1 if self.ensemble else len(self.seeds))
         with self.beat:
             while (remaining := self.n_trials - self._counted(study)) > 0:
                 # trials another live driver runs count as asked: drivers sharing a study
@@ -614,25 +617,35 @@ class OptunaSweeper(Sweeper):
                     run = self._trial_run(client, exp_id, parent, t)
                     runs[t.number] = run.info.run_id
                     t.set_user_attr("mlflow_run_id", run.info.run_id)
-                    for s in self.seeds:
+                    common = [
+                        *arguments,
+                        *(f"{k}={v}" for k, v in t.params.items()),
+                        f"tracking.parent_run_id={run.info.run_id}",
+                        f"+tracking.tags.optuna_trial={t.number}",
+                        f"+tracking.tags.optuna_study={self.study_name}",
+                    ]
+                    if self.ensemble:  # one job trains the trial's seeds together
+                        seeds = ",".join(str(s) for s in self.seeds)
                         batch.append(
-                            [
-                                *arguments,
-                                *(f"{k}={v}" for k, v in t.params.items()),
-                                f"seed={s}",
-                                f"tracking.parent_run_id={run.info.run_id}",
-                                f"+tracking.tags.optuna_trial={t.number}",
-                                f"+tracking.tags.optuna_study={self.study_name}",
-                                f"run_name=trial{t.number}-seed{s}",
-                            ]
-                        )
+                            [*common, f"seed={self.seeds[0]}", f"ensemble_seeds=[{seeds}]",
+                             f"run_name=trial{t.number}"]
+                        )  # fmt: skip
+                    else:
+                        batch += [
+                            [*common, f"seed={s}", f"run_name=trial{t.number}-seed{s}"]
+                            for s in self.seeds
+                        ]
                 results = self.launcher.launch(batch, initial_job_idx=job_idx)
                 job_idx += len(batch)
+                per_job = 1 if self.ensemble else len(self.seeds)
                 for i, t in enumerate(trials):
-                    per_seed = [
-                        _value(r, self.objectives)
-                        for r in results[i * len(self.seeds) : (i + 1) * len(self.seeds)]
-                    ]
+                    if self.ensemble:
+                        per_seed = _values_of_ensemble(results[i], self.seeds, self.objectives)
+                    else:
+                        per_seed = [
+                            _value(r, self.objectives)
+                            for r in results[i * per_job : (i + 1) * per_job]
+                        ]
                     self._tell(study, client, t, runs[t.number], per_seed)
                     self.beat.discard(self._trial_id(t.number))
                 # like Study.optimize between trials: take over what another driver left stale
@@ -715,6 +728,24 @@ def _terminate_if_running(client, run_id: str, status: str) -> None:  # noqa: AN
             client.set_terminated(run_id, status)
     except Exception:  # noqa: BLE001 - best effort at interpreter exit
         pass
+
+
+def _values_of_ensemble(
+    r: Any, seeds: Sequence[int], objectives: Sequence[str]
+) -> list[dict[str, float] | None]:
+    """Per seed, the metrics of an ``ensemble_seeds`` job (``seed<s>/<metric>``), or None."""
+    try:
+        v = r.return_value
+    except Exception:  # noqa: BLE001 - the job raised: every seed failed
+        return [None] * len(seeds)
+    if not isinstance(v, dict):
+        return [None] * len(seeds)
+    out = []
+    for s in seeds:
+        m = {k[len(f"seed{s}/") :]: x for k, x in v.items() if k.startswith(f"seed{s}/")}
+        ok = all(isinstance(m.get(k), float) and math.isfinite(m[k]) for k in objectives)
+        out.append(m if ok else None)
+    return out
 
 
 def _value(r: Any, objectives: Sequence[str]) -> dict[str, float] | None:

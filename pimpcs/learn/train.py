@@ -189,3 +189,127 @@ def train(
     res.wall_s = time.perf_counter() - t0
     model.eval()
     return res
+
+
+def train_ensemble(
+    data: Dataset,
+    p: System,
+    ls: LossSet,
+    ms: ModelSettings,
+    ts: TrainSettings,
+    seeds: list[int],
+    P: np.ndarray | None = None,
+    aux: list[np.ndarray] | None = None,
+    show_progress: bool = True,
+) -> list[TrainResult]:
+    """:func:`train` for several seeds at once: one stacked ensemble, one optimiser step for all.
+
+    The members share D, the architecture, the loss set and the optimiser settings (the seeds
+    of a tuning trial); each keeps its own initialisation, batch order and auxiliary states
+    (``aux[i]`` for ``seeds[i]``), drawn exactly as :func:`train` draws them for that seed. The
+    forward and backward passes run over the stacked weights with ``torch.func.vmap``, and Adam
+    works elementwise, so each member follows the update :func:`train` would give it, up to
+    float rounding of the batched kernels. Early stopping and the plateau schedule stop members
+    at different epochs: train those alone.
+    """
+    from torch.func import functional_call, stack_module_state, vmap
+
+    if ts.val_fraction > 0 or ts.patience is not None or ts.lr_schedule == "plateau":
+        raise ValueError(
+            "train_ensemble: train.val_fraction / patience / lr_schedule=plateau stop members at "
+            "different epochs; train those runs one by one"
+        )
+    if not seeds:
+        raise ValueError("train_ensemble: no seeds")
+    torch.set_num_threads(ts.threads)
+    torch.use_deterministic_algorithms(True)
+    dt = DTYPES[ts.dtype]
+    models, rngs = [], []
+    for seed in seeds:  # as train() does for each seed: the same initial weights
+        torch.manual_seed(seed)
+        m = MLP(ms, p.nx, p.nu).to(dt)
+        if ms.normalize:
+            m.set_normalization(data.s, data.u_c)
+        models.append(m)
+        rngs.append(np.random.default_rng(seed))
+    params, buffers = stack_module_state(models)
+    base = copy.deepcopy(models[0]).to("meta")
+
+    def T(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=dt)
+
+    s, u, sp = T(data.s), T(data.u_c), T(data.s_plus)
+    Pt = T(P) if P is not None else None
+    l2_scale = None
+    if ts.l2_scaling == "increments":
+        l2_scale = T(np.maximum((data.s_plus - data.s).std(0), 1e-8))
+    use_aux = ls.uses_aux and aux is not None and len(aux[0]) > 0
+    sa = torch.stack([T(a) for a in aux]) if use_aux else None  # (M, n_aux, nx)
+    n, M = len(s), len(seeds)
+    n_batches = max(1, math.ceil(n / ts.batch_size))
+
+    def member_loss(pm, bm, sb, ub, spb, sab):  # noqa: ANN001, ANN202
+        def h(x: torch.Tensor) -> torch.Tensor:
+            return functional_call(base, (pm, bm), (x,))
+
+        terms = loss_terms(h, p, ls, sb, ub, spb, sab, Pt, l2_scale)  # type: ignore[arg-type]
+        return total_loss(ls, terms), terms
+
+    batched = vmap(member_loss, in_dims=(0, 0, 0, 0, 0, 0 if use_aux else None))
+    opt = torch.optim.Adam(list(params.values()), lr=ts.lr, fused=True)
+    sched: Any = None
+    if ts.lr_schedule == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+            opt, T_max=ts.epochs, eta_min=ts.lr * ts.min_lr_factor
+        )
+    results = [TrainResult(model=m) for m in models]
+    t0 = time.perf_counter()
+    with progress(
+        total=ts.epochs, desc=f"train {ls.name} x{M}", unit="epoch", disable=not show_progress
+    ) as bar:
+        for epoch in range(ts.epochs):
+            perms = torch.stack([torch.as_tensor(r.permutation(n)) for r in rngs])
+            aux_perms = (
+                torch.stack([torch.as_tensor(r.permutation(sa.shape[1])) for r in rngs])
+                if use_aux
+                else None
+            )
+            sums = [dict[str, float]() for _ in range(M)]
+            for b in range(n_batches):
+                idx = perms[:, b * ts.batch_size : (b + 1) * ts.batch_size]  # (M, B)
+                s_aux = None
+                if aux_perms is not None:
+                    k = aux_perms.shape[1] // n_batches
+                    j = aux_perms[:, b * k : (b + 1) * k]
+                    s_aux = torch.gather(sa, 1, j[..., None].expand(-1, -1, sa.shape[-1]))
+                loss, terms = batched(params, buffers, s[idx], u[idx], sp[idx], s_aux)
+                if not torch.isfinite(loss).all():
+                    bad = int(torch.nonzero(~torch.isfinite(loss))[0])
+                    raise TrainingDiverged(
+                        f"loss of seed {seeds[bad]} became {loss[bad].item()} at epoch {epoch}, "
+                        f"batch {b}"
+                    )
+                opt.zero_grad(set_to_none=True)
+                loss.sum().backward()  # member i's gradient only reaches its own weights
+                opt.step()
+                vals = {k: v.tolist() for k, v in terms.items()} | {"loss": loss.tolist()}
+                for i in range(M):
+                    for k, v in vals.items():
+                        sums[i][k] = sums[i].get(k, 0.0) + v[i]
+            if sched is not None:
+                sched.step()
+            for i, r in enumerate(results):
+                means = {k: v / n_batches for k, v in sums[i].items()}
+                if sched is not None:
+                    means["lr"] = opt.param_groups[0]["lr"]
+                r.history.append(means)
+                r.epochs = epoch + 1
+            bar.update(1)
+    wall = time.perf_counter() - t0
+    with torch.no_grad():  # the trained weights back into each member's own module
+        for i, (m, r) in enumerate(zip(models, results)):
+            for k, v in m.named_parameters():
+                v.copy_(params[k][i])
+            m.eval()
+            r.wall_s = wall / M
+    return results

@@ -9,4 +9,5 @@ objectives: [val/success_rate, val/safe_rate]   # validation split, mean over th
 directions: [maximize, maximize]
 weighted: null           # e.g. {val/success_rate: 1.0, val/safe_rate: 1.0}: one weighted objective
 sampler_seed: 0          # drivers started together on one study: a different seed each
+ensemble: false          # true: one job per trial, its seeds trained as one stacked ensemble
 search_space: {}

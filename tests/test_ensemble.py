@@ -1,0 +1,132 @@
+"""Stacked-ensemble training of several seeds (``train_ensemble``) against training each alone."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from pimpcs.learn.losses import LossSet
+from pimpcs.learn.lyapunov import LyapunovSettings, fit_P
+from pimpcs.learn.model import ModelSettings
+from pimpcs.learn.train import TrainSettings, train, train_ensemble
+from tests.cli import TINY, mlflow_runs, run_cli
+from tests.test_train_schedule import P, _data
+
+MS = ModelSettings(hidden=8, depth=2, activation="sigmoid")
+
+
+@pytest.mark.parametrize(
+    "terms", [("L1",), ("L1", "L2"), ("L1", "L2", "L3~", "L4~")], ids=["l1", "l1_l2", "full"]
+)
+def test_each_member_follows_its_own_training(terms) -> None:
+    """Same seeds -> the same weights, loss histories and outputs as separate runs of ``train``
+    (float32 tolerance: the batched kernels round differently)."""
+    d = _data(n_traj=12, T=25)
+    ls = LossSet(name="x", terms=terms, w2=10.0, w3=1.0, w4=10.0)
+    ts = TrainSettings(epochs=15, batch_size=64, lr=3e-3, threads=1)
+    fit = fit_P(d.s, d.s_plus, LyapunovSettings()) if ls.needs_P else None
+    Pm = None if fit is None else fit.P
+    seeds = [0, 1, 5]
+    rng = np.random.default_rng(9)
+    aux = [rng.uniform(-0.5, 0.5, (90, 6)) for _ in seeds] if ls.uses_aux else None
+    together = train_ensemble(d, P, ls, MS, ts, seeds, Pm, aux, show_progress=False)
+    x = torch.as_tensor(np.random.default_rng(3).normal(size=(200, 6)) * 0.3, dtype=torch.float32)
+    outs = []
+    for i, seed in enumerate(seeds):
+        alone = train(d, P, ls, MS, ts, seed, Pm, None if aux is None else aux[i],
+                      show_progress=False)  # fmt: skip
+        assert together[i].epochs == alone.epochs == 15
+        for a, b in zip(together[i].history, alone.history):
+            assert a.keys() == b.keys()
+            for k in a:
+                assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-7), (seed, k)
+        with torch.no_grad():
+            ua, ub = together[i].model(x).numpy(), alone.model(x).numpy()
+        np.testing.assert_allclose(ua, ub, atol=1e-5, rtol=1e-4)
+        outs.append(ua)
+    # and the members are different networks (not one model copied)
+    assert np.abs(outs[0] - outs[1]).max() > 1e-3
+
+
+def test_settings_that_stop_members_apart_are_refused() -> None:
+    d = _data(n_traj=4, T=10)
+    ls = LossSet(name="l1", terms=("L1",))
+    ts = TrainSettings(epochs=3, val_fraction=0.25, patience=2)
+    with pytest.raises(ValueError, match="one by one"):
+        train_ensemble(d, P, ls, MS, ts, [0, 1])
+
+
+# ---- through the command line --------------------------------------------------------------
+TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency/)")
+
+
+@pytest.mark.slow
+def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
+    """``ensemble_seeds=[0,1]``: one job, two MLflow runs, each with the metrics that the job
+    of that seed alone logs (float tolerance: the batched training rounds differently)."""
+    r = run_cli([*TINY, "ensemble_seeds=[0,1]", "tracking.experiment=ens"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for s in (0, 1):
+        r = run_cli([*TINY, f"seed={s}", "tracking.experiment=one"], tmp_path)
+        assert r.returncode == 0, r.stderr[-3000:]
+    _, ens = mlflow_runs(tmp_path / "mlflow.db", "ens")
+    _, one = mlflow_runs(tmp_path / "mlflow.db", "one")
+    assert sorted(x.data.tags["seed"] for x in ens) == ["0", "1"]
+    alone = {x.data.tags["seed"]: x.data.metrics for x in one}
+    for x in ens:
+        assert x.info.status == "FINISHED"
+        want, got = alone[x.data.tags["seed"]], x.data.metrics
+        assert set(got) == set(want)
+        keys = [k for k in got if not TIMING.search(k)]
+        bad = {
+            k: (got[k], want[k]) for k in keys if not np.isclose(got[k], want[k], 1e-3, 1e-4, True)
+        }
+        assert not bad, bad
+        assert x.data.params["seed"] == x.data.tags["seed"]
+
+
+@pytest.mark.slow
+def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path) -> None:
+    import optuna
+
+    r = run_cli(
+        [
+            "+sweep=tune", "-m", *TINY, "hydra.sweeper.n_trials=2", "hydra.sweeper.n_parallel=1",
+            "hydra.sweeper.seeds=[0,1]", "hydra.sweeper.ensemble=true",
+            "hydra.sweeper.search_space.epochs.low=2", "hydra.sweeper.search_space.epochs.high=3",
+            "hydra.sweeper.search_space.epochs.step=1", "hydra.sweeper.search_space.n_aux.low=100",
+            "hydra.sweeper.search_space.n_aux.high=200",
+            "hydra.sweeper.search_space.n_aux.step=100",
+            "hydra.sweeper.study_name=e",
+        ],
+        tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    study = optuna.load_study(study_name="e", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
+    _, runs = mlflow_runs(tmp_path / "mlflow.db", "tune")
+    for t in study.trials:
+        trial_run = next(
+            x
+            for x in runs
+            if x.data.tags.get("role") == "trial" and x.data.tags["optuna_trial"] == str(t.number)
+        )
+        seeds = [x for x in runs if x.data.tags.get("mlflow.parentRunId") == trial_run.info.run_id]
+        assert sorted(x.data.tags["seed"] for x in seeds) == ["0", "1"]
+        for i, k in enumerate(("val/success_rate", "val/safe_rate")):
+            mean = sum(x.data.metrics[k] for x in seeds) / 2
+            assert t.values[i] == pytest.approx(mean)
+
+
+def test_bad_ensemble_seeds_exit_2_and_leave_nothing(tmp_path) -> None:
+    for bad in ("ensemble_seeds=[0,0]", "ensemble_seeds=[]", "ensemble_seeds=[-1]"):
+        r = run_cli([*TINY, bad], tmp_path)
+        assert r.returncode == 2 and "ensemble_seeds=" in r.stderr, (bad, r.stderr[-2000:])
+    r = run_cli(
+        [*TINY, "ensemble_seeds=[0,1]", "train.val_fraction=0.2", "train.patience=3"], tmp_path
+    )
+    assert r.returncode == 2 and "no early stopping" in r.stderr, r.stderr[-2000:]
+    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / ".cache").exists()
