@@ -78,19 +78,29 @@ def shared_study(tmp_path_factory, pg, mlflow_pg, ray_head):
         except Exception:  # noqa: BLE001 - not created yet
             return []
 
+    import mlflow
+
+    client = mlflow.MlflowClient(mlflow_pg.uri)
+
+    def job_running(n: int) -> bool:
+        """Trial ``n``'s job has its own MLflow run open: the job is under way on Ray."""
+        exp = client.get_experiment_by_name("tune")
+        if exp is None:
+            return False
+        q = f"tags.optuna_trial = '{n}' and tags.optuna_study = 'shared'"
+        runs = client.search_runs([exp.experiment_id], q + " and attributes.status = 'RUNNING'")
+        return any(r.data.tags.get("role") is None for r in runs)
+
     deadline, killed = time.time() + 600, None
     while time.time() < deadline and a.poll() is None:
         t = trials()
         a_runs = [
-            x
+            x.number
             for x in t
-            if x.state == S.RUNNING
-            and x.user_attrs.get("driver", "").endswith(f":{a.pid}")
-            and "mlflow_run_id" in x.user_attrs
-            and time.time() - x.datetime_start.timestamp() > 2  # its job is under way
+            if x.state == S.RUNNING and x.user_attrs.get("driver", "").endswith(f":{a.pid}")
         ]
-        if sum(x.state == S.COMPLETE for x in t) >= 1 and a_runs:
-            killed = True
+        if sum(x.state == S.COMPLETE for x in t) >= 1 and a_runs and job_running(a_runs[0]):
+            killed = True  # in the middle of A's job
             break
         time.sleep(0.2)
     assert killed and a.poll() is None, "driver A finished before it could be killed"
@@ -149,8 +159,8 @@ def test_mlflow_server_mirrors_the_study(shared_study, mlflow_pg):
     assert {n: r.info.status for n, r in trial_runs.items()} == {
         t.number: want[t.state] for t in after
     }
-    # the killed trial's job did not go on after its driver died: Ray killed the task with its
-    # owner, and the resumed driver closed the job's run KILLED
+    # A was killed while the trial's job ran: the job did not go on (Ray killed the task with
+    # its owner) and the resumed driver closed the job's run KILLED
     killed = next(t.number for t in after if t.state == S.FAIL)
     seed_runs = [
         r
