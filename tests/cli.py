@@ -21,6 +21,16 @@ TINY = [
     "n_jobs=1",
 ]
 
+# a tuning study on TINY data: few epochs and auxiliary states in the search space
+TINY_SPACE = [
+    "hydra.sweeper.search_space.epochs.low=2",
+    "hydra.sweeper.search_space.epochs.high=4",
+    "hydra.sweeper.search_space.epochs.step=1",
+    "hydra.sweeper.search_space.n_aux.low=100",
+    "hydra.sweeper.search_space.n_aux.high=300",
+    "hydra.sweeper.search_space.n_aux.step=100",
+]
+
 
 def run_cli(
     args: list[str],

@@ -18,7 +18,7 @@ import numpy as np
 import optuna
 import pytest
 
-from tests.cli import TINY, run_cli
+from tests.cli import TINY, TINY_SPACE, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -31,12 +31,7 @@ def _study_args(pg_url: str, mlflow_uri: str, ray_address: str, name: str) -> li
         "hydra.sweeper.n_trials=4",
         "hydra.sweeper.n_parallel=1",
         "hydra.sweeper.seeds=[0]",
-        "hydra.sweeper.search_space.epochs.low=2",
-        "hydra.sweeper.search_space.epochs.high=4",
-        "hydra.sweeper.search_space.epochs.step=1",
-        "hydra.sweeper.search_space.n_aux.low=100",
-        "hydra.sweeper.search_space.n_aux.high=300",
-        "hydra.sweeper.search_space.n_aux.step=100",
+        *TINY_SPACE,
         f"hydra.sweeper.study_name={name}",
         f"hydra.sweeper.storage={pg_url}",
         "+hydra.sweeper.heartbeat_interval=1",

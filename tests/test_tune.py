@@ -12,7 +12,7 @@ from contextlib import closing
 import optuna
 import pytest
 
-from tests.cli import TINY, mlflow_runs, run_cli
+from tests.cli import TINY, TINY_SPACE, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -23,12 +23,7 @@ STUDY = [
     "hydra.sweeper.n_trials=4",
     "hydra.sweeper.n_parallel=2",
     "hydra.sweeper.seeds=[0,1]",
-    "hydra.sweeper.search_space.epochs.low=2",
-    "hydra.sweeper.search_space.epochs.high=4",
-    "hydra.sweeper.search_space.epochs.step=1",
-    "hydra.sweeper.search_space.n_aux.low=100",
-    "hydra.sweeper.search_space.n_aux.high=300",
-    "hydra.sweeper.search_space.n_aux.step=100",
+    *TINY_SPACE,
     "hydra.sweeper.study_name=t",
     # short heartbeats: the resume right after the kill waits for them to go stale
     "+hydra.sweeper.heartbeat_interval=1",
