@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import Any
 
 import casadi as ca
@@ -102,6 +103,64 @@ def _solver_options(name: str, max_iter: int) -> tuple[str, dict[str, Any]]:
     raise ValueError(f"unknown solver {name!r}; valid: {list(SOLVERS)}")
 
 
+def terminal_weight(p: System, st: MPCSettings) -> np.ndarray:
+    """LQR cost-to-go of the linearisation closed by the stabilizer, weights Q, R."""
+    Ad, Bd = p.linear_discrete
+    Acl = Ad + Bd @ p.K
+    Q, R = np.diag(st.q), np.diag(st.r)
+    return scipy.linalg.solve_discrete_are(Acl, Bd, Q, R)
+
+
+@lru_cache(maxsize=16)
+def _compiled(p: System, st: MPCSettings) -> tuple:
+    """The NLP of (system, settings) and its solvers: bounds, size, ``{name: nlpsol}``."""
+    N = st.horizon
+    nx, nu = p.nx, p.nu
+    xs = ca.SX.sym("s", nx)
+    us = ca.SX.sym("uc", nu)
+    u_tot = total_input(xs, us, p)
+    step = ca.Function("step", [xs, us], [rk4(xs, u_tot, p, p.dt_c)])
+    u_fun = ca.Function("u", [xs, us], [u_tot])
+    Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
+    Pf = ca.DM(terminal_weight(p, st) if st.terminal_lqr else np.diag(st.q))
+
+    X = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
+    U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
+    w, g, lbg, ubg = [], [], [], []
+    J = 0
+    for k in range(N):
+        w += [X[k], U[k]]
+        J += ca.bilin(Q, X[k], X[k]) + ca.bilin(R, U[k], U[k])
+        g.append(X[k + 1] - step(X[k], U[k]))
+        lbg += [0.0] * nx
+        ubg += [0.0] * nx
+        g.append(u_fun(X[k], U[k]))
+        lbg += list(p.u_lower)
+        ubg += list(p.u_upper)
+    w.append(X[N])
+    J += ca.bilin(Pf, X[N], X[N])
+    nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
+    lbg_a, ubg_a = np.array(lbg), np.array(ubg)
+    nw = (nx + nu) * N + nx
+    lbx = np.full(nw, -np.inf)
+    ubx = np.full(nw, np.inf)
+    if st.state_constraints:
+        lo, hi = p.state_lower, p.state_upper
+        for k in range(1, N + 1):
+            i = k * (nx + nu)
+            lbx[i : i + nx] = np.where(np.isfinite(lo), lo + st.constraint_margin, -np.inf)
+            ubx[i : i + nx] = np.where(np.isfinite(hi), hi - st.constraint_margin, np.inf)
+    solvers = {}
+    for name in {st.solver, st.fallback} - {None}:
+        plugin, opts = _solver_options(name, st.max_iter)
+        if plugin == "fatrop":
+            opts["equality"] = [bool(v) for v in lbg_a == ubg_a]
+        solvers[name] = ca.nlpsol(f"mpc_{name}", plugin, nlp, opts)
+    for a in (lbg_a, ubg_a, lbx, ubx):
+        a.flags.writeable = False  # shared by every NMPC of the process
+    return lbg_a, ubg_a, nw, lbx, ubx, solvers
+
+
 @dataclass
 class NMPC:
     """A stateful MPC policy for one trajectory: call :meth:`reset`, then the instance."""
@@ -116,59 +175,16 @@ class NMPC:
 
     # ---- construction -------------------------------------------------------------------
     def terminal_weight(self) -> np.ndarray:
-        """LQR cost-to-go of the linearisation closed by the stabilizer, weights Q, R."""
-        p, st = self.params, self.settings
-        Ad, Bd = p.linear_discrete
-        Acl = Ad + Bd @ p.K
-        Q, R = np.diag(st.q), np.diag(st.r)
-        return scipy.linalg.solve_discrete_are(Acl, Bd, Q, R)
+        return terminal_weight(self.params, self.settings)
 
     def _build(self) -> None:
-        p, st = self.params, self.settings.for_system(self.params)
+        """The NLP and its solvers, built once per process for each (system, settings): the
+        CasADi functions are stateless, so every NMPC of a worker (one per rollout chunk, the
+        timing runs, the safety filter's fallback) shares them; only the warm start is its own."""
+        st = self.settings.for_system(self.params)
         self.settings = st
-        N = st.horizon
-        nx, nu = p.nx, p.nu
-        xs = ca.SX.sym("s", nx)
-        us = ca.SX.sym("uc", nu)
-        u_tot = total_input(xs, us, p)
-        step = ca.Function("step", [xs, us], [rk4(xs, u_tot, p, p.dt_c)])
-        u_fun = ca.Function("u", [xs, us], [u_tot])
-        Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
-        Pf = ca.DM(self.terminal_weight() if st.terminal_lqr else np.diag(st.q))
-
-        X = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
-        U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
-        w, g, lbg, ubg = [], [], [], []
-        J = 0
-        for k in range(N):
-            w += [X[k], U[k]]
-            J += ca.bilin(Q, X[k], X[k]) + ca.bilin(R, U[k], U[k])
-            g.append(X[k + 1] - step(X[k], U[k]))
-            lbg += [0.0] * nx
-            ubg += [0.0] * nx
-            g.append(u_fun(X[k], U[k]))
-            lbg += list(p.u_lower)
-            ubg += list(p.u_upper)
-        w.append(X[N])
-        J += ca.bilin(Pf, X[N], X[N])
-        nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._nw = (nx + nu) * N + nx
-        lbx = np.full(self._nw, -np.inf)
-        ubx = np.full(self._nw, np.inf)
-        if st.state_constraints:
-            lo, hi = p.state_lower, p.state_upper
-            for k in range(1, N + 1):
-                i = k * (nx + nu)
-                lbx[i : i + nx] = np.where(np.isfinite(lo), lo + st.constraint_margin, -np.inf)
-                ubx[i : i + nx] = np.where(np.isfinite(hi), hi - st.constraint_margin, np.inf)
-        self._lbx, self._ubx = lbx, ubx
-        self._solvers = {}
-        for name in {st.solver, st.fallback} - {None}:
-            plugin, opts = _solver_options(name, st.max_iter)
-            if plugin == "fatrop":
-                opts["equality"] = [bool(v) for v in self._lbg == self._ubg]
-            self._solvers[name] = ca.nlpsol(f"mpc_{name}", plugin, nlp, opts)
+        built = _compiled(self.params, st)
+        self._lbg, self._ubg, self._nw, self._lbx, self._ubx, self._solvers = built
 
     # ---- online -------------------------------------------------------------------------
     def reset(self) -> None:
