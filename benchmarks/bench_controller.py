@@ -81,7 +81,8 @@ def main() -> None:
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    model = MLP(ModelSettings(hidden=10, depth=3, activation="sigmoid")).eval()
+    p = QuadrotorParams()
+    model = MLP(ModelSettings(hidden=10, depth=3, activation="sigmoid"), p.nx, p.nu).eval()
     s = states(a.calls)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -121,7 +122,6 @@ def main() -> None:
         c_loop_ns = float(np.median(runs))
         latency["c_loop"] = {"median_us": c_loop_ns / 1e3, "ns_per_call": c_loop_ns}
 
-    p = QuadrotorParams()
     expert = NMPC(p)
     simulate(expert, np.array([[2.0, 6.0, 0.0, 0.0, 0.0, 0.0]]), p, SimSettings(steps=a.mpc_steps))
     st = expert.stats
