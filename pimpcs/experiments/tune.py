@@ -85,8 +85,8 @@ def first_use_lock(url: str) -> Iterator[None]:
     The lock is a separate file because closing any descriptor of the database file itself
     would drop SQLite's own POSIX locks in this process. A new file is switched to WAL, so the
     drivers' heartbeats and reads do not block each other (SQLite is for one machine anyway).
-    PostgreSQL fails the same way on concurrent ``CREATE TABLE`` (a unique violation in its
-    catalog): there a session-level advisory lock on the server does what ``flock`` does here.
+    Concurrent ``CREATE TABLE`` of one name can fail on PostgreSQL too (a unique violation in
+    its catalog): there a session-level advisory lock on the server does what ``flock`` does.
     No-op for other databases and where ``fcntl`` is missing.
     """
     from sqlalchemy.engine import make_url
