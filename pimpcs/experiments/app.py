@@ -58,8 +58,7 @@ def benchmark_main(cfg: DictConfig) -> None:
     except ConfigError as e:
         _fail(e)
     try:
-        with build_foundation(cfg).parallel():
-            run_benchmark(cfg)
+        run_benchmark(cfg)
     except (FileNotFoundError, ValueError) as e:
         print(f"pimpcs.evaluation.benchmark: {e}", file=sys.stderr)
         sys.exit(2)
@@ -292,25 +291,30 @@ def run_benchmark(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
     spec, controller_dir, out, split = build_benchmark(cfg)
     f = spec.foundation
-    cache = ArtifactCache(f.cache_dir)
-    policy = load_controller(controller_dir, f.dynamics)
-    r, d, key, _ = load_data(f, cache)
-    fit = lyapunov_profile(spec, cache, d, key)
-    cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))[split]
-    es = spec.eval
-    refs = {c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases}
-    res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P, es.delta)
-    result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
-    result["safety"] = spec.safety.kind
-    if spec.safety.enabled:
-        filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety)
-        result["scenarios"], _ = benchmark_filtered(filt, cases, f.expert, f.sim, refs, es.delta)
-        result["unfiltered"] = res
-    else:
-        result["scenarios"] = res
-    result["baselines"] = baselines(
-        cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs, es.delta
-    )
+    with f.parallel():  # the MPC references: loky processes or Ray tasks
+        cache = ArtifactCache(f.cache_dir)
+        policy = load_controller(controller_dir, f.dynamics)
+        r, d, key, _ = load_data(f, cache)
+        fit = lyapunov_profile(spec, cache, d, key)
+        cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))[split]
+        es = spec.eval
+        refs = {
+            c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases
+        }
+        res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P, es.delta)
+        result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
+        result["safety"] = spec.safety.kind
+        if spec.safety.enabled:
+            filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety)
+            result["scenarios"], _ = benchmark_filtered(
+                filt, cases, f.expert, f.sim, refs, es.delta
+            )
+            result["unfiltered"] = res
+        else:
+            result["scenarios"] = res
+        result["baselines"] = baselines(
+            cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs, es.delta
+        )
     result["delta"] = es.delta
     result["wall_s"] = time.perf_counter() - t0
     out.parent.mkdir(parents=True, exist_ok=True)

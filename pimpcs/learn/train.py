@@ -70,6 +70,22 @@ class TrainResult:
 EpochCallback = Callable[[int, dict[str, float]], None]
 
 
+def _l2_scale(data: Dataset, ts: TrainSettings, dt: torch.dtype) -> torch.Tensor | None:
+    """``train.l2_scaling=increments``: the std of each component's one-step increment over D."""
+    if ts.l2_scaling != "increments":
+        return None
+    return torch.as_tensor(np.maximum((data.s_plus - data.s).std(0), 1e-8), dtype=dt)
+
+
+def _cosine(opt: torch.optim.Optimizer, ts: TrainSettings) -> Any:
+    """``train.lr_schedule=cosine``: lr annealed to ``lr * min_lr_factor`` over the epochs."""
+    if ts.lr_schedule != "cosine":
+        return None
+    return torch.optim.lr_scheduler.CosineAnnealingLR(
+        opt, T_max=ts.epochs, eta_min=ts.lr * ts.min_lr_factor
+    )
+
+
 def train(
     data: Dataset,
     p: System,
@@ -106,20 +122,14 @@ def train(
     sv, uv, spv = s[held], u[held], sp[held]
     s, u, sp = s[~held], u[~held], sp[~held]
     Pt = T(P) if P is not None else None
-    l2_scale = None
-    if ts.l2_scaling == "increments":
-        l2_scale = T(np.maximum((data.s_plus - data.s).std(0), 1e-8))
+    l2_scale = _l2_scale(data, ts, dt)
     use_aux = ls.uses_aux and aux is not None and len(aux) > 0
     sa = T(aux) if use_aux else None
     n = len(s)
     n_batches = max(1, math.ceil(n / ts.batch_size))
     opt = torch.optim.Adam(model.parameters(), lr=ts.lr, fused=True)
-    sched: Any = None
-    if ts.lr_schedule == "cosine":
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
-            opt, T_max=ts.epochs, eta_min=ts.lr * ts.min_lr_factor
-        )
-    elif ts.lr_schedule == "plateau":
+    sched: Any = _cosine(opt, ts)
+    if ts.lr_schedule == "plateau":
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
             opt,
             factor=0.5,
@@ -240,9 +250,7 @@ def train_ensemble(
 
     s, u, sp = T(data.s), T(data.u_c), T(data.s_plus)
     Pt = T(P) if P is not None else None
-    l2_scale = None
-    if ts.l2_scaling == "increments":
-        l2_scale = T(np.maximum((data.s_plus - data.s).std(0), 1e-8))
+    l2_scale = _l2_scale(data, ts, dt)
     use_aux = ls.uses_aux and aux is not None and len(aux[0]) > 0
     sa = torch.stack([T(a) for a in aux]) if use_aux else None  # (M, n_aux, nx)
     n, M = len(s), len(seeds)
@@ -257,11 +265,7 @@ def train_ensemble(
 
     batched = vmap(member_loss, in_dims=(0, 0, 0, 0, 0, 0 if use_aux else None))
     opt = torch.optim.Adam(list(params.values()), lr=ts.lr, fused=True)
-    sched: Any = None
-    if ts.lr_schedule == "cosine":
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
-            opt, T_max=ts.epochs, eta_min=ts.lr * ts.min_lr_factor
-        )
+    sched: Any = _cosine(opt, ts)
     results = [TrainResult(model=m) for m in models]
     t0 = time.perf_counter()
     with progress(

@@ -16,7 +16,7 @@ import os
 from collections.abc import Iterator
 from typing import Any
 
-from joblib import Parallel, parallel_config
+from joblib import Parallel
 
 from pimpcs.util.signals import worker_init
 
@@ -54,8 +54,7 @@ def ray_backend(address: str | None = "auto") -> Iterator[None]:
     register_ray()
     _active.append("ray")
     try:
-        with parallel_config(backend="ray"):
-            yield
+        yield
     finally:
         _active.pop()
 
