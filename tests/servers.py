@@ -74,8 +74,8 @@ def postgres_server() -> Iterator[Postgres]:
     )  # fmt: skip
     opts = f"-p {port} -k {d} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=200"
     ctl = [*run_as, _pg_bin("pg_ctl"), "-D", str(data), "-l", str(d / "log"), "-w"]
-    subprocess.run([*ctl, "-o", opts, "start"], check=True, stdout=subprocess.DEVNULL)
-    try:
+    try:  # a failed start is stopped and removed too
+        subprocess.run([*ctl, "-o", opts, "start"], check=True, stdout=subprocess.DEVNULL)
         yield Postgres(port)
     finally:
         subprocess.run([*ctl, "-m", "fast", "stop"], stdout=subprocess.DEVNULL)
@@ -141,10 +141,12 @@ def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
         f"--num-cpus={num_cpus}", "--include-dashboard=false", "--disable-usage-stats",
         f"--temp-dir={tmp}", "--object-store-memory=200000000",
     ]  # fmt: skip
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
-    if r.returncode != 0:
-        pytest.fail(f"ray start failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
-    try:
+    try:  # a failed or half-done start is cleaned up too
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+        if r.returncode != 0:
+            pytest.fail(
+                f"ray start failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
+            )
         yield RayCluster(f"127.0.0.1:{port}", tmp)
     finally:
         _stop_processes_naming(str(tmp))

@@ -62,9 +62,24 @@ def shared_study(tmp_path_factory, pg, mlflow_pg, ray_head):
     url = pg.createdb("optuna")
     args = _study_args(url, mlflow_pg.uri, ray_head.address, "shared")
     logs = {k: open(d / f"driver_{k}.log", "w") for k in ("A", "B", "A2")}  # noqa: SIM115
+    procs: list[subprocess.Popen] = []
+    try:
+        yield _run_drivers(d, url, mlflow_pg.uri, args, logs, procs)
+    finally:  # a failed check leaves no driver running
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        for f in logs.values():
+            f.close()
+
+
+def _run_drivers(d, url, mlflow_uri, args, logs, procs):  # noqa: ANN001, ANN202
+    """Start A and B, kill A in the middle of a job, restart it, wait for all (see above)."""
     a = _driver(args, d, "multirun/A", logs["A"])
     # drivers started together need their own sampler seeds (else both propose the same)
     b = _driver([*args, "hydra.sweeper.sampler_seed=1"], d, "multirun/B", logs["B"])
+    procs += [a, b]
     S = optuna.trial.TrialState
 
     def trials() -> list:
@@ -75,7 +90,7 @@ def shared_study(tmp_path_factory, pg, mlflow_pg, ray_head):
 
     import mlflow
 
-    client = mlflow.MlflowClient(mlflow_pg.uri)
+    client = mlflow.MlflowClient(mlflow_uri)
 
     def job_running(n: int) -> bool:
         """Trial ``n``'s job has its own MLflow run open: the job is under way on Ray."""
@@ -104,10 +119,11 @@ def shared_study(tmp_path_factory, pg, mlflow_pg, ray_head):
     before = trials()
     t0 = time.time()
     a2 = _driver(args, d, "multirun/A", logs["A2"])
+    procs.append(a2)
     assert a2.wait(timeout=900) == 0, (d / "driver_A2.log").read_text()[-4000:]
     assert b.wait(timeout=900) == 0, (d / "driver_B.log").read_text()[-4000:]
     for f in logs.values():
-        f.close()
+        f.flush()
     return d, url, before, trials(), time.time() - t0
 
 
