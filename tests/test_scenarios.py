@@ -156,6 +156,17 @@ def test_hull_against_delaunay_in_3d():
     np.testing.assert_array_equal(outside_hull(pts, q), expect)
 
 
+def test_hull_against_delaunay_in_5d_near_the_boundary():
+    # queries at 0.8-1.2 times the cloud's points: many decided by the cheap support probes,
+    # the rest by the LP; both must agree with qhull
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(200, 5))
+    q = pts[rng.integers(0, 200, 300)] * rng.uniform(0.8, 1.2, (300, 1))
+    expect = Delaunay(pts).find_simplex(q) < 0
+    assert 0.2 < expect.mean() < 0.8
+    np.testing.assert_array_equal(outside_hull(pts, q), expect)
+
+
 def test_hull_of_the_6d_cube():
     corners = np.array(np.meshgrid(*[[0.0, 1.0]] * 6)).reshape(6, -1).T
     rng = np.random.default_rng(1)

@@ -7,6 +7,7 @@ states), so sweeps compute them once.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -75,9 +76,26 @@ class EvalSettings:
         return replace(self, test_cases=tuple(tuple(map(float, c)) for c in tc))
 
     def draw(self, p: System, sim: SimSettings, hull_points: np.ndarray) -> dict[str, list[Case]]:
-        """Both splits of every scenario (the OOD test against the hull of ``hull_points``)."""
-        splits = {"val": self.val, "test": self.test}
-        return draw_splits(self.scenarios, splits, sim.steps, p, hull_points)
+        """Both splits of every scenario (the OOD test against the hull of ``hull_points``).
+
+        Drawn once per process for the same settings and points (the seeds of an ensemble job
+        and the jobs of a worker evaluate on the same episodes); the arrays are read-only.
+        """
+        hull = np.ascontiguousarray(hull_points, dtype=float)
+        key = (repr(self), p, sim.steps, hashlib.sha256(hull).hexdigest())
+        if key not in _DRAWS:
+            splits = {"val": self.val, "test": self.test}
+            out = draw_splits(self.scenarios, splits, sim.steps, p, hull)
+            for case in (c for cs in out.values() for c in cs):
+                for a in (case.s0, *vars(case.real).values()):
+                    a.setflags(write=False)
+            if len(_DRAWS) >= 4:
+                _DRAWS.pop(next(iter(_DRAWS)))
+            _DRAWS[key] = out
+        return {k: list(v) for k, v in _DRAWS[key].items()}
+
+
+_DRAWS: dict[tuple, dict[str, list[Case]]] = {}
 
 
 class SurrogatePolicy:

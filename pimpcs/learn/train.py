@@ -254,6 +254,14 @@ def train_ensemble(
     use_aux = ls.uses_aux and aux is not None and len(aux[0]) > 0
     sa = torch.stack([T(a) for a in aux]) if use_aux else None  # (M, n_aux, nx)
     n, M = len(s), len(seeds)
+    if sa is not None:  # members' aux states as one table, member i's rows from aux_base[i]
+        sa_flat = sa.reshape(-1, sa.shape[-1])
+        aux_base = (torch.arange(M) * sa.shape[1])[:, None]
+
+    def rows(x: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+        """``x[i]`` for an (M, B) index: index_select, ~3x faster than advanced indexing."""
+        return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
+
     n_batches = max(1, math.ceil(n / ts.batch_size))
 
     def member_loss(pm, bm, sb, ub, spb, sab):  # noqa: ANN001, ANN202
@@ -284,9 +292,11 @@ def train_ensemble(
                 s_aux = None
                 if aux_perms is not None:
                     k = aux_perms.shape[1] // n_batches
-                    j = aux_perms[:, b * k : (b + 1) * k]
-                    s_aux = torch.gather(sa, 1, j[..., None].expand(-1, -1, sa.shape[-1]))
-                loss, terms = batched(params, buffers, s[idx], u[idx], sp[idx], s_aux)
+                    j = aux_perms[:, b * k : (b + 1) * k] + aux_base  # rows of sa_flat
+                    s_aux = rows(sa_flat, j)
+                loss, terms = batched(
+                    params, buffers, rows(s, idx), rows(u, idx), rows(sp, idx), s_aux
+                )
                 if not torch.isfinite(loss).all():
                     bad = int(torch.nonzero(~torch.isfinite(loss))[0])
                     raise TrainingDiverged(

@@ -185,6 +185,27 @@ class Case:
         return self.scenario.name
 
 
+_PROBES: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _hull_probes(digest: str, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point set (``digest`` its hash; the splits and seeds of a job share D): the LPs'
+    starting points, the probe directions (``|w|_inf = 1``) and the points' support along them."""
+    if digest in _PROBES:
+        return _PROBES[digest]
+    if len(_PROBES) >= 4:
+        _PROBES.pop(next(iter(_PROBES)))
+    d = P.shape[1]
+    rng = np.random.default_rng(0)
+    dirs = np.vstack([np.eye(d), -np.eye(d), rng.normal(size=(4 * d, d))])
+    base = np.unique(np.argmax(dirs @ P.T, axis=1))
+    probe = np.vstack([dirs, rng.normal(size=(256, d))])
+    probe /= np.abs(probe).max(1, keepdims=True)
+    support = np.concatenate([(probe[i : i + 32] @ P.T).max(1) for i in range(0, len(probe), 32)])
+    _PROBES[digest] = base, probe, support
+    return _PROBES[digest]
+
+
 def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Which ``queries`` lie outside the convex hull of ``points`` (bool, exact up to ``tol``).
 
@@ -193,15 +214,18 @@ def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> 
     generation, because an LP over all ~82,000 points of D costs ~0.6 s per query: solve on a
     few points (the extremes along the axes and random directions), add the points the
     hyperplane violates most, repeat until it violates none (then the restricted optimum is
-    the full one). Exact, and a few ms per query.
+    the full one). Exact, and a few ms per query; a query beyond the points' support along one
+    of a few hundred fixed directions is outside without an LP.
     """
-    P = np.asarray(points, dtype=float)
+    P = np.ascontiguousarray(points, dtype=float)
+    Q = np.asarray(queries, dtype=float)
     d = P.shape[1]
-    rng = np.random.default_rng(0)
-    dirs = np.vstack([np.eye(d), -np.eye(d), rng.normal(size=(4 * d, d))])
-    base = np.unique(np.argmax(P @ dirs.T, axis=0))
-    out = np.empty(len(queries), dtype=bool)
-    for i, q in enumerate(np.asarray(queries, dtype=float)):
+    base, probe, support = _hull_probes(hashlib.sha1(P).hexdigest(), P)
+    # Cheap certificates first: q beyond the support of the points along some direction is
+    # outside (exact; most OOD candidates fall here, so few need an LP).
+    out = (support + tol < Q @ probe.T).any(1)
+    for i in np.flatnonzero(~out):
+        q = Q[i]
         active = base
         for _ in range(200):
             A = np.hstack([P[active], -np.ones((len(active), 1))])  # w.p - b <= 0
@@ -219,7 +243,11 @@ def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> 
                 out[i] = False
                 break
             viol = P @ w - b
-            worst = np.argsort(viol)[-2 * d :]
+            worst = (
+                np.argpartition(viol, -2 * d)[-2 * d :]
+                if len(viol) > 2 * d
+                else np.arange(len(viol))
+            )
             worst = worst[viol[worst] > tol]
             if len(worst) == 0:  # the hyperplane separates q from every point
                 out[i] = True
