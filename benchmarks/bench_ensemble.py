@@ -1,11 +1,15 @@
-"""Stacked-ensemble training against one run per seed, on the paper's D (prints JSON).
+"""Stacked-ensemble training against one run per member, on the paper's D (prints JSON).
 
-    python benchmarks/bench_ensemble.py [--seeds 0 1 2] [--epochs 20] [--cache-dir .cache/pimpcs]
+    python benchmarks/bench_ensemble.py [--seeds 0 1 2] [--controllers no7] [--epochs 20]
+                                        [--cache-dir .cache/pimpcs]
 
-Trains the default controller (No. 7: L1, L2, L3~ with the auxiliary set) for each seed alone
-(``train``), then all seeds as one ensemble (``train_ensemble``), in this process, twice in
-alternation so both see the same machine load. Reports the wall time of each, the speed-up,
-and the largest difference between the members' and the separate models' outputs on D.
+Members are every controller x every seed (default: No. 7, seeds 0-2; the ablation's job:
+``--controllers no1 no2 no3 no4 --seeds 0 1 2 3 4``). Trains each member alone (``train``),
+then one ensemble per controller (its seeds: the previous ``ablation_ensemble``) when there
+are several controllers, then all members as one ensemble (``train_together``), in this
+process, ``--repeats`` times in alternation so all see the same machine load. Reports the wall
+time of each, the speed-ups, and the largest difference between the ensemble members' and the
+separate models' outputs on D.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -30,26 +35,30 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--controllers", nargs="+", default=["no7"])
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--cache-dir", default=".cache/pimpcs")
     ap.add_argument("--repeats", type=int, default=2)
     a = ap.parse_args()
+    by_controller = {}
     with initialize_config_dir(str(CONF), version_base=None):
-        cfg = compose(
-            "config",
-            [
-                f"train.epochs={a.epochs}",
-                "train.threads=1",
-                f"cache_dir={Path(a.cache_dir).resolve()}",
-            ],
-        )
-    spec = build_spec(cfg)
-    from dataclasses import replace
-
-    specs = [replace(spec, seed=s) for s in a.seeds]
-    prep = prepare(spec, ArtifactCache(spec.foundation.cache_dir))
-    p, x = spec.foundation.dynamics, torch.as_tensor(prep.d.s, dtype=torch.float32)
-    alone_s, together_s, diff = [], [], 0.0
+        for c in a.controllers:
+            cfg = compose(
+                "config",
+                [
+                    f"controller={c}",
+                    f"train.epochs={a.epochs}",
+                    "train.threads=1",
+                    f"cache_dir={Path(a.cache_dir).resolve()}",
+                ],
+            )
+            spec = build_spec(cfg)
+            by_controller[c] = [replace(spec, seed=s) for s in a.seeds]
+    specs = [sp for group in by_controller.values() for sp in group]
+    prep = prepare(specs[0], ArtifactCache(specs[0].foundation.cache_dir))
+    p, x = specs[0].foundation.dynamics, torch.as_tensor(prep.d.s, dtype=torch.float32)
+    times: dict[str, list[float]] = {"one_by_one": [], "per_controller": [], "together": []}
+    diff = 0.0
     for _ in range(a.repeats):
         t0 = time.perf_counter()
         alone = []
@@ -58,25 +67,31 @@ def main() -> None:
             P = prep.fit.P if sp.loss_set.needs_P else None
             alone.append(train(prep.d, p, sp.loss_set, sp.model, sp.train, sp.seed, P, aux,
                                show_progress=False))  # fmt: skip
-        alone_s.append(time.perf_counter() - t0)
+        times["one_by_one"].append(time.perf_counter() - t0)
+        if len(by_controller) > 1:
+            t0 = time.perf_counter()
+            for group in by_controller.values():
+                train_together(group, prep)
+            times["per_controller"].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         together = train_together(specs, prep)
-        together_s.append(time.perf_counter() - t0)
+        times["together"].append(time.perf_counter() - t0)
         with torch.no_grad():
             for r1, (r2, _) in zip(alone, together):
                 diff = max(diff, float((r1.model(x) - r2.model(x)).abs().max()))
+    best = {k: min(v) for k, v in times.items() if v}
+    n = len(specs) * a.epochs
     out = {
         "benchmark": "ensemble_training",
-        "controller": spec.loss_set.name,
+        "controllers": {c: g[0].loss_set.name for c, g in by_controller.items()},
         "n_dataset": len(prep.d),
         "seeds": a.seeds,
+        "members": len(specs),
         "epochs": a.epochs,
-        "one_by_one_s": min(alone_s),
-        "ensemble_s": min(together_s),
-        "speedup": min(alone_s) / min(together_s),
+        **{f"{k}_s": v for k, v in best.items()},
+        **{f"speedup_{k}": best["one_by_one"] / v for k, v in best.items() if k != "one_by_one"},
         "max_abs_output_diff": diff,
-        "per_model_epoch_ms_one_by_one": 1e3 * min(alone_s) / (len(a.seeds) * a.epochs),
-        "per_model_epoch_ms_ensemble": 1e3 * min(together_s) / (len(a.seeds) * a.epochs),
+        **{f"per_model_epoch_ms_{k}": 1e3 * v / n for k, v in best.items()},
     }
     print(json.dumps(out, indent=1))
 

@@ -26,6 +26,7 @@ ray_address: auto         # backend=ray: auto (this machine's cluster or $RAY_AD
 cache_dir: .cache/pimpcs  # relative paths are taken from the launch directory
 run_name: null
 ensemble_seeds: null      # e.g. [0,1,2]: these seeds trained as one stacked ensemble, one MLflow run each
+ensemble_controllers: null  # e.g. [no1,no2]: these controllers (x ensemble_seeds) in that ensemble
 
 # Statistical certificate: exact (Clopper-Pearson) lower bounds on each scenario's success and
 # safe probabilities from its test episodes, holding with confidence 1 - delta.

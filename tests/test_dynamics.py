@@ -80,3 +80,41 @@ def test_compiled_plant_step_matches_numpy(params, rng):
     np.testing.assert_allclose(ua, ub, atol=1e-12)
     a1, _ = plant_step(s[:1], u[:1], params, 10)
     np.testing.assert_allclose(a1, b[:1], atol=1e-12)
+
+
+def test_plant_as_compiled_c_matches_numpy_and_the_virtual_machine(params, rng, monkeypatch):
+    """A batch of >= COMPILE_MIN_BATCH runs the plant as C built by the system compiler: the
+    same result as the numpy reference, and bit for bit CasADi's virtual machine; without a
+    working compiler the map falls back to the virtual machine."""
+    from pimpcs.simulation import simulate as sim_mod
+
+    B = sim_mod.COMPILE_MIN_BATCH + 6
+    s, u = _random(rng, B)
+    u = u - 3.0
+    F = sim_mod._batched("nominal", params, 10, B)
+    assert F.class_name() == "External"  # compiled, not CasADi's Map
+    a, ua = sim_mod.plant_step(s, u, params, 10)
+    b, ub = sim_mod.plant_step_numpy(s, u, params, 10)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_allclose(ua, ub, atol=1e-12)
+    vm = sim_mod._plant(params, 10).map(B)
+    x, xu = (np.asarray(v).T for v in vm(s.T, u.T))
+    assert np.array_equal(a, x) and np.array_equal(ua, xu)
+    k = len(params.mismatch_params) + params.nw
+    th = rng.uniform(0.7, 1.3, (B, k)).T
+    Fp = sim_mod._batched("perturbed", params, 10, B)
+    vp = sim_mod._perturbed_plant(params, 10).map(B)
+    assert np.array_equal(np.asarray(Fp(s.T, ua.T, th)), np.asarray(vp(s.T, ua.T, th)))
+
+    def broken(*a, **k):
+        raise RuntimeError("cc: not found")
+
+    monkeypatch.setattr(sim_mod, "compile_c", broken)
+    monkeypatch.setattr(sim_mod, "_NO_CC", [])
+    sim_mod._batched.cache_clear()
+    try:
+        assert sim_mod._batched("nominal", params, 10, B + 1).class_name() == "Map"
+        a2, _ = sim_mod.plant_step(s[:1].repeat(B + 1, 0), u[:1].repeat(B + 1, 0), params, 10)
+        np.testing.assert_allclose(a2[0], b[0], atol=1e-12)
+    finally:
+        sim_mod._batched.cache_clear()

@@ -51,6 +51,36 @@ def test_each_member_follows_its_own_training(terms) -> None:
     assert np.abs(outs[0] - outs[1]).max() > 1e-3
 
 
+def test_members_with_different_loss_sets_follow_their_own_training() -> None:
+    """The ablation's case: controllers with different loss sets (with and without the
+    auxiliary set, L3 beside L3~) in one ensemble; each member as ``train`` alone."""
+    d = _data(n_traj=12, T=25)
+    fit = fit_P(d.s, d.s_plus, LyapunovSettings())
+    rng = np.random.default_rng(9)
+    members = [  # (terms, seed, with aux)
+        (("L1",), 0, False),
+        (("L1", "L2", "L3", "L4"), 0, False),
+        (("L1", "L2", "L3~", "L4~"), 0, True),
+        (("L1", "L3~"), 2, True),
+    ]
+    lss = [LossSet(name="+".join(t), terms=t, w2=10.0, w3=1.0, w4=10.0) for t, _, _ in members]
+    auxs = [rng.uniform(-0.5, 0.5, (90, 6)) if a else None for _, _, a in members]
+    seeds = [sd for _, sd, _ in members]
+    ts = TrainSettings(epochs=12, batch_size=64, lr=3e-3, threads=1)
+    together = train_ensemble(d, P, lss, MS, ts, seeds, fit.P, auxs, show_progress=False)
+    x = torch.as_tensor(np.random.default_rng(3).normal(size=(200, 6)) * 0.3, dtype=torch.float32)
+    for i, (ls, seed, a) in enumerate(zip(lss, seeds, auxs)):
+        alone = train(d, P, ls, MS, ts, seed, fit.P, a, show_progress=False)
+        for ha, hb in zip(together[i].history, alone.history):
+            assert ha.keys() == hb.keys()
+            for k in ha:
+                assert ha[k] == pytest.approx(hb[k], rel=1e-4, abs=1e-7), (ls.name, k)
+        with torch.no_grad():
+            np.testing.assert_allclose(
+                together[i].model(x).numpy(), alone.model(x).numpy(), atol=1e-5, rtol=1e-4
+            )
+
+
 def test_settings_that_stop_members_apart_are_refused() -> None:
     d = _data(n_traj=4, T=10)
     ls = LossSet(name="l1", terms=("L1",))
@@ -65,20 +95,36 @@ TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency/)")
 
 @pytest.mark.slow
 def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
-    """``ensemble_seeds=[0,1]``: one job, two MLflow runs, each with the metrics that the job
-    of that seed alone logs (float tolerance: the batched training rounds differently)."""
-    r = run_cli([*TINY, "ensemble_seeds=[0,1]", "tracking.experiment=ens"], tmp_path)
+    """``ensemble_controllers=[no7,no1] ensemble_seeds=[0,1]``: one job, four MLflow runs,
+    each with the metrics that the job of that controller and seed alone logs (float
+    tolerance: the batched training rounds differently); checked for three of them."""
+    r = run_cli(
+        [
+            *TINY,
+            "ensemble_controllers=[no7,no1]",
+            "ensemble_seeds=[0,1]",
+            "tracking.experiment=ens",
+        ],
+        tmp_path,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
-    for s in (0, 1):
-        r = run_cli([*TINY, f"seed={s}", "tracking.experiment=one"], tmp_path)
+    for c, s in (("no7", 0), ("no7", 1), ("no1", 1)):
+        r = run_cli([*TINY, f"controller={c}", f"seed={s}", "tracking.experiment=one"], tmp_path)
         assert r.returncode == 0, r.stderr[-3000:]
     _, ens = mlflow_runs(tmp_path / "mlflow.db", "ens")
     _, one = mlflow_runs(tmp_path / "mlflow.db", "one")
-    assert sorted(x.data.tags["seed"] for x in ens) == ["0", "1"]
-    alone = {x.data.tags["seed"]: x.data.metrics for x in one}
+    assert sorted((x.data.tags["controller"], x.data.tags["seed"]) for x in ens) == [
+        ("1", "0"), ("1", "1"), ("7", "0"), ("7", "1"),
+    ]  # fmt: skip
+    alone = {(x.data.tags["controller"], x.data.tags["seed"]): x.data.metrics for x in one}
     for x in ens:
         assert x.info.status == "FINISHED"
-        want, got = alone[x.data.tags["seed"]], x.data.metrics
+        assert x.data.params["loss_set.name"] == ("l1" if x.data.tags["controller"] == "1"
+                                                 else "l1_l2_l3aux")  # fmt: skip
+        key = (x.data.tags["controller"], x.data.tags["seed"])
+        if key not in alone:
+            continue
+        want, got = alone[key], x.data.metrics
         assert set(got) == set(want)
         keys = [k for k in got if not TIMING.search(k)]
         bad = {
@@ -122,9 +168,12 @@ def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path) -> None:
 
 
 def test_bad_ensemble_seeds_exit_2_and_leave_nothing(tmp_path) -> None:
-    for bad in ("ensemble_seeds=[0,0]", "ensemble_seeds=[]", "ensemble_seeds=[-1]"):
+    for bad in ("ensemble_seeds=[0,0]", "ensemble_seeds=[]", "ensemble_seeds=[-1]",
+                "ensemble_controllers=[no1,no9]", "ensemble_controllers=[no2,no2]"):  # fmt: skip
         r = run_cli([*TINY, bad], tmp_path)
-        assert r.returncode == 2 and "ensemble_seeds=" in r.stderr, (bad, r.stderr[-2000:])
+        key = bad.split("=")[0]
+        assert r.returncode == 2 and f"{key}=" in r.stderr, (bad, r.stderr[-2000:])
+    assert "no1" in r.stderr and "no8" in r.stderr  # what is valid
     r = run_cli(
         [*TINY, "ensemble_seeds=[0,1]", "train.val_fraction=0.2", "train.patience=3"], tmp_path
     )

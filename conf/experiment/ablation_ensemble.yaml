@@ -1,6 +1,8 @@
 # @package _global_
-# Table I as in `ablation`, with each controller's 5 seeds trained as one stacked ensemble:
-# 8 jobs (one per controller) instead of 40, each logging its 5 seeds as 5 runs.
+# Table I as in `ablation`, trained as two stacked ensembles: 2 jobs, one per core, instead of
+# 40: No. 1-5 x 5 seeds (25 members, no auxiliary states) and No. 6-8 x 5 seeds (15 members with
+# the auxiliary set: ~1.6x the cost per member), each logging its runs. Every run equals the
+# separate job of its controller and seed up to float rounding (tests/test_ensemble).
 #   python -m pimpcs +experiment=ablation_ensemble -m
 defaults:
   - ablation
@@ -8,6 +10,10 @@ defaults:
 hydra:
   sweeper:
     params:
+      controller: no1   # a placeholder: each member is composed as controller=<its name>
       seed: "0"
+      ensemble_controllers: "[no1,no2,no3,no4,no5],[no6,no7,no8]"
+  sweep:
+    subdir: ${hydra.job.num}-ensemble
 
 ensemble_seeds: [0, 1, 2, 3, 4]

@@ -17,11 +17,10 @@ from __future__ import annotations
 import copy
 import ctypes
 import os
-import shutil
 import subprocess
 import tempfile
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import torch
 from torch import nn
 
 from pimpcs.learn.model import MLP, export_torchscript
+from pimpcs.util.ccompile import c_compiler, compile_c
 
 C_NAME = "pimpcs_controller"
 
@@ -355,32 +355,6 @@ def export_c(model: MLP, out_dir: str | os.PathLike[str], name: str = C_NAME) ->
     return h_path, c_path
 
 
-def _cc() -> str:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        raise RuntimeError("no C compiler found: install gcc or set $CC")
-    return cc
-
-
-def compile_c(
-    c_file: str | os.PathLike[str],
-    out_so: str | os.PathLike[str],
-    extra_flags: Sequence[str] = (),
-) -> Path:
-    """Build ``c_file`` into a shared library with the system compiler (``-O2 -shared -fPIC``).
-
-    For loading the C export into Python (:func:`load_c_controller`) to test it against the
-    other runtimes; a firmware build compiles ``controller.c`` with its own toolchain instead.
-    """
-    c_file, out_so = Path(c_file), Path(out_so)
-    cmd = [_cc(), "-std=c99", "-O2", "-shared", "-fPIC", *extra_flags, str(c_file)]
-    cmd += ["-o", str(out_so), "-lm"]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stderr}")
-    return out_so
-
-
 def load_c_controller(
     so_path: str | os.PathLike[str], nx: int, nu: int, name: str = C_NAME
 ) -> Callable[[np.ndarray], np.ndarray]:
@@ -463,7 +437,7 @@ def c_loop_latency(c_file: str | os.PathLike[str], n_calls: int, name: str = C_N
     with tempfile.TemporaryDirectory() as tmp:
         main_c, exe = Path(tmp) / "bench_main.c", Path(tmp) / "bench"
         main_c.write_text(_HARNESS % {"P": _macro_prefix(name), "name": name})
-        cmd = [_cc(), "-std=c99", "-O2", "-I", str(c_file.parent), str(main_c), str(c_file)]
+        cmd = [c_compiler(), "-std=c99", "-O2", "-I", str(c_file.parent), str(main_c), str(c_file)]
         cmd += ["-o", str(exe), "-lm"]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:

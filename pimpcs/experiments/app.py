@@ -91,31 +91,58 @@ def _sweep_parent() -> dict[str, str] | None:
     return json.loads(f.read_text()) if _is_multirun() and f.exists() else None
 
 
-def run_ensemble(cfg: DictConfig, spec) -> dict[str, float]:  # noqa: ANN001
-    """``ensemble_seeds=[...]``: D and P once, the seeds trained as one stacked ensemble, then
-    each seed evaluated and logged as its own run. Returns ``seed<s>/<metric>`` for each."""
+def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:  # noqa: ANN001
+    """The runs of an ensemble job: ``ensemble_controllers`` (each composed as
+    ``controller=<name>`` with the job's other overrides) x ``ensemble_seeds``, as
+    (config, spec) pairs. Raises ConfigError before anything is written."""
     from dataclasses import replace
 
     from omegaconf import OmegaConf, open_dict
 
+    base = OmegaConf.create(OmegaConf.to_container(cfg))  # without hydra: not resolvable here
+    pairs = [(base, spec)]
+    if spec.ensemble_controllers:
+        from hydra import compose
+        from hydra.core.hydra_config import HydraConfig
+
+        task = [o for o in HydraConfig.get().overrides.task if o.split("=")[0] != "controller"]
+        pairs = []
+        for c in spec.ensemble_controllers:
+            cc = compose(config_name="config", overrides=[*task, f"controller={c}"])
+            pairs.append((OmegaConf.create(OmegaConf.to_container(cc)), build_spec(cc)))
+    out = []
+    for c, sp in pairs:
+        for seed in spec.ensemble_seeds:
+            m = c.copy()
+            with open_dict(m):
+                m.seed = seed
+                if cfg.run_name:
+                    ls = f"-{sp.loss_set.name}" if spec.ensemble_controllers else ""
+                    m.run_name = f"{cfg.run_name}{ls}-seed{seed}"
+            out.append((m, replace(sp, seed=seed)))
+    return out
+
+
+def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict[str, float]:
+    """An ensemble job: D and P once, the member runs trained as one stacked ensemble, then
+    each evaluated and logged as its own MLflow run. Returns ``seed<s>/<metric>`` for each
+    (``<controller>/seed<s>/<metric>`` with ``ensemble_controllers``)."""
     from pimpcs.experiments import pipeline
     from pimpcs.util.cache import ArtifactCache
 
-    specs = [replace(spec, seed=s) for s in spec.ensemble_seeds]
-    cache = ArtifactCache(spec.foundation.cache_dir)
-    prep = pipeline.prepare(spec, cache)
+    specs = [sp for _, sp in members]
+    cache = ArtifactCache(specs[0].foundation.cache_dir)
+    prep = pipeline.prepare(specs[0], cache)
     out: dict[str, float] = {}
-    for sp, trained in zip(specs, pipeline.train_together(specs, prep)):
-        c = OmegaConf.create(OmegaConf.to_container(cfg))  # without hydra: it is not resolvable
-        with open_dict(c):
-            c.seed = sp.seed
-            if cfg.run_name:
-                c.run_name = f"{cfg.run_name}-seed{sp.seed}"
+    names = bool(specs[0].ensemble_controllers)
+    for (c, sp), trained in zip(members, pipeline.train_together(specs, prep)):
         if cfg.tracking.enabled:
             m = run_tracked(c, sp, prep, trained)
         else:
             m = run_untracked(sp, prep, trained)
-        out |= {f"seed{sp.seed}/{k}": float(v) for k, v in m.items()}
+        no = pipeline.controller_number(sp.loss_set.terms, sp.aux.enabled)
+        prefix = f"{f'no{no}' if no else sp.loss_set.name}/" if names else ""
+        out |= {f"{prefix}seed{sp.seed}/{k}": float(v) for k, v in m.items()}
     return out
 
 
@@ -244,6 +271,7 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
     """``python -m pimpcs``: validate, then data -> P -> train -> evaluate in an MLflow run."""
     try:
         spec = build_spec(cfg)
+        members = ensemble_members(cfg, spec) if spec.ensemble_seeds else None
     except ConfigError as e:
         _fail(e)
     from pimpcs.util.signals import Interrupted, exit_now_if_abandoned, interruptible
@@ -251,8 +279,8 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
     try:
         # SIGINT/SIGTERM end the run KILLED and stop the workers
         with interruptible(), spec.foundation.parallel():
-            if spec.ensemble_seeds:
-                metrics = run_ensemble(cfg, spec)
+            if members:
+                metrics = run_ensemble(cfg, members)
             elif cfg.tracking.enabled:
                 metrics = run_tracked(cfg, spec)
             else:

@@ -207,6 +207,7 @@ class RunSpec:
     data: Any = None  # pimpcs.learn.aggregate.DataSettings: DAgger, DART, domain randomisation
     data_scenarios: tuple[Any, ...] = ()  # the training-time perturbations it names
     ensemble_seeds: tuple[int, ...] = ()  # train these seeds together (pimpcs.learn.train)
+    ensemble_controllers: tuple[str, ...] = ()  # ... and these controllers (conf/controller)
 
 
 def _choices(group: str) -> list[str]:
@@ -269,21 +270,41 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         data_scenarios=data_scenarios,
         safety=build_safety(cfg),
     )
-    return replace(spec, ensemble_seeds=build_ensemble(cfg, spec))
+    seeds, controllers = build_ensemble(cfg, spec)
+    return replace(spec, ensemble_seeds=seeds, ensemble_controllers=controllers)
 
 
-def build_ensemble(cfg: DictConfig, spec: RunSpec) -> tuple[int, ...]:
-    """``ensemble_seeds``: null, or the seeds trained together as one stacked ensemble (one
-    MLflow run each); only where that equals training them one by one."""
+def build_ensemble(cfg: DictConfig, spec: RunSpec) -> tuple[tuple[int, ...], tuple[str, ...]]:
+    """``ensemble_seeds`` and ``ensemble_controllers``: null, or the seeds and controllers
+    (conf/controller names) trained together as one stacked ensemble (one MLflow run each);
+    only where that equals training them one by one."""
     raw = OmegaConf.select(cfg, "ensemble_seeds")
-    if raw is None:
-        return ()
+    rawc = OmegaConf.select(cfg, "ensemble_controllers")
+    if raw is None and rawc is None:
+        return (), ()
     seeds = list(raw) if isinstance(raw, ListConfig | list | tuple) else None
-    if not seeds or any(type(x) is not int or x < 0 for x in seeds) or len(set(seeds)) < len(seeds):
+    if raw is None:
+        seeds = [spec.seed]
+    elif (
+        not seeds or any(type(x) is not int or x < 0 for x in seeds) or len(set(seeds)) < len(seeds)
+    ):
         raise ConfigError(
             f"ensemble_seeds={raw!r} is invalid: a non-empty list of distinct integer seeds "
             ">= 0, or null"
         )
+    controllers: list[str] = []
+    if rawc is not None:
+        valid = _choices("controller")
+        controllers = list(rawc) if isinstance(rawc, ListConfig | list | tuple) else []
+        if (
+            not controllers
+            or any(c not in valid for c in controllers)
+            or len(set(controllers)) < len(controllers)
+        ):
+            raise ConfigError(
+                f"ensemble_controllers={rawc!r} is invalid: a non-empty list of distinct "
+                f"controllers from {valid}, or null"
+            )
     t = spec.train
     if (
         spec.data.robust
@@ -291,13 +312,15 @@ def build_ensemble(cfg: DictConfig, spec: RunSpec) -> tuple[int, ...]:
         or t.patience is not None
         or (t.lr_schedule == "plateau")
     ):
+        key = "ensemble_seeds" if raw is not None else "ensemble_controllers"
+        val = list(seeds) if raw is not None else controllers
         raise ConfigError(
-            f"ensemble_seeds={list(seeds)} needs plain data and no early stopping "
+            f"{key}={val} needs plain data and no early stopping "
             f"(data.robust={spec.data.robust}, train.val_fraction={t.val_fraction}, "
-            f"train.patience={t.patience}, train.lr_schedule={t.lr_schedule}): the seeds would "
-            "no longer train alike; leave ensemble_seeds null"
+            f"train.patience={t.patience}, train.lr_schedule={t.lr_schedule}): the runs would "
+            f"no longer train alike; leave {key} null"
         )
-    return tuple(seeds)
+    return tuple(seeds), tuple(controllers)
 
 
 def build_safety(cfg: DictConfig) -> Any:

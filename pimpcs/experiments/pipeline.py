@@ -215,36 +215,42 @@ def prepare(spec: RunSpec, cache: ArtifactCache, on_round: RoundCallback | None 
 
 
 def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResult, Any]]:
-    """The runs ``specs`` (equal but for the seed) trained as one stacked ensemble.
+    """The runs ``specs`` trained as one stacked ensemble (:func:`train_ensemble`).
 
-    ValueError where that is not the same as training each alone: robust data (D then depends
-    on the seed), or settings that differ in more than the seed.
+    They may differ in their seed and controller (loss set and auxiliary set: the ablation's
+    rows), nothing else. ValueError where ensemble training is not the same as training each
+    alone: robust data (D then depends on the seed), or runs that differ in more.
     """
     from dataclasses import replace
 
     s0 = specs[0]
-    if any(replace(sp, seed=s0.seed) != s0 for sp in specs[1:]):
-        raise ValueError("ensemble_seeds: the runs differ in more than their seed")
+    for sp in specs[1:]:
+        if replace(sp, seed=s0.seed, loss_set=s0.loss_set, aux=s0.aux) != s0:
+            raise ValueError(
+                "ensemble: the runs differ in more than their seed and controller (loss set, "
+                "auxiliary set)"
+            )
     if s0.data.robust:
         raise ValueError(
             "ensemble_seeds: robust data (DAgger, DART, perturbed rollouts) depends on the seed; "
             "train those runs one by one"
         )
     p = s0.foundation.dynamics
-    auxs = None
-    if s0.loss_set.uses_aux:  # each seed's own auxiliary states, as _train draws them
-        auxs = [sample_aux(prep.d.s, sp.aux, sp.seed, p) for sp in specs]
+    # each run's own auxiliary states, as _train draws them
+    auxs = [
+        sample_aux(prep.d.s, sp.aux, sp.seed, p) if sp.loss_set.uses_aux else None for sp in specs
+    ]
     res = train_ensemble(
         prep.d,
         p,
-        s0.loss_set,
+        [sp.loss_set for sp in specs],
         s0.model,
         s0.train,
         [sp.seed for sp in specs],
-        P=prep.fit.P if s0.loss_set.needs_P else None,
+        P=prep.fit.P if any(sp.loss_set.needs_P for sp in specs) else None,
         aux=auxs,
     )
-    return [(r, None if auxs is None else auxs[i]) for i, r in enumerate(res)]
+    return list(zip(res, auxs))
 
 
 def finish(

@@ -106,7 +106,22 @@ def loss_terms(
     One forward pass and one Euler step over the stacked batch ``[D; aux]``: the terms on D use
     the first ``len(s)`` rows, the augmented terms (L3~, L4~) all of them.
     """
-    terms = set(ls.terms)
+    return term_values(model, p, set(ls.terms), s, u_c, s_plus, s_aux, P, l2_scale)
+
+
+def term_values(
+    model: torch.nn.Module,
+    p: System,
+    terms: set[str],
+    s: torch.Tensor,
+    u_c: torch.Tensor,
+    s_plus: torch.Tensor,
+    s_aux: torch.Tensor | None = None,
+    P: torch.Tensor | None = None,
+    l2_scale: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """:func:`loss_terms` for any set of :data:`TERMS` (an ensemble of loss sets computes the
+    union of its members' terms, L3 beside L3~ included), in the order of :data:`TERMS`."""
     n = len(s)
     with_aux = bool(terms & {"L3~", "L4~"}) and s_aux is not None and len(s_aux) > 0
     s_all = torch.cat([s, s_aux]) if with_aux else s
@@ -119,13 +134,15 @@ def loss_terms(
     sp_all = euler_step(s_all, u_all, p)
     if "L2" in terms:
         out["L2"] = dynamics_loss(sp_all[:n], s_plus, l2_scale)
-    for name in terms & {"L3", "L3~"}:
-        if P is None:
-            raise ValueError(f"{name} needs a Lyapunov profile P")
-        k = None if name == "L3~" else n
-        out[name] = lyapunov_loss(s_all[:k], sp_all[:k], P)
-    for name in terms & {"L4", "L4~"}:
-        out[name] = feasibility_loss(sp_all[: None if name == "L4~" else n], p)
+    for name in ("L3", "L3~"):
+        if name in terms:
+            if P is None:
+                raise ValueError(f"{name} needs a Lyapunov profile P")
+            k = None if name == "L3~" else n
+            out[name] = lyapunov_loss(s_all[:k], sp_all[:k], P)
+    for name in ("L4", "L4~"):
+        if name in terms:
+            out[name] = feasibility_loss(sp_all[: None if name == "L4~" else n], p)
     return out
 
 

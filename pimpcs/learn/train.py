@@ -5,7 +5,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from pimpcs.expert.data import Dataset
-from pimpcs.learn.losses import LossSet, loss_terms, total_loss
+from pimpcs.learn.losses import TERMS, LossSet, loss_terms, term_values, total_loss
 from pimpcs.learn.model import MLP, ModelSettings
 from pimpcs.systems.base import System
 from pimpcs.util.progress import progress
@@ -204,23 +204,26 @@ def train(
 def train_ensemble(
     data: Dataset,
     p: System,
-    ls: LossSet,
+    ls: LossSet | Sequence[LossSet],
     ms: ModelSettings,
     ts: TrainSettings,
     seeds: list[int],
     P: np.ndarray | None = None,
-    aux: list[np.ndarray] | None = None,
+    aux: Sequence[np.ndarray | None] | None = None,
     show_progress: bool = True,
 ) -> list[TrainResult]:
-    """:func:`train` for several seeds at once: one stacked ensemble, one optimiser step for all.
+    """:func:`train` for several runs at once: one stacked ensemble, one optimiser step for all.
 
-    The members share D, the architecture, the loss set and the optimiser settings (the seeds
-    of a tuning trial); each keeps its own initialisation, batch order and auxiliary states
-    (``aux[i]`` for ``seeds[i]``), drawn exactly as :func:`train` draws them for that seed. The
-    forward and backward passes run over the stacked weights with ``torch.func.vmap``, and Adam
-    works elementwise, so each member follows the update :func:`train` would give it, up to
-    float rounding of the batched kernels. Early stopping and the plateau schedule stop members
-    at different epochs: train those alone.
+    Member ``i`` trains with seed ``seeds[i]``, loss set ``ls[i]`` (or the one ``ls`` for all:
+    the seeds of a tuning trial; several: the controllers of the ablation) and auxiliary states
+    ``aux[i]``; the members share D, the architecture and the optimiser settings. Each keeps
+    its own initialisation, batch order and auxiliary states, drawn exactly as :func:`train`
+    draws them for that seed and loss set. The forward and backward passes run over the stacked
+    weights with ``torch.func.vmap``; every member computes the union of the members' terms,
+    weighted 0 where its loss set has none (an exact zero in its gradient), and Adam works
+    elementwise, so each member follows the update :func:`train` would give it, up to float
+    rounding of the batched kernels. Early stopping and the plateau schedule stop members at
+    different epochs: train those alone.
     """
     from torch.func import functional_call, stack_module_state, vmap
 
@@ -231,6 +234,19 @@ def train_ensemble(
         )
     if not seeds:
         raise ValueError("train_ensemble: no seeds")
+    M = len(seeds)
+    lss = list(ls) if isinstance(ls, (list, tuple)) else [ls] * M
+    auxs = list(aux) if aux is not None else [None] * M
+    if len(lss) != M or len(auxs) != M:
+        raise ValueError(f"train_ensemble: {M} seeds, {len(lss)} loss sets, {len(auxs)} aux sets")
+    uses = [bool(q.uses_aux and a is not None and len(a) > 0) for q, a in zip(lss, auxs)]
+    n_aux = {len(a) for a, u in zip(auxs, uses) if u}  # type: ignore[arg-type]
+    if len(n_aux) > 1:
+        raise ValueError(f"train_ensemble: the members' auxiliary sets differ in size {n_aux}")
+    if any(uses) and any(q.uses_aux and not u for q, u in zip(lss, uses)):
+        raise ValueError("train_ensemble: a member with L3~ / L4~ lacks its auxiliary states")
+    union = set().union(*(q.terms for q in lss))
+    order = [t for t in TERMS if t in union]
     torch.set_num_threads(ts.threads)
     torch.use_deterministic_algorithms(True)
     dt = DTYPES[ts.dtype]
@@ -251,65 +267,71 @@ def train_ensemble(
     s, u, sp = T(data.s), T(data.u_c), T(data.s_plus)
     Pt = T(P) if P is not None else None
     l2_scale = _l2_scale(data, ts, dt)
-    use_aux = ls.uses_aux and aux is not None and len(aux[0]) > 0
-    sa = torch.stack([T(a) for a in aux]) if use_aux else None  # (M, n_aux, nx)
-    n, M = len(s), len(seeds)
-    if sa is not None:  # members' aux states as one table, member i's rows from aux_base[i]
+    # per member and term: its weight, 0 where its loss set has no such term
+    W = torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in order] for q in lss], dtype=dt)
+    use_aux = any(uses)
+    sa = None
+    if use_aux:  # (M, n_aux, nx); zeros for members without auxiliary terms (weighted 0)
+        k_aux = n_aux.pop()
+        sa = torch.stack([T(a) if u else torch.zeros(k_aux, p.nx, dtype=dt)
+                          for a, u in zip(auxs, uses)])  # fmt: skip
         sa_flat = sa.reshape(-1, sa.shape[-1])
-        aux_base = (torch.arange(M) * sa.shape[1])[:, None]
+        aux_base = (torch.arange(M) * sa.shape[1])[:, None]  # member i's rows of sa_flat
+    n = len(s)
+    n_batches = max(1, math.ceil(n / ts.batch_size))
 
     def rows(x: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
         """``x[i]`` for an (M, B) index: index_select, ~3x faster than advanced indexing."""
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
-    n_batches = max(1, math.ceil(n / ts.batch_size))
-
-    def member_loss(pm, bm, sb, ub, spb, sab):  # noqa: ANN001, ANN202
+    def member_loss(pm, bm, w, sb, ub, spb, sab):  # noqa: ANN001, ANN202
         def h(x: torch.Tensor) -> torch.Tensor:
             return functional_call(base, (pm, bm), (x,))
 
-        terms = loss_terms(h, p, ls, sb, ub, spb, sab, Pt, l2_scale)  # type: ignore[arg-type]
-        return total_loss(ls, terms), terms
+        terms = term_values(h, p, union, sb, ub, spb, sab, Pt, l2_scale)  # type: ignore[arg-type]
+        return sum(w[j] * terms[t] for j, t in enumerate(order)), terms
 
-    batched = vmap(member_loss, in_dims=(0, 0, 0, 0, 0, 0 if use_aux else None))
+    batched = vmap(member_loss, in_dims=(0, 0, 0, 0, 0, 0, 0 if use_aux else None))
     opt = torch.optim.Adam(list(params.values()), lr=ts.lr, fused=True)
     sched: Any = _cosine(opt, ts)
     results = [TrainResult(model=m) for m in models]
+    names = sorted({q.name for q in lss})
+    desc = f"train {names[0] if len(names) == 1 else f'{len(names)} loss sets'} x{M}"
     t0 = time.perf_counter()
-    with progress(
-        total=ts.epochs, desc=f"train {ls.name} x{M}", unit="epoch", disable=not show_progress
-    ) as bar:
+    with progress(total=ts.epochs, desc=desc, unit="epoch", disable=not show_progress) as bar:
         for epoch in range(ts.epochs):
             perms = torch.stack([torch.as_tensor(r.permutation(n)) for r in rngs])
-            aux_perms = (
-                torch.stack([torch.as_tensor(r.permutation(sa.shape[1])) for r in rngs])
-                if use_aux
-                else None
-            )
+            aux_perms = None
+            if sa is not None:  # drawn only by members that use aux, as in train()
+                aux_perms = torch.stack([
+                    torch.as_tensor(r.permutation(sa.shape[1]) if u else np.arange(sa.shape[1]))
+                    for r, u in zip(rngs, uses)
+                ])  # fmt: skip
             sums = [dict[str, float]() for _ in range(M)]
             for b in range(n_batches):
                 idx = perms[:, b * ts.batch_size : (b + 1) * ts.batch_size]  # (M, B)
                 s_aux = None
                 if aux_perms is not None:
                     k = aux_perms.shape[1] // n_batches
-                    j = aux_perms[:, b * k : (b + 1) * k] + aux_base  # rows of sa_flat
-                    s_aux = rows(sa_flat, j)
+                    s_aux = rows(sa_flat, aux_perms[:, b * k : (b + 1) * k] + aux_base)
                 loss, terms = batched(
-                    params, buffers, rows(s, idx), rows(u, idx), rows(sp, idx), s_aux
+                    params, buffers, W, rows(s, idx), rows(u, idx), rows(sp, idx), s_aux
                 )
                 if not torch.isfinite(loss).all():
                     bad = int(torch.nonzero(~torch.isfinite(loss))[0])
                     raise TrainingDiverged(
-                        f"loss of seed {seeds[bad]} became {loss[bad].item()} at epoch {epoch}, "
-                        f"batch {b}"
+                        f"loss of seed {seeds[bad]} ({lss[bad].name}) became "
+                        f"{loss[bad].item()} at epoch {epoch}, batch {b}"
                     )
                 opt.zero_grad(set_to_none=True)
                 loss.sum().backward()  # member i's gradient only reaches its own weights
                 opt.step()
-                vals = {k: v.tolist() for k, v in terms.items()} | {"loss": loss.tolist()}
+                vals = {k: v.tolist() for k, v in terms.items()}
+                lv = loss.tolist()
                 for i in range(M):
-                    for k, v in vals.items():
-                        sums[i][k] = sums[i].get(k, 0.0) + v[i]
+                    for k in lss[i].terms:
+                        sums[i][k] = sums[i].get(k, 0.0) + vals[k][i]
+                    sums[i]["loss"] = sums[i].get("loss", 0.0) + lv[i]
             if sched is not None:
                 sched.step()
             for i, r in enumerate(results):

@@ -7,16 +7,24 @@ MPC) are called with ``B = 1``. The plant is any :class:`~pimpcs.systems.base.Sy
 
 from __future__ import annotations
 
+import atexit
+import logging
+import shutil
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from pimpcs.simulation.scenarios import Realization
 from pimpcs.systems.base import System, rk4, saturate, total_input, violation
+from pimpcs.util.ccompile import compile_c
 from pimpcs.util.schema import setting, validate
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -87,14 +95,53 @@ def _perturbed_plant(sys: System, substeps: int) -> ca.Function:
     return ca.Function("plant_perturbed", [s, u, th], [x])
 
 
+# Batches at least this large evaluate the plant as compiled C (below); smaller ones (single
+# expert trajectories, test cases, the tests' tiny suites) do not repay the compile.
+COMPILE_MIN_BATCH = 64
+_CC_DIR: list[Path] = []
+
+
+def _cc_dir() -> Path:
+    if not _CC_DIR:
+        _CC_DIR.append(Path(tempfile.mkdtemp(prefix="pimpcs-plant-")))
+        atexit.register(shutil.rmtree, _CC_DIR[0], True)
+    return _CC_DIR[0]
+
+
+@lru_cache(maxsize=32)
+def _batched(kind: str, sys: System, substeps: int, B: int) -> ca.Function:
+    """The plant (``kind``: nominal / perturbed) over ``B`` columns: CasADi's ``map``, for
+    ``B >= COMPILE_MIN_BATCH`` generated as C and built by the system compiler (~0.4 s once
+    per process and size; then about 2x faster than CasADi's virtual machine, the same
+    operations in the same order, ``-ffp-contract=off``: the same bits). Without a compiler,
+    or if the build fails, the map runs in CasADi's virtual machine (logged once)."""
+    F = (_plant if kind == "nominal" else _perturbed_plant)(sys, substeps)
+    Fm = F.map(B) if B > 1 else F
+    if B < COMPILE_MIN_BATCH or _NO_CC:
+        return Fm
+    try:
+        d = _cc_dir()
+        name = f"{Fm.name()}_{kind}_{substeps}_{B}_{abs(hash(sys))}"
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(Fm)
+        cg.generate(f"{d}/")
+        so = compile_c(d / f"{name}.c", d / f"{name}.so", ["-ffp-contract=off"])
+        return ca.external(Fm.name(), str(so))
+    except (RuntimeError, OSError) as e:
+        _NO_CC.append(str(e))
+        log.warning("simulator: no compiled plant (%s); CasADi's virtual machine instead", e)
+        return Fm
+
+
+_NO_CC: list[str] = []
+
+
 def plant_step(s: np.ndarray, u_c: np.ndarray, sys: System, substeps: int) -> tuple:
     """Apply ``u = clip(u_e + K s + u_c)`` for one control period; return ``(s_next, u)``.
 
     ``s`` (B, nx), ``u_c`` (B, nu); the RK4 substeps integrate the true ODE with ``u`` held.
     """
-    F = _plant(sys, substeps)
-    if s.shape[0] > 1:
-        F = F.map(s.shape[0])
+    F = _batched("nominal", sys, substeps, s.shape[0])
     x, u = F(s.T, u_c.T)
     return np.asarray(x).T.reshape(s.shape), np.asarray(u).T.reshape(u_c.shape)
 
@@ -152,8 +199,7 @@ def simulate_perturbed(
     B, T = s0.shape[0], sim.steps
     if len(real) != B or real.steps < T:
         raise ValueError(f"realization covers {len(real)} x {real.steps}, need {B} x {T}")
-    F = _perturbed_plant(sys, sim.substeps)
-    F = F.map(B) if B > 1 else F
+    F = _batched("perturbed", sys, sim.substeps, B)
     states = np.empty((B, T + 1, sys.nx))
     u_c = np.empty((B, T, sys.nu))
     u = np.empty((B, T, sys.nu))
