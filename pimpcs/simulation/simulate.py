@@ -98,7 +98,8 @@ def _perturbed_plant(sys: System, substeps: int) -> ca.Function:
 # Batches at least this large evaluate the plant as compiled C (below); smaller ones (single
 # expert trajectories, test cases, the tests' tiny suites) do not repay the compile.
 COMPILE_MIN_BATCH = 64
-_CC_DIR: list[Path] = []
+_CC_DIR: list[Path] = []  # this process's build directory, removed at exit
+_NO_CC: list[str] = []  # why compiling failed, once: then the virtual machine for good
 
 
 def _cc_dir() -> Path:
@@ -131,9 +132,6 @@ def _batched(kind: str, sys: System, substeps: int, B: int) -> ca.Function:
         _NO_CC.append(str(e))
         log.warning("simulator: no compiled plant (%s); CasADi's virtual machine instead", e)
         return Fm
-
-
-_NO_CC: list[str] = []
 
 
 def plant_step(s: np.ndarray, u_c: np.ndarray, sys: System, substeps: int) -> tuple:
