@@ -99,9 +99,12 @@ def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:  # 
 
     from omegaconf import OmegaConf, open_dict
 
-    base = OmegaConf.create(OmegaConf.to_container(cfg))  # without hydra: not resolvable here
-    pairs = [(base, spec)]
-    if spec.ensemble_controllers:
+    def plain(c: DictConfig) -> DictConfig:  # without the hydra node: not resolvable here
+        return OmegaConf.create(OmegaConf.to_container(c))
+
+    if not spec.ensemble_controllers:
+        pairs = [(plain(cfg), spec)]
+    else:
         from hydra import compose
         from hydra.core.hydra_config import HydraConfig
 
@@ -109,7 +112,7 @@ def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:  # 
         pairs = []
         for c in spec.ensemble_controllers:
             cc = compose(config_name="config", overrides=[*task, f"controller={c}"])
-            pairs.append((OmegaConf.create(OmegaConf.to_container(cc)), build_spec(cc)))
+            pairs.append((plain(cc), build_spec(cc)))
     out = []
     for c, sp in pairs:
         for seed in spec.ensemble_seeds:
