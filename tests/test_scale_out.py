@@ -93,13 +93,18 @@ def _run_drivers(d, url, mlflow_uri, args, logs, procs):  # noqa: ANN001, ANN202
     client = mlflow.MlflowClient(mlflow_uri)
 
     def job_running(n: int) -> bool:
-        """Trial ``n``'s job has its own MLflow run open: the job is under way on Ray."""
+        """Trial ``n``'s job has its own MLflow run open and has not logged its evaluation yet:
+        the job is under way on Ray, with its artifacts and model still to log (seconds), so a
+        kill now lands before it ends (a kill during that last logging could miss)."""
         exp = client.get_experiment_by_name("tune")
         if exp is None:
             return False
         q = f"tags.optuna_trial = '{n}' and tags.optuna_study = 'shared'"
         runs = client.search_runs([exp.experiment_id], q + " and attributes.status = 'RUNNING'")
-        return any(r.data.tags.get("role") is None for r in runs)
+        return any(
+            r.data.tags.get("role") is None and "all/success_rate" not in r.data.metrics
+            for r in runs
+        )
 
     deadline, killed = time.time() + 600, None
     while time.time() < deadline and a.poll() is None:
