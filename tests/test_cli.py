@@ -72,6 +72,10 @@ def test_mlflow_model_dataset_input_and_ui_view(tiny_run):
     mlflow.set_tracking_uri(uri)
     (lm,) = mlflow.search_logged_models(experiment_ids=[exp.experiment_id], output_format="list")
     assert lm.source_run_id == r.info.run_id and lm.name == "controller_model"
+    # the run's evaluation metrics are the model's too (the UI's model page lists them)
+    linked = {m.key: m.value for m in lm.metrics}
+    for k in ("all/success_rate", "val/success_rate", "nominal/success_rate", "n_parameters"):
+        assert linked[k] == r.data.metrics[k]
     model = mlflow.pyfunc.load_model(lm.model_uri)
     sig = model.metadata.signature.to_dict()
     assert "[-1, 6]" in sig["inputs"] and "[-1, 2]" in sig["outputs"]

@@ -4,7 +4,7 @@ import torch
 
 from pimpcs.expert.data import Dataset
 from pimpcs.learn.losses import LossSet
-from pimpcs.learn.model import MLP, ModelSettings, export_torchscript, n_parameters
+from pimpcs.learn.model import MLP, ModelSettings, StackedMLP, export_torchscript, n_parameters
 from pimpcs.learn.train import TrainingDiverged, TrainSettings, train
 
 
@@ -21,6 +21,37 @@ def test_configurable_architecture():
     assert n_parameters(m) == 6 * 16 + 16 + 16 * 16 + 16 + 16 * 2 + 2
     with pytest.raises(ValueError, match="sigmoid"):
         ModelSettings(activation="gelu6")
+
+
+@pytest.mark.parametrize(
+    "st", [ModelSettings(), ModelSettings(hidden=7, depth=1, activation="elu")]
+)
+def test_stacked_mlp_is_each_member_on_its_rows(st, rng):
+    """Member i of the stack maps x[i] as MLP i does, its gradient reaches only its own
+    weights, and unstack writes the stack's weights back into the modules."""
+    s, u = rng.normal(size=(300, 6)) * 2, rng.normal(size=(300, 2))
+    models = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        m = MLP(st, 6, 2).double()
+        m.set_normalization(s + seed, u * (seed + 1))
+        models.append(m)
+    st_ = StackedMLP(models)
+    x = torch.as_tensor(rng.normal(size=(3, 40, 6)))
+    y = st_(x)
+    assert y.shape == (3, 40, 2)
+    for i, m in enumerate(models):
+        torch.testing.assert_close(y[i], m(x[i]), rtol=0, atol=1e-12)
+    y[1].sum().backward()
+    for W in st_.weights:
+        assert W.grad[0].abs().max() == 0 and W.grad[2].abs().max() == 0
+        assert W.grad[1].abs().max() > 0
+    with torch.no_grad():
+        for W in st_.weights:
+            W.mul_(2.0)
+    st_.unstack(models)
+    for i, m in enumerate(models):
+        torch.testing.assert_close(st_(x)[i], m(x[i]), rtol=0, atol=1e-12)
 
 
 def test_normalisation_maps_raw_units(rng):

@@ -219,13 +219,8 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
         )
         log.info("logging metrics and artifacts to run %s", run.info.run_id)
         metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}
-        mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
         with tempfile.TemporaryDirectory() as tmp:
             t = Path(tmp)
-            np.save(t / "P.npy", stages.fit.P)
-            (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
-            mlflow.log_artifact(str(t / "P.npy"))
-            mlflow.log_artifact(str(t / "P.json"))
             ctrl = t / "controller"
             ctrl.mkdir()
             export_all(res.model, ctrl)  # TorchScript, ONNX, dependency-free C
@@ -234,7 +229,15 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             ex = stages.dataset.s[:5]
             with torch.inference_mode():
                 u_ex = res.model(torch.as_tensor(ex, dtype=torch.float32)).numpy()
+            # The model before the evaluation metrics: MLflow links the metrics logged after it
+            # at its step to it as they are logged, where a model logged after them costs one
+            # metric-history query per metric (~300: ~1 s per run).
             log_controller_model(ctrl, ex, u_ex)
+            mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+            np.save(t / "P.npy", stages.fit.P)
+            (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
+            mlflow.log_artifact(str(t / "P.npy"))
+            mlflow.log_artifact(str(t / "P.json"))
             f = spec.foundation
             key = stages.data_key
             src = f.cache_dir / "rollouts" / key.split("-")[0]

@@ -9,7 +9,9 @@
                  paper prints ``max(y^+, 0)``, which would penalise flying; its text says the
                  term discourages negative heights, which is what this is.
 
-Squared errors are summed over components and averaged over samples.
+Squared errors are summed over components and averaged over samples. Every term reduces over
+the last two axes only (samples, components), so the same definitions serve one network on a
+batch (B, nx) and a stacked ensemble on its members' batches (M, B, nx), one value per member.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ def quad_form(s: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
 
 
 def control_loss(u_hat: torch.Tensor, u_c: torch.Tensor) -> torch.Tensor:
-    return ((u_c - u_hat) ** 2).sum(-1).mean()
+    return ((u_c - u_hat) ** 2).sum(-1).mean(-1)
 
 
 def dynamics_loss(
@@ -76,16 +78,16 @@ def dynamics_loss(
     r = s_plus - s_hat_plus
     if scale is not None:
         r = r / scale
-    return (r**2).sum(-1).mean()
+    return (r**2).sum(-1).mean(-1)
 
 
 def lyapunov_loss(s: torch.Tensor, s_hat_plus: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-    return torch.relu(quad_form(s_hat_plus, P) - quad_form(s, P)).pow(2).mean()
+    return torch.relu(quad_form(s_hat_plus, P) - quad_form(s, P)).pow(2).mean(-1)
 
 
 def feasibility_loss(s_hat_plus: torch.Tensor, sys: System) -> torch.Tensor:
     """Squared hinge of the system's state constraints ``g(s^+) <= 0``, summed over them."""
-    return torch.relu(constraint_values(s_hat_plus, sys)).pow(2).sum(-1).mean()
+    return torch.relu(constraint_values(s_hat_plus, sys)).pow(2).sum(-1).mean(-1)
 
 
 def loss_terms(
@@ -121,28 +123,32 @@ def term_values(
     l2_scale: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """:func:`loss_terms` for any set of :data:`TERMS` (an ensemble of loss sets computes the
-    union of its members' terms, L3 beside L3~ included), in the order of :data:`TERMS`."""
-    n = len(s)
-    with_aux = bool(terms & {"L3~", "L4~"}) and s_aux is not None and len(s_aux) > 0
-    s_all = torch.cat([s, s_aux]) if with_aux else s
+    union of its members' terms, L3 beside L3~ included), in the order of :data:`TERMS`.
+
+    The batches may carry leading axes: ``s`` (..., n, nx) and ``s_aux`` (..., n_aux, nx) with
+    ``model`` mapping (..., rows, nx) to (..., rows, nu) give terms of shape (...,).
+    """
+    n = s.shape[-2]
+    with_aux = bool(terms & {"L3~", "L4~"}) and s_aux is not None and s_aux.shape[-2] > 0
+    s_all = torch.cat([s, s_aux], -2) if with_aux else s
     u_all = model(s_all)
     out: dict[str, torch.Tensor] = {}
     if "L1" in terms:
-        out["L1"] = control_loss(u_all[:n], u_c)
+        out["L1"] = control_loss(u_all[..., :n, :], u_c)
     if terms == {"L1"}:
         return out
     sp_all = euler_step(s_all, u_all, p)
     if "L2" in terms:
-        out["L2"] = dynamics_loss(sp_all[:n], s_plus, l2_scale)
+        out["L2"] = dynamics_loss(sp_all[..., :n, :], s_plus, l2_scale)
     for name in ("L3", "L3~"):
         if name in terms:
             if P is None:
                 raise ValueError(f"{name} needs a Lyapunov profile P")
             k = None if name == "L3~" else n
-            out[name] = lyapunov_loss(s_all[:k], sp_all[:k], P)
+            out[name] = lyapunov_loss(s_all[..., :k, :], sp_all[..., :k, :], P)
     for name in ("L4", "L4~"):
         if name in terms:
-            out[name] = feasibility_loss(sp_all[: None if name == "L4~" else n], p)
+            out[name] = feasibility_loss(sp_all[..., : None if name == "L4~" else n, :], p)
     return out
 
 

@@ -14,7 +14,7 @@ import torch
 
 from pimpcs.expert.data import Dataset
 from pimpcs.learn.losses import TERMS, LossSet, loss_terms, term_values, total_loss
-from pimpcs.learn.model import MLP, ModelSettings
+from pimpcs.learn.model import MLP, ModelSettings, StackedMLP
 from pimpcs.systems.base import System
 from pimpcs.util.progress import progress
 from pimpcs.util.schema import setting, validate
@@ -219,14 +219,12 @@ def train_ensemble(
     ``aux[i]``; the members share D, the architecture and the optimiser settings. Each keeps
     its own initialisation, batch order and auxiliary states, drawn exactly as :func:`train`
     draws them for that seed and loss set. The forward and backward passes run over the stacked
-    weights with ``torch.func.vmap``; every member computes the union of the members' terms,
-    weighted 0 where its loss set has none (an exact zero in its gradient), and Adam works
-    elementwise, so each member follows the update :func:`train` would give it, up to float
-    rounding of the batched kernels. Early stopping and the plateau schedule stop members at
-    different epochs: train those alone.
+    weights (:class:`~pimpcs.learn.model.StackedMLP`) and (M, B, nx) batches; every member
+    computes the union of the members' terms, weighted 0 where its loss set has none (an exact
+    zero in its gradient), and Adam works elementwise, so each member follows the update
+    :func:`train` would give it, up to float rounding of the batched kernels. Early stopping and
+    the plateau schedule stop members at different epochs: train those alone.
     """
-    from torch.func import functional_call, stack_module_state, vmap
-
     if ts.val_fraction > 0 or ts.patience is not None or ts.lr_schedule == "plateau":
         raise ValueError(
             "train_ensemble: train.val_fraction / patience / lr_schedule=plateau stop members at "
@@ -258,41 +256,33 @@ def train_ensemble(
             m.set_normalization(data.s, data.u_c)
         models.append(m)
         rngs.append(np.random.default_rng(seed))
-    params, buffers = stack_module_state(models)
-    base = copy.deepcopy(models[0]).to("meta")
+    stacked = StackedMLP(models)
 
     def T(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a, dtype=dt)
 
-    s, u, sp = T(data.s), T(data.u_c), T(data.s_plus)
+    nx, nu = p.nx, p.nu
+    # s | u_c | s+ side by side: one gather per batch
+    D = torch.cat([T(data.s), T(data.u_c), T(data.s_plus)], 1)
     Pt = T(P) if P is not None else None
     l2_scale = _l2_scale(data, ts, dt)
     # per member and term: its weight, 0 where its loss set has no such term
     W = torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in order] for q in lss], dtype=dt)
     use_aux = any(uses)
-    sa = None
-    if use_aux:  # (M, n_aux, nx); zeros for members without auxiliary terms (weighted 0)
+    sa_flat = None
+    if use_aux:  # (M * n_aux, nx); zeros for members without auxiliary terms (weighted 0)
         k_aux = n_aux.pop()
-        sa = torch.stack([T(a) if u else torch.zeros(k_aux, p.nx, dtype=dt)
-                          for a, u in zip(auxs, uses)])  # fmt: skip
-        sa_flat = sa.reshape(-1, sa.shape[-1])
-        aux_base = (torch.arange(M) * sa.shape[1])[:, None]  # member i's rows of sa_flat
-    n = len(s)
+        sa_flat = torch.cat([T(a) if u else torch.zeros(k_aux, nx, dtype=dt)
+                             for a, u in zip(auxs, uses)])  # fmt: skip
+        aux_base = (torch.arange(M) * k_aux)[:, None]  # member i's rows of sa_flat
+    n = len(D)
     n_batches = max(1, math.ceil(n / ts.batch_size))
 
     def rows(x: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
         """``x[i]`` for an (M, B) index: index_select, ~3x faster than advanced indexing."""
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
-    def member_loss(pm, bm, w, sb, ub, spb, sab):  # noqa: ANN001, ANN202
-        def h(x: torch.Tensor) -> torch.Tensor:
-            return functional_call(base, (pm, bm), (x,))
-
-        terms = term_values(h, p, union, sb, ub, spb, sab, Pt, l2_scale)  # type: ignore[arg-type]
-        return sum(w[j] * terms[t] for j, t in enumerate(order)), terms
-
-    batched = vmap(member_loss, in_dims=(0, 0, 0, 0, 0, 0, 0 if use_aux else None))
-    opt = torch.optim.Adam(list(params.values()), lr=ts.lr, fused=True)
+    opt = torch.optim.Adam(list(stacked.parameters()), lr=ts.lr, fused=True)
     sched: Any = _cosine(opt, ts)
     results = [TrainResult(model=m) for m in models]
     names = sorted({q.name for q in lss})
@@ -302,21 +292,24 @@ def train_ensemble(
         for epoch in range(ts.epochs):
             perms = torch.stack([torch.as_tensor(r.permutation(n)) for r in rngs])
             aux_perms = None
-            if sa is not None:  # drawn only by members that use aux, as in train()
+            if sa_flat is not None:  # drawn only by members that use aux, as in train()
                 aux_perms = torch.stack([
-                    torch.as_tensor(r.permutation(sa.shape[1]) if u else np.arange(sa.shape[1]))
+                    torch.as_tensor(r.permutation(k_aux) if u else np.arange(k_aux))
                     for r, u in zip(rngs, uses)
-                ])  # fmt: skip
+                ]) + aux_base  # fmt: skip
             sums = [dict[str, float]() for _ in range(M)]
             for b in range(n_batches):
-                idx = perms[:, b * ts.batch_size : (b + 1) * ts.batch_size]  # (M, B)
+                batch = rows(D, perms[:, b * ts.batch_size : (b + 1) * ts.batch_size])
                 s_aux = None
                 if aux_perms is not None:
-                    k = aux_perms.shape[1] // n_batches
-                    s_aux = rows(sa_flat, aux_perms[:, b * k : (b + 1) * k] + aux_base)
-                loss, terms = batched(
-                    params, buffers, W, rows(s, idx), rows(u, idx), rows(sp, idx), s_aux
-                )
+                    k = k_aux // n_batches
+                    s_aux = rows(sa_flat, aux_perms[:, b * k : (b + 1) * k])
+                terms = term_values(
+                    stacked, p, union, batch[..., :nx], batch[..., nx : nx + nu],
+                    batch[..., nx + nu :], s_aux, Pt, l2_scale,
+                )  # fmt: skip
+                tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
+                loss = (W * tv).sum(-1)
                 if not torch.isfinite(loss).all():
                     bad = int(torch.nonzero(~torch.isfinite(loss))[0])
                     raise TrainingDiverged(
@@ -326,11 +319,12 @@ def train_ensemble(
                 opt.zero_grad(set_to_none=True)
                 loss.sum().backward()  # member i's gradient only reaches its own weights
                 opt.step()
-                vals = {k: v.tolist() for k, v in terms.items()}
+                vals = tv.T.tolist()
                 lv = loss.tolist()
                 for i in range(M):
-                    for k in lss[i].terms:
-                        sums[i][k] = sums[i].get(k, 0.0) + vals[k][i]
+                    for j, k in enumerate(order):
+                        if k in lss[i].terms:
+                            sums[i][k] = sums[i].get(k, 0.0) + vals[j][i]
                     sums[i]["loss"] = sums[i].get("loss", 0.0) + lv[i]
             if sched is not None:
                 sched.step()
@@ -342,10 +336,8 @@ def train_ensemble(
                 r.epochs = epoch + 1
             bar.update(1)
     wall = time.perf_counter() - t0
-    with torch.no_grad():  # the trained weights back into each member's own module
-        for i, (m, r) in enumerate(zip(models, results)):
-            for k, v in m.named_parameters():
-                v.copy_(params[k][i])
-            m.eval()
-            r.wall_s = wall / M
+    stacked.unstack(models)  # the trained weights back into each member's own module
+    for m, r in zip(models, results):
+        m.eval()
+        r.wall_s = wall / M
     return results
