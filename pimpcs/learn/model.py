@@ -82,9 +82,10 @@ class StackedMLP(nn.Module):
     ``forward`` maps member ``i``'s rows ``x[i]`` (M, R, n_in) through member ``i``'s network
     with one batched matrix product per layer. The activations are kept feature-major
     (M, width, R), so each product is ``W (out, in) @ Z (in, R)`` with the long row axis as
-    the matrices' wide side, 1.5x faster than ``Z (R, in) @ W.T`` for the paper's 10-wide
-    layers; with no ``torch.func.vmap`` dispatch per operation, training 3 members is 3x
-    faster than vmap of the modules (measured on the paper's MLP). Gradients of member ``i``'s
+    the matrices' wide side, 1.3-1.5x faster than ``Z (R, in) @ W.T`` for the paper's 10-wide
+    layers; with no ``torch.func.vmap`` dispatch per operation, training the 3 seeds of a
+    tuning trial is 1.4x and 25 members 1.15x faster than vmap of the modules
+    (``benchmarks/bench_ensemble.py``, the paper's MLP). Gradients of member ``i``'s
     loss reach only its weights.
     """
 
