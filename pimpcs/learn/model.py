@@ -71,6 +71,13 @@ class MLP(nn.Module):
         w, Q = np.linalg.eigh(np.cov(u.T).reshape(u.shape[1], u.shape[1]))
         self.u_scale.copy_(t(Q * np.sqrt(np.maximum(w, 1e-12))))
 
+    __jit_unused_properties__ = ["linears"]  # Python-side only: not part of the export
+
+    @property
+    def linears(self) -> list[nn.Linear]:
+        """The affine layers ``h_1 .. h_k`` of ``net``, in order."""
+        return [m for m in self.net if isinstance(m, nn.Linear)]
+
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         z = (s - self.s_mean) / self.s_std
         return self.net(z) @ self.u_scale.T + self.u_mean
@@ -91,7 +98,7 @@ class StackedMLP(nn.Module):
 
     def __init__(self, models: Sequence[MLP]) -> None:
         super().__init__()
-        lins = [[m for m in model.net if isinstance(m, nn.Linear)] for model in models]
+        lins = [model.linears for model in models]
         k = len(lins[0])
         # nn.Linear's (out, in) weights and (out, 1) biases, stacked over the members
         self.weights = nn.ParameterList(
@@ -121,8 +128,7 @@ class StackedMLP(nn.Module):
     def unstack(self, models: Sequence[MLP]) -> None:
         """Copy member ``i``'s trained weights into ``models[i]``."""
         for i, model in enumerate(models):
-            lins = [m for m in model.net if isinstance(m, nn.Linear)]
-            for lin, W, b in zip(lins, self.weights, self.biases):
+            for lin, W, b in zip(model.linears, self.weights, self.biases):
                 lin.weight.copy_(W[i])
                 lin.bias.copy_(b[i, :, 0])
 
