@@ -111,7 +111,7 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
     for c, s in (("no7", 0), ("no7", 1), ("no1", 1)):
         r = run_cli([*TINY, f"controller={c}", f"seed={s}", "tracking.experiment=one"], tmp_path)
         assert r.returncode == 0, r.stderr[-3000:]
-    _, ens = mlflow_runs(tmp_path / "mlflow.db", "ens")
+    client, ens = mlflow_runs(tmp_path / "mlflow.db", "ens")
     _, one = mlflow_runs(tmp_path / "mlflow.db", "one")
     assert sorted((x.data.tags["controller"], x.data.tags["seed"]) for x in ens) == [
         ("1", "0"), ("1", "1"), ("7", "0"), ("7", "1"),
@@ -132,6 +132,13 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
         }
         assert not bad, bad
         assert x.data.params["seed"] == x.data.tags["seed"]
+        # the member's per-epoch history (written in one batch) is the separate job's
+        one_id = next(o.info.run_id for o in one if (o.data.tags["controller"],
+                                                     o.data.tags["seed"]) == key)  # fmt: skip
+        for k in ("train_loss", "train_L1"):
+            h, w = (client.get_metric_history(i, k) for i in (x.info.run_id, one_id))
+            assert [m.step for m in h] == [m.step for m in w] == list(range(len(w))) != []
+            assert np.allclose([m.value for m in h], [m.value for m in w], 1e-3, 1e-6)
 
 
 @pytest.mark.slow

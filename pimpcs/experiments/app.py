@@ -205,17 +205,34 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
         mlflow.log_params(flatten(resolved))
         mlflow.log_dict(resolved, "config.yaml")
 
+        def train_metrics(terms: dict[str, float]) -> dict[str, float]:
+            return {f"train_{k.replace('~', '_aux')}": v for k, v in terms.items()}
+
         def on_epoch(epoch: int, terms: dict[str, float]) -> None:
-            mlflow.log_metrics(
-                {f"train_{k.replace('~', '_aux')}": v for k, v in terms.items()}, step=epoch
-            )
+            mlflow.log_metrics(train_metrics(terms), step=epoch)
+
+        def on_history(history: list[dict[str, float]]) -> None:
+            """An ensemble member's epochs in batches of MLflow's 1,000-metric limit (one
+            write per epoch cost ~7 ms each on SQLite: 1.4 s per 200-epoch run)."""
+            from mlflow.entities import Metric
+
+            now = int(time.time() * 1000)
+            ms = [
+                Metric(k, float(v), now, epoch)
+                for epoch, terms in enumerate(history)
+                for k, v in train_metrics(terms).items()
+            ]
+            client = mlflow.MlflowClient(uri)
+            for i in range(0, len(ms), 1000):
+                client.log_batch(run.info.run_id, metrics=ms[i : i + 1000], synchronous=True)
 
         def on_round(r: int, rec: dict[str, float]) -> None:
             """Dataset growth and expert cost per aggregation round (0: perturbed rollouts)."""
             mlflow.log_metrics({f"dagger/{k}": v for k, v in rec.items()}, step=r)
 
         stages, res, ev, summary = pipeline.run(
-            spec, cache, on_epoch=on_epoch, on_round=on_round, prepared=prepared, trained=trained
+            spec, cache, on_epoch=on_epoch, on_round=on_round, prepared=prepared, trained=trained,
+            on_history=on_history,
         )
         log.info("logging metrics and artifacts to run %s", run.info.run_id)
         metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}

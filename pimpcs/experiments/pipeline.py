@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -304,18 +305,22 @@ def run(
     on_round: RoundCallback | None = None,
     prepared: Prepared | None = None,
     trained: tuple[TrainResult, Any] | None = None,
+    on_history: Callable[[list[dict[str, float]]], None] | None = None,
 ) -> tuple[Stages, TrainResult, EvalResult, dict[str, Any]]:
     """The whole run; returns the stages, the trained model, the evaluation and a summary.
 
     ``prepared`` / ``trained``: stages already done elsewhere (an ensemble's shared D and P,
-    its member's training); ``on_epoch`` then replays the member's history.
+    its member's training); its history then goes to ``on_history`` at once (one write
+    instead of one per epoch), else epoch by epoch to ``on_epoch``.
     """
     prep = prepared or prepare(spec, cache, on_round)
     if trained is None:
         res, aux = _train(spec, prep.d, prep.fit, on_epoch)
     else:
         res, aux = trained
-        for epoch, terms in enumerate(res.history):
-            if on_epoch is not None:
+        if on_history is not None:
+            on_history(res.history)
+        elif on_epoch is not None:
+            for epoch, terms in enumerate(res.history):
                 on_epoch(epoch, terms)
     return finish(spec, cache, prep, res, aux)

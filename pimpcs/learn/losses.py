@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
+from pimpcs.learn.lyapunov import V
 from pimpcs.systems.base import System, constraint_values, euler_step
 
 TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
@@ -64,10 +65,6 @@ class LossSet:
         return getattr(self, "w" + term[1])
 
 
-def quad_form(s: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-    return torch.einsum("...i,ij,...j->...", s, P, s)
-
-
 def control_loss(u_hat: torch.Tensor, u_c: torch.Tensor) -> torch.Tensor:
     return ((u_c - u_hat) ** 2).sum(-1).mean(-1)
 
@@ -82,7 +79,7 @@ def dynamics_loss(
 
 
 def lyapunov_loss(s: torch.Tensor, s_hat_plus: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-    return torch.relu(quad_form(s_hat_plus, P) - quad_form(s, P)).pow(2).mean(-1)
+    return torch.relu(V(s_hat_plus, P) - V(s, P)).pow(2).mean(-1)
 
 
 def feasibility_loss(s_hat_plus: torch.Tensor, sys: System) -> torch.Tensor:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 import cvxpy as cp
 import numpy as np
 
+from pimpcs.systems.base import quadratic_form
 from pimpcs.util.schema import setting, validate
 
 
@@ -62,8 +63,7 @@ def features(s: np.ndarray) -> np.ndarray:
     return s[:, i] * s[:, j] * np.where(i == j, 1.0, 2.0)
 
 
-def V(s: np.ndarray, P: np.ndarray) -> np.ndarray:
-    return np.einsum("...i,ij,...j->...", s, P, s)
+V = quadratic_form  # V(s) = s' P s, numpy or torch: the one definition (systems.base)
 
 
 def decrease_rate(s: np.ndarray, s_plus: np.ndarray, P: np.ndarray) -> float:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pimpcs.systems.base import System, satisfied, violation
+from pimpcs.systems.base import System, quadratic_form, satisfied, violation
 
 
 def successes(states: np.ndarray, sys: System) -> np.ndarray:
@@ -110,7 +110,7 @@ def scenario_metrics(
         j_ref = episode_cost(reference[0], reference[1], q, r)
         out["cost_ratio"] = float(np.mean(j / np.maximum(j_ref, 1e-12)))
     if P is not None:
-        v = np.einsum("...i,ij,...j->...", states, P, states)
+        v = quadratic_form(states, P)
         out["v_nondecrease"] = float(np.mean(v[:, 1:] >= v[:, :-1]))
     return out
 
