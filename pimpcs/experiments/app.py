@@ -231,7 +231,12 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             mlflow.log_metrics({f"dagger/{k}": v for k, v in rec.items()}, step=r)
 
         stages, res, ev, summary = pipeline.run(
-            spec, cache, on_epoch=on_epoch, on_round=on_round, prepared=prepared, trained=trained,
+            spec,
+            cache,
+            on_epoch=on_epoch,
+            on_round=on_round,
+            prepared=prepared,
+            trained=trained,
             on_history=on_history,
         )
         log.info("logging metrics and artifacts to run %s", run.info.run_id)

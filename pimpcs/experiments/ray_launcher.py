@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -101,6 +102,10 @@ class RayLauncher(Launcher):
         self.hydra_context: HydraContext | None = None
         self.task_function: TaskFunction | None = None
         self.config: DictConfig | None = None
+        # launch() may run in several threads at once (the tuning sweeper's refill): one
+        # connects, and cancel() reaches every thread's tasks
+        self._lock = threading.Lock()
+        self._inflight: set[Any] = set()
 
     def setup(
         self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig
@@ -110,13 +115,24 @@ class RayLauncher(Launcher):
     def _connect(self) -> None:
         import ray
 
-        if ray.is_initialized():
-            return
-        kw = {"log_to_driver": True, **self.init}
-        if self.address is not None:
-            kw["address"] = self.address
-        log.info("connecting to Ray at %s", self.address or "a new local cluster")
-        ray.init(**kw)
+        with self._lock:
+            if ray.is_initialized():
+                return
+            kw = {"log_to_driver": True, **self.init}
+            if self.address is not None:
+                kw["address"] = self.address
+            log.info("connecting to Ray at %s", self.address or "a new local cluster")
+            ray.init(**kw)
+
+    def cancel(self) -> None:
+        """Stop the tasks of every launch() in flight (a sweeper stopping in another thread)."""
+        import ray
+
+        with self._lock:
+            refs = list(self._inflight)
+        for r in refs:
+            with contextlib.suppress(Exception):  # finished or gone already
+                ray.cancel(r, force=True)
 
     def launch(
         self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int
@@ -150,6 +166,8 @@ class RayLauncher(Launcher):
                     task.remote(self.hydra_context, cfg, self.task_function, Singleton.get_state())
                 )
                 pending.append(refs[-1])
+                with self._lock:
+                    self._inflight.add(refs[-1])
             return ray.get(refs)
         except BaseException:
             # Ctrl-C, SIGTERM (SystemExit) or a lost cluster: stop what is still running
@@ -157,6 +175,9 @@ class RayLauncher(Launcher):
                 with contextlib.suppress(Exception):  # finished or gone already
                     ray.cancel(r, force=True)
             raise
+        finally:
+            with self._lock:
+                self._inflight.difference_update(refs)
 
 
 def _plain(node: Any) -> dict[str, Any]:

@@ -344,6 +344,7 @@ class OptunaSweeper(Sweeper):
         grace_period: int = 30,
         max_retry: int | None = 3,
         ensemble: bool = False,
+        refill: bool = True,
     ) -> None:
         super().__init__()
         if n_trials < 1 or n_parallel < 1 or not seeds:
@@ -369,6 +370,8 @@ class OptunaSweeper(Sweeper):
         self.max_retry = None if max_retry is None else int(max_retry)
         # one job per trial training its seeds as one stacked ensemble (ensemble_seeds)
         self.ensemble = bool(ensemble)
+        # start the next trial when one ends (true), or n_parallel at a time (false)
+        self.refill = bool(refill)
         if len(self.objectives) != len(self.directions):
             raise ValueError("hydra.sweeper: objectives and directions differ in length")
 
@@ -603,55 +606,135 @@ class OptunaSweeper(Sweeper):
         )
         job_idx = len(study.trials) * (1 if self.ensemble else len(self.seeds))
         with self.beat:
-            while (remaining := self.n_trials - self._counted(study)) > 0:
-                # trials another live driver runs count as asked: drivers sharing a study
-                # stop together at n_trials instead of each adding n_parallel more
-                n_ask = min(self.n_parallel, remaining - self._running(study))
-                if n_ask <= 0:
-                    time.sleep(self.heartbeat_interval)
-                    self._recover(study, client, exp_id, parent, wait=False)
-                    continue
-                trials = [self._ask(study) for _ in range(n_ask)]
-                batch, runs = [], {}
-                for t in trials:
-                    run = self._trial_run(client, exp_id, parent, t)
-                    runs[t.number] = run.info.run_id
-                    t.set_user_attr("mlflow_run_id", run.info.run_id)
-                    common = [
-                        *arguments,
-                        *(f"{k}={v}" for k, v in t.params.items()),
-                        f"tracking.parent_run_id={run.info.run_id}",
-                        f"+tracking.tags.optuna_trial={t.number}",
-                        f"+tracking.tags.optuna_study={self.study_name}",
-                    ]
-                    if self.ensemble:  # one job trains the trial's seeds together
-                        seeds = ",".join(str(s) for s in self.seeds)
-                        batch.append(
-                            [*common, f"seed={self.seeds[0]}", f"ensemble_seeds=[{seeds}]",
-                             f"run_name=trial{t.number}"]
-                        )  # fmt: skip
-                    else:
-                        batch += [
-                            [*common, f"seed={s}", f"run_name=trial{t.number}-seed{s}"]
-                            for s in self.seeds
-                        ]
-                results = self.launcher.launch(batch, initial_job_idx=job_idx)
-                job_idx += len(batch)
-                per_job = 1 if self.ensemble else len(self.seeds)
-                for i, t in enumerate(trials):
-                    if self.ensemble:
-                        per_seed = _values_of_ensemble(results[i], self.seeds, self.objectives)
-                    else:
-                        per_seed = [
-                            _value(r, self.objectives)
-                            for r in results[i * per_job : (i + 1) * per_job]
-                        ]
-                    self._tell(study, client, t, runs[t.number], per_seed)
-                    self.beat.discard(self._trial_id(t.number))
-                # like Study.optimize between trials: take over what another driver left stale
-                self._recover(study, client, exp_id, parent, wait=False)
+            if self.refill:
+                self._sweep_refilling(study, client, exp_id, parent, arguments, job_idx)
+            else:
+                self._sweep_batches(study, client, exp_id, parent, arguments, job_idx)
         self._finish(study, client, parent, sweep_dir)
         return None
+
+    def _jobs(self, client, exp_id: str, parent: str, trial, arguments: list[str]) -> tuple:  # noqa: ANN001
+        """The MLflow run of an asked trial and the job overrides that run its seeds."""
+        run = self._trial_run(client, exp_id, parent, trial)
+        trial.set_user_attr("mlflow_run_id", run.info.run_id)
+        common = [
+            *arguments,
+            *(f"{k}={v}" for k, v in trial.params.items()),
+            f"tracking.parent_run_id={run.info.run_id}",
+            f"+tracking.tags.optuna_trial={trial.number}",
+            f"+tracking.tags.optuna_study={self.study_name}",
+        ]
+        if self.ensemble:  # one job trains the trial's seeds together
+            seeds = ",".join(str(s) for s in self.seeds)
+            jobs = [[*common, f"seed={self.seeds[0]}", f"ensemble_seeds=[{seeds}]",
+                     f"run_name=trial{trial.number}"]]  # fmt: skip
+        else:
+            jobs = [[*common, f"seed={s}", f"run_name=trial{trial.number}-seed{s}"]
+                    for s in self.seeds]  # fmt: skip
+        return run.info.run_id, jobs
+
+    def _told(self, study, client, trial, run_id: str, results: Sequence[Any]) -> None:  # noqa: ANN001
+        """Tell a trial the results of its jobs and stop its heartbeat."""
+        if self.ensemble:
+            per_seed = _values_of_ensemble(results[0], self.seeds, self.objectives)
+        else:
+            per_seed = [_value(r, self.objectives) for r in results]
+        self._tell(study, client, trial, run_id, per_seed)
+        self.beat.discard(self._trial_id(trial.number))
+
+    def _sweep_batches(self, study, client, exp_id, parent, arguments, job_idx: int) -> None:  # noqa: ANN001
+        """``refill=false``: ``n_parallel`` trials at a time, each batch waiting for its slowest."""
+        while (remaining := self.n_trials - self._counted(study)) > 0:
+            # trials another live driver runs count as asked: drivers sharing a study
+            # stop together at n_trials instead of each adding n_parallel more
+            n_ask = min(self.n_parallel, remaining - self._running(study))
+            if n_ask <= 0:
+                time.sleep(self.heartbeat_interval)
+                self._recover(study, client, exp_id, parent, wait=False)
+                continue
+            trials = [self._ask(study) for _ in range(n_ask)]
+            batch, runs, sizes = [], [], []
+            for t in trials:
+                run_id, jobs = self._jobs(client, exp_id, parent, t, arguments)
+                runs.append(run_id)
+                sizes.append(len(jobs))
+                batch += jobs
+            results = self.launcher.launch(batch, initial_job_idx=job_idx)
+            job_idx += len(batch)
+            i = 0
+            for t, run_id, k in zip(trials, runs, sizes):
+                self._told(study, client, t, run_id, results[i : i + k])
+                i += k
+            # like Study.optimize between trials: take over what another driver left stale
+            self._recover(study, client, exp_id, parent, wait=False)
+
+    def _sweep_refilling(self, study, client, exp_id, parent, arguments, job_idx: int) -> None:  # noqa: ANN001
+        """``refill=true``: a trial starts as soon as one of the ``n_parallel`` ends.
+
+        Each trial's jobs are one launch in a thread of its own (a Hydra launcher returns only
+        when all of a batch is done); Optuna, MLflow and the signals stay in this thread. The
+        NSGA-II sampler's generations are kept as barriers: the first trial of a generation is
+        asked once every trial before it is told, so each generation's parents and the
+        sampler's random draws are those of ``refill=false`` and the study asks the same
+        parameters (a TPE study, single-objective, asks from whatever is told by then).
+        """
+        import queue
+        import threading
+
+        done: queue.Queue = queue.Queue()
+        inflight: dict[int, tuple[Any, str]] = {}  # trial number -> (trial, its MLflow run)
+        generation = getattr(study.sampler, "population_size", None)
+
+        def launch(number: int, jobs: list, idx: int) -> None:
+            try:
+                done.put((number, self.launcher.launch(jobs, initial_job_idx=idx), None))
+            except BaseException as e:  # noqa: BLE001 - handed to the sweeping thread
+                done.put((number, None, e))
+
+        try:
+            while True:
+                remaining = self.n_trials - self._counted(study)
+                n_ask = min(self.n_parallel - len(inflight), remaining - self._running(study))
+                for _ in range(max(0, n_ask)):
+                    n = len(study.get_trials(deepcopy=False))
+                    if generation and inflight and n % generation == 0:
+                        break  # a generation's first trial: after all before it are told
+                    t = self._ask(study)
+                    run_id, jobs = self._jobs(client, exp_id, parent, t, arguments)
+                    inflight[t.number] = (t, run_id)
+                    threading.Thread(
+                        target=launch, args=(t.number, jobs, job_idx), daemon=True,
+                        name=f"pimpcs-trial-{t.number}",
+                    ).start()  # fmt: skip
+                    job_idx += len(jobs)
+                if not inflight:
+                    if remaining <= 0:
+                        return
+                    time.sleep(self.heartbeat_interval)  # other drivers' trials still run
+                    self._recover(study, client, exp_id, parent, wait=False)
+                    continue
+                while True:
+                    try:  # a timeout, so that a signal reaches this thread while it waits
+                        number, results, error = done.get(timeout=1.0)
+                        break
+                    except queue.Empty:
+                        continue
+                if error is not None:
+                    raise error
+                t, run_id = inflight.pop(number)
+                self._told(study, client, t, run_id, results)
+                self._recover(study, client, exp_id, parent, wait=False)
+        except BaseException:
+            # SIGINT / SIGTERM (SystemExit) or a failed launch: stop the other trials' jobs,
+            # as a launcher stops its own batch when interrupted in the calling thread
+            from pimpcs.util import signals
+
+            if inflight:
+                cancel = getattr(self.launcher, "cancel", None)
+                if cancel is not None:
+                    cancel()
+                signals.stop_workers()
+            raise
 
     def _tell_optuna(self, study, trial, values=None, state=None) -> bool:  # noqa: ANN001
         """Clear the in-flight marker and tell; False if Optuna already failed the trial

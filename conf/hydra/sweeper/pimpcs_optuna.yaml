@@ -10,4 +10,5 @@ directions: [maximize, maximize]
 weighted: null           # e.g. {val/success_rate: 1.0, val/safe_rate: 1.0}: one weighted objective
 sampler_seed: 0          # drivers started together on one study: a different seed each
 ensemble: false          # true: one job per trial, its seeds trained as one stacked ensemble
+refill: true             # start a trial as soon as one ends (false: n_parallel at a time)
 search_space: {}
