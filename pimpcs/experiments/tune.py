@@ -676,7 +676,9 @@ class OptunaSweeper(Sweeper):
         NSGA-II sampler's generations are kept as barriers: the first trial of a generation is
         asked once every trial before it is told, so each generation's parents and the
         sampler's random draws are those of ``refill=false`` and the study asks the same
-        parameters (a TPE study, single-objective, asks from whatever is told by then).
+        parameters. The barrier is every ``population_size`` trials by number, NSGA-II's
+        generation while no trial fails (a failed one does not count towards its generation);
+        a TPE study (single-objective) proposes from whatever is told by then.
         """
         import queue
         import threading
