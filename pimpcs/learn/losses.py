@@ -20,8 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from pimpcs.learn.lyapunov import V
-from pimpcs.systems.base import System, constraint_values, euler_step
+from pimpcs.systems.base import System, constraint_values, euler_step, quadratic_form
 
 TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
 
@@ -79,7 +78,7 @@ def dynamics_loss(
 
 
 def lyapunov_loss(s: torch.Tensor, s_hat_plus: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-    return torch.relu(V(s_hat_plus, P) - V(s, P)).pow(2).mean(-1)
+    return torch.relu(quadratic_form(s_hat_plus, P) - quadratic_form(s, P)).pow(2).mean(-1)
 
 
 def feasibility_loss(s_hat_plus: torch.Tensor, sys: System) -> torch.Tensor:
