@@ -18,15 +18,17 @@ from tests.test_train_schedule import P, _data
 MS = ModelSettings(hidden=8, depth=2, activation="sigmoid")
 
 
+@pytest.mark.parametrize("kernel", ["compiled", "torch"])
 @pytest.mark.parametrize(
     "terms", [("L1",), ("L1", "L2"), ("L1", "L2", "L3~", "L4~")], ids=["l1", "l1_l2", "full"]
 )
-def test_each_member_follows_its_own_training(terms) -> None:
+def test_each_member_follows_its_own_training(terms, kernel) -> None:
     """Same seeds -> the same weights, loss histories and outputs as separate runs of ``train``
-    (float32 tolerance: the batched kernels round differently)."""
+    (float32 tolerance: torch's batched kernels round differently; the compiled step computes
+    each member alone, so there they are equal)."""
     d = _data(n_traj=12, T=25)
     ls = LossSet(name="x", terms=terms, w2=10.0, w3=1.0, w4=10.0)
-    ts = TrainSettings(epochs=15, batch_size=64, lr=3e-3, threads=1)
+    ts = TrainSettings(epochs=15, batch_size=64, lr=3e-3, threads=1, kernel=kernel)
     fit = fit_P(d.s, d.s_plus, LyapunovSettings()) if ls.needs_P else None
     Pm = None if fit is None else fit.P
     seeds = [0, 1, 5]
@@ -51,7 +53,8 @@ def test_each_member_follows_its_own_training(terms) -> None:
     assert np.abs(outs[0] - outs[1]).max() > 1e-3
 
 
-def test_members_with_different_loss_sets_follow_their_own_training() -> None:
+@pytest.mark.parametrize("kernel", ["compiled", "torch"])
+def test_members_with_different_loss_sets_follow_their_own_training(kernel) -> None:
     """The ablation's case: controllers with different loss sets (with and without the
     auxiliary set, L3 beside L3~) in one ensemble; each member as ``train`` alone."""
     d = _data(n_traj=12, T=25)
@@ -66,7 +69,7 @@ def test_members_with_different_loss_sets_follow_their_own_training() -> None:
     lss = [LossSet(name="+".join(t), terms=t, w2=10.0, w3=1.0, w4=10.0) for t, _, _ in members]
     auxs = [rng.uniform(-0.5, 0.5, (90, 6)) if a else None for _, _, a in members]
     seeds = [sd for _, sd, _ in members]
-    ts = TrainSettings(epochs=12, batch_size=64, lr=3e-3, threads=1)
+    ts = TrainSettings(epochs=12, batch_size=64, lr=3e-3, threads=1, kernel=kernel)
     together = train_ensemble(d, P, lss, MS, ts, seeds, fit.P, auxs, show_progress=False)
     x = torch.as_tensor(np.random.default_rng(3).normal(size=(200, 6)) * 0.3, dtype=torch.float32)
     for i, (ls, seed, a) in enumerate(zip(lss, seeds, auxs)):

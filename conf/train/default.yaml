@@ -16,3 +16,7 @@ val_fraction: 0.0
 patience: null        # epochs without a better held-out loss before stopping (needs val_fraction)
 lr_schedule: constant # constant | cosine | plateau
 min_lr_factor: 0.01   # cosine / plateau floor: lr * min_lr_factor
+# The training step: compiled (forward, losses and backward of all members in one C call built
+# by the system compiler; 3-4x faster on one core) or torch (autograd). Without a compiler the
+# compiled step falls back to torch (logged).
+kernel: compiled

@@ -148,6 +148,7 @@ def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=No
         aux=aux,
         on_epoch=on_epoch,
         show_progress=not quiet,
+        kernel_cache=str(spec.foundation.cache_dir),
     )
     return res, aux
 
@@ -250,6 +251,7 @@ def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResu
         [sp.seed for sp in specs],
         P=prep.fit.P if any(sp.loss_set.needs_P for sp in specs) else None,
         aux=auxs,
+        kernel_cache=str(s0.foundation.cache_dir),
     )
     return list(zip(res, auxs))
 

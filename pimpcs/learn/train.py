@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -13,6 +14,7 @@ import numpy as np
 import torch
 
 from pimpcs.expert.data import Dataset
+from pimpcs.learn.compiled import term_means
 from pimpcs.learn.losses import TERMS, LossSet, loss_terms, term_values, total_loss
 from pimpcs.learn.model import MLP, ModelSettings, StackedMLP
 from pimpcs.systems.base import System
@@ -20,6 +22,7 @@ from pimpcs.util.progress import progress
 from pimpcs.util.schema import setting, validate
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
+log = logging.getLogger(__name__)
 
 
 class TrainingDiverged(RuntimeError):
@@ -46,6 +49,9 @@ class TrainSettings:
     # plateau (x0.5 after patience // 2 epochs without improvement of the held-out loss)
     lr_schedule: str = setting("constant", choices=("constant", "cosine", "plateau"))
     min_lr_factor: float = setting(0.01, gt=0, le=1)
+    # the training step: "compiled" (one C call per step for all members, pimpcs.learn.compiled;
+    # falls back to torch, logged, where it cannot be built) or "torch" (autograd, the reference)
+    kernel: str = setting("compiled", choices=("compiled", "torch"))
 
     def __post_init__(self) -> None:
         validate(self, "train")
@@ -86,6 +92,43 @@ def _cosine(opt: torch.optim.Optimizer, ts: TrainSettings) -> Any:
     )
 
 
+_FALLBACK: dict[Any, str] = {}  # kernel spec -> why it could not be built (logged once)
+
+
+def _compiled(
+    ts: TrainSettings,
+    stacked: StackedMLP,
+    p: System,
+    ms: ModelSettings,
+    order: list[str],
+    lss: list[LossSet],
+    D: torch.Tensor,
+    sa_flat: torch.Tensor | None,
+    Pt: torch.Tensor | None,
+    l2_scale: torch.Tensor | None,
+    kernel_cache: str | None,
+) -> Any:
+    """The compiled step for this training (``ts.kernel == "compiled"``), else None."""
+    if ts.kernel != "compiled":
+        return None
+    from pimpcs.learn.compiled import CompiledStep, KernelSpec, base_terms
+
+    dt = D.dtype
+    wd = torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in ("L1", "L2", "L3", "L4")]
+                       for q in lss], dtype=dt)  # fmt: skip
+    wa = torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in ("L3~", "L4~")]
+                       for q in lss], dtype=dt)  # fmt: skip
+    ks = KernelSpec(p, ms.hidden, ms.depth, ms.activation, base_terms(order), ts.dtype)
+    if ks in _FALLBACK:
+        return None
+    try:
+        return CompiledStep(stacked, ks, D, sa_flat, Pt, l2_scale, wd, wa, kernel_cache)
+    except (RuntimeError, OSError, NotImplementedError) as e:
+        _FALLBACK[ks] = str(e)
+        log.warning("train.kernel=compiled: cannot build the step (%s); torch's autograd", e)
+        return None
+
+
 def train(
     data: Dataset,
     p: System,
@@ -97,8 +140,18 @@ def train(
     aux: np.ndarray | None = None,
     on_epoch: EpochCallback | None = None,
     show_progress: bool = True,
+    kernel_cache: str | None = None,
 ) -> TrainResult:
-    """Fit the surrogate; ``on_epoch(epoch, {term: mean, 'loss': mean})`` after each epoch."""
+    """Fit the surrogate; ``on_epoch(epoch, {term: mean, 'loss': mean})`` after each epoch.
+
+    With the compiled step and no held-out loss this is :func:`train_ensemble` of one member
+    (the same draws, so a run trained alone equals its ensemble member bit for bit).
+    """
+    if ts.kernel == "compiled" and ts.val_fraction == 0 and ts.lr_schedule != "plateau":
+        return train_ensemble(
+            data, p, ls, ms, ts, [seed], P=P, aux=[aux], show_progress=show_progress,
+            on_epoch=[on_epoch], kernel_cache=kernel_cache,
+        )[0]  # fmt: skip
     torch.manual_seed(seed)
     torch.set_num_threads(ts.threads)
     torch.use_deterministic_algorithms(True)
@@ -211,6 +264,8 @@ def train_ensemble(
     P: np.ndarray | None = None,
     aux: Sequence[np.ndarray | None] | None = None,
     show_progress: bool = True,
+    on_epoch: Sequence[EpochCallback | None] | None = None,
+    kernel_cache: str | None = None,
 ) -> list[TrainResult]:
     """:func:`train` for several runs at once: one stacked ensemble, one optimiser step for all.
 
@@ -224,6 +279,11 @@ def train_ensemble(
     zero in its gradient), and Adam works elementwise, so each member follows the update
     :func:`train` would give it, up to float rounding of the batched kernels. Early stopping and
     the plateau schedule stop members at different epochs: train those alone.
+
+    ``ts.kernel == "compiled"``: each step is one call of :class:`~pimpcs.learn.compiled.
+    CompiledStep` (built once, kept under ``kernel_cache``/kernels when given), which computes
+    the same terms and gradients per member; torch's autograd where it cannot be built.
+    ``on_epoch[i]``: member ``i``'s callback after each epoch, as in :func:`train`.
     """
     if ts.val_fraction > 0 or ts.patience is not None or ts.lr_schedule == "plateau":
         raise ValueError(
@@ -282,9 +342,11 @@ def train_ensemble(
         """``x[i]`` for an (M, B) index: index_select, ~3x faster than advanced indexing."""
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
+    step = _compiled(ts, stacked, p, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache)
     opt = torch.optim.Adam(list(stacked.parameters()), lr=ts.lr, fused=True)
     sched: Any = _cosine(opt, ts)
     results = [TrainResult(model=m) for m in models]
+    own = [[t for t in order if t in q.terms] for q in lss]  # each member's terms, in order
     names = sorted({q.name for q in lss})
     desc = f"train {names[0] if len(names) == 1 else f'{len(names)} loss sets'} x{M}"
     t0 = time.perf_counter()
@@ -299,32 +361,43 @@ def train_ensemble(
                 ]) + aux_base  # fmt: skip
             sums = [dict[str, float]() for _ in range(M)]
             for b in range(n_batches):
-                batch = rows(D, perms[:, b * ts.batch_size : (b + 1) * ts.batch_size])
-                s_aux = None
+                idx = perms[:, b * ts.batch_size : (b + 1) * ts.batch_size]
+                aidx = None
                 if aux_perms is not None:
                     k = k_aux // n_batches
-                    s_aux = rows(sa_flat, aux_perms[:, b * k : (b + 1) * k])
-                terms = term_values(
-                    stacked, p, union, batch[..., :nx], batch[..., nx : nx + nu],
-                    batch[..., nx + nu :], s_aux, Pt, l2_scale,
-                )  # fmt: skip
-                tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
-                loss = (W * tv).sum(-1)
-                if not torch.isfinite(loss).all():
-                    bad = int(torch.nonzero(~torch.isfinite(loss))[0])
+                    aidx = aux_perms[:, b * k : (b + 1) * k]
+                if step is not None:
+                    rs = step(idx, aidx).tolist()  # writes the gradients
+                    nb, kb = idx.shape[1], aidx.shape[1] if aidx is not None else 0
+                    member = [term_means(rs[i], own[i], nb, kb) for i in range(M)]
+                    lv = [sum(lss[i].weight(t) * v for t, v in member[i].items()) for i in range(M)]
+                else:
+                    batch = rows(D, idx)
+                    s_aux = rows(sa_flat, aidx) if aidx is not None else None
+                    terms = term_values(
+                        stacked, p, union, batch[..., :nx], batch[..., nx : nx + nu],
+                        batch[..., nx + nu :], s_aux, Pt, l2_scale,
+                    )  # fmt: skip
+                    tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
+                    loss = (W * tv).sum(-1)
+                    vals, lv = tv.T.tolist(), loss.tolist()
+                    member = [
+                        {k: vals[j][i] for j, k in enumerate(order) if k in lss[i].terms}
+                        for i in range(M)
+                    ]
+                bad = [i for i in range(M) if not math.isfinite(lv[i])]
+                if bad:
                     raise TrainingDiverged(
-                        f"loss of seed {seeds[bad]} ({lss[bad].name}) became "
-                        f"{loss[bad].item()} at epoch {epoch}, batch {b}"
+                        f"loss of seed {seeds[bad[0]]} ({lss[bad[0]].name}) became "
+                        f"{lv[bad[0]]} at epoch {epoch}, batch {b}"
                     )
-                opt.zero_grad(set_to_none=True)
-                loss.sum().backward()  # member i's gradient only reaches its own weights
+                if step is None:
+                    opt.zero_grad(set_to_none=True)
+                    loss.sum().backward()  # member i's gradient only reaches its own weights
                 opt.step()
-                vals = tv.T.tolist()
-                lv = loss.tolist()
                 for i in range(M):
-                    for j, k in enumerate(order):
-                        if k in lss[i].terms:
-                            sums[i][k] = sums[i].get(k, 0.0) + vals[j][i]
+                    for k, v in member[i].items():
+                        sums[i][k] = sums[i].get(k, 0.0) + v
                     sums[i]["loss"] = sums[i].get("loss", 0.0) + lv[i]
             if sched is not None:
                 sched.step()
@@ -334,7 +407,11 @@ def train_ensemble(
                     means["lr"] = opt.param_groups[0]["lr"]
                 r.history.append(means)
                 r.epochs = epoch + 1
+                if on_epoch is not None and on_epoch[i] is not None:
+                    on_epoch[i](epoch, means)
             bar.update(1)
+            if M == 1:
+                bar.set_postfix(loss=f"{results[0].history[-1]['loss']:.3g}")
     wall = time.perf_counter() - t0
     stacked.unstack(models)  # the trained weights back into each member's own module
     for m, r in zip(models, results):

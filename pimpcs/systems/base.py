@@ -51,12 +51,17 @@ def backend(s: Any) -> tuple[Any, Any, Any, Any]:
 
 
 def quadratic_form(s: Any, P: Any) -> Any:
-    """``s' P s`` over the leading axes, for numpy arrays and torch tensors: the Lyapunov
-    profile ``V`` of the L3 terms, the safety filter and the metrics.
+    """``s' P s`` over the leading axes, for numpy arrays and torch tensors (a CasADi column
+    ``s``: the scalar): the Lyapunov profile ``V`` of the L3 terms, the safety filter, the
+    metrics and the compiled training step.
 
     Written as ``((s @ P) * s).sum(-1)``: in torch the backward of the equivalent ``einsum``
     costs ~3x as much on a stacked ensemble's (M, B, nx) batches (2.7 vs 0.95 ms, 25 members).
     """
+    if _kind(s) == "casadi":
+        import casadi as ca
+
+        return ca.bilin(P, s, s)
     return ((s @ P) * s).sum(-1)
 
 
@@ -325,7 +330,13 @@ def euler_step(s: Any, u_c: Any, sys: System) -> Any:
     The input is saturated to its limits as in the plant (the paper leaves it unsaturated, so
     L2-L4 would predict successors the plant can never produce).
     """
-    return s + sys.dt_c * sys.f(s, saturate(total_input(s, u_c, sys), sys))
+    return euler_successor(s, saturate(total_input(s, u_c, sys), sys), sys)
+
+
+def euler_successor(s: Any, u: Any, sys: System) -> Any:
+    """``s + dt_c f(s, u)`` for the applied input ``u``: :func:`euler_step` once ``u`` is known
+    (the compiled training step differentiates it with respect to ``u``)."""
+    return s + sys.dt_c * sys.f(s, u)
 
 
 def _bounds(sys: System) -> tuple[list[int], list[float], list[int], list[float]]:
@@ -342,8 +353,13 @@ def n_constraints(sys: System) -> int:
 
 def constraint_values(s: Any, sys: System) -> Any:
     """``g(s)`` (..., n_constraints) with ``g <= 0`` feasible: ``lower - s_i`` for each finite
-    lower bound, ``s_i - upper`` for each finite upper bound (numpy or torch)."""
+    lower bound, ``s_i - upper`` for each finite upper bound (numpy, torch; a CasADi column)."""
     il, lo, iu, hi = _bounds(sys)
+    if _kind(s) == "casadi":
+        import casadi as ca
+
+        return ca.vertcat(*[lo_i - s[i] for i, lo_i in zip(il, lo)],
+                          *[s[i] - hi_i for i, hi_i in zip(iu, hi)])  # fmt: skip
     if _kind(s) == "torch":
         import torch
 
