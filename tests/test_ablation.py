@@ -159,7 +159,12 @@ def test_shared_artifacts_generated_once(sweep):
     assert text.count("cache miss: lyapunov") == 1
     assert text.count("cache miss: baselines") == 1
     logs = list((d / "multirun" / "tiny").glob("*/*.log"))
-    assert len(logs) == 4 and not any("cache miss" in f.read_text() for f in logs)
+    assert len(logs) == 4
+    misses = [ln for f in logs for ln in f.read_text().splitlines() if "cache miss" in ln]
+    # only the compiled training steps are built in the jobs (they depend on the job's
+    # architecture and loss terms), each once: No. 1's and No. 7's, under the cache's lock
+    assert all("cache miss: kernels/" in ln for ln in misses), misses
+    assert len(misses) == 2, misses
 
 
 def test_report_from_sqlite(sweep):

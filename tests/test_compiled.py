@@ -17,7 +17,7 @@ import torch
 
 from pimpcs.learn import compiled
 from pimpcs.learn import train as train_mod
-from pimpcs.learn.compiled import CompiledStep, KernelSpec, base_terms, term_means
+from pimpcs.learn.compiled import CompiledStep, KernelSpec, base_terms, term_columns
 from pimpcs.learn.losses import TERMS, LossSet, term_values
 from pimpcs.learn.model import MLP, ModelSettings, StackedMLP
 from pimpcs.learn.train import TrainSettings, train, train_ensemble
@@ -101,7 +101,7 @@ def _compiled(sys, ms, models, lss, order, prob, dtype, cache_root=None):
     ks = KernelSpec(sys, ms.hidden, ms.depth, ms.activation, base_terms(order), dtype)
     step = CompiledStep(st, ks, prob["D"], prob["A"], prob["P"], prob["scale"], wd, wa,
                         cache_root)  # fmt: skip
-    sums = step(prob["idx"], prob["aidx"]).tolist()
+    sums = step(prob["idx"], prob["aidx"]).clone()
     return step, sums
 
 
@@ -133,8 +133,9 @@ def test_gradients_and_terms_equal_torch_autograd(sys, ms, dtype, nb, kb) -> Non
         scale = float(gr.abs().max())
         assert scale > 0
         np.testing.assert_allclose(gc.numpy(), gr.numpy(), rtol=0, atol=tol * scale)
+    cols = term_columns(sums, order, nb, kb)
     for i, q in enumerate(MEMBERS):
-        got = term_means(sums[i], [t for t in order if t in q.terms], nb, kb)
+        got = {t: float(cols[i, j]) for j, t in enumerate(order) if t in q.terms}
         assert got.keys() == m_ref[i].keys()
         for t in got:
             assert got[t] == pytest.approx(m_ref[i][t], rel=20 * tol, abs=1e-12), (q.name, t)
@@ -149,7 +150,7 @@ def test_control_only_without_auxiliary_rows() -> None:
     step, sums = _compiled(PlanarQuadrotor(), ms, models, lss, order, prob, "float64")
     for gc, gr in zip((t.grad for t in step.params), g_ref):
         np.testing.assert_allclose(gc.numpy(), gr.numpy(), rtol=1e-10, atol=1e-12)
-    assert sums[0][0] / 45 == pytest.approx(m_ref[0]["L1"], rel=1e-12)
+    assert float(sums[0, 0]) / 45 == pytest.approx(m_ref[0]["L1"], rel=1e-12)
 
 
 def test_training_with_the_compiled_step_follows_torch() -> None:
@@ -212,7 +213,7 @@ def test_the_library_is_cached_and_verified(tmp_path) -> None:
     compiled._library.cache_clear()
     step2, s2 = _compiled(sys, ms, models, lss, order, prob, "float32", str(tmp_path))
     assert list((tmp_path / "kernels" / ".corrupt").iterdir())  # the damaged entry, kept aside
-    assert s1 == s2
+    assert torch.equal(s1, s2)
 
 
 def test_lane_code_matches_casadi_on_every_operation(tmp_path) -> None:
@@ -235,7 +236,7 @@ def test_lane_code_matches_casadi_on_every_operation(tmp_path) -> None:
     code, helpers = compiled.lane_code(F, "lanes", [True, False])
     n_out = len(exprs)
     src = compiled._KERNEL.split("static inline real act")[0]
-    for k, v in {"NX": 3, "NU": 1, "H": 1, "NL": 1, "ACT": 0, "LANES": 16, "WMAX": 3,
+    for k, v in {"DIM_S": 3, "DIM_U": 1, "H": 1, "NL": 1, "ACT": 0, "LANES": 16, "WMAX": 3,
                  "REAL": "double", "FLOAT": 0}.items():  # fmt: skip
         src = src.replace(f"@{k}@", str(v))
     src = src.replace("@ROWS@", compiled.lane_helpers(helpers) + "\n\n" + code)

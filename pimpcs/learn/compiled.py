@@ -26,7 +26,6 @@ from __future__ import annotations
 import atexit
 import ctypes
 import hashlib
-import logging
 import platform
 import shutil
 import subprocess
@@ -39,19 +38,15 @@ from typing import Any
 
 import torch
 
+from pimpcs.learn.losses import row_control, row_dynamics, row_feasibility, row_lyapunov
 from pimpcs.learn.model import ACTIVATIONS, StackedMLP
 from pimpcs.systems.base import (
     System,
-    constraint_values,
     euler_successor,
-    n_constraints,
-    quadratic_form,
     saturate,
     total_input,
 )
 from pimpcs.util.ccompile import c_compiler
-
-log = logging.getLogger(__name__)
 
 LANES = 16  # rows per SIMD block (16 floats: one AVX-512 register)
 ACT_CODES = {"sigmoid": 0, "tanh": 1, "relu": 2, "elu": 3, "softplus": 4}
@@ -88,16 +83,12 @@ def _row_functions(p: System, bases: frozenset[int]) -> tuple[Any, Any]:
     v = ca.SX.sym("v", nu)  # stands for the saturated total input
     pred = euler_successor(s, v, p)  # euler_step's prediction, as a function of v
 
-    def values(with_data: bool) -> list[Any]:
+    def values(with_data: bool) -> list[Any]:  # pimpcs.learn.losses' terms, per row
         z = ca.SX(0)
-        l1 = ca.sumsqr(uc - uh) if with_data and 0 in bases else z
-        l2 = ca.sumsqr((sp - pred) / scale) if with_data and 1 in bases else z
-        l3 = z
-        if 2 in bases:
-            l3 = ca.fmax(quadratic_form(pred, P) - quadratic_form(s, P), 0) ** 2
-        l4 = z
-        if 3 in bases and n_constraints(p):
-            l4 = ca.sumsqr(ca.fmax(constraint_values(pred, p), 0))
+        l1 = row_control(uh, uc) if with_data and 0 in bases else z
+        l2 = row_dynamics(pred, sp, scale) if with_data and 1 in bases else z
+        l3 = row_lyapunov(s, pred, P) if 2 in bases else z
+        l4 = row_feasibility(pred, p) if 3 in bases else z
         return [l1, l2, l3, l4]
 
     v_val = saturate(total_input(s, uh, p), p)  # as euler_step saturates u_e + K s + u_hat
@@ -186,34 +177,20 @@ def lane_code(F: Any, name: str, lanes: Sequence[bool]) -> tuple[str, set[str]]:
 
 
 def lane_helpers(ops: set[str]) -> str:
-    """The lane loops of ``ops`` (see :func:`lane_code`)."""
-    out = []
-    for op in sorted(ops):
-        nm = op[3:].lower()
-        if op in _LANE1:
-            out.append(
-                f"static inline vreal lane1_{nm}(vreal a) {{\n  real x_[LANES], r_[LANES];\n"
-                f"  memcpy(x_, &a, sizeof a);\n#pragma omp simd\n"
-                f"  for (int l = 0; l < LANES; l++) {{ const real x = x_[l]; "
-                f"r_[l] = {_LANE1[op]}; }}\n  memcpy(&a, r_, sizeof a);\n  return a;\n}}"
-            )
-        else:
-            out.append(
-                f"static inline vreal lane2_{nm}(vreal a, vreal b) {{\n"
-                f"  real x_[LANES], y_[LANES], r_[LANES];\n"
-                f"  memcpy(x_, &a, sizeof a);\n  memcpy(y_, &b, sizeof b);\n#pragma omp simd\n"
-                f"  for (int l = 0; l < LANES; l++) {{ const real x = x_[l], y = y_[l]; "
-                f"r_[l] = {_LANE2[op]}; }}\n  memcpy(&a, r_, sizeof a);\n  return a;\n}}"
-            )
-    return "\n\n".join(out)
+    """The lane loops of ``ops`` (see :func:`lane_code`): ``LANE_MAP`` / ``LANE_MAP2`` lines."""
+    return "\n".join(
+        f"LANE_MAP(lane1_{op[3:].lower()}, {_LANE1[op]})" if op in _LANE1
+        else f"LANE_MAP2(lane2_{op[3:].lower()}, {_LANE2[op]})"
+        for op in sorted(ops)
+    )  # fmt: skip
 
 
 _KERNEL = r"""
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
-#define NX @NX@
-#define NU @NU@
+#define DIM_S @DIM_S@
+#define DIM_U @DIM_U@
 #define H @H@
 #define NL @NL@ /* linear layers: depth + 1 */
 #define ACT @ACT@
@@ -266,6 +243,32 @@ SIMD_ real LOG1P(real); SIMD_ real POW(real, real); SIMD_ real ATAN2(real, real)
 /* LANES rows side by side: GCC's vector extension (AVX-512 registers on this machine) */
 typedef real vreal __attribute__((vector_size(LANES * sizeof(real))));
 
+/* name(v): expr of each lane x (and y of a second vector w) as one vector; a loop GCC
+   vectorizes, calling glibc's vector math where the expression has a function */
+#define LANE_MAP(name, expr)                                     \
+  static inline vreal name(vreal v) {                            \
+    real x_[LANES], r_[LANES];                                   \
+    memcpy(x_, &v, sizeof v);                                    \
+    _Pragma("omp simd") for (int l = 0; l < LANES; l++) {        \
+      const real x = x_[l];                                      \
+      r_[l] = (expr);                                            \
+    }                                                            \
+    memcpy(&v, r_, sizeof v);                                    \
+    return v;                                                    \
+  }
+#define LANE_MAP2(name, expr)                                    \
+  static inline vreal name(vreal v, vreal w) {                   \
+    real x_[LANES], y_[LANES], r_[LANES];                        \
+    memcpy(x_, &v, sizeof v);                                    \
+    memcpy(y_, &w, sizeof w);                                    \
+    _Pragma("omp simd") for (int l = 0; l < LANES; l++) {        \
+      const real x = x_[l], y = y_[l];                           \
+      r_[l] = (expr);                                            \
+    }                                                            \
+    memcpy(&v, r_, sizeof v);                                    \
+    return v;                                                    \
+  }
+
 @ROWS@
 
 static inline real act(real x) {
@@ -297,26 +300,11 @@ static inline real dact(real y) {
 #endif
 }
 
-static int width_in(int j) { return j == 0 ? NX : H; }
-static int width_out(int j) { return j == NL - 1 ? NU : H; }
+static int width_in(int j) { return j == 0 ? DIM_S : H; }
+static int width_out(int j) { return j == NL - 1 ? DIM_U : H; }
 
-static inline vreal vact(vreal z) {
-  real x[LANES], y[LANES];
-  memcpy(x, &z, sizeof z);
-#pragma omp simd
-  for (int l = 0; l < LANES; l++) y[l] = act(x[l]);
-  memcpy(&z, y, sizeof z);
-  return z;
-}
-
-static inline vreal vdact(vreal a) {
-  real x[LANES], y[LANES];
-  memcpy(x, &a, sizeof a);
-#pragma omp simd
-  for (int l = 0; l < LANES; l++) y[l] = dact(x[l]);
-  memcpy(&a, y, sizeof a);
-  return a;
-}
+LANE_MAP(vact, act(x))
+LANE_MAP(vdact, dact(x))
 
 static inline real hsum(vreal v) {
   real x[LANES], s = 0;
@@ -337,15 +325,15 @@ typedef struct {
 /* One block of up to LANES rows (pointers rows[l], nl of them valid) through the member. */
 static void block(const member_t *m, const real *const *rows, int nl, int aux) {
   vreal a[NL][WMAX]; /* a[j]: the input of layer j (a[0] the standardised state) */
-  vreal g[WMAX], gp[WMAX], net[NU], gu[NU], uh[NU], lv[4];
-  vreal X[2 * NX + NU]; /* the rows' components: s (| u_c | s+ for rows of D) */
-  const int nc = aux ? NX : 2 * NX + NU;
+  vreal g[WMAX], gp[WMAX], net[DIM_U], gu[DIM_U], uh[DIM_U], lv[4];
+  vreal X[2 * DIM_S + DIM_U]; /* the rows' components: s (| u_c | s+ for rows of D) */
+  const int nc = aux ? DIM_S : 2 * DIM_S + DIM_U;
   for (int c = 0; c < nc; c++) {
     real x[LANES];
     for (int l = 0; l < LANES; l++) x[l] = rows[l < nl ? l : 0][c];
     memcpy(&X[c], x, sizeof x);
   }
-  for (int i = 0; i < NX; i++) a[0][i] = (X[i] - m->s_mean[i]) / m->s_std[i];
+  for (int i = 0; i < DIM_S; i++) a[0][i] = (X[i] - m->s_mean[i]) / m->s_std[i];
   for (int j = 0; j < NL; j++) {
     const int ni = width_in(j), no = width_out(j);
     const real *W = m->W[j], *B = m->B[j];
@@ -359,15 +347,15 @@ static void block(const member_t *m, const real *const *rows, int nl, int aux) {
     }
   }
   /* u_hat = u_mean + u_scale net; the rows' losses and their gradient (from CasADi) */
-  for (int k = 0; k < NU; k++) {
+  for (int k = 0; k < DIM_U; k++) {
     vreal u = (vreal){0} + m->u_mean[k];
-    for (int o = 0; o < NU; o++) u += m->u_scale[k * NU + o] * net[o];
+    for (int o = 0; o < DIM_U; o++) u += m->u_scale[k * DIM_U + o] * net[o];
     uh[k] = u;
   }
   if (aux)
     rows_a(X, uh, m->P, m->ca, lv, gu);
   else
-    rows_d(X, uh, X + NX, X + NX + NU, m->P, m->scale, m->cd, lv, gu);
+    rows_d(X, uh, X + DIM_S, X + DIM_S + DIM_U, m->P, m->scale, m->cd, lv, gu);
   real lx[4][LANES];
   for (int k = 0; k < 4; k++) memcpy(lx[k], &lv[k], sizeof lv[k]);
   for (int l = 0; l < nl; l++) { /* the valid lanes, in order */
@@ -379,7 +367,7 @@ static void block(const member_t *m, const real *const *rows, int nl, int aux) {
     }
   }
   if (nl < LANES) { /* padded lanes (copies of row 0): no gradient */
-    for (int k = 0; k < NU; k++) {
+    for (int k = 0; k < DIM_U; k++) {
       real x[LANES];
       memcpy(x, &gu[k], sizeof x);
       for (int l = nl; l < LANES; l++) x[l] = 0;
@@ -387,9 +375,9 @@ static void block(const member_t *m, const real *const *rows, int nl, int aux) {
     }
   }
   /* backward */
-  for (int o = 0; o < NU; o++) {
+  for (int o = 0; o < DIM_U; o++) {
     vreal s = (vreal){0};
-    for (int k = 0; k < NU; k++) s += m->u_scale[k * NU + o] * gu[k];
+    for (int k = 0; k < DIM_U; k++) s += m->u_scale[k * DIM_U + o] * gu[k];
     g[o] = s;
   }
   for (int j = NL - 1; j >= 0; j--) {
@@ -413,8 +401,8 @@ static void block(const member_t *m, const real *const *rows, int nl, int aux) {
 /* One optimiser step's gradients of M members: member i's rows of D are
    D[perm[i * ps + r]] (r < nb; rows s | u_c | s+), its auxiliary rows A[aperm[i * as + r]]
    (r < kb). W[j], B[j]: layer j's stacked weights (M, out, in) and biases (M, out);
-   GW, GB the same shapes (overwritten). s_mean (M, NX), s_std (M, NX), u_mean (M, NU),
-   u_scale (M, NU, NU); wd (M, 4): weights of L1, L2, L3, L4 (means over D) and wa (M, 2): of
+   GW, GB the same shapes (overwritten). s_mean (M, DIM_S), s_std (M, DIM_S), u_mean (M, DIM_U),
+   u_scale (M, DIM_U, DIM_U); wd (M, 4): weights of L1, L2, L3, L4 (means over D) and wa (M, 2): of
    L3~, L4~ (means over D and the auxiliary rows), 0 where a member has no such term.
    sums (M, 6): the sums of the rows' l1..l4 over D, then of l3, l4 over the auxiliary rows.
    Returns 0, or -1 when out of memory. */
@@ -424,7 +412,7 @@ int pimpcs_step(int M, int nb, int kb, const real *D, const idx_t *perm, idx_t p
                 const real *s_mean, const real *s_std, const real *u_mean, const real *u_scale,
                 const real *P, const real *scale, const real *wd, const real *wa,
                 double *sums) {
-  const int ld = 2 * NX + NU;
+  const int ld = 2 * DIM_S + DIM_U;
   int n_acc = 0;
   for (int j = 0; j < NL; j++) n_acc += width_in(j) * width_out(j) + width_out(j);
   vreal *acc = aligned_alloc(sizeof(vreal), sizeof(vreal) * n_acc);
@@ -441,10 +429,10 @@ int pimpcs_step(int M, int nb, int kb, const real *D, const idx_t *perm, idx_t p
       m.gb[j] = next + sz;
       next += sz + no;
     }
-    m.s_mean = s_mean + i * NX;
-    m.s_std = s_std + i * NX;
-    m.u_mean = u_mean + i * NU;
-    m.u_scale = u_scale + i * NU * NU;
+    m.s_mean = s_mean + i * DIM_S;
+    m.s_std = s_std + i * DIM_S;
+    m.u_mean = u_mean + i * DIM_U;
+    m.u_scale = u_scale + i * DIM_U * DIM_U;
     m.P = P;
     m.scale = scale;
     const real nd = (real)nb, na = (real)(nb + kb);
@@ -464,7 +452,7 @@ int pimpcs_step(int M, int nb, int kb, const real *D, const idx_t *perm, idx_t p
     }
     for (int r0 = 0; r0 < kb; r0 += LANES) {
       const int nl = kb - r0 < LANES ? kb - r0 : LANES;
-      for (int l = 0; l < nl; l++) rows[l] = A + aperm[(idx_t)i * as + r0 + l] * NX;
+      for (int l = 0; l < nl; l++) rows[l] = A + aperm[(idx_t)i * as + r0 + l] * DIM_S;
       block(&m, rows, nl, 1);
     }
     for (int j = 0; j < NL; j++) {
@@ -501,7 +489,7 @@ def kernel_source(ks: KernelSpec) -> str:
     real = "float" if ks.dtype == "float32" else "double"
     p = ks.system
     subs = {
-        "NX": p.nx, "NU": p.nu, "H": ks.hidden, "NL": ks.depth + 1,
+        "DIM_S": p.nx, "DIM_U": p.nu, "H": ks.hidden, "NL": ks.depth + 1,
         "ACT": ACT_CODES[ks.activation], "LANES": LANES, "WMAX": max(p.nx, p.nu, ks.hidden),
         "REAL": real, "FLOAT": int(real == "float"),
         "ROWS": "\n\n".join([lane_helpers(h_d | h_a), code_d, code_a]),
@@ -633,15 +621,16 @@ class CompiledStep:
         self.B = arr(*[t.data_ptr() for t in stacked.biases])
         self.GW = arr(*[t.grad.data_ptr() for t in stacked.weights])
         self.GB = arr(*[t.grad.data_ptr() for t in stacked.biases])
-        self.params = [*stacked.weights, *stacked.biases]
+        self.params = [*stacked.weights, *stacked.biases]  # Adam updates them in place
+        self.grads = [t.grad for t in self.params]  # the buffers the C code writes
         self.sums = torch.zeros(self.M, 6, dtype=torch.float64)
         self._empty = torch.zeros(self.M, 1, dtype=torch.int64)
 
     def __call__(self, idx: torch.Tensor, aidx: torch.Tensor | None) -> torch.Tensor:
         """``idx`` (M, nb): each member's rows of D; ``aidx`` (M, kb): rows of the auxiliary
         set (or None). Both may be column slices of larger index arrays (strided rows)."""
-        for t in self.params:  # Adam updates in place; the pointers must stay valid
-            assert t.grad is not None
+        if any(t.grad is not g for t, g in zip(self.params, self.grads)):
+            raise RuntimeError("CompiledStep: a .grad was replaced (zero_grad(set_to_none)?)")
         idx = idx if idx.stride(1) == 1 else idx.contiguous()
         a = aidx if aidx is not None else self._empty
         a = a if a.stride(1) == 1 else a.contiguous()
@@ -664,25 +653,16 @@ def base_terms(terms: Sequence[str]) -> tuple[int, ...]:
     return tuple(sorted({_base(t) for t in terms}))
 
 
-def term_means(sums: Sequence[float], terms: Sequence[str], nb: int, kb: int) -> dict[str, float]:
-    """The batch means of ``terms`` (names of :data:`TERMS`) from a member's row sums."""
-    out = {}
+def term_columns(sums: torch.Tensor, terms: Sequence[str], nb: int, kb: int) -> torch.Tensor:
+    """(M, len(terms)) batch means of ``terms`` (names of :data:`~pimpcs.learn.losses.TERMS`)
+    from the (M, 6) row sums of :class:`CompiledStep`: L1..L4 over the ``nb`` rows of D, L3~ /
+    L4~ over those and the ``kb`` auxiliary rows."""
+    cols = []
     for t in terms:
         j = _base(t)
-        if t.endswith("~"):
-            out[t] = (sums[j] + sums[2 + j]) / (nb + kb)  # l3 / l4 over D and the aux rows
-        else:
-            out[t] = sums[j] / nb
-    return out
+        cols.append((sums[:, j] + sums[:, 2 + j]) / (nb + kb) if t.endswith("~") else
+                    sums[:, j] / nb)  # fmt: skip
+    return torch.stack(cols, -1)
 
 
-def available(ks: KernelSpec, cache_root: str | None = None) -> str | None:
-    """None when the step for ``ks`` builds and loads here, else why not (no compiler...)."""
-    try:
-        _library(ks, cache_root)
-    except (RuntimeError, OSError) as e:
-        return str(e)
-    return None
-
-
-__all__ = ["CompiledStep", "KernelSpec", "available", "base_terms", "kernel_source", "term_means"]
+__all__ = ["CompiledStep", "KernelSpec", "base_terms", "kernel_source", "term_columns"]

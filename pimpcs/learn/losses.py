@@ -9,9 +9,11 @@
                  paper prints ``max(y^+, 0)``, which would penalise flying; its text says the
                  term discourages negative heights, which is what this is.
 
-Squared errors are summed over components and averaged over samples. Every term reduces over
-the last two axes only (samples, components), so the same definitions serve one network on a
-batch (B, nx) and a stacked ensemble on its members' batches (M, B, nx), one value per member.
+Squared errors are summed over components and averaged over samples. Every term is the mean
+over the samples of a per-row value (``row_*``); the row values reduce over the last axis only,
+so the same definitions serve one network on a batch (B, nx), a stacked ensemble on its
+members' batches (M, B, nx), one value per member, and CasADi column vectors (one row, the
+compiled training step of :mod:`pimpcs.learn.compiled` generates its C from them).
 """
 
 from __future__ import annotations
@@ -21,6 +23,11 @@ from dataclasses import dataclass
 import torch
 
 from pimpcs.systems.base import System, constraint_values, euler_step, quadratic_form
+
+try:  # a CasADi symbol is one row: its own sum of squares and hinge
+    from casadi import SX as _SX
+except ImportError:  # pragma: no cover - casadi is a dependency
+    _SX = ()
 
 TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
 
@@ -64,26 +71,62 @@ class LossSet:
         return getattr(self, "w" + term[1])
 
 
+def _sumsq(x):  # noqa: ANN001, ANN202
+    if isinstance(x, _SX):
+        import casadi as ca
+
+        return ca.sumsqr(x)
+    return (x**2).sum(-1)
+
+
+def _hinge(x):  # noqa: ANN001, ANN202
+    if isinstance(x, _SX):
+        import casadi as ca
+
+        return ca.fmax(x, 0)
+    return torch.relu(x)
+
+
+def row_control(u_hat, u_c):  # noqa: ANN001, ANN201
+    """L1 of each row: ``||u_c - u_hat||^2``."""
+    return _sumsq(u_c - u_hat)
+
+
+def row_dynamics(s_hat_plus, s_plus, scale=None):  # noqa: ANN001, ANN201
+    """L2 of each row: ``||(s+ - s^+) / scale||^2`` (``scale`` None: physical units)."""
+    r = s_plus - s_hat_plus
+    if scale is not None:
+        r = r / scale
+    return _sumsq(r)
+
+
+def row_lyapunov(s, s_hat_plus, P):  # noqa: ANN001, ANN201
+    """L3 of each row: ``max(V(s^+) - V(s), 0)^2``."""
+    return _hinge(quadratic_form(s_hat_plus, P) - quadratic_form(s, P)) ** 2
+
+
+def row_feasibility(s_hat_plus, sys: System):  # noqa: ANN001, ANN201
+    """L4 of each row: the squared hinge of the state constraints ``g(s^+) <= 0``, summed."""
+    return _sumsq(_hinge(constraint_values(s_hat_plus, sys)))
+
+
 def control_loss(u_hat: torch.Tensor, u_c: torch.Tensor) -> torch.Tensor:
-    return ((u_c - u_hat) ** 2).sum(-1).mean(-1)
+    return row_control(u_hat, u_c).mean(-1)
 
 
 def dynamics_loss(
     s_hat_plus: torch.Tensor, s_plus: torch.Tensor, scale: torch.Tensor | None = None
 ) -> torch.Tensor:
-    r = s_plus - s_hat_plus
-    if scale is not None:
-        r = r / scale
-    return (r**2).sum(-1).mean(-1)
+    return row_dynamics(s_hat_plus, s_plus, scale).mean(-1)
 
 
 def lyapunov_loss(s: torch.Tensor, s_hat_plus: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-    return torch.relu(quadratic_form(s_hat_plus, P) - quadratic_form(s, P)).pow(2).mean(-1)
+    return row_lyapunov(s, s_hat_plus, P).mean(-1)
 
 
 def feasibility_loss(s_hat_plus: torch.Tensor, sys: System) -> torch.Tensor:
     """Squared hinge of the system's state constraints ``g(s^+) <= 0``, summed over them."""
-    return torch.relu(constraint_values(s_hat_plus, sys)).pow(2).sum(-1).mean(-1)
+    return row_feasibility(s_hat_plus, sys).mean(-1)
 
 
 def loss_terms(

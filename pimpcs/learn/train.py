@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from pimpcs.expert.data import Dataset
-from pimpcs.learn.compiled import term_means
+from pimpcs.learn.compiled import term_columns
 from pimpcs.learn.losses import TERMS, LossSet, loss_terms, term_values, total_loss
 from pimpcs.learn.model import MLP, ModelSettings, StackedMLP
 from pimpcs.systems.base import System
@@ -346,7 +346,6 @@ def train_ensemble(
     opt = torch.optim.Adam(list(stacked.parameters()), lr=ts.lr, fused=True)
     sched: Any = _cosine(opt, ts)
     results = [TrainResult(model=m) for m in models]
-    own = [[t for t in order if t in q.terms] for q in lss]  # each member's terms, in order
     names = sorted({q.name for q in lss})
     desc = f"train {names[0] if len(names) == 1 else f'{len(names)} loss sets'} x{M}"
     t0 = time.perf_counter()
@@ -366,11 +365,9 @@ def train_ensemble(
                 if aux_perms is not None:
                     k = k_aux // n_batches
                     aidx = aux_perms[:, b * k : (b + 1) * k]
-                if step is not None:
-                    rs = step(idx, aidx).tolist()  # writes the gradients
+                if step is not None:  # writes the gradients; the terms from its row sums
                     nb, kb = idx.shape[1], aidx.shape[1] if aidx is not None else 0
-                    member = [term_means(rs[i], own[i], nb, kb) for i in range(M)]
-                    lv = [sum(lss[i].weight(t) * v for t, v in member[i].items()) for i in range(M)]
+                    tv = term_columns(step(idx, aidx), order, nb, kb).to(dt)
                 else:
                     batch = rows(D, idx)
                     s_aux = rows(sa_flat, aidx) if aidx is not None else None
@@ -379,17 +376,18 @@ def train_ensemble(
                         batch[..., nx + nu :], s_aux, Pt, l2_scale,
                     )  # fmt: skip
                     tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
-                    loss = (W * tv).sum(-1)
-                    vals, lv = tv.T.tolist(), loss.tolist()
-                    member = [
-                        {k: vals[j][i] for j, k in enumerate(order) if k in lss[i].terms}
-                        for i in range(M)
-                    ]
+                loss = (W * tv).sum(-1)  # in the training dtype (float32 overflows as torch's)
+                vals, lv = tv.T.tolist(), loss.tolist()
+                member = [
+                    {k: vals[j][i] for j, k in enumerate(order) if k in lss[i].terms}
+                    for i in range(M)
+                ]
                 bad = [i for i in range(M) if not math.isfinite(lv[i])]
                 if bad:
+                    i = bad[0]
                     raise TrainingDiverged(
-                        f"loss of seed {seeds[bad[0]]} ({lss[bad[0]].name}) became "
-                        f"{lv[bad[0]]} at epoch {epoch}, batch {b}"
+                        f"loss became {lv[i]} at epoch {epoch}, batch {b} (seed {seeds[i]}, "
+                        f"{lss[i].name}; terms: {member[i]})"
                     )
                 if step is None:
                     opt.zero_grad(set_to_none=True)

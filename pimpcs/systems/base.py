@@ -358,8 +358,8 @@ def constraint_values(s: Any, sys: System) -> Any:
     if _kind(s) == "casadi":
         import casadi as ca
 
-        return ca.vertcat(*[lo_i - s[i] for i, lo_i in zip(il, lo)],
-                          *[s[i] - hi_i for i, hi_i in zip(iu, hi)])  # fmt: skip
+        parts = [lo_i - s[i] for i, lo_i in zip(il, lo)] + [s[i] - hi_i for i, hi_i in zip(iu, hi)]
+        return ca.vertcat(*parts) if parts else ca.SX(0, 1)
     if _kind(s) == "torch":
         import torch
 
