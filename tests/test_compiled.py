@@ -101,7 +101,7 @@ def _compiled(sys, ms, models, lss, order, prob, dtype, cache_root=None):
     ks = KernelSpec(sys, ms.hidden, ms.depth, ms.activation, base_terms(order), dtype)
     step = CompiledStep(st, ks, prob["D"], prob["A"], prob["P"], prob["scale"], wd, wa,
                         cache_root)  # fmt: skip
-    sums = step(prob["idx"], prob["aidx"]).clone()
+    sums = step(prob["idx"], prob["aidx"]).copy()
     return step, sums
 
 
@@ -213,7 +213,7 @@ def test_the_library_is_cached_and_verified(tmp_path) -> None:
     compiled._library.cache_clear()
     step2, s2 = _compiled(sys, ms, models, lss, order, prob, "float32", str(tmp_path))
     assert list((tmp_path / "kernels" / ".corrupt").iterdir())  # the damaged entry, kept aside
-    assert torch.equal(s1, s2)
+    np.testing.assert_array_equal(s1, s2)
 
 
 def test_lane_code_matches_casadi_on_every_operation(tmp_path) -> None:

@@ -36,6 +36,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from pimpcs.learn.losses import row_control, row_dynamics, row_feasibility, row_lyapunov
@@ -624,9 +625,10 @@ class CompiledStep:
         self.params = [*stacked.weights, *stacked.biases]  # Adam updates them in place
         self.grads = [t.grad for t in self.params]  # the buffers the C code writes
         self.sums = torch.zeros(self.M, 6, dtype=torch.float64)
+        self.sums_np = self.sums.numpy()  # the same memory
         self._empty = torch.zeros(self.M, 1, dtype=torch.int64)
 
-    def __call__(self, idx: torch.Tensor, aidx: torch.Tensor | None) -> torch.Tensor:
+    def __call__(self, idx: torch.Tensor, aidx: torch.Tensor | None) -> np.ndarray:
         """``idx`` (M, nb): each member's rows of D; ``aidx`` (M, kb): rows of the auxiliary
         set (or None). Both may be column slices of larger index arrays (strided rows)."""
         if any(t.grad is not g for t, g in zip(self.params, self.grads)):
@@ -645,7 +647,7 @@ class CompiledStep:
         )  # fmt: skip
         if rc != 0:
             raise RuntimeError(f"pimpcs_step returned {rc}")
-        return self.sums
+        return self.sums_np
 
 
 def base_terms(terms: Sequence[str]) -> tuple[int, ...]:
@@ -653,16 +655,18 @@ def base_terms(terms: Sequence[str]) -> tuple[int, ...]:
     return tuple(sorted({_base(t) for t in terms}))
 
 
-def term_columns(sums: torch.Tensor, terms: Sequence[str], nb: int, kb: int) -> torch.Tensor:
+def term_columns(sums: np.ndarray, terms: Sequence[str], nb: int, kb: int) -> np.ndarray:
     """(M, len(terms)) batch means of ``terms`` (names of :data:`~pimpcs.learn.losses.TERMS`)
     from the (M, 6) row sums of :class:`CompiledStep`: L1..L4 over the ``nb`` rows of D, L3~ /
-    L4~ over those and the ``kb`` auxiliary rows."""
-    cols = []
-    for t in terms:
+    L4~ over those and the ``kb`` auxiliary rows. numpy: for a few members, a few microseconds
+    where torch's dispatch of the same dozen operations costs ~0.1 ms a step."""
+    cols = np.empty((len(sums), len(terms)))
+    for k, t in enumerate(terms):
         j = _base(t)
-        cols.append((sums[:, j] + sums[:, 2 + j]) / (nb + kb) if t.endswith("~") else
-                    sums[:, j] / nb)  # fmt: skip
-    return torch.stack(cols, -1)
+        cols[:, k] = (
+            (sums[:, j] + sums[:, 2 + j]) / (nb + kb) if t.endswith("~") else sums[:, j] / nb
+        )
+    return cols
 
 
 __all__ = ["CompiledStep", "KernelSpec", "base_terms", "kernel_source", "term_columns"]

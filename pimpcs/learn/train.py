@@ -343,6 +343,7 @@ def train_ensemble(
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
     step = _compiled(ts, stacked, p, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache)
+    np_dt, W_np = W.numpy().dtype.type, W.numpy()
     opt = torch.optim.Adam(list(stacked.parameters()), lr=ts.lr, fused=True)
     sched: Any = _cosine(opt, ts)
     results = [TrainResult(model=m) for m in models]
@@ -367,7 +368,9 @@ def train_ensemble(
                     aidx = aux_perms[:, b * k : (b + 1) * k]
                 if step is not None:  # writes the gradients; the terms from its row sums
                     nb, kb = idx.shape[1], aidx.shape[1] if aidx is not None else 0
-                    tv = term_columns(step(idx, aidx), order, nb, kb).to(dt)
+                    tvn = term_columns(step(idx, aidx), order, nb, kb).astype(np_dt)
+                    loss_n = (W_np * tvn).sum(-1)  # in the training dtype, as torch's (overflow)
+                    vals, lv = tvn.T.tolist(), loss_n.tolist()
                 else:
                     batch = rows(D, idx)
                     s_aux = rows(sa_flat, aidx) if aidx is not None else None
@@ -376,8 +379,8 @@ def train_ensemble(
                         batch[..., nx + nu :], s_aux, Pt, l2_scale,
                     )  # fmt: skip
                     tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
-                loss = (W * tv).sum(-1)  # in the training dtype (float32 overflows as torch's)
-                vals, lv = tv.T.tolist(), loss.tolist()
+                    loss = (W * tv).sum(-1)
+                    vals, lv = tv.T.tolist(), loss.tolist()
                 member = [
                     {k: vals[j][i] for j, k in enumerate(order) if k in lss[i].terms}
                     for i in range(M)
