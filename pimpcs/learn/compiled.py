@@ -116,7 +116,7 @@ _BINARY = {"OP_ADD": "({a} + {b})", "OP_SUB": "({a} - {b})", "OP_MUL": "({a} * {
            "OP_DIV": "({a} / {b})"}  # fmt: skip
 _UNARY = {"OP_ASSIGN": "{a}", "OP_NEG": "(-{a})", "OP_SQ": "({a} * {a})",
           "OP_TWICE": "({a} + {a})", "OP_INV": "(1 / {a})"}  # fmt: skip
-# lane functions: name -> (C expression of lanes x[l] (and y[l]), whether glibc vectorizes it)
+# lane functions: operation -> C expression of a lane's x (and y), see LANE_MAP / LANE_MAP2
 _LANE1 = {"OP_SIN": "SIN(x)", "OP_COS": "COS(x)", "OP_TAN": "TAN(x)", "OP_EXP": "EXP(x)",
           "OP_LOG": "LOG(x)", "OP_SQRT": "SQRT(x)", "OP_FABS": "FABS(x)", "OP_TANH": "TANH(x)",
           "OP_SINH": "SINH(x)", "OP_COSH": "COSH(x)", "OP_ASIN": "ASIN(x)", "OP_ACOS": "ACOS(x)",
@@ -626,6 +626,13 @@ class CompiledStep:
         self.grads = [t.grad for t in self.params]  # the buffers the C code writes
         self.sums = torch.zeros(self.M, 6, dtype=torch.float64)
         self.sums_np = self.sums.numpy()  # the same memory
+        # the arguments that stay the same every step, converted once
+        self._M, self._D, self._A = ctypes.c_int(self.M), _ptr(self.D), _ptr(self.A)
+        self._fixed = (
+            self.W, self.B, self.GW, self.GB,
+            _ptr(self.s_mean), _ptr(self.s_std), _ptr(self.u_mean), _ptr(self.u_scale),
+            _ptr(self.P), _ptr(self.scale), _ptr(self.wd), _ptr(self.wa), _ptr(self.sums),
+        )  # fmt: skip
         self._empty = torch.zeros(self.M, 1, dtype=torch.int64)
 
     def __call__(self, idx: torch.Tensor, aidx: torch.Tensor | None) -> np.ndarray:
@@ -638,12 +645,10 @@ class CompiledStep:
         a = a if a.stride(1) == 1 else a.contiguous()
         kb = aidx.shape[1] if aidx is not None else 0
         rc = self.fn(
-            ctypes.c_int(self.M), ctypes.c_int(idx.shape[1]), ctypes.c_int(kb),
-            _ptr(self.D), _ptr(idx), ctypes.c_longlong(idx.stride(0)),
-            _ptr(self.A), _ptr(a), ctypes.c_longlong(a.stride(0)),
-            self.W, self.B, self.GW, self.GB,
-            _ptr(self.s_mean), _ptr(self.s_std), _ptr(self.u_mean), _ptr(self.u_scale),
-            _ptr(self.P), _ptr(self.scale), _ptr(self.wd), _ptr(self.wa), _ptr(self.sums),
+            self._M, ctypes.c_int(idx.shape[1]), ctypes.c_int(kb),
+            self._D, _ptr(idx), ctypes.c_longlong(idx.stride(0)),
+            self._A, _ptr(a), ctypes.c_longlong(a.stride(0)),
+            *self._fixed,
         )  # fmt: skip
         if rc != 0:
             raise RuntimeError(f"pimpcs_step returned {rc}")

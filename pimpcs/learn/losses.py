@@ -22,12 +22,13 @@ from dataclasses import dataclass
 
 import torch
 
-from pimpcs.systems.base import System, constraint_values, euler_step, quadratic_form
-
-try:  # a CasADi symbol is one row: its own sum of squares and hinge
-    from casadi import SX as _SX
-except ImportError:  # pragma: no cover - casadi is a dependency
-    _SX = ()
+from pimpcs.systems.base import (
+    System,
+    array_kind,
+    constraint_values,
+    euler_step,
+    quadratic_form,
+)
 
 TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
 
@@ -72,7 +73,7 @@ class LossSet:
 
 
 def _sumsq(x):  # noqa: ANN001, ANN202
-    if isinstance(x, _SX):
+    if array_kind(x) == "casadi":  # a CasADi column is one row
         import casadi as ca
 
         return ca.sumsqr(x)
@@ -80,7 +81,7 @@ def _sumsq(x):  # noqa: ANN001, ANN202
 
 
 def _hinge(x):  # noqa: ANN001, ANN202
-    if isinstance(x, _SX):
+    if array_kind(x) == "casadi":
         import casadi as ca
 
         return ca.fmax(x, 0)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from pimpcs.expert.data import Dataset
-from pimpcs.learn.compiled import term_columns
+from pimpcs.learn.compiled import CompiledStep, KernelSpec, base_terms, term_columns
 from pimpcs.learn.losses import TERMS, LossSet, loss_terms, term_values, total_loss
 from pimpcs.learn.model import MLP, ModelSettings, StackedMLP
 from pimpcs.systems.base import System
@@ -92,6 +92,12 @@ def _cosine(opt: torch.optim.Optimizer, ts: TrainSettings) -> Any:
     )
 
 
+def _weights(lss: Sequence[LossSet], terms: Sequence[str], dt: torch.dtype) -> torch.Tensor:
+    """(members, terms): each member's weight of each term, 0 where its loss set has none."""
+    return torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in terms] for q in lss],
+                        dtype=dt)  # fmt: skip
+
+
 _FALLBACK: dict[Any, str] = {}  # kernel spec -> why it could not be built (logged once)
 
 
@@ -111,13 +117,8 @@ def _compiled(
     """The compiled step for this training (``ts.kernel == "compiled"``), else None."""
     if ts.kernel != "compiled":
         return None
-    from pimpcs.learn.compiled import CompiledStep, KernelSpec, base_terms
-
-    dt = D.dtype
-    wd = torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in ("L1", "L2", "L3", "L4")]
-                       for q in lss], dtype=dt)  # fmt: skip
-    wa = torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in ("L3~", "L4~")]
-                       for q in lss], dtype=dt)  # fmt: skip
+    wd = _weights(lss, ("L1", "L2", "L3", "L4"), D.dtype)  # the means over D
+    wa = _weights(lss, ("L3~", "L4~"), D.dtype)  # the means over D and the auxiliary rows
     ks = KernelSpec(p, ms.hidden, ms.depth, ms.activation, base_terms(order), ts.dtype)
     if ks in _FALLBACK:
         return None
@@ -327,7 +328,7 @@ def train_ensemble(
     Pt = T(P) if P is not None else None
     l2_scale = _l2_scale(data, ts, dt)
     # per member and term: its weight, 0 where its loss set has no such term
-    W = torch.tensor([[q.weight(t) if t in q.terms else 0.0 for t in order] for q in lss], dtype=dt)
+    W = _weights(lss, order, dt)
     use_aux = any(uses)
     sa_flat = None
     if use_aux:  # (M * n_aux, nx); zeros for members without auxiliary terms (weighted 0)

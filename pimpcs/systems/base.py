@@ -58,14 +58,15 @@ def quadratic_form(s: Any, P: Any) -> Any:
     Written as ``((s @ P) * s).sum(-1)``: in torch the backward of the equivalent ``einsum``
     costs ~3x as much on a stacked ensemble's (M, B, nx) batches (2.7 vs 0.95 ms, 25 members).
     """
-    if _kind(s) == "casadi":
+    if array_kind(s) == "casadi":
         import casadi as ca
 
         return ca.bilin(P, s, s)
     return ((s @ P) * s).sum(-1)
 
 
-def _kind(x: Any) -> str:
+def array_kind(x: Any) -> str:
+    """``"torch"``, ``"casadi"`` or ``"np"``: which backend an expression belongs to."""
     mod = type(x).__module__
     return "torch" if mod.startswith("torch") else "casadi" if mod.startswith("casadi") else "np"
 
@@ -282,7 +283,7 @@ def _torch_consts(sys: System, dtype: Any) -> tuple[Any, ...]:
 
 def total_input(s: Any, u_c: Any, sys: System) -> Any:
     """``u = u_e + K s + u_c`` (unsaturated), for any backend."""
-    k = _kind(s)
+    k = array_kind(s)
     if k == "casadi":
         import casadi as ca
 
@@ -303,7 +304,7 @@ def saturate(u: Any, sys: System) -> Any:
     unclamped (an exact clamp has zero gradient once an input saturates, so a network driving
     an input past its limit would get no signal from L2/L3/L4 pulling it back).
     """
-    k = _kind(u)
+    k = array_kind(u)
     if k == "torch":
         _, _, lo, hi = _torch_consts(sys, u.dtype)
         return u + (u.clamp(lo, hi) - u).detach()
@@ -355,25 +356,19 @@ def constraint_values(s: Any, sys: System) -> Any:
     """``g(s)`` (..., n_constraints) with ``g <= 0`` feasible: ``lower - s_i`` for each finite
     lower bound, ``s_i - upper`` for each finite upper bound (numpy, torch; a CasADi column)."""
     il, lo, iu, hi = _bounds(sys)
-    if _kind(s) == "casadi":
+    kind = array_kind(s)
+    if kind == "np":
+        s = np.asarray(s)
+    _, _, c, stack = backend(s)
+    parts = [lo_i - c(s, i) for i, lo_i in zip(il, lo)]
+    parts += [c(s, i) - hi_i for i, hi_i in zip(iu, hi)]
+    if parts:
+        return stack(parts)
+    if kind == "casadi":
         import casadi as ca
 
-        parts = [lo_i - s[i] for i, lo_i in zip(il, lo)] + [s[i] - hi_i for i, hi_i in zip(iu, hi)]
-        return ca.vertcat(*parts) if parts else ca.SX(0, 1)
-    if _kind(s) == "torch":
-        import torch
-
-        parts = [lo_i - s[..., i] for i, lo_i in zip(il, lo)]
-        parts += [s[..., i] - hi_i for i, hi_i in zip(iu, hi)]
-        if not parts:
-            return s[..., :0]
-        return torch.stack(parts, -1)
-    s = np.asarray(s)
-    parts = [lo_i - s[..., i] for i, lo_i in zip(il, lo)]
-    parts += [s[..., i] - hi_i for i, hi_i in zip(iu, hi)]
-    if not parts:
-        return np.zeros((*s.shape[:-1], 0))
-    return np.stack(parts, -1)
+        return ca.SX(0, 1)
+    return s[..., :0] if kind == "torch" else np.zeros((*s.shape[:-1], 0))
 
 
 def violation(s: np.ndarray, sys: System) -> np.ndarray:
