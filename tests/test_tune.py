@@ -12,6 +12,7 @@ from contextlib import closing
 import optuna
 import pytest
 
+from pimpcs.experiments.tune import interrupted_trials
 from tests.cli import TINY, TINY_SPACE, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
@@ -80,7 +81,10 @@ def test_resume_loses_and_duplicates_nothing(resumed):
         assert after[n].state == S.COMPLETE and after[n].values == t.values
     failed = [t for t in after if t.state == S.FAIL]
     assert {t.number for t in failed} == {t.number for t in interrupted}
-    assert all(t.user_attrs.get("interrupted") for t in failed)
+    # each is known as interrupted, not as a told failure: by its retry, or by the in-flight
+    # marker (a kill between clearing the marker and the tell leaves only the retry; the
+    # refilling sweeper tells one trial while another runs, so the kill can land there)
+    assert interrupted_trials(after) == {t.number for t in failed}
     retried = {t.user_attrs["retry_of"]: t for t in complete if "retry_of" in t.user_attrs}
     for t in interrupted:  # the interrupted parameters were evaluated after all
         if not t.params:
