@@ -39,8 +39,11 @@ def run_cli(
     check: bool = False,
     timeout: int = 600,
     extra_env: dict[str, str] | None = None,
+    unset: tuple[str, ...] = (),
 ) -> subprocess.CompletedProcess:
     env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore", **(extra_env or {}))
+    for k in unset:
+        env.pop(k, None)
     return subprocess.run(
         [sys.executable, "-m", module, *args],
         cwd=cwd,

@@ -42,4 +42,14 @@ def ray_head():
     from tests.servers import ray_cluster
 
     with ray_cluster(num_cpus=2) as cluster:
-        yield cluster
+        # drivers (the commands the tests start) inherit the cluster's token path
+        saved = {k: os.environ.get(k) for k in cluster.env}
+        os.environ.update(cluster.env)
+        try:
+            yield cluster
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v

@@ -3,8 +3,9 @@
 PostgreSQL from its own binaries (``initdb`` / ``pg_ctl`` in a temporary directory, trust
 authentication on loopback; as root the server runs as the ``postgres`` user, since PostgreSQL
 refuses root), an ``mlflow server`` on PostgreSQL with served artifacts, and a Ray head node
-(``ray start --head``, 2 CPUs, stopped by killing the processes of its temp dir). Missing
-binaries fail the test (CI installs them: they are not optional here).
+(``ray start --head``, 2 CPUs, token authentication with a token of its own, stopped by
+killing the processes of its temp dir). Missing binaries fail the test (CI installs them: they
+are not optional here).
 """
 
 from __future__ import annotations
@@ -127,14 +128,30 @@ def mlflow_server(backend: str, workdir: Path) -> Iterator[MlflowServer]:
 class RayCluster:
     address: str
     temp_dir: Path
+    token_path: Path  # this cluster's authentication token (RAY_AUTH_TOKEN_PATH)
+
+    @property
+    def env(self) -> dict[str, str]:
+        """What a driver of this cluster needs in its environment."""
+        return {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(self.token_path)}
 
 
 @contextlib.contextmanager
 def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
-    """A Ray head node on 127.0.0.1 with ``num_cpus`` CPUs (``ray stop`` at the end)."""
+    """A Ray head node on 127.0.0.1 with ``num_cpus`` CPUs and token authentication on, as a
+    production cluster has it: a new token in the cluster's temp dir, given to the head (and so
+    to its raylet and workers) through ``RAY_AUTH_TOKEN_PATH``; drivers take ``cluster.env``.
+    Nothing is read from or written to ``~/.ray``, so a token left by earlier work cannot make
+    the tests pass. Stopped by killing the processes of its temp dir at the end."""
+    import secrets
+
     port = free_port()
     tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # short: Ray's socket paths
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PIMPCS_PROGRESS="0")
+    token = tmp / "auth_token"
+    token.write_text(secrets.token_hex(32))  # what `ray get-auth-token --generate` writes
+    token.chmod(0o600)
+    cluster = RayCluster(f"127.0.0.1:{port}", tmp, token)
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PIMPCS_PROGRESS="0", **cluster.env)
     ray = [str(BIN / "ray")]
     cmd = [
         *ray, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
@@ -147,7 +164,7 @@ def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
             pytest.fail(
                 f"ray start failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
             )
-        yield RayCluster(f"127.0.0.1:{port}", tmp)
+        yield cluster
     finally:
         _stop_processes_naming(str(tmp))
         shutil.rmtree(tmp, ignore_errors=True)

@@ -1,11 +1,16 @@
 """The tuning sweeper's scheduling: refilling a free slot at once, the same parameters as in
-batches. The jobs are timed stand-ins (a launcher whose jobs sleep and return a known
-objective); the study, its heartbeats and the MLflow store are real (SQLite in a temp dir)."""
+batches. The jobs are stand-ins (a launcher whose jobs return a known objective); the study,
+its heartbeats and the MLflow store are real (SQLite in a temp dir).
+
+Scheduling is asserted from the order of events, never from wall-clock margins: every job
+start and end takes the next number of one counter, and the slow trial's job *blocks* until
+trials 1-4 have ended (an event the other jobs set), so "a free slot starts the next trial at
+once" holds or fails by order, however loaded the machine is."""
 
 from __future__ import annotations
 
+import itertools
 import threading
-import time
 from pathlib import Path
 
 import optuna
@@ -16,16 +21,26 @@ from pimpcs.experiments.tracking import ensure_experiment
 from pimpcs.experiments.tune import OptunaSweeper
 
 N_TRIALS = 10  # NSGA-II generations of 8: trials 8 and 9 are the second generation
-SLOW = {0: 1.5, 5: 1.0}  # seconds a trial's job takes (others 0.15 s)
+BESIDE = (1, 2, 3, 4)  # refilling, these run and end while trial 0 is still running
+WAIT_S = 120.0  # how long trial 0 waits for them (reached only if refilling is broken)
 
 
-class TimedLauncher:
-    """A trial's job sleeps ``SLOW.get(trial, 0.15)`` s and returns ``x`` and ``1 - x`` as its
-    seed-0 objectives; records when each trial's job ran."""
+class OrderedLauncher:
+    """A trial's job returns ``x`` and ``1 - x`` as its seed-0 objectives and records the
+    order numbers of its start and end. With ``block``, trial 0's job waits until the trials
+    ``BESIDE`` have ended (or ``WAIT_S`` passed: then ``released`` stays False)."""
 
-    def __init__(self) -> None:
-        self.spans: dict[int, tuple[float, float]] = {}
+    def __init__(self, block: bool) -> None:
+        self.block = block
+        self.spans: dict[int, tuple[int, int]] = {}
         self.lock = threading.Lock()
+        self.order = itertools.count()
+        self.beside_done = threading.Event()
+        self.released: bool | None = None
+
+    def _tick(self) -> int:
+        with self.lock:
+            return next(self.order)
 
     def launch(self, jobs, initial_job_idx):  # noqa: ANN001, ANN201
         out = []
@@ -33,10 +48,14 @@ class TimedLauncher:
             kv = dict(o.split("=", 1) for o in overrides)
             n = int(kv["+tracking.tags.optuna_trial"])
             x = float(kv["x"])
-            t0 = time.monotonic()
-            time.sleep(SLOW.get(n, 0.15))
+            start = self._tick()
+            if n == 0 and self.block:
+                self.released = self.beside_done.wait(WAIT_S)
+            end = self._tick()
             with self.lock:
-                self.spans[n] = (t0, time.monotonic())
+                self.spans[n] = (start, end)
+                if all(b in self.spans for b in BESIDE):
+                    self.beside_done.set()
             out.append(
                 JobReturn(
                     status=JobStatus.COMPLETED, _return_value={"seed0/a": x, "seed0/b": 1 - x}
@@ -45,7 +64,7 @@ class TimedLauncher:
         return out
 
 
-def _sweep(tmp: Path, refill: bool) -> tuple[list[optuna.trial.FrozenTrial], TimedLauncher]:
+def _sweep(tmp: Path, refill: bool) -> tuple[list[optuna.trial.FrozenTrial], OrderedLauncher]:
     import mlflow
 
     sw = OptunaSweeper(
@@ -62,7 +81,7 @@ def _sweep(tmp: Path, refill: bool) -> tuple[list[optuna.trial.FrozenTrial], Tim
         ensemble=True,
         refill=refill,
     )
-    sw.launcher = TimedLauncher()
+    sw.launcher = OrderedLauncher(block=refill)  # in batches, blocking would deadlock
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
     exp_id = ensure_experiment(uri, "tune")
     client = mlflow.MlflowClient(uri)
@@ -93,17 +112,18 @@ def test_refill_asks_the_parameters_of_batches(both) -> None:
 
 
 def test_a_free_slot_starts_the_next_trial_at_once(both) -> None:
-    """In batches, trial 2 waits for the slow trial 0; refilling, trials 1-4 run beside it;
-    trial 8 (the second generation) starts only once trials 0-7 have ended."""
-    spans_b = both[False][1].spans
-    spans_r = both[True][1].spans
-    assert spans_b[2][0] >= spans_b[0][1]  # the batch (0, 1) ends with its slower trial
-    slow_end = spans_r[0][1]
-    assert all(spans_r[n][1] < slow_end for n in (1, 2, 3, 4))
-    assert spans_r[8][0] >= max(spans_r[n][1] for n in range(8))
-    wall = {k: max(e for _, e in v[1].spans.values()) - min(s for s, _ in v[1].spans.values())
-            for k, v in both.items()}  # fmt: skip
-    assert wall[True] < wall[False]
+    """In batches, trial 2 starts only after trial 0 (its batch's other job) has ended;
+    refilling, trials 1-4 start and end while trial 0 is still running (trial 0 was released
+    by their ends, not by the time-out); trial 8 (the second generation) starts only once
+    trials 0-7 have ended."""
+    batch, refill = both[False][1], both[True][1]
+    assert batch.spans[2][0] > batch.spans[0][1]  # the batch (0, 1) ends with both its trials
+    assert refill.released is True, "trial 0 ran alone: trials 1-4 never ended beside it"
+    start0, end0 = refill.spans[0]
+    assert all(start0 < refill.spans[n][0] < refill.spans[n][1] < end0 for n in BESIDE)
+    for spans in (batch.spans, refill.spans):
+        assert spans[8][0] > max(spans[n][1] for n in range(8))
+        assert spans[9][0] > max(spans[n][1] for n in range(8))
 
 
 def test_refill_leaves_mlflow_as_optuna_says(both) -> None:

@@ -212,6 +212,58 @@ def test_rollouts_on_ray_equal_loky(tmp_path, ray_head):
         np.testing.assert_array_equal(out["loky"][k], out["ray"][k], err_msg=k)
 
 
+def test_a_driver_without_the_clusters_token_is_told_what_is_missing(tmp_path, ray_head):
+    """The test cluster requires its token (a fresh machine's Ray default). A run with
+    ``backend=ray`` and no token (no ``RAY_AUTH_TOKEN_PATH``, an empty home: no
+    ``~/.ray/auth_token``), and one with a wrong token, both exit non-zero before anything is
+    written, naming the setting, Ray's variables and the command that prints the token; a
+    sweep on the Ray launcher with a wrong token names ``hydra.launcher.address`` and leaves
+    no run RUNNING. The same commands with the token are the other tests of this file."""
+    home = tmp_path / "home"
+    home.mkdir()
+    wrong = tmp_path / "wrong_token"
+    wrong.write_text("0" * 64)
+    cases = {
+        "none": ({"HOME": str(home)}, ("RAY_AUTH_TOKEN_PATH",)),
+        "wrong": ({"HOME": str(home), "RAY_AUTH_TOKEN_PATH": str(wrong)}, ()),
+    }
+    for name, (env, unset) in cases.items():
+        d = tmp_path / name
+        d.mkdir()
+        r = run_cli(
+            [*TINY, "backend=ray", f"ray_address={ray_head.address}", "cache_dir=cache"],
+            d,
+            extra_env=env,
+            unset=unset,
+            timeout=300,
+        )
+        assert r.returncode != 0, name
+        err = r.stderr
+        assert f"ray_address='{ray_head.address}'" in err, err[-3000:]
+        for needle in ("RAY_AUTH_TOKEN_PATH", "~/.ray/auth_token", "ray get-auth-token"):
+            assert needle in err, (name, needle, err[-3000:])
+        assert ("RAY_AUTH_TOKEN_PATH=" + str(wrong) in err) == (name == "wrong")
+        assert not (d / "cache").exists() and not (d / "mlflow.db").exists(), name
+    assert not (home / ".ray").exists()  # nothing made a token behind the user's back
+
+    d = tmp_path / "launcher"
+    d.mkdir()
+    r = run_cli(
+        ["+experiment=ablation", "-m", "controller=no1", "seed=0", *TINY,
+         "hydra/launcher=pimpcs_ray", f"hydra.launcher.address={ray_head.address}"],
+        d,
+        extra_env={"HOME": str(home), "RAY_AUTH_TOKEN_PATH": str(wrong)},
+        timeout=600,
+    )  # fmt: skip
+    assert r.returncode != 0
+    assert f"hydra.launcher.address='{ray_head.address}'" in r.stderr, r.stderr[-3000:]
+    assert "RAY_AUTH_TOKEN_PATH" in r.stderr
+    from tests.cli import mlflow_runs
+
+    _, runs = mlflow_runs(d / "mlflow.db", "ablation")
+    assert runs and all(x.info.status != "RUNNING" for x in runs)
+
+
 def test_optuna_dashboard_reads_the_study(shared_study):
     """``optuna-dashboard <storage URL>`` lists the shared study and its trials."""
     import json

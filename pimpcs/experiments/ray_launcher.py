@@ -118,11 +118,11 @@ class RayLauncher(Launcher):
         with self._lock:
             if ray.is_initialized():
                 return
-            kw = {"log_to_driver": True, **self.init}
-            if self.address is not None:
-                kw["address"] = self.address
+            from pimpcs.util.parallel import connect_ray
+
             log.info("connecting to Ray at %s", self.address or "a new local cluster")
-            ray.init(**kw)
+            init = {"log_to_driver": True, **self.init}
+            connect_ray(self.address, setting="hydra.launcher.address", **init)
 
     def cancel(self) -> None:
         """Stop the tasks of every launch() in flight (a sweeper stopping in another thread)."""

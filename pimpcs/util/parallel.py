@@ -14,6 +14,7 @@ import contextlib
 import logging
 import os
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 from joblib import Parallel
@@ -50,13 +51,50 @@ def ray_backend(address: str | None = "auto") -> Iterator[None]:
 
     if not ray.is_initialized():
         log.info("rollouts on Ray at %s", address or "a new local cluster")
-        ray.init(address=address, log_to_driver=False)
+        connect_ray(address, setting="ray_address", log_to_driver=False)
     register_ray()
     _active.append("ray")
     try:
         yield
     finally:
         _active.pop()
+
+
+class RayAuthError(RuntimeError):
+    """A Ray cluster refused this process for want of its authentication token."""
+
+
+TOKEN_HELP = (
+    "Ray clusters from 2.61 on use token authentication: every node and every driver needs "
+    "the cluster's token. Copy it from the head node (`ray get-auth-token`) to "
+    "~/.ray/auth_token on this machine, or point RAY_AUTH_TOKEN_PATH at a file holding it "
+    "(or set RAY_AUTH_TOKEN to the token itself); README, 'Many machines'."
+)
+
+
+def connect_ray(address: str | None, setting: str, **init: Any) -> None:
+    """``ray.init(address=address, **init)``; a refused token becomes :class:`RayAuthError`
+    naming ``setting`` (the config key that holds ``address``) and Ray's token variables."""
+    import ray
+    from ray.exceptions import AuthenticationError
+
+    kw = dict(init)
+    if address is not None:
+        kw["address"] = address
+    try:
+        ray.init(**kw)
+    except AuthenticationError as e:
+        path = os.environ.get("RAY_AUTH_TOKEN_PATH")
+        where = (
+            f"RAY_AUTH_TOKEN_PATH={path}" if path else
+            "RAY_AUTH_TOKEN" if os.environ.get("RAY_AUTH_TOKEN") else
+            "no RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN set, ~/.ray/auth_token "
+            + ("present" if Path.home().joinpath(".ray", "auth_token").is_file() else "absent")
+        )  # fmt: skip
+        raise RayAuthError(
+            f"the Ray cluster at {setting}={address!r} refused this process ({where}): "
+            f"{e}. {TOKEN_HELP}"
+        ) from None
 
 
 def backend(name: str, address: str | None = "auto") -> contextlib.AbstractContextManager:
