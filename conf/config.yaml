@@ -18,6 +18,9 @@ defaults:
   # and data grid (overrides of the groups above)
   - dynamics: planar_quadrotor
   - _self_
+  # the forms of L2-L4 (conf/loss_forms): acting (default) | paper; after _self_ because each
+  # sets lyapunov.decrease, the margin of both the fit of P and L3
+  - loss_forms: acting
 
 seed: 0
 n_jobs: 2                 # parallel expert rollouts (loky processes, or Ray tasks at once)
@@ -52,5 +55,5 @@ lyapunov:
   _target_: pimpcs.learn.lyapunov.LyapunovSettings
   trace: null         # normalisation trace(P) (null: n, the number of states): rules out P -> 0
   eps: 1.0e-3         # P >= eps I
-  decrease: 0.0       # require V(s+) <= (1 - decrease) V(s); 0 = the paper's criterion
+  decrease: 0.0       # require V(s+) <= (1 - decrease) V(s); set by loss_forms (acting: 0.05, paper: 0)
   solver: CLARABEL

@@ -229,14 +229,17 @@ def test_report_from_tracking_server(sweep):
         stderr=subprocess.DEVNULL,
     )
     try:
-        for _ in range(120):
+        deadline = time.monotonic() + 300  # awaited: /health answers (start-up is slow on load)
+        while True:
             try:
-                urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=1)
-                break
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=10):
+                    break
             except OSError:
+                if srv.poll() is not None:
+                    pytest.fail(f"mlflow server exited {srv.returncode} before answering")
+                if time.monotonic() > deadline:
+                    pytest.fail("mlflow server did not answer /health in 300 s")
                 time.sleep(0.5)
-        else:
-            pytest.fail("mlflow server did not start")
         a, b = d / "rep_sqlite", d / "rep_http"
         for uri, out in ((f"sqlite:///{d / 'mlflow.db'}", a), (f"http://127.0.0.1:{port}", b)):
             p = run_cli(

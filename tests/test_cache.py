@@ -242,17 +242,30 @@ def test_rollouts_with_inconsistent_arrays_do_not_load(tmp_path):
 # ---- two processes ---------------------------------------------------------------------------
 
 
-def _slow_counted_produce(counter: str) -> np.ndarray:
+def _lock_waiters(lock: Path) -> list[str]:
+    """The blocked requests (``->``) on ``lock`` in /proc/locks: processes waiting for it."""
+    ino = f":{lock.stat().st_ino} "
+    return [ln for ln in Path("/proc/locks").read_text().splitlines() if "->" in ln and ino in ln]
+
+
+def _slow_counted_produce(root: str, counter: str) -> np.ndarray:
     with open(counter, "a") as f:
         f.write("1\n")
-    time.sleep(1.0)  # long enough for the other process to be waiting on the lock
+    # produce only once the other process waits on the entry's lock (we hold it here), so the
+    # test sees one repairer and one waiter, whatever the machine's load
+    (lock,) = (Path(root) / "x").glob("*.lock")
+    deadline = time.monotonic() + 300
+    while not _lock_waiters(lock):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no process waited on {lock} in 300 s")
+        time.sleep(0.05)
     return np.arange(1000.0) * 7
 
 
 def _request(root: str, counter: str, out: str, barrier) -> None:
     barrier.wait()
     v, _, _ = ArtifactCache(root).get_or_create(
-        "x", SETTINGS, lambda: _slow_counted_produce(counter), save_array, load_array
+        "x", SETTINGS, lambda: _slow_counted_produce(root, counter), save_array, load_array
     )
     np.save(out, v)
 
@@ -270,7 +283,7 @@ def test_two_processes_repair_a_corrupt_entry_once(tmp_path):
     for p in procs:
         p.start()
     for p in procs:
-        p.join(120)
+        p.join(600)
     assert [p.exitcode for p in procs] == [0, 0]
     assert counter.read_text().count("1") == 1
     for o in outs:

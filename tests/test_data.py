@@ -1,5 +1,4 @@
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -21,13 +20,18 @@ def _s0():
     return InitialStateSet(kind="random", n=2, seed=3).for_system(QuadrotorParams()).states()
 
 
-def test_cache_returns_identical_arrays(params, tmp_path):
+def test_cache_returns_identical_arrays(params, tmp_path, monkeypatch):
     cache = ArtifactCache(tmp_path)
     r1, d1, hit1 = expert_rollouts(cache, params, MPCSettings(), SIM, _s0(), n_jobs=1)
-    t0 = time.perf_counter()
-    r2, d2, hit2 = expert_rollouts(cache, params, MPCSettings(), SIM, _s0(), n_jobs=1)
+    # a hit loads and solves nothing: shown by an expert that fails if called, not by a clock
+    with monkeypatch.context() as m:
+
+        def no_solve(*a, **k):  # noqa: ANN002, ANN003, ANN202
+            raise AssertionError("a cache hit ran the expert")
+
+        m.setattr("pimpcs.expert.data.generate_rollouts", no_solve)
+        r2, d2, hit2 = expert_rollouts(cache, params, MPCSettings(), SIM, _s0(), n_jobs=1)
     assert (hit1, hit2) == (False, True) and d1 == d2
-    assert time.perf_counter() - t0 < 5
     for name in ("states", "u_c", "solve_ok", "iterations"):
         np.testing.assert_array_equal(getattr(r1, name), getattr(r2, name))
     # a different setting is a different entry
@@ -117,18 +121,26 @@ def test_closed_loop_re_simulates_from_system_json_alone(params, tmp_path):
 
 
 def test_killed_producer_leaves_no_entry(tmp_path):
+    started = tmp_path / "producing"  # written by produce(): the kill lands inside it
     code = (
-        "import time\n"
+        "import pathlib, time\n"
         "from pimpcs.util.cache import ArtifactCache\n"
         "def produce():\n"
-        "    time.sleep(30)\n"
-        "ArtifactCache(%r).get_or_create('x', {'a': 1}, produce, None, None)\n" % str(tmp_path)
-    )
+        "    pathlib.Path(%r).touch()\n"
+        "    time.sleep(300)\n"
+        "ArtifactCache(%r).get_or_create('x', {'a': 1}, produce, None, None)\n"
+    ) % (str(started), str(tmp_path / "cache"))
     p = subprocess.Popen([sys.executable, "-c", code])
-    time.sleep(2)
-    os.kill(p.pid, signal.SIGKILL)
-    p.wait()
-    cache = ArtifactCache(tmp_path)
+    try:
+        deadline = time.monotonic() + 300
+        while not started.exists() and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert started.exists(), f"the producer never started (exit code {p.poll()})"
+    finally:
+        p.kill()  # SIGKILL
+        p.wait()
+    assert p.returncode == -signal.SIGKILL  # killed inside produce(), not finished
+    cache = ArtifactCache(tmp_path / "cache")
     val, _, hit = cache.get_or_create(
         "x",
         {"a": 1},

@@ -280,18 +280,20 @@ def test_optuna_dashboard_reads_the_study(shared_study):
         stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:
-        studies = None
-        for _ in range(120):
+        studies, deadline = None, time.monotonic() + 300  # awaited: the API answers
+        while studies is None:
             try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=2) as r:
+                with urllib.request.urlopen(
+                    f"http://127.0.0.1:{port}/api/studies", timeout=30
+                ) as r:
                     studies = json.load(r)["study_summaries"]
-                break
             except OSError:
+                assert p.poll() is None, f"optuna-dashboard exited {p.returncode}"
+                assert time.monotonic() < deadline, "optuna-dashboard did not answer in 300 s"
                 time.sleep(0.5)
-        assert studies is not None, "optuna-dashboard did not answer"
         (s,) = [x for x in studies if x["study_name"] == "shared"]
         with urllib.request.urlopen(
-            f"http://127.0.0.1:{port}/api/studies/{s['study_id']}?after=0", timeout=10
+            f"http://127.0.0.1:{port}/api/studies/{s['study_id']}?after=0", timeout=60
         ) as r:
             trials = json.load(r)["trials"]
         assert len(trials) == len(after)

@@ -48,7 +48,7 @@ class Cli:
         )
         self.lines: list[str] = []
 
-    def wait_for(self, pattern: str, timeout: float = 120, after: int = 0) -> int:
+    def wait_for(self, pattern: str, timeout: float = 300, after: int = 0) -> int:
         """Read until a line (index >= ``after``) matches; returns its index."""
         rx = re.compile(pattern)
         for i, line in enumerate(self.lines[after:], after):
@@ -65,7 +65,7 @@ class Cli:
                 return len(self.lines) - 1
         raise AssertionError(f"no line matching {pattern!r}:\n{self.log()[-3000:]}")
 
-    def finish(self, timeout: float = 120) -> int:
+    def finish(self, timeout: float = 300) -> int:
         out, _ = self.p.communicate(timeout=timeout)
         self.lines += out.splitlines(keepends=True)
         return self.p.returncode
@@ -113,6 +113,37 @@ def _workers(pid: int) -> dict[int, str]:
     return out
 
 
+def _cpu_s(pid: int, tid: int | None = None) -> float:
+    """CPU seconds (user + system) of process ``pid``, or of its thread ``tid``; 0 if gone.
+
+    The waits below count the child's CPU time, not the clock, to stand for "it got this far
+    in its work": on a loaded machine the clock runs on while the child waits for a core."""
+    path = f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat"
+    try:
+        stat = Path(path).read_text()
+    except OSError:
+        return 0.0
+    f = stat[stat.rindex(")") + 2 :].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _threads_cpu_s(pid: int) -> dict[int, float]:
+    """CPU seconds of each thread of ``pid`` but its main thread."""
+    try:
+        tids = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
+    except OSError:
+        return {}
+    return {t: _cpu_s(pid, t) for t in tids if t != pid}
+
+
+def _solver_built(pid: int) -> bool:
+    """``pid`` has built a CasADi NLP solver: its plugin (libcasadi_nlpsol_*) is mapped."""
+    try:
+        return "libcasadi_nlpsol_" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
 def _eventually(cond: Callable[[], bool], timeout: float) -> bool:
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
@@ -122,10 +153,28 @@ def _eventually(cond: Callable[[], bool], timeout: float) -> bool:
     return cond()
 
 
-def _wait_busy_workers(cli: Cli, n: int = 2, timeout: float = 60) -> dict[int, str]:
-    assert _eventually(lambda: len(_workers(cli.p.pid)) >= n, timeout), cli.log()[-3000:]
-    time.sleep(1.0)  # let them import and start solving
+def _wait_busy_workers(cli: Cli, n: int = 2, timeout: float = 300) -> dict[int, str]:
+    """Wait until ``n`` loky workers solve: each has built its MPC (the CasADi plugin is mapped)
+    and computed for 0.2 CPU-s since first seen here (a reused worker: on this stage's work)."""
+    first: dict[int, float] = {}
+
+    def busy() -> bool:
+        ready = 0
+        for w in _workers(cli.p.pid):
+            c = _cpu_s(w)
+            first.setdefault(w, c)
+            ready += _solver_built(w) and c - first[w] >= 0.2
+        return ready >= n
+
+    assert _eventually(busy, timeout), (_workers(cli.p.pid), cli.log()[-3000:])
     return _workers(cli.p.pid)
+
+
+def _wait_cpu(cli: Cli, cond: Callable[[], bool], what: str, timeout: float = 300) -> None:
+    """Wait until ``cond`` (a CPU-time condition on ``cli``) holds while ``cli`` still runs."""
+    ok = _eventually(lambda: cond() or cli.p.poll() is not None, timeout)
+    assert ok, f"{what}: not reached in {timeout} s:\n{cli.log()[-3000:]}"
+    assert cli.p.poll() is None, f"{what}: the command ended first:\n{cli.log()[-3000:]}"
 
 
 def _reach(stage: str, cli: Cli, db: Path) -> None:
@@ -133,18 +182,28 @@ def _reach(stage: str, cli: Cli, db: Path) -> None:
     if stage == "data":
         cli.wait_for(r"cache miss: rollouts/")
         if [a for a in cli.p.args if a.startswith("n_jobs=")][-1] == "n_jobs=1":
-            # solving in this process: the signal meets CasADi
-            time.sleep(1.5)
+            # solving in this process: the signal meets CasADi. Awaited: the MPC is built and
+            # the process has computed 0.5 CPU-s since the line (the build takes ~0.25)
+            c0, pid = _cpu_s(cli.p.pid), cli.p.pid
+            _wait_cpu(cli, lambda: _solver_built(pid) and _cpu_s(pid) - c0 >= 0.5, "solving")
         else:
             _wait_busy_workers(cli)
     elif stage == "train":
         cli.wait_for(r"Lyapunov profile P")
         run_id = cli.run_id()
         client, _ = mlflow_runs(db)
-        assert _eventually(lambda: client.get_metric_history(run_id, "train_loss"), 60)
+        assert _eventually(lambda: client.get_metric_history(run_id, "train_loss"), 300)
     elif stage == "lyapunov":
         cli.wait_for(r"cache miss: lyapunov/")
-        time.sleep(0.3)  # inside the Clarabel solve (it takes seconds on this data)
+        # inside the Clarabel solve (~0.65 CPU-s on this data, after ~0.06 building the
+        # problem): awaited, the fit's thread has computed 0.2 CPU-s since the line
+        c0 = _threads_cpu_s(cli.p.pid)
+
+        def in_solve() -> bool:
+            now = _threads_cpu_s(cli.p.pid)
+            return any(c - c0.get(t, 0.0) >= 0.2 for t, c in now.items())
+
+        _wait_cpu(cli, in_solve, "the Lyapunov fit")
     elif stage == "logging":
         cli.wait_for(r"logging metrics and artifacts")
     elif stage == "eval":
@@ -177,11 +236,11 @@ def _stop(stage: str, sig: signal.Signals, args: list[str], cwd: Path) -> Cli:
             os.killpg(cli.p.pid, sig)
         else:
             cli.p.send_signal(sig)
-        rc = cli.finish(timeout=60)
+        rc = cli.finish(timeout=300)
     finally:
         if cli.p.poll() is None:
             os.killpg(cli.p.pid, signal.SIGKILL)
-    took = time.monotonic() - t0
+    took = time.monotonic() - t0  # reported only: the exit code and run status show the stop
     pgid = cli.p.pid
     if sig == signal.SIGKILL:
         assert rc == -signal.SIGKILL
@@ -194,9 +253,10 @@ def _stop(stage: str, sig: signal.Signals, args: list[str], cwd: Path) -> Cli:
             )
 
         assert workers, "no loky worker to watch"
-        assert _eventually(workers_gone, 15), workers
+        # bound, not timing: an orphaned loky worker finishes its chunk and idles 300 s
+        assert _eventually(workers_gone, 120), workers
         gone = time.monotonic() - t0
-        assert _eventually(lambda: not _alive_in_group(pgid), 15), _alive_in_group(pgid)
+        assert _eventually(lambda: not _alive_in_group(pgid), 120), _alive_in_group(pgid)
         print(
             f"{stage} {sig.name}: run RUNNING, its {len(workers)} workers gone after {gone:.1f} s"
         )
@@ -206,7 +266,7 @@ def _stop(stage: str, sig: signal.Signals, args: list[str], cwd: Path) -> Cli:
     status, tags = _status(db, cli.run_id())
     assert status == "KILLED", (sig.name, status, tags.get("failure_reason"))
     assert tags["failure_reason"].startswith(f"interrupted by {sig.name}")
-    assert _eventually(lambda: not _alive_in_group(pgid), 10), _alive_in_group(pgid)
+    assert _eventually(lambda: not _alive_in_group(pgid), 120), _alive_in_group(pgid)
     print(f"{stage} {sig.name}: exit {rc} {took:.1f} s after the signal, run {status}:", end=" ")
     print(tags["failure_reason"][:90])
     return cli
@@ -221,8 +281,8 @@ def _rerun(args: list[str], cwd: Path) -> Cli:
 
 def test_data_stage(cache_dir: Path, tmp_path: Path) -> None:
     """SIGINT (solving in-process), SIGTERM, then SIGKILL while the workers generate D (no
-    worker outlives the SIGKILLed parent 15 s); the same command then succeeds and closes the
-    SIGKILLed run."""
+    worker outlives the SIGKILLed parent: gone within 120 s, where an orphan idles 300 s); the
+    same command then succeeds and closes the SIGKILLed run."""
     args = [*TINY, *DATA, f"cache_dir={cache_dir}"]
     # Ctrl-C during an MPC solve in this process (n_jobs=1): CasADi turns the KeyboardInterrupt
     # into a RuntimeError; it must still be KILLED, exit 130
@@ -277,9 +337,9 @@ def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
             ids = re.findall(r"MLflow run ([0-9a-f]{32})", cli.log())
             return all(client.get_metric_history(r, "train_loss") for r in ids)
 
-        assert _eventually(both_training, 60)
+        assert _eventually(both_training, 300)
         cli.p.send_signal(signal.SIGTERM)
-        rc = cli.finish(timeout=60)
+        rc = cli.finish(timeout=300)
     finally:
         if cli.p.poll() is None:
             os.killpg(cli.p.pid, signal.SIGKILL)
@@ -293,7 +353,7 @@ def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
     assert parent.data.tags["failure_reason"] == "interrupted by SIGTERM"
     assert [r.info.status for r in by_role["job"]] == ["KILLED", "KILLED"]
     pgid = cli.p.pid
-    assert _eventually(lambda: not _alive_in_group(pgid), 10), _alive_in_group(pgid)
+    assert _eventually(lambda: not _alive_in_group(pgid), 120), _alive_in_group(pgid)
     print(
         "sweep SIGTERM: exit 143, parent and jobs KILLED:",
         [r.data.tags["failure_reason"] for r in runs],

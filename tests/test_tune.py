@@ -26,9 +26,10 @@ STUDY = [
     "hydra.sweeper.seeds=[0,1]",
     *TINY_SPACE,
     "hydra.sweeper.study_name=t",
-    # short heartbeats: the resume right after the kill waits for them to go stale
+    # short heartbeats: the resume right after the kill waits for them to go stale (~10 s);
+    # a live driver's beat may lag 9 s on a busy machine before its own trial counts as dead
     "+hydra.sweeper.heartbeat_interval=1",
-    "+hydra.sweeper.grace_period=3",
+    "+hydra.sweeper.grace_period=10",
 ]
 SPACE = {"w2": {"key": "weights.l2", "type": "float", "low": 1, "high": 10}}
 

@@ -20,3 +20,7 @@ min_lr_factor: 0.01   # cosine / plateau floor: lr * min_lr_factor
 # by the system compiler; 3-4x faster on one core) or torch (autograd). Without a compiler the
 # compiled step falls back to torch (logged).
 kernel: compiled
+# per-term diagnostics (value, active rows, gradient norm and share; pimpcs.learn.diagnostics)
+# every this many epochs and at the last, on a fixed batch of diagnostics_rows rows; 0: off
+diagnostics_every: 10
+diagnostics_rows: 2048

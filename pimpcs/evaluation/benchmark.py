@@ -11,6 +11,7 @@ suite and cached, like the MPC's reference rollouts each scenario's ``cost_ratio
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -43,6 +44,34 @@ def run_cases(policy: Policy, cases: list[Case], p: System, sim: SimSettings):
         out.append(Rollout(roll.states[i:j], roll.u_c[i:j], roll.u[i:j], roll.dt))
         i = j
     return out
+
+
+def episode_key(case: Case) -> str:
+    """sha256 of a case's starts and realization: two runs met the same episodes, in the same
+    order, if and only if (up to hash collisions) their keys are equal."""
+    h = hashlib.sha256(np.ascontiguousarray(case.s0, dtype=float).tobytes())
+    h.update(case.real.digest().encode())
+    return h.hexdigest()
+
+
+def episode_outcomes(cases: list[Case], rolls: list[Rollout], p: System) -> dict[str, Any]:
+    """Per-episode outcomes of a split, what a report pairs across controllers (a run's
+    ``outcomes.json``): ``{"format": 1, "split": ..., "scenarios": {name: {"key", "n",
+    "success", "safe"}}}``, ``success`` / ``safe`` 0/1 per episode in episode order and ``key``
+    the episodes' :func:`episode_key`."""
+    return {
+        "format": 1,
+        "split": cases[0].split if cases else None,
+        "scenarios": {
+            c.name: {
+                "key": episode_key(c),
+                "n": len(c.s0),
+                "success": successes(r.states, p).astype(int).tolist(),
+                "safe": safes(r.states, p).astype(int).tolist(),
+            }
+            for c, r in zip(cases, rolls)
+        },
+    }
 
 
 def mpc_rollouts(

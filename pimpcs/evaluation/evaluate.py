@@ -20,6 +20,7 @@ from pimpcs.evaluation.benchmark import (
     baselines,
     benchmark_filtered,
     benchmark_policy,
+    episode_outcomes,
     mpc_rollouts,
 )
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
@@ -115,6 +116,8 @@ class EvalResult:
     metrics: dict[str, float]
     cases: list[tuple[Rollout, ExpertRollouts]]  # surrogate and MPC rollouts per test case
     benchmark: dict  # the benchmark JSON of the test split: scenarios and baselines
+    # per-episode success / safe on the test split (benchmark.episode_outcomes): outcomes.json
+    outcomes: dict = field(default_factory=dict)
 
 
 def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
@@ -275,7 +278,8 @@ def evaluate(
     bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
     if unfiltered is not None:
         bench["unfiltered"] = unfiltered
-    return EvalResult(metrics=metrics, cases=cases, benchmark=bench)
+    outcomes = episode_outcomes(splits["test"], rolls, p)
+    return EvalResult(metrics=metrics, cases=cases, benchmark=bench, outcomes=outcomes)
 
 
 def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, sys: System) -> Path:

@@ -260,6 +260,8 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
             mlflow.log_artifact(str(t / "P.npy"))
             mlflow.log_artifact(str(t / "P.json"))
+            if res.diagnostics:  # what each loss term did (pimpcs.learn.diagnostics)
+                _log_diagnostics(run.info.run_id, uri, res.diagnostics, t, name)
             f = spec.foundation
             key = stages.data_key
             src = f.cache_dir / "rollouts" / key.split("-")[0]
@@ -270,6 +272,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             (t / "benchmark.md").write_text(markdown(ev.benchmark) + "\n")
             mlflow.log_artifact(str(t / "benchmark.json"))
             mlflow.log_artifact(str(t / "benchmark.md"))
+            mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (experiments.paired)
             if spec.eval.plots:
                 for i, (sur, ref) in enumerate(ev.cases):
                     mlflow.log_artifact(
@@ -280,6 +283,35 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
                     )
         _log_metrics(metrics)
     return metrics
+
+
+def _log_diagnostics(run_id: str, uri: str, diag: list[dict], tmp: Path, title: str) -> None:
+    """``diag/<term>/<stat>`` metrics at each diagnosed epoch, the last ones also without a
+    step, ``diagnostics.json`` and the plot ``diagnostics.png`` (gradient shares over epochs)."""
+    import json
+
+    import mlflow
+    from mlflow.entities import Metric
+
+    from pimpcs.learn.diagnostics import plot_shares
+
+    now = int(time.time() * 1000)
+
+    def key(k: str) -> str:
+        return "diag/" + k.replace("~", "_aux")
+
+    ms = [
+        Metric(key(k), float(v), now, int(d["epoch"]))
+        for d in diag
+        for k, v in d.items()
+        if k != "epoch"
+    ]
+    client = mlflow.MlflowClient(uri)
+    for i in range(0, len(ms), 1000):
+        client.log_batch(run_id, metrics=ms[i : i + 1000], synchronous=True)
+    (tmp / "diagnostics.json").write_text(json.dumps(diag, indent=1))
+    mlflow.log_artifact(str(tmp / "diagnostics.json"))
+    mlflow.log_artifact(str(plot_shares(diag, tmp / "diagnostics.png", f"{title}: loss terms")))
 
 
 def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:  # noqa: ANN001

@@ -218,7 +218,7 @@ def _choices(group: str) -> list[str]:
 def build_spec(cfg: DictConfig) -> RunSpec:
     """Validate the whole config and build the run's dataclasses (no side effects)."""
     from pimpcs.learn.auxiliary import AuxSettings
-    from pimpcs.learn.losses import LossSet
+    from pimpcs.learn.losses import LossForms, LossSet
 
     foundation = build_foundation(cfg)
     seed = _section(cfg, None, Top).seed
@@ -227,8 +227,14 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     ls_node = OmegaConf.select(cfg, "loss_set")
     if ls_node is None or "terms" not in ls_node:
         raise ConfigError(f"loss_set must name its terms; valid loss sets: {_choices('loss_set')}")
+    forms = _build(cfg, "loss_forms")
+    if not isinstance(forms, LossForms):
+        raise ConfigError(
+            f"loss_forms must be a loss forms config; valid: {_choices('loss_forms')}"
+        )
     try:
         loss_set = LossSet(
+            forms=forms,
             name=str(ls_node.get("name", "custom")),
             terms=tuple(ls_node.terms),
             w1=w.l1,

@@ -1,13 +1,14 @@
-"""Table I regenerated from MLflow: mean and 95% CI over seeds, paper's values, verdicts.
+"""Table I regenerated from MLflow: mean and 95% CI over seeds, paper's values, paired verdicts.
 
     python -m pimpcs.report [--tracking-uri URI] [--experiment ablation] [--sweep-id ID]
                             [--out DIR] [--no-log]
 
 Reads the child runs of a sweep back from the tracking store (a SQLite file or an
 ``http://`` tracking server), groups them by the ``controller`` tag and writes
-``table_I.md``, ``table_I.csv``, ``table_I_ood.csv`` and ``rates.png`` to ``--out``; unless
-``--no-log``, the files are logged to the sweep's parent run. Without ``--sweep-id`` the latest
-sweep of the experiment is used.
+``table_I.md``, ``table_I.csv``, ``table_I_ood.csv``, ``comparisons.csv`` and ``rates.png`` to
+``--out``; unless ``--no-log``, the files are logged to the sweep's parent run. Without
+``--sweep-id`` the latest sweep of the experiment is used. The verdicts pair the runs' test
+episodes (their ``outcomes.json``; :mod:`pimpcs.experiments.paired`).
 """
 
 from __future__ import annotations
@@ -15,12 +16,15 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from scipy import stats
+
+from pimpcs.experiments import paired
+from pimpcs.experiments.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
 
 METRICS = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 LABELS = {
@@ -87,20 +91,6 @@ def ci95(x: np.ndarray) -> tuple[float, float]:
     return float(x.mean()), float(
         stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
     )
-
-
-def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
-    """Difference of means a - b with the Welch 95% CI half-width, and its p-value."""
-    a, b = a[~np.isnan(a)], b[~np.isnan(b)]
-    d = float(a.mean() - b.mean()) if len(a) and len(b) else math.nan
-    if len(a) < 2 or len(b) < 2:
-        return d, math.nan, math.nan
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    se = math.sqrt(va + vb)
-    if se == 0:
-        return d, 0.0, (1.0 if d == 0 else 0.0)
-    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    return d, float(stats.t.ppf(0.975, dof) * se), float(2 * stats.t.sf(abs(d) / se, dof))
 
 
 def load_runs(
@@ -240,37 +230,128 @@ def markdown_table(t: pd.DataFrame, paper: bool) -> str:
     return "\n".join(lines)
 
 
-def verdicts(df: pd.DataFrame, prefix: str = "") -> list[dict]:
-    """The paper's conclusions tested on ``prefix + metric`` (``all/``: the suite's means);
-    a metric the runs do not have is left out of the comparisons."""
+def load_outcomes(uri: str, run_ids: list[str]) -> dict[str, dict | None]:
+    """Each run's ``outcomes.json`` (None for a run that has none: logged before it existed)."""
+    import json
+    import os
+    import tempfile
+    from unittest import mock
+
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    out: dict[str, dict | None] = {}
+    quiet = {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}  # one bar per run otherwise
+    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(os.environ, quiet):
+        for rid in run_ids:
+            if OUTCOMES not in {a.path for a in client.list_artifacts(rid)}:
+                out[rid] = None
+                continue
+            out[rid] = json.loads(Path(client.download_artifacts(rid, OUTCOMES, tmp)).read_text())
+    return out
+
+
+def _scenarios(prefix: str, outcomes: dict) -> list[str]:
+    """The scenarios whose episodes a metric prefix averages (``all/``: every one)."""
+    if prefix == "all/":
+        return sorted(outcomes["scenarios"])
+    return {"": ["nominal"], "ood_": ["ood"]}.get(prefix, [prefix.rstrip("/")])
+
+
+def compare(
+    ok: pd.DataFrame, a: str, b: str, metric: str, prefix: str = "", outcomes: dict | None = None
+) -> Comparison:
+    """No. ``a`` minus No. ``b`` on ``prefix + metric`` over the FINISHED runs ``ok``: paired by
+    episode (rates, where every seed of both has ``outcomes.json`` on the same episodes), paired
+    over seeds (continuous metrics), else the unpaired Welch test, whose ``note`` says why."""
+    col = prefix + metric
+    ra, rb = ok[ok.controller == a], ok[ok.controller == b]
+    names = {"metric": col, "treatment": a, "control": b}
+
+    def unpaired(note: str) -> Comparison:
+        return paired.welch(ra[col].to_numpy(float), rb[col].to_numpy(float), **names, note=note)
+
+    if "seed" not in ok:
+        return unpaired("no seed tags")
+    first = {c: r.drop_duplicates("seed").set_index("seed") for c, r in ((a, ra), (b, rb))}
+    seeds = sorted(set(first[a].index) & set(first[b].index), key=str)
+    if not seeds:
+        return unpaired("no seed in common")
+    if metric not in paired.BINARY:
+        return paired.paired_seeds(
+            first[a].loc[seeds, col].to_numpy(float), first[b].loc[seeds, col].to_numpy(float),
+            **names,
+        )  # fmt: skip
+    outcomes = outcomes or {}
+    runs = [(first[a].loc[s].get("run_id"), first[b].loc[s].get("run_id")) for s in seeds]
+    if any(outcomes.get(x) is None for r in runs for x in r):
+        return unpaired(f"runs without {OUTCOMES}")
+    try:
+        pairs = [
+            paired.pair_outcomes(
+                outcomes[x], outcomes[y], _scenarios(prefix, outcomes[x]), paired.BINARY[metric]
+            )
+            for x, y in runs
+        ]
+    except EpisodeMismatch as e:
+        return unpaired(f"not paired: {e}")
+    return paired.paired_binary(pairs, **names)
+
+
+def claim_comparisons(
+    df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None
+) -> list[list[Comparison]]:
+    """Per claim of CONCLUSIONS, its comparisons on ``prefix + metric`` (``all/``: the suite's
+    means); a metric the runs do not have, or a controller missing, is left out."""
     ok = df[df.status == "FINISHED"]
     present = set(ok.controller.dropna())
     out = []
-    for claim, parts in CONCLUSIONS:
-        pairs_txt, n_for, n_against, n_pairs = [], 0, 0, 0
-        for metric, sign, pairs in parts:
-            col = prefix + metric
-            if col not in ok.columns:
-                continue
-            for a, b in pairs:
-                if str(a) not in present or str(b) not in present:
-                    continue
-                va = ok[ok.controller == str(a)][col].to_numpy(float)
-                vb = ok[ok.controller == str(b)][col].to_numpy(float)
-                d, h, p = welch(va, vb)
-                n_pairs += 1
-                sig = not math.isnan(h) and abs(d) > h
-                if sig and d * sign > 0:
-                    n_for += 1
-                elif sig and d * sign < 0:
-                    n_against += 1
-                ci = "n/a (1 seed)" if math.isnan(h) else f"{h:.3g} (p={p:.2g})"
-                pairs_txt.append(f"{col} No.{a} - No.{b} = {d:+.3g} ± {ci}")
-        if n_pairs == 0:
+    for _, parts in CONCLUSIONS:
+        out.append(
+            [
+                compare(ok, str(a), str(b), metric, prefix, outcomes)
+                for metric, _, pairs in parts
+                if prefix + metric in ok.columns
+                for a, b in pairs
+                if str(a) in present and str(b) in present
+            ]
+        )
+    return out
+
+
+def _g(x: float, spec: str = ".2g") -> str:
+    return "n/a" if x is None or math.isnan(x) else format(x, spec)
+
+
+def evidence(c: Comparison) -> str:
+    """One comparison as a line: effect, CI, test, raw and Holm p, MDE, pairs, seeds."""
+    lo, hi = c.ci
+    ci = "n/a" if math.isnan(lo) else f"[{lo:+.3g}, {hi:+.3g}]"
+    txt = (
+        f"{c.metric} No.{c.treatment} - No.{c.control} = {_g(c.effect, '+.3g')} {ci}; {c.test}"
+        + (f" ({c.note})" if c.note else "")
+        + f": p={_g(c.p)}, Holm p={_g(c.p_holm)}, MDE {_g(c.mde)}, "
+        f"{c.n_pairs} paired episodes, {c.n_seeds} seeds"
+    )
+    if c.test == "McNemar exact":
+        txt += f" (n10={c.n10}, n01={c.n01}; seed-level paired t p={_g(c.p_seeds)})"
+    return txt
+
+
+def judge(per_claim: list[list[Comparison]]) -> list[dict]:
+    """The verdict of each claim from its comparisons' Holm-corrected p-values: supported
+    (contradicted) where more than half are significant in (against) the claimed direction."""
+    out = []
+    for (claim, parts), comps in zip(CONCLUSIONS, per_claim):
+        sig = [c for c in comps if not math.isnan(c.p_holm) and c.p_holm < paired.ALPHA]
+        # the claimed direction of each comparison's metric (prefix + metric)
+        signed = [c.effect * next(s for m, s, _ in parts if c.metric.endswith(m)) for c in sig]
+        n_for, n_against = sum(x > 0 for x in signed), sum(x < 0 for x in signed)
+        if not comps:
             verdict = "not tested (controllers missing)"
-        elif n_for > n_pairs / 2:
+        elif n_for > len(comps) / 2:
             verdict = "supported"
-        elif n_against > n_pairs / 2:
+        elif n_against > len(comps) / 2:
             verdict = "contradicted"
         else:
             verdict = "not supported"
@@ -278,13 +359,78 @@ def verdicts(df: pd.DataFrame, prefix: str = "") -> list[dict]:
             {
                 "claim": claim,
                 "verdict": verdict,
-                "significant_for": n_for,
-                "significant_against": n_against,
-                "comparisons": n_pairs,
-                "evidence": pairs_txt,
+                "significant_for": int(n_for),
+                "significant_against": int(n_against),
+                "comparisons": len(comps),
+                "evidence": [evidence(c) for c in comps],
+                "tests": comps,
             }
         )
     return out
+
+
+def verdict_sets(
+    df: pd.DataFrame, prefixes: list[str], outcomes: dict | None = None
+) -> list[list[dict]]:
+    """The verdicts on each metric prefix, Holm's correction over all their comparisons together
+    (the family of one report)."""
+    sets = [claim_comparisons(df, p, outcomes) for p in prefixes]
+    flat = iter(with_holm([c for s in sets for cl in s for c in cl]))
+    return [judge([[next(flat) for _ in cl] for cl in s]) for s in sets]
+
+
+def verdicts(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) -> list[dict]:
+    """The paper's conclusions tested on ``prefix + metric``, Holm over these comparisons."""
+    return verdict_sets(df, [prefix], outcomes)[0]
+
+
+def verdict_legend(vs: list[dict]) -> list[str]:
+    """What the verdict tables' columns mean, and which tests the report fell back on."""
+    comps = [c for x in vs for c in x["tests"]]
+    n_welch = sum(c.test.startswith("Welch") for c in comps)
+    lines = [
+        f"Each comparison is treatment - control; a claim's comparison counts where its Holm p "
+        f"(Holm's correction over all {len(comps)} comparisons of this report) is below "
+        f"{paired.ALPHA}. Rates: exact McNemar test on the discordant episodes (n10: only the "
+        f"treatment succeeds, n01: only the control), paired by episode within each seed and "
+        f"pooled over seeds; effect = (n10 - n01) / paired episodes, CI by a bootstrap of "
+        f"episodes within seeds, MDE = (z(0.975) + z(0.8)) sqrt(discordance rate / paired "
+        f"episodes), the smallest effect detected with power {paired.POWER} at alpha "
+        f"{paired.ALPHA}. McNemar holds the trained networks fixed; the seed-level p (paired t "
+        f"over seeds of the per-seed differences) says whether the difference holds across "
+        f"training seeds. Tracking error: paired t test over seeds.",
+    ]
+    if n_welch:
+        lines += [
+            "",
+            f"**{n_welch} comparisons fell back to the unpaired Welch test over seeds** (reason "
+            f"in the test column: runs logged before `{OUTCOMES}`, or runs that met different "
+            f"episodes).",
+        ]
+    return lines
+
+
+def verdict_table(comps: list[Comparison]) -> list[str]:
+    """A claim's comparisons as a markdown table."""
+    head = ["comparison", "test", "effect", "95% CI", "p", "Holm p", "MDE", "paired episodes"]
+    head += ["seeds", "seed-level p"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in comps:
+        lo, hi = c.ci
+        cells = [
+            f"{c.metric} No.{c.treatment} - No.{c.control}",
+            c.test + (f": {c.note}" if c.note else ""),
+            _g(c.effect, "+.3f"),
+            "n/a" if math.isnan(lo) else f"[{lo:+.3f}, {hi:+.3f}]",
+            _g(c.p, ".2g"),
+            _g(c.p_holm, ".2g"),
+            _g(c.mde, ".3f"),
+            str(c.n_pairs) if c.n_pairs else "-",
+            str(c.n_seeds),
+            _g(c.p_seeds, ".2g") if c.test == "McNemar exact" else "-",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def plot_rates(t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None) -> Path:
@@ -402,14 +548,15 @@ def build_report(uri: str, experiment: str, sweep_id: str | None, out: Path) -> 
     df, sweep_id, parent = load_runs(uri, experiment, sweep_id)
     out.mkdir(parents=True, exist_ok=True)
     t, tood = summarise(df), summarise(df, "ood_")
-    v = verdicts(df)
+    outcomes = load_outcomes(uri, list(df.run_id)) if "run_id" in df else {}
+    v, v_all = verdict_sets(df, ["", "all/"], outcomes)
     scen_md, scen = scenario_tables(df, load_baselines(uri, parent))
     md = [
         f"# Table I regenerated (sweep {sweep_id}, experiment {experiment})",
         "",
         "Every number is from the **test split** (episodes never used for training, tuning or "
         "early stopping). Mean ± 95% CI (t) over seeds; best per column in bold; the paper's "
-        "single-model values beside ours. Nominal scenario:",
+        "single-model values (its Table I) beside ours. Nominal scenario:",
         "",
         markdown_table(t, paper=True),
         "",
@@ -423,27 +570,38 @@ def build_report(uri: str, experiment: str, sweep_id: str | None, out: Path) -> 
         "",
         "## The paper's conclusions",
         "",
+        *verdict_legend(v + v_all),
+        "",
     ]
-    v_all = verdicts(df, "all/")
 
     def verdict_lines(vs: list[dict]) -> list[str]:
         lines = []
         for x in vs:
             lines.append(
                 f"- **{x['claim']}**: {x['verdict']} ({x['significant_for']} of "
-                f"{x['comparisons']} comparisons significantly in the claimed direction, "
-                f"{x['significant_against']} against)"
+                f"{x['comparisons']} comparisons significantly in the claimed direction after "
+                f"Holm, {x['significant_against']} against)"
             )
-            lines += [f"  - {e}" for e in x["evidence"]]
+            if x["tests"]:
+                lines += ["", *verdict_table(x["tests"]), ""]
         return lines
 
     md += ["On the nominal scenario (the paper's evaluation):", ""] + verdict_lines(v)
-    md += ["", "On the whole suite (`all/`: the mean over the scenarios of each run):", ""]
+    md += ["", "On the whole suite (`all/`: every scenario's episodes of each run):", ""]
     md += verdict_lines(v_all)
     text = "\n".join(md) + "\n"
     files = [out / "table_I.md", out / "table_I.csv", out / "table_I_ood.csv", out / "runs.csv"]
     files.append(out / "scenarios.csv")
     scen.to_csv(files[-1], index=False)
+    files.append(out / "comparisons.csv")  # every comparison of the verdicts, one per row
+    rows = []
+    for scope, vs in (("nominal", v), ("all", v_all)):
+        for x in vs:
+            for c in x["tests"]:
+                row = {"scope": scope, "claim": x["claim"], **asdict(c)}
+                row["ci_low"], row["ci_high"] = row.pop("ci")
+                rows.append(row)
+    pd.DataFrame(rows).to_csv(files[-1], index=False)
     files[0].write_text(text)
     t.to_csv(files[1], index=False)
     tood.to_csv(files[2], index=False)

@@ -39,11 +39,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from pimpcs.learn.losses import row_control, row_dynamics, row_feasibility, row_lyapunov
+from pimpcs.learn.losses import PAPER_FORMS, LossForms, row_values
 from pimpcs.learn.model import ACTIVATIONS, StackedMLP
 from pimpcs.systems.base import (
     System,
-    euler_successor,
     saturate,
     total_input,
 )
@@ -62,7 +61,9 @@ def _base(term: str) -> int:
     return int(term[1]) - 1
 
 
-def _row_functions(p: System, bases: frozenset[int]) -> tuple[Any, Any]:
+def _row_functions(
+    p: System, bases: frozenset[int], forms: LossForms = PAPER_FORMS
+) -> tuple[Any, Any]:
     """CasADi functions of one row: its loss values and the gradient of their weighted sum
     with respect to the network's output ``u_hat``.
 
@@ -82,15 +83,14 @@ def _row_functions(p: System, bases: frozenset[int]) -> tuple[Any, Any]:
     P = ca.reshape(ca.SX.sym("P", nx * nx), nx, nx)  # row-major data: P', the same s'Ps
     scale, c = ca.SX.sym("scale", nx), ca.SX.sym("c", 4)
     v = ca.SX.sym("v", nu)  # stands for the saturated total input
-    pred = euler_successor(s, v, p)  # euler_step's prediction, as a function of v
 
     def values(with_data: bool) -> list[Any]:  # pimpcs.learn.losses' terms, per row
         z = ca.SX(0)
-        l1 = row_control(uh, uc) if with_data and 0 in bases else z
-        l2 = row_dynamics(pred, sp, scale) if with_data and 1 in bases else z
-        l3 = row_lyapunov(s, pred, P) if 2 in bases else z
-        l4 = row_feasibility(pred, p) if 3 in bases else z
-        return [l1, l2, l3, l4]
+        if with_data:
+            ls = row_values(s, uh, v, uc, sp, P, scale, p, forms, set(bases))
+        else:  # auxiliary rows: L3~ and L4~ only
+            ls = row_values(s, uh, v, None, None, P, None, p, forms, set(bases) & {2, 3})
+        return [z if x is None else x for x in ls]
 
     v_val = saturate(total_input(s, uh, p), p)  # as euler_step saturates u_e + K s + u_hat
     out = []
@@ -480,11 +480,12 @@ class KernelSpec:
     activation: str
     bases: tuple[int, ...]  # which of L1..L4 (0..3) some member uses
     dtype: str  # float32 | float64
+    forms: LossForms = PAPER_FORMS  # the terms' forms (pimpcs.learn.losses.LossForms)
 
 
 def kernel_source(ks: KernelSpec) -> str:
     """The C source of the step for ``ks``: the generic kernel with the rows' loss code."""
-    rows_d, rows_a = _row_functions(ks.system, frozenset(ks.bases))
+    rows_d, rows_a = _row_functions(ks.system, frozenset(ks.bases), ks.forms)
     code_d, h_d = lane_code(rows_d, "rows_d", [True, True, True, True, False, False, False])
     code_a, h_a = lane_code(rows_a, "rows_a", [True, True, False, False])
     real = "float" if ks.dtype == "float32" else "double"

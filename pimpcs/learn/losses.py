@@ -9,6 +9,21 @@
                  paper prints ``max(y^+, 0)``, which would penalise flying; its text says the
                  term discourages negative heights, which is what this is.
 
+Each term also has forms that can act where the paper's cannot (:class:`LossForms`, config
+group ``loss_forms``: ``paper`` reproduces the paper, ``acting`` is the default):
+
+- successor ``rk4``: one RK4 step of the nominal model instead of the Euler step. With Euler a
+  position's successor ``y + dt ydot`` does not depend on the control, so the paper's L4 on a
+  position constraint has exactly zero gradient; with RK4 it moves with ``dt^2/2 ydotdot``.
+- L2 ``matched``: ``||s^+(h(s)) - s^+(u_c)||^2``, the nominal model's successor under the
+  network against its successor under the expert's action: zero at perfect imitation, where
+  the paper's form keeps the Euler-vs-plant mismatch as a floor the network cannot change.
+- L3 ``ratio``: ``max(V(s^+) / (V(s) + eps tr P) - (1 - margin), 0)^2``: invariant to P's
+  scale (P is fitted only up to one), with the decrease margin the fit required.
+- L4 ``cbf``: the discrete-time barrier condition ``b(s^+) >= (1 - gamma) b(s)`` with
+  ``b = -g(s + tau f(s, u))`` (for ``y >= 0``: ``b = y + tau ydot``), a condition on the next
+  velocity and so on the control.
+
 Squared errors are summed over components and averaged over samples. Every term is the mean
 over the samples of a per-row value (``row_*``); the row values reduce over the last axis only,
 so the same definitions serve one network on a batch (B, nx), a stacked ensemble on its
@@ -18,7 +33,7 @@ compiled training step of :mod:`pimpcs.learn.compiled` generates its C from them
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -26,11 +41,39 @@ from pimpcs.systems.base import (
     System,
     array_kind,
     constraint_values,
-    euler_step,
+    euler_successor,
     quadratic_form,
+    rk4,
+    saturate,
+    total_input,
 )
+from pimpcs.util.schema import setting, validate
 
 TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
+
+
+@dataclass(frozen=True)
+class LossForms:
+    """Which form of each term (see the module's docstring); the defaults are the paper's."""
+
+    successor: str = setting("euler", choices=("euler", "rk4"))  # the prediction s^+
+    l2: str = setting("paper", choices=("paper", "matched"))
+    l3: str = setting("paper", choices=("paper", "ratio"))
+    l3_margin: float = setting(0.0, ge=0, lt=1)  # ratio: required decrease per step
+    l3_eps: float = setting(1e-4, gt=0)  # ratio: V(s) + eps tr(P), bounded near the origin
+    l4: str = setting("paper", choices=("paper", "cbf"))
+    cbf_tau: float = setting(0.5, gt=0)  # cbf: look-ahead time of b (s)
+    cbf_gamma: float = setting(0.1, gt=0, le=1)  # cbf: allowed decrease of b per step
+
+    def __post_init__(self) -> None:
+        validate(self, "loss_forms")
+
+    @property
+    def is_paper(self) -> bool:
+        return (self.successor, self.l2, self.l3, self.l4) == ("euler", "paper", "paper", "paper")
+
+
+PAPER_FORMS = LossForms()
 
 
 @dataclass(frozen=True)
@@ -43,6 +86,7 @@ class LossSet:
     w2: float = 1000.0
     w3: float = 1.0
     w4: float = 100.0
+    forms: LossForms = field(default_factory=LossForms)
 
     def __post_init__(self) -> None:
         bad = [t for t in self.terms if t not in TERMS]
@@ -94,7 +138,8 @@ def row_control(u_hat, u_c):  # noqa: ANN001, ANN201
 
 
 def row_dynamics(s_hat_plus, s_plus, scale=None):  # noqa: ANN001, ANN201
-    """L2 of each row: ``||(s+ - s^+) / scale||^2`` (``scale`` None: physical units)."""
+    """L2 of each row: ``||(s+ - s^+) / scale||^2`` (``scale`` None: physical units). The
+    ``matched`` form passes the model's successor under the expert's action as ``s_plus``."""
     r = s_plus - s_hat_plus
     if scale is not None:
         r = r / scale
@@ -106,9 +151,77 @@ def row_lyapunov(s, s_hat_plus, P):  # noqa: ANN001, ANN201
     return _hinge(quadratic_form(s_hat_plus, P) - quadratic_form(s, P)) ** 2
 
 
+def _trace(P):  # noqa: ANN001, ANN202
+    if array_kind(P) == "casadi":
+        import casadi as ca
+
+        return ca.trace(P)
+    return P.diagonal(dim1=-2, dim2=-1).sum(-1)
+
+
+def row_lyapunov_ratio(s, s_hat_plus, P, margin: float, eps: float):  # noqa: ANN001, ANN201
+    """L3 ``ratio`` of each row: ``max(V(s^+) / (V(s) + eps tr P) - (1 - margin), 0)^2``,
+    unchanged when P is scaled."""
+    ratio = quadratic_form(s_hat_plus, P) / (quadratic_form(s, P) + eps * _trace(P))
+    return _hinge(ratio - (1.0 - margin)) ** 2
+
+
 def row_feasibility(s_hat_plus, sys: System):  # noqa: ANN001, ANN201
     """L4 of each row: the squared hinge of the state constraints ``g(s^+) <= 0``, summed."""
     return _sumsq(_hinge(constraint_values(s_hat_plus, sys)))
+
+
+def barrier(s, v, sys: System, tau: float):  # noqa: ANN001, ANN201
+    """``b(s) = -g(s + tau f(s, v))`` per constraint (>= 0 where the look-ahead is feasible)."""
+    return -constraint_values(s + tau * sys.f(s, v), sys)
+
+
+def row_barrier(s, s_hat_plus, v, sys: System, tau: float, gamma: float):  # noqa: ANN001, ANN201
+    """L4 ``cbf`` of each row: ``|max((1 - gamma) b(s) - b(s^+), 0)|^2`` summed over the
+    constraints (the discrete-time barrier condition ``b(s^+) >= (1 - gamma) b(s)``)."""
+    b0, b1 = barrier(s, v, sys, tau), barrier(s_hat_plus, v, sys, tau)
+    return _sumsq(_hinge((1.0 - gamma) * b0 - b1))
+
+
+def successor(s, v, sys: System, forms: LossForms):  # noqa: ANN001, ANN201
+    """The predicted successor under the applied (saturated) input ``v``: Euler (paper eq. 4)
+    or one RK4 step of the nominal model."""
+    if forms.successor == "rk4":
+        return rk4(s, v, sys, sys.dt_c)
+    return euler_successor(s, v, sys)
+
+
+def row_values(s, u_hat, v, u_c, s_plus, P, scale, sys: System, forms: LossForms, bases):  # noqa: ANN001, ANN201
+    """The rows' ``[L1, L2, L3, L4]`` in the chosen forms (None where not in ``bases``, 0..3;
+    ``u_c`` / ``s_plus`` None: auxiliary rows, L3 and L4 only). ``v`` is the applied input
+    ``saturate(total_input(s, u_hat))``; torch and the compiled step both call this."""
+    pred = successor(s, v, sys, forms) if bases - {0} else None
+    out = [None, None, None, None]
+    if 0 in bases and u_c is not None:
+        out[0] = row_control(u_hat, u_c)
+    if 1 in bases and u_c is not None:
+        if forms.l2 == "matched":
+            v_e = saturate(total_input(s, u_c, sys), sys)
+            target = successor(s, v_e, sys, forms)
+            if array_kind(target) == "torch":
+                target = target.detach()
+        else:
+            target = s_plus
+        out[1] = row_dynamics(pred, target, scale)
+    if 2 in bases:
+        if forms.l3 == "ratio":
+            out[2] = row_lyapunov_ratio(s, pred, P, forms.l3_margin, forms.l3_eps)
+        else:
+            out[2] = row_lyapunov(s, pred, P)
+    if 3 in bases:
+        if forms.l4 == "cbf":
+            out[3] = row_barrier(s, pred, v, sys, forms.cbf_tau, forms.cbf_gamma)
+        else:
+            out[3] = row_feasibility(pred, sys)
+    return out
+
+
+HINGES = ("L3", "L3~", "L4", "L4~")  # terms whose rows are a hinge: active where > 0
 
 
 def control_loss(u_hat: torch.Tensor, u_c: torch.Tensor) -> torch.Tensor:
@@ -148,7 +261,7 @@ def loss_terms(
     One forward pass and one Euler step over the stacked batch ``[D; aux]``: the terms on D use
     the first ``len(s)`` rows, the augmented terms (L3~, L4~) all of them.
     """
-    return term_values(model, p, set(ls.terms), s, u_c, s_plus, s_aux, P, l2_scale)
+    return term_values(model, p, set(ls.terms), s, u_c, s_plus, s_aux, P, l2_scale, ls.forms)
 
 
 def term_values(
@@ -161,6 +274,7 @@ def term_values(
     s_aux: torch.Tensor | None = None,
     P: torch.Tensor | None = None,
     l2_scale: torch.Tensor | None = None,
+    forms: LossForms = PAPER_FORMS,
 ) -> dict[str, torch.Tensor]:
     """:func:`loss_terms` for any set of :data:`TERMS` (an ensemble of loss sets computes the
     union of its members' terms, L3 beside L3~ included), in the order of :data:`TERMS`.
@@ -168,28 +282,50 @@ def term_values(
     The batches may carry leading axes: ``s`` (..., n, nx) and ``s_aux`` (..., n_aux, nx) with
     ``model`` mapping (..., rows, nx) to (..., rows, nu) give terms of shape (...,).
     """
+    rows = term_rows(model, p, terms, s, u_c, s_plus, s_aux, P, l2_scale, forms)
+    return {k: r.mean(-1) for k, r in rows.items()}
+
+
+def term_rows(
+    model: torch.nn.Module,
+    p: System,
+    terms: set[str],
+    s: torch.Tensor,
+    u_c: torch.Tensor,
+    s_plus: torch.Tensor,
+    s_aux: torch.Tensor | None = None,
+    P: torch.Tensor | None = None,
+    l2_scale: torch.Tensor | None = None,
+    forms: LossForms = PAPER_FORMS,
+) -> dict[str, torch.Tensor]:
+    """The per-row values of :func:`term_values` (their means are the terms): (..., rows)."""
     n = s.shape[-2]
     with_aux = bool(terms & {"L3~", "L4~"}) and s_aux is not None and s_aux.shape[-2] > 0
     s_all = torch.cat([s, s_aux], -2) if with_aux else s
     u_all = model(s_all)
     out: dict[str, torch.Tensor] = {}
     if "L1" in terms:
-        out["L1"] = control_loss(u_all[..., :n, :], u_c)
+        out["L1"] = row_control(u_all[..., :n, :], u_c)
     if terms == {"L1"}:
         return out
-    sp_all = euler_step(s_all, u_all, p)
-    if "L2" in terms:
-        out["L2"] = dynamics_loss(sp_all[..., :n, :], s_plus, l2_scale)
-    for name in ("L3", "L3~"):
-        if name in terms:
-            if P is None:
-                raise ValueError(f"{name} needs a Lyapunov profile P")
-            k = None if name == "L3~" else n
-            out[name] = lyapunov_loss(s_all[..., :k, :], sp_all[..., :k, :], P)
-    for name in ("L4", "L4~"):
-        if name in terms:
-            out[name] = feasibility_loss(sp_all[..., : None if name == "L4~" else n, :], p)
-    return out
+    if terms & {"L3", "L3~"} and P is None:
+        raise ValueError(f"{sorted(terms & {'L3', 'L3~'})} need a Lyapunov profile P")
+    v_all = saturate(total_input(s_all, u_all, p), p)
+    # the rows of D (L2, L3, L4) and all rows (L3~, L4~); one prediction each
+    on_d = {t for t in terms if not t.endswith("~")} - {"L1"}
+    if on_d:
+        k = {int(t[1]) - 1 for t in on_d}
+        vals = row_values(s, u_all[..., :n, :], v_all[..., :n, :], u_c, s_plus, P, l2_scale,
+                          p, forms, k)  # fmt: skip
+        for t in on_d:
+            out[t] = vals[int(t[1]) - 1]
+    on_all = {t for t in terms if t.endswith("~")}
+    if on_all:
+        k = {int(t[1]) - 1 for t in on_all}
+        vals = row_values(s_all, u_all, v_all, None, None, P, None, p, forms, k)
+        for t in on_all:
+            out[t] = vals[int(t[1]) - 1]
+    return {t: out[t] for t in TERMS if t in out}
 
 
 def total_loss(ls: LossSet, terms: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -15,6 +15,7 @@ import torch
 
 from pimpcs.expert.data import Dataset
 from pimpcs.learn.compiled import CompiledStep, KernelSpec, base_terms, term_columns
+from pimpcs.learn.diagnostics import diagnostic_rows, term_diagnostics
 from pimpcs.learn.losses import TERMS, LossSet, loss_terms, term_values, total_loss
 from pimpcs.learn.model import MLP, ModelSettings, StackedMLP
 from pimpcs.systems.base import System
@@ -52,6 +53,10 @@ class TrainSettings:
     # the training step: "compiled" (one C call per step for all members, pimpcs.learn.compiled;
     # falls back to torch, logged, where it cannot be built) or "torch" (autograd, the reference)
     kernel: str = setting("compiled", choices=("compiled", "torch"))
+    # per-term diagnostics (pimpcs.learn.diagnostics) every this many epochs and at the last
+    # one, on a fixed batch of `diagnostics_rows` rows of D (and as many auxiliary states); 0: off
+    diagnostics_every: int = setting(10, ge=0)
+    diagnostics_rows: int = setting(2048, ge=1)
 
     def __post_init__(self) -> None:
         validate(self, "train")
@@ -71,6 +76,8 @@ class TrainResult:
     wall_s: float = 0.0
     epochs: int = 0  # epochs trained
     best_epoch: int | None = None  # epoch of the kept weights (early stopping), else None
+    # per-term diagnostics ({"epoch": e, "<term>/<stat>": v}, pimpcs.learn.diagnostics)
+    diagnostics: list[dict[str, float]] = field(default_factory=list)
 
 
 EpochCallback = Callable[[int, dict[str, float]], None]
@@ -98,6 +105,11 @@ def _weights(lss: Sequence[LossSet], terms: Sequence[str], dt: torch.dtype) -> t
                         dtype=dt)  # fmt: skip
 
 
+def _diagnose_now(ts: TrainSettings, epoch: int) -> bool:
+    every = ts.diagnostics_every
+    return every > 0 and (epoch % every == 0 or epoch == ts.epochs - 1)
+
+
 _FALLBACK: dict[Any, str] = {}  # kernel spec -> why it could not be built (logged once)
 
 
@@ -119,7 +131,9 @@ def _compiled(
         return None
     wd = _weights(lss, ("L1", "L2", "L3", "L4"), D.dtype)  # the means over D
     wa = _weights(lss, ("L3~", "L4~"), D.dtype)  # the means over D and the auxiliary rows
-    ks = KernelSpec(p, ms.hidden, ms.depth, ms.activation, base_terms(order), ts.dtype)
+    ks = KernelSpec(
+        p, ms.hidden, ms.depth, ms.activation, base_terms(order), ts.dtype, lss[0].forms
+    )
     if ks in _FALLBACK:
         return None
     try:
@@ -193,6 +207,9 @@ def train(
     res = TrainResult(model=model)
     best, best_state, since = math.inf, None, 0
 
+    di = torch.as_tensor(diagnostic_rows(n, ts.diagnostics_rows, seed))
+    dsa = sa[: ts.diagnostics_rows] if use_aux else None
+
     def held_out_loss() -> float:
         with torch.no_grad():
             return total_loss(ls, loss_terms(model, p, ls, sv, uv, spv, None, Pt, l2_scale)).item()
@@ -234,6 +251,9 @@ def train(
                 else:
                     since += 1
                     stop = ts.patience is not None and since >= ts.patience
+            if _diagnose_now(ts, epoch):
+                dg = term_diagnostics(model, p, [ls], s[di], u[di], sp[di], dsa, Pt, l2_scale)
+                res.diagnostics.append({"epoch": epoch, **dg[0]})
             if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
                 sched.step(means["val_loss"])
             elif sched is not None:
@@ -304,6 +324,9 @@ def train_ensemble(
         raise ValueError(f"train_ensemble: the members' auxiliary sets differ in size {n_aux}")
     if any(uses) and any(q.uses_aux and not u for q, u in zip(lss, uses)):
         raise ValueError("train_ensemble: a member with L3~ / L4~ lacks its auxiliary states")
+    if len({q.forms for q in lss}) > 1:
+        raise ValueError("train_ensemble: the members' loss forms differ; train those apart")
+    forms = lss[0].forms
     union = set().union(*(q.terms for q in lss))
     order = [t for t in TERMS if t in union]
     torch.set_num_threads(ts.threads)
@@ -344,6 +367,12 @@ def train_ensemble(
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
     step = _compiled(ts, stacked, p, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache)
+    # the diagnostic batch: the same rows of D for every member, each member's own aux states
+    dD = D[torch.as_tensor(diagnostic_rows(n, ts.diagnostics_rows, seeds[0]))].expand(M, -1, -1)
+    dsa = None
+    if sa_flat is not None:
+        kd = min(k_aux, ts.diagnostics_rows)
+        dsa = sa_flat.view(M, k_aux, nx)[:, :kd]
     np_dt, W_np = W.numpy().dtype.type, W.numpy()
     opt = torch.optim.Adam(list(stacked.parameters()), lr=ts.lr, fused=True)
     sched: Any = _cosine(opt, ts)
@@ -377,7 +406,7 @@ def train_ensemble(
                     s_aux = rows(sa_flat, aidx) if aidx is not None else None
                     terms = term_values(
                         stacked, p, union, batch[..., :nx], batch[..., nx : nx + nu],
-                        batch[..., nx + nu :], s_aux, Pt, l2_scale,
+                        batch[..., nx + nu :], s_aux, Pt, l2_scale, forms,
                     )  # fmt: skip
                     tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
                     loss = (W * tv).sum(-1)
@@ -403,6 +432,13 @@ def train_ensemble(
                     sums[i]["loss"] = sums[i].get("loss", 0.0) + lv[i]
             if sched is not None:
                 sched.step()
+            if _diagnose_now(ts, epoch):
+                dg = term_diagnostics(
+                    stacked, p, lss, dD[..., :nx], dD[..., nx : nx + nu], dD[..., nx + nu :], dsa,
+                    Pt, l2_scale,
+                )  # fmt: skip
+                for r, g in zip(results, dg):
+                    r.diagnostics.append({"epoch": epoch, **g})
             for i, r in enumerate(results):
                 means = {k: v / n_batches for k, v in sums[i].items()}
                 if sched is not None:
