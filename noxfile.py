@@ -19,8 +19,9 @@ def tests(session: nox.Session) -> None:
 @nox.session
 def lint(session: nox.Session) -> None:
     session.install("ruff")
-    session.run("ruff", "check", "pimpcs", "tests", "benchmarks", "noxfile.py")
-    session.run("ruff", "format", "--check", "pimpcs", "tests", "benchmarks", "noxfile.py")
+    paths = ("pimpcs", "tests", "benchmarks", "scripts", "noxfile.py")
+    session.run("ruff", "check", *paths)
+    session.run("ruff", "format", "--check", *paths)
 
 
 @nox.session

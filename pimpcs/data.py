@@ -1,4 +1,4 @@
-"""``python -m pimpcs.data out_dir=DIR``: generate (or load from the cache) and export the
+"""``python -m pimpcs.data export_dir=DIR``: generate (or load from the cache) and export the
 expert data set D (:mod:`pimpcs.expert.data`)."""
 
 from pimpcs.experiments.app import data_main

@@ -1,9 +1,9 @@
 """``python -m pimpcs.tune show|export``: look up and export tuning studies
-(:mod:`pimpcs.experiments.tune`)."""
+(:mod:`pimpcs.experiments.tuning.cli`)."""
 
 import sys
 
-from pimpcs.experiments.tune import main
+from pimpcs.experiments.tuning.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -12,10 +12,11 @@ hydra:
   sweeper:
     study_name: tune-no6
     search_space:
-      # L3 and L4 are ~1e-6 and 0 on D at the paper's weights (the one-step change of V is
-      # tiny at 20 Hz), so w3 and w4 need many decades to matter against w2 L2 ~ 1e2.
+      # The acting forms (loss_forms=acting): L2 matched (0 at perfect imitation), L3 ratio
+      # (dimensionless, P's scale drops out), L4 barrier (m^2, ~1e-4 where active on the aux
+      # set): each weight's gradient share is logged per trial (diag/<term>/grad_share)
       w2: {key: weights.l2, type: float, low: 1.0, high: 1.0e4, log: true}
-      w3: {key: weights.l3, type: float, low: 1.0e-2, high: 1.0e8, log: true}
+      w3: {key: weights.l3, type: float, low: 1.0e-3, high: 1.0e4, log: true}
       w4: {key: weights.l4, type: float, low: 1.0e-1, high: 1.0e8, log: true}
       hidden: {key: model.hidden, type: int, low: 6, high: 24}
       depth: {key: model.depth, type: int, low: 1, high: 4}

@@ -65,7 +65,7 @@ def mlflow_runs(db: Path, experiment: str = "pimpcs"):
     return client, client.search_runs([exp.experiment_id], max_results=1000)
 
 
-def linear_controller(K, s_ref):  # noqa: ANN001, ANN201
+def linear_controller(K, s_ref):
     """``u_c = -K (s - s_ref)``: the LQR baseline written as a TorchScript-able module."""
     import torch
 

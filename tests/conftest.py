@@ -5,7 +5,7 @@ import pytest
 
 os.environ.setdefault("PIMPCS_PROGRESS", "0")
 
-from pimpcs.systems.planar_quadrotor import QuadrotorParams  # noqa: E402
+from pimpcs.systems.planar_quadrotor import QuadrotorParams
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,6 @@
 """Bring your own system: a plant defined in this test module (one class) and one YAML file,
 run through the whole pipeline (expert data, P, training, scenario benchmark, export) by the
-real command line, exactly as the README's walkthrough does it."""
+real command line, exactly as the docs' walkthrough (docs/systems.md) does it."""
 
 from __future__ import annotations
 

@@ -235,7 +235,7 @@ def test_lane_code_matches_casadi_on_every_operation(tmp_path) -> None:
     F = ca.Function("f", [x, y], [ca.vertcat(*exprs)])
     code, helpers = compiled.lane_code(F, "lanes", [True, False])
     n_out = len(exprs)
-    src = compiled._KERNEL.split("static inline real act")[0]
+    src = compiled.kernel_template().split("static inline real act")[0]
     for k, v in {"DIM_S": 3, "DIM_U": 1, "H": 1, "NL": 1, "ACT": 0, "LANES": 16, "WMAX": 3,
                  "REAL": "double", "FLOAT": 0}.items():  # fmt: skip
         src = src.replace(f"@{k}@", str(v))

@@ -66,9 +66,32 @@ def test_experiment_and_sweep_configs_compose():
     assert cfg.hydra.sweeper.params.controller.count("no") == 8
     assert cfg.train.threads == 1
     cfg = _compose(["+sweep=tune"], return_hydra_config=True)
-    assert cfg.hydra.sweeper._target_ == "pimpcs.experiments.tune.OptunaSweeper"
+    assert cfg.hydra.sweeper._target_ == "pimpcs.experiments.tuning.sweeper.OptunaSweeper"
     assert "w4" in cfg.hydra.sweeper.search_space
     build_spec(cfg)
+
+
+def test_the_sweeper_entry_point_and_its_former_module_name_one_class():
+    """pyproject's ``hydra.plugins`` entry point, the sweeper config's ``_target_`` and the
+    former module ``pimpcs.experiments.tune`` (kept for installs made before the split) all
+    name :class:`pimpcs.experiments.tuning.OptunaSweeper`; Hydra looks a plugin up by its
+    class's own ``module.name``, so that is what ``_target_`` says."""
+    import importlib
+    import tomllib
+
+    from hydra.utils import get_class
+
+    from pimpcs.experiments import tune, tuning
+
+    pyproject = tomllib.loads((CONF.parent / "pyproject.toml").read_text())
+    entry = pyproject["project"]["entry-points"]["hydra.plugins"]["pimpcs_optuna"]
+    module, _, name = entry.partition(":")
+    assert getattr(importlib.import_module(module), name) is tuning.OptunaSweeper
+    target = _compose(["+sweep=tune"], return_hydra_config=True).hydra.sweeper._target_
+    assert get_class(target) is tuning.OptunaSweeper
+    cls = tuning.OptunaSweeper
+    assert target == f"{cls.__module__}.{cls.__name__}"
+    assert tune.OptunaSweeper is tuning.OptunaSweeper
 
 
 def test_every_experiment_composes_and_validates():

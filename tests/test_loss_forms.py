@@ -26,7 +26,7 @@ ACTING = LossForms(successor="rk4", l2="matched", l3="ratio", l3_margin=0.05, l4
 D64 = torch.float64
 
 
-def _net(sys, seed: int = 0) -> MLP:  # noqa: ANN001
+def _net(sys, seed: int = 0) -> MLP:
     torch.manual_seed(seed)
     return MLP(ModelSettings(8, 2, "tanh"), sys.nx, sys.nu).to(D64)
 
@@ -47,7 +47,7 @@ def _grad_norm(net: MLP, value: torch.Tensor) -> float:
     return math.sqrt(sum(float((g**2).sum()) for g in gs if g is not None))
 
 
-def _l4(sys, net, s, forms: LossForms, term: str = "L4"):  # noqa: ANN001, ANN202
+def _l4(sys, net, s, forms: LossForms, term: str = "L4"):
     nu = sys.nu
     z = torch.zeros(len(s), nu, dtype=D64)
     return term_values(net, sys, {term}, s, z, s, None, None, None, forms)[term]
@@ -124,7 +124,6 @@ def test_ratio_l3_does_not_depend_on_the_scale_of_P() -> None:
     same for P and 100 P, and by hand max(V+/(V + eps trP) - (1 - margin), 0)^2."""
     rng = np.random.default_rng(4)
     s = torch.as_tensor(rng.normal(size=(64, 6)), dtype=D64)
-    sp = s * 1.02 + 0.01 * torch.as_tensor(rng.normal(size=(64, 6)), dtype=D64)
     P = torch.as_tensor(np.diag(rng.uniform(0.5, 2.0, 6)), dtype=D64)
     ratio = LossForms(l3="ratio", l3_margin=0.05)
     v = torch.zeros(64, 2, dtype=D64)
@@ -155,7 +154,7 @@ def test_matched_l2_has_no_floor_at_perfect_imitation() -> None:
             super().__init__()
             self.shift = torch.nn.Parameter(torch.zeros(2, dtype=D64))
 
-        def forward(self, x):  # noqa: ANN001, ANN202
+        def forward(self, x):
             return torch.stack([table[tuple(r.tolist())] for r in x]) + self.shift
 
     net = Lookup()
@@ -181,7 +180,7 @@ def test_diagnostics_by_hand_on_a_linear_model() -> None:
             super().__init__()
             self.A = torch.nn.Parameter(torch.full((2, 6), 0.1, dtype=D64))
 
-        def forward(self, x):  # noqa: ANN001, ANN202
+        def forward(self, x):
             return x @ self.A.T
 
     net = Linear()
@@ -194,7 +193,7 @@ def test_diagnostics_by_hand_on_a_linear_model() -> None:
     assert d["L1/grad_norm"] == pytest.approx(float(grad.norm()), rel=1e-12)
     assert d["L1/grad_share"] == pytest.approx(1.0) and d["L1/grad_cos"] == pytest.approx(1.0)
     below = float(((s[:, 1] + QUAD.dt_c * s[:, 4]) < 0).double().mean())  # y+ < 0, by hand
-    assert d["L4/value"] > 0 and 0 < below and d["L4/active"] == below
+    assert d["L4/value"] > 0 and below > 0 and d["L4/active"] == below
     assert d["L4/grad_norm"] == 0.0 and d["L4/grad_share"] == 0.0
     ls_cbf = LossSet("l1_l4", ("L1", "L4"), w1=1.0, w4=100.0, forms=LossForms(l4="cbf"))
     d2 = term_diagnostics(net, QUAD, [ls_cbf], s, uc, s)[0]

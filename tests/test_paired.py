@@ -8,6 +8,7 @@ from scipy import stats
 
 from pimpcs.evaluation.benchmark import episode_key, episode_outcomes, run_cases
 from pimpcs.experiments.paired import (
+    SEEDS_EPISODES,
     EpisodeMismatch,
     discordant,
     holm,
@@ -33,7 +34,9 @@ def test_mcnemar_on_hand_made_outcomes():
     assert mcnemar_p(0, 0) == 1.0
     c = paired_binary([(a, b)])
     assert (c.n10, c.n01, c.n_pairs, c.n_seeds) == (8, 1, 20, 1)
-    assert c.effect == pytest.approx(7 / 20) and c.p == pytest.approx(0.0390625)
+    assert c.effect == pytest.approx(7 / 20) and c.p_episodes == pytest.approx(0.0390625)
+    # one seed: no seed-level test, hence no verdict however small McNemar's p
+    assert math.isnan(c.p) and math.isnan(c.mde) and c.test == SEEDS_EPISODES
 
 
 def test_holm_on_a_hand_list():
@@ -44,58 +47,76 @@ def test_holm_on_a_hand_list():
     assert math.isnan(out[0]) and out[1:] == pytest.approx([0.02, 0.04])
 
 
-def test_mde_formula_by_hand():
-    # (z_0.975 + z_0.8) sqrt(psi / N) = (1.959964 + 0.841621) * sqrt(0.1 / 1000)
-    assert mde(0.1, 1000) == pytest.approx(2.801585 * 0.01, rel=1e-6)
-    assert math.isnan(mde(0.0, 1000))
-    # the MDE has the power it claims (normal approximation of McNemar's statistic): at
-    # d = MDE, P(|Z| > 1.96) with Z ~ N(d / sqrt(psi / N), 1) is 0.8 (the far tail ~ 0)
-    d, se = mde(0.1, 1000), math.sqrt(0.1 / 1000)
-    assert stats.norm.sf(1.959964 - d / se) == pytest.approx(0.8, abs=1e-4)
-
-
-def test_bootstrap_ci_matches_the_normal_interval():
-    rng = np.random.default_rng(1)
+def _seed_pairs(flips: list[tuple[int, int]], n: int = 100) -> list[tuple[np.ndarray, ...]]:
+    """Per seed, the control lands the first n/2 episodes; the treatment lands ``k10`` more of
+    the others and loses ``k01`` of the control's: a per-seed difference (k10 - k01) / n."""
     pairs = []
-    for _ in range(5):
-        b = rng.random(400) < 0.6
+    for k10, k01 in flips:
+        b = np.arange(n) < n // 2
         a = b.copy()
-        a[rng.choice(400, 40, replace=False)] ^= True  # discordant both ways, some net gain
-        a[:20] = True
+        a[n // 2 : n // 2 + k10] = True
+        a[:k01] = False
         pairs.append((a, b))
-    c = paired_binary(pairs)
-    psi = (c.n10 + c.n01) / c.n_pairs
-    half = 1.959964 * math.sqrt((psi - c.effect**2) / c.n_pairs)  # Var of the paired difference
-    lo, hi = c.ci
-    assert lo < c.effect < hi
-    assert lo == pytest.approx(c.effect - half, abs=0.004)
-    assert hi == pytest.approx(c.effect + half, abs=0.004)
-    assert paired_binary(pairs).ci == c.ci  # deterministic: same report, same numbers
+    return pairs
+
+
+def test_mde_formula_by_hand():
+    # (t_{0.975, 4} + t_{0.8, 4}) sd / sqrt(5) = (2.776445 + 0.940965) * 0.1 / sqrt(5)
+    assert mde(0.1, 5) == pytest.approx(3.717410 * 0.1 / math.sqrt(5), rel=1e-6)
+    assert mde(0.1, 5) == pytest.approx(0.166248, abs=1e-6)
+    assert math.isnan(mde(0.1, 1)) and mde(0.0, 5) == 0.0
+    # the MDE has about the power it claims: at effect = MDE the noncentral t of the paired t
+    # test (noncentrality MDE / (sd / sqrt k)) exceeds t_{0.975, k-1} with probability ~0.8
+    for k in (5, 10):
+        nc = mde(1.0, k) * math.sqrt(k)
+        assert stats.nct(k - 1, nc).sf(stats.t.ppf(0.975, k - 1)) == pytest.approx(0.8, abs=0.01)
+    # a comparison's MDE is the formula on the sd of its seeds' differences 0.1, 0.2, 0.3
+    c = paired_binary(_seed_pairs([(10, 0), (20, 0), (30, 0)]))
+    assert c.effect == pytest.approx(0.2) and c.mde == pytest.approx(mde(0.1, 3))
+    assert c.mde == pytest.approx((4.302653 + 1.060660) * 0.1 / math.sqrt(3), rel=1e-6)
+
+
+def test_one_lucky_seed_makes_mcnemar_significant_not_the_seed_level_test():
+    # seed 0 lands 50 more episodes, the other 4 trade 5 for 5: pooled n10 = 70, n01 = 20
+    c = paired_binary(_seed_pairs([(50, 0)] + [(5, 5)] * 4))
+    assert (c.n10, c.n01, c.n_pairs, c.n_seeds) == (70, 20, 500, 5)
+    assert c.p_episodes == pytest.approx(stats.binomtest(70, 90).pvalue) and c.p_episodes < 1e-6
+    # d = 0.5, 0, 0, 0, 0: mean 0.1, sd 0.2236, t = 0.1 / (0.2236 / sqrt 5) = 1, 4 dof
+    assert c.effect == pytest.approx(0.1)
+    assert c.p == pytest.approx(2 * stats.t.sf(1.0, 4)) and c.p > 0.3
+    assert c.ci[0] < 0 < c.ci[1]
+    # the reverse: small, consistent gains (d = 0.02, 0.03, 0.01, 0.03, 0.02) among balanced
+    # discordances: the seed-level test sees them, McNemar on 136 against 125 does not
+    c = paired_binary(_seed_pairs([(27, 25), (28, 25), (26, 25), (28, 25), (27, 25)]))
+    assert (c.n10, c.n01) == (136, 125) and c.p_episodes > 0.5
+    assert c.effect == pytest.approx(0.022) and c.p < 0.01
 
 
 def test_paired_design_detects_what_welch_over_seeds_cannot():
     """10 seeds x 100 episodes; a seed's training sets both controllers' rate (0.05 to 0.85: a
-    large seed-to-seed spread); the treatment lands 12 more episodes than the control and
-    loses 2 in every seed: a paired difference of 0.1."""
+    large seed-to-seed spread); the treatment lands 10 to 14 more episodes than the control
+    and loses 2 in every seed: a paired difference of 0.08 to 0.12, 0.1 on average."""
     rng = np.random.default_rng(0)
     pairs = []
-    for r in np.linspace(0.05, 0.85, 10):
+    for i, r in enumerate(np.linspace(0.05, 0.85, 10)):
         b = rng.permutation(np.arange(100) < round(100 * r))
         a = b.copy()
-        a[rng.choice(np.flatnonzero(~b), 12, replace=False)] = True
+        a[rng.choice(np.flatnonzero(~b), 10 + i % 5, replace=False)] = True
         a[rng.choice(np.flatnonzero(b), 2, replace=False)] = False
         pairs.append((a, b))
     c = paired_binary(pairs)
     assert (c.n10, c.n01, c.n_pairs, c.n_seeds) == (120, 20, 1000, 10)
-    assert c.effect == pytest.approx(0.1)
-    assert c.p < 1e-15 and c.ci[0] > 0.05 and c.mde < 0.04
+    assert c.effect == pytest.approx(0.1) and c.test == SEEDS_EPISODES
+    d = np.array([(a.sum() - b.sum()) / 100 for a, b in pairs])
+    assert c.p == pytest.approx(stats.ttest_1samp(d, 0).pvalue) and c.p < 1e-6
+    half = stats.t.ppf(0.975, 9) * d.std(ddof=1) / math.sqrt(10)
+    assert c.ci == pytest.approx((0.1 - half, 0.1 + half)) and c.ci[0] > 0.05 and c.mde < 0.04
+    assert c.p_episodes < 1e-15
     rates_a = np.array([a.mean() for a, _ in pairs])
     rates_b = np.array([b.mean() for _, b in pairs])
     w = welch(rates_a, rates_b)
     assert w.effect == pytest.approx(0.1) and w.p > 0.3 and w.mde > 0.3
     assert w.ci[0] < 0 < w.ci[1]
-    # the per-seed differences are all 0.1: the seed-level test agrees with McNemar
-    assert c.p_seeds < 1e-6
 
 
 def test_paired_t_over_seeds_by_hand():

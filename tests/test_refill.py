@@ -18,7 +18,7 @@ import pytest
 from hydra.core.utils import JobReturn, JobStatus
 
 from pimpcs.experiments.tracking import ensure_experiment
-from pimpcs.experiments.tune import OptunaSweeper
+from pimpcs.experiments.tuning import OptunaSweeper
 
 N_TRIALS = 10  # NSGA-II generations of 8: trials 8 and 9 are the second generation
 BESIDE = (1, 2, 3, 4)  # refilling, these run and end while trial 0 is still running
@@ -42,7 +42,7 @@ class OrderedLauncher:
         with self.lock:
             return next(self.order)
 
-    def launch(self, jobs, initial_job_idx):  # noqa: ANN001, ANN201
+    def launch(self, jobs, initial_job_idx):
         out = []
         for overrides in jobs:
             kv = dict(o.split("=", 1) for o in overrides)

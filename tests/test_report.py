@@ -7,16 +7,20 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pimpcs.experiments import dose
+from pimpcs.experiments.paired import SEEDS_EPISODES
 from pimpcs.experiments.report import (
     PAPER,
     _fmt,
+    build_report,
+    cell_key,
     load_outcomes,
     markdown_table,
     scenario_tables,
     summarise,
-    verdict_sets,
-    verdicts,
+    write_report,
 )
+from pimpcs.experiments.verdicts import verdict_sets, verdicts
 
 
 def _runs(rows):
@@ -103,13 +107,14 @@ def _outcome(key, success, safe):
 
 
 def _paired_sweep(keys=("k", "k")):
-    """No. 1 and 2 over 2 seeds on the same 10 episodes; No. 2 lands 4 more per seed and
-    loses 1 (n10 = 8, n01 = 2 over the seeds), equal safe outcomes."""
+    """No. 1 and 2 over 2 seeds on the same 10 episodes; No. 2 lands 4 more and loses 1 in
+    seed 0, lands 2 more and loses 1 in seed 1 (n10 = 6, n01 = 2 over the seeds; per-seed
+    differences 0.3 and 0.1), equal safe outcomes."""
     b = [1, 1, 1, 1, 1, 0, 0, 0, 0, 0]
-    a = [0, 1, 1, 1, 1, 1, 1, 1, 1, 0]
+    a = {"0": [0, 1, 1, 1, 1, 1, 1, 1, 1, 0], "1": [0, 1, 1, 1, 1, 1, 1, 0, 0, 0]}
     rows, outcomes = [], {}
     for seed in ("0", "1"):
-        for c, x, key in (("1", b, keys[0]), ("2", a, keys[1])):
+        for c, x, key in (("1", b, keys[0]), ("2", a[seed], keys[1])):
             rid = f"r{c}{seed}"
             rows.append(
                 {
@@ -127,27 +132,80 @@ def _paired_sweep(keys=("k", "k")):
     return pd.DataFrame(rows), outcomes
 
 
-def test_verdicts_pair_episodes_with_mcnemar_and_holm():
+# the paired t over seeds of d = 0.3, 0.1: t = 0.2 / (0.1414 / sqrt 2) = 2, 1 dof (Cauchy)
+P_SEEDS = 1 - 2 / math.pi * math.atan(2)
+
+
+def test_verdicts_test_seeds_on_the_same_episodes_with_holm():
     df, outcomes = _paired_sweep()
     v, v_all = verdict_sets(df, ["", "all/"], outcomes)
     (c,) = v[0]["tests"]  # claim 1 with No. 1 and 2 only: success No. 2 - No. 1
-    assert c.test == "McNemar exact" and (c.n10, c.n01, c.n_pairs, c.n_seeds) == (8, 2, 20, 2)
-    assert c.effect == pytest.approx(0.3)
-    # 2 * sum_{k >= 8} C(10, k) / 2^10 = 2 * 56 / 1024
-    assert c.p == pytest.approx(112 / 1024)
-    # the family is the whole report: nominal and all/ (the same 8 and 2 discordant episodes:
-    # both controllers land every wind episode), two p-values of 112/1024; Holm: 2 p each
-    assert c.p_holm == pytest.approx(224 / 1024)
+    assert c.test == SEEDS_EPISODES and (c.n10, c.n01, c.n_pairs, c.n_seeds) == (6, 2, 20, 2)
+    assert c.effect == pytest.approx(0.2) and c.p == pytest.approx(P_SEEDS)
+    assert c.ci == pytest.approx((0.2 - 12.706205 * 0.1, 0.2 + 12.706205 * 0.1))
+    # (t_{0.975, 1} + t_{0.8, 1}) sd / sqrt(2) = (12.706205 + 1.376382) * 0.1
+    assert c.mde == pytest.approx(14.082587 * 0.1)
+    # beside it, McNemar: 2 * sum_{k >= 6} C(8, k) / 2^8 = 2 * 37 / 256
+    assert c.p_episodes == pytest.approx(74 / 256)
+    # the family is the whole report: nominal and all/ (the same discordant episodes: both
+    # controllers land every wind episode; per-seed differences 0.15, 0.05: the same t),
+    # two p-values of P_SEEDS; Holm: 2 p each
+    assert c.p_holm == pytest.approx(2 * P_SEEDS)
     (c_all,) = v_all[0]["tests"]
-    assert (c_all.n10, c_all.n01, c_all.n_pairs) == (8, 2, 40)
-    assert c_all.effect == pytest.approx(0.15) and c_all.p_holm == pytest.approx(224 / 1024)
-    assert v[0]["verdict"] == "not supported"  # p_holm 0.22: not significant
+    assert (c_all.n10, c_all.n01, c_all.n_pairs) == (6, 2, 40)
+    assert c_all.effect == pytest.approx(0.1) and c_all.p_holm == pytest.approx(2 * P_SEEDS)
+    assert v[0]["verdict"] == "not supported"  # p_holm 0.59: not significant
     line = v[0]["evidence"][0]
-    assert line.startswith("success_rate No.2 - No.1 = +0.3 [")
-    assert "McNemar exact: p=0.11, Holm p=0.22, MDE " in line
-    assert "20 paired episodes, 2 seeds (n10=8, n01=2" in line
+    assert line.startswith("success_rate No.2 - No.1 = +0.2 [")
+    assert "paired t (seeds, same episodes): p=0.3, Holm p=0.59, MDE 1.4, " in line
+    tail = "20 paired episodes, 2 seeds (n10=6, n01=2; these networks differ (episodes): "
+    assert tail + "McNemar p=0.29, not the verdict)" in line
     # alone, the nominal verdicts are their own family: Holm p = raw p
-    assert verdicts(df, "", outcomes)[0]["tests"][0].p_holm == pytest.approx(112 / 1024)
+    assert verdicts(df, "", outcomes)[0]["tests"][0].p_holm == pytest.approx(P_SEEDS)
+
+
+def _sweep_of(flips: list[tuple[int, int]], n: int = 100):
+    """No. 1 and 2 over ``len(flips)`` seeds on the same ``n`` episodes: No. 1 lands the first
+    n/2, No. 2 lands ``k10`` more of the others and loses ``k01`` of No. 1's in each seed."""
+    rows, outcomes = [], {}
+    for seed, (k10, k01) in enumerate(flips):
+        b = np.arange(n) < n // 2
+        a = b.copy()
+        a[n // 2 : n // 2 + k10], a[:k01] = True, False
+        for c, x in (("1", b), ("2", a)):
+            rid = f"r{c}{seed}"
+            rows.append({"run_id": rid, "controller": c, "seed": str(seed), "status": "FINISHED",
+                         "success_rate": x.mean(), "safe_rate": 1.0})  # fmt: skip
+            outcomes[rid] = _outcome("k", x.astype(int).tolist(), [1] * n)
+    return pd.DataFrame(rows), outcomes
+
+
+def test_one_lucky_seed_does_not_support_a_claim():
+    # seed 0: No. 2 lands 50 more episodes; seeds 1-4 trade 5 for 5: McNemar on 70 against 20
+    # says these networks differ (p ~ 1e-7), the recipe's seed-level test does not (p = 0.37)
+    df, outcomes = _sweep_of([(50, 0)] + [(5, 5)] * 4)
+    (x,) = [x for x in verdicts(df, "", outcomes) if x["tests"]]
+    (c,) = x["tests"]
+    assert c.p_episodes < 1e-6 and c.p == pytest.approx(0.3739, abs=1e-4)
+    assert x["verdict"] == "not supported" and x["significant_for"] == 0
+    # the reverse, McNemar far from significant (136 against 125) and small, consistent gains
+    # in every seed: the verdict follows the seed-level test
+    df, outcomes = _sweep_of([(27, 25), (28, 25), (26, 25), (28, 25), (27, 25)])
+    (x,) = [x for x in verdicts(df, "", outcomes) if x["tests"]]
+    (c,) = x["tests"]
+    assert c.p_episodes > 0.5 and c.p_holm < 0.01 and x["verdict"] == "supported"
+    # a claim is never supported on McNemar alone: supported <=> seed-level Holm p < alpha
+    rng = np.random.default_rng(0)
+    mcnemar_only = 0
+    for _ in range(15):
+        df, outcomes = _sweep_of(
+            [(int(rng.integers(0, 50)), int(rng.integers(0, 20))) for _ in range(4)]
+        )
+        (x,) = [x for x in verdicts(df, "", outcomes) if x["tests"]]
+        (c,) = x["tests"]
+        assert (x["verdict"] == "supported") == (c.p_holm < 0.05 and c.effect > 0)
+        mcnemar_only += c.p_episodes < 0.05 and x["verdict"] != "supported"
+    assert mcnemar_only > 0
 
 
 def test_continuous_metric_is_paired_over_seeds():
@@ -172,8 +230,8 @@ def test_runs_without_outcomes_or_with_other_episodes_fall_back_to_welch():
     df, outcomes = _paired_sweep(keys=("k", "other"))
     (c,) = verdicts(df, "", outcomes)[0]["tests"]
     assert c.test == "Welch (unpaired)" and c.note.startswith("not paired: scenario nominal")
-    # Welch's p on the per-seed rates: equal rates within a controller, se 0, p 0
-    assert c.effect == pytest.approx(0.3) and c.n_pairs == 0
+    # Welch on the per-seed rates 0.8, 0.6 against 0.5, 0.5
+    assert c.effect == pytest.approx(0.2) and c.n_pairs == 0 and math.isnan(c.p_episodes)
 
 
 def test_nominal_table_shows_the_papers_values():
@@ -206,3 +264,126 @@ def test_load_outcomes_from_mlflow(tmp_path):
     client.log_text(new.info.run_id, json.dumps(o), "outcomes.json")
     got = load_outcomes(uri, [new.info.run_id, old.info.run_id])
     assert got == {new.info.run_id: o, old.info.run_id: None}
+
+
+def test_cells_are_sorted_by_their_number():
+    assert sorted(["n10", "n273", "n3"], key=cell_key) == ["n3", "n10", "n273"]
+    ws = ["w4=1", "w4=0", "w4=10000", "w4=1e-3", "w4=0.1", "w4=100.0"]
+    assert sorted(ws, key=cell_key) == ["w4=0", "w4=1e-3", "w4=0.1", "w4=1", "w4=100.0", "w4=10000"]
+
+
+def test_one_table_and_verdicts_per_cell(tmp_path):
+    df, outcomes = _paired_sweep()
+    plain = write_report(df, outcomes, {}, tmp_path / "plain")
+    # runs without a cell tag: --by cell is the plain report
+    same = write_report(df, outcomes, {}, tmp_path / "same", by="cell")
+    assert same.markdown == plain.markdown and "## Cell" not in plain.markdown
+    assert "cell" not in pd.read_csv(tmp_path / "same" / "table_I.csv").columns
+    assert [f.name for f in same.files][-1] == "rates.png"
+    # two cells: n10 (a copy of the sweep, its own runs) and n3
+    other = df.assign(run_id=df.run_id + "b")
+    outcomes |= {rid + "b": o for rid, o in outcomes.items()}
+    cells = pd.concat([other.assign(cell="n10"), df.assign(cell="n3")], ignore_index=True)
+    rep = write_report(cells, outcomes, {}, tmp_path / "cells", by="cell")
+    md = rep.markdown
+    assert md.index("## Cell `n3` (4 runs)") < md.index("## Cell `n10` (4 runs)")
+    assert md.count("### The paper's conclusions") == 2 and md.count("## How the verdicts") == 1
+    assert "### Scenarios" in md and "within each of the 2 cells (4 in all)" in md
+    t = pd.read_csv(tmp_path / "cells" / "table_I.csv", dtype={"controller": str})
+    assert list(t.columns[:2]) == ["cell", "controller"]
+    assert list(zip(t.cell, t.controller)) == [("n3", "1"), ("n3", "2"), ("n10", "1"), ("n10", "2")]
+    comp = pd.read_csv(tmp_path / "cells" / "comparisons.csv")
+    assert list(comp.cell) == ["n3", "n3", "n10", "n10"] and list(comp.scope[:2]) == [
+        "nominal",
+        "all",
+    ]
+    # Holm within each cell (one Table I): 2 equal p-values per cell, each min(1, 2 p)
+    assert comp.p_holm.tolist() == pytest.approx([min(1.0, 2 * P_SEEDS)] * 4)
+    assert comp.p.tolist() == pytest.approx([P_SEEDS] * 4)
+    assert {"rates_n3.png", "rates_n10.png"} <= {f.name for f in rep.files}
+    assert all(f.exists() for f in rep.files)
+
+
+def _dose_runs():
+    """No. 3 with w4 off, 1 and 100 in two loss forms, 3 seeds each; one failed run."""
+    rates = {  # (forms, weight) -> per-seed (success, safe)
+        ("acting", "0"): [(0.5, 0.4), (0.7, 0.6), (0.6, 0.5)],
+        ("acting", "1.0"): [(0.6, 0.8), (0.8, 0.8), (0.7, 0.8)],
+        ("acting", "100.0"): [(0.2, 1.0), (0.4, 1.0), (0.6, 1.0)],
+        ("paper", "0"): [(0.5, 0.4)],
+        ("paper", "100.0"): [(0.1, 0.9), (0.3, 0.7), (0.2, 0.8)],
+    }
+    rows = [
+        {"run_id": f"{forms}{w}{s}", "controller": "3", "seed": str(s), "status": "FINISHED",
+         "success_rate": suc, "safe_rate": safe, "cell": f"w4={w}", "dose_factor": "w4",
+         "dose_weight": w, "loss_forms": forms}
+        for (forms, w), per in rates.items()
+        for s, (suc, safe) in enumerate(per)
+    ]  # fmt: skip
+    rows.append(rows[0] | {"run_id": "failed", "status": "FAILED", "success_rate": 0.0})
+    return pd.DataFrame(rows)
+
+
+def test_dose_response_table_by_hand(tmp_path):
+    df = _dose_runs()
+    t = dose.dose_table(df)
+    assert list(zip(t.loss_forms, t.weight)) == [
+        ("acting", 0.0), ("acting", 1.0), ("acting", 100.0), ("paper", 0.0), ("paper", 100.0)
+    ]  # fmt: skip
+    assert list(t.n_seeds) == [3, 3, 3, 1, 3]  # the failed run is left out
+    t975 = 4.302653  # t_{0.975, 2}; sd 0.1 over 3 seeds: half-width t975 * 0.1 / sqrt 3
+    row = t.iloc[0]  # acting, off: success 0.5, 0.7, 0.6; safe 0.4, 0.6, 0.5
+    assert row.success_rate == pytest.approx(0.6) and row.safe_rate == pytest.approx(0.5)
+    assert row.success_rate_ci95 == pytest.approx(t975 * 0.1 / math.sqrt(3), rel=1e-6)
+    row = t.iloc[2]  # acting, 100: success 0.2, 0.4, 0.6 (sd 0.2); safe all 1 (sd 0)
+    assert row.success_rate == pytest.approx(0.4)
+    assert row.success_rate_ci95 == pytest.approx(t975 * 0.2 / math.sqrt(3), rel=1e-6)
+    assert row.safe_rate == 1.0 and row.safe_rate_ci95 == 0.0
+    row = t.iloc[3]  # paper, off: one seed, no interval
+    assert row.success_rate == 0.5 and math.isnan(row.success_rate_ci95)
+    row = t.iloc[4]  # paper, 100: safe 0.9, 0.7, 0.8
+    assert row.safe_rate == pytest.approx(0.8)
+    assert row.safe_rate_ci95 == pytest.approx(t975 * 0.1 / math.sqrt(3), rel=1e-6)
+    # the report writes it beside the cells' tables, with the figure
+    rep = write_report(df, {}, {}, tmp_path, by="cell")
+    csv = pd.read_csv(tmp_path / "dose_response.csv")
+    assert csv.weight.tolist() == [0.0, 1.0, 100.0, 0.0, 100.0]
+    assert csv.success_rate.tolist() == pytest.approx(t.success_rate.tolist())
+    assert (tmp_path / "dose_response.png").stat().st_size > 5000
+    assert {"dose_response.csv", "dose_response.png"} <= {f.name for f in rep.files}
+    md = rep.markdown
+    assert (
+        "## Dose-response" in md
+        and "| w4 | acting | 3 | 100 | 3 | 0.40 ± 0.50 | 1.00 ± 0.00 |" in md
+    )
+    assert "| w4 | paper | 3 | off | 1 | 0.50 ± n/a (1 seed) |" in md
+    assert (
+        md.index("## Cell `w4=0`") < md.index("## Cell `w4=1.0`") < md.index("## Cell `w4=100.0`")
+    )
+    # without the tags: no dose-response
+    plain = write_report(df.drop(columns=["dose_weight"]), {}, {}, tmp_path / "plain")
+    assert not {"dose_response.csv", "dose_response.png"} & {f.name for f in plain.files}
+
+
+def test_report_from_mlflow_reads_the_cell_and_dose_tags(tmp_path):
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    client = mlflow.MlflowClient(uri)
+    exp = client.create_experiment("dose", artifact_location=str(tmp_path / "art"))
+    parent = client.create_run(exp, tags={"sweep_id": "s1", "role": "sweep_parent"})
+    for _, r in _dose_runs().iterrows():
+        tags = {k: r[k] for k in ("controller", "seed", "cell", "dose_factor", "dose_weight")}
+        run = client.create_run(exp, tags={"sweep_id": "s1", "loss_forms": r.loss_forms, **tags})
+        for m in ("success_rate", "safe_rate"):
+            client.log_metric(run.info.run_id, m, r[m])
+        client.set_terminated(run.info.run_id, r.status)
+    rep = build_report(uri, "dose", None, tmp_path / "out", by="cell")
+    assert rep.markdown.startswith("# Table I regenerated (sweep s1, experiment dose)")
+    t = pd.read_csv(tmp_path / "out" / "dose_response.csv")
+    assert t.success_rate.tolist() == pytest.approx(
+        dose.dose_table(_dose_runs()).success_rate.tolist()
+    )
+    runs = pd.read_csv(tmp_path / "out" / "runs.csv")
+    assert {"cell", "dose_factor", "dose_weight", "loss_forms"} <= set(runs.columns)
+    assert parent.info.run_id not in set(runs.run_id)

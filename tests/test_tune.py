@@ -12,7 +12,7 @@ from contextlib import closing
 import optuna
 import pytest
 
-from pimpcs.experiments.tune import interrupted_trials
+from pimpcs.experiments.tuning.recovery import interrupted_trials
 from tests.cli import TINY, TINY_SPACE, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
@@ -37,7 +37,7 @@ SPACE = {"w2": {"key": "weights.l2", "type": "float", "low": 1, "high": 10}}
 def _trials(d):
     try:
         return optuna.load_study(study_name="t", storage=f"sqlite:///{d / 'optuna.db'}").trials
-    except Exception:  # noqa: BLE001 - not created yet
+    except Exception:  # not created yet
         return []
 
 
@@ -171,7 +171,8 @@ def test_recover_closes_what_any_kill_left(tmp_path, stage):
     import mlflow
 
     from pimpcs.experiments.tracking import ensure_experiment
-    from pimpcs.experiments.tune import OptunaSweeper, _retry_class
+    from pimpcs.experiments.tuning import OptunaSweeper
+    from pimpcs.experiments.tuning.storage import retry_class as _retry_class
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     sw = OptunaSweeper(
@@ -225,7 +226,7 @@ def test_recover_closes_what_any_kill_left(tmp_path, stage):
 
 def _first_use(storage: str, barrier) -> None:
     """One of four tuning drivers that open a new study at the same instant."""
-    from pimpcs.experiments.tune import OptunaSweeper
+    from pimpcs.experiments.tuning import OptunaSweeper
 
     sw = OptunaSweeper(study_name="c", n_trials=4, search_space=SPACE, storage=storage, seeds=[0])
     barrier.wait()

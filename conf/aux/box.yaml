@@ -1,5 +1,5 @@
 # Auxiliary states: uniform in the bounding box of the states of D (a superset of the paper's
-# convex hull H, documented in the README) plus uniform samples in a box H0 around the origin
+# convex hull H, see docs/pipeline.md) plus uniform samples in a box H0 around the origin
 # with y >= 0. Resampled never: drawn once per run from `seed`.
 _target_: pimpcs.learn.auxiliary.AuxSettings
 kind: box

@@ -11,3 +11,5 @@ round_epochs: 50
 learner: null
 seed: 0
 filter: none
+trajectories: null  # keep this many of D's trajectories (seeded by subset_seed; P fitted on them); null: all
+subset_seed: 0

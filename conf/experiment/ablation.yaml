@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's Table I: 8 controllers x 5 seeds, 2 parallel workers, one MLflow parent run.
+# The paper's Table I: 8 controllers x 10 seeds, 2 parallel workers, one MLflow parent run.
 #   python -m pimpcs +experiment=ablation -m [seed=0,1] [hydra.launcher.n_jobs=4]
 defaults:
   - override /hydra/launcher: joblib
@@ -8,7 +8,7 @@ hydra:
   sweeper:
     params:
       controller: no1,no2,no3,no4,no5,no6,no7,no8
-      seed: 0,1,2,3,4
+      seed: 0,1,2,3,4,5,6,7,8,9
   launcher:
     n_jobs: 2
     inner_max_num_threads: 1

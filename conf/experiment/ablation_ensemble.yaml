@@ -1,6 +1,6 @@
 # @package _global_
 # Table I as in `ablation`, trained as two stacked ensembles: 2 jobs, one per core, instead of
-# 40: No. 1-5 x 5 seeds (25 members, no auxiliary states) and No. 6-8 x 5 seeds (15 members with
+# 40: No. 1-5 x 10 seeds (50 members, no auxiliary states) and No. 6-8 x 10 seeds (30 members with
 # the auxiliary set: ~1.6x the cost per member), each logging its runs. Every run equals the
 # separate job of its controller and seed up to float rounding (tests/test_ensemble).
 #   python -m pimpcs +experiment=ablation_ensemble -m
@@ -16,4 +16,4 @@ hydra:
   sweep:
     subdir: ${hydra.job.num}-ensemble
 
-ensemble_seeds: [0, 1, 2, 3, 4]
+ensemble_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]

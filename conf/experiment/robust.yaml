@@ -13,9 +13,11 @@
 # - no L2: its Euler one-step model is off by about one one-step increment on the fast, tilted
 #   states DAgger adds; at w2 = 1000 it pulls the fit away from the labels (No. 7 + DAgger:
 #   L1 0.20 instead of ~1e-4; rotor_fault 0.56, mismatch 0.78), at w2 = 10 still 0.56 / 0.90.
+# The recipe was chosen with the paper's loss forms: they stay pinned here (loss_forms=paper).
 defaults:
   - override /controller: no8
   - override /data: dagger
+  - override /loss_forms: paper
   - override /hydra/launcher: joblib
 
 hydra:

@@ -1,5 +1,5 @@
 # @package _global_
-# Trial 0 of Optuna study tune-no6 (sqlite:////work/runs/tune/optuna.db); values [1.0, 1.0]
+# Trial 0 of Optuna study tune-no6 (./optuna.db); values [1.0, 1.0]
 defaults:
   - override /controller: no6
 weights:

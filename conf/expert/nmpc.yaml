@@ -5,7 +5,7 @@ q: null                              # stage weights on s (null: the system's de
 r: null                              # stage weights on u_c (null: the system's default_r)
 terminal_lqr: true                   # terminal cost = LQR cost-to-go
 state_constraints: true              # predicted states in the system's constraint box
-constraint_margin: 0.05              # tightening of every state bound (README: why)
+constraint_margin: 0.05              # tightening of every state bound (docs/pipeline.md: why)
 solver: sqpmethod                    # sqpmethod (qrqp) | fatrop | ipopt
 fallback: ipopt                      # retried on a failed solve; null disables
 max_iter: 50

@@ -8,7 +8,7 @@ threads: 2        # torch threads; the ablation sets 1 per parallel worker
 # L2 residual units. "increments": each state component divided by the std of its one-step
 # increment over D. In "physical" units, w2 = 1000 makes L2 dominated by the tilt rate (L/J is
 # large) and the sigmoid MLP then barely learns the common thrust mode (No. 7: 19% success at
-# 200 epochs); with increments it lands 100% (see README).
+# 200 epochs); with increments it lands 100% (docs/pipeline.md).
 l2_scaling: increments
 # Early stopping on a held-out fraction of D's trajectories (never the evaluation's val/test
 # episodes) and a learning-rate schedule; off by default (the paper: 200 epochs, constant lr).

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from pimpcs.learn.model import MLP, export_torchscript
-from pimpcs.util.ccompile import c_compiler, compile_c
+from pimpcs.util.ccompile import build, compile_c
 
 C_NAME = "pimpcs_controller"
 
@@ -437,11 +437,7 @@ def c_loop_latency(c_file: str | os.PathLike[str], n_calls: int, name: str = C_N
     with tempfile.TemporaryDirectory() as tmp:
         main_c, exe = Path(tmp) / "bench_main.c", Path(tmp) / "bench"
         main_c.write_text(_HARNESS % {"P": _macro_prefix(name), "name": name})
-        cmd = [c_compiler(), "-std=c99", "-O2", "-I", str(c_file.parent), str(main_c), str(c_file)]
-        cmd += ["-o", str(exe), "-lm"]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stderr}")
+        build([main_c, c_file], exe, ("-std=c99", "-O2", "-I", str(c_file.parent)))
         r = subprocess.run([str(exe), str(n_calls)], capture_output=True, text=True, check=True)
         return float(r.stdout.strip())
 

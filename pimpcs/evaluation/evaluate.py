@@ -143,7 +143,7 @@ def time_controllers(
     lat: dict[str, list[float]] = {"surrogate": [], "mpc": []}
     cpu: dict[str, list[float]] = {"surrogate": [], "mpc": []}
 
-    def timed(name: str, fn):  # noqa: ANN001, ANN202
+    def timed(name: str, fn):
         def call(s: np.ndarray) -> np.ndarray:
             t0 = time.perf_counter()
             out = fn(s)

@@ -91,7 +91,7 @@ def _sweep_parent() -> dict[str, str] | None:
     return json.loads(f.read_text()) if _is_multirun() and f.exists() else None
 
 
-def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:  # noqa: ANN001
+def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:
     """The runs of an ensemble job: ``ensemble_controllers`` (each composed as
     ``controller=<name>`` with the job's other overrides) x ``ensemble_seeds``, as
     (config, spec) pairs. Raises ConfigError before anything is written."""
@@ -149,7 +149,7 @@ def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict
     return out
 
 
-def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str, float]:  # noqa: ANN001
+def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str, float]:
     """Run the pipeline inside an MLflow run and log everything the UI needs (``prepared`` /
     ``trained``: an ensemble's shared stages and this run's member)."""
     import json
@@ -186,6 +186,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
     tags = {
         "controller": str(no) if no else "custom",
         "loss_set": spec.loss_set.name,
+        "loss_forms": spec.loss_set.forms.label,  # paper, or the acting forms' names
         "aux": spec.aux.kind,
         "seed": str(spec.seed),
         "system": spec.foundation.dynamics.name,  # the plant: runs of systems side by side
@@ -314,7 +315,7 @@ def _log_diagnostics(run_id: str, uri: str, diag: list[dict], tmp: Path, title: 
     mlflow.log_artifact(str(plot_shares(diag, tmp / "diagnostics.png", f"{title}: loss terms")))
 
 
-def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:  # noqa: ANN001
+def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:
     """``tracking.enabled=false``: the same pipeline, metrics to the log only."""
     from pimpcs.experiments import pipeline
     from pimpcs.util.cache import ArtifactCache

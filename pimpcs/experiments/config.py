@@ -134,7 +134,7 @@ class Built:
     backend: str = "loky"
     ray_address: str | None = "auto"
 
-    def parallel(self):  # noqa: ANN201 - a context manager
+    def parallel(self):
         """The process pool the expert's rollouts use inside (``backend``: loky or Ray)."""
         from pimpcs.util.parallel import backend
 
@@ -177,7 +177,7 @@ def build_system(cfg: DictConfig) -> Any:
         raw.pop("_target_")
         try:
             cls = get_class(target)
-        except Exception as e:  # noqa: BLE001 - import errors of user code, reported as such
+        except Exception as e:
             raise ConfigError(f"dynamics._target_={target!r} cannot be imported: {e}") from None
         if not (isinstance(cls, type) and issubclass(cls, System)):
             raise ConfigError(f"dynamics._target_={target!r} is not a pimpcs System subclass")
@@ -227,6 +227,10 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     ls_node = OmegaConf.select(cfg, "loss_set")
     if ls_node is None or "terms" not in ls_node:
         raise ConfigError(f"loss_set must name its terms; valid loss sets: {_choices('loss_set')}")
+    try:  # before loss_forms, whose L3 margin is lyapunov.decrease
+        lyap = _build(cfg, "lyapunov").for_states(foundation.dynamics.nx)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     forms = _build(cfg, "loss_forms")
     if not isinstance(forms, LossForms):
         raise ConfigError(
@@ -259,10 +263,12 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         )
     es = build_eval(cfg)
     data, data_scenarios = build_data(cfg)
-    try:
-        lyap = _build(cfg, "lyapunov").for_states(foundation.dynamics.nx)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
+    n_traj = len(foundation.dataset.states())
+    if data.trajectories is not None and data.trajectories > n_traj:
+        raise ConfigError(
+            f"data.trajectories={data.trajectories} is invalid: D has {n_traj} trajectories "
+            f"(dataset={foundation.dataset.kind}); use 1..{n_traj} or null"
+        )
     spec = RunSpec(
         foundation=foundation,
         lyapunov=lyap,

@@ -25,7 +25,7 @@ class ControllerModel(mlflow.pyfunc.PythonModel):
         self._torch = torch
         self._model = torch.jit.load(context.artifacts["torchscript"]).eval()
 
-    def predict(self, context, model_input, params=None):  # noqa: ANN001, ANN201 - see below
+    def predict(self, context, model_input, params=None):
         # (unannotated: MLflow would otherwise derive a signature from the hints and warn)
         s = np.asarray(model_input, dtype=np.float32)
         with self._torch.inference_mode():

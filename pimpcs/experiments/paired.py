@@ -6,16 +6,23 @@ episodes' key. The test episodes are drawn from the scenario and split seeds onl
 of one sweep, whatever their controller or seed, meet the same episodes; the key checks it, and
 runs whose keys differ are not paired (:class:`EpisodeMismatch`).
 
-- Rates (success, safe): per seed the discordant episodes ``n10`` (treatment succeeds, control
-  fails) and ``n01`` (the reverse), pooled over seeds into one exact McNemar test (binomial
-  test of ``n10`` out of ``n10 + n01`` at 1/2), the paired effect ``(n10 - n01) / N`` over the
-  ``N`` paired episodes, its 95% CI by a bootstrap of episodes within each seed, and the
-  design's minimum detectable effect (:func:`mde`). McNemar is conditional on the trained
-  networks: it asks whether *these* networks differ on the episode distribution, and pools the
-  seeds as strata. ``p_seeds``, a paired t test over seeds of the per-seed differences, is the
-  check that the difference holds across training seeds (it carries the seed-to-seed spread).
-- Continuous metrics (tracking error, landing time): a paired t test over seeds of the per-run
-  values (Wilcoxon's exact test cannot go below p = 0.0625 with 5 seeds).
+The question a comparison answers is about the training *recipe* (does loss term X help?), whose
+seed-to-seed variation is large, not about the trained networks at hand. So the verdict's test
+is at the level of the seeds:
+
+- Rates (success, safe; :func:`paired_binary`): per seed the difference in rate between the two
+  controllers on the same episodes, ``d_s = (n10_s - n01_s) / N_s`` (``n10``: episodes only the
+  treatment succeeds on, ``n01``: only the control), and a **paired t test over seeds** of the
+  ``d_s``: effect = their mean, 95% t CI, p, and the design's minimum detectable effect
+  (:func:`mde`). It is conditional on the test episodes (the same for every seed) and carries the
+  seed-to-seed spread; the episode noise within a seed is in ``sd(d_s)`` too. Beside it,
+  ``p_episodes``: the exact McNemar test on the discordant episodes pooled over seeds (binomial
+  test of ``n10`` of ``n10 + n01`` at 1/2). McNemar holds the trained networks fixed: it says
+  whether *these* networks differ on the episode distribution, and one lucky seed can make it
+  tiny; it is reported, never used for the verdict.
+- Continuous metrics (tracking error, landing time; :func:`paired_seeds`): the same paired t test
+  over seeds of the per-run values (Wilcoxon's exact test cannot go below p = 0.0625 with 5
+  seeds).
 - Holm's correction over all the comparisons of one report (:func:`holm`).
 """
 
@@ -30,6 +37,9 @@ from scipy import stats
 ALPHA, POWER = 0.05, 0.8
 OUTCOMES = "outcomes.json"  # the run artifact
 BINARY = {"success_rate": "success", "safe_rate": "safe"}  # metric -> outcomes.json field
+SEEDS_EPISODES = "paired t (seeds, same episodes)"  # rates: per-seed paired differences
+SEEDS = "paired t (seeds)"  # continuous metrics: per-run values
+WELCH = "Welch (unpaired)"
 
 
 class EpisodeMismatch(ValueError):
@@ -38,23 +48,37 @@ class EpisodeMismatch(ValueError):
 
 @dataclass(frozen=True)
 class Comparison:
-    """Treatment minus control on one metric (``test`` says how it was tested)."""
+    """Treatment minus control on one metric (``test`` says how it was tested); ``effect``,
+    ``ci``, ``p``, ``mde`` and ``p_holm`` are the seed-level test's, the verdict's."""
 
     metric: str
     treatment: str
     control: str
-    test: str  # "McNemar exact", "paired t (seeds)" or "Welch (unpaired)"
-    effect: float  # difference (treatment - control) of the means / rates
+    test: str  # SEEDS_EPISODES, SEEDS or WELCH
+    effect: float  # mean over seeds of the difference (treatment - control)
     ci: tuple[float, float]  # its 95% CI
     p: float  # two-sided, uncorrected
     mde: float  # the smallest |effect| detected at ALPHA with power POWER
     n_pairs: int  # paired episodes over all seeds (0 where not paired by episode)
     n_seeds: int
-    n10: int = 0
-    n01: int = 0
-    p_seeds: float = math.nan  # paired t over seeds of the per-seed differences
+    n10: int = 0  # episodes only the treatment succeeds on (over all seeds)
+    n01: int = 0  # episodes only the control succeeds on
+    p_episodes: float = math.nan  # pooled exact McNemar: do *these* networks differ? not a verdict
     p_holm: float = math.nan
     note: str = ""  # why the comparison is not paired, if it is not
+
+
+def ci95(x: np.ndarray) -> tuple[float, float]:
+    """Mean and half-width of the 95% t confidence interval (NaN-free values only)."""
+    x = np.asarray(x, float)
+    x = x[~np.isnan(x)]
+    if len(x) == 0:
+        return math.nan, math.nan
+    if len(x) == 1:
+        return float(x[0]), math.nan
+    return float(x.mean()), float(
+        stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
+    )
 
 
 def discordant(a: np.ndarray, b: np.ndarray) -> tuple[int, int]:
@@ -71,21 +95,19 @@ def mcnemar_p(n10: int, n01: int) -> float:
     return 1.0 if n == 0 else float(stats.binomtest(n10, n, 0.5).pvalue)
 
 
-def mde(discordance: float, n_pairs: int, alpha: float = ALPHA, power: float = POWER) -> float:
-    """Minimum detectable paired difference of McNemar's test on ``n_pairs`` pairs:
+def mde(sd: float, k: int, alpha: float = ALPHA, power: float = POWER) -> float:
+    """Minimum detectable mean difference of a two-sided paired t test on ``k`` seeds whose
+    differences spread ``sd``:
 
-        MDE = (z_{1-alpha/2} + z_{power}) * sqrt(psi / N)
+        MDE = (t_{1-alpha/2, k-1} + t_{power, k-1}) * sd / sqrt(k)
 
-    with ``psi`` the discordance rate (share of discordant pairs) and ``N = n_pairs``: Connor's
-    (1987) normal approximation ``N = (z_{1-alpha/2} sqrt(psi) + z_power sqrt(psi - d^2))^2 /
-    d^2`` solved for ``d`` with ``psi - d^2 ~ psi`` (slightly conservative). NaN where no pair is
-    discordant (the discordance rate is then unknown). At the nominal alpha: Holm's first step
-    tests at alpha / m, so the report's corrected MDE is larger.
+    (the usual approximation: the noncentral t replaced by a shifted central one). NaN below 2
+    seeds. At the nominal alpha: Holm's first step tests at alpha / m, so the report's corrected
+    MDE is larger.
     """
-    if n_pairs <= 0 or discordance <= 0:
+    if k < 2 or math.isnan(sd):
         return math.nan
-    z = stats.norm.ppf(1 - alpha / 2) + stats.norm.ppf(power)
-    return float(z * math.sqrt(discordance / n_pairs))
+    return float((stats.t.ppf(1 - alpha / 2, k - 1) + stats.t.ppf(power, k - 1)) * sd / k**0.5)
 
 
 def holm(p: list[float]) -> list[float]:
@@ -123,7 +145,8 @@ def pair_outcomes(a: dict, b: dict, scenarios: list[str], field: str) -> tuple[n
 
 
 def _paired_t(d: np.ndarray) -> tuple[float, float, float]:
-    """Mean of ``d``, its 95% t half-width and the paired t p-value (NaN below 2 values)."""
+    """Mean of ``d``, its 95% t half-width and the paired t p-value (NaN below 2 values; equal
+    differences, sd 0: p is the limit, 0, or 1 where they are all 0)."""
     d = d[~np.isnan(d)]
     if len(d) < 2:
         return (float(d.mean()) if len(d) else math.nan), math.nan, math.nan
@@ -131,8 +154,19 @@ def _paired_t(d: np.ndarray) -> tuple[float, float, float]:
     if sd == 0:
         return float(d.mean()), 0.0, (1.0 if d.mean() == 0 else 0.0)
     res = stats.ttest_1samp(d, 0.0)
-    half = stats.t.ppf(0.975, len(d) - 1) * sd / math.sqrt(len(d))
-    return float(d.mean()), float(half), float(res.pvalue)
+    return float(d.mean()), ci95(d)[1], float(res.pvalue)
+
+
+def _seed_test(d: np.ndarray, test: str, names: dict, **kw) -> Comparison:
+    """The paired t test over seeds of the per-seed differences ``d`` (NaN left out)."""
+    d = np.asarray(d, float)
+    d = d[~np.isnan(d)]
+    m, h, p = _paired_t(d)
+    sd = float(d.std(ddof=1)) if len(d) > 1 else math.nan
+    return Comparison(
+        test=test, effect=m, ci=(m - h, m + h), p=p, mde=mde(sd, len(d)), n_seeds=len(d),
+        **names, **kw,
+    )  # fmt: skip
 
 
 def paired_binary(
@@ -140,50 +174,18 @@ def paired_binary(
     metric: str = "",
     treatment: str = "",
     control: str = "",
-    n_boot: int = 4000,
-    seed: int = 0,
 ) -> Comparison:
-    """Exact McNemar on the discordant episodes pooled over seeds; ``pairs``: per seed the
-    treatment's and control's outcomes (bool) on the same episodes.
-
-    The CI resamples episodes with replacement within each seed (a seed's discordant counts
-    are multinomial over +1, -1 and 0), percentile interval of ``n_boot`` draws.
-    """
+    """Rates: the paired t test over seeds of the per-seed differences in rate on the same
+    episodes (the verdict's test); ``pairs``: per seed the treatment's and control's outcomes
+    (bool) on the same episodes. ``p_episodes``: the exact McNemar test on the discordant
+    episodes pooled over seeds (these networks, not the recipe)."""
     counts = [discordant(a, b) for a, b in pairs]
-    sizes = np.array([len(a) for a, _ in pairs])
+    d = np.array([(c10 - c01) / len(a) for (c10, c01), (a, _) in zip(counts, pairs)])
     n10, n01 = sum(c[0] for c in counts), sum(c[1] for c in counts)
-    N = int(sizes.sum())
-    effect = (n10 - n01) / N
-    rng = np.random.default_rng(seed)
-    boot = np.zeros(n_boot)
-    for (c10, c01), n in zip(counts, sizes):
-        draws = rng.multinomial(n, [c10 / n, c01 / n, 1 - (c10 + c01) / n], size=n_boot)
-        boot += draws[:, 0] - draws[:, 1]
-    lo, hi = np.percentile(boot / N, [2.5, 97.5])
-    per_seed = np.array([(c10 - c01) / n for (c10, c01), n in zip(counts, sizes)])
-    return Comparison(
-        metric,
-        treatment,
-        control,
-        "McNemar exact",
-        float(effect),
-        (float(lo), float(hi)),
-        mcnemar_p(n10, n01),
-        mde((n10 + n01) / N, N),
-        N,
-        len(pairs),
-        n10,
-        n01,
-        p_seeds=_paired_t(per_seed)[2],
-    )
-
-
-def _t_mde(sd: float, k: int, alpha: float = ALPHA, power: float = POWER) -> float:
-    """Smallest mean difference a two-sided t test on ``k`` values of spread ``sd`` detects:
-    ``(t_{1-alpha/2, k-1} + t_{power, k-1}) * sd / sqrt(k)`` (NaN below 2 values)."""
-    if k < 2 or math.isnan(sd):
-        return math.nan
-    return float((stats.t.ppf(1 - alpha / 2, k - 1) + stats.t.ppf(power, k - 1)) * sd / k**0.5)
+    return _seed_test(
+        d, SEEDS_EPISODES, {"metric": metric, "treatment": treatment, "control": control},
+        n_pairs=sum(len(a) for a, _ in pairs), n10=n10, n01=n01, p_episodes=mcnemar_p(n10, n01),
+    )  # fmt: skip
 
 
 def paired_seeds(
@@ -192,13 +194,8 @@ def paired_seeds(
     """Paired t test over seeds of the per-run values ``a[i] - b[i]`` (seed ``i`` of each);
     seeds where either value is NaN (e.g. no successful episode) are left out."""
     d = np.asarray(a, float) - np.asarray(b, float)
-    d = d[~np.isnan(d)]
-    m, h, p = _paired_t(d)
-    sd = float(d.std(ddof=1)) if len(d) > 1 else math.nan
-    return Comparison(
-        metric, treatment, control, "paired t (seeds)", m, (m - h, m + h), p,
-        _t_mde(sd, len(d)), 0, len(d), p_seeds=p,
-    )  # fmt: skip
+    names = {"metric": metric, "treatment": treatment, "control": control}
+    return _seed_test(d, SEEDS, names, n_pairs=0)
 
 
 def welch(
@@ -221,6 +218,6 @@ def welch(
             p = float(2 * stats.t.sf(abs(d) / se, dof))
         m = float((stats.norm.ppf(1 - ALPHA / 2) + stats.norm.ppf(POWER)) * se)
     return Comparison(
-        metric, treatment, control, "Welch (unpaired)", d, (d - half, d + half), p, m, 0,
+        metric, treatment, control, WELCH, d, (d - half, d + half), p, m, 0,
         min(len(a), len(b)), note=note,
     )  # fmt: skip

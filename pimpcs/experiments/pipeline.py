@@ -78,6 +78,18 @@ def load_data(
     return r, d, key, report
 
 
+def subset_trajectories(d: Dataset, key: str, n: int, seed: int) -> tuple[Dataset, str]:
+    """``n`` of D's trajectories, chosen with ``seed`` (ValueError if D has fewer), and the
+    subset's key (D's, plus ``-n<n>s<seed>``)."""
+    trajs = np.unique(d.traj)
+    if n > len(trajs):
+        raise ValueError(f"data.trajectories={n} is invalid: D has {len(trajs)} trajectories")
+    pick = np.random.default_rng([seed, 1618]).choice(trajs, size=n, replace=False)
+    keep = np.isin(d.traj, pick)
+    sub = Dataset(d.s[keep], d.u_c[keep], d.s_plus[keep], d.traj[keep], d.k[keep])
+    return sub, f"{key}-n{n}s{seed}"
+
+
 def hull_points(r: ExpertRollouts) -> np.ndarray:
     """The states of the unfiltered D: what the benchmark's OOD scenarios are outside of."""
     return r.states[:, :-1].reshape(-1, r.states.shape[-1])
@@ -127,7 +139,7 @@ def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: 
     return fit
 
 
-def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=None, quiet=False):  # noqa: ANN001, ANN202
+def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=None, quiet=False):
     """The run's training on ``d`` (its aux states drawn from ``d``'s box)."""
     from dataclasses import replace
 
@@ -211,6 +223,9 @@ class Prepared:
 def prepare(spec: RunSpec, cache: ArtifactCache, on_round: RoundCallback | None = None) -> Prepared:
     f = spec.foundation
     rollouts, d0, key, report = load_data(f, cache, spec.data.filter)
+    if spec.data.trajectories is not None:  # the data-efficiency study: a subset of D
+        d0, key = subset_trajectories(d0, key, spec.data.trajectories, spec.data.subset_seed)
+        log.info("D subset: %d trajectories, %d tuples (%s)", spec.data.trajectories, len(d0), key)
     fit = lyapunov_profile(spec, cache, d0, key)
     d, rounds = robust_data(spec, cache, d0, key, fit, on_round)
     return Prepared(rollouts, d, key, report, fit, rounds)

@@ -1,6 +1,6 @@
 """Hydra launcher on a Ray cluster: ``hydra/launcher=pimpcs_ray`` (``conf/hydra/launcher``).
 
-Why our own and not ``hydra-ray-launcher`` 1.2.2 (checked with Hydra 1.4.0rc3, README "Many
+Why our own and not ``hydra-ray-launcher`` 1.2.2 (checked with Hydra 1.4.0rc3, docs "Many
 machines"): its launcher writes ``object_store_memory`` into a struct config node, which
 OmegaConf 2.4 refuses (``ConfigKeyError`` before any job starts), and it pins ``cloudpickle``
 2.2.1 against joblib 1.6's ``cloudpickle>=3`` and installs the AWS autoscaler (boto3). What it

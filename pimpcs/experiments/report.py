@@ -1,30 +1,45 @@
 """Table I regenerated from MLflow: mean and 95% CI over seeds, paper's values, paired verdicts.
 
     python -m pimpcs.report [--tracking-uri URI] [--experiment ablation] [--sweep-id ID]
-                            [--out DIR] [--no-log]
+                            [--out DIR] [--no-log] [--by cell]
 
 Reads the child runs of a sweep back from the tracking store (a SQLite file or an
 ``http://`` tracking server), groups them by the ``controller`` tag and writes
 ``table_I.md``, ``table_I.csv``, ``table_I_ood.csv``, ``comparisons.csv`` and ``rates.png`` to
 ``--out``; unless ``--no-log``, the files are logged to the sweep's parent run. Without
-``--sweep-id`` the latest sweep of the experiment is used. The verdicts pair the runs' test
-episodes (their ``outcomes.json``; :mod:`pimpcs.experiments.paired`).
+``--sweep-id`` the latest sweep of the experiment is used. The verdicts test the training
+recipe: a paired t test over seeds of the per-seed differences, on the same test episodes
+(the runs' ``outcomes.json``; :mod:`pimpcs.experiments.paired`), Holm over the report.
+
+``--by cell``: the runs of one sweep may belong to different cells (the run tag ``cell``, e.g.
+``n5`` in a data-efficiency study, ``w4=100`` in a dose-response): one Table I and its verdicts
+per cell, as sections of ``table_I.md``, a ``cell`` column in the CSVs and ``rates_<cell>.png``;
+without ``cell`` tags the report is the plain one. Runs tagged ``dose_factor`` and
+``dose_weight`` also get ``dose_response.csv`` and ``dose_response.png``
+(:mod:`pimpcs.experiments.dose`).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
-from pimpcs.experiments import paired
-from pimpcs.experiments.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
+from pimpcs.experiments import dose
+from pimpcs.experiments.paired import OUTCOMES, ci95
+from pimpcs.experiments.verdicts import (
+    PREFIXES,
+    comparison_rows,
+    verdict_cells,
+    verdict_legend,
+    verdict_lines,
+)
 
 METRICS = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 LABELS = {
@@ -59,44 +74,14 @@ PAPER = {  # Table I of the paper: success, safe, time, tracking
     7: (1.00, 0.61, 6.26, 0.013),
     8: (0.87, 0.53, 6.74, 0.043),
 }
-# The paper's four conclusions as (claim, metric, direction, [(treatment, control), ...])
-CONCLUSIONS = [
-    (
-        "1. physics-informed losses raise success over L1 alone",
-        [("success_rate", +1, [(k, 1) for k in range(2, 9)])],
-    ),
-    (
-        "2. the Lyapunov loss L3 raises success (vs No. 2, L1+L2)",
-        [("success_rate", +1, [(k, 2) for k in (3, 4, 5, 6, 7, 8)])],
-    ),
-    ("3. the feasibility loss L4 raises the safe rate", [("safe_rate", +1, [(3, 4), (6, 7)])]),
-    (
-        "4. the auxiliary set raises safe and success rates and lowers tracking error",
-        [
-            ("success_rate", +1, [(6, 3), (7, 4), (8, 5)]),
-            ("safe_rate", +1, [(6, 3), (7, 4), (8, 5)]),
-            ("tracking_error", -1, [(6, 3), (7, 4), (8, 5)]),
-        ],
-    ),
-]
-
-
-def ci95(x: np.ndarray) -> tuple[float, float]:
-    """Mean and half-width of the 95% t confidence interval (NaN-free values only)."""
-    x = x[~np.isnan(x)]
-    if len(x) == 0:
-        return math.nan, math.nan
-    if len(x) == 1:
-        return float(x[0]), math.nan
-    return float(x.mean()), float(
-        stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
-    )
+TAGS = ("cell", "dose_factor", "dose_weight", "loss_forms")  # columns only where a run has them
 
 
 def load_runs(
-    uri: str, experiment: str, sweep_id: str | None = None
+    uri: str, experiment: str, sweep_id: str | None = None, tags: tuple[str, ...] = TAGS
 ) -> tuple[pd.DataFrame, str, str | None]:
-    """Child runs of the sweep as a frame (one row per run); returns (frame, sweep_id, parent)."""
+    """Child runs of the sweep as a frame (one row per run); returns (frame, sweep_id, parent).
+    Besides the controller tags, each of ``tags`` a run carries is a column."""
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=uri)
@@ -131,6 +116,7 @@ def load_runs(
             "loss_set": r.data.tags.get("loss_set"),
             "aux": r.data.tags.get("aux"),
         }
+        row |= {k: r.data.tags[k] for k in tags if k in r.data.tags}
         row |= {k: v for k, v in r.data.metrics.items()}
         rows.append(row)
     df = pd.DataFrame(rows)
@@ -251,188 +237,6 @@ def load_outcomes(uri: str, run_ids: list[str]) -> dict[str, dict | None]:
     return out
 
 
-def _scenarios(prefix: str, outcomes: dict) -> list[str]:
-    """The scenarios whose episodes a metric prefix averages (``all/``: every one)."""
-    if prefix == "all/":
-        return sorted(outcomes["scenarios"])
-    return {"": ["nominal"], "ood_": ["ood"]}.get(prefix, [prefix.rstrip("/")])
-
-
-def compare(
-    ok: pd.DataFrame, a: str, b: str, metric: str, prefix: str = "", outcomes: dict | None = None
-) -> Comparison:
-    """No. ``a`` minus No. ``b`` on ``prefix + metric`` over the FINISHED runs ``ok``: paired by
-    episode (rates, where every seed of both has ``outcomes.json`` on the same episodes), paired
-    over seeds (continuous metrics), else the unpaired Welch test, whose ``note`` says why."""
-    col = prefix + metric
-    ra, rb = ok[ok.controller == a], ok[ok.controller == b]
-    names = {"metric": col, "treatment": a, "control": b}
-
-    def unpaired(note: str) -> Comparison:
-        return paired.welch(ra[col].to_numpy(float), rb[col].to_numpy(float), **names, note=note)
-
-    if "seed" not in ok:
-        return unpaired("no seed tags")
-    first = {c: r.drop_duplicates("seed").set_index("seed") for c, r in ((a, ra), (b, rb))}
-    seeds = sorted(set(first[a].index) & set(first[b].index), key=str)
-    if not seeds:
-        return unpaired("no seed in common")
-    if metric not in paired.BINARY:
-        return paired.paired_seeds(
-            first[a].loc[seeds, col].to_numpy(float), first[b].loc[seeds, col].to_numpy(float),
-            **names,
-        )  # fmt: skip
-    outcomes = outcomes or {}
-    runs = [(first[a].loc[s].get("run_id"), first[b].loc[s].get("run_id")) for s in seeds]
-    if any(outcomes.get(x) is None for r in runs for x in r):
-        return unpaired(f"runs without {OUTCOMES}")
-    try:
-        pairs = [
-            paired.pair_outcomes(
-                outcomes[x], outcomes[y], _scenarios(prefix, outcomes[x]), paired.BINARY[metric]
-            )
-            for x, y in runs
-        ]
-    except EpisodeMismatch as e:
-        return unpaired(f"not paired: {e}")
-    return paired.paired_binary(pairs, **names)
-
-
-def claim_comparisons(
-    df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None
-) -> list[list[Comparison]]:
-    """Per claim of CONCLUSIONS, its comparisons on ``prefix + metric`` (``all/``: the suite's
-    means); a metric the runs do not have, or a controller missing, is left out."""
-    ok = df[df.status == "FINISHED"]
-    present = set(ok.controller.dropna())
-    out = []
-    for _, parts in CONCLUSIONS:
-        out.append(
-            [
-                compare(ok, str(a), str(b), metric, prefix, outcomes)
-                for metric, _, pairs in parts
-                if prefix + metric in ok.columns
-                for a, b in pairs
-                if str(a) in present and str(b) in present
-            ]
-        )
-    return out
-
-
-def _g(x: float, spec: str = ".2g") -> str:
-    return "n/a" if x is None or math.isnan(x) else format(x, spec)
-
-
-def evidence(c: Comparison) -> str:
-    """One comparison as a line: effect, CI, test, raw and Holm p, MDE, pairs, seeds."""
-    lo, hi = c.ci
-    ci = "n/a" if math.isnan(lo) else f"[{lo:+.3g}, {hi:+.3g}]"
-    txt = (
-        f"{c.metric} No.{c.treatment} - No.{c.control} = {_g(c.effect, '+.3g')} {ci}; {c.test}"
-        + (f" ({c.note})" if c.note else "")
-        + f": p={_g(c.p)}, Holm p={_g(c.p_holm)}, MDE {_g(c.mde)}, "
-        f"{c.n_pairs} paired episodes, {c.n_seeds} seeds"
-    )
-    if c.test == "McNemar exact":
-        txt += f" (n10={c.n10}, n01={c.n01}; seed-level paired t p={_g(c.p_seeds)})"
-    return txt
-
-
-def judge(per_claim: list[list[Comparison]]) -> list[dict]:
-    """The verdict of each claim from its comparisons' Holm-corrected p-values: supported
-    (contradicted) where more than half are significant in (against) the claimed direction."""
-    out = []
-    for (claim, parts), comps in zip(CONCLUSIONS, per_claim):
-        sig = [c for c in comps if not math.isnan(c.p_holm) and c.p_holm < paired.ALPHA]
-        # the claimed direction of each comparison's metric (prefix + metric)
-        signed = [c.effect * next(s for m, s, _ in parts if c.metric.endswith(m)) for c in sig]
-        n_for, n_against = sum(x > 0 for x in signed), sum(x < 0 for x in signed)
-        if not comps:
-            verdict = "not tested (controllers missing)"
-        elif n_for > len(comps) / 2:
-            verdict = "supported"
-        elif n_against > len(comps) / 2:
-            verdict = "contradicted"
-        else:
-            verdict = "not supported"
-        out.append(
-            {
-                "claim": claim,
-                "verdict": verdict,
-                "significant_for": int(n_for),
-                "significant_against": int(n_against),
-                "comparisons": len(comps),
-                "evidence": [evidence(c) for c in comps],
-                "tests": comps,
-            }
-        )
-    return out
-
-
-def verdict_sets(
-    df: pd.DataFrame, prefixes: list[str], outcomes: dict | None = None
-) -> list[list[dict]]:
-    """The verdicts on each metric prefix, Holm's correction over all their comparisons together
-    (the family of one report)."""
-    sets = [claim_comparisons(df, p, outcomes) for p in prefixes]
-    flat = iter(with_holm([c for s in sets for cl in s for c in cl]))
-    return [judge([[next(flat) for _ in cl] for cl in s]) for s in sets]
-
-
-def verdicts(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) -> list[dict]:
-    """The paper's conclusions tested on ``prefix + metric``, Holm over these comparisons."""
-    return verdict_sets(df, [prefix], outcomes)[0]
-
-
-def verdict_legend(vs: list[dict]) -> list[str]:
-    """What the verdict tables' columns mean, and which tests the report fell back on."""
-    comps = [c for x in vs for c in x["tests"]]
-    n_welch = sum(c.test.startswith("Welch") for c in comps)
-    lines = [
-        f"Each comparison is treatment - control; a claim's comparison counts where its Holm p "
-        f"(Holm's correction over all {len(comps)} comparisons of this report) is below "
-        f"{paired.ALPHA}. Rates: exact McNemar test on the discordant episodes (n10: only the "
-        f"treatment succeeds, n01: only the control), paired by episode within each seed and "
-        f"pooled over seeds; effect = (n10 - n01) / paired episodes, CI by a bootstrap of "
-        f"episodes within seeds, MDE = (z(0.975) + z(0.8)) sqrt(discordance rate / paired "
-        f"episodes), the smallest effect detected with power {paired.POWER} at alpha "
-        f"{paired.ALPHA}. McNemar holds the trained networks fixed; the seed-level p (paired t "
-        f"over seeds of the per-seed differences) says whether the difference holds across "
-        f"training seeds. Tracking error: paired t test over seeds.",
-    ]
-    if n_welch:
-        lines += [
-            "",
-            f"**{n_welch} comparisons fell back to the unpaired Welch test over seeds** (reason "
-            f"in the test column: runs logged before `{OUTCOMES}`, or runs that met different "
-            f"episodes).",
-        ]
-    return lines
-
-
-def verdict_table(comps: list[Comparison]) -> list[str]:
-    """A claim's comparisons as a markdown table."""
-    head = ["comparison", "test", "effect", "95% CI", "p", "Holm p", "MDE", "paired episodes"]
-    head += ["seeds", "seed-level p"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for c in comps:
-        lo, hi = c.ci
-        cells = [
-            f"{c.metric} No.{c.treatment} - No.{c.control}",
-            c.test + (f": {c.note}" if c.note else ""),
-            _g(c.effect, "+.3f"),
-            "n/a" if math.isnan(lo) else f"[{lo:+.3f}, {hi:+.3f}]",
-            _g(c.p, ".2g"),
-            _g(c.p_holm, ".2g"),
-            _g(c.mde, ".3f"),
-            str(c.n_pairs) if c.n_pairs else "-",
-            str(c.n_seeds),
-            _g(c.p_seeds, ".2g") if c.test == "McNemar exact" else "-",
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
-    return lines
-
-
 def plot_rates(t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None) -> Path:
     """Success and safe rate per controller: mean bars, 95% CI, each seed as a dot, paper's x."""
     import matplotlib
@@ -509,14 +313,15 @@ def load_baselines(uri: str, parent: str | None) -> dict[str, dict[str, dict[str
     return out
 
 
-def scenario_tables(df: pd.DataFrame, base: dict) -> tuple[str, pd.DataFrame]:
-    """One table per scenario (test split): controllers (mean ± CI over seeds), then baselines."""
+def scenario_tables(df: pd.DataFrame, base: dict, h: str = "###") -> tuple[str, pd.DataFrame]:
+    """One table per scenario (test split, heading level ``h``): controllers (mean ± CI over
+    seeds), then baselines."""
     ok = df[df.status == "FINISHED"]
     prec = {"success_rate": 2, "safe_rate": 2}
     md, rows = [], []
     for sc in scenario_names(df):
         head = ["controller", "seeds", *SCENARIO_COLUMNS]
-        md += [f"### {sc}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        md += [f"{h} {sc}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         ctrls = sorted(ok.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3)))
         for c in ctrls:
             sub = ok[ok.controller == c]
@@ -544,70 +349,130 @@ def scenario_tables(df: pd.DataFrame, base: dict) -> tuple[str, pd.DataFrame]:
     return "\n".join(md), pd.DataFrame(rows)
 
 
-def build_report(uri: str, experiment: str, sweep_id: str | None, out: Path) -> Report:
-    df, sweep_id, parent = load_runs(uri, experiment, sweep_id)
-    out.mkdir(parents=True, exist_ok=True)
+def cell_key(cell: str) -> tuple:
+    """Natural order of cell names: a trailing number sorts as a number (``n3`` < ``n10``,
+    ``w4=0`` < ``w4=1e-3`` < ``w4=1``)."""
+    m = re.fullmatch(r"(.*?)([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)", cell)
+    return (m[1], float(m[2]), cell) if m else (cell, -math.inf, cell)
+
+
+def split_cells(df: pd.DataFrame, by: str | None) -> list[tuple[str | None, pd.DataFrame]]:
+    """The runs per value of the tag ``by`` (:func:`cell_key` order; a run without it: cell
+    ``none``); one unnamed cell (None) where ``by`` is None or no run carries the tag."""
+    if by is None or by not in df or df[by].isna().all():
+        return [(None, df)]
+    col = df[by].fillna("none").astype(str)
+    return [(c, df[col == c]) for c in sorted(col.unique(), key=cell_key)]
+
+
+def section(
+    df: pd.DataFrame, v: list[dict], v_all: list[dict], base: dict, legend: list[str], h: str
+) -> tuple[list[str], pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Table I of ``df`` (nominal, out of distribution, per scenario) and its verdicts as
+    markdown lines (headings at level ``h``), with the nominal, OOD and scenario frames."""
     t, tood = summarise(df), summarise(df, "ood_")
-    outcomes = load_outcomes(uri, list(df.run_id)) if "run_id" in df else {}
-    v, v_all = verdict_sets(df, ["", "all/"], outcomes)
-    scen_md, scen = scenario_tables(df, load_baselines(uri, parent))
+    scen_md, scen = scenario_tables(df, base, h + "#")
     md = [
-        f"# Table I regenerated (sweep {sweep_id}, experiment {experiment})",
-        "",
-        "Every number is from the **test split** (episodes never used for training, tuning or "
-        "early stopping). Mean ± 95% CI (t) over seeds; best per column in bold; the paper's "
-        "single-model values (its Table I) beside ours. Nominal scenario:",
-        "",
         markdown_table(t, paper=True),
         "",
-        "## Out of distribution (starts outside the convex hull of D)",
+        f"{h} Out of distribution (starts outside the convex hull of D)",
         "",
         markdown_table(tood, paper=False),
         "",
-        "## Scenarios (test split; baselines: the MPC expert, a full-state LQR, no correction)",
+        f"{h} Scenarios (test split; baselines: the MPC expert, a full-state LQR, no correction)",
         "",
         scen_md,
         "",
-        "## The paper's conclusions",
+        f"{h} The paper's conclusions",
         "",
-        *verdict_legend(v + v_all),
+        *legend,
+        *([""] if legend else []),
+        "On the nominal scenario (the paper's evaluation):",
         "",
+        *verdict_lines(v),
+        "",
+        "On the whole suite (`all/`: every scenario's episodes of each run):",
+        "",
+        *verdict_lines(v_all),
     ]
+    return md, t, tood, scen
 
-    def verdict_lines(vs: list[dict]) -> list[str]:
-        lines = []
-        for x in vs:
-            lines.append(
-                f"- **{x['claim']}**: {x['verdict']} ({x['significant_for']} of "
-                f"{x['comparisons']} comparisons significantly in the claimed direction after "
-                f"Holm, {x['significant_against']} against)"
-            )
-            if x["tests"]:
-                lines += ["", *verdict_table(x["tests"]), ""]
-        return lines
 
-    md += ["On the nominal scenario (the paper's evaluation):", ""] + verdict_lines(v)
-    md += ["", "On the whole suite (`all/`: every scenario's episodes of each run):", ""]
-    md += verdict_lines(v_all)
+INTRO = (
+    "Every number is from the **test split** (episodes never used for training, tuning or "
+    "early stopping). Mean ± 95% CI (t) over seeds; best per column in bold; the paper's "
+    "single-model values (its Table I) beside ours."
+)
+
+
+def _with_cell(f: pd.DataFrame, cell: str | None) -> pd.DataFrame:
+    """``f`` with a first column ``cell`` (unchanged where there are no cells)."""
+    if cell is None:
+        return f
+    f = f.copy()
+    f.insert(0, "cell", cell)
+    return f
+
+
+def write_report(
+    df: pd.DataFrame,
+    outcomes: dict,
+    base: dict,
+    out: Path,
+    title: str = "# Table I regenerated",
+    by: str | None = None,
+) -> Report:
+    """The report of the runs ``df`` (:func:`load_runs`) into ``out``: one Table I and its
+    verdicts, or one per cell (:func:`split_cells`; Holm over all of them), and the
+    dose-response where the runs carry its tags (:mod:`pimpcs.experiments.dose`)."""
+    out.mkdir(parents=True, exist_ok=True)
+    cells = split_cells(df, by)
+    sets = verdict_cells([g for _, g in cells], PREFIXES, outcomes)
+    named = cells[0][0] is not None
+    legend = verdict_legend([x for cell in sets for s in cell for x in s], len(cells))
+    md = [title, ""]
+    if named:
+        names = ", ".join(f"`{c}`" for c, _ in cells)
+        md += [f"{INTRO} One section per cell (run tag `{by}`): {names}.", ""]
+        md += ["## How the verdicts are tested", "", *legend, ""]
+    else:
+        md += [f"{INTRO} Nominal scenario:", ""]
+    files = [out / "dose_response.csv", out / "dose_response.png"] if dose.has_dose(df) else []
+    if files:
+        md += dose.section(dose.write(df, files[0], files[1]), "##")
+    frames: dict[str, list[pd.DataFrame]] = {k: [] for k in ("I", "ood", "scen", "comp")}
+    pngs, verdict_list = [], []
+    for (name, g), (v, v_all) in zip(cells, sets):
+        if named:
+            md += [f"## Cell `{name}` ({len(g)} runs)", "", "Nominal scenario:", ""]
+        h = "###" if named else "##"
+        lines, t, tood, scen = section(g, v, v_all, base, [] if named else legend, h)
+        md += lines + ([""] if named else [])
+        for k, f in zip(frames, (t, tood, scen, comparison_rows(v, v_all))):
+            frames[k].append(_with_cell(f, name))
+        png = "rates.png" if not named else f"rates_{re.sub(r'[^A-Za-z0-9._-]+', '_', name)}.png"
+        pngs.append(plot_rates(t, out / png, g))
+        verdict_list += [x | {"cell": name} for x in v] if named else v
     text = "\n".join(md) + "\n"
-    files = [out / "table_I.md", out / "table_I.csv", out / "table_I_ood.csv", out / "runs.csv"]
-    files.append(out / "scenarios.csv")
-    scen.to_csv(files[-1], index=False)
-    files.append(out / "comparisons.csv")  # every comparison of the verdicts, one per row
-    rows = []
-    for scope, vs in (("nominal", v), ("all", v_all)):
-        for x in vs:
-            for c in x["tests"]:
-                row = {"scope": scope, "claim": x["claim"], **asdict(c)}
-                row["ci_low"], row["ci_high"] = row.pop("ci")
-                rows.append(row)
-    pd.DataFrame(rows).to_csv(files[-1], index=False)
-    files[0].write_text(text)
-    t.to_csv(files[1], index=False)
-    tood.to_csv(files[2], index=False)
-    df.to_csv(files[3], index=False)
-    files.append(plot_rates(t, out / "rates.png", df))
-    return Report(t, tood, v, text, files)
+    t, tood, scen, comp = (pd.concat(frames[k], ignore_index=True) for k in frames)
+    names = ["table_I.md", "table_I.csv", "table_I_ood.csv", "runs.csv", "scenarios.csv"]
+    head = [out / n for n in [*names, "comparisons.csv"]]
+    head[0].write_text(text)
+    for f, path in zip((t, tood, df, scen, comp), head[1:]):
+        f.to_csv(path, index=False)
+    return Report(t, tood, verdict_list, text, head + pngs + files)
+
+
+def build_report(
+    uri: str, experiment: str, sweep_id: str | None, out: Path, by: str | None = None
+) -> Report:
+    """The report of a sweep read back from MLflow (:func:`write_report`)."""
+    df, sweep_id, parent = load_runs(
+        uri, experiment, sweep_id, TAGS + ((by,) if by and by not in TAGS else ())
+    )
+    outcomes = load_outcomes(uri, list(df.run_id)) if "run_id" in df else {}
+    title = f"# Table I regenerated (sweep {sweep_id}, experiment {experiment})"
+    return write_report(df, outcomes, load_baselines(uri, parent), out, title, by)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -623,9 +488,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sweep-id", default=None)
     ap.add_argument("--out", default="reports/ablation")
     ap.add_argument("--no-log", action="store_true", help="do not log to the parent run")
+    ap.add_argument(
+        "--by", default=None, metavar="TAG", help="one Table I per value of this run tag (cell)"
+    )
     a = ap.parse_args(argv)
     uri = resolve_uri(a.tracking_uri)
-    rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out))
+    rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out), a.by)
     if not a.no_log:
         import mlflow
 

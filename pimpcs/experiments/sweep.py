@@ -4,10 +4,11 @@
 the MLflow experiment and a parent run, writes their ids to ``<sweep dir>/mlflow_parent.json``
 (each job reads it, tags itself with ``sweep_id`` and nests under the parent), and fills the
 artifact cache (dataset D, P, MPC reference rollouts) so parallel jobs only load them. At the
-end it writes the ablation report to the parent run. A sweep killed midway leaves the parent
-run KILLED, not RUNNING: SIGINT/SIGTERM become ``SystemExit`` (so the ``atexit`` hook runs; on a
-default SIGTERM it would not), the hook also closes the jobs' runs whose processes joblib killed,
-and after a SIGKILL the parent run's ``host``/``pid`` tags let the next run close it.
+end it writes the ablation report to the parent run (one Table I per ``cell`` tag, if the
+runs carry one). A sweep killed midway leaves the parent run KILLED, not RUNNING: SIGINT/SIGTERM
+become ``SystemExit`` (so the ``atexit`` hook runs; on a default SIGTERM it would not), the hook
+also closes the jobs' runs whose processes joblib killed, and after a SIGKILL the parent run's
+``host``/``pid`` tags let the next run close it.
 """
 
 from __future__ import annotations
@@ -141,7 +142,10 @@ class MLflowSweepCallback(Callback):
 
             out = Path(to_absolute_path(config.hydra.sweep.dir)) / "report"
             try:
-                rep = build_report(self.uri, config.tracking.experiment, self.sweep_id, out)
+                # one Table I per cell where the runs carry a `cell` tag, else the plain one
+                rep = build_report(
+                    self.uri, config.tracking.experiment, self.sweep_id, out, by="cell"
+                )
                 for f in rep.files:
                     client.log_artifact(self.run_id, str(f), "report")
                 log.info(
@@ -159,7 +163,7 @@ class MLflowSweepCallback(Callback):
         self.run_id = None
         signals.restore_handlers(self._handlers)  # a signal until here still ends the parent run
 
-    def _log_summary(self, client, config: DictConfig) -> None:  # noqa: ANN001
+    def _log_summary(self, client, config: DictConfig) -> None:
         """Counts and per-controller means of the jobs' metrics on the parent run."""
         import mlflow
 

@@ -154,7 +154,7 @@ def _rollout_chunk(
             std, seed, ids = dart
             rng = np.random.default_rng([seed, int(ids[i])])
 
-            def policy(y: np.ndarray, rng=rng, clean=clean, std=std) -> np.ndarray:  # noqa: ANN001
+            def policy(y: np.ndarray, rng=rng, clean=clean, std=std) -> np.ndarray:
                 u = expert(y)
                 clean.append(u[0])
                 return u + rng.normal(0.0, std, size=u.shape)

@@ -73,6 +73,10 @@ class DataSettings:
     seed: int = setting(0, ge=0)
     # infeasible successors (y < 0) in the expert data: see pimpcs.expert.feasibility
     filter: str = setting("none", choices=FILTERS)
+    # the data-efficiency study: keep this many of D's trajectories (a seeded choice, the same
+    # for every controller and seed of a run's settings; P is fitted on them); null: all
+    trajectories: int | None = setting(None, ge=1)
+    subset_seed: int = setting(0, ge=0)
 
     def __post_init__(self) -> None:
         validate(self, "data")

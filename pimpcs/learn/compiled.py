@@ -8,7 +8,8 @@ one C function does the whole step for every member, the rows of a block of 16 i
 
 - the MLP (any width, depth and activation of :class:`~pimpcs.learn.model.ModelSettings`, the
   input standardisation and output whitening of :class:`~pimpcs.learn.model.MLP`) written once
-  in C below, forward and backward, gradients summed into each member's buffers;
+  in C (``step_kernel.c`` beside this module), forward and backward, gradients summed into each
+  member's buffers;
 - the plant and the four loss terms per row, *generated* by CasADi from the same definitions the
   MPC uses (:meth:`System.f`, :func:`~pimpcs.systems.base.euler_step`, the straight-through
   saturation, :func:`~pimpcs.systems.base.quadratic_form`, :func:`constraint_values`), with the
@@ -23,17 +24,11 @@ sha256 verified on load) or, without one, in a per-process temporary directory.
 
 from __future__ import annotations
 
-import atexit
 import ctypes
-import hashlib
-import platform
-import shutil
-import subprocess
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
+from importlib import resources
 from typing import Any
 
 import numpy as np
@@ -46,7 +41,7 @@ from pimpcs.systems.base import (
     saturate,
     total_input,
 )
-from pimpcs.util.ccompile import c_compiler
+from pimpcs.util.ccompile import cached_library, cpu_id
 
 LANES = 16  # rows per SIMD block (16 floats: one AVX-512 register)
 ACT_CODES = {"sigmoid": 0, "tanh": 1, "relu": 2, "elu": 3, "softplus": 4}
@@ -186,288 +181,10 @@ def lane_helpers(ops: set[str]) -> str:
     )  # fmt: skip
 
 
-_KERNEL = r"""
-#include <math.h>
-#include <stdlib.h>
-#include <string.h>
-#define DIM_S @DIM_S@
-#define DIM_U @DIM_U@
-#define H @H@
-#define NL @NL@ /* linear layers: depth + 1 */
-#define ACT @ACT@
-#define LANES @LANES@
-#define WMAX @WMAX@
-typedef @REAL@ real;
-typedef long long idx_t;
-#if @FLOAT@
-#define F_(name) name##f
-#else
-#define F_(name) name
-#endif
-#define SIN F_(sin)
-#define COS F_(cos)
-#define TAN F_(tan)
-#define EXP F_(exp)
-#define LOG F_(log)
-#define SQRT F_(sqrt)
-#define FABS F_(fabs)
-#define TANH F_(tanh)
-#define SINH F_(sinh)
-#define COSH F_(cosh)
-#define ASIN F_(asin)
-#define ACOS F_(acos)
-#define ATAN F_(atan)
-#define ASINH F_(asinh)
-#define ACOSH F_(acosh)
-#define ATANH F_(atanh)
-#define ERF F_(erf)
-#define FLOOR F_(floor)
-#define CEIL F_(ceil)
-#define POW F_(pow)
-#define ATAN2 F_(atan2)
-#define COPYSIGN F_(copysign)
-#define FMOD F_(fmod)
-#define EXPM1 F_(expm1)
-#define LOG1P F_(log1p)
-#if defined(__x86_64__) && defined(__GLIBC__) && !defined(__FAST_MATH__)
-/* glibc's vector math (libmvec): math.h declares it only under -ffast-math, which would also
-   assume finite values (the divergence check needs NaN and inf). A variant this glibc lacks
-   fails the library's load (the training then falls back to torch, logged). */
-#define SIMD_ __attribute__((__simd__("notinbranch")))
-SIMD_ real SIN(real); SIMD_ real COS(real); SIMD_ real TAN(real); SIMD_ real EXP(real);
-SIMD_ real LOG(real); SIMD_ real TANH(real); SIMD_ real SINH(real); SIMD_ real COSH(real);
-SIMD_ real ASIN(real); SIMD_ real ACOS(real); SIMD_ real ATAN(real); SIMD_ real ASINH(real);
-SIMD_ real ACOSH(real); SIMD_ real ATANH(real); SIMD_ real ERF(real); SIMD_ real EXPM1(real);
-SIMD_ real LOG1P(real); SIMD_ real POW(real, real); SIMD_ real ATAN2(real, real);
-#endif
-
-/* LANES rows side by side: GCC's vector extension (AVX-512 registers on this machine) */
-typedef real vreal __attribute__((vector_size(LANES * sizeof(real))));
-
-/* name(v): expr of each lane x (and y of a second vector w) as one vector; a loop GCC
-   vectorizes, calling glibc's vector math where the expression has a function */
-#define LANE_MAP(name, expr)                                     \
-  static inline vreal name(vreal v) {                            \
-    real x_[LANES], r_[LANES];                                   \
-    memcpy(x_, &v, sizeof v);                                    \
-    _Pragma("omp simd") for (int l = 0; l < LANES; l++) {        \
-      const real x = x_[l];                                      \
-      r_[l] = (expr);                                            \
-    }                                                            \
-    memcpy(&v, r_, sizeof v);                                    \
-    return v;                                                    \
-  }
-#define LANE_MAP2(name, expr)                                    \
-  static inline vreal name(vreal v, vreal w) {                   \
-    real x_[LANES], y_[LANES], r_[LANES];                        \
-    memcpy(x_, &v, sizeof v);                                    \
-    memcpy(y_, &w, sizeof w);                                    \
-    _Pragma("omp simd") for (int l = 0; l < LANES; l++) {        \
-      const real x = x_[l], y = y_[l];                           \
-      r_[l] = (expr);                                            \
-    }                                                            \
-    memcpy(&v, r_, sizeof v);                                    \
-    return v;                                                    \
-  }
-
-@ROWS@
-
-static inline real act(real x) {
-#if ACT == 0
-  return (real)1 / ((real)1 + EXP(-x));
-#elif ACT == 1
-  return TANH(x);
-#elif ACT == 2
-  return x > 0 ? x : (real)0;
-#elif ACT == 3
-  return x > 0 ? x : EXPM1(x);
-#else
-  return x > 20 ? x : LOG1P(EXP(x)); /* torch's softplus: beta 1, threshold 20 */
-#endif
-}
-
-/* the derivative from the activation's output y */
-static inline real dact(real y) {
-#if ACT == 0
-  return y * ((real)1 - y);
-#elif ACT == 1
-  return (real)1 - y * y;
-#elif ACT == 2
-  return y > 0 ? (real)1 : (real)0;
-#elif ACT == 3
-  return y > 0 ? (real)1 : y + (real)1;
-#else
-  return y > 20 ? (real)1 : -EXPM1(-y);
-#endif
-}
-
-static int width_in(int j) { return j == 0 ? DIM_S : H; }
-static int width_out(int j) { return j == NL - 1 ? DIM_U : H; }
-
-LANE_MAP(vact, act(x))
-LANE_MAP(vdact, dact(x))
-
-static inline real hsum(vreal v) {
-  real x[LANES], s = 0;
-  memcpy(x, &v, sizeof v);
-  for (int l = 0; l < LANES; l++) s += x[l];
-  return s;
-}
-
-typedef struct {
-  const real *W[NL], *B[NL];  /* member's weights (out, in) and biases (out) */
-  vreal *gw[NL], *gb[NL];     /* their gradients, per lane (summed over lanes at the end) */
-  const real *s_mean, *s_std, *u_mean, *u_scale;
-  const real *P, *scale;
-  real cd[4], ca[4];          /* per-row coefficients of D rows and auxiliary rows */
-  double *sums;               /* l1..l4 over D rows, then l3, l4 over auxiliary rows */
-} member_t;
-
-/* One block of up to LANES rows (pointers rows[l], nl of them valid) through the member. */
-static void block(const member_t *m, const real *const *rows, int nl, int aux) {
-  vreal a[NL][WMAX]; /* a[j]: the input of layer j (a[0] the standardised state) */
-  vreal g[WMAX], gp[WMAX], net[DIM_U], gu[DIM_U], uh[DIM_U], lv[4];
-  vreal X[2 * DIM_S + DIM_U]; /* the rows' components: s (| u_c | s+ for rows of D) */
-  const int nc = aux ? DIM_S : 2 * DIM_S + DIM_U;
-  for (int c = 0; c < nc; c++) {
-    real x[LANES];
-    for (int l = 0; l < LANES; l++) x[l] = rows[l < nl ? l : 0][c];
-    memcpy(&X[c], x, sizeof x);
-  }
-  for (int i = 0; i < DIM_S; i++) a[0][i] = (X[i] - m->s_mean[i]) / m->s_std[i];
-  for (int j = 0; j < NL; j++) {
-    const int ni = width_in(j), no = width_out(j);
-    const real *W = m->W[j], *B = m->B[j];
-    for (int o = 0; o < no; o++) {
-      vreal z = (vreal){0} + B[o];
-      for (int i = 0; i < ni; i++) z += W[o * ni + i] * a[j][i];
-      if (j < NL - 1)
-        a[j + 1][o] = vact(z);
-      else
-        net[o] = z;
-    }
-  }
-  /* u_hat = u_mean + u_scale net; the rows' losses and their gradient (from CasADi) */
-  for (int k = 0; k < DIM_U; k++) {
-    vreal u = (vreal){0} + m->u_mean[k];
-    for (int o = 0; o < DIM_U; o++) u += m->u_scale[k * DIM_U + o] * net[o];
-    uh[k] = u;
-  }
-  if (aux)
-    rows_a(X, uh, m->P, m->ca, lv, gu);
-  else
-    rows_d(X, uh, X + DIM_S, X + DIM_S + DIM_U, m->P, m->scale, m->cd, lv, gu);
-  real lx[4][LANES];
-  for (int k = 0; k < 4; k++) memcpy(lx[k], &lv[k], sizeof lv[k]);
-  for (int l = 0; l < nl; l++) { /* the valid lanes, in order */
-    if (aux) {
-      m->sums[4] += lx[2][l];
-      m->sums[5] += lx[3][l];
-    } else {
-      for (int k = 0; k < 4; k++) m->sums[k] += lx[k][l];
-    }
-  }
-  if (nl < LANES) { /* padded lanes (copies of row 0): no gradient */
-    for (int k = 0; k < DIM_U; k++) {
-      real x[LANES];
-      memcpy(x, &gu[k], sizeof x);
-      for (int l = nl; l < LANES; l++) x[l] = 0;
-      memcpy(&gu[k], x, sizeof x);
-    }
-  }
-  /* backward */
-  for (int o = 0; o < DIM_U; o++) {
-    vreal s = (vreal){0};
-    for (int k = 0; k < DIM_U; k++) s += m->u_scale[k * DIM_U + o] * gu[k];
-    g[o] = s;
-  }
-  for (int j = NL - 1; j >= 0; j--) {
-    const int ni = width_in(j), no = width_out(j);
-    const real *W = m->W[j];
-    vreal *gw = m->gw[j], *gb = m->gb[j];
-    for (int o = 0; o < no; o++) {
-      gb[o] += g[o];
-      for (int i = 0; i < ni; i++) gw[o * ni + i] += g[o] * a[j][i];
-    }
-    if (j == 0) break;
-    for (int i = 0; i < ni; i++) {
-      vreal s = (vreal){0};
-      for (int o = 0; o < no; o++) s += W[o * ni + i] * g[o];
-      gp[i] = s * vdact(a[j][i]);
-    }
-    memcpy(g, gp, sizeof(vreal) * ni);
-  }
-}
-
-/* One optimiser step's gradients of M members: member i's rows of D are
-   D[perm[i * ps + r]] (r < nb; rows s | u_c | s+), its auxiliary rows A[aperm[i * as + r]]
-   (r < kb). W[j], B[j]: layer j's stacked weights (M, out, in) and biases (M, out);
-   GW, GB the same shapes (overwritten). s_mean (M, DIM_S), s_std (M, DIM_S), u_mean (M, DIM_U),
-   u_scale (M, DIM_U, DIM_U); wd (M, 4): weights of L1, L2, L3, L4 (means over D) and wa (M, 2): of
-   L3~, L4~ (means over D and the auxiliary rows), 0 where a member has no such term.
-   sums (M, 6): the sums of the rows' l1..l4 over D, then of l3, l4 over the auxiliary rows.
-   Returns 0, or -1 when out of memory. */
-int pimpcs_step(int M, int nb, int kb, const real *D, const idx_t *perm, idx_t ps,
-                const real *A, const idx_t *aperm, idx_t as,
-                const real *const *W, const real *const *B, real *const *GW, real *const *GB,
-                const real *s_mean, const real *s_std, const real *u_mean, const real *u_scale,
-                const real *P, const real *scale, const real *wd, const real *wa,
-                double *sums) {
-  const int ld = 2 * DIM_S + DIM_U;
-  int n_acc = 0;
-  for (int j = 0; j < NL; j++) n_acc += width_in(j) * width_out(j) + width_out(j);
-  vreal *acc = aligned_alloc(sizeof(vreal), sizeof(vreal) * n_acc);
-  if (!acc) return -1;
-  for (int i = 0; i < M; i++) {
-    member_t m;
-    memset(acc, 0, sizeof(vreal) * n_acc);
-    vreal *next = acc;
-    for (int j = 0; j < NL; j++) {
-      const int sz = width_in(j) * width_out(j), no = width_out(j);
-      m.W[j] = W[j] + (idx_t)i * sz;
-      m.B[j] = B[j] + (idx_t)i * no;
-      m.gw[j] = next;
-      m.gb[j] = next + sz;
-      next += sz + no;
-    }
-    m.s_mean = s_mean + i * DIM_S;
-    m.s_std = s_std + i * DIM_S;
-    m.u_mean = u_mean + i * DIM_U;
-    m.u_scale = u_scale + i * DIM_U * DIM_U;
-    m.P = P;
-    m.scale = scale;
-    const real nd = (real)nb, na = (real)(nb + kb);
-    for (int k = 0; k < 4; k++) m.cd[k] = wd[i * 4 + k] / nd;
-    m.cd[2] += wa[i * 2] / na;
-    m.cd[3] += wa[i * 2 + 1] / na;
-    m.ca[0] = m.ca[1] = 0;
-    m.ca[2] = wa[i * 2] / na;
-    m.ca[3] = wa[i * 2 + 1] / na;
-    m.sums = sums + i * 6;
-    for (int k = 0; k < 6; k++) m.sums[k] = 0;
-    const real *rows[LANES];
-    for (int r0 = 0; r0 < nb; r0 += LANES) {
-      const int nl = nb - r0 < LANES ? nb - r0 : LANES;
-      for (int l = 0; l < nl; l++) rows[l] = D + perm[(idx_t)i * ps + r0 + l] * ld;
-      block(&m, rows, nl, 0);
-    }
-    for (int r0 = 0; r0 < kb; r0 += LANES) {
-      const int nl = kb - r0 < LANES ? kb - r0 : LANES;
-      for (int l = 0; l < nl; l++) rows[l] = A + aperm[(idx_t)i * as + r0 + l] * DIM_S;
-      block(&m, rows, nl, 1);
-    }
-    for (int j = 0; j < NL; j++) {
-      const int sz = width_in(j) * width_out(j), no = width_out(j);
-      real *gw = GW[j] + (idx_t)i * sz, *gb = GB[j] + (idx_t)i * no;
-      for (int k = 0; k < sz; k++) gw[k] = hsum(m.gw[j][k]);
-      for (int k = 0; k < no; k++) gb[k] = hsum(m.gb[j][k]);
-    }
-  }
-  free(acc);
-  return 0;
-}
-
-"""
+@lru_cache(maxsize=1)
+def kernel_template() -> str:
+    """The generic kernel's C (``step_kernel.c``, package data), with its placeholders."""
+    return resources.files("pimpcs.learn").joinpath("step_kernel.c").read_text()
 
 
 @dataclass(frozen=True)
@@ -496,80 +213,23 @@ def kernel_source(ks: KernelSpec) -> str:
         "REAL": real, "FLOAT": int(real == "float"),
         "ROWS": "\n\n".join([lane_helpers(h_d | h_a), code_d, code_a]),
     }  # fmt: skip
-    src = _KERNEL
+    src = kernel_template()
     for k, v in subs.items():
         src = src.replace(f"@{k}@", str(v))
     return src
 
 
-_TMP: list[Path] = []
-
-
-def _tmp_dir() -> Path:
-    if not _TMP:
-        _TMP.append(Path(tempfile.mkdtemp(prefix="pimpcs-kernel-")))
-        atexit.register(shutil.rmtree, _TMP[0], True)
-    return _TMP[0]
-
-
-def _build(src: str, out: Path) -> None:
-    c = out.with_suffix(".c")
-    c.write_text(src)
-    cmd = [c_compiler(), *FLAGS, str(c), "-o", str(out), "-lm"]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stderr[-2000:]}")
-
-
-@lru_cache(maxsize=1)
-def _cpu_id() -> str:
-    """The machine and its CPU's model and feature flags (Linux), hashed."""
-    info = platform.machine()
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        info += "".join(sorted({ln for ln in lines if ln.startswith(("model name", "flags"))}))
-    except OSError:
-        info += platform.processor()
-    return hashlib.sha256(info.encode()).hexdigest()[:16]
-
-
 @lru_cache(maxsize=32)
 def _library(ks: KernelSpec, cache_root: str | None) -> ctypes.CDLL:
-    """The built step for ``ks``: from the artifact cache under ``cache_root`` (keyed by the
-    source's and the compiler's identity, verified by the cache's manifest) or built into this
-    process's temporary directory."""
-    src = kernel_source(ks)
-    cc = c_compiler()
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
-    key = {
-        "source_sha256": hashlib.sha256(src.encode()).hexdigest(),
-        "compiler": version.splitlines()[0] if version else cc,
-        "flags": list(FLAGS),
-        "cpu": _cpu_id(),  # -march=native: a library built for one CPU may not run on another
-    }
-    if cache_root is None:
-        out = _tmp_dir() / f"step_{key['source_sha256'][:16]}.so"
-        if not out.exists():
-            _build(src, out)
-        return ctypes.CDLL(str(out))
-    from pimpcs.util.cache import ArtifactCache
-
-    def produce() -> bytes:
-        with tempfile.TemporaryDirectory(prefix="pimpcs-kernel-") as d:
-            so = Path(d) / "step.so"
-            _build(src, so)
-            return so.read_bytes()
-
-    def save(blob: bytes, entry: Path) -> None:
-        (entry / "step.so").write_bytes(blob)
-        (entry / "step.c").write_text(src)
-
-    def load(entry: Path) -> bytes:
-        return (entry / "step.so").read_bytes()
-
-    # on a miss the value is the produced bytes: load the entry's file either way
-    _, entry, _ = ArtifactCache(cache_root).get_or_create("kernels", key, produce, save, load)
-    return ctypes.CDLL(str(entry / "step.so"))
+    """The built step for ``ks``: from the artifact cache under ``cache_root`` (``kernels/``,
+    keyed by the source, the compiler, the flags and the CPU, verified by the cache's manifest)
+    or built into this process's temporary directory."""
+    # -march=native: a library built for one CPU may not run on another
+    so = cached_library(
+        kernel_source(ks), "step", FLAGS, cache_root=cache_root, group="kernels",
+        key={"cpu": cpu_id()},
+    )  # fmt: skip
+    return ctypes.CDLL(str(so))
 
 
 def _ptr(t: torch.Tensor) -> ctypes.c_void_p:

@@ -94,7 +94,7 @@ def term_diagnostics(
         for j, t in enumerate(order):
             if t not in q.terms:
                 continue
-            d[f"{t}/value"] = float(means[i, j])
+            d[f"{t}/value"] = float(means[i, j].detach())
             if t in HINGES:
                 r = rows[t].reshape(M, -1)[i] if stacked else rows[t].reshape(1, -1)[0]
                 d[f"{t}/active"] = float((r > 0).double().mean())
@@ -106,7 +106,7 @@ def term_diagnostics(
     return out
 
 
-def plot_shares(history: Sequence[dict[str, float]], path, title: str = ""):  # noqa: ANN001, ANN201
+def plot_shares(history: Sequence[dict[str, float]], path, title: str = ""):
     """Each term's gradient share (and, dashed, its active fraction) against the epoch, from
     the ``diagnostics`` of a :class:`~pimpcs.learn.train.TrainResult`."""
     import matplotlib

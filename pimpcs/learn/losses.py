@@ -72,6 +72,11 @@ class LossForms:
     def is_paper(self) -> bool:
         return (self.successor, self.l2, self.l3, self.l4) == ("euler", "paper", "paper", "paper")
 
+    @property
+    def label(self) -> str:
+        """``paper``, or ``successor/l2/l3/l4`` (e.g. ``rk4/matched/ratio/cbf``): a run's tag."""
+        return "paper" if self.is_paper else f"{self.successor}/{self.l2}/{self.l3}/{self.l4}"
+
 
 PAPER_FORMS = LossForms()
 
@@ -116,7 +121,7 @@ class LossSet:
         return getattr(self, "w" + term[1])
 
 
-def _sumsq(x):  # noqa: ANN001, ANN202
+def _sumsq(x):
     if array_kind(x) == "casadi":  # a CasADi column is one row
         import casadi as ca
 
@@ -124,7 +129,7 @@ def _sumsq(x):  # noqa: ANN001, ANN202
     return (x**2).sum(-1)
 
 
-def _hinge(x):  # noqa: ANN001, ANN202
+def _hinge(x):
     if array_kind(x) == "casadi":
         import casadi as ca
 
@@ -132,12 +137,12 @@ def _hinge(x):  # noqa: ANN001, ANN202
     return torch.relu(x)
 
 
-def row_control(u_hat, u_c):  # noqa: ANN001, ANN201
+def row_control(u_hat, u_c):
     """L1 of each row: ``||u_c - u_hat||^2``."""
     return _sumsq(u_c - u_hat)
 
 
-def row_dynamics(s_hat_plus, s_plus, scale=None):  # noqa: ANN001, ANN201
+def row_dynamics(s_hat_plus, s_plus, scale=None):
     """L2 of each row: ``||(s+ - s^+) / scale||^2`` (``scale`` None: physical units). The
     ``matched`` form passes the model's successor under the expert's action as ``s_plus``."""
     r = s_plus - s_hat_plus
@@ -146,12 +151,12 @@ def row_dynamics(s_hat_plus, s_plus, scale=None):  # noqa: ANN001, ANN201
     return _sumsq(r)
 
 
-def row_lyapunov(s, s_hat_plus, P):  # noqa: ANN001, ANN201
+def row_lyapunov(s, s_hat_plus, P):
     """L3 of each row: ``max(V(s^+) - V(s), 0)^2``."""
     return _hinge(quadratic_form(s_hat_plus, P) - quadratic_form(s, P)) ** 2
 
 
-def _trace(P):  # noqa: ANN001, ANN202
+def _trace(P):
     if array_kind(P) == "casadi":
         import casadi as ca
 
@@ -159,31 +164,31 @@ def _trace(P):  # noqa: ANN001, ANN202
     return P.diagonal(dim1=-2, dim2=-1).sum(-1)
 
 
-def row_lyapunov_ratio(s, s_hat_plus, P, margin: float, eps: float):  # noqa: ANN001, ANN201
+def row_lyapunov_ratio(s, s_hat_plus, P, margin: float, eps: float):
     """L3 ``ratio`` of each row: ``max(V(s^+) / (V(s) + eps tr P) - (1 - margin), 0)^2``,
     unchanged when P is scaled."""
     ratio = quadratic_form(s_hat_plus, P) / (quadratic_form(s, P) + eps * _trace(P))
     return _hinge(ratio - (1.0 - margin)) ** 2
 
 
-def row_feasibility(s_hat_plus, sys: System):  # noqa: ANN001, ANN201
+def row_feasibility(s_hat_plus, sys: System):
     """L4 of each row: the squared hinge of the state constraints ``g(s^+) <= 0``, summed."""
     return _sumsq(_hinge(constraint_values(s_hat_plus, sys)))
 
 
-def barrier(s, v, sys: System, tau: float):  # noqa: ANN001, ANN201
+def barrier(s, v, sys: System, tau: float):
     """``b(s) = -g(s + tau f(s, v))`` per constraint (>= 0 where the look-ahead is feasible)."""
     return -constraint_values(s + tau * sys.f(s, v), sys)
 
 
-def row_barrier(s, s_hat_plus, v, sys: System, tau: float, gamma: float):  # noqa: ANN001, ANN201
+def row_barrier(s, s_hat_plus, v, sys: System, tau: float, gamma: float):
     """L4 ``cbf`` of each row: ``|max((1 - gamma) b(s) - b(s^+), 0)|^2`` summed over the
     constraints (the discrete-time barrier condition ``b(s^+) >= (1 - gamma) b(s)``)."""
     b0, b1 = barrier(s, v, sys, tau), barrier(s_hat_plus, v, sys, tau)
     return _sumsq(_hinge((1.0 - gamma) * b0 - b1))
 
 
-def successor(s, v, sys: System, forms: LossForms):  # noqa: ANN001, ANN201
+def successor(s, v, sys: System, forms: LossForms):
     """The predicted successor under the applied (saturated) input ``v``: Euler (paper eq. 4)
     or one RK4 step of the nominal model."""
     if forms.successor == "rk4":
@@ -191,7 +196,7 @@ def successor(s, v, sys: System, forms: LossForms):  # noqa: ANN001, ANN201
     return euler_successor(s, v, sys)
 
 
-def row_values(s, u_hat, v, u_c, s_plus, P, scale, sys: System, forms: LossForms, bases):  # noqa: ANN001, ANN201
+def row_values(s, u_hat, v, u_c, s_plus, P, scale, sys: System, forms: LossForms, bases):
     """The rows' ``[L1, L2, L3, L4]`` in the chosen forms (None where not in ``bases``, 0..3;
     ``u_c`` / ``s_plus`` None: auxiliary rows, L3 and L4 only). ``v`` is the applied input
     ``saturate(total_input(s, u_hat))``; torch and the compiled step both call this."""

@@ -7,21 +7,17 @@ MPC) are called with ``B = 1``. The plant is any :class:`~pimpcs.systems.base.Sy
 
 from __future__ import annotations
 
-import atexit
 import logging
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from pimpcs.simulation.scenarios import Realization
 from pimpcs.systems.base import System, rk4, saturate, total_input, violation
-from pimpcs.util.ccompile import compile_c
+from pimpcs.util.ccompile import compile_c, process_dir
 from pimpcs.util.schema import setting, validate
 
 log = logging.getLogger(__name__)
@@ -98,15 +94,7 @@ def _perturbed_plant(sys: System, substeps: int) -> ca.Function:
 # Batches at least this large evaluate the plant as compiled C (below); smaller ones (single
 # expert trajectories, test cases, the tests' tiny suites) do not repay the compile.
 COMPILE_MIN_BATCH = 64
-_CC_DIR: list[Path] = []  # this process's build directory, removed at exit
 _NO_CC: list[str] = []  # why compiling failed, once: then the virtual machine for good
-
-
-def _cc_dir() -> Path:
-    if not _CC_DIR:
-        _CC_DIR.append(Path(tempfile.mkdtemp(prefix="pimpcs-plant-")))
-        atexit.register(shutil.rmtree, _CC_DIR[0], True)
-    return _CC_DIR[0]
 
 
 @lru_cache(maxsize=32)
@@ -121,7 +109,7 @@ def _batched(kind: str, sys: System, substeps: int, B: int) -> ca.Function:
     if B < COMPILE_MIN_BATCH or _NO_CC:
         return Fm
     try:
-        d = _cc_dir()
+        d = process_dir("pimpcs-plant-")  # removed at exit
         name = f"{Fm.name()}_{kind}_{substeps}_{B}_{abs(hash(sys))}"
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         cg.add(Fm)

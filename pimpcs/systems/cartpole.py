@@ -50,7 +50,7 @@ class CartPole(System):
 
     M: float = setting(1.0, gt=0)  # kg, cart
     m: float = setting(0.1, gt=0)  # kg, pole
-    l: float = setting(0.5, gt=0)  # m, half-length of the pole  # noqa: E741
+    l: float = setting(0.5, gt=0)  # noqa: E741 - m, half-length of the pole
     g: float = setting(9.81, gt=0)  # m/s^2
     dt_c: float = setting(0.05, gt=0)  # s, zero-order-hold control period (20 Hz)
     f_max: float = setting(10.0, gt=0)  # N, |F| <= f_max

@@ -68,7 +68,7 @@ TOKEN_HELP = (
     "Ray clusters from 2.61 on use token authentication: every node and every driver needs "
     "the cluster's token. Copy it from the head node (`ray get-auth-token`) to "
     "~/.ray/auth_token on this machine, or point RAY_AUTH_TOKEN_PATH at a file holding it "
-    "(or set RAY_AUTH_TOKEN to the token itself); README, 'Many machines'."
+    "(or set RAY_AUTH_TOKEN to the token itself); docs/experiments.md, 'Many machines'."
 )
 
 

@@ -66,6 +66,14 @@ def _describe(tp: Any, m: dict[str, Any], plural: bool = False) -> str:
     return f"{name}{' ' + rng if rng else ''}"
 
 
+def describe(cls: type, name: str) -> str:
+    """What a valid value of setting ``name`` of ``cls`` is, as :func:`check` says it when a
+    value is not (e.g. ``an integer >= 1``, ``one of ['loky', 'ray']``); the configuration
+    reference (``scripts/config_reference.py``) prints the same words."""
+    field = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return _describe(typing.get_type_hints(cls)[name], dict(field.metadata.get("check", {})))
+
+
 def _coerce(tp: Any, v: Any, m: dict[str, Any]) -> Any:
     """``v`` as type ``tp`` within ``m``; raises SettingError (the caller adds the key)."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)

@@ -1,4 +1,4 @@
-# Jobs as Ray tasks on a cluster (pimpcs/experiments/ray_launcher.py); README "Many machines".
+# Jobs as Ray tasks on a cluster (pimpcs/experiments/ray_launcher.py); docs/experiments.md "Many machines".
 #   ray start --head --num-cpus=2      # on the head; `ray start --address=HEAD:6379` on workers
 #   python -m pimpcs +experiment=ablation -m hydra/launcher=pimpcs_ray [hydra.launcher.address=HEAD:6379]
 _target_: pimpcs.experiments.ray_launcher.RayLauncher

@@ -1,0 +1,46 @@
+site_name: pimpcs
+site_description: Physics-informed neural surrogates of an MPC (PI-MPCS)
+docs_dir: docs
+site_dir: site
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+nav:
+  - Getting started: index.md
+  - The pipeline: pipeline.md
+  - Systems: systems.md
+  - Experiments: experiments.md
+  - What the losses do: losses.md
+  - Results: results.md
+  - Performance: performance.md
+  - Configuration reference: configuration.md
+  - Python API: api.md
+  - Development: development.md
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: sphinx
+            show_source: false
+            show_root_heading: true
+            heading_level: 2
+            members_order: source
+            filters: ["!^_"]
+validation:
+  links:
+    anchors: warn

@@ -1,0 +1,135 @@
+"""Dose-response of one loss term's weight, from the runs of a sweep (part of the report).
+
+The runs of a dose-response sweep carry the tags ``dose_factor`` (the weight's name, e.g.
+``w4``) and ``dose_weight`` (its value as a string, e.g. ``100.0``; ``0``: the term off), and
+possibly ``loss_forms`` (``acting``, ``paper``). :func:`dose_table` gives per factor, loss forms,
+controller and weight the mean over seeds (runs) of the test split's ``success_rate`` and
+``safe_rate`` with the half-width of the 95% t interval over seeds; :func:`plot_dose` draws them
+against the weight on a log axis, weight 0 as a separate marker at the left ("off").
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pimpcs.experiments.paired import ci95
+
+RATES = {"success_rate": "success rate", "safe_rate": "safe rate"}
+KEYS = ["dose_factor", "loss_forms", "controller"]  # one line per value of these
+
+
+def has_dose(df: pd.DataFrame) -> bool:
+    """Whether some run carries the ``dose_weight`` tag."""
+    return "dose_weight" in df and df["dose_weight"].notna().any()
+
+
+def dose_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Per ``KEYS`` and weight (ascending), over the FINISHED runs tagged ``dose_weight``:
+    ``n_seeds`` and each rate's mean and 95% t half-width over seeds (``<rate>_ci95``)."""
+    ok = df[df["dose_weight"].notna()]
+    ok = ok[ok["status"] == "FINISHED"] if "status" in ok else ok
+    ok = ok.assign(
+        weight=ok["dose_weight"].astype(float),
+        **{k: ok[k].fillna("").astype(str) if k in ok else "" for k in KEYS},
+    )
+    rows = []
+    for key, g in ok.groupby([*KEYS, "weight"], sort=True):
+        row = dict(zip([*KEYS, "weight"], key)) | {"n_seeds": len(g)}
+        for m in RATES:
+            row[m], row[m + "_ci95"] = ci95(g[m].to_numpy(float) if m in g else np.array([]))
+        rows.append(row)
+    cols = [*KEYS, "weight", "n_seeds", *(f"{m}{s}" for m in RATES for s in ("", "_ci95"))]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def _label(key: tuple[str, str, str], many_controllers: bool) -> str:
+    factor, forms, controller = key
+    name = f"{forms} forms" if forms else factor
+    return name + (f", No. {controller}" if many_controllers else "")
+
+
+def plot_dose(t: pd.DataFrame, path: Path) -> Path:
+    """Success and safe rate against the weight (log axis), one line per ``KEYS`` value with a
+    95% CI band; weight 0 drawn at the left as a separate open marker labelled "off"."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pos = np.unique(t.weight[t.weight > 0])
+    x_off = pos[0] / 10**1.5 if len(pos) else 1.0
+    many = t.controller.nunique() > 1
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8), sharey=True)
+    groups = list(t.groupby(KEYS, sort=True))
+    for ax, (m, lab) in zip(axes, RATES.items()):
+        for i, (key, g) in enumerate(groups):
+            dodge = 10 ** (0.04 * (i - (len(groups) - 1) / 2))  # lines side by side, not on top
+            color, half = f"C{i}", np.nan_to_num(g[m + "_ci95"].to_numpy(float))
+            on, y = (g.weight > 0).to_numpy(), g[m].to_numpy(float)
+            x = g.weight.to_numpy(float)[on] * dodge
+            ax.errorbar(
+                x, y[on], yerr=half[on], fmt="o-", color=color, capsize=2, elinewidth=0.8,
+                label=_label(key, many),
+            )  # fmt: skip
+            lo, hi = np.clip(y - half, 0, 1), np.clip(y + half, 0, 1)
+            ax.fill_between(x, lo[on], hi[on], color=color, alpha=0.15, lw=0)
+            if (~on).any():
+                ax.errorbar(
+                    np.full((~on).sum(), x_off * dodge), y[~on], yerr=half[~on], fmt="s",
+                    color=color, mfc="white", capsize=3,
+                )  # fmt: skip
+        ax.set_xscale("log")
+        if len(pos):
+            ax.axvline(x_off * 10**0.75, color="0.7", ls=":", lw=1)
+        ticks = [x_off, *pos] if (t.weight == 0).any() else list(pos)
+        ax.set_xticks(ticks, ["off" if x == x_off else f"{x:g}" for x in ticks])
+        ax.minorticks_off()
+        factors = ", ".join(sorted(set(t.dose_factor) - {""})) or "weight"
+        ax.set_xlabel(f"{factors} (log scale; off: the term's weight 0)")
+        ax.set_title(f"{lab} (test split)")
+        ax.set_ylim(-0.03, 1.03)
+    axes[0].set_ylabel("rate (mean, 95% CI over seeds)")
+    axes[0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write(df: pd.DataFrame, csv: Path, png: Path) -> pd.DataFrame:
+    """``dose_response.csv`` and ``dose_response.png`` of the runs ``df``; returns the table."""
+    t = dose_table(df)
+    t.to_csv(csv, index=False)
+    plot_dose(t, png)
+    return t
+
+
+def _cell(m: float, h: float) -> str:
+    if math.isnan(m):
+        return "n/a"
+    return f"{m:.2f} ± {h:.2f}" if not math.isnan(h) else f"{m:.2f} ± n/a (1 seed)"
+
+
+def section(t: pd.DataFrame, h: str = "##") -> list[str]:
+    """The dose-response table as markdown lines (heading level ``h``)."""
+    head = ["factor", "loss forms", "controller", "weight", "seeds", *RATES.values()]
+    md = [
+        f"{h} Dose-response",
+        "",
+        "Success and safe rate on the test split (nominal scenario) against the loss term's "
+        "weight, mean ± 95% CI (t) over seeds; weight 0: the term off (`dose_response.png`, "
+        "`dose_response.csv`).",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    for _, r in t.iterrows():
+        cells = [r.dose_factor, r.loss_forms or "-", r.controller or "-"]
+        cells += ["off" if r.weight == 0 else f"{r.weight:g}", str(r.n_seeds)]
+        cells += [_cell(r[m], r[m + "_ci95"]) for m in RATES]
+        md.append("| " + " | ".join(cells) + " |")
+    return [*md, ""]

@@ -1,0 +1,36 @@
+"""The search space: ``hydra.sweeper.search_space`` entries (``key``, ``type`` and a range or
+choices, ``sweeps/tune.yaml``) as Optuna distributions."""
+
+from __future__ import annotations
+
+from typing import Any
+
+TYPES = ("float", "int", "categorical")
+
+
+def distributions(space: dict[str, Any]) -> dict[str, Any]:
+    """Optuna distributions keyed by the config key each parameter overrides."""
+    import optuna.distributions as od
+
+    out = {}
+    for name, p in space.items():
+        kind = p.get("type")
+        if kind not in TYPES or "key" not in p:
+            raise ValueError(
+                f"search_space.{name}: needs 'key' and 'type' in {list(TYPES)}, got {dict(p)}"
+            )
+        if kind == "categorical":
+            out[p["key"]] = od.CategoricalDistribution(list(p["choices"]))
+            continue
+        lo, hi = p["low"], p["high"]
+        if not lo <= hi or (p.get("log") and lo <= 0):
+            raise ValueError(
+                f"search_space.{name}: invalid range [{lo}, {hi}] (log={p.get('log')})"
+            )
+        if kind == "float":
+            out[p["key"]] = od.FloatDistribution(float(lo), float(hi), log=bool(p.get("log")))
+        else:
+            out[p["key"]] = od.IntDistribution(
+                int(lo), int(hi), log=bool(p.get("log")), step=int(p.get("step", 1))
+            )
+    return out

@@ -1,0 +1,131 @@
+"""The Hydra sweeper: ``python -m pimpcs +sweep=tune -m``.
+
+A thin class over the study's parts, as Hydra's own Optuna plugin separates its sweeper from its
+implementation: its settings (``conf/hydra/sweeper/pimpcs_optuna.yaml``, a study's in
+``sweeps/``), ``setup`` (the launcher) and ``sweep`` (open the study, recover, run, write the
+front). Asking and telling trials: :mod:`~pimpcs.experiments.tuning.trials`; scheduling them:
+:mod:`~pimpcs.experiments.tuning.scheduling`; crash recovery:
+:mod:`~pimpcs.experiments.tuning.recovery`.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from hydra.plugins.sweeper import Sweeper
+from hydra.types import HydraContext, TaskFunction
+from omegaconf import DictConfig, OmegaConf
+
+from pimpcs.experiments.tuning.recovery import terminate_if_running
+from pimpcs.experiments.tuning.scheduling import Scheduling
+from pimpcs.experiments.tuning.space import distributions
+from pimpcs.experiments.tuning.storage import first_use_lock
+
+log = logging.getLogger(__name__)
+
+
+class OptunaSweeper(Scheduling, Sweeper):
+    """Ask-and-tell Hydra sweeper: one job per (trial, seed), the mean over seeds told Optuna.
+
+    ``heartbeat_interval`` / ``grace_period`` (seconds) are Optuna's heartbeat settings: a trial
+    without a heartbeat for ``grace_period`` is failed and, up to ``max_retry`` times, retried.
+    """
+
+    def __init__(
+        self,
+        study_name: str,
+        n_trials: int,
+        search_space: dict[str, Any],
+        storage: str | None = None,
+        seeds: Sequence[int] = (0, 1, 2),
+        n_parallel: int = 2,
+        objectives: Sequence[str] = ("val/success_rate", "val/safe_rate"),
+        directions: Sequence[str] = ("maximize", "maximize"),
+        weighted: dict[str, float] | None = None,
+        sampler_seed: int = 0,
+        heartbeat_interval: int = 10,
+        grace_period: int = 30,
+        max_retry: int | None = 3,
+        ensemble: bool = False,
+        refill: bool = True,
+    ) -> None:
+        super().__init__()
+        if n_trials < 1 or n_parallel < 1 or not seeds:
+            raise ValueError("hydra.sweeper: n_trials, n_parallel >= 1 and seeds non-empty")
+        if not 1 <= int(heartbeat_interval) < int(grace_period):
+            raise ValueError(
+                "hydra.sweeper: need 1 <= heartbeat_interval < grace_period (seconds), got "
+                f"{heartbeat_interval} and {grace_period}"
+            )
+        self.study_name, self.n_trials, self.storage = study_name, int(n_trials), storage
+        self.space = (
+            OmegaConf.to_container(search_space, resolve=True)
+            if isinstance(search_space, DictConfig)
+            else dict(search_space)
+        )
+        self.dists = distributions(self.space)
+        self.seeds = [int(s) for s in seeds]
+        self.n_parallel = int(n_parallel)
+        self.objectives, self.directions = list(objectives), list(directions)
+        self.weighted = dict(weighted) if weighted else None
+        self.sampler_seed = sampler_seed
+        self.heartbeat_interval, self.grace_period = int(heartbeat_interval), int(grace_period)
+        self.max_retry = None if max_retry is None else int(max_retry)
+        # one job per trial training its seeds as one stacked ensemble (ensemble_seeds)
+        self.ensemble = bool(ensemble)
+        # start the next trial when one ends (true), or n_parallel at a time (false)
+        self.refill = bool(refill)
+        if len(self.objectives) != len(self.directions):
+            raise ValueError("hydra.sweeper: objectives and directions differ in length")
+
+    def setup(
+        self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig
+    ) -> None:
+        from hydra.core.plugins import Plugins
+
+        self.hydra_context, self.config = hydra_context, config
+        self.launcher = Plugins.instance().instantiate_launcher(
+            hydra_context=hydra_context, task_function=task_function, config=config
+        )
+
+    def sweep(self, arguments: list[str]) -> Any:
+        import mlflow
+
+        from pimpcs.experiments.tracking import ensure_experiment, resolve_uri
+
+        assert self.config is not None and self.launcher is not None
+        cfg = self.config
+        uri = resolve_uri(cfg.tracking.uri)
+        exp_id = ensure_experiment(uri, cfg.tracking.experiment)
+        client = mlflow.MlflowClient(uri)
+        study = self._study()
+        with first_use_lock(self.storage):  # drivers starting together make one parent run
+            parent = self._mlflow_parent(client, exp_id)
+        atexit.register(terminate_if_running, client, parent, "KILLED")
+        self._recover(study, client, exp_id, parent)
+        sweep_dir = Path(cfg.hydra.sweep.dir)
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        OmegaConf.save(cfg, sweep_dir / "multirun.yaml")
+        from pimpcs.experiments.sweep import prewarm
+
+        prewarm(cfg)  # D, P and MPC references once, before parallel jobs
+        log.info(
+            "study %s in %s: %d of %d trials done; MLflow parent run %s",
+            self.study_name,
+            self.storage,
+            self._counted(study),
+            self.n_trials,
+            parent,
+        )
+        job_idx = len(study.trials) * (1 if self.ensemble else len(self.seeds))
+        with self.beat:
+            if self.refill:
+                self._sweep_refilling(study, client, exp_id, parent, arguments, job_idx)
+            else:
+                self._sweep_batches(study, client, exp_id, parent, arguments, job_idx)
+        self._finish(study, client, parent, sweep_dir)
+        return None
