@@ -74,6 +74,7 @@ def test_scenario_table_rows_are_controllers_then_baselines():
                 "status": "FINISHED",
                 "wind/success_rate": 0.5,
                 "wind/safe_rate": 1.0,
+                "gust/success_rate": 0.2,
                 "val/wind/success_rate": 0.1,
                 "all/success_rate": 0.3,
             },
@@ -90,9 +91,10 @@ def test_scenario_table_rows_are_controllers_then_baselines():
     base = {"mpc": {"wind": {"success_rate": 1.0, "safe_rate": 1.0, "cost_ratio": 1.0}}}
     md, t = scenario_tables(df, base)
     assert "### wind" in md and "### val" not in md and "### all" not in md
+    assert "### gust" in md  # every scenario's heading, not only the first
     assert "| No. 1 | 2 | 0.60 ± 1.27 | 1.00 ± 0.00 |" in md
     assert "| mpc (baseline) | - | 1.00 | 1.00 | 1.000 | n/a | n/a |" in md
-    assert list(t.controller) == ["1", "mpc"]
+    assert list(t[t.scenario == "wind"].controller) == ["1", "mpc"]
 
 
 def _outcome(key, success, safe):

@@ -150,3 +150,159 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
         k = round(m[f"{sc}/safe_rate"] * n)
         assert m[f"{sc}/safe_lcb"] == pytest.approx(lower_bound(k, int(n), 0.05))
     assert 0 <= m["all/fallback_rate"] <= 1
+
+
+# ---- the compiled check (issue 25, part 1) and the accountable fallback (part 2) -------------
+
+
+def _mlp(seed=0, push=0.0):
+    import torch
+
+    from pimpcs.learn.model import MLP, ModelSettings
+
+    torch.manual_seed(seed)
+    m = MLP(ModelSettings(), 6, NU).double()
+    with torch.no_grad():
+        m.net[-1].weight.mul_(0.2)
+        m.net[-1].bias.fill_(push)
+    return m
+
+
+def _states(n, seed=0):
+    lo, hi = np.array([-4, 0, -1, -3, -3, -3.0]), np.array([4, 9, 1, 3, 3, 3.0])
+    s = np.random.default_rng(seed).uniform(lo, hi, (n, 6))
+    s[: n // 4] *= 0.05  # near the goal: where the decrease test is waived or tight
+    s[n // 4 : n // 2, 1] = np.random.default_rng(seed + 1).uniform(0, 0.3, n // 4)  # low
+    return s
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(horizon=10),
+        dict(horizon=5, substeps=2, margin=0.01, state_margin=0.05, input_tol=0.0),
+        dict(horizon=1, goal_v=0.0),
+    ],
+)
+def test_compiled_check_gives_the_python_checks_verdicts(params, kw):
+    from pimpcs.evaluation.evaluate import SurrogatePolicy
+
+    for push in (0.0, -1.0):
+        policy = SurrogatePolicy(_mlp(push=push))
+        st = SafetySettings(kind="filter", **kw)
+        filt = SafetyFilter(policy, params, MPCSettings(), P, st)
+        assert filt.compiled is not None
+        y = _states(400)
+        u, ok, flags = filt.compiled(y)
+        np.testing.assert_allclose(u, policy(y), atol=1e-12)
+        np.testing.assert_array_equal(ok, filt.check(y, policy(y)))  # the reference
+        assert 0 < ok.sum() < len(ok)  # both verdicts met
+        for i in range(0, len(y), 37):  # one episode per call: the ctypes path, same verdict
+            u1, ok1, _ = filt.compiled(y[i : i + 1])
+            np.testing.assert_allclose(u1[0], u[i], atol=1e-12)
+            assert ok1[0] == ok[i]
+
+
+@pytest.mark.parametrize("n", [1, 2])  # one episode: the ctypes row path; two: the map
+def test_compiled_filter_flies_as_the_python_filter(params, n):
+    from pimpcs.evaluation.evaluate import SurrogatePolicy
+
+    sim = SimSettings(steps=30)
+    st = SafetySettings(kind="filter", horizon=5)
+    s0, real = _episodes(params, n=n, steps=sim.steps)
+    policy = SurrogatePolicy(_mlp(push=-0.5))
+    runs = []
+    for compiled in (True, False):
+        filt = SafetyFilter(policy, params, MPCSettings(), P, st, compiled=compiled)
+        assert (filt.compiled is not None) == compiled
+        r = simulate(filt, s0, params, sim, real)
+        runs.append((r, np.array(filt.checks), np.array(filt.fallbacks)))
+    (a, ca_, fa), (b, cb, fb) = runs
+    np.testing.assert_array_equal(ca_, cb)
+    np.testing.assert_array_equal(fa, fb)
+    assert fa.any() and ca_.any()
+    np.testing.assert_allclose(a.states, b.states, atol=1e-9)
+
+
+def test_a_failed_fallback_solve_is_counted_and_handled_by_the_rule(params, monkeypatch):
+    from pimpcs.expert.mpc import SolveStats
+
+    st = SafetySettings(kind="filter", horizon=3)
+
+    def wild(s):
+        return np.full((len(s), NU), 50.0)  # every check fails: the MPC acts at every step
+
+    filt = SafetyFilter(wild, params, MPCSettings(), P, st)
+    ex = filt.expert
+    real_solve = ex.solve
+    fail_at = {1, 2, 4}  # steps whose solve fails (1 and 4 after a good step, 2 after a bad)
+    seen = {}
+
+    def solve(y):
+        u, stats = real_solve(y)
+        if filt.step in fail_at:
+            return np.full(NU, 123.0), SolveStats("sqpmethod", False, "Maximum_Iterations", 50, 0.0)
+        seen[filt.step] = ex.warm_state()[0].copy()  # the plan of a successful solve
+        return u, stats
+
+    monkeypatch.setattr(ex, "solve", solve)
+    y = np.array([[1.0, 3.0, 0, 0, 0, 0]])
+    n = params.nx + params.nu
+    out = []
+    for k in range(6):
+        out.append(filt(y + 0.01 * k)[0])
+    assert filt.fallback_failures() == 3
+    assert [s[2] for s in filt.solves] == [k not in fail_at for k in range(6)]
+    assert filt.solves[1][3] == "Maximum_Iterations"
+    # step 1: the plan of step 0's solve, its next input; step 2: no fresh plan, u_c = 0
+    np.testing.assert_allclose(out[1], seen[0][n + params.nx : n + n])
+    np.testing.assert_array_equal(out[2], np.zeros(NU))
+    np.testing.assert_allclose(out[4], seen[3][n + params.nx : n + n])
+    assert not any(np.allclose(u, 123.0) for u in out)  # a failed solve's output never applied
+
+
+def test_latency_reports_the_check_apart_from_the_fallback(params):
+    from pimpcs.evaluation.evaluate import SurrogatePolicy
+    from pimpcs.evaluation.safety import filter_latency
+
+    sim = SimSettings(steps=15)
+    s0, real = _episodes(params, n=1, steps=sim.steps)
+    filt = SafetyFilter(
+        SurrogatePolicy(_mlp(push=-0.5)),
+        params,
+        MPCSettings(),
+        P,
+        SafetySettings(kind="filter", horizon=5),
+    )
+    m = filter_latency(filt, s0, real, sim)
+    assert m["filter_step_ms_p99"] >= m["filter_step_ms_mean"] > 0
+    assert m["filter_check_us_p99"] >= m["filter_check_us_mean"] > 0
+    assert m["filter_check_us_mean"] / 1e3 <= m["filter_step_ms_mean"]
+
+
+def test_a_torchscript_controller_is_compiled_from_its_weights(params, tmp_path):
+    import torch
+
+    from pimpcs.evaluation.filter_check import network_of
+    from pimpcs.learn.model import export_torchscript
+
+    m = _mlp(seed=1, push=-0.5).float()
+    export_torchscript(m, str(tmp_path / "controller.pt"))
+    ts = torch.jit.load(str(tmp_path / "controller.pt")).eval()
+
+    class Loaded:  # as pimpcs.evaluation.benchmark's loaded controllers: the module as .model
+        model = ts
+
+        def __call__(self, s):
+            with torch.inference_mode():
+                return ts(torch.as_tensor(s, dtype=torch.float32)).double().numpy()
+
+    rebuilt = network_of(Loaded())
+    assert rebuilt is not None and network_of(lambda s: s) is None
+    filt = SafetyFilter(Loaded(), params, MPCSettings(), P, SafetySettings(kind="filter"))
+    y = _states(200, seed=3)
+    u, ok, _ = filt.compiled(y)
+    np.testing.assert_allclose(u, Loaded()(y), atol=1e-5)
+    with torch.inference_mode():
+        u64 = rebuilt(torch.as_tensor(y)).numpy()
+    np.testing.assert_array_equal(ok, filt.check(y, u64))

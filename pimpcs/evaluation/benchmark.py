@@ -186,13 +186,17 @@ def benchmark_filtered(
     delta: float = 0.05,
 ) -> tuple[dict[str, dict[str, float]], list[Rollout]]:
     """The filtered controller on every case: its metrics, ``fallback_rate`` (fraction of the
-    flying steps at which the MPC acted) and per-step latency on single episodes."""
+    flying steps at which the MPC acted), ``fallback_failures`` (fallback MPC solves that
+    failed, handled by the filter's stated rule) and per-step latency on single episodes, the
+    check's time apart from the fallback's (:func:`~pimpcs.evaluation.safety.filter_latency`)."""
     filt.reset()
     p = filt.p
     res, rolls = benchmark_policy(filt, cases, p, mpc, sim, refs, filt.P, delta)
     i = 0
     for c in cases:  # the episodes of each case are consecutive rows of the one batch
-        res[c.name]["fallback_rate"] = filt.fallback_rate(slice(i, i + len(c.s0)))
+        rows = slice(i, i + len(c.s0))
+        res[c.name]["fallback_rate"] = filt.fallback_rate(rows)
+        res[c.name]["fallback_failures"] = float(filt.fallback_failures(rows))
         i += len(c.s0)
     for c in cases:
         k = min(filt.st.timing_episodes, len(c.s0))
@@ -228,7 +232,14 @@ TABLE_METRICS = tuple(m for m in SCENARIO_METRICS if m not in ("landing_time", "
 
 def markdown(result: dict[str, Any], label: str = "controller", split: str = "test") -> str:
     """One row per (scenario, controller): the controller first, then each baseline."""
-    extra = ("fallback_rate", "filter_step_ms_mean", "filter_step_ms_p99")
+    extra = (
+        "fallback_rate",
+        "fallback_failures",
+        "filter_step_ms_mean",
+        "filter_step_ms_p99",
+        "filter_check_us_mean",
+        "fallback_ms_mean",
+    )
     cols = list(TABLE_METRICS)
     cols += [e for e in extra if any(e in m for m in result["scenarios"].values())]
     head = ["scenario", "controller", *cols]
@@ -272,11 +283,78 @@ def certificate_summary(result: dict[str, Any], delta: float, target: float) -> 
     return "\n".join(lines)
 
 
-def load_controller(controller_dir: Path, p: System) -> Policy:
+class ControllerPolicy:
+    """A loaded TorchScript controller as a batch policy ``(B, nx) -> (B, nu)`` that records
+    the episodes (rows of the batch it first sees after :meth:`reset`) in which it returned a
+    non-finite value: such an episode fails, and :func:`pimpcs.experiments.app.run_benchmark`
+    reports it as ``nonfinite_rate`` with a warning, never as a silent zero violation."""
+
+    def __init__(self, model: Any, nu: int, source: Path) -> None:
+        self.model, self.nu, self.source = model, nu, source
+        self.reset()
+
+    def reset(self) -> None:
+        self._rows: np.ndarray | None = None
+        self.nonfinite_calls = 0
+
+    def __call__(self, s: np.ndarray) -> np.ndarray:
+        import torch
+
+        s = np.atleast_2d(np.asarray(s, dtype=float))
+        try:
+            with torch.inference_mode():
+                u = self.model(torch.as_tensor(s, dtype=torch.float32)).double().numpy()
+        except Exception as e:  # a controller that raises: name the file, one line
+            raise ValueError(
+                f"{self.source}: the controller raised on a batch of shape {s.shape}: "
+                f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+            ) from None
+        u = u.reshape(len(s), self.nu) if u.size == len(s) * self.nu else u
+        bad = ~np.isfinite(u).reshape(len(s), -1).all(1)
+        if self._rows is None:
+            self._rows = np.zeros(len(s), bool)
+        if bad.any():
+            self.nonfinite_calls += 1
+            if len(bad) == len(self._rows):
+                self._rows |= bad
+        return u
+
+    def nonfinite_rows(self) -> np.ndarray:
+        """Per row of the batch: whether the controller ever returned a non-finite value."""
+        return np.zeros(0, bool) if self._rows is None else self._rows.copy()
+
+
+def _probe(model: Any, pt: Path, p: System) -> None:
+    """The controller's output on a probe batch of the system's states is (batch, nu)."""
+    import torch
+
+    b = 3
+    probe = np.zeros((b, p.nx)) + np.linspace(-0.01, 0.01, b)[:, None]  # near the origin
+    try:
+        with torch.inference_mode():
+            out = model(torch.as_tensor(probe, dtype=torch.float32))
+    except Exception as e:
+        msg = str(e).strip().splitlines()
+        raise ValueError(
+            f"{pt}: the controller fails on a probe batch of shape ({b}, {p.nx}) "
+            f"(batch, nx of {p.name}): {type(e).__name__}: {msg[-1] if msg else ''}"
+        ) from None
+    shape = tuple(getattr(out, "shape", ()))
+    if not isinstance(out, torch.Tensor) or shape != (b, p.nu):
+        raise ValueError(
+            f"{pt}: on a probe batch of shape ({b}, {p.nx}) the controller returns "
+            f"{type(out).__name__} of shape {shape}; expected a tensor of shape (batch, nu) = "
+            f"({b}, {p.nu}) for {p.name}"
+        )
+
+
+def load_controller(controller_dir: Path, p: System) -> ControllerPolicy:
     """The TorchScript controller of an exported folder, checked against ``system.json``.
 
     The folder's system must be the configured plant (same control law constants), or the
     benchmark would simulate a different closed loop than the one the controller was made for.
+    ``controller.pt`` must load as TorchScript and return (batch, nu) on a probe batch; every
+    failure is a ValueError naming the file and what was expected.
     """
     import torch
 
@@ -284,29 +362,49 @@ def load_controller(controller_dir: Path, p: System) -> Policy:
     for f in (pt, sj):
         if not f.is_file():
             raise FileNotFoundError(f"controller_dir={controller_dir}: missing {f.name}")
-    sysd = json.loads(sj.read_text())
+    try:
+        sysd = json.loads(sj.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(
+            f"{sj}: not valid JSON ({e}); expected the system description an export writes "
+            f"(keys model, dt_c, u_e, K, u_lower, u_upper, params)"
+        ) from None
+    if not isinstance(sysd, dict):
+        raise ValueError(
+            f"{sj}: expected a JSON object naming the system (keys model, dt_c, u_e, K, ...), "
+            f"got {type(sysd).__name__}"
+        )
     ours = p.system_dict()
     if sysd.get("model") != ours["model"]:
         raise ValueError(
             f"{sj}: the controller is for system {sysd.get('model')!r}, the configured dynamics "
             f"is {ours['model']!r}; benchmark it with dynamics={sysd.get('model')}"
         )
+    params = sysd.get("params", {})
+    if not isinstance(params, dict):
+        raise ValueError(f"{sj}: 'params' must be an object of the system's parameters")
     checks = [(k, sysd.get(k), ours[k]) for k in ("dt_c", "u_e", "K", "u_lower", "u_upper")]
-    checks += [(f"params.{k}", sysd.get("params", {}).get(k), v) for k, v in ours["params"].items()]
+    checks += [(f"params.{k}", params.get(k), v) for k, v in ours["params"].items()]
     for k, theirs, mine in checks:
         if theirs is None:
             raise ValueError(f"{sj}: missing key {k!r}")
-        a = np.asarray(theirs, dtype=float)
+        try:
+            a = np.asarray(theirs, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{sj}: {k}={theirs!r} is not numeric") from None
         b = np.asarray(mine, dtype=float)
         if a.shape != b.shape or not np.allclose(a, b, rtol=1e-6, equal_nan=True):
             raise ValueError(
                 f"{sj}: {k}={theirs} differs from the configured dynamics ({mine}); "
                 f"benchmark it with matching dynamics.* overrides"
             )
-    model = torch.jit.load(str(pt)).eval()
-
-    def policy(s: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return model(torch.as_tensor(s, dtype=torch.float32)).double().numpy()
-
-    return policy
+    try:
+        model = torch.jit.load(str(pt)).eval()
+    except Exception as e:
+        msg = str(e).strip().splitlines()
+        raise ValueError(
+            f"{pt}: not a TorchScript module ({type(e).__name__}: {msg[0] if msg else ''}); "
+            f"expected torch.jit.save(torch.jit.script(model), 'controller.pt')"
+        ) from None
+    _probe(model, pt, p)
+    return ControllerPolicy(model, p.nu, pt)

@@ -17,6 +17,21 @@ Where the check fails the MPC acts for that step (warm-started from its own plan
 step when it acted then, cold otherwise, without the slow ipopt retry: a fallback must be
 quick). Steps of episodes that already crashed are neither checked nor counted.
 
+**Compiled check.** Where the policy is an MLP (:func:`~pimpcs.evaluation.filter_check.network_of`)
+the proposal and the whole check (network and nominal plant unrolled over the horizon, the three
+tests) are one compiled CasADi function (:mod:`pimpcs.evaluation.filter_check`), called once per
+step for all episodes; the applied proposal is then that function's float64 forward pass of the
+network's weights (the torch model's, up to its dtype's rounding). Any other policy is checked by
+:meth:`SafetyFilter.check`, the Python reference the compiled check is tested against.
+
+**Failed fallback solves.** Every fallback solve's status is recorded (``solves``: step, row,
+success, return status, wall time). When the MPC's solve fails (``success`` false), the filter
+applies, by rule: the *next input of the previous plan* of that episode, where the MPC's last
+successful solve for it was at the previous step (the plan's second stage, what it intended for
+now); else the *safe default* ``u_c = 0``: the equilibrium input plus the system's fixed
+stabilizer, ``u = u_e + K s`` (the equilibrium input where K = 0). Failed solves are counted
+(:meth:`SafetyFilter.fallback_failures`) and never become a warm start.
+
 **Certificate.** From ``n`` independent episodes of a scenario with ``k`` successes, the exact
 (Clopper-Pearson) one-sided lower bound ``p_lcb`` with ``P(p >= p_lcb) >= 1 - delta``:
 ``scipy.stats.binomtest(k, n, alternative="greater").proportion_ci(1 - delta, "exact").low``.
@@ -31,6 +46,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import binomtest
 
+from pimpcs.evaluation.filter_check import CompiledCheck, network_of
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.scenarios import Realization
@@ -83,11 +99,26 @@ class SafetyFilter:
         mpc: MPCSettings,
         P: np.ndarray,
         st: SafetySettings,
+        compiled: bool = True,
     ) -> None:
         self.policy, self.p, self.P, self.st = policy, p, np.asarray(P), st
         self.substeps = st.substeps
         self.goal_v = default_goal_v(self.P, p) if st.goal_v is None else st.goal_v
         self.expert = NMPC(p, replace(mpc, fallback=None))
+        net = network_of(policy) if compiled else None
+        self.compiled: CompiledCheck | None = None
+        if net is not None:
+            self.compiled = CompiledCheck(
+                net,
+                p,
+                self.P,
+                horizon=st.horizon,
+                substeps=st.substeps,
+                margin=st.margin,
+                goal_v=self.goal_v,
+                state_margin=st.state_margin,
+                input_tol=st.input_tol,
+            )
         self.reset()
 
     def reset(self) -> None:
@@ -95,6 +126,10 @@ class SafetyFilter:
         self.active: np.ndarray | None = None
         self.checks: list[np.ndarray] = []
         self.fallbacks: list[np.ndarray] = []
+        # fallback solves: (step, row, success, return status, wall s)
+        self.solves: list[tuple[int, int, bool, str, float]] = []
+        self.check_s: list[float] = []  # per call: wall time of the proposal and its check
+        self.fallback_s: list[float] = []  # per call: wall time of the fallback solves
         self._warm: dict[int, tuple[int, tuple]] = {}  # row -> (step, MPC warm-start state)
 
     def set_active(self, active: np.ndarray) -> None:
@@ -102,7 +137,9 @@ class SafetyFilter:
         self.active = np.asarray(active, dtype=bool)
 
     def check(self, y: np.ndarray, u_c: np.ndarray) -> np.ndarray:
-        """(B,) True where the proposed corrections ``u_c`` at states ``y`` pass all checks."""
+        """(B,) True where the proposed corrections ``u_c`` at states ``y`` pass all checks: the
+        Python reference (the policy called ``horizon - 1`` times, the plant ``horizon`` times);
+        the compiled check (:mod:`~pimpcs.evaluation.filter_check`) gives the same verdicts."""
         p, st = self.p, self.st
         u = total_input(y, u_c, p)
         span = p.u_upper - p.u_lower
@@ -120,31 +157,61 @@ class SafetyFilter:
         return ok
 
     def _fallback(self, i: int, y: np.ndarray) -> np.ndarray:
+        """The MPC's correction for row ``i``; on a failed solve the stated rule (module doc)."""
         ex = self.expert
         prev = self._warm.get(i)
-        if prev is not None and prev[0] == self.step - 1:
+        recent = prev is not None and prev[0] == self.step - 1
+        if recent:
             ex.set_warm_state(prev[1])
         else:
             ex.reset()
-        u, _ = ex.solve(y)
-        self._warm[i] = (self.step, ex.warm_state())
-        return u
+        u, stats = ex.solve(y)
+        self.solves.append((self.step, i, bool(stats.success), stats.status, stats.wall_s))
+        if stats.success:
+            self._warm[i] = (self.step, ex.warm_state())
+            return u
+        self._warm.pop(i, None)
+        if recent and prev[1][0] is not None:  # the previous plan's input for this step
+            nx, nu = self.p.nx, self.p.nu
+            n = nx + nu
+            return np.asarray(prev[1][0][n + nx : n + nx + nu], dtype=float).copy()
+        return np.zeros(self.p.nu)  # safe default: u = u_e + K s
 
     def __call__(self, y: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
         y = np.atleast_2d(np.asarray(y, dtype=float))
-        act = np.ones(len(y), dtype=bool) if self.active is None else self.active
-        u = np.asarray(self.policy(y), dtype=float).reshape(len(y), self.p.nu).copy()
-        ok = np.zeros(len(y), dtype=bool)
-        if act.any():
-            ok[act] = self.check(y[act], u[act])
+        B, nu, c = len(y), self.p.nu, self.compiled
+        act = np.ones(B, dtype=bool) if self.active is None else self.active
+        if c is not None and B == 1:  # one episode, as deployed: one call, little numpy
+            o = c.row(y[0])
+            u = np.array([o[:nu]])
+            ok = np.array([bool(act[0]) and min(o[nu:]) > 0.5])
+        elif c is not None:
+            u, ok, _ = c(y)
+            ok &= act
+        else:
+            ok = np.zeros(B, dtype=bool)
+            u = np.asarray(self.policy(y), dtype=float).reshape(B, nu).copy()
+            if act.any():
+                ok[act] = self.check(y[act], u[act])
+        t1 = time.perf_counter()
         fb = act & ~ok
-        for i in np.flatnonzero(fb):
-            u[i] = self._fallback(int(i), y[i])
-        self.checks.append(ok & act)
+        if fb.any():
+            for i in np.flatnonzero(fb):
+                u[i] = self._fallback(int(i), y[i])
+        self.check_s.append(t1 - t0)
+        self.fallback_s.append(time.perf_counter() - t1)
+        self.checks.append(ok)
         self.fallbacks.append(fb)
         self.step += 1
         self.active = None
         return u
+
+    def fallback_failures(self, rows: slice = slice(None)) -> int:
+        """Failed fallback solves (of episodes ``rows``) since :meth:`reset`."""
+        idx = np.arange(len(self.fallbacks[0]) if self.fallbacks else 0)[rows]
+        keep = set(idx.tolist())
+        return sum(1 for _, i, ok, _, _ in self.solves if not ok and i in keep)
 
     def fallback_rate(self, rows: slice = slice(None)) -> float:
         """Fraction of the active steps (of episodes ``rows``) at which the MPC acted."""
@@ -156,9 +223,15 @@ class SafetyFilter:
 def filter_latency(
     filt: SafetyFilter, s0: np.ndarray, real: Realization, sim: SimSettings
 ) -> dict[str, float]:
-    """Per-step wall time of the filtered controller on single episodes (B = 1, as deployed):
-    mean and p99 over every step of ``len(s0)`` episodes."""
+    """Per-step wall time of the filtered controller on single episodes (B = 1, as deployed)
+    over every step of ``len(s0)`` episodes: the whole step (``filter_step_ms_*``), the
+    proposal and its check alone (``filter_check_us_*``), the steps that did not fall back
+    (``filter_pass_us_*``) and the fallback's MPC solves where it acted
+    (``fallback_ms_mean``, NaN where it never did)."""
     lat: list[float] = []
+    chk: list[float] = []
+    fbt: list[float] = []
+    fell: list[bool] = []
 
     class Timed:
         def set_active(self, a: np.ndarray) -> None:
@@ -168,15 +241,25 @@ def filter_latency(
             t0 = time.perf_counter()
             out = filt(y)
             lat.append(time.perf_counter() - t0)
+            chk.append(filt.check_s[-1])
+            fbt.append(filt.fallback_s[-1])
+            fell.append(bool(filt.fallbacks[-1].any()))
             return out
 
     for i in range(len(s0)):
         filt.reset()
         simulate(Timed(), s0[i : i + 1], filt.p, sim, real.take([i]))
-    a = np.array(lat) * 1e3
+    a, c, f = np.array(lat) * 1e3, np.array(chk) * 1e6, np.array(fbt) * 1e3
+    fb = np.array(fell, dtype=bool)
     return {
         "filter_step_ms_mean": float(a.mean()),
         "filter_step_ms_p99": float(np.percentile(a, 99)),
+        "filter_check_us_mean": float(c.mean()),
+        "filter_check_us_median": float(np.median(c)),
+        "filter_check_us_p99": float(np.percentile(c, 99)),
+        "filter_pass_us_mean": float(a[~fb].mean() * 1e3) if (~fb).any() else math.nan,
+        "filter_pass_us_median": float(np.median(a[~fb]) * 1e3) if (~fb).any() else math.nan,
+        "fallback_ms_mean": float(f[fb].mean()) if fb.any() else math.nan,
     }
 
 

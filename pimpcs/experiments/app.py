@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.experiments.config import ConfigError, build_foundation, build_spec
 from pimpcs.simulation.metrics import HEADLINE
@@ -25,17 +25,28 @@ def _fail(e: Exception) -> None:
 
 @hydra.main(config_path=CONF, config_name="export")
 def data_main(cfg: DictConfig) -> None:
+    from pimpcs.experiments.config import writable_dir
     from pimpcs.experiments.pipeline import load_data
     from pimpcs.expert.data import export
     from pimpcs.util.cache import ArtifactCache
 
     try:
         b = build_foundation(cfg)
+        raw = OmegaConf.select(cfg, "export_dir")
+        if raw is None:
+            raise ConfigError("export_dir is required: export_dir=DIR (D.npz + system.json)")
+        export_dir = writable_dir("export_dir", str(raw))  # before D is generated
     except ConfigError as e:
         _fail(e)
-    with b.parallel():
-        rollouts, d, key, _ = load_data(b, ArtifactCache(b.cache_dir))
-    npz, sysjson = export(d, b.dynamics, hydra.utils.to_absolute_path(cfg.export_dir))
+    from pimpcs.util.signals import Interrupted, interruptible
+
+    try:
+        with interruptible(), b.parallel():
+            rollouts, d, key, _ = load_data(b, ArtifactCache(b.cache_dir))
+    except Interrupted as e:
+        print(f"pimpcs.data: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
+    npz, sysjson = export(d, b.dynamics, str(export_dir))
     flagged = rollouts.failed_trajectories
     log.info(
         "D: %d trajectories, %d tuples (cache entry %s); %d trajectories with failed solves%s",
@@ -57,8 +68,14 @@ def benchmark_main(cfg: DictConfig) -> None:
         build_benchmark(cfg)  # validate everything before any cache entry is written
     except ConfigError as e:
         _fail(e)
+    from pimpcs.util.signals import Interrupted, interruptible
+
     try:
-        run_benchmark(cfg)
+        with interruptible():  # Ctrl-C / SIGTERM: exit 130 / 143, no traceback
+            run_benchmark(cfg)
+    except Interrupted as e:
+        print(f"pimpcs.benchmark: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
     except (FileNotFoundError, ValueError) as e:
         print(f"pimpcs.evaluation.benchmark: {e}", file=sys.stderr)
         sys.exit(2)
@@ -360,6 +377,41 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
     return {k: float(v) for k, v in metrics.items()}
 
 
+def _nonfinite(res: dict, cases, policy, who: str, rolls=None, p=None, delta=0.05) -> None:
+    """``nonfinite_rate`` per scenario: the fraction of its episodes in which the controller
+    returned NaN or infinity. With the rollouts (``rolls``, plant ``p``) such an episode
+    fails: it counts as neither successful nor safe in ``success_rate``, ``safe_rate`` and the
+    certificate (the simulator would otherwise saturate the NaN command to an input bound and
+    fly on). A warning names each scenario where it happened: never a silent zero violation."""
+    import numpy as np
+
+    rows = policy.nonfinite_rows()
+    i = 0
+    for k, c in enumerate(cases):
+        n = len(c.s0)
+        r = rows[i : i + n] if len(rows) >= i + n else np.zeros(n, bool)
+        res[c.name]["nonfinite_rate"] = float(r.mean()) if n else 0.0
+        if r.any():
+            if rolls is not None and p is not None:
+                from pimpcs.evaluation.safety import certificate
+                from pimpcs.simulation.metrics import safes, successes
+
+                ok = successes(rolls[k].states, p) & ~r
+                safe = safes(rolls[k].states, p) & ~r
+                res[c.name] |= {"success_rate": float(ok.mean()), "safe_rate": float(safe.mean())}
+                res[c.name] |= certificate(ok, safe, delta)
+            log.warning(
+                "%s returned non-finite values in %d of %d episodes of scenario %s: those "
+                "episodes fail (nonfinite_rate=%.2f)",
+                who,
+                int(r.sum()),
+                n,
+                c.name,
+                r.mean(),
+            )
+        i += n
+
+
 def run_benchmark(cfg: DictConfig) -> dict:
     """The benchmark command once the config is validated (see :func:`pimpcs.experiments.app`)."""
     from pimpcs.evaluation.benchmark import (
@@ -380,9 +432,9 @@ def run_benchmark(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
     spec, controller_dir, out, split = build_benchmark(cfg)
     f = spec.foundation
+    policy = load_controller(controller_dir, f.dynamics)  # checked before any cache entry
     with f.parallel():  # the MPC references: loky processes or Ray tasks
         cache = ArtifactCache(f.cache_dir)
-        policy = load_controller(controller_dir, f.dynamics)
         r, d, key, _ = load_data(f, cache)
         fit = lyapunov_profile(spec, cache, d, key)
         cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))[split]
@@ -390,14 +442,20 @@ def run_benchmark(cfg: DictConfig) -> dict:
         refs = {
             c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases
         }
-        res, _ = benchmark_policy(policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P, es.delta)
+        policy.reset()
+        res, rolls = benchmark_policy(
+            policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P, es.delta
+        )
+        _nonfinite(res, cases, policy, "controller", rolls, f.dynamics, es.delta)
         result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
         result["safety"] = spec.safety.kind
         if spec.safety.enabled:
             filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety)
+            policy.reset()
             result["scenarios"], _ = benchmark_filtered(
                 filt, cases, f.expert, f.sim, refs, es.delta
             )
+            _nonfinite(result["scenarios"], cases, policy, "controller (filtered)")
             result["unfiltered"] = res
         else:
             result["scenarios"] = res
@@ -406,7 +464,7 @@ def run_benchmark(cfg: DictConfig) -> dict:
         )
     result["delta"] = es.delta
     result["wall_s"] = time.perf_counter() - t0
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)  # checked writable at start
     out.write_text(to_json(result))
     print(markdown(result, split=split))
     print(certificate_summary(result, es.delta, es.cert_target))

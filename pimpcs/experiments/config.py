@@ -111,6 +111,55 @@ def check_tracking(t: Tracking) -> None:
                 f"tracking.uri={t.uri!r} is invalid: cannot create files in {path.parent} "
                 f"({e.strerror}); give a writable path, e.g. sqlite:////abs/dir/mlflow.db"
             ) from None
+        from pimpcs.experiments.tracking import ForeignStore, check_store
+
+        try:  # an Optuna study or any other program's database: MLflow must not touch it
+            check_store(f"sqlite:///{path}", value=t.uri)
+        except ForeignStore as e:
+            raise ConfigError(str(e)) from None
+
+
+def writable_dir(key: str, value: str) -> Path:
+    """``value`` as an absolute directory this process can create files in, checked by creating
+    a temporary file in it or, where it does not exist yet, in its nearest existing ancestor
+    (where its folders would be made: root passes ``os.access`` everywhere, even under /proc).
+    Nothing is created, so concurrent first users of a new directory never race with the
+    check. ConfigError names ``key`` otherwise."""
+    d = Path(to_absolute_path(str(value)))
+    if d.exists() and not d.is_dir():
+        raise ConfigError(f"{key}={value!r} is invalid: {d} is not a directory")
+    p = d
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        raise ConfigError(f"{key}={value!r} is invalid: {p} is not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as e:
+        raise ConfigError(
+            f"{key}={value!r} is invalid: cannot create files in {p} ({e.strerror}); "
+            f"give a writable directory"
+        ) from None
+    return d
+
+
+def writable_file(key: str, value: str) -> Path:
+    """``value`` as a file path that can be written: not a directory, its folder writable."""
+    f = Path(to_absolute_path(str(value)))
+    if f.is_dir():
+        raise ConfigError(f"{key}={value!r} is invalid: {f} is a directory; give a file path")
+    if f.exists():
+        try:
+            with open(f, "a"):
+                pass
+        except OSError as e:
+            raise ConfigError(
+                f"{key}={value!r} is invalid: cannot write {f} ({e.strerror})"
+            ) from None
+        return f
+    writable_dir(key, str(f.parent))
+    return f
 
 
 @dataclass(frozen=True)
@@ -144,9 +193,7 @@ class Built:
 def build_foundation(cfg: DictConfig) -> Built:
     """Validate and build dynamics, expert, dataset, simulation and cache settings."""
     top = _section(cfg, None, Top)
-    cache_dir = Path(to_absolute_path(top.cache_dir))
-    if cache_dir.exists() and not cache_dir.is_dir():
-        raise ConfigError(f"cache_dir={top.cache_dir!r} is invalid: {cache_dir} is not a directory")
+    cache_dir = writable_dir("cache_dir", top.cache_dir)  # not ~40 s in, with a run open
     system = build_system(cfg)
     try:
         expert = _build(cfg, "expert").for_system(system)
@@ -344,6 +391,19 @@ def build_safety(cfg: DictConfig) -> Any:
     st = _build(cfg, "safety")
     if not isinstance(st, SafetySettings):
         raise ConfigError(f"safety must be a safety config; valid: {_choices('safety')}")
+    m = st.state_margin
+    if (
+        isinstance(m, bool)
+        or not isinstance(m, int | float)
+        or not m == m
+        or abs(m) == float("inf")
+    ):
+        raise ConfigError(f"safety.state_margin={m!r} is invalid: a finite number >= 0")
+    if m < 0:  # a negative margin loosens g(s) <= 0 to g(s) <= |margin|
+        raise ConfigError(
+            f"safety.state_margin={m!r} is invalid: must be >= 0 (it tightens the state "
+            f"constraints; a negative value would loosen them)"
+        )
     return st
 
 
@@ -364,6 +424,12 @@ def build_data(cfg: DictConfig) -> tuple[Any, tuple[Any, ...]]:
     except ValueError as e:
         raise ConfigError(str(e)) from None
     suite = OmegaConf.select(cfg, "scenario") or {}
+    dup = sorted({n for n in ds.scenarios if list(ds.scenarios).count(n) > 1})
+    if dup:
+        raise ConfigError(
+            f"data.scenarios={list(ds.scenarios)} is invalid: {dup} named more than once; "
+            f"list each scenario at most once"
+        )
     out = []
     for name in ds.scenarios:
         if name in suite:
@@ -385,6 +451,37 @@ def build_data(cfg: DictConfig) -> tuple[Any, tuple[Any, ...]]:
     return ds, tuple(out)
 
 
+def _task_overrides(cfg: DictConfig) -> list[str]:
+    """The command line's overrides: from Hydra's runtime, else a composed config's node."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        return list(HydraConfig.get().overrides.task)
+    except ValueError:
+        node = OmegaConf.select(cfg, "hydra.overrides.task")
+        return list(node) if node is not None else []
+
+
+def _no_duplicate_choices(cfg: DictConfig, group: str) -> None:
+    """``group=[a,a]``: Hydra merges the two into one config entry; refuse it, naming the key."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(_task_overrides(cfg))
+    except Exception:  # Hydra accepted them already; nothing more to say here
+        return
+    for o in parsed:
+        if o.key_or_group.lstrip("+~") != group or not isinstance(o.value(), list):
+            continue
+        names = [str(v) for v in o.value()]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ConfigError(
+                f"{group}={o.input_line.split('=', 1)[1]} is invalid: {dup} selected more than "
+                f"once (each {group} is one config entry); list each at most once"
+            )
+
+
 def build_scenarios(cfg: DictConfig) -> tuple[Any, ...]:
     """The selected scenarios (``scenario=[nominal,wind,...]``), in the order selected."""
     from pimpcs.simulation.scenarios import Scenario
@@ -395,6 +492,7 @@ def build_scenarios(cfg: DictConfig) -> tuple[Any, ...]:
             f"scenario is empty: select at least one of {_choices('scenario')}, "
             f"e.g. scenario=[nominal,wind]"
         )
+    _no_duplicate_choices(cfg, "scenario")
     system = build_system(cfg)  # once: every scenario's sizes are checked against it
     out = []
     for name, sc in node.items():
@@ -457,5 +555,6 @@ def build_benchmark(cfg: DictConfig) -> tuple[RunSpec, Path, Path, str]:
     if split not in ("val", "test"):
         raise ConfigError(f"split={split!r} is not one of ['val', 'test']")
     out = OmegaConf.select(cfg, "out")
-    out = Path(to_absolute_path(str(out))) if out else d / "benchmark.json"
+    # checked now: a path that cannot be written would lose the whole benchmark's results
+    out = writable_file("out", str(out)) if out else writable_file("out", str(d / "benchmark.json"))
     return spec, d, out, str(split)

@@ -313,15 +313,15 @@ def load_baselines(uri: str, parent: str | None) -> dict[str, dict[str, dict[str
     return out
 
 
-def scenario_tables(df: pd.DataFrame, base: dict, h: str = "###") -> tuple[str, pd.DataFrame]:
-    """One table per scenario (test split, heading level ``h``): controllers (mean ± CI over
-    seeds), then baselines."""
+def scenario_tables(df: pd.DataFrame, base: dict, heading: str = "###") -> tuple[str, pd.DataFrame]:
+    """One table per scenario (test split, heading level ``heading``): controllers (mean ± CI
+    over seeds), then baselines."""
     ok = df[df.status == "FINISHED"]
     prec = {"success_rate": 2, "safe_rate": 2}
     md, rows = [], []
     for sc in scenario_names(df):
         head = ["controller", "seeds", *SCENARIO_COLUMNS]
-        md += [f"{h} {sc}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        md += [f"{heading} {sc}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         ctrls = sorted(ok.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3)))
         for c in ctrls:
             sub = ok[ok.controller == c]
@@ -475,6 +475,39 @@ def build_report(
     return write_report(df, outcomes, load_baselines(uri, parent), out, title, by)
 
 
+class _BadArgument(ValueError):
+    """A bad command-line argument: ``main`` prints it as one line and exits 2."""
+
+
+def _check_arguments(a: argparse.Namespace, uri: str) -> None:
+    """Before MLflow opens anything: the store exists and is MLflow's (a report reads, so it
+    never creates one, nor adds MLflow's tables to another program's database), ``--out`` is
+    a directory that can be made."""
+    from pimpcs.experiments.tracking import ForeignStore, check_store
+
+    try:
+        check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
+    except ForeignStore as e:
+        raise _BadArgument(str(e)) from None
+    out = Path(a.out)
+    p = out
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if out.exists() and not out.is_dir():
+        raise _BadArgument(f"--out={a.out!r} is invalid: {out} is not a directory")
+    if not p.is_dir():
+        raise _BadArgument(f"--out={a.out!r} is invalid: {p} is not a directory")
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as e:
+        raise _BadArgument(
+            f"--out={a.out!r} is invalid: cannot create files in {p} ({e.strerror})"
+        ) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     from pimpcs.experiments.tracking import resolve_uri
 
@@ -493,15 +526,28 @@ def main(argv: list[str] | None = None) -> int:
     )
     a = ap.parse_args(argv)
     uri = resolve_uri(a.tracking_uri)
-    rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out), a.by)
-    if not a.no_log:
-        import mlflow
+    try:
+        _check_arguments(a, uri)
+        rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out), a.by)
+        if not a.no_log:
+            import mlflow
 
-        _, sweep_id, parent = load_runs(uri, a.experiment, a.sweep_id)
-        if parent:
-            client = mlflow.MlflowClient(uri)
-            for f in rep.files:
-                client.log_artifact(parent, str(f), "report")
+            _, sweep_id, parent = load_runs(uri, a.experiment, a.sweep_id)
+            if parent:
+                client = mlflow.MlflowClient(uri)
+                for f in rep.files:
+                    client.log_artifact(parent, str(f), "report")
+    except _BadArgument as e:
+        print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # load_runs: no such experiment, sweep or runs
+        if not isinstance(e.code, str):
+            raise
+        print(
+            f"{ap.prog}: error: {e.code.removeprefix('pimpcs.experiments.report: ')}",
+            file=sys.stderr,
+        )
+        return 2
     print(rep.markdown)
     print(f"written: {', '.join(str(f) for f in rep.files)}", file=sys.stderr)
     return 0

@@ -16,6 +16,7 @@ import fcntl
 import logging
 import os
 import socket
+import sqlite3
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,73 @@ def resolve_uri(uri: str | None, base: str | os.PathLike | None = None) -> str:
         if not path.is_absolute():
             return f"sqlite:///{(base / path).resolve()}"
     return uri
+
+
+MLFLOW_TABLES = {"alembic_version", "experiments"}
+
+
+class ForeignStore(ValueError):
+    """A tracking store that is not MLflow's: another program's SQLite file, or not SQLite."""
+
+
+def sqlite_file(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI, else None (servers, in-memory)."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    rest = uri[len("sqlite:///") :].split("?", 1)[0]
+    return None if rest in ("", ":memory:") else Path(rest)
+
+
+def store_tables(path: Path) -> set[str]:
+    """The tables of an SQLite file, read only (``mode=ro``: never creates or changes it).
+
+    Raises sqlite3.Error for a file that is not an SQLite database.
+    """
+    with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)) as con:
+        return {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+
+
+def check_store(
+    uri: str, key: str = "tracking.uri", must_exist: bool = False, value: str | None = None
+) -> None:
+    """Refuse an SQLite store that MLflow must not touch, before MLflow opens it.
+
+    Valid: a missing or empty file (MLflow creates its schema; not with ``must_exist``), or a
+    file holding MLflow's tables (``alembic_version`` and ``experiments``). Anything else (an
+    Optuna study, another program's database, a file that is not SQLite) is a
+    :class:`ForeignStore` naming ``key``, the value and what is valid: MLflow would add its
+    tables to it. No-op for servers.
+    """
+    path = sqlite_file(uri)
+    if path is None:
+        return
+    uri = value or uri  # as the user wrote it
+    valid = "a new or empty file, or an MLflow SQLite store (e.g. sqlite:////abs/dir/mlflow.db)"
+    if not path.exists():
+        if must_exist:
+            raise ForeignStore(f"{key}={uri!r} is invalid: no such file {path}; give {valid}")
+        return
+    if not path.is_file():
+        raise ForeignStore(f"{key}={uri!r} is invalid: {path} is not a file; give {valid}")
+    if path.stat().st_size == 0:
+        if must_exist:
+            raise ForeignStore(f"{key}={uri!r} is invalid: {path} is empty (no MLflow store)")
+        return
+    try:
+        tables = store_tables(path)
+    except sqlite3.Error as e:
+        raise ForeignStore(
+            f"{key}={uri!r} is invalid: {path} is not an SQLite database ({e}); give {valid}"
+        ) from None
+    if not tables and not must_exist:
+        return
+    if not MLFLOW_TABLES.issubset(tables):
+        shown = ", ".join(sorted(tables)[:6]) + (", ..." if len(tables) > 6 else "")
+        raise ForeignStore(
+            f"{key}={uri!r} is invalid: {path} is another program's SQLite database "
+            f"(tables: {shown or 'none'}), not an MLflow store; MLflow would add its tables "
+            f"to it. Give {valid}"
+        )
 
 
 def artifact_root(uri: str) -> str | None:
@@ -70,7 +138,9 @@ def ensure_experiment(uri: str, name: str) -> str:
     import mlflow
     from mlflow.exceptions import MlflowException
 
+    check_store(uri)  # never let MLflow add its tables to another program's database
     with _store_lock(uri):
+        check_store(uri)  # and not to one created meanwhile
         client = mlflow.MlflowClient(tracking_uri=uri)
         exp = client.get_experiment_by_name(name)  # the first call creates/migrates the schema
     if exp is not None:

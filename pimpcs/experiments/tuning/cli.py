@@ -183,6 +183,30 @@ def _run_hint(path: Path) -> str:
     return f"to run it, put it in a folder experiment/ of a Hydra search path and use {cmd}"
 
 
+def check_export_args(out: Path, base: str | None, given: bool = True) -> None:
+    """``--out`` a file that can be written (not a directory, its folder creatable) and
+    ``--base`` a controller config that exists, or the written file could not be composed."""
+    import tempfile
+
+    conf = Path(__file__).resolve().parents[3] / "conf" / "controller"
+    valid = sorted(p.stem for p in conf.glob("*.yaml"))
+    if base and base not in valid:
+        raise LookupFailed("--base", base, f"no such controller config; valid: {', '.join(valid)}")
+    shown = str(out) if given else f"(default) {out}"
+    if out.is_dir():
+        raise LookupFailed("--out", shown, "is a directory; give a file path (e.g. tuned.yaml)")
+    p = out.parent
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        raise LookupFailed("--out", shown, f"{p} is not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as e:
+        raise LookupFailed("--out", shown, f"cannot create files in {p} ({e.strerror})") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pimpcs.tune")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -205,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.cmd == "export":
             out = Path(a.out) if a.out else default_export(a.study)
+            check_export_args(out, a.base, a.out is not None)  # before any look-up
             path = export_trial(storage, a.study, a.trial, out, a.base)
             print(f"wrote {path}; {_run_hint(path)}")
         else:
