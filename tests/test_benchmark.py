@@ -62,6 +62,7 @@ def test_zero_controller_is_the_zero_baseline(zero_bench):
     _, d, _ = zero_bench
     res = json.loads((d / "benchmark.json").read_text())
     for name, m in res["scenarios"].items():
+        assert m.pop("nonfinite_rate") == 0.0  # the controller's own: a finite zero output
         for k, v in m.items():
             assert v == pytest.approx(res["baselines"]["zero"][name][k], abs=1e-9), (name, k)
     # and the MPC against itself costs exactly 1

@@ -143,7 +143,10 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
     m = runs[0].data.metrics
     for sc in ("nominal", "wind"):
         assert 0 <= m[f"{sc}/fallback_rate"] <= 1
-        assert m[f"{sc}/filter_step_ms_p99"] >= m[f"{sc}/filter_step_ms_mean"] > 0
+        # a mean may exceed the p99 (one slow step of a few hundred on a busy machine): no
+        # order between them; the check's own p99 is at least its median
+        assert m[f"{sc}/filter_step_ms_p99"] > 0 and m[f"{sc}/filter_step_ms_mean"] > 0
+        assert m[f"{sc}/filter_check_us_p99"] >= m[f"{sc}/filter_check_us_median"] > 0
         for k in ("success_rate", "safe_rate", "success_lcb", "safe_lcb"):
             assert f"unfiltered/{sc}/{k}" in m
         n = m[f"{sc}/n_episodes"]
