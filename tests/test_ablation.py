@@ -187,7 +187,7 @@ def test_report_from_sqlite(sweep):
     assert "test split" in md
     # one table per scenario, the sweep's controllers then the three baselines as rows
     for sc in ("nominal", "ood", "wind", "low_fast"):
-        block = md.split(f"### {sc}\n")[1].split("###")[0]
+        block = re.split(r"\n##", md.split(f"### {sc}\n")[1])[0]  # to the next heading
         rows = [r.split("|")[1].strip() for r in block.splitlines() if r.startswith("| ")][1:]
         assert rows == ["No. 1", "No. 7", "mpc (baseline)", "lqr (baseline)", "zero (baseline)"]
     sc = pd.read_csv(out / "scenarios.csv", dtype={"controller": str})

@@ -26,7 +26,7 @@ def test_cache_returns_identical_arrays(params, tmp_path, monkeypatch):
     # a hit loads and solves nothing: shown by an expert that fails if called, not by a clock
     with monkeypatch.context() as m:
 
-        def no_solve(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        def no_solve(*a, **k):
             raise AssertionError("a cache hit ran the expert")
 
         m.setattr("pimpcs.expert.data.generate_rollouts", no_solve)

@@ -42,7 +42,7 @@ def _study_args(pg_url: str, mlflow_uri: str, ray_address: str, name: str) -> li
     ]
 
 
-def _driver(args: list[str], cwd, sweep_dir: str, log) -> subprocess.Popen:  # noqa: ANN001
+def _driver(args: list[str], cwd, sweep_dir: str, log) -> subprocess.Popen:
     env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
     return subprocess.Popen(
         [sys.executable, "-m", "pimpcs", *args, f"hydra.sweep.dir={sweep_dir}"],
@@ -74,7 +74,7 @@ def shared_study(tmp_path_factory, pg, mlflow_pg, ray_head):
             f.close()
 
 
-def _run_drivers(d, url, mlflow_uri, args, logs, procs):  # noqa: ANN001, ANN202
+def _run_drivers(d, url, mlflow_uri, args, logs, procs):
     """Start A and B, kill A in the middle of a job, restart it, wait for all (see above)."""
     a = _driver(args, d, "multirun/A", logs["A"])
     # drivers started together need their own sampler seeds (else both propose the same)
@@ -85,7 +85,7 @@ def _run_drivers(d, url, mlflow_uri, args, logs, procs):  # noqa: ANN001, ANN202
     def trials() -> list:
         try:
             return optuna.load_study(study_name="shared", storage=url).trials
-        except Exception:  # noqa: BLE001 - not created yet
+        except Exception:
             return []
 
     import mlflow
