@@ -7,7 +7,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
 from pimpcs.experiments.config import build_spec
-from pimpcs.experiments.pipeline import TABLE_I, controller_number
+from pimpcs.experiments.table_i import TABLE_I, controller_number
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 

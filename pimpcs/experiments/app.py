@@ -12,6 +12,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.experiments.config import ConfigError, build_foundation, build_spec
+from pimpcs.experiments.table_i import controller_number
 from pimpcs.simulation.metrics import HEADLINE
 
 log = logging.getLogger("pimpcs")
@@ -160,7 +161,7 @@ def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict
             m = run_tracked(c, sp, prep, trained)
         else:
             m = run_untracked(sp, prep, trained)
-        no = pipeline.controller_number(sp.loss_set.terms, sp.aux.enabled)
+        no = controller_number(sp.loss_set.terms, sp.aux.enabled)
         prefix = f"{f'no{no}' if no else sp.loss_set.name}/" if names else ""
         out |= {f"{prefix}seed{sp.seed}/{k}": float(v) for k, v in m.items()}
     return out
@@ -199,7 +200,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             if parent
             else str(cfg.tracking.get("tags", {}).get("optuna_study", "tune")),
         }
-    no = pipeline.controller_number(spec.loss_set.terms, spec.aux.enabled)
+    no = controller_number(spec.loss_set.terms, spec.aux.enabled)
     tags = {
         "controller": str(no) if no else "custom",
         "loss_set": spec.loss_set.name,

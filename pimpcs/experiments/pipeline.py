@@ -16,6 +16,7 @@ import numpy as np
 
 from pimpcs.evaluation.evaluate import EvalResult, SurrogatePolicy, evaluate
 from pimpcs.experiments.config import Built, RunSpec
+from pimpcs.experiments.table_i import TABLE_I
 from pimpcs.expert.data import Dataset, ExpertRollouts, expert_rollouts
 from pimpcs.expert.feasibility import filter_dataset
 from pimpcs.learn.aggregate import RoundCallback, aggregate
@@ -26,26 +27,6 @@ from pimpcs.util.cache import ArtifactCache
 from pimpcs.util.signals import call_interruptibly
 
 log = logging.getLogger(__name__)
-
-# Table I of the paper: controller number -> (loss terms, uses the auxiliary set)
-TABLE_I = {
-    1: (("L1",), False),
-    2: (("L1", "L2"), False),
-    3: (("L1", "L2", "L3", "L4"), False),
-    4: (("L1", "L2", "L3"), False),
-    5: (("L1", "L3"), False),
-    6: (("L1", "L2", "L3~", "L4~"), True),
-    7: (("L1", "L2", "L3~"), True),
-    8: (("L1", "L3~"), True),
-}
-
-
-def controller_number(terms: tuple[str, ...], aux_enabled: bool) -> int | None:
-    """The Table I row this loss set and sampler reproduce, if any."""
-    for no, (t, a) in TABLE_I.items():
-        if set(t) == set(terms) and a == aux_enabled:
-            return no
-    return None
 
 
 @dataclass

@@ -33,6 +33,7 @@ import pandas as pd
 
 from pimpcs.experiments import dose
 from pimpcs.experiments.paired import OUTCOMES, ci95
+from pimpcs.experiments.table_i import LOSSES, PAPER
 from pimpcs.experiments.verdicts import (
     PREFIXES,
     comparison_rows,
@@ -53,26 +54,6 @@ HIGHER_IS_BETTER = {
     "safe_rate": True,
     "landing_time": False,
     "tracking_error": False,
-}
-LOSSES = {
-    1: "L1",
-    2: "L1,L2",
-    3: "L1,L2,L3,L4",
-    4: "L1,L2,L3",
-    5: "L1,L3",
-    6: "L1,L2,L3~,L4~",
-    7: "L1,L2,L3~",
-    8: "L1,L3~",
-}
-PAPER = {  # Table I of the paper: success, safe, time, tracking
-    1: (0.76, 0.90, 6.65, 0.035),
-    2: (0.83, 0.84, 6.55, 0.051),
-    3: (0.94, 0.72, 7.56, 0.455),
-    4: (1.00, 0.42, 6.25, 0.015),
-    5: (0.73, 0.44, 6.47, 0.163),
-    6: (0.96, 0.76, 7.58, 0.206),
-    7: (1.00, 0.61, 6.26, 0.013),
-    8: (0.87, 0.53, 6.74, 0.043),
 }
 TAGS = ("cell", "dose_factor", "dose_weight", "loss_forms")  # columns only where a run has them
 

@@ -1,0 +1,41 @@
+"""Table I of the paper, defined once: each row's loss terms, whether it uses the auxiliary
+set, and the values the paper printed for it (success, safe, landing time, tracking error).
+
+Everything else derives from :data:`ROWS`: the pipeline's row number of a run
+(:func:`controller_number`), the report's loss labels and the paper's column; the Hydra files
+``conf/controller/no<N>.yaml`` are checked against it (``tests/test_configs.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Row:
+    terms: tuple[str, ...]  # names of pimpcs.learn.losses.TERMS
+    aux: bool  # the auxiliary set is on
+    paper: tuple[float, float, float, float]  # printed success, safe, time (s), tracking
+
+
+ROWS: dict[int, Row] = {
+    1: Row(("L1",), False, (0.76, 0.90, 6.65, 0.035)),
+    2: Row(("L1", "L2"), False, (0.83, 0.84, 6.55, 0.051)),
+    3: Row(("L1", "L2", "L3", "L4"), False, (0.94, 0.72, 7.56, 0.455)),
+    4: Row(("L1", "L2", "L3"), False, (1.00, 0.42, 6.25, 0.015)),
+    5: Row(("L1", "L3"), False, (0.73, 0.44, 6.47, 0.163)),
+    6: Row(("L1", "L2", "L3~", "L4~"), True, (0.96, 0.76, 7.58, 0.206)),
+    7: Row(("L1", "L2", "L3~"), True, (1.00, 0.61, 6.26, 0.013)),
+    8: Row(("L1", "L3~"), True, (0.87, 0.53, 6.74, 0.043)),
+}
+TABLE_I = {no: (r.terms, r.aux) for no, r in ROWS.items()}  # number -> (terms, uses aux)
+LOSSES = {no: ",".join(r.terms) for no, r in ROWS.items()}  # number -> "L1,L2,..."
+PAPER = {no: r.paper for no, r in ROWS.items()}  # number -> the paper's printed values
+
+
+def controller_number(terms: tuple[str, ...], aux_enabled: bool) -> int | None:
+    """The Table I row this loss set and sampler reproduce, if any."""
+    for no, r in ROWS.items():
+        if set(r.terms) == set(terms) and r.aux == aux_enabled:
+            return no
+    return None
