@@ -3,7 +3,7 @@
 
 import sys
 
-from pimpcs.experiments.report import main
+from pimpcs.experiments.report_cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

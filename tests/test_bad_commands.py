@@ -374,7 +374,7 @@ REPORT = [
 
 @pytest.mark.parametrize("args", REPORT, ids=[" ".join(c[0]) or "default" for c in REPORT])
 def test_report_refuses_store(tmp_path, files, monkeypatch, capsys, args):
-    from pimpcs.experiments.report import main
+    from pimpcs.experiments.report_cli import main
 
     argv, expect = args
     code, err = _argparse(main, [*argv, "--out", "rep"], tmp_path, monkeypatch, capsys)
@@ -394,7 +394,7 @@ def test_report_refuses_store(tmp_path, files, monkeypatch, capsys, args):
     ],
 )
 def test_report_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, args, expect):
-    from pimpcs.experiments.report import main
+    from pimpcs.experiments.report_cli import main
 
     before = sha(mlflow_store)
     argv = ["--tracking-uri", f"sqlite:///{mlflow_store}", *args]

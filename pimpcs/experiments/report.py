@@ -3,7 +3,8 @@
     python -m pimpcs.report [--tracking-uri URI] [--experiment ablation] [--sweep-id ID]
                             [--out DIR] [--no-log] [--by cell]
 
-Reads the child runs of a sweep back from the tracking store (a SQLite file or an
+The command line is :mod:`pimpcs.experiments.report_cli`. Reads the child runs of a sweep
+back from the tracking store (a SQLite file or an
 ``http://`` tracking server), groups them by the ``controller`` tag and writes
 ``table_I.md``, ``table_I.csv``, ``table_I_ood.csv``, ``comparisons.csv`` and ``rates.png`` to
 ``--out``; unless ``--no-log``, the files are logged to the sweep's parent run. Without
@@ -21,10 +22,8 @@ without ``cell`` tags the report is the plain one. Runs tagged ``dose_factor`` a
 
 from __future__ import annotations
 
-import argparse
 import math
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -454,85 +453,3 @@ def build_report(
     outcomes = load_outcomes(uri, list(df.run_id)) if "run_id" in df else {}
     title = f"# Table I regenerated (sweep {sweep_id}, experiment {experiment})"
     return write_report(df, outcomes, load_baselines(uri, parent), out, title, by)
-
-
-class _BadArgument(ValueError):
-    """A bad command-line argument: ``main`` prints it as one line and exits 2."""
-
-
-def _check_arguments(a: argparse.Namespace, uri: str) -> None:
-    """Before MLflow opens anything: the store exists and is MLflow's (a report reads, so it
-    never creates one, nor adds MLflow's tables to another program's database), ``--out`` is
-    a directory that can be made."""
-    from pimpcs.experiments.tracking import ForeignStore, check_store
-
-    try:
-        check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
-    except ForeignStore as e:
-        raise _BadArgument(str(e)) from None
-    out = Path(a.out)
-    p = out
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    if out.exists() and not out.is_dir():
-        raise _BadArgument(f"--out={a.out!r} is invalid: {out} is not a directory")
-    if not p.is_dir():
-        raise _BadArgument(f"--out={a.out!r} is invalid: {p} is not a directory")
-    import tempfile
-
-    try:
-        with tempfile.TemporaryFile(dir=p):
-            pass
-    except OSError as e:
-        raise _BadArgument(
-            f"--out={a.out!r} is invalid: cannot create files in {p} ({e.strerror})"
-        ) from None
-
-
-def main(argv: list[str] | None = None) -> int:
-    from pimpcs.experiments.tracking import resolve_uri
-
-    ap = argparse.ArgumentParser(
-        prog="python -m pimpcs.report",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    ap.add_argument("--tracking-uri", default=None, help="default: sqlite:///./mlflow.db")
-    ap.add_argument("--experiment", default="ablation")
-    ap.add_argument("--sweep-id", default=None)
-    ap.add_argument("--out", default="reports/ablation")
-    ap.add_argument("--no-log", action="store_true", help="do not log to the parent run")
-    ap.add_argument(
-        "--by", default=None, metavar="TAG", help="one Table I per value of this run tag (cell)"
-    )
-    a = ap.parse_args(argv)
-    uri = resolve_uri(a.tracking_uri)
-    try:
-        _check_arguments(a, uri)
-        rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out), a.by)
-        if not a.no_log:
-            import mlflow
-
-            _, sweep_id, parent = load_runs(uri, a.experiment, a.sweep_id)
-            if parent:
-                client = mlflow.MlflowClient(uri)
-                for f in rep.files:
-                    client.log_artifact(parent, str(f), "report")
-    except _BadArgument as e:
-        print(f"{ap.prog}: error: {e}", file=sys.stderr)
-        return 2
-    except SystemExit as e:  # load_runs: no such experiment, sweep or runs
-        if not isinstance(e.code, str):
-            raise
-        print(
-            f"{ap.prog}: error: {e.code.removeprefix('pimpcs.experiments.report: ')}",
-            file=sys.stderr,
-        )
-        return 2
-    print(rep.markdown)
-    print(f"written: {', '.join(str(f) for f in rep.files)}", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
