@@ -21,6 +21,9 @@ TINY = [
     "n_jobs=1",
 ]
 
+# TINY for a tuning study: without the keys its search space sets (overriding those is an error)
+TINY_TUNE = [a for a in TINY if a.split("=")[0] not in ("train.epochs", "aux.n_in")]
+
 # a tuning study on TINY data: few epochs and auxiliary states in the search space
 TINY_SPACE = [
     "hydra.sweeper.search_space.epochs.low=2",

@@ -473,7 +473,26 @@ def test_writable_dir_leaves_nothing_behind(tmp_path):
     assert not (tmp_path / "new").exists()
 
 
+def test_an_override_the_search_space_also_sets_is_refused(tmp_path):
+    """``+sweep=tune -m train.epochs=10``: the study would replace train.epochs in every trial
+    (its dimension ``epochs``): exit 2 naming the override and the dimension, before any study
+    or run exists. Unit: the overrides of space keys, by hand."""
+    from pimpcs.experiments.tuning.space import overridden_dimensions
+    from tests.cli import run_cli
+
+    space = {"epochs": {"key": "train.epochs"}, "w2": {"key": "weights.l2"}}
+    args = ["+sweep=tune", "train.epochs=10", "++weights.l2=3", "seed=1", "hydra.sweeper.x=1"]
+    got = overridden_dimensions(space, args)
+    assert len(got) == 2 and "'epochs'" in got[0] and "'w2'" in got[1]
+    r = run_cli(["+sweep=tune", "-m", "train.epochs=10", "hydra.sweeper.n_trials=1"], tmp_path)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "train.epochs=10" in r.stderr and "'epochs'" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "mlflow.db").exists()
+
+
 def test_at_least_40_cases():
     n = len(MAIN) + len(SYS_BAD) + len(PT_BAD) + len(BENCH_ARGS) + len(DATA) + len(REPORT)
-    n += len(TUNE) + 4 + 2 + 1 + 1 + 3  # report args, signals, nonfinite, missing json, checks
+    n += len(TUNE) + 4 + 2 + 1 + 1 + 3 + 1  # report args, signals, nonfinite, missing json,
+    # checks, the search space's override
     assert n >= 40

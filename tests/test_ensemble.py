@@ -12,7 +12,7 @@ from pimpcs.learn.losses import LossSet
 from pimpcs.learn.lyapunov import LyapunovSettings, fit_P
 from pimpcs.learn.model import ModelSettings
 from pimpcs.learn.train import TrainSettings, train, train_ensemble
-from tests.cli import TINY, mlflow_runs, run_cli
+from tests.cli import TINY, TINY_TUNE, mlflow_runs, run_cli
 from tests.test_train_schedule import P, _data
 
 MS = ModelSettings(hidden=8, depth=2, activation="sigmoid")
@@ -150,8 +150,9 @@ def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path) -> None:
 
     r = run_cli(
         [
-            "+sweep=tune", "-m", *TINY, "hydra.sweeper.n_trials=2", "hydra.sweeper.n_parallel=1",
-            "hydra.sweeper.seeds=[0,1]", "hydra.sweeper.ensemble=true",
+            "+sweep=tune", "-m", *TINY_TUNE, "hydra.sweeper.n_trials=2",
+            "hydra.sweeper.n_parallel=1", "hydra.sweeper.seeds=[0,1]",
+            "hydra.sweeper.ensemble=true",
             "hydra.sweeper.search_space.epochs.low=2", "hydra.sweeper.search_space.epochs.high=3",
             "hydra.sweeper.search_space.epochs.step=1", "hydra.sweeper.search_space.n_aux.low=100",
             "hydra.sweeper.search_space.n_aux.high=200",

@@ -18,7 +18,7 @@ import numpy as np
 import optuna
 import pytest
 
-from tests.cli import TINY, TINY_SPACE, run_cli
+from tests.cli import TINY, TINY_SPACE, TINY_TUNE, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -27,7 +27,7 @@ def _study_args(pg_url: str, mlflow_uri: str, ray_address: str, name: str) -> li
     return [
         "+sweep=tune",
         "-m",
-        *TINY,
+        *TINY_TUNE,
         "hydra.sweeper.n_trials=4",
         "hydra.sweeper.n_parallel=1",
         "hydra.sweeper.seeds=[0]",

@@ -13,14 +13,14 @@ import optuna
 import pytest
 
 from pimpcs.experiments.tuning.recovery import interrupted_trials
-from tests.cli import TINY, TINY_SPACE, mlflow_runs, run_cli
+from tests.cli import TINY, TINY_SPACE, TINY_TUNE, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
 
 STUDY = [
     "+sweep=tune",
     "-m",
-    *TINY,
+    *TINY_TUNE,
     "hydra.sweeper.n_trials=4",
     "hydra.sweeper.n_parallel=2",
     "hydra.sweeper.seeds=[0,1]",

@@ -34,3 +34,22 @@ def distributions(space: dict[str, Any]) -> dict[str, Any]:
                 int(lo), int(hi), log=bool(p.get("log")), step=int(p.get("step", 1))
             )
     return out
+
+
+def overridden_dimensions(space: dict[str, Any], arguments: list[str]) -> list[str]:
+    """The command-line overrides (``key=value``, ``+key=``, ``++key=``) of keys that the search
+    space also sets, as messages naming the override, its dimension and what to do instead:
+    the study would replace them with its own values in every trial."""
+    keys = {p["key"]: name for name, p in space.items() if "key" in p}
+    out = []
+    for arg in arguments:
+        key = arg.split("=", 1)[0].lstrip("+~")
+        if key in keys:
+            name = keys[key]
+            out.append(
+                f"{arg!r} sets {key}, which the search space's dimension {name!r} also sets (each "
+                f"trial would replace it); remove it, or narrow the dimension instead, e.g. "
+                f"hydra.sweeper.search_space.{name}.low=... hydra.sweeper.search_space.{name}"
+                f".high=..."
+            )
+    return out

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import atexit
 import logging
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.experiments.tuning.recovery import terminate_if_running
 from pimpcs.experiments.tuning.scheduling import Scheduling
-from pimpcs.experiments.tuning.space import distributions
+from pimpcs.experiments.tuning.space import distributions, overridden_dimensions
 from pimpcs.experiments.tuning.storage import first_use_lock
 
 log = logging.getLogger(__name__)
@@ -98,6 +99,10 @@ class OptunaSweeper(Scheduling, Sweeper):
         from pimpcs.experiments.tracking import ensure_experiment, resolve_uri
 
         assert self.config is not None and self.launcher is not None
+        clashes = overridden_dimensions(self.space, arguments)
+        if clashes:  # before anything is written: no study, no run
+            print("pimpcs: configuration error: " + "\n  ".join(clashes), file=sys.stderr)
+            sys.exit(2)
         cfg = self.config
         uri = resolve_uri(cfg.tracking.uri)
         exp_id = ensure_experiment(uri, cfg.tracking.experiment)
