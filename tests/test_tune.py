@@ -26,10 +26,11 @@ STUDY = [
     "hydra.sweeper.seeds=[0,1]",
     *TINY_SPACE,
     "hydra.sweeper.study_name=t",
-    # short heartbeats: the resume right after the kill waits for them to go stale (~10 s);
-    # a live driver's beat may lag 9 s on a busy machine before its own trial counts as dead
+    # short heartbeats: the resume right after the kill waits for them to go stale (~30 s);
+    # a live driver's beat lagged past 10 s under a load average of ~10 on 2 cores (a fresh
+    # clone's suite beside studies and a CPU burner: its own live trial then counted as dead)
     "+hydra.sweeper.heartbeat_interval=1",
-    "+hydra.sweeper.grace_period=10",
+    "+hydra.sweeper.grace_period=30",
 ]
 SPACE = {"w2": {"key": "weights.l2", "type": "float", "low": 1, "high": 10}}
 
