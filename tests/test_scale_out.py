@@ -35,7 +35,7 @@ def _study_args(pg_url: str, mlflow_uri: str, ray_address: str, name: str) -> li
         f"hydra.sweeper.study_name={name}",
         f"hydra.sweeper.storage={pg_url}",
         "+hydra.sweeper.heartbeat_interval=1",
-        "+hydra.sweeper.grace_period=30",  # two live drivers: a lagging beat is not a death
+        "+hydra.sweeper.grace_period=3",
         "hydra/launcher=pimpcs_ray",
         f"hydra.launcher.address={ray_address}",
         f"tracking.uri={mlflow_uri}",
