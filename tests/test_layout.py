@@ -20,6 +20,7 @@ LAYERS = (
     "deploy",
     "evaluation",
     "experiments",
+    "peers",  # other packages' controllers on the benchmark (the optional extra)
 )
 COMMANDS = {"__init__", "__main__", "benchmark", "data", "report", "tune"}
 

@@ -1,0 +1,280 @@
+"""do-mpc's approximate MPC (``do_mpc.approximateMPC``, do-mpc 5.1) on a pimpcs plant.
+
+Two variants, both used as do-mpc's documentation shows (model -> MPC -> ``ApproxMPC`` ->
+``AMPCSampler`` -> ``Trainer``):
+
+- ``do_mpc`` (:func:`train_end_to_end`): do-mpc's own MPC of the plant, its closed-loop sampler
+  (``n_samples`` starts drawn uniformly from the state box, ``trajectory_length`` MPC steps
+  each on do-mpc's simulator), its ``Trainer`` (MSE on box-scaled inputs, Adam, a random 80/20
+  split) and ``ApproxMPC`` (the network, scaled and clipped to the input limits);
+- ``do_mpc_on_d`` (:func:`train_on_dataset`): the same ``Trainer`` and ``ApproxMPC`` on pimpcs's
+  data set D (the states and the expert's inputs ``u_e + K s + u_c``), written in the format
+  do-mpc's sampler writes (``data_<name>_opt.pkl``: one row per trajectory, ``x0`` its states,
+  ``u0`` its inputs).
+
+The MPC is the expert's problem written in do-mpc: the same horizon, period, stage cost
+``s'Qs + u_c'R u_c`` with ``u_c = u - u_e - K s``, terminal cost (the expert's LQR
+cost-to-go), input limits and state constraints tightened by ``expert.constraint_margin``; the
+prediction model is the system's ODE, discretised by do-mpc's default (orthogonal collocation)
+and solved by IPOPT (do-mpc's default) where pimpcs's expert takes one RK4 step per period.
+Without ``set_rterm`` the network's input is the state alone (with it, do-mpc adds the last
+input). do-mpc needs finite bounds on every state to sample and to scale: ``ApproxMPC`` and
+``AMPCSampler`` are given the state box (:func:`pimpcs.peers.common.state_box`) through their
+``settings.lbx`` / ``settings.ubx``, the MPC keeps only the system's own constraints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import pickle
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pimpcs.expert.mpc import MPCSettings, terminal_weight
+from pimpcs.peers.common import ScaledClipped, Trained, n_parameters
+from pimpcs.systems.base import System
+from pimpcs.util.schema import setting, validate
+
+log = logging.getLogger(__name__)
+DATASET = "pimpcs"  # do-mpc's dataset_name: the folder and file names of its samples
+
+
+@dataclass(frozen=True)
+class DoMPCSettings:
+    """``peers.do_mpc``: do-mpc's sampler, network and trainer (defaults: do-mpc's, but the
+    budget of samples and epochs)."""
+
+    n_samples: int = setting(150, ge=1)  # closed-loop starts the sampler draws (do_mpc only)
+    trajectory_length: int = setting(60, ge=1)  # MPC steps per start (do_mpc only)
+    n_hidden_layers: int = setting(3, ge=0)  # ApproxMPC's network (do-mpc default 3)
+    n_neurons: int = setting(50, ge=1)  # neurons per hidden layer (do-mpc default 50)
+    act_fn: str = setting("tanh", choices=("tanh", "relu", "leaky_relu", "sigmoid"))
+    epochs: int = setting(200, ge=1)  # Trainer n_epochs
+    batch_size: int = setting(1000, ge=1)  # Trainer default 1000
+    learning_rate: float = setting(1e-3, gt=0)  # Trainer default 1e-3
+    val: float = setting(0.2, gt=0, lt=1)  # Trainer's validation fraction (default 0.2)
+    scheduler: bool = True  # Trainer scheduler_flag: ReduceLROnPlateau on the validation loss
+
+    def __post_init__(self) -> None:
+        validate(self, "peers.do_mpc")
+
+
+def model(p: System) -> Any:
+    """The plant as a do-mpc continuous model: state ``s`` (nx), input ``u`` (nu, total)."""
+    import do_mpc
+
+    m = do_mpc.model.Model("continuous", "SX")
+    s = m.set_variable("_x", "s", shape=(p.nx, 1))
+    u = m.set_variable("_u", "u", shape=(p.nu, 1))
+    m.set_rhs("s", p.f(s, u))
+    m.setup()
+    return m
+
+
+def mpc(p: System, st: MPCSettings, setup: bool = True) -> Any:
+    """The expert's problem as a do-mpc MPC (see the module's docstring)."""
+    import casadi as ca
+    import do_mpc
+
+    m = model(p)
+    c = do_mpc.controller.MPC(m)
+    c.settings.n_horizon = st.horizon
+    c.settings.t_step = p.dt_c
+    c.settings.store_full_solution = False
+    c.settings.supress_ipopt_output()
+    s, u = m.x["s"], m.u["u"]
+    u_c = u - (ca.DM(p.u_e) + ca.DM(p.K) @ s)
+    Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
+    Pf = ca.DM(terminal_weight(p, st) if st.terminal_lqr else np.diag(st.q))
+    c.set_objective(mterm=ca.bilin(Pf, s, s), lterm=ca.bilin(Q, s, s) + ca.bilin(R, u_c, u_c))
+    c.bounds["lower", "_u", "u"] = p.u_lower
+    c.bounds["upper", "_u", "u"] = p.u_upper
+    if st.state_constraints:
+        lo, hi = p.state_lower, p.state_upper
+        c.bounds["lower", "_x", "s"] = np.where(np.isfinite(lo), lo + st.constraint_margin, -np.inf)
+        c.bounds["upper", "_x", "s"] = np.where(np.isfinite(hi), hi - st.constraint_margin, np.inf)
+    if setup:
+        c.setup()
+    return c
+
+
+def approx_mpc(c: Any, st: DoMPCSettings, box: tuple[np.ndarray, np.ndarray]) -> Any:
+    """do-mpc's ``ApproxMPC`` of MPC ``c``, scaled on the state ``box`` (on the CPU)."""
+    from do_mpc.approximateMPC import ApproxMPC
+
+    a = ApproxMPC(c)
+    a.settings.n_hidden_layers = st.n_hidden_layers
+    a.settings.n_neurons = st.n_neurons
+    a.settings.act_fn = st.act_fn
+    a.settings.device = "cpu"
+    a.settings.lbx = torch.tensor(box[0].reshape(-1, 1))
+    a.settings.ubx = torch.tensor(box[1].reshape(-1, 1))
+    with contextlib.redirect_stdout(io.StringIO()):  # setup prints the network
+        a.setup()
+    return a
+
+
+def policy_of(a: Any, p: System) -> ScaledClipped:
+    """``ApproxMPC.make_step`` (scale, network, rescale, clip) as a batch torch module."""
+    return ScaledClipped(
+        a.net,
+        a.x_shift.numpy(),
+        a.x_range.numpy(),
+        a.y_shift.numpy(),
+        a.y_range.numpy(),
+        p.u_lower,
+        p.u_upper,
+    )
+
+
+def own_forward(a: Any):
+    """The peer's own command: ``ApproxMPC.make_step`` state by state."""
+
+    def forward(s: np.ndarray) -> np.ndarray:
+        return np.stack([a.make_step(np.asarray(x, float)).ravel() for x in s])
+
+    return forward
+
+
+def _train(a: Any, st: DoMPCSettings, work: Path, seed: int) -> tuple[list[dict], float]:
+    """do-mpc's ``Trainer`` on ``work/sampling/<DATASET>/data_<DATASET>_opt.pkl``."""
+    from do_mpc.approximateMPC import Trainer
+
+    torch.manual_seed(seed)
+    t = Trainer(a)
+    t.settings.dataset_name = DATASET
+    t.settings.data_dir = str(work / "sampling")
+    t.settings.results_dir = str(work / "training")
+    t.settings.n_epochs = st.epochs
+    t.settings.batch_size = st.batch_size
+    t.settings.learning_rate = st.learning_rate
+    t.settings.val = st.val
+    t.settings.scheduler_flag = st.scheduler
+    t.settings.print_frequency = max(1, st.epochs // 10)
+    t.setup()
+    t.generator.manual_seed(seed)  # its random split and shuffling
+    t0 = time.perf_counter()
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        t.default_training()
+    wall = time.perf_counter() - t0
+    h = t.history
+    keys = [k for k in ("train_loss", "val_loss", "lr") if k in h]
+    history = [{k: float(h[k][i]) for k in keys} for i in range(len(h["epoch"]))]
+    log.info("do-mpc Trainer: %d epochs in %.1f s, %s", len(history), wall, history[-1])
+    return history, wall
+
+
+def _summary(a: Any, history: list[dict], wall: float, solves: int, sample_s: float) -> dict:
+    return {
+        "train_wall_s": wall,
+        "sample_wall_s": sample_s,
+        "expert_solves": float(solves),
+        "n_parameters": float(n_parameters(a.net)),
+        "train_epochs": float(len(history)),
+        "train_final_loss": history[-1]["train_loss"],
+        "train_final_val_loss": history[-1].get("val_loss", float("nan")),
+    }
+
+
+def train_end_to_end(
+    p: System,
+    expert: MPCSettings,
+    st: DoMPCSettings,
+    box: tuple[np.ndarray, np.ndarray],
+    work: Path,
+    seed: int,
+) -> Trained:
+    """``peer=do_mpc``: do-mpc's MPC, sampler, trainer and approximate MPC."""
+    from do_mpc.approximateMPC import AMPCSampler
+
+    c = mpc(p, expert)
+    a = approx_mpc(c, st, box)
+    smp = AMPCSampler(c)
+    smp.settings.closed_loop_flag = True
+    smp.settings.trajectory_length = st.trajectory_length
+    smp.settings.n_samples = st.n_samples
+    smp.settings.dataset_name = DATASET
+    smp.settings.data_dir = str(work / "sampling")
+    smp.settings.lbx = box[0].reshape(-1, 1)
+    smp.settings.ubx = box[1].reshape(-1, 1)
+    smp.setup()
+    np.random.seed(seed)  # the sampler draws its plan with numpy's global generator
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        smp.default_sampling()
+    sample_s = time.perf_counter() - t0
+    folder = work / "sampling" / DATASET
+    with open(folder / f"data_{DATASET}_all.pkl", "rb") as fh:
+        every = pickle.load(fh)
+    # one MPC solve per recorded step, and the failed one that ends a failed sample
+    steps = [len(np.atleast_2d(x)) for x in every["x0"]]
+    failed = int((~every["status"].astype(bool)).sum())
+    solves = int(sum(steps)) + failed
+    log.info(
+        "do-mpc sampler: %d closed-loop samples (%d failed), %d MPC solves in %.1f s",
+        len(every),
+        failed,
+        solves,
+        sample_s,
+    )
+    if failed == len(every):
+        raise ValueError(
+            f"do-mpc's sampler: every one of the {len(every)} samples ended with a failed MPC "
+            f"solve; nothing to train on"
+        )
+    history, wall = _train(a, st, work, seed)
+    summary = _summary(a, history, wall, solves, sample_s)
+    summary |= {"sampler_samples": float(len(every)), "sampler_failed": float(failed)}
+    return Trained(policy_of(a, p).eval(), own_forward(a), summary, history)
+
+
+def write_dataset(d: Any, p: System, work: Path) -> Path:
+    """pimpcs's D in the file do-mpc's ``Trainer`` reads: one row per trajectory, its states
+    (``x0``) and the expert's total inputs (``u0 = u_e + K s + u_c``)."""
+    import pandas as pd
+
+    folder = work / "sampling" / DATASET
+    folder.mkdir(parents=True, exist_ok=True)
+    u = p.u_e + d.s @ p.K.T + d.u_c
+    rows = []
+    for tr in np.unique(d.traj):
+        i = np.flatnonzero(d.traj == tr)
+        i = i[np.argsort(d.k[i])]
+        rows.append({"x0": d.s[i], "u0": u[i], "status": True})
+    lengths = {len(r["x0"]) for r in rows}
+    if len(lengths) > 1:  # the Trainer stacks the rows into one array: equal lengths only
+        rows = [
+            {"x0": r["x0"][j : j + 1], "u0": r["u0"][j : j + 1], "status": True}
+            for r in rows
+            for j in range(len(r["x0"]))
+        ]
+    path = folder / f"data_{DATASET}_opt.pkl"
+    pd.DataFrame(rows).to_pickle(path)
+    return path
+
+
+def train_on_dataset(
+    p: System,
+    expert: MPCSettings,
+    st: DoMPCSettings,
+    box: tuple[np.ndarray, np.ndarray],
+    work: Path,
+    seed: int,
+    d: Any,
+) -> Trained:
+    """``peer=do_mpc_on_d``: do-mpc's ``Trainer`` and ``ApproxMPC`` on pimpcs's D (``d``)."""
+    c = mpc(p, expert, setup=False)  # ApproxMPC reads its sizes and bounds only
+    a = approx_mpc(c, st, box)
+    write_dataset(d, p, work)
+    history, wall = _train(a, st, work, seed)
+    solves = len(d)  # the expert's solves that made D
+    summary = _summary(a, history, wall, solves, 0.0)
+    return Trained(policy_of(a, p).eval(), own_forward(a), summary, history)
