@@ -1,20 +1,25 @@
 #!/usr/bin/env bash
 # The side-by-side of docs/peers.md: pimpcs's No. 7 and No. 1 and the three peers (seed 0) on the
-# default benchmark (the paper's D, 10 scenarios x 100 test episodes), each an MLflow run in one
-# store tagged study=$STUDY, then the table (python -m pimpcs.peers.table).
+# benchmark (the paper's D, the 10 scenarios, TEST_N test episodes each: 30 fit a shared 2-core
+# machine, the default suite has 100), each an MLflow run in one store tagged study=$STUDY, then
+# the table (python -m pimpcs.peers.table). Three lanes at once (No. 7 | No. 1 | the peers, one
+# after the other); the MPC's episodes are made once, under the cache's lock.
 #   bash scripts/peers_compare.sh            # from the repository root, after scripts/setup.sh
-# Environment: PY (python), STORE (MLflow URI), STUDY (tag), OUT (the table's file).
+# Environment: PY (python), STORE (MLflow URI), STUDY (tag), OUT (the table's file), TEST_N.
 set -euo pipefail
 PY=${PY:-.venv/bin/python}
 STORE=${STORE:-sqlite:///$PWD/reports/peers/mlflow.db}
 STUDY=${STUDY:-peers}
 OUT=${OUT:-reports/peers/table.md}
 mkdir -p "$(dirname "$OUT")"
-COMMON=("tracking.uri=$STORE" "+tracking.tags.study=$STUDY")
-run() { echo "== $*" >&2; /usr/bin/time -f "   %e s wall" "$PY" -m "$@" "${COMMON[@]}"; }
-run pimpcs controller=no7 run_name=no7-s0
-run pimpcs controller=no1 run_name=no1-s0
-run pimpcs.peers peer=do_mpc_on_d
-run pimpcs.peers peer=do_mpc
-run pimpcs.peers peer=neuromancer
+COMMON=("tracking.uri=$STORE" "+tracking.tags.study=$STUDY" "eval.test.n=${TEST_N:-30}")
+run() { echo "== $*" >&2; /usr/bin/time -f "   $* %e s wall" "$PY" -m "$@" "${COMMON[@]}"; }
+run pimpcs controller=no7 run_name=no7-s0 &
+a=$!
+run pimpcs controller=no1 run_name=no1-s0 &
+b=$!
+(run pimpcs.peers peer=do_mpc_on_d && run pimpcs.peers peer=do_mpc &&
+  run pimpcs.peers peer=neuromancer) &
+c=$!
+wait $a && wait $b && wait $c
 "$PY" -m pimpcs.peers.table --uri "$STORE" --study "$STUDY" | tee "$OUT"

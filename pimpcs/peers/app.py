@@ -98,12 +98,6 @@ def build_peer(cfg: DictConfig) -> PeerSpec:
     peer = OmegaConf.select(cfg, "peer", throw_on_missing=False)
     if peer not in PEERS:
         raise ConfigError(f"peer={peer!r} is invalid: give one of {list(PEERS)}")
-    for pkg in {PACKAGES[peer], *(("wandb",) if peer == "neuromancer" else ())}:
-        if importlib.util.find_spec(pkg) is None:
-            raise ConfigError(
-                f"peer={peer} needs the Python package {pkg!r}, which is not installed: "
-                f"install the peers extra ({EXTRA})"
-            )
     spec = build_spec(cfg)
     if spec.safety is not None and spec.safety.enabled:
         raise ConfigError(
@@ -131,6 +125,12 @@ def build_peer(cfg: DictConfig) -> PeerSpec:
             raise ConfigError(
                 f"out_dir={raw!r} is invalid: {out} exists and is not empty; give a new or "
                 f"empty folder (a controller folder is written there)"
+            )
+    for pkg in (PACKAGES[peer], *(("wandb",) if peer == "neuromancer" else ())):
+        if importlib.util.find_spec(pkg) is None:  # last: every setting is checked without it
+            raise ConfigError(
+                f"peer={peer} needs the Python package {pkg!r}, which is not installed: "
+                f"install the peers extra ({EXTRA})"
             )
     settings = dpc if peer == "neuromancer" else dompc
     return PeerSpec(spec, peer, settings, box, out)
@@ -238,7 +238,7 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
         metrics, ev, trained, key = run_peer(cfg, ps, out_dir)
         mlflow.set_tag("data_key", key)
         for epoch, h in enumerate(trained.history):
-            mlflow.log_metrics({f"train_{k}": v for k, v in h.items()}, step=epoch)
+            mlflow.log_metrics({f"peer/{k}": v for k, v in h.items()}, step=epoch)
         mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
         mlflow.log_artifacts(str(out_dir), "controller")
         with tempfile.TemporaryDirectory() as tmp:

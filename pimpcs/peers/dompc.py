@@ -51,7 +51,7 @@ class DoMPCSettings:
     """``peers.do_mpc``: do-mpc's sampler, network and trainer (defaults: do-mpc's, but the
     budget of samples and epochs)."""
 
-    n_samples: int = setting(150, ge=1)  # closed-loop starts the sampler draws (do_mpc only)
+    n_samples: int = setting(100, ge=1)  # closed-loop starts the sampler draws (do_mpc only)
     trajectory_length: int = setting(60, ge=1)  # MPC steps per start (do_mpc only)
     n_hidden_layers: int = setting(3, ge=0)  # ApproxMPC's network (do-mpc default 3)
     n_neurons: int = setting(50, ge=1)  # neurons per hidden layer (do-mpc default 50)
@@ -172,10 +172,9 @@ def _train(a: Any, st: DoMPCSettings, work: Path, seed: int) -> tuple[list[dict]
     return history, wall
 
 
-def _summary(a: Any, history: list[dict], wall: float, solves: int, sample_s: float) -> dict:
+def _summary(a: Any, history: list[dict], wall: float, solves: int) -> dict:
     return {
         "train_wall_s": wall,
-        "sample_wall_s": sample_s,
         "expert_solves": float(solves),
         "n_parameters": float(n_parameters(a.net)),
         "train_epochs": float(len(history)),
@@ -231,8 +230,12 @@ def train_end_to_end(
             f"solve; nothing to train on"
         )
     history, wall = _train(a, st, work, seed)
-    summary = _summary(a, history, wall, solves, sample_s)
-    summary |= {"sampler_samples": float(len(every)), "sampler_failed": float(failed)}
+    summary = _summary(a, history, wall, solves)
+    summary |= {
+        "sample_wall_s": sample_s,
+        "sampler_samples": float(len(every)),
+        "sampler_failed": float(failed),
+    }
     return Trained(policy_of(a, p).eval(), own_forward(a), summary, history)
 
 
@@ -276,5 +279,5 @@ def train_on_dataset(
     write_dataset(d, p, work)
     history, wall = _train(a, st, work, seed)
     solves = len(d)  # the expert's solves that made D
-    summary = _summary(a, history, wall, solves, 0.0)
+    summary = _summary(a, history, wall, solves)
     return Trained(policy_of(a, p).eval(), own_forward(a), summary, history)

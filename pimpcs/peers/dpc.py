@@ -46,7 +46,7 @@ class DPCSettings:
     nsteps: int = setting(40, ge=1)  # rollout length in periods
     hsizes: tuple[int, ...] = setting((32, 32), ge=1)  # MLP_bounds hidden layers
     activation: str = setting("relu", choices=tuple(ACTIVATIONS))
-    epochs: int = setting(60, ge=1)
+    epochs: int = setting(30, ge=1)
     batch_size: int = setting(250, ge=1)
     lr: float = setting(1e-3, gt=0)  # Adam
     patience: int = setting(20, ge=1)  # epochs without a better dev loss before stopping
@@ -181,7 +181,6 @@ def train(
 
     summary = {
         "train_wall_s": wall,
-        "sample_wall_s": 0.0,
         "expert_solves": 0.0,
         "n_parameters": float(n_parameters(net)),
         "train_epochs": float(len(history)),
