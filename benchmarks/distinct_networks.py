@@ -5,7 +5,7 @@
 
 For each seed, every pair of Table I controllers is compared on the final value of L1 on the
 fixed diagnostic batch (``diag/L1/value``: the same rows of D for every run of a seed) and on
-the last epoch's mean L1 over the training batches (``train_L1``: the same batch order for a
+the last epoch's mean L1 over the training batches (``train/L1``: the same batch order for a
 seed). Two runs that trained the same network give the same numbers to the last digit; the
 paper's forms, where L4 has exactly zero gradient on ``y >= 0``, give such pairs (No. 3 = 4).
 Prints, per pair, the number of seeds with identical values and the smallest relative
@@ -38,13 +38,13 @@ def main(argv: list[str] | None = None) -> int:
     by: dict[tuple[str, str], dict[str, float]] = {}
     for r in runs:
         key = (r.data.tags["controller"], r.data.tags.get("seed", "?"))
-        by[key] = {k: r.data.metrics.get(k) for k in ("diag/L1/value", "train_L1")}
+        by[key] = {k: r.data.metrics.get(k) for k in ("diag/L1/value", "train/L1")}
     ctrls = sorted({c for c, _ in by}, key=lambda c: (not c.isdigit(), c.zfill(3)))
     seeds = sorted({s for _, s in by})
     out = {"experiment": a.experiment, "sweep_id": sweep, "runs": len(runs), "pairs": {}}
     for c1, c2 in itertools.combinations(ctrls, 2):
         rec = {}
-        for m in ("diag/L1/value", "train_L1"):
+        for m in ("diag/L1/value", "train/L1"):
             same, rel = 0, []
             for s in seeds:
                 v1, v2 = by.get((c1, s), {}).get(m), by.get((c2, s), {}).get(m)

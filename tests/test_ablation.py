@@ -35,7 +35,8 @@ def sweep(tmp_path_factory):
     return d, p
 
 
-TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency/)")  # differ run to run
+# differ run to run
+TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency|^timing/)")
 
 
 @pytest.fixture(scope="module")
@@ -100,10 +101,10 @@ def test_server_on_postgres_holds_runs_artifacts_models_and_report(ray_sweep, ml
     assert parent.info.status == "FINISHED"
     # the parent's summary metrics, against the jobs' own values
     m = parent.data.metrics
-    assert m["runs_finished"] == 2 and m["runs_not_finished"] == 0
-    vals = {r.data.tags["controller"]: r.data.metrics["all/success_rate"] for r in jobs}
-    assert m["mean/all/success_rate"] == pytest.approx(sum(vals.values()) / 2)
-    assert m["7/all/success_rate"] == pytest.approx(vals["7"])
+    assert m["runs/finished"] == 2 and m["runs/not_finished"] == 0
+    vals = {r.data.tags["controller"]: r.data.metrics["suite_success_rate"] for r in jobs}
+    assert m["suite_success_rate"] == pytest.approx(sum(vals.values()) / 2)
+    assert m["no7/suite_success_rate"] == pytest.approx(vals["7"])
     # artifacts went through the server into its artifact store on disk
     job = next(r for r in jobs if r.data.tags["controller"] == "7")
     assert job.info.artifact_uri.startswith("mlflow-artifacts:")
@@ -114,7 +115,13 @@ def test_server_on_postgres_holds_runs_artifacts_models_and_report(ray_sweep, ml
     pt = client.download_artifacts(job.info.run_id, "controller/controller.pt", str(d / "dl"))
     mlflow.set_tracking_uri(mlflow_pg.uri)
     try:
-        model = mlflow.pyfunc.load_model(f"runs:/{job.info.run_id}/controller_model")
+        (lm,) = mlflow.search_logged_models(
+            experiment_ids=[job.info.experiment_id],
+            filter_string=f"source_run_id = '{job.info.run_id}'",
+            output_format="list",
+        )
+        assert lm.name == f"no7-seed{job.data.tags['seed']}"  # which controller and seed
+        model = mlflow.pyfunc.load_model(lm.model_uri)
     finally:
         mlflow.set_tracking_uri(None)
     s = np.random.default_rng(0).uniform(-1, 1, (50, 6)).astype(np.float32)
@@ -147,7 +154,18 @@ def test_every_run_is_in_mlflow_with_tags(sweep):
         assert r.data.tags["sweep_id"] == sid
         assert r.data.tags["loss_set"] in {"l1", "l1_l2_l3aux"}
         assert r.data.tags["aux"] == ("none" if r.data.tags["controller"] == "1" else "box")
-        assert r.data.params["train.threads"] == "1"
+        assert r.data.tags["pimpcs.launch.train.threads"] == "1"  # a launch setting: a tag
+        assert r.data.params["controller"] in {"No. 1", "No. 7"}  # the varied factor: a param
+    # the parent reads like its children: their headline names (means), the sweep's overrides
+    # as parameters, Table I in its description
+    parent = parents[0]
+    want = np.mean([r.data.metrics["suite_success_rate"] for r in children])
+    assert parent.data.metrics["suite_success_rate"] == pytest.approx(want)
+    seven = [r.data.metrics["success_rate"] for r in children if r.data.tags["controller"] == "7"]
+    assert parent.data.metrics["no7/success_rate"] == pytest.approx(np.mean(seven))
+    assert parent.data.params["controller"] == "no1,no7" and parent.data.params["seed"] == "0,1"
+    note = parent.data.tags["mlflow.note.content"]
+    assert "python -m pimpcs -m" in note and "Table I" in note and "| 7 |" in note
 
 
 def test_shared_artifacts_generated_once(sweep):
@@ -278,3 +296,74 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
         if r.data.tags.get("role") != "sweep_parent"
     }
     assert status == {"1": "FINISHED", "7": "FAILED"}
+
+
+# ---- the MLflow UI in a real browser -------------------------------------------------------------
+
+
+def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
+    """``python -m pimpcs.ui`` on the sweep's store, driven in Chromium: the runs table opens
+    on the headline columns with the children and the parent; a child's model page shows the
+    last epoch's loss (read from the metric history, not step 0's) and its episodes dataset;
+    the parent's page shows Table I; no console error comes from pimpcs's data."""
+    import mlflow
+
+    from tests.browser import Console, chromium, pimpcs_ui, shot
+    from tests.servers import free_port
+
+    d, _ = sweep
+    uri = f"sqlite:///{d / 'mlflow.db'}"
+    client, runs = mlflow_runs(d / "mlflow.db", "ablation")
+    parent = next(r for r in runs if r.data.tags.get("role") == "sweep_parent")
+    child = next(
+        r for r in runs if r.data.tags.get("controller") == "7" and r.data.tags["seed"] == "0"
+    )
+    hist = sorted(client.get_metric_history(child.info.run_id, "train/loss"), key=lambda m: m.step)
+    assert hist[0].value != hist[-1].value  # else the check below could not tell them apart
+    mlflow.set_tracking_uri(uri)
+    try:
+        (lm,) = mlflow.search_logged_models(
+            experiment_ids=[child.info.experiment_id],
+            filter_string=f"source_run_id = '{child.info.run_id}'",
+            output_format="list",
+        )
+    finally:
+        mlflow.set_tracking_uri(None)
+    console = Console()
+    with pimpcs_ui(["--tracking-uri", uri, "--port", str(free_port())], d) as ui, chromium() as b:
+        link = ui.link("ablation")
+        assert "workflowType=machine_learning" in link and "viewStateShareKey=pimpcs" in link
+        page = b.new_page(viewport={"width": 1600, "height": 1000})
+        console.attach(page)
+        page.goto(link)
+        page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=120e3)
+        heads = set(page.get_by_role("columnheader").all_inner_texts())
+        for col in ("success_rate", "safe_rate", "suite_success_rate", "latency_ratio"):
+            assert col in heads, (col, heads)
+        assert "controller" in heads and "loss_set" in heads
+        for r in runs:  # the four children and their parent
+            page.get_by_text(r.info.run_name, exact=True).first.wait_for(timeout=60e3)
+        shot(page, "mlflow-runs")
+
+        base = link.split("/#/")[0]
+        eid = child.info.experiment_id
+        page.goto(f"{base}/#/experiments/{eid}/models/{lm.model_id}?workflowType=machine_learning")
+        page.get_by_text(lm.name, exact=True).first.wait_for(timeout=120e3)
+        row = page.get_by_role("row").filter(has_text="train/loss").first
+        row.wait_for(timeout=60e3)
+        assert str(hist[-1].value)[:6] in row.inner_text()  # the final loss
+        assert str(hist[0].value)[:6] not in row.inner_text()
+        page.get_by_text("episodes-test-n3-seed2").first.wait_for(timeout=60e3)
+        shot(page, "mlflow-model")
+
+        page.goto(
+            f"{base}/#/experiments/{eid}/runs/{parent.info.run_id}?workflowType=machine_learning"
+        )
+        page.get_by_text("Table I regenerated").first.wait_for(timeout=120e3)
+        more = page.get_by_text("Show more")
+        if more.count():  # the description is folded after a few lines
+            more.first.click()
+        cells = page.get_by_role("cell").all_inner_texts()
+        assert "L1,L2,L3~" in cells and "L1" in cells  # Table I's rows, rendered as a table
+        shot(page, "mlflow-sweep-parent")
+    assert not console.ours(), console.ours()

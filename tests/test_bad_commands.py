@@ -406,6 +406,60 @@ def test_report_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys,
     assert not (tmp_path / "rep").exists() and sha(mlflow_store) == before
 
 
+# ---- python -m pimpcs.ui -------------------------------------------------------------------------
+
+
+def _listening() -> tuple[object, int]:
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    return s, s.getsockname()[1]
+
+
+@pytest.mark.parametrize("args", REPORT[:6], ids=[" ".join(c[0]) for c in REPORT[:6]])
+def test_ui_refuses_store(tmp_path, files, monkeypatch, capsys, args):
+    """The UI serves an MLflow store only: never one it would create or add tables to."""
+    from pimpcs.experiments.ui import main
+
+    argv, expect = args
+    code, err = _argparse(main, [*argv, "--port", "1"], tmp_path, monkeypatch, capsys)
+    _assert_refused(code, err, expect, argv)
+    assert_unchanged(tmp_path, files)
+    assert not (tmp_path / "missing.db").exists() and not (tmp_path / "mlartifacts").exists()
+
+
+@pytest.mark.parametrize("which", ["--port", "--optuna-port", "range", "scheme"])
+def test_ui_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, which):
+    """A port in use (a listening socket on 127.0.0.1) or out of range, or a server URI, is
+    refused before any server starts."""
+    from pimpcs.experiments.ui import main
+
+    sock, busy = _listening()
+    before = sha(mlflow_store)
+    argv = ["--tracking-uri", f"sqlite:///{mlflow_store}"]
+    argv += {
+        "--port": ["--port", str(busy)],
+        "--optuna-port": ["--optuna-storage", "sqlite:///optuna.db", "--optuna-port", str(busy)],
+        "range": ["--port", "70000"],
+        "scheme": ["--tracking-uri", "http://127.0.0.1:1"],
+    }[which]
+    expect = {
+        "--port": ["--port", str(busy), "in use"],
+        "--optuna-port": ["--optuna-port", str(busy), "in use"],
+        "range": ["--port", "70000", "1..65535"],
+        "scheme": ["--tracking-uri", "http://127.0.0.1:1", "database store"],
+    }[which]
+    try:
+        code, err = _argparse(main, argv, tmp_path, monkeypatch, capsys)
+    finally:
+        sock.close()
+    _assert_refused(code, err, expect, argv)
+    assert_unchanged(tmp_path, files)
+    assert sha(mlflow_store) == before
+
+
 # ---- python -m pimpcs.tune -----------------------------------------------------------------------
 
 TUNE = [

@@ -115,7 +115,7 @@ def test_a_system_of_ones_own_runs_the_whole_pipeline(tmp_path: Path) -> None:
     client, runs = mlflow_runs(tmp_path / "mlflow.db")
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
     r = runs[0]
-    for k in ("nominal/success_rate", "ood/safe_rate", "all/success_rate", "val/success_rate"):
+    for k in ("nominal/success_rate", "ood/safe_rate", "suite_success_rate", "val/success_rate"):
         assert 0.0 <= r.data.metrics[k] <= 1.0, k
     art = Path(client.download_artifacts(r.info.run_id, "", str(tmp_path / "art")))
     sysj = json.loads((art / "controller" / "system.json").read_text())

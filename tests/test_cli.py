@@ -14,7 +14,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("run")
-    p = run_cli([*TINY, "seed=1", "train.epochs=4"], d)
+    p = run_cli([*TINY, "seed=1", "train.epochs=4", "tracking.register_model=quadrotor"], d)
     assert p.returncode == 0, p.stderr[-3000:]
     return d, p
 
@@ -25,22 +25,30 @@ def test_tracked_run_logs_everything(tiny_run):
     assert len(runs) == 1
     r = runs[0]
     assert r.info.status == "FINISHED"
-    for k in (
-        "success_rate",
-        "safe_rate",
-        "landing_time",
-        "tracking_error",
-        "ood_success_rate",
-        "ood_safe_rate",
-        "lyapunov_decrease_rate",
-        "surrogate_step_ms",
-        "mpc_step_ms",
-    ):
+    # the headline figures are the only metrics without a prefix (the issue's list)
+    top = {k for k in r.data.metrics if "/" not in k}
+    assert top <= {
+        "success_rate", "safe_rate", "landing_time", "tracking_error",
+        "suite_success_rate", "suite_safe_rate", "latency_ratio",
+    }  # fmt: skip
+    assert {"success_rate", "suite_success_rate", "latency_ratio"} <= top
+    for k in ("ood/success_rate", "mpc/nominal/success_rate", "lyapunov/decrease_rate",
+              "timing/surrogate_step_ms", "timing/mpc_step_ms", "model/n_parameters"):  # fmt: skip
         assert k in r.data.metrics, k
+    assert all(v == v for v in r.data.metrics.values())  # undefined (NaN) is not logged
+    t = r.data.metrics["timing/surrogate_step_ms"] / r.data.metrics["timing/mpc_step_ms"]
+    assert r.data.metrics["latency_ratio"] == pytest.approx(t)
     assert 0 <= r.data.metrics["success_rate"] <= 1
     assert r.data.params["seed"] == "1" and r.data.params["train.epochs"] == "4"
+    assert r.data.params["controller"] == "No. 7"
+    # launch settings are tags under one prefix, not parameters; so is the process
+    for k in ("cache_dir", "n_jobs", "backend", "tracking.uri", "run_name"):
+        assert k not in r.data.params and f"pimpcs.launch.{k}" in r.data.tags, k
+    assert "host" not in r.data.tags and r.data.tags["pimpcs.process.pid"].isdigit()
     assert r.data.tags["controller"] == "7" and r.data.tags["aux"] == "box"
-    hist = client.get_metric_history(r.info.run_id, "train_loss")
+    note = r.data.tags["mlflow.note.content"]  # the description: what, how to reproduce
+    assert "Table I row 7" in note and "python -m pimpcs" in note and "seed=1" in note
+    hist = client.get_metric_history(r.info.run_id, "train/loss")
     assert [m.step for m in hist] == [0, 1, 2, 3]
     arts = {a.path for a in client.list_artifacts(r.info.run_id)}
     assert {"config.yaml", "P.npy", "controller", "plots"} <= arts
@@ -66,16 +74,33 @@ def test_mlflow_model_dataset_input_and_ui_view(tiny_run):
     r = runs[0]
     exp = client.get_experiment(r.info.experiment_id)
     assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
-    (inp,) = r.inputs.dataset_inputs
+    view = json.loads(exp.tags["mlflow.sharedViewState.pimpcs"])  # the runs table's columns
+    assert "metrics.`suite_success_rate`" in view["selectedColumns"]
+    (inp,) = [i for i in r.inputs.dataset_inputs if i.dataset.name.startswith("D-")]
     assert inp.dataset.name.startswith("D-planar_quadrotor-") and inp.dataset.digest
     assert {t.key: t.value for t in inp.tags}["mlflow.data.context"] == "training"
     mlflow.set_tracking_uri(uri)
     (lm,) = mlflow.search_logged_models(experiment_ids=[exp.experiment_id], output_format="list")
-    assert lm.source_run_id == r.info.run_id and lm.name == "controller_model"
-    # the run's evaluation metrics are the model's too (the UI's model page lists them)
+    assert lm.source_run_id == r.info.run_id and lm.name == "no7-seed1"
+    # the run's evaluation metrics and its final losses are the model's (its page lists them)
     linked = {m.key: m.value for m in lm.metrics}
-    for k in ("all/success_rate", "val/success_rate", "nominal/success_rate", "n_parameters"):
+    hist = client.get_metric_history(r.info.run_id, "train/loss")
+    last = max(hist, key=lambda m: m.step)
+    assert last.step == 3 and linked["train/loss"] == last.value  # not step 0's
+    # the model's metrics name the episodes they were computed on (its "Datasets used")
+    on = {m.key: m.dataset_name for m in lm.metrics}
+    assert on["nominal/success_rate"] == "episodes-test-n3-seed2"  # TINY: eval.test.n=3
+    assert on["val/success_rate"] == "episodes-val-n2-seed1" and on["train/loss"] is None
+    for k in (
+        "suite_success_rate",
+        "val/success_rate",
+        "nominal/success_rate",
+        "model/n_parameters",
+    ):
         assert linked[k] == r.data.metrics[k]
+    # tracking.register_model: the controller is version 1 of that registered model
+    (v,) = client.search_model_versions("name = 'quadrotor'")
+    assert int(v.version) == 1 and v.run_id == r.info.run_id and lm.model_id in v.source
     model = mlflow.pyfunc.load_model(lm.model_uri)
     sig = model.metadata.signature.to_dict()
     assert "[-1, 6]" in sig["inputs"] and "[-1, 2]" in sig["outputs"]

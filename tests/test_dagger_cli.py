@@ -34,20 +34,25 @@ def test_dagger_run_logs_rounds_and_resumes_from_its_cache(tmp_path):
     client, runs = mlflow_runs(tmp_path / "mlflow.db")
     assert len(runs) == 3 and all(r.info.status == "FINISHED" for r in runs)
     by_rounds = {
-        int(r.data.metrics["dagger_rounds"]): r for r in runs if "dagger_rounds" in r.data.metrics
+        int(r.data.metrics["dagger/rounds"]): r for r in runs if "dagger/rounds" in r.data.metrics
     }
     two = sorted(
-        (r for r in runs if r.data.metrics.get("dagger_rounds") == 2),
+        (r for r in runs if r.data.metrics.get("dagger/rounds") == 2),
         key=lambda r: r.info.start_time,
     )
     assert len(two) == 2 and set(by_rounds) == {1, 2}
     m2, m3 = two[0].data.metrics, two[1].data.metrics
-    for k in ("n_dataset", "val/success_rate", "all/success_rate", "dagger_expert_queries"):
+    for k in (
+        "data/n_tuples",
+        "val/success_rate",
+        "suite_success_rate",
+        "dagger/total_expert_queries",
+    ):
         assert m2[k] == m3[k], k
     # growth per round: one point per round, the dataset only grows
     hist = client.get_metric_history(two[0].info.run_id, "dagger/n_dataset")
     sizes = [h.value for h in sorted(hist, key=lambda h: h.step)]
     assert [h.step for h in sorted(hist, key=lambda h: h.step)] == [1, 2]
-    assert sizes[0] < sizes[1] == m2["n_dataset"]
+    assert sizes[0] < sizes[1] == m2["data/n_tuples"]
     q = client.get_metric_history(two[0].info.run_id, "dagger/expert_queries")
     assert all(h.value > 0 for h in q)

@@ -93,7 +93,7 @@ def test_settings_that_stop_members_apart_are_refused() -> None:
 
 
 # ---- through the command line --------------------------------------------------------------
-TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency/)")
+TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency|^timing/)")
 
 
 @pytest.mark.slow
@@ -138,7 +138,7 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
         # the member's per-epoch history (written in one batch) is the separate job's
         one_id = next(o.info.run_id for o in one if (o.data.tags["controller"],
                                                      o.data.tags["seed"]) == key)  # fmt: skip
-        for k in ("train_loss", "train_L1"):
+        for k in ("train/loss", "train/L1"):
             h, w = (client.get_metric_history(i, k) for i in (x.info.run_id, one_id))
             assert [m.step for m in h] == [m.step for m in w] == list(range(len(w))) != []
             assert np.allclose([m.value for m in h], [m.value for m in w], 1e-3, 1e-6)

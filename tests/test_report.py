@@ -76,7 +76,7 @@ def test_scenario_table_rows_are_controllers_then_baselines():
                 "wind/safe_rate": 1.0,
                 "gust/success_rate": 0.2,
                 "val/wind/success_rate": 0.1,
-                "all/success_rate": 0.3,
+                "suite_success_rate": 0.3,
             },
             {
                 "controller": "1",
@@ -84,7 +84,7 @@ def test_scenario_table_rows_are_controllers_then_baselines():
                 "wind/success_rate": 0.7,
                 "wind/safe_rate": 1.0,
                 "val/wind/success_rate": 0.1,
-                "all/success_rate": 0.3,
+                "suite_success_rate": 0.3,
             },
         ]
     )
@@ -126,7 +126,7 @@ def _paired_sweep(keys=("k", "k")):
                     "status": "FINISHED",
                     "success_rate": np.mean(x),
                     "safe_rate": 1.0,
-                    "all/success_rate": np.mean(x) / 2 + 0.5,
+                    "suite_success_rate": np.mean(x) / 2 + 0.5,
                     "tracking_error": 0.1 if c == "1" else 0.05 + 0.01 * int(seed),
                 }
             )
@@ -140,7 +140,7 @@ P_SEEDS = 1 - 2 / math.pi * math.atan(2)
 
 def test_verdicts_test_seeds_on_the_same_episodes_with_holm():
     df, outcomes = _paired_sweep()
-    v, v_all = verdict_sets(df, ["", "all/"], outcomes)
+    v, v_all = verdict_sets(df, ["", "suite_"], outcomes)
     (c,) = v[0]["tests"]  # claim 1 with No. 1 and 2 only: success No. 2 - No. 1
     assert c.test == SEEDS_EPISODES and (c.n10, c.n01, c.n_pairs, c.n_seeds) == (6, 2, 20, 2)
     assert c.effect == pytest.approx(0.2) and c.p == pytest.approx(P_SEEDS)
@@ -149,7 +149,7 @@ def test_verdicts_test_seeds_on_the_same_episodes_with_holm():
     assert c.mde == pytest.approx(14.082587 * 0.1)
     # beside it, McNemar: 2 * sum_{k >= 6} C(8, k) / 2^8 = 2 * 37 / 256
     assert c.p_episodes == pytest.approx(74 / 256)
-    # the family is the whole report: nominal and all/ (the same discordant episodes: both
+    # the family is the whole report: nominal and suite_ (the same discordant episodes: both
     # controllers land every wind episode; per-seed differences 0.15, 0.05: the same t),
     # two p-values of P_SEEDS; Holm: 2 p each
     assert c.p_holm == pytest.approx(2 * P_SEEDS)

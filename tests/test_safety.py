@@ -152,7 +152,7 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
         n = m[f"{sc}/n_episodes"]
         k = round(m[f"{sc}/safe_rate"] * n)
         assert m[f"{sc}/safe_lcb"] == pytest.approx(lower_bound(k, int(n), 0.05))
-    assert 0 <= m["all/fallback_rate"] <= 1
+    assert 0 <= m["filter/fallback_rate"] <= 1
 
 
 # ---- the compiled check (issue 25, part 1) and the accountable fallback (part 2) -------------

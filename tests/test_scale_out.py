@@ -102,7 +102,7 @@ def _run_drivers(d, url, mlflow_uri, args, logs, procs):
         q = f"tags.optuna_trial = '{n}' and tags.optuna_study = 'shared'"
         runs = client.search_runs([exp.experiment_id], q + " and attributes.status = 'RUNNING'")
         return any(
-            r.data.tags.get("role") is None and "all/success_rate" not in r.data.metrics
+            r.data.tags.get("role") is None and "suite_success_rate" not in r.data.metrics
             for r in runs
         )
 

@@ -192,7 +192,7 @@ def _reach(stage: str, cli: Cli, db: Path) -> None:
         cli.wait_for(r"Lyapunov profile P")
         run_id = cli.run_id()
         client, _ = mlflow_runs(db)
-        assert _eventually(lambda: client.get_metric_history(run_id, "train_loss"), 300)
+        assert _eventually(lambda: client.get_metric_history(run_id, "train/loss"), 300)
     elif stage == "lyapunov":
         cli.wait_for(r"cache miss: lyapunov/")
         # inside the Clarabel solve (~0.65 CPU-s on this data, after ~0.06 building the
@@ -293,7 +293,7 @@ def test_data_stage(cache_dir: Path, tmp_path: Path) -> None:
     status, tags = _status(tmp_path / "mlflow.db", killed.run_id())
     assert status == "KILLED"
     assert tags["failure_reason"] == (
-        f"process {killed.p.pid} on {tags['host']} is gone (found by a later run)"
+        f"process {killed.p.pid} on {tags['pimpcs.process.host']} is gone (found by a later run)"
     )
     _, runs = mlflow_runs(tmp_path / "mlflow.db")
     assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED", "KILLED", "KILLED"]
@@ -335,7 +335,7 @@ def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
 
         def both_training() -> bool:
             ids = re.findall(r"MLflow run ([0-9a-f]{32})", cli.log())
-            return all(client.get_metric_history(r, "train_loss") for r in ids)
+            return all(client.get_metric_history(r, "train/loss") for r in ids)
 
         assert _eventually(both_training, 300)
         cli.p.send_signal(signal.SIGTERM)

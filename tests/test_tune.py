@@ -254,3 +254,31 @@ def test_concurrent_first_use_of_a_new_sqlite_storage(tmp_path):
     study = optuna.load_study(study_name="c", storage=f"sqlite:///{db}")
     assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 4
     assert sorted(t.number for t in study.trials) == [0, 1, 2, 3]
+
+
+def test_optuna_dashboard_shows_the_study_in_a_browser(resumed):
+    """``python -m pimpcs.ui --optuna-storage``: optuna-dashboard in Chromium lists the study's
+    trials (one row per trial in the storage) and draws the Pareto front of its objectives."""
+    from tests.browser import Console, chromium, pimpcs_ui, shot
+    from tests.servers import free_port
+
+    d, _, after, _ = resumed
+    storage = f"sqlite:///{d / 'optuna.db'}"
+    study = optuna.load_study(study_name="t", storage=storage)
+    args = ["--tracking-uri", f"sqlite:///{d / 'mlflow.db'}", "--port", str(free_port())]
+    args += ["--optuna-storage", storage, "--optuna-port", str(free_port())]
+    console = Console()
+    with pimpcs_ui(args, d) as ui, chromium() as b:
+        (line,) = [x for x in ui.lines if x.startswith("optuna-dashboard on")]
+        url = line.rsplit(": ", 1)[1]
+        page = b.new_page(viewport={"width": 1600, "height": 1000})
+        console.attach(page)
+        page.goto(f"{url}/studies/{study._study_id}")
+        page.get_by_text("Pareto Front").first.wait_for(timeout=120e3)
+        page.get_by_text("val/success_rate").first.wait_for(timeout=60e3)  # the axes' names
+        shot(page, "optuna-dashboard")
+        page.goto(f"{url}/studies/{study._study_id}/trials")
+        for t in study.trials:
+            page.get_by_text(f"Trial {t.number}", exact=False).first.wait_for(timeout=60e3)
+    assert len(study.trials) == len(after)
+    assert not console.ours(), console.ours()

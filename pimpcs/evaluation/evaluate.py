@@ -27,6 +27,7 @@ from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import ExpertRollouts, expert_rollouts
 from pimpcs.learn.lyapunov import V
+from pimpcs.simulation.metrics import NOMINAL_HEADLINE
 from pimpcs.simulation.scenarios import Case, Scenario, SplitSettings, draw_splits
 from pimpcs.simulation.simulate import Rollout, SimSettings, simulate
 from pimpcs.systems.base import System
@@ -118,6 +119,9 @@ class EvalResult:
     benchmark: dict  # the benchmark JSON of the test split: scenarios and baselines
     # per-episode success / safe on the test split (benchmark.episode_outcomes): outcomes.json
     outcomes: dict = field(default_factory=dict)
+    # the episodes' start states per split ({"test": (n, nx), "val": ...}): the datasets the
+    # evaluation metrics were computed on (MLflow links them to the metrics)
+    starts: dict = field(default_factory=dict)
 
 
 def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
@@ -227,9 +231,12 @@ def evaluate(
 ) -> EvalResult:
     """The surrogate on both splits of the scenario suite, the baselines, plots and timing.
 
-    Metric names: ``<scenario>/<metric>`` (test split), ``val/<scenario>/<metric>`` (validation
-    split), ``all/`` and ``val/`` means over scenarios of the rates; the nominal scenario also
-    under today's plain names and ``ood`` under ``ood_*``, with ``mpc_*`` for the MPC beside.
+    Metric names (:mod:`pimpcs.simulation.metrics`, ``HEADLINE`` and ``PREFIXES``): the
+    headline figures at the top level (the nominal scenario's ``success_rate``, ``safe_rate``,
+    ``landing_time``, ``tracking_error``; ``suite_success_rate`` / ``suite_safe_rate``, the
+    means over the suite; ``latency_ratio``), ``<scenario>/<metric>`` (test split),
+    ``val/<scenario>/<metric>`` and ``val/success_rate`` / ``val/safe_rate`` (validation split),
+    ``mpc/<scenario>/<metric>`` for the expert beside, ``lyapunov/``, ``timing/``, ``latency/``.
     """
     policy = SurrogatePolicy(model)
     splits = es.draw(p, sim, hull_points)
@@ -247,23 +254,23 @@ def evaluate(
         test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, es.delta)
         for name, m in unfiltered.items():
             metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
-        metrics["all/fallback_rate"] = _mean(test, "fallback_rate")
+        metrics["filter/fallback_rate"] = _mean(test, "fallback_rate")
     for name, m in test.items():
         metrics |= {f"{name}/{k}": v for k, v in m.items()}
     for name, m in val.items():
         metrics |= {f"val/{name}/{k}": v for k, v in m.items()}
     for k in ("success_rate", "safe_rate"):
-        metrics[f"all/{k}"] = _mean(test, k)
+        metrics[f"suite_{k}"] = _mean(test, k)
         metrics[f"val/{k}"] = _mean(val, k)
-    legacy = ("success_rate", "safe_rate", "landing_time", "tracking_error")
-    for name, prefix in (("nominal", ""), ("ood", "ood_")):
+    if "nominal" in test:  # the paper's evaluation: the headline figures
+        metrics |= {k: test["nominal"][k] for k in NOMINAL_HEADLINE}
+    for name in ("nominal", "ood"):
         if name in test:
-            metrics |= {prefix + k: test[name][k] for k in legacy}
-            metrics |= {f"mpc_{prefix}{k}": base["mpc"][name][k] for k in legacy[:3]}
+            metrics |= {f"mpc/{name}/{k}": base["mpc"][name][k] for k in NOMINAL_HEADLINE[:3]}
     if P is not None and "nominal" in test:
         i = [c.name for c in splits["test"]].index("nominal")
-        metrics["lyapunov_decrease_rate"] = lyapunov_decrease_rate(rolls[i].states, P)
-        metrics["mpc_lyapunov_decrease_rate"] = lyapunov_decrease_rate(refs["nominal"].states, P)
+        metrics["lyapunov/decrease_rate"] = lyapunov_decrease_rate(rolls[i].states, P)
+        metrics["mpc/lyapunov_decrease_rate"] = lyapunov_decrease_rate(refs["nominal"].states, P)
     cases = []
     if tc is not None:
         roll = simulate(policy, tc.s0, p, sim)
@@ -272,14 +279,18 @@ def evaluate(
             for i in range(len(tc.s0))
         ]
     timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
-    metrics |= time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
-    if es.runtime_latency and es.timing_runs and "mpc_step_ms" in metrics:
-        metrics |= runtime_metrics(model, splits["test"][0].s0, metrics["mpc_step_ms"])
+    timing = time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
+    metrics |= {f"timing/{k}": v for k, v in timing.items()}
+    if timing:
+        metrics["latency_ratio"] = timing["surrogate_step_ms"] / timing["mpc_step_ms"]
+    if es.runtime_latency and es.timing_runs and timing:
+        metrics |= runtime_metrics(model, splits["test"][0].s0, timing["mpc_step_ms"])
     bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
     if unfiltered is not None:
         bench["unfiltered"] = unfiltered
     outcomes = episode_outcomes(splits["test"], rolls, p)
-    return EvalResult(metrics=metrics, cases=cases, benchmark=bench, outcomes=outcomes)
+    starts = {k: np.concatenate([c.s0 for c in v]) for k, v in splits.items() if v}
+    return EvalResult(metrics, cases, bench, outcomes, starts)
 
 
 def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, sys: System) -> Path:

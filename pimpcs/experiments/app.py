@@ -182,7 +182,8 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
     from pimpcs.deploy.export import export_all
     from pimpcs.evaluation.evaluate import plot_case
     from pimpcs.experiments import pipeline
-    from pimpcs.experiments.mlflow_model import log_controller_model, log_dataset
+    from pimpcs.experiments.mlflow_model import episodes_dataset, log_controller_model, log_dataset
+    from pimpcs.experiments.run_record import by_split, defined, run_description, split_settings
     from pimpcs.experiments.tracking import flatten, resolve_uri, tracked_run
     from pimpcs.learn.model import n_parameters
     from pimpcs.util.cache import ArtifactCache
@@ -215,19 +216,23 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
     name = cfg.run_name or f"no{no or 'x'}-{spec.loss_set.name}-{spec.aux.kind}-s{spec.seed}"
     cache = ArtifactCache(spec.foundation.cache_dir)
     resolved = OmegaConf.to_container(cfg, resolve=True)
+    params, launch = split_settings(flatten(resolved))  # launch settings: tags, not parameters
+    params["controller"] = f"No. {no}" if no else "custom"  # the factor an ablation varies
     with tracked_run(
-        uri, cfg.tracking.experiment, name, tags, parent["run_id"] if parent else None
+        uri, cfg.tracking.experiment, name, {**tags, **launch}, parent["run_id"] if parent else None
     ) as run:
         log.info(
             "MLflow run %s in %s (experiment %s)", run.info.run_id, uri, cfg.tracking.experiment
         )
-        mlflow.log_params(flatten(resolved))
+        mlflow.log_params(params)
         mlflow.log_dict(resolved, "config.yaml")
+        last_epoch = [0]  # the step the model is logged at: its page shows the final losses
 
         def train_metrics(terms: dict[str, float]) -> dict[str, float]:
-            return {f"train_{k.replace('~', '_aux')}": v for k, v in terms.items()}
+            return defined({f"train/{k.replace('~', '_aux')}": v for k, v in terms.items()})
 
         def on_epoch(epoch: int, terms: dict[str, float]) -> None:
+            last_epoch[0] = max(last_epoch[0], epoch)
             mlflow.log_metrics(train_metrics(terms), step=epoch)
 
         def on_history(history: list[dict[str, float]]) -> None:
@@ -236,6 +241,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             from mlflow.entities import Metric
 
             now = int(time.time() * 1000)
+            last_epoch[0] = max(last_epoch[0], len(history) - 1)
             ms = [
                 Metric(k, float(v), now, epoch)
                 for epoch, terms in enumerate(history)
@@ -259,7 +265,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             on_history=on_history,
         )
         log.info("logging metrics and artifacts to run %s", run.info.run_id)
-        metrics = {**ev.metrics, **summary, "n_parameters": n_parameters(res.model)}
+        metrics = {**ev.metrics, **summary, "model/n_parameters": n_parameters(res.model)}
         with tempfile.TemporaryDirectory() as tmp:
             t = Path(tmp)
             ctrl = t / "controller"
@@ -270,21 +276,37 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             ex = stages.dataset.s[:5]
             with torch.inference_mode():
                 u_ex = res.model(torch.as_tensor(ex, dtype=torch.float32)).numpy()
-            # The model before the evaluation metrics: MLflow links the metrics logged after it
-            # at its step to it as they are logged, where a model logged after them costs one
-            # metric-history query per metric (~300: ~1 s per run).
-            log_controller_model(ctrl, ex, u_ex)
-            mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+            f = spec.foundation
+            key = stages.data_key
+            src = f.cache_dir / "rollouts" / key.split("-")[0]
+            ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.dynamics.name, src)
+            # The model at the last epoch's step, so MLflow links the final losses to it (not
+            # step 0's), before the evaluation metrics, which are linked to it by id; D is its
+            # training input. Named after the controller and seed, registered if asked.
+            model_id = log_controller_model(
+                ctrl,
+                ex,
+                u_ex,
+                name=f"no{no}-seed{spec.seed}" if no else f"{spec.loss_set.name}-seed{spec.seed}",
+                step=last_epoch[0],
+                dataset=ds,
+                registered_model_name=cfg.tracking.get("register_model"),
+            )
+            # each metric linked to the model and to the episodes it was computed on (the
+            # model page's "Datasets used"); NaN (undefined) is not logged
+            split_sets = {k: episodes_dataset(v, k, spec.eval) for k, v in ev.starts.items()}
+            for split, ms in by_split(defined(metrics)).items():
+                mlflow.log_metrics(ms, model_id=model_id, dataset=split_sets.get(split))
+            mlflow.set_tag(
+                "mlflow.note.content",
+                run_description(name, _what(spec, no), _overrides(spec), metrics),
+            )
             np.save(t / "P.npy", stages.fit.P)
             (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
             mlflow.log_artifact(str(t / "P.npy"))
             mlflow.log_artifact(str(t / "P.json"))
             if res.diagnostics:  # what each loss term did (pimpcs.learn.diagnostics)
                 _log_diagnostics(run.info.run_id, uri, res.diagnostics, t, name)
-            f = spec.foundation
-            key = stages.data_key
-            src = f.cache_dir / "rollouts" / key.split("-")[0]
-            log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.dynamics.name, src)
             from pimpcs.evaluation.benchmark import markdown, to_json
 
             (t / "benchmark.json").write_text(to_json(ev.benchmark))
@@ -302,6 +324,33 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
                     )
         _log_metrics(metrics)
     return metrics
+
+
+def _what(spec, no: int | None) -> str:
+    """One line: which controller, on which plant, how it was trained."""
+    row = f"Table I row {no}" if no else "a custom loss set"
+    terms = " + ".join(spec.loss_set.terms)
+    return (
+        f"{row} ({terms}, loss forms {spec.loss_set.forms.label}, auxiliary set "
+        f"{spec.aux.kind}) on {spec.foundation.dynamics.name}, seed {spec.seed}"
+    )
+
+
+def _overrides(spec) -> list[str]:
+    """The command-line overrides that reproduce this run (an ensemble member's: its own
+    controller and seed in place of the ensemble's lists)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        task = list(HydraConfig.get().overrides.task)
+    except ValueError:
+        return [f"seed={spec.seed}"]
+    keys = ("seed", "ensemble_seeds", "ensemble_controllers", "run_name")
+    out = [o for o in task if o.split("=")[0].lstrip("+~") not in keys]
+    if any(o.startswith("ensemble_controllers=") for o in task):
+        no = controller_number(spec.loss_set.terms, spec.aux.enabled)
+        out = [o for o in out if not o.startswith("controller=")] + [f"controller=no{no}"]
+    return [*out, f"seed={spec.seed}"]
 
 
 def _log_diagnostics(run_id: str, uri: str, diag: list[dict], tmp: Path, title: str) -> None:

@@ -71,6 +71,7 @@ class Tracking:
     uri: str | None = None
     experiment: str = "pimpcs"
     parent_run_id: str | None = None
+    register_model: str | None = None  # also a version of this registered model (the registry)
 
 
 def _section(cfg: DictConfig, key: str | None, cls: type, skip: tuple[str, ...] = ()) -> Any:

@@ -32,37 +32,60 @@ class ControllerModel(mlflow.pyfunc.PythonModel):
             return self._model(self._torch.from_numpy(np.atleast_2d(s))).numpy()
 
 
-def log_controller_model(ctrl_dir: Path, example: np.ndarray, u_example: np.ndarray) -> str:
+def log_controller_model(
+    ctrl_dir: Path,
+    example: np.ndarray,
+    u_example: np.ndarray,
+    name: str = "controller_model",
+    step: int = 0,
+    dataset: Any = None,
+    registered_model_name: str | None = None,
+) -> str:
     """Log the controller folder's TorchScript and system.json as the run's pyfunc model
-    ``controller_model``; returns its model URI."""
+    ``name`` at ``step`` (MLflow links the run's metrics at that step to it); ``dataset`` (D)
+    becomes the model's training input; with ``registered_model_name`` a new version of that
+    registered model. Returns the model's id."""
     x = np.ascontiguousarray(example, dtype=np.float32)
     with warnings.catch_warnings():  # "add type hints to predict": the signature is explicit
         warnings.simplefilter("ignore")
-        info = _log(x, u_example, ctrl_dir)
-    return info.model_uri
+        info = _log(x, u_example, ctrl_dir, name, step, registered_model_name)
+    if dataset is not None:
+        from mlflow.entities import LoggedModelInput
+
+        mlflow.log_input(dataset, context="training", model=LoggedModelInput(info.model_id))
+    return info.model_id
 
 
-def _log(x: np.ndarray, u_example: np.ndarray, ctrl_dir: Path) -> Any:
+def _log(
+    x: np.ndarray,
+    u: np.ndarray,
+    ctrl_dir: Path,
+    name: str,
+    step: int,
+    registered: str | None,
+) -> Any:
     import torch
     from mlflow.models import infer_signature
 
     return mlflow.pyfunc.log_model(
-        name="controller_model",
+        name=name,
         python_model=ControllerModel(),
         artifacts={
             "torchscript": str(ctrl_dir / "controller.pt"),
             "system": str(ctrl_dir / "system.json"),
         },
-        signature=infer_signature(x, np.asarray(u_example, dtype=np.float32)),
+        signature=infer_signature(x, np.asarray(u, dtype=np.float32)),
         input_example=x,
         # named, not inferred: inference imports and inspects the whole environment per run
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", "numpy", "mlflow"],
+        step=step,
+        registered_model_name=registered,
     )
 
 
-def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, source: Path) -> None:
+def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, source: Path) -> Any:
     """D as the run's training input (MLflow computes its digest from the arrays); ``source``
-    is the cache entry it was built from."""
+    is the cache entry it was built from. Returns the dataset (for the model's input)."""
     with warnings.catch_warnings():  # a local path "can be interpreted in multiple ways"
         warnings.simplefilter("ignore")
         ds = mlflow.data.from_numpy(
@@ -70,3 +93,14 @@ def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, sour
             source=str(source),
         )  # fmt: skip
     mlflow.log_input(ds, context="training", tags={"cache_key": key, "system": system})
+    return ds
+
+
+def episodes_dataset(starts: np.ndarray, split: str, settings: Any) -> Any:
+    """The start states of a split's episodes (all scenarios) as an MLflow dataset: what the
+    evaluation metrics of that split were computed on, named by the split and its draw."""
+    draw = getattr(settings, split, None)
+    label = f"{split}-n{getattr(draw, 'n', len(starts))}-seed{getattr(draw, 'seed', 0)}"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return mlflow.data.from_numpy(features=np.asarray(starts), name=f"episodes-{label}")

@@ -278,21 +278,21 @@ def finish(
         spec.safety,
     )
     summary = {
-        "lyapunov_fit_decrease_rate": fit.decrease_rate,
-        "lyapunov_fit_objective": fit.objective,
-        "train_wall_s": res.wall_s,
-        "train_epochs": float(res.epochs),
-        "n_aux": 0 if aux is None else len(aux),
-        "n_dataset": len(d),
-        "n_failed_expert_trajectories": len(rollouts.failed_trajectories),
-        **{f"data_{k}": v for k, v in report.items()},
+        "lyapunov/fit_decrease_rate": fit.decrease_rate,
+        "lyapunov/fit_objective": fit.objective,
+        "train/wall_s": res.wall_s,
+        "train/epochs": float(res.epochs),
+        "data/n_aux": 0 if aux is None else len(aux),
+        "data/n_tuples": len(d),
+        "data/n_failed_expert_trajectories": len(rollouts.failed_trajectories),
+        **{f"data/{k}": v for k, v in report.items()},
     }
     if res.best_epoch is not None:
-        summary["train_best_epoch"] = float(res.best_epoch)
+        summary["train/best_epoch"] = float(res.best_epoch)
     if rounds:
-        summary["dagger_rounds"] = sum(r["round"] > 0 for r in rounds)
-        summary["dagger_expert_queries"] = sum(r["expert_queries"] for r in rounds)
-        summary["dagger_wall_s"] = sum(r["wall_s"] for r in rounds)
+        summary["dagger/rounds"] = sum(r["round"] > 0 for r in rounds)
+        summary["dagger/total_expert_queries"] = sum(r["expert_queries"] for r in rounds)
+        summary["dagger/total_wall_s"] = sum(r["wall_s"] for r in rounds)
     return Stages(rollouts, d, prep.key, fit, rounds), res, ev, summary
 
 

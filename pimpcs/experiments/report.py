@@ -40,6 +40,7 @@ from pimpcs.experiments.verdicts import (
     verdict_legend,
     verdict_lines,
 )
+from pimpcs.simulation.metrics import HEADLINE
 
 METRICS = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 LABELS = {
@@ -105,23 +106,21 @@ def load_runs(
     return df, sweep_id, parent
 
 
-SUMMARY = ("all/success_rate", "all/safe_rate", "success_rate", "safe_rate", "tracking_error")
-
-
 def summary_metrics(df: pd.DataFrame) -> dict[str, float]:
-    """What a sweep's parent run carries, so the MLflow runs table says it at a glance: the
-    number of FINISHED and other runs, and per controller (``<controller>/<metric>``) and over
-    all runs (``mean/<metric>``) the mean of the headline test-split metrics of its FINISHED
-    runs."""
+    """What a sweep's parent run carries, so the MLflow runs table reads it beside its
+    children: under the children's headline names (``HEADLINE``) the means over its FINISHED
+    runs, per controller under ``no<k>/<metric>`` (a custom loss set: ``<name>/<metric>``),
+    and the number of FINISHED and other runs (``runs/finished``, ``runs/not_finished``).
+    A mean with no defined value is not logged."""
     done = df[df.status == "FINISHED"] if "status" in df else df
-    out = {"runs_finished": float(len(done)), "runs_not_finished": float(len(df) - len(done))}
-    for k in SUMMARY:
+    out = {"runs/finished": float(len(done)), "runs/not_finished": float(len(df) - len(done))}
+    for k in HEADLINE:
         if k not in done or done[k].isna().all():
             continue
-        out[f"mean/{k}"] = float(done[k].mean())
+        out[k] = float(done[k].mean())
         for c, g in done.groupby("controller", dropna=True):
             if g[k].notna().any():
-                out[f"{c}/{k}"] = float(g[k].mean())
+                out[f"no{c}/{k}" if str(c).isdigit() else f"{c}/{k}"] = float(g[k].mean())
     return out
 
 
@@ -275,7 +274,7 @@ def scenario_names(df: pd.DataFrame) -> list[str]:
     return [
         c.split("/")[0]
         for c in df.columns
-        if c.endswith("/success_rate") and c.count("/") == 1 and not c.startswith(("all/", "val/"))
+        if c.endswith("/success_rate") and c.count("/") == 1 and not c.startswith("val/")
     ]
 
 
@@ -350,7 +349,7 @@ def section(
 ) -> tuple[list[str], pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """Table I of ``df`` (nominal, out of distribution, per scenario) and its verdicts as
     markdown lines (headings at level ``h``), with the nominal, OOD and scenario frames."""
-    t, tood = summarise(df), summarise(df, "ood_")
+    t, tood = summarise(df), summarise(df, "ood/")
     scen_md, scen = scenario_tables(df, base, h + "#")
     md = [
         markdown_table(t, paper=True),
@@ -371,7 +370,7 @@ def section(
         "",
         *verdict_lines(v),
         "",
-        "On the whole suite (`all/`: every scenario's episodes of each run):",
+        "On the whole suite (`suite_`: every scenario's episodes of each run):",
         "",
         *verdict_lines(v_all),
     ]

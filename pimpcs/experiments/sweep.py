@@ -42,6 +42,7 @@ class MLflowSweepCallback(Callback):
         import mlflow
         from hydra.utils import to_absolute_path
 
+        from pimpcs.experiments.run_record import split_settings
         from pimpcs.experiments.tracking import ensure_experiment, process_tags, resolve_uri
         from pimpcs.util import signals
 
@@ -59,6 +60,18 @@ class MLflowSweepCallback(Callback):
         )
         self.run_id = run.info.run_id
         atexit.register(self._end_if_open, "KILLED")
+        overrides = list(config.hydra.overrides.task)
+        self._description = sweep_description(self.sweep_id, overrides)
+        # the sweep's overrides (its varied factors and fixed settings) as parameters
+        params, launch = split_settings(sweep_params(overrides))  # launch settings: tags
+        client.log_batch(
+            self.run_id,
+            params=[mlflow.entities.Param(k, v[:6000]) for k, v in params.items()],
+            tags=[
+                mlflow.entities.RunTag(k, v)
+                for k, v in {**launch, "mlflow.note.content": self._description}.items()
+            ],
+        )
         sweep_dir = Path(to_absolute_path(config.hydra.sweep.dir))
         sweep_dir.mkdir(parents=True, exist_ok=True)
         (sweep_dir / "mlflow_parent.json").write_text(
@@ -67,6 +80,8 @@ class MLflowSweepCallback(Callback):
         log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
         if self.prewarm:
             try:
+                from pimpcs.experiments.report import SCENARIO_COLUMNS
+
                 with signals.worker_watchdog():  # its rollout workers die with this process
                     base = prewarm(config)
                 client.log_batch(
@@ -76,7 +91,8 @@ class MLflowSweepCallback(Callback):
                         for b, per in base.items()
                         for sc, mm in per.items()
                         for k, v in mm.items()
-                        if v == v  # MLflow cannot store NaN portably; absent means n/a
+                        # what the report's scenario tables show; NaN: undefined, not logged
+                        if k in SCENARIO_COLUMNS and v == v
                     ],
                 )
             except Exception as e:  # a bad base config: each job will report it too
@@ -148,6 +164,8 @@ class MLflowSweepCallback(Callback):
                 )
                 for f in rep.files:
                     client.log_artifact(self.run_id, str(f), "report")
+                note = with_report(self._description, rep.markdown)
+                client.set_tag(self.run_id, "mlflow.note.content", note)
                 log.info(
                     "ablation report for sweep %s written to %s and logged to run %s",
                     self.sweep_id,
@@ -177,6 +195,37 @@ class MLflowSweepCallback(Callback):
         now = int(time.time() * 1000)
         metrics = [mlflow.entities.Metric(k, v, now, 0) for k, v in summary_metrics(df).items()]
         client.log_batch(self.run_id, metrics=metrics)
+
+
+def sweep_params(overrides: list[str]) -> dict[str, str]:
+    """``key=value`` overrides of a sweep (``controller=no1,no2``) -> ``{key: value}``."""
+    out = {}
+    for o in overrides:
+        k, _, v = o.partition("=")
+        out[k.lstrip("+~")] = v
+    return out
+
+
+def sweep_description(sweep_id: str, overrides: list[str]) -> str:
+    """The parent run's description: what the sweep ran and how to run it again."""
+    from pimpcs.experiments.run_record import command_line
+
+    return (
+        f"**Sweep {sweep_id}**: one child run per job; its headline metrics are the means "
+        "over the FINISHED children, per controller under `no<k>/`.\n\n"
+        f"Reproduce (from the launch directory):\n\n```\n"
+        f"{command_line(['-m', *overrides])}\n```\n"
+    )
+
+
+def with_report(description: str, report: str, limit: int = 7800) -> str:
+    """The description followed by the sweep's report (Table I and its verdicts), cut to
+    MLflow's 8,000-character tag limit (the whole report: the artifact ``report/``)."""
+    text = f"{description}\n{report}"
+    if len(text) <= limit:
+        return text
+    tail = "\n\n*(cut here: the full report is the run's artifact `report/table_I.md`)*"
+    return text[: limit - len(tail)] + tail
 
 
 def prewarm(config: DictConfig) -> dict:

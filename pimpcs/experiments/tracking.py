@@ -4,7 +4,8 @@ The default store is SQLite (MLflow 3 refuses the old ``./mlruns`` file store) a
 path; artifacts go to ``mlartifacts/`` beside the database. The experiment is created once by
 the parent process before parallel workers start, avoiding creation races.
 
-Every run is tagged with the process that owns it (``host``, ``pid``, ``pid_start``, ``pid_ns``):
+Every run is tagged with the process that owns it (``pimpcs.process.host``, ``.pid``,
+``.pid_start``, ``.pid_ns``):
 a run whose process was SIGKILLed (or lost with its machine) cannot end itself, so the next run
 on the same host closes it KILLED (:func:`close_stale_runs`).
 """
@@ -122,9 +123,22 @@ def _store_lock(uri: str) -> Iterator[None]:
         yield
 
 
-# The MLflow 3 UI opens an experiment without this tag on its GenAI page ("send your first
-# trace"); with it, on the model-training view (the runs table).
+# The experiment's kind as MLflow 3 records it. The 3.18 UI does not read it to choose its page
+# (the browser's GenAI / model-training toggle does, default GenAI): the links of
+# ``python -m pimpcs.ui`` carry ``workflowType=machine_learning`` (run_record.runs_view_url).
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+PROCESS_PREFIX = "pimpcs.process."
+
+
+def experiment_tags(name: str) -> dict[str, str]:
+    """What every pimpcs experiment carries: its kind, its description and the runs view."""
+    from pimpcs.experiments.run_record import VIEW_TAG, experiment_description, view_state
+
+    return {
+        EXPERIMENT_KIND[0]: EXPERIMENT_KIND[1],
+        "mlflow.note.content": experiment_description(name),
+        VIEW_TAG: view_state(),
+    }
 
 
 def ensure_experiment(uri: str, name: str) -> str:
@@ -144,15 +158,16 @@ def ensure_experiment(uri: str, name: str) -> str:
         client = mlflow.MlflowClient(tracking_uri=uri)
         exp = client.get_experiment_by_name(name)  # the first call creates/migrates the schema
     if exp is not None:
-        if EXPERIMENT_KIND[0] not in exp.tags:  # an experiment made before the tag was set
-            client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
+        for k, v in experiment_tags(name).items():  # made before a tag was set, or another
+            if exp.tags.get(k) != v:  # version's view: the current one
+                client.set_experiment_tag(exp.experiment_id, k, v)
         return exp.experiment_id
     root = artifact_root(uri)
     try:
         return client.create_experiment(
             name,
             artifact_location=f"{root}/{name}" if root else None,
-            tags=dict([EXPERIMENT_KIND]),
+            tags=experiment_tags(name),
         )
     except MlflowException:  # created concurrently by another process
         exp = client.get_experiment_by_name(name)
@@ -208,8 +223,9 @@ def _start_id(pid: int) -> str | None:
 
 
 def process_tags(pid: int | None = None) -> dict[str, str]:
-    """Tags naming the process that owns a run: ``host``, ``pid`` and where known (Linux) its
-    start (``pid_start``) and pid namespace (``pid_ns``: containers sharing a hostname)."""
+    """Tags naming the process that owns a run (under ``PROCESS_PREFIX``): ``host``, ``pid`` and
+    where known (Linux) its start (``pid_start``) and pid namespace (``pid_ns``: containers
+    sharing a hostname)."""
     pid = os.getpid() if pid is None else pid
     tags = {"host": socket.gethostname(), "pid": str(pid)}
     start, ns = _start_id(pid), _pid_ns()
@@ -217,7 +233,14 @@ def process_tags(pid: int | None = None) -> dict[str, str]:
         tags["pid_start"] = start
     if ns:
         tags["pid_ns"] = ns
-    return tags
+    return {PROCESS_PREFIX + k: v for k, v in tags.items()}
+
+
+def _owner(tags: Mapping[str, str]) -> dict[str, str]:
+    """The process tags without their prefix (runs logged before the prefix: as they are)."""
+    n = len(PROCESS_PREFIX)
+    own = {k[n:]: v for k, v in tags.items() if k.startswith(PROCESS_PREFIX)}
+    return own or {k: tags[k] for k in ("host", "pid", "pid_start", "pid_ns") if k in tags}
 
 
 def process_gone(tags: Mapping[str, str]) -> bool:
@@ -225,6 +248,7 @@ def process_gone(tags: Mapping[str, str]) -> bool:
 
     Unknown means alive: another host, another pid namespace or no pid leaves a run alone.
     """
+    tags = _owner(tags)
     if tags.get("host") != socket.gethostname():
         return False
     ns = _pid_ns()
@@ -257,13 +281,20 @@ def close_stale_runs(uri: str, experiment_id: str) -> list[str]:
 
     client = mlflow.MlflowClient(tracking_uri=uri)
     host = socket.gethostname()
-    query = f"attributes.status = 'RUNNING' and tags.host = '{host}'"
+    closed: list[str] = []
+    for key in (f"tags.`{PROCESS_PREFIX}host`", "tags.host"):  # (the second: older runs)
+        query = f"attributes.status = 'RUNNING' and {key} = '{host}'"
+        closed += _close_gone(client, experiment_id, query)
+    return closed
+
+
+def _close_gone(client: Any, experiment_id: str, query: str) -> list[str]:
     closed: list[str] = []
     token = None
     while True:
         page = client.search_runs([experiment_id], query, max_results=1000, page_token=token)
         for r in page:
-            tags = r.data.tags
+            tags = _owner(r.data.tags)
             if r.info.status != "RUNNING" or not process_gone(tags):
                 continue
             reason = (

@@ -17,7 +17,7 @@ import pandas as pd
 from pimpcs.experiments import paired
 from pimpcs.experiments.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
 
-PREFIXES = ["", "all/"]  # the nominal scenario (the paper's evaluation), the whole suite
+PREFIXES = ["", "suite_"]  # the nominal scenario (the paper's evaluation), the whole suite
 
 # The paper's four conclusions as (claim, metric, direction, [(treatment, control), ...])
 CONCLUSIONS = [
@@ -42,10 +42,10 @@ CONCLUSIONS = [
 
 
 def _scenarios(prefix: str, outcomes: dict) -> list[str]:
-    """The scenarios whose episodes a metric prefix averages (``all/``: every one)."""
-    if prefix == "all/":
+    """The scenarios whose episodes a metric prefix averages (``suite_``: every one)."""
+    if prefix == "suite_":
         return sorted(outcomes["scenarios"])
-    return {"": ["nominal"], "ood_": ["ood"]}.get(prefix, [prefix.rstrip("/")])
+    return {"": ["nominal"]}.get(prefix, [prefix.rstrip("/")])
 
 
 def compare(
@@ -93,7 +93,7 @@ def compare(
 def claim_comparisons(
     df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None
 ) -> list[list[Comparison]]:
-    """Per claim of CONCLUSIONS, its comparisons on ``prefix + metric`` (``all/``: the suite's
+    """Per claim of CONCLUSIONS, its comparisons on ``prefix + metric`` (``suite_``: the suite's
     means); a metric the runs do not have, or a controller missing, is left out."""
     ok = df[df.status == "FINISHED"]
     present = set(ok.controller.dropna())

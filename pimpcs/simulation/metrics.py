@@ -115,22 +115,33 @@ def scenario_metrics(
     return out
 
 
-# The headline metrics, in the order the logs and reports show them.
+# The nominal scenario's figures that a run also shows at the top level (the paper's evaluation).
+NOMINAL_HEADLINE = ("success_rate", "safe_rate", "landing_time", "tracking_error")
+# The headline metrics: a run's only metrics without a prefix (test split), in the order the
+# logs, the reports and the MLflow runs table show them. ``latency_ratio``: the surrogate's
+# median step time over the MPC's, measured in the same process (< 1: faster).
 HEADLINE = (
-    "success_rate",
-    "safe_rate",
-    "landing_time",
-    "tracking_error",
-    "ood_success_rate",
-    "ood_safe_rate",
-    "lyapunov_decrease_rate",
-    "all/success_rate",
-    "all/safe_rate",
-    "val/success_rate",
-    "val/safe_rate",
-    "surrogate_step_ms",
-    "mpc_step_ms",
+    *NOMINAL_HEADLINE,
+    "suite_success_rate",
+    "suite_safe_rate",
+    "latency_ratio",
 )
+# What a run logs under each prefix (docs/tracking.md shows the table).
+PREFIXES = {
+    "<scenario>/": "the scenario's metrics on the test split (SCENARIO_METRICS)",
+    "val/": "the validation split: val/success_rate, val/safe_rate, val/<scenario>/<metric>",
+    "mpc/": "the MPC expert on the same episodes: mpc/<scenario>/<metric>",
+    "unfiltered/": "with a safety filter: the network alone, per scenario",
+    "filter/": "the safety filter: fallback_rate",
+    "lyapunov/": "the Lyapunov profile: fit_objective, fit_decrease_rate, decrease_rate",
+    "timing/": "step and run times of surrogate and MPC",
+    "latency/": "per-runtime latency of the deployable controller",
+    "train/": "losses per epoch (loss, L1, ...), epochs, wall_s",
+    "data/": "the dataset: n_tuples, n_aux, failed expert trajectories, infeasible samples",
+    "dagger/": "per aggregation round (step = round) and totals",
+    "diag/": "per loss term: value, gradient norm, share and cosine (step = epoch)",
+    "model/": "n_parameters",
+}
 # Per-scenario metrics in the order the benchmark tables show them.
 SCENARIO_METRICS = (
     "success_rate",

@@ -69,6 +69,8 @@ class Trials(Recovery):
                 sampler=sampler(self.sampler_seed),
                 load_if_exists=True,
             )
+        if not self.weighted and study.metric_names is None:  # the dashboard's axis labels
+            study.set_metric_names(list(self.objectives))
         if n0 := len(study.get_trials(deepcopy=False)):
             # resumed (or joined): a sampler seeded as at the start would propose the first
             # trials' parameters again; a new study with one driver stays reproducible

@@ -1,0 +1,174 @@
+"""``python -m pimpcs.ui``: the MLflow UI on a pimpcs store, opened where a researcher starts.
+
+MLflow 3.18's UI opens every experiment on its GenAI page (its own choice, a browser-stored
+toggle that ignores the experiment's ``mlflow.experimentKind`` tag) and its runs table on
+no metric column. This command serves the store with ``mlflow server`` (SQLite by default,
+any tracking URI) and prints, per experiment, the link to its **runs table** in pimpcs's view
+(``?workflowType=machine_learning&viewStateShareKey=pimpcs``: the headline metric columns,
+sorted by the suite's success rate; see :mod:`pimpcs.experiments.run_record`). With
+``--optuna-storage`` it also serves the tuning studies with optuna-dashboard. Ctrl-C stops
+both. Written by hand because neither server prints such links; the serving is theirs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+from pimpcs.experiments.run_record import runs_view_url
+
+
+class BadArgument(ValueError):
+    """Printed as one line; exit 2."""
+
+
+def _port(key: str, value: int, host: str) -> int:
+    if not 1 <= value <= 65535:
+        raise BadArgument(f"{key}={value} is invalid: a port is 1..65535")
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the servers bind
+        try:
+            s.bind((host, value))
+        except OSError as e:
+            msg = f"{key}={value} is invalid: {host}:{value} is in use ({e.strerror})"
+            raise BadArgument(msg) from None
+    return value
+
+
+def _wait(url: str, proc: subprocess.Popen, what: str, timeout: float = 120.0) -> None:
+    """Until ``url`` answers (a server's start-up: seconds, minutes on a loaded machine)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{what} exited {proc.returncode} before it answered at {url}")
+        try:
+            with urllib.request.urlopen(url, timeout=5):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{what} did not answer at {url} in {timeout:.0f} s") from None
+            time.sleep(0.5)
+
+
+def experiment_links(uri: str, base: str) -> list[tuple[str, str]]:
+    """``(experiment name, runs-view link)`` of every experiment of the store with runs."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    out = []
+    for e in client.search_experiments():
+        if client.search_runs([e.experiment_id], max_results=1):
+            out.append((e.name, runs_view_url(base, e.experiment_id)))
+    return out
+
+
+def serve(
+    uri: str, host: str, port: int, optuna: str | None, optuna_port: int, artifacts: str | None
+) -> tuple[list[subprocess.Popen], list[str]]:
+    """Start ``mlflow server`` (and optuna-dashboard); returns the processes and the lines
+    to print once both answer."""
+    bin_dir = Path(sys.executable).parent
+    mlflow_bin = shutil.which("mlflow", path=str(bin_dir)) or "mlflow"
+    cmd = [mlflow_bin, "server", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    if artifacts:
+        cmd += ["--artifacts-destination", artifacts]
+    # each server in a session of its own (its workers too): stopped once, by stop(), whether
+    # this command got a terminal's Ctrl-C or a SIGTERM; their logs go to stderr
+    opts = {"stdin": subprocess.DEVNULL, "stdout": sys.stderr, "start_new_session": True}
+    procs = [subprocess.Popen(cmd, **opts)]
+    base = f"http://{host}:{port}"
+    lines = []
+    try:
+        _wait(f"{base}/health", procs[0], "mlflow server")
+        links = experiment_links(uri, base)
+        lines.append(f"MLflow UI on {uri}: {base}")
+        lines += [f"  {name}: {link}" for name, link in links] or ["  (no runs yet)"]
+        if optuna:
+            dash = shutil.which("optuna-dashboard", path=str(bin_dir)) or "optuna-dashboard"
+            cmd = [dash, optuna, "--host", host, "--port", str(optuna_port)]
+            procs.append(subprocess.Popen(cmd, **opts))
+            url = f"http://{host}:{optuna_port}"
+            _wait(f"{url}/api/studies", procs[1], "optuna-dashboard")
+            lines.append(f"optuna-dashboard on {optuna}: {url}/dashboard")
+    except BaseException:
+        stop(procs)
+        raise
+    return procs, lines
+
+
+def stop(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM to each server's process group, SIGKILL to what is left after 30 s."""
+    for p in procs:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pimpcs.experiments.tracking import ForeignStore, check_store, resolve_uri
+
+    ap = argparse.ArgumentParser(prog="python -m pimpcs.ui", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("--tracking-uri", default=None, help="default: sqlite:///./mlflow.db")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=5000)
+    ap.add_argument("--artifacts", default=None, help="artifact root of a store without one")
+    ap.add_argument("--optuna-storage", default=None, help="also serve these tuning studies")
+    ap.add_argument("--optuna-port", type=int, default=8080)
+    a = ap.parse_args(argv)
+    uri = resolve_uri(a.tracking_uri)
+    try:
+        scheme = uri.split("://", 1)[0]
+        if scheme not in ("sqlite", "postgresql", "postgresql+psycopg2", "mysql"):
+            raise BadArgument(
+                f"--tracking-uri={a.tracking_uri!r} is invalid: serve a database store "
+                "(sqlite:///..., postgresql://...); a tracking server already has its UI"
+            )
+        check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
+        _port("--port", a.port, a.host)
+        if a.optuna_storage:
+            _port("--optuna-port", a.optuna_port, a.host)
+        if a.artifacts is None and uri.startswith("sqlite:///"):
+            a.artifacts = str(Path(uri[len("sqlite:///") :]).parent / "mlartifacts")
+    except (BadArgument, ForeignStore) as e:
+        print(f"pimpcs.ui: {e}", file=sys.stderr)
+        return 2
+    try:
+        procs, lines = serve(uri, a.host, a.port, a.optuna_storage, a.optuna_port, a.artifacts)
+    except RuntimeError as e:
+        print(f"pimpcs.ui: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    print("\n".join(lines), flush=True)
+    print("Ctrl-C stops the servers.", flush=True)
+
+    def terminated(signum, frame):
+        raise SystemExit(143)
+
+    signal.signal(signal.SIGTERM, terminated)
+    try:
+        while all(p.poll() is None for p in procs):
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: still stop them
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        stop(procs)
+    return 1  # a server exited by itself
