@@ -171,6 +171,9 @@ MAIN = [
     ("scenario=[nominal,nominal]", ["scenario", "nominal", "more than once"]),
     ("scenario=[nominal,wind,wind]", ["scenario", "wind", "more than once"]),
     ("data=dagger data.scenarios=[wind,wind]", ["data.scenarios", "wind", "more than once"]),
+    # a closed port on 127.0.0.1: Ray 2.61 itself would call it an authentication failure
+    ("backend=ray ray_address=127.0.0.1:1", ["ray_address", "127.0.0.1:1", "no Ray cluster"]),
+    ("backend=ray ray_address=ray://127.0.0.1:1", ["ray_address", "no Ray cluster answers"]),
 ]
 
 
@@ -184,6 +187,22 @@ def test_main_run_refuses(tmp_path, files, monkeypatch, capsys, override, expect
         assert e in err, (override, e, err[-1500:])
     assert "Traceback" not in err
     assert_unchanged(tmp_path, files)
+
+
+def test_data_and_benchmark_refuse_an_unreachable_ray_cluster(tmp_path, files, monkeypatch, capsys):
+    """``backend=ray`` with nothing listening at ``ray_address``: both other commands that run
+    rollouts name the key before any work (no cache entry, no export)."""
+    from pimpcs.experiments.app import benchmark_main, data_main
+
+    ray = ["backend=ray", "ray_address=127.0.0.1:1"]
+    for entry, name, extra in (
+        (data_main, "pimpcs.data", [f"export_dir={tmp_path / 'out'}"]),
+        (benchmark_main, "pimpcs.benchmark", [f"controller_dir={tmp_path / 'adir'}"]),
+    ):
+        code, err = _hydra(entry, name, [*TINY, *ray, *extra], tmp_path, monkeypatch, capsys)
+        _assert_refused(code, err, ["ray_address", "127.0.0.1:1", "no Ray cluster"], name)
+        assert_unchanged(tmp_path, files)
+        assert not (tmp_path / "out").exists()
 
 
 # ---- python -m pimpcs.benchmark ------------------------------------------------------------------

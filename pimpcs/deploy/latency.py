@@ -49,7 +49,8 @@ def runtime_latencies(model: MLP, states: np.ndarray, n_calls: int = 2000) -> di
     :data:`RUNTIMES` (those whose tool is missing, e.g. no C compiler, are left out)."""
     import onnxruntime as ort
 
-    states = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
+    # a writable copy: torch.from_numpy warns on a read-only view (the cache's arrays are)
+    states = np.array(np.atleast_2d(states), dtype=np.float64, order="C", copy=True)
     nx = states.shape[1]
     out: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:

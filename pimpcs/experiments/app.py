@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -193,6 +194,8 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
     except ValueError:
         base = None
     uri = resolve_uri(cfg.tracking.uri, base)
+    # MLflow's download bars while it checks the input example against the signature: noise
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     parent = _sweep_parent()
     if cfg.tracking.get("parent_run_id"):  # e.g. an Optuna trial's run
         parent = {

@@ -195,6 +195,13 @@ def build_foundation(cfg: DictConfig) -> Built:
     """Validate and build dynamics, expert, dataset, simulation and cache settings."""
     top = _section(cfg, None, Top)
     cache_dir = writable_dir("cache_dir", top.cache_dir)  # not ~40 s in, with a run open
+    if top.backend == "ray":  # an explicit address where nothing listens: before any work
+        from pimpcs.util.parallel import RayUnreachable, check_ray_reachable
+
+        try:
+            check_ray_reachable(top.ray_address, "ray_address")
+        except RayUnreachable as e:
+            raise ConfigError(str(e)) from None
     system = build_system(cfg)
     try:
         expert = _build(cfg, "expert").for_system(system)

@@ -8,7 +8,10 @@ signature and an input example logged with it.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +28,25 @@ class ControllerModel(mlflow.pyfunc.PythonModel):
         self._torch = torch
         self._model = torch.jit.load(context.artifacts["torchscript"]).eval()
 
-    def predict(self, context, model_input, params=None):
-        # (unannotated: MLflow would otherwise derive a signature from the hints and warn)
+    def predict(self, context, model_input: np.ndarray, params=None):
+        # np.ndarray: a hint MLflow infers no schema from, so it neither wraps predict nor warns
+        # ("add type hints"); the signature is given explicitly when the model is logged
         s = np.asarray(model_input, dtype=np.float32)
         with self._torch.inference_mode():
             return self._model(self._torch.from_numpy(np.atleast_2d(s))).numpy()
+
+
+@contextlib.contextmanager
+def _quiet_pyfunc() -> Iterator[None]:
+    """MLflow's notices while it logs our model: that a Python object is pickled (a class
+    of this importable module: pickled by reference) and that it checks the input example."""
+    lg = logging.getLogger("mlflow.pyfunc")
+    level = lg.level
+    lg.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        lg.setLevel(level)
 
 
 def log_controller_model(
@@ -46,7 +63,7 @@ def log_controller_model(
     becomes the model's training input; with ``registered_model_name`` a new version of that
     registered model. Returns the model's id."""
     x = np.ascontiguousarray(example, dtype=np.float32)
-    with warnings.catch_warnings():  # "add type hints to predict": the signature is explicit
+    with warnings.catch_warnings(), _quiet_pyfunc():  # the signature is explicit
         warnings.simplefilter("ignore")
         info = _log(x, u_example, ctrl_dir, name, step, registered_model_name)
     if dataset is not None:

@@ -72,29 +72,74 @@ TOKEN_HELP = (
 )
 
 
+class RayUnreachable(RuntimeError):
+    """No Ray cluster answers at the address a setting names."""
+
+
+def ray_endpoint(address: str) -> tuple[str, int] | None:
+    """``host:port`` (or ``ray://host:port``) -> ``(host, port)``; None for ``auto`` / local."""
+    rest = address.split("://", 1)[-1]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return None
+    return host.strip("[]"), int(port)
+
+
+def check_ray_reachable(address: str | None, setting: str, timeout: float = 5.0) -> None:
+    """Whether something listens at an explicit ``host:port``: Ray 2.61 answers an address
+    where nothing listens with an authentication error, which would send a user after a token.
+    Raises :class:`RayUnreachable` naming ``setting`` and the value; ``auto``/null: no check."""
+    import socket
+
+    ep = ray_endpoint(address) if address else None
+    if ep is None:
+        return
+    try:
+        socket.create_connection(ep, timeout=timeout).close()
+    except OSError as e:
+        raise RayUnreachable(
+            f"{setting}={address!r} is invalid: no Ray cluster answers at {ep[0]}:{ep[1]} "
+            f"({e.strerror or e}). Give the head node's GCS address (host:6379 by default; "
+            "`ray status` on the head prints it), `auto` for this machine's cluster, or "
+            "backend=loky for this machine's processes"
+        ) from None
+
+
 def connect_ray(address: str | None, setting: str, **init: Any) -> None:
-    """``ray.init(address=address, **init)``; a refused token becomes :class:`RayAuthError`
-    naming ``setting`` (the config key that holds ``address``) and Ray's token variables."""
+    """``ray.init(address=address, **init)``; an address where nothing listens becomes
+    :class:`RayUnreachable`, no cluster for ``auto`` too, and a refused token
+    :class:`RayAuthError`, each naming ``setting`` (the config key that holds ``address``)."""
     import ray
     from ray.exceptions import AuthenticationError
 
+    check_ray_reachable(address, setting)
     kw = dict(init)
     if address is not None:
         kw["address"] = address
     try:
         ray.init(**kw)
-    except AuthenticationError as e:
-        path = os.environ.get("RAY_AUTH_TOKEN_PATH")
-        where = (
-            f"RAY_AUTH_TOKEN_PATH={path}" if path else
-            "RAY_AUTH_TOKEN" if os.environ.get("RAY_AUTH_TOKEN") else
-            "no RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN set, ~/.ray/auth_token "
-            + ("present" if Path.home().joinpath(".ray", "auth_token").is_file() else "absent")
-        )  # fmt: skip
-        raise RayAuthError(
-            f"the Ray cluster at {setting}={address!r} refused this process ({where}): "
-            f"{e}. {TOKEN_HELP}"
+    except ConnectionError as e:
+        if isinstance(e, AuthenticationError):
+            raise _auth_error(address, setting, e) from None
+        raise RayUnreachable(
+            f"{setting}={address!r}: no Ray cluster found ({e}). Start one (`ray start --head`), "
+            "give its address (host:port), or use backend=loky"
         ) from None
+
+
+def _auth_error(address: str | None, setting: str, e: Exception) -> RayAuthError:
+    """A refused token, with where this process looked for one."""
+    path = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    where = (
+        f"RAY_AUTH_TOKEN_PATH={path}" if path else
+        "RAY_AUTH_TOKEN" if os.environ.get("RAY_AUTH_TOKEN") else
+        "no RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN set, ~/.ray/auth_token "
+        + ("present" if Path.home().joinpath(".ray", "auth_token").is_file() else "absent")
+    )  # fmt: skip
+    return RayAuthError(
+        f"the Ray cluster at {setting}={address!r} refused this process ({where}): "
+        f"{e}. {TOKEN_HELP}"
+    )
 
 
 def backend(name: str, address: str | None = "auto") -> contextlib.AbstractContextManager:
