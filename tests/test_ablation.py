@@ -268,6 +268,12 @@ def test_report_from_tracking_server(sweep):
             pd.read_csv(a / "table_I.csv"), pd.read_csv(b / "table_I.csv")
         )
         assert (a / "table_I.md").read_text() == (b / "table_I.md").read_text()
+        # pimpcs.ui on a tracking server: the links into that server's own UI
+        p = run_cli(["--tracking-uri", f"http://127.0.0.1:{port}"], d, module="pimpcs.ui")
+        assert p.returncode == 0, p.stderr[-3000:]
+        eid = mlflow_runs(d / "mlflow.db", "ablation")[1][0].info.experiment_id
+        want = f"http://127.0.0.1:{port}/#/experiments/{eid}/runs?workflowType=machine_learning"
+        assert f"  ablation: {want}&viewStateShareKey=pimpcs" in p.stdout.splitlines()
     finally:
         srv.terminate()
         srv.wait(timeout=30)

@@ -449,10 +449,11 @@ def test_ui_refuses_store(tmp_path, files, monkeypatch, capsys, args):
     assert not (tmp_path / "missing.db").exists() and not (tmp_path / "mlartifacts").exists()
 
 
-@pytest.mark.parametrize("which", ["--port", "--optuna-port", "range", "scheme"])
+@pytest.mark.parametrize("which", ["--port", "--optuna-port", "range", "scheme", "server"])
 def test_ui_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, which):
-    """A port in use (a listening socket on 127.0.0.1) or out of range, or a server URI, is
-    refused before any server starts."""
+    """A port in use (a listening socket on 127.0.0.1) or out of range, a URI that is no store,
+    or a tracking server that does not answer (a closed port) is refused before any server
+    starts."""
     from pimpcs.experiments.ui import main
 
     sock, busy = _listening()
@@ -462,13 +463,15 @@ def test_ui_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, whi
         "--port": ["--port", str(busy)],
         "--optuna-port": ["--optuna-storage", "sqlite:///optuna.db", "--optuna-port", str(busy)],
         "range": ["--port", "70000"],
-        "scheme": ["--tracking-uri", "http://127.0.0.1:1"],
+        "server": ["--tracking-uri", "http://127.0.0.1:1"],
+        "scheme": ["--tracking-uri", "file:///tmp/mlruns"],
     }[which]
     expect = {
         "--port": ["--port", str(busy), "in use"],
         "--optuna-port": ["--optuna-port", str(busy), "in use"],
         "range": ["--port", "70000", "1..65535"],
-        "scheme": ["--tracking-uri", "http://127.0.0.1:1", "database store"],
+        "server": ["--tracking-uri", "http://127.0.0.1:1", "did not answer"],
+        "scheme": ["--tracking-uri", "file:///tmp/mlruns", "database store"],
     }[which]
     try:
         code, err = _argparse(main, argv, tmp_path, monkeypatch, capsys)

@@ -5,7 +5,8 @@ toggle that ignores the experiment's ``mlflow.experimentKind`` tag) and its runs
 no metric column. This command serves the store with ``mlflow server`` (SQLite by default,
 any tracking URI) and prints, per experiment, the link to its **runs table** in pimpcs's view
 (``?workflowType=machine_learning&viewStateShareKey=pimpcs``: the headline metric columns,
-sorted by the suite's success rate; see :mod:`pimpcs.experiments.run_record`). With
+sorted by the suite's success rate; see :mod:`pimpcs.experiments.run_record`); a tracking
+server's URI (``http://...``) gets the links to its own UI. With
 ``--optuna-storage`` it also serves the tuning studies with optuna-dashboard. Ctrl-C stops
 both. Written by hand because neither server prints such links; the serving is theirs.
 """
@@ -132,12 +133,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--optuna-port", type=int, default=8080)
     a = ap.parse_args(argv)
     uri = resolve_uri(a.tracking_uri)
+    scheme = uri.split("://", 1)[0]
+    if scheme in ("http", "https"):  # a tracking server serves its own UI: the links only
+        from urllib.parse import urlsplit
+
+        u = urlsplit(uri)
+        try:  # first a plain connection: MLflow's client retries a closed port for minutes
+            port = u.port or (443 if scheme == "https" else 80)
+            socket.create_connection((u.hostname, port), timeout=5).close()
+            links = experiment_links(uri, uri)
+        except Exception as e:
+            print(
+                f"pimpcs.ui: --tracking-uri={uri!r}: the server did not answer ({e})",
+                file=sys.stderr,
+            )
+            return 2
+        print(f"MLflow UI of the tracking server {uri}")
+        print("\n".join(f"  {name}: {link}" for name, link in links) or "  (no runs yet)")
+        return 0
     try:
-        scheme = uri.split("://", 1)[0]
         if scheme not in ("sqlite", "postgresql", "postgresql+psycopg2", "mysql"):
             raise BadArgument(
-                f"--tracking-uri={a.tracking_uri!r} is invalid: serve a database store "
-                "(sqlite:///..., postgresql://...); a tracking server already has its UI"
+                f"--tracking-uri={a.tracking_uri!r} is invalid: a database store "
+                "(sqlite:///..., postgresql://..., mysql://...) or a tracking server (http://...)"
             )
         check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
         _port("--port", a.port, a.host)
