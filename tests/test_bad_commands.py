@@ -312,6 +312,39 @@ def test_benchmark_signal_exits_without_traceback(
     assert_unchanged(tmp_path, files)
 
 
+def _signals_itself(signum):
+    def run(*args, **kwargs):
+        import time
+
+        os.kill(os.getpid(), signum)
+        time.sleep(5)  # the handler raises before this ends
+        raise AssertionError("not interrupted")
+
+    return run
+
+
+@pytest.mark.parametrize("signum,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_report_and_tune_signal_exits_without_traceback(
+    tmp_path, files, mlflow_store, monkeypatch, capsys, signum, code
+):
+    """A signal while the report reads the store, or while ``tune show`` loads the study:
+    128 + signum, the signal's name, no traceback, the store unchanged."""
+    from pimpcs.experiments import report_cli
+    from pimpcs.experiments.tuning import cli as tune_cli
+
+    before = sha(mlflow_store)
+    monkeypatch.setattr(report_cli, "build_report", _signals_itself(signum))
+    argv = ["--tracking-uri", f"sqlite:///{mlflow_store}", "--out", "rep"]
+    got, err = _argparse(report_cli.main, argv, tmp_path, monkeypatch, capsys)
+    assert got == code and signal.Signals(signum).name in err and "Traceback" not in err, err
+    monkeypatch.setattr(tune_cli, "load_existing_study", _signals_itself(signum))
+    argv = ["show", "--study", "s", "--storage", "sqlite:///optuna.db"]
+    got, err = _argparse(tune_cli.main, argv, tmp_path, monkeypatch, capsys)
+    assert got == code and signal.Signals(signum).name in err and "Traceback" not in err, err
+    assert_unchanged(tmp_path, files)
+    assert sha(mlflow_store) == before and not (tmp_path / "rep").exists()
+
+
 def test_nonfinite_controller_is_counted_and_warned(tmp_path, caplog):
     """A controller returning NaN in one episode: that episode's state goes non-finite (it
     fails), ``nonfinite_rate`` counts it per scenario and a warning names the scenario."""

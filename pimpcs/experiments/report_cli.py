@@ -47,7 +47,6 @@ def _check_arguments(a: argparse.Namespace, uri: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pimpcs.experiments.tracking import resolve_uri
 
     ap = argparse.ArgumentParser(
         prog="python -m pimpcs.report",
@@ -63,6 +62,14 @@ def main(argv: list[str] | None = None) -> int:
         "--by", default=None, metavar="TAG", help="one Table I per value of this run tag (cell)"
     )
     a = ap.parse_args(argv)
+    from pimpcs.util.signals import command
+
+    return command(ap.prog, lambda: _run(ap, a))
+
+
+def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
+    from pimpcs.experiments.tracking import resolve_uri
+
     uri = resolve_uri(a.tracking_uri)
     try:
         _check_arguments(a, uri)

@@ -415,3 +415,14 @@ def _watch_own_parent_if_worker() -> None:
         target=_watch_parent, args=(os.getppid(), 10.0), daemon=True, name="pimpcs-parent-watch"
     )
     _own_watch.start()
+
+
+def command(prog: str, body: Callable[[], int]) -> int:
+    """Run a short command's ``body`` so that SIGINT / SIGTERM end it with 130 / 143 and one
+    line on stderr, never a traceback (what :func:`interruptible` does for the long ones)."""
+    try:
+        with interruptible():
+            return body()
+    except Interrupted as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return e.exit_code

@@ -225,6 +225,12 @@ def main(argv: list[str] | None = None) -> int:
     sh.add_argument("--study", required=True)
     sh.add_argument("--storage", default=None, help="default: sqlite:///./optuna.db")
     a = ap.parse_args(argv)
+    from pimpcs.util.signals import command
+
+    return command(f"{ap.prog} {a.cmd}", lambda: _run(ap, a))
+
+
+def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     storage = a.storage or default_storage()
     try:
         if a.cmd == "export":
