@@ -17,8 +17,8 @@ peers:
   box_high: null
   do_mpc:
     _target_: pimpcs.peers.dompc.DoMPCSettings
-    n_samples: 100          # closed-loop starts of do-mpc's sampler (do_mpc only)
-    trajectory_length: 60   # MPC steps per start: 100 x 60 = 6,000 solves (do_mpc only)
+    n_samples: 50           # closed-loop starts of do-mpc's sampler (do_mpc only)
+    trajectory_length: 60   # MPC steps per start: 50 x 60 = 3,000 solves (do_mpc only)
     n_hidden_layers: 3      # ApproxMPC's network (do-mpc's defaults: 3 x 50, tanh)
     n_neurons: 50
     act_fn: tanh
@@ -29,13 +29,13 @@ peers:
     scheduler: true
   neuromancer:
     _target_: pimpcs.peers.dpc.DPCSettings
-    n_samples: 1000         # training starts drawn from the box
-    n_dev: 250              # dev starts: early stopping, the best model kept
-    nsteps: 40              # rollout periods (2 s at 20 Hz): 1000 starts x 40 x 30 epochs
+    n_samples: 500          # training starts drawn from the box
+    n_dev: 100              # dev starts: early stopping, the best model kept
+    nsteps: 40              # rollout periods (2 s at 20 Hz): 500 starts x 40 x 20 epochs
     hsizes: [32, 32]        # MLP_bounds hidden layers
     activation: relu
-    epochs: 30
-    batch_size: 250
+    epochs: 20
+    batch_size: 100
     lr: 1.0e-3
     patience: 20
     warmup: 10

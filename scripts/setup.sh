@@ -22,3 +22,31 @@ if [ ! -x /usr/bin/chromium ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
 fi
+# The peers extra (python -m pimpcs.peers; tests/test_peers.py skips its adapters without it),
+# installed only where it changes no package already installed (torch's CPU pin, numpy, SciPy,
+# CasADi, MLflow, Optuna, Ray, ...): a dry run first, its report compared with what is there.
+REPORT=$(mktemp)
+if .venv/bin/python -m pip install -q --dry-run --report "$REPORT" -c constraints.txt -e ".[peers]" \
+  >/dev/null 2>&1 && .venv/bin/python - "$REPORT" <<'PY'
+import json, sys
+from importlib.metadata import PackageNotFoundError, version
+changed = []
+for item in json.load(open(sys.argv[1]))["install"]:
+    name, new = item["metadata"]["name"], item["metadata"]["version"]
+    try:
+        old = version(name)
+    except PackageNotFoundError:
+        continue
+    if old != new and name != "pimpcs":
+        changed.append(f"{name} {old} -> {new}")
+if changed:
+    print("setup.sh: the peers extra would change " + ", ".join(changed) + "; not installed",
+          file=sys.stderr)
+    sys.exit(1)
+PY
+then
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".[peers]"
+else
+  echo "setup.sh: the peers extra is not installed (see above); tests/test_peers.py skips it" >&2
+fi
+rm -f "$REPORT"

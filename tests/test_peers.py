@@ -152,9 +152,9 @@ def test_do_mpc_end_to_end_on_a_tiny_budget(tmp_path) -> None:
     st = dompc.DoMPCSettings(n_samples=2, trajectory_length=3, epochs=1, n_neurons=8)
     box = common.state_box(P, None, None)
     tr = dompc.train_end_to_end(P, EXPERT, st, box, tmp_path / "w", seed=0)
-    assert tr.summary["expert_solves"] == 2 * 3  # n_samples x trajectory_length, none failed
+    assert tr.summary["peer/expert_solves"] == 2 * 3  # n_samples x trajectory_length, none failed
     # 3 hidden layers of 8: (6*8 + 8) + 2 (8*8 + 8) + (8*2 + 2)
-    assert tr.summary["n_parameters"] == 56 + 144 + 18
+    assert tr.summary["model/n_parameters"] == 56 + 144 + 18
     assert len(tr.history) == 1
     s = np.random.default_rng(1).uniform(*box, size=(5, P.nx))
     check = common.export_folder(tr.policy, P, tmp_path / "c", s, tr.own)
@@ -184,7 +184,7 @@ def test_do_mpc_trainer_reads_d_as_states_and_the_experts_total_inputs(tmp_path)
     assert np.allclose(u0, (P.u_e + s @ P.K.T + u_c)[order])
     st = dompc.DoMPCSettings(epochs=2, n_hidden_layers=1, n_neurons=4)
     tr = dompc.train_on_dataset(P, EXPERT, st, common.state_box(P, None, None), tmp_path, 0, d)
-    assert tr.summary["expert_solves"] == n and len(tr.history) == 2
+    assert tr.summary["peer/expert_solves"] == n and len(tr.history) == 2
 
 
 # ---- NeuroMANCER -----------------------------------------------------------------------------
@@ -197,8 +197,8 @@ def test_neuromancer_dpc_on_a_tiny_budget(tmp_path) -> None:
     st = dpc.DPCSettings(n_samples=8, n_dev=4, nsteps=3, epochs=2, hsizes=(4,), batch_size=4)
     box = common.state_box(P, None, None)
     tr = dpc.train(P, EXPERT, st, box, seed=0)
-    assert tr.summary["expert_solves"] == 0
-    assert tr.summary["n_parameters"] == (6 * 4 + 4) + (4 * 2 + 2)
+    assert tr.summary["peer/expert_solves"] == 0
+    assert tr.summary["model/n_parameters"] == (6 * 4 + 4) + (4 * 2 + 2)
     assert 1 <= len(tr.history) <= 2 and "dev_loss" in tr.history[0]
     s = np.random.default_rng(3).uniform(*box, size=(9, P.nx)) * 3  # also far outside the box
     u = tr.own(s)
@@ -230,8 +230,8 @@ def test_the_command_trains_exports_benchmarks_and_logs_a_peer_run(tmp_path) -> 
     assert run.info.status == "FINISHED"
     assert run.data.tags["peer"] == "do_mpc" and run.data.tags["controller"] == "do_mpc"
     m = run.data.metrics
-    assert m["expert_solves"] == 6 and m["export_max_abs_err"] < 1e-4
-    for k in ("nominal/success_rate", "wind/safe_lcb", "suite_success_rate", "train_wall_s"):
+    assert m["peer/expert_solves"] == 6 and m["peer/export_max_abs_err"] < 1e-4
+    for k in ("nominal/success_rate", "wind/safe_lcb", "suite_success_rate", "train/wall_s"):
         assert k in m, k
     arts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert {"controller", "benchmark.json", "outcomes.json"} <= arts

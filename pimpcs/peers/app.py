@@ -4,8 +4,9 @@ as a controller folder and measure it on the scenario benchmark in an MLflow run
 The run is one of pimpcs's (:func:`pimpcs.experiments.tracking.tracked_run`, the configured
 store and experiment), tagged ``peer=<name>`` and ``controller=<name>``, with the metrics under
 the names pimpcs's runs use (``<scenario>/success_rate``, ``suite_success_rate``,
-``timing/surrogate_step_ms``, ...; :func:`pimpcs.evaluation.evaluate.evaluate`) and
-``train_wall_s``, ``expert_solves``, ``n_parameters``, ``latency/torchscript_us`` beside. The
+``timing/surrogate_step_ms``, ``train/wall_s``, ``model/n_parameters``, ...;
+:func:`pimpcs.evaluation.evaluate.evaluate`) and ``peer/expert_solves``,
+``latency/torchscript_us`` beside. The
 episodes are the benchmark's: the same splits, seeds and MPC references as every run of the
 configured suite, the OOD starts outside the hull of the same D.
 """
@@ -192,10 +193,11 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
     metrics = {
         **ev.metrics,
         **trained.summary,
-        "export_max_abs_err": check["max_abs_err"],
+        "peer/export_max_abs_err": check["max_abs_err"],
         "latency/torchscript_us": torchscript_us(policy.model, starts),
-        "n_dataset": float(len(d)) if ps.peer == "do_mpc_on_d" else 0.0,
     }
+    if ps.peer == "do_mpc_on_d":
+        metrics["data/n_tuples"] = float(len(d))
     return metrics, ev, trained, key
 
 
@@ -211,6 +213,7 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
 
     from pimpcs.evaluation.benchmark import markdown, to_json
     from pimpcs.evaluation.evaluate import plot_case
+    from pimpcs.experiments.run_record import defined
     from pimpcs.experiments.tracking import flatten, resolve_uri, tracked_run
 
     try:
@@ -239,7 +242,7 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
         mlflow.set_tag("data_key", key)
         for epoch, h in enumerate(trained.history):
             mlflow.log_metrics({f"peer/{k}": v for k, v in h.items()}, step=epoch)
-        mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+        mlflow.log_metrics(defined(metrics))  # an undefined (NaN) metric is not logged
         mlflow.log_artifacts(str(out_dir), "controller")
         with tempfile.TemporaryDirectory() as tmp:
             t = Path(tmp)
@@ -266,9 +269,9 @@ def run_untracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, flo
 SUMMARY = (
     "suite_success_rate",
     "suite_safe_rate",
-    "train_wall_s",
-    "expert_solves",
-    "n_parameters",
+    "train/wall_s",
+    "peer/expert_solves",
+    "model/n_parameters",
     "timing/surrogate_step_ms",
     "latency/torchscript_us",
 )

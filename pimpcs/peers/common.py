@@ -132,6 +132,6 @@ class Trained:
 
     policy: nn.Module
     own: Callable[[np.ndarray], np.ndarray] | None
-    summary: dict[str, float]  # train_wall_s, expert_solves, sample_wall_s, ...
+    summary: dict[str, float]  # train/wall_s, peer/expert_solves, model/n_parameters, ...
     history: list[dict[str, float]] = field(default_factory=list)  # per epoch
     settings: dict[str, Any] = field(default_factory=dict)  # what the peer was given

@@ -51,7 +51,7 @@ class DoMPCSettings:
     """``peers.do_mpc``: do-mpc's sampler, network and trainer (defaults: do-mpc's, but the
     budget of samples and epochs)."""
 
-    n_samples: int = setting(100, ge=1)  # closed-loop starts the sampler draws (do_mpc only)
+    n_samples: int = setting(50, ge=1)  # closed-loop starts the sampler draws (do_mpc only)
     trajectory_length: int = setting(60, ge=1)  # MPC steps per start (do_mpc only)
     n_hidden_layers: int = setting(3, ge=0)  # ApproxMPC's network (do-mpc default 3)
     n_neurons: int = setting(50, ge=1)  # neurons per hidden layer (do-mpc default 50)
@@ -174,12 +174,12 @@ def _train(a: Any, st: DoMPCSettings, work: Path, seed: int) -> tuple[list[dict]
 
 def _summary(a: Any, history: list[dict], wall: float, solves: int) -> dict:
     return {
-        "train_wall_s": wall,
-        "expert_solves": float(solves),
-        "n_parameters": float(n_parameters(a.net)),
-        "train_epochs": float(len(history)),
-        "train_final_loss": history[-1]["train_loss"],
-        "train_final_val_loss": history[-1].get("val_loss", float("nan")),
+        "train/wall_s": wall,
+        "peer/expert_solves": float(solves),
+        "model/n_parameters": float(n_parameters(a.net)),
+        "train/epochs": float(len(history)),
+        "peer/final_train_loss": history[-1]["train_loss"],
+        "peer/final_val_loss": history[-1].get("val_loss", float("nan")),
     }
 
 
@@ -232,9 +232,9 @@ def train_end_to_end(
     history, wall = _train(a, st, work, seed)
     summary = _summary(a, history, wall, solves)
     summary |= {
-        "sample_wall_s": sample_s,
-        "sampler_samples": float(len(every)),
-        "sampler_failed": float(failed),
+        "peer/sample_wall_s": sample_s,
+        "peer/sampler_samples": float(len(every)),
+        "peer/sampler_failed": float(failed),
     }
     return Trained(policy_of(a, p).eval(), own_forward(a), summary, history)
 

@@ -41,13 +41,13 @@ ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "gelu": nn.GELU}
 class DPCSettings:
     """``peers.neuromancer``: the policy, the rollouts and the training budget."""
 
-    n_samples: int = setting(1000, ge=1)  # training starts drawn from the state box
-    n_dev: int = setting(250, ge=1)  # dev starts (early stopping, the best model kept)
+    n_samples: int = setting(500, ge=1)  # training starts drawn from the state box
+    n_dev: int = setting(100, ge=1)  # dev starts (early stopping, the best model kept)
     nsteps: int = setting(40, ge=1)  # rollout length in periods
     hsizes: tuple[int, ...] = setting((32, 32), ge=1)  # MLP_bounds hidden layers
     activation: str = setting("relu", choices=tuple(ACTIVATIONS))
-    epochs: int = setting(30, ge=1)
-    batch_size: int = setting(250, ge=1)
+    epochs: int = setting(20, ge=1)
+    batch_size: int = setting(100, ge=1)
     lr: float = setting(1e-3, gt=0)  # Adam
     patience: int = setting(20, ge=1)  # epochs without a better dev loss before stopping
     warmup: int = setting(10, ge=0)  # epochs before early stopping may act
@@ -179,12 +179,13 @@ def train(
         with torch.no_grad():
             return policy({"x": torch.as_tensor(s, dtype=torch.float32)})["u"].double().numpy()
 
+    last = history[-1] if history else {}
     summary = {
-        "train_wall_s": wall,
-        "expert_solves": 0.0,
-        "n_parameters": float(n_parameters(net)),
-        "train_epochs": float(len(history)),
-        "train_final_loss": history[-1].get("train_loss", float("nan")) if history else np.nan,
-        "train_final_val_loss": history[-1].get("dev_loss", float("nan")) if history else np.nan,
+        "train/wall_s": wall,
+        "peer/expert_solves": 0.0,
+        "model/n_parameters": float(n_parameters(net)),
+        "train/epochs": float(len(history)),
+        "peer/final_train_loss": last.get("train_loss", float("nan")),
+        "peer/final_val_loss": last.get("dev_loss", float("nan")),
     }
     return Trained(net, own, summary, history)

@@ -79,6 +79,12 @@ def _num(v: Any, fmt: str) -> str:
     return format(float(v), fmt)
 
 
+def _get(m: dict[str, float], *names: str) -> float | None:
+    """The first of ``names`` a run logged (pimpcs's metric names, before and after the
+    prefixed ones: ``n_parameters`` / ``model/n_parameters``, ...)."""
+    return next((m[k] for k in names if k in m), None)
+
+
 def table(uri: str, study: str, experiment: str = "pimpcs") -> str:
     rs = runs(uri, study, experiment)
     bench = _benchmark(uri, rs[0].info.run_id)
@@ -118,7 +124,7 @@ def table(uri: str, study: str, experiment: str = "pimpcs") -> str:
     lines.append("| **suite mean** | " + " | ".join(suite) + " |")
     lines += [
         "",
-        "What each cost and how fast it runs (`train_wall_s`: the training alone; the expert's "
+        "What each cost and how fast it runs (training wall: the training alone; the expert's "
         "solves are counted separately, with their wall time where the run made them):",
         "",
         "| controller | training wall [s] | expert solves | sampling wall [s] | parameters | "
@@ -127,10 +133,12 @@ def table(uri: str, study: str, experiment: str = "pimpcs") -> str:
     ]
     for name, r in zip(names, rs):
         m = r.data.metrics
-        solves = m.get("expert_solves", m.get("n_dataset"))
+        solves = _get(m, "peer/expert_solves", "expert_solves", "data/n_tuples", "n_dataset")
         lines.append(
-            f"| {name} | {_num(m.get('train_wall_s'), '.1f')} | {_num(solves, ',.0f')} | "
-            f"{_num(m.get('sample_wall_s'), '.1f')} | {_num(m.get('n_parameters'), ',.0f')} | "
+            f"| {name} | {_num(_get(m, 'train_wall_s', 'train/wall_s'), '.1f')} | "
+            f"{_num(solves, ',.0f')} | "
+            f"{_num(_get(m, 'peer/sample_wall_s', 'sample_wall_s'), '.1f')} | "
+            f"{_num(_get(m, 'n_parameters', 'model/n_parameters'), ',.0f')} | "
             f"{_num(m.get('timing/surrogate_step_ms'), '.3f')} | "
             f"{_num(m.get('latency/torchscript_us'), '.1f')} |"
         )
