@@ -360,6 +360,39 @@ def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
     )
 
 
+def test_one_worker_sweep_stopped_after_its_first_job(cache_dir: Path, tmp_path: Path) -> None:
+    """``hydra.launcher.n_jobs=1`` (joblib runs the jobs in the launcher's process, with its
+    progress lines): SIGTERM once the first job has finished and the second has begun exits
+    143 without a traceback (joblib's own progress line used to turn it into exit 1), the
+    first run FINISHED, the second and the parent KILLED."""
+    args = [
+        *TINY,
+        *DATA,
+        *TRAIN,
+        f"cache_dir={cache_dir}",
+        "+experiment=ablation",
+        "controller=no1,no7",
+        "hydra.launcher.n_jobs=1",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        "-m",
+    ]
+    cli = Cli(args, tmp_path)
+    try:
+        i = cli.wait_for(r"MLflow run [0-9a-f]{32}")
+        cli.wait_for(r"MLflow run [0-9a-f]{32}", after=i + 1)  # the second job has begun
+        cli.p.send_signal(signal.SIGTERM)
+        rc = cli.finish(timeout=300)
+    finally:
+        if cli.p.poll() is None:
+            os.killpg(cli.p.pid, signal.SIGKILL)
+    assert rc == 143 and "Traceback" not in cli.log(), cli.log()[-3000:]
+    _, runs = mlflow_runs(tmp_path / "mlflow.db", "ablation")
+    jobs = sorted((r for r in runs if "role" not in r.data.tags), key=lambda r: r.info.start_time)
+    (parent,) = [r for r in runs if r.data.tags.get("role") == "sweep_parent"]
+    assert [r.info.status for r in jobs] == ["FINISHED", "KILLED"]
+    assert parent.info.status == "KILLED"
+
+
 # The Lyapunov fit on 16 trajectories of 300 steps (4,800 pairs) with a required decrease
 # takes a few seconds: long enough to be signalled inside the solve.
 FIT = ["dataset.n=16", "dataset.seed=11", "sim.steps=300", "lyapunov.decrease=0.05", "n_jobs=2"]

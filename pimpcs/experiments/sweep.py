@@ -42,6 +42,8 @@ class MLflowSweepCallback(Callback):
         import mlflow
         from hydra.utils import to_absolute_path
 
+        _joblib_sequential_progress_fix()
+
         from pimpcs.experiments.run_record import split_settings
         from pimpcs.experiments.tracking import ensure_experiment, process_tags, resolve_uri
         from pimpcs.util import signals
@@ -195,6 +197,19 @@ class MLflowSweepCallback(Callback):
         now = int(time.time() * 1000)
         metrics = [mlflow.entities.Metric(k, v, now, 0) for k, v in summary_metrics(df).items()]
         client.log_batch(self.run_id, metrics=metrics)
+
+
+def _joblib_sequential_progress_fix() -> None:
+    """joblib 1.6 runs a one-worker launcher's jobs in this process; with ``verbose`` on, a job
+    that ends by an exception after the first one finished (a signal: SystemExit(143)) makes
+    its progress line read ``_pre_dispatch_amount``, which only the parallel path sets, and the
+    AttributeError replaces the exit code with 1 and a traceback. A class-level default of 0
+    (what the parallel path computes for a spent queue) keeps the exit code; the parallel path
+    sets its own per instance. Written by hand: joblib has no option for it."""
+    from joblib import Parallel
+
+    if not hasattr(Parallel, "_pre_dispatch_amount"):
+        Parallel._pre_dispatch_amount = 0
 
 
 def sweep_params(overrides: list[str]) -> dict[str, str]:
