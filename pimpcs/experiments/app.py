@@ -6,6 +6,7 @@ import logging
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,14 @@ from pimpcs.simulation.metrics import HEADLINE
 
 log = logging.getLogger("pimpcs")
 CONF = str(Path(__file__).resolve().parents[2] / "conf")
+# Hydra 1.4 instantiates the callbacks of conf/ without an execution whitelist (its own call,
+# hydra/_internal/callbacks.py) and warns that config-controlled targets can run any code: for
+# pimpcs's own classes, named by pimpcs's own configs, that is no news to the user.
+warnings.filterwarnings(
+    "ignore",
+    message=r"hydra\.utils\.instantiate\(\) resolved _target_='pimpcs\.",
+    category=UserWarning,
+)
 
 
 def _fail(e: Exception) -> None:
