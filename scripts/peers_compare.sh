@@ -2,8 +2,8 @@
 # The side-by-side of docs/peers.md: pimpcs's No. 7 and No. 1 and the three peers (seed 0) on the
 # benchmark (the paper's D, the 10 scenarios, TEST_N test episodes each: 30 fit a shared 2-core
 # machine, the default suite has 100), each an MLflow run in one store tagged study=$STUDY, then
-# the table (python -m pimpcs.peers.table). Three lanes at once (No. 7 | No. 1 | the peers, one
-# after the other); the MPC's episodes are made once, under the cache's lock.
+# the table (python -m pimpcs.peers.table). The five runs at once; the MPC's episodes are made
+# once, by the first run to need them, under the cache's lock (the others wait for it).
 #   bash scripts/peers_compare.sh            # from the repository root, after scripts/setup.sh
 # Environment: PY (python), STORE (MLflow URI), STUDY (tag), OUT (the table's file), TEST_N.
 set -euo pipefail
@@ -14,12 +14,12 @@ OUT=${OUT:-reports/peers/table.md}
 mkdir -p "$(dirname "$OUT")"
 COMMON=("tracking.uri=$STORE" "+tracking.tags.study=$STUDY" "eval.test.n=${TEST_N:-30}")
 run() { echo "== $*" >&2; /usr/bin/time -f "   $* %e s wall" "$PY" -m "$@" "${COMMON[@]}"; }
-run pimpcs controller=no7 run_name=no7-s0 &
-a=$!
-run pimpcs controller=no1 run_name=no1-s0 &
-b=$!
-(run pimpcs.peers peer=do_mpc_on_d && run pimpcs.peers peer=do_mpc &&
-  run pimpcs.peers peer=neuromancer) &
-c=$!
-wait $a && wait $b && wait $c
+pids=()
+for args in "pimpcs controller=no7 run_name=no7-s0" "pimpcs controller=no1 run_name=no1-s0" \
+  "pimpcs.peers peer=do_mpc_on_d" "pimpcs.peers peer=do_mpc" "pimpcs.peers peer=neuromancer"; do
+  # shellcheck disable=SC2086 # the words of $args are the command's arguments
+  run $args &
+  pids+=($!)
+done
+for p in "${pids[@]}"; do wait "$p"; done
 "$PY" -m pimpcs.peers.table --uri "$STORE" --study "$STUDY" | tee "$OUT"

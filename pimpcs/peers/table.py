@@ -113,8 +113,8 @@ def table(uri: str, study: str, experiment: str = "pimpcs") -> str:
         cells += [_rate(base[b][sc], "") for b in ("mpc", "lqr")]
         lines.append(f"| {sc} | " + " | ".join(cells) + " |")
     suite = [
-        f"{_num(r.data.metrics.get('suite_success_rate'), '.2f')} / "
-        f"{_num(r.data.metrics.get('suite_safe_rate'), '.2f')}"
+        f"{_num(_get(r.data.metrics, 'suite_success_rate', 'all/success_rate'), '.2f')} / "
+        f"{_num(_get(r.data.metrics, 'suite_safe_rate', 'all/safe_rate'), '.2f')}"
         for r in rs
     ]
     for b in ("mpc", "lqr"):
@@ -139,10 +139,10 @@ def table(uri: str, study: str, experiment: str = "pimpcs") -> str:
             f"{_num(solves, ',.0f')} | "
             f"{_num(_get(m, 'peer/sample_wall_s', 'sample_wall_s'), '.1f')} | "
             f"{_num(_get(m, 'n_parameters', 'model/n_parameters'), ',.0f')} | "
-            f"{_num(m.get('timing/surrogate_step_ms'), '.3f')} | "
+            f"{_num(_get(m, 'timing/surrogate_step_ms', 'surrogate_step_ms'), '.3f')} | "
             f"{_num(m.get('latency/torchscript_us'), '.1f')} |"
         )
-    mpc_ms = rs[0].data.metrics.get("timing/mpc_step_ms")
+    mpc_ms = _get(rs[0].data.metrics, "timing/mpc_step_ms", "mpc_step_ms")
     lines.append(f"| MPC | n/a | one per step | n/a | n/a | {_num(mpc_ms, '.3f')} | n/a |")
     lines += ["", "Runs: " + ", ".join(f"{nm} `{r.info.run_id}`" for nm, r in zip(names, rs))]
     return "\n".join(lines)
