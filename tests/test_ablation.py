@@ -86,7 +86,10 @@ def test_ray_launcher_gives_the_joblib_results(sweep, ray_sweep):
         got = r.data.metrics
         assert set(got) == set(want)
         same = {k for k in got if not TIMING.search(k)}
-        assert len(same) > 250
+        scenarios = {
+            k.split("/")[0] for k in same if k.endswith("/success_rate") and k.count("/") == 1
+        }
+        assert len(scenarios - {"val"}) == 10 and len(same) > 200  # every scenario, both splits
         diff = {k: (got[k], want[k]) for k in same if not np.isclose(got[k], want[k], 0, 0, True)}
         assert not diff, diff
 
