@@ -18,6 +18,7 @@ nav:
   - The MLflow UI: ui.md
   - What the losses do: losses.md
   - Results: results.md
+  - Side by side with the peers: peers.md
   - Performance: performance.md
   - Configuration reference: configuration.md
   - Python API: api.md
