@@ -36,7 +36,7 @@ def sweep(tmp_path_factory):
 
 
 # differ run to run
-TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency|^timing/)")
+TIMING = re.compile(r"(_ms$|_cpu_s$|wall_s$|cpu_time_ratio|^latency|^timing/)")
 
 
 @pytest.fixture(scope="module")

@@ -93,7 +93,7 @@ def test_settings_that_stop_members_apart_are_refused() -> None:
 
 
 # ---- through the command line --------------------------------------------------------------
-TIMING = re.compile(r"(_ms$|_cpu_s$|_wall_s$|cpu_time_ratio|^latency|^timing/)")
+TIMING = re.compile(r"(_ms$|_cpu_s$|wall_s$|cpu_time_ratio|^latency|^timing/)")
 
 
 @pytest.mark.slow
