@@ -317,7 +317,8 @@ def _dose_runs():
     }
     rows = [
         {"run_id": f"{forms}{w}{s}", "controller": "3", "seed": str(s), "status": "FINISHED",
-         "success_rate": suc, "safe_rate": safe, "cell": f"w4={w}", "dose_factor": "w4",
+         "success_rate": suc, "safe_rate": safe, "suite_success_rate": suc / 2,
+         "suite_safe_rate": safe / 2, "cell": f"w4={w}", "dose_factor": "w4",
          "dose_weight": w, "loss_forms": forms}
         for (forms, w), per in rates.items()
         for s, (suc, safe) in enumerate(per)
@@ -341,6 +342,8 @@ def test_dose_response_table_by_hand(tmp_path):
     assert row.success_rate == pytest.approx(0.4)
     assert row.success_rate_ci95 == pytest.approx(t975 * 0.2 / math.sqrt(3), rel=1e-6)
     assert row.safe_rate == 1.0 and row.safe_rate_ci95 == 0.0
+    assert row.suite_success_rate == pytest.approx(0.2)  # the suite's: 0.1, 0.2, 0.3
+    assert row.suite_success_rate_ci95 == pytest.approx(t975 * 0.1 / math.sqrt(3), rel=1e-6)
     row = t.iloc[3]  # paper, off: one seed, no interval
     assert row.success_rate == 0.5 and math.isnan(row.success_rate_ci95)
     row = t.iloc[4]  # paper, 100: safe 0.9, 0.7, 0.8
@@ -356,7 +359,8 @@ def test_dose_response_table_by_hand(tmp_path):
     md = rep.markdown
     assert (
         "## Dose-response" in md
-        and "| w4 | acting | 3 | 100 | 3 | 0.40 ± 0.50 | 1.00 ± 0.00 |" in md
+        and "| w4 | acting | 3 | 100 | 3 | 0.40 ± 0.50 | 1.00 ± 0.00 | 0.20 ± 0.25 | 0.50 ± 0.00 |"
+        in md
     )
     assert "| w4 | paper | 3 | off | 1 | 0.50 ± n/a (1 seed) |" in md
     assert (

@@ -4,7 +4,9 @@ The runs of a dose-response sweep carry the tags ``dose_factor`` (the weight's n
 ``w4``) and ``dose_weight`` (its value as a string, e.g. ``100.0``; ``0``: the term off), and
 possibly ``loss_forms`` (``acting``, ``paper``). :func:`dose_table` gives per factor, loss forms,
 controller and weight the mean over seeds (runs) of the test split's ``success_rate`` and
-``safe_rate`` with the half-width of the 95% t interval over seeds; :func:`plot_dose` draws them
+``safe_rate`` (nominal scenario) and ``suite_success_rate`` and ``suite_safe_rate`` (the mean
+over the scenario suite, where the controllers differ: nominal is at the ceiling for most) with
+the half-width of the 95% t interval over seeds; :func:`plot_dose` draws them
 against the weight on a log axis, weight 0 as a separate marker at the left ("off").
 """
 
@@ -18,7 +20,12 @@ import pandas as pd
 
 from pimpcs.experiments.paired import ci95
 
-RATES = {"success_rate": "success rate", "safe_rate": "safe rate"}
+RATES = {  # the test split's headline rates: the nominal scenario, then the whole suite's mean
+    "success_rate": "nominal success",
+    "safe_rate": "nominal safe",
+    "suite_success_rate": "suite success",
+    "suite_safe_rate": "suite safe",
+}
 KEYS = ["dose_factor", "loss_forms", "controller"]  # one line per value of these
 
 
@@ -63,9 +70,14 @@ def plot_dose(t: pd.DataFrame, path: Path) -> Path:
     pos = np.unique(t.weight[t.weight > 0])
     x_off = pos[0] / 10**1.5 if len(pos) else 1.0
     many = t.controller.nunique() > 1
-    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8), sharey=True)
+    rates = {m: lab for m, lab in RATES.items() if t[m].notna().any()} or dict(RATES)
+    rows = math.ceil(len(rates) / 2)
+    fig, axes = plt.subplots(rows, 2, figsize=(9.5, 3.6 * rows), sharey=True, squeeze=False)
+    axes = axes.ravel()
     groups = list(t.groupby(KEYS, sort=True))
-    for ax, (m, lab) in zip(axes, RATES.items()):
+    for ax in axes[len(rates):]:
+        ax.set_visible(False)
+    for ax, (m, lab) in zip(axes, rates.items()):
         for i, (key, g) in enumerate(groups):
             dodge = 10 ** (0.04 * (i - (len(groups) - 1) / 2))  # lines side by side, not on top
             color, half = f"C{i}", np.nan_to_num(g[m + "_ci95"].to_numpy(float))
@@ -92,7 +104,8 @@ def plot_dose(t: pd.DataFrame, path: Path) -> Path:
         ax.set_xlabel(f"{factors} (log scale; off: the term's weight 0)")
         ax.set_title(f"{lab} (test split)")
         ax.set_ylim(-0.03, 1.03)
-    axes[0].set_ylabel("rate (mean, 95% CI over seeds)")
+    for ax in axes[::2]:
+        ax.set_ylabel("rate (mean, 95% CI over seeds)")
     axes[0].legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -120,9 +133,9 @@ def section(t: pd.DataFrame, h: str = "##") -> list[str]:
     md = [
         f"{h} Dose-response",
         "",
-        "Success and safe rate on the test split (nominal scenario) against the loss term's "
-        "weight, mean ± 95% CI (t) over seeds; weight 0: the term off (`dose_response.png`, "
-        "`dose_response.csv`).",
+        "Success and safe rate on the test split (the nominal scenario, and the mean over the "
+        "scenario suite) against the loss term's weight, mean ± 95% CI (t) over seeds; weight 0: "
+        "the term off (`dose_response.png`, `dose_response.csv`).",
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
