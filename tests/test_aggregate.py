@@ -60,7 +60,9 @@ def test_added_tuples_get_new_trajectory_indices(params):
 
 def test_training_draws_never_meet_the_val_or_test_split(params):
     sc = Scenario(name="wind", wind=(0.2, 0.0), seed=102)
-    s0, real = training_draws((sc,), 50, seed=0, stream=1, steps=10, sys=params, hull_points=None)
+    s0, real = training_draws(
+        (sc,), 50, seed=0, stream=1, steps=10, system=params, hull_points=None
+    )
     assert s0.shape == (50, 6) and len(real) == 50
     for split, seed in (("val", 0), ("val", 1), ("test", 2)):
         c = draw(sc, split, SplitSettings(50, seed), 10, params)

@@ -26,13 +26,13 @@ class LQRPolicy:
     not aim at the constraint itself.
     """
 
-    def __init__(self, p: System, q: tuple[float, ...], r: tuple[float, ...]) -> None:
-        Ad, Bd = p.linear_discrete
-        A = Ad + Bd @ p.K
+    def __init__(self, system: System, q: tuple[float, ...], r: tuple[float, ...]) -> None:
+        Ad, Bd = system.linear_discrete
+        A = Ad + Bd @ system.K
         Q, R = np.diag(q), np.diag(r)
         X = scipy.linalg.solve_discrete_are(A, Bd, Q, R)
         self.K = np.linalg.solve(R + Bd.T @ X @ Bd, Bd.T @ X @ A)
-        lo, hi = p.goal_lower, p.goal_upper
+        lo, hi = system.goal_lower, system.goal_upper
         both = np.isfinite(lo) & np.isfinite(hi)
         self.s_ref = np.where(both, 0.5 * (np.where(both, lo, 0) + np.where(both, hi, 0)), 0.0)
 
@@ -40,10 +40,10 @@ class LQRPolicy:
         return -(s - self.s_ref) @ self.K.T
 
 
-def batch_baseline(name: str, p: System, q: tuple[float, ...], r: tuple[float, ...]):
+def batch_baseline(name: str, system: System, q: tuple[float, ...], r: tuple[float, ...]):
     """The batch policy of a baseline other than the MPC (which is per-episode)."""
     if name == "lqr":
-        return LQRPolicy(p, q, r)
+        return LQRPolicy(system, q, r)
     if name == "zero":
-        return zero_policy(p.nu)
+        return zero_policy(system.nu)
     raise ValueError(f"baseline {name!r} is not a batch policy; valid: ['lqr', 'zero']")

@@ -33,11 +33,11 @@ from pimpcs.util.cache import ArtifactCache
 log = logging.getLogger(__name__)
 
 
-def run_cases(policy: Policy, cases: list[Case], p: System, sim: SimSettings):
+def run_cases(policy: Policy, cases: list[Case], system: System, sim: SimSettings):
     """Simulate a batch policy on every case at once (one batch of all episodes)."""
     s0 = np.concatenate([c.s0 for c in cases])
     real = Realization.concat([c.real for c in cases])
-    roll = simulate(policy, s0, p, sim, real)
+    roll = simulate(policy, s0, system, sim, real)
     out, i = [], 0
     for c in cases:
         j = i + len(c.s0)
@@ -54,7 +54,7 @@ def episode_key(case: Case) -> str:
     return h.hexdigest()
 
 
-def episode_outcomes(cases: list[Case], rolls: list[Rollout], p: System) -> dict[str, Any]:
+def episode_outcomes(cases: list[Case], rolls: list[Rollout], system: System) -> dict[str, Any]:
     """Per-episode outcomes of a split, what a report pairs across controllers (a run's
     ``outcomes.json``): ``{"format": 1, "split": ..., "scenarios": {name: {"key", "n",
     "success", "safe"}}}``, ``success`` / ``safe`` 0/1 per episode in episode order and ``key``
@@ -66,8 +66,8 @@ def episode_outcomes(cases: list[Case], rolls: list[Rollout], p: System) -> dict
             c.name: {
                 "key": episode_key(c),
                 "n": len(c.s0),
-                "success": successes(r.states, p).astype(int).tolist(),
-                "safe": safes(r.states, p).astype(int).tolist(),
+                "success": successes(r.states, system).astype(int).tolist(),
+                "safe": safes(r.states, system).astype(int).tolist(),
             }
             for c, r in zip(cases, rolls)
         },
@@ -76,7 +76,7 @@ def episode_outcomes(cases: list[Case], rolls: list[Rollout], p: System) -> dict
 
 def mpc_rollouts(
     cache: ArtifactCache,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     case: Case,
@@ -84,37 +84,44 @@ def mpc_rollouts(
 ) -> ExpertRollouts:
     """The MPC expert on a case's episodes (cached by the realization's digest)."""
     r, _, _ = expert_rollouts(
-        cache, p, mpc, sim, case.s0, n_jobs, desc=f"MPC {case.split}/{case.name}", real=case.real
+        cache,
+        system,
+        mpc,
+        sim,
+        case.s0,
+        n_jobs,
+        desc=f"MPC {case.split}/{case.name}",
+        real=case.real,
     )
     return r
 
 
 def case_metrics(
     roll: Rollout | ExpertRollouts,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     ref: ExpertRollouts | None = None,
     P: np.ndarray | None = None,
     delta: float = 0.05,
 ) -> dict[str, float]:
     """The scenario metrics of a batch of episodes and their certificate at ``1 - delta``."""
-    mpc = mpc.for_system(p)  # the weights of the cost ratio (null: the system's defaults)
+    mpc = mpc.for_system(system)  # the weights of the cost ratio (null: the system's defaults)
     m = scenario_metrics(
         roll.states,
         roll.u_c,
         roll.u,
-        p,
+        system,
         mpc.q,
         mpc.r,
         reference=None if ref is None else (ref.states, ref.u_c),
         P=P,
     )
-    return m | certificate(successes(roll.states, p), safes(roll.states, p), delta)
+    return m | certificate(successes(roll.states, system), safes(roll.states, system), delta)
 
 
 def baselines(
     cache: ArtifactCache,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     cases: list[Case],
@@ -123,19 +130,20 @@ def baselines(
     delta: float = 0.05,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """``{baseline: {scenario: metrics}}`` for MPC, LQR and zero correction, cached."""
-    refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
+    refs = {c.name: mpc_rollouts(cache, system, mpc, sim, c, n_jobs) for c in cases}
 
     def produce() -> dict:
         out: dict[str, dict[str, dict[str, float]]] = {
             "mpc": {
-                c.name: case_metrics(refs[c.name], p, mpc, refs[c.name], P, delta) for c in cases
+                c.name: case_metrics(refs[c.name], system, mpc, refs[c.name], P, delta)
+                for c in cases
             }
         }
         for b in BASELINES[1:]:
-            m = mpc.for_system(p)
-            rolls = run_cases(batch_baseline(b, p, m.q, m.r), cases, p, sim)
+            m = mpc.for_system(system)
+            rolls = run_cases(batch_baseline(b, system, m.q, m.r), cases, system, sim)
             out[b] = {
-                c.name: case_metrics(r, p, mpc, refs[c.name], P, delta)
+                c.name: case_metrics(r, system, mpc, refs[c.name], P, delta)
                 for c, r in zip(cases, rolls)
             }
         return out
@@ -143,7 +151,7 @@ def baselines(
     settings = {
         "format": 2,
         "delta": delta,
-        "dynamics": p,
+        "dynamics": system,
         "expert": mpc,
         "sim": sim,
         "cases": [[c.name, c.split, c.s0, c.real.digest()] for c in cases],
@@ -162,7 +170,7 @@ def baselines(
 def benchmark_policy(
     policy: Policy,
     cases: list[Case],
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     refs: dict[str, ExpertRollouts] | None = None,
@@ -170,10 +178,11 @@ def benchmark_policy(
     delta: float = 0.05,
 ) -> tuple[dict[str, dict[str, float]], list[Rollout]]:
     """``{scenario: metrics}`` of a batch policy (against the MPC's episodes where given)."""
-    rolls = run_cases(policy, cases, p, sim)
+    rolls = run_cases(policy, cases, system, sim)
     refs = refs or {}
     return {
-        c.name: case_metrics(r, p, mpc, refs.get(c.name), P, delta) for c, r in zip(cases, rolls)
+        c.name: case_metrics(r, system, mpc, refs.get(c.name), P, delta)
+        for c, r in zip(cases, rolls)
     }, rolls
 
 
@@ -190,8 +199,8 @@ def benchmark_filtered(
     failed, handled by the filter's stated rule) and per-step latency on single episodes, the
     check's time apart from the fallback's (:func:`~pimpcs.evaluation.safety.filter_latency`)."""
     filt.reset()
-    p = filt.p
-    res, rolls = benchmark_policy(filt, cases, p, mpc, sim, refs, filt.P, delta)
+    system = filt.system
+    res, rolls = benchmark_policy(filt, cases, system, mpc, sim, refs, filt.P, delta)
     i = 0
     for c in cases:  # the episodes of each case are consecutive rows of the one batch
         rows = slice(i, i + len(c.s0))
@@ -324,31 +333,31 @@ class ControllerPolicy:
         return np.zeros(0, bool) if self._rows is None else self._rows.copy()
 
 
-def _probe(model: Any, pt: Path, p: System) -> None:
+def _probe(model: Any, pt: Path, system: System) -> None:
     """The controller's output on a probe batch of the system's states is (batch, nu)."""
     import torch
 
     b = 3
-    probe = np.zeros((b, p.nx)) + np.linspace(-0.01, 0.01, b)[:, None]  # near the origin
+    probe = np.zeros((b, system.nx)) + np.linspace(-0.01, 0.01, b)[:, None]  # near the origin
     try:
         with torch.inference_mode():
             out = model(torch.as_tensor(probe, dtype=torch.float32))
     except Exception as e:
         msg = str(e).strip().splitlines()
         raise ValueError(
-            f"{pt}: the controller fails on a probe batch of shape ({b}, {p.nx}) "
-            f"(batch, nx of {p.name}): {type(e).__name__}: {msg[-1] if msg else ''}"
+            f"{pt}: the controller fails on a probe batch of shape ({b}, {system.nx}) "
+            f"(batch, nx of {system.name}): {type(e).__name__}: {msg[-1] if msg else ''}"
         ) from None
     shape = tuple(getattr(out, "shape", ()))
-    if not isinstance(out, torch.Tensor) or shape != (b, p.nu):
+    if not isinstance(out, torch.Tensor) or shape != (b, system.nu):
         raise ValueError(
-            f"{pt}: on a probe batch of shape ({b}, {p.nx}) the controller returns "
+            f"{pt}: on a probe batch of shape ({b}, {system.nx}) the controller returns "
             f"{type(out).__name__} of shape {shape}; expected a tensor of shape (batch, nu) = "
-            f"({b}, {p.nu}) for {p.name}"
+            f"({b}, {system.nu}) for {system.name}"
         )
 
 
-def load_controller(controller_dir: Path, p: System) -> ControllerPolicy:
+def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
     """The TorchScript controller of an exported folder, checked against ``system.json``.
 
     The folder's system must be the configured plant (same control law constants), or the
@@ -374,7 +383,7 @@ def load_controller(controller_dir: Path, p: System) -> ControllerPolicy:
             f"{sj}: expected a JSON object naming the system (keys model, dt_c, u_e, K, ...), "
             f"got {type(sysd).__name__}"
         )
-    ours = p.system_dict()
+    ours = system.system_dict()
     if sysd.get("model") != ours["model"]:
         raise ValueError(
             f"{sj}: the controller is for system {sysd.get('model')!r}, the configured dynamics "
@@ -406,5 +415,5 @@ def load_controller(controller_dir: Path, p: System) -> ControllerPolicy:
             f"{pt}: not a TorchScript module ({type(e).__name__}: {msg[0] if msg else ''}); "
             f"expected torch.jit.save(torch.jit.script(model), 'controller.pt')"
         ) from None
-    _probe(model, pt, p)
-    return ControllerPolicy(model, p.nu, pt)
+    _probe(model, pt, system)
+    return ControllerPolicy(model, system.nu, pt)

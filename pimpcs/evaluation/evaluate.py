@@ -67,27 +67,29 @@ class EvalSettings:
                 f"eval.val.seed and eval.test.seed are both {self.val.seed}: the splits must differ"
             )
 
-    def for_system(self, sys: System) -> EvalSettings:
+    def for_system(self, system: System) -> EvalSettings:
         """Null test cases set to the system's; their sizes checked."""
-        tc = self.test_cases if self.test_cases is not None else sys.test_cases
-        if any(len(c) != sys.nx for c in tc):
+        tc = self.test_cases if self.test_cases is not None else system.test_cases
+        if any(len(c) != system.nx for c in tc):
             raise ValueError(
-                f"eval.test_cases={[list(c) for c in tc]} must be {sys.nx}-component states "
-                f"of {sys.name}: {list(sys.state_names)}"
+                f"eval.test_cases={[list(c) for c in tc]} must be {system.nx}-component states "
+                f"of {system.name}: {list(system.state_names)}"
             )
         return replace(self, test_cases=tuple(tuple(map(float, c)) for c in tc))
 
-    def draw(self, p: System, sim: SimSettings, hull_points: np.ndarray) -> dict[str, list[Case]]:
+    def draw(
+        self, system: System, sim: SimSettings, hull_points: np.ndarray
+    ) -> dict[str, list[Case]]:
         """Both splits of every scenario (the OOD test against the hull of ``hull_points``).
 
         Drawn once per process for the same settings and points (the seeds of an ensemble job
         and the jobs of a worker evaluate on the same episodes); the arrays are read-only.
         """
         hull = np.ascontiguousarray(hull_points, dtype=float)
-        key = (repr(self), p, sim.steps, hashlib.sha256(hull).hexdigest())
+        key = (repr(self), system, sim.steps, hashlib.sha256(hull).hexdigest())
         if key not in _DRAWS:
             splits = {"val": self.val, "test": self.test}
-            out = draw_splits(self.scenarios, splits, sim.steps, p, hull)
+            out = draw_splits(self.scenarios, splits, sim.steps, system, hull)
             for case in (c for cs in out.values() for c in cs):
                 for a in (case.s0, *vars(case.real).values()):
                     a.setflags(write=False)
@@ -132,7 +134,7 @@ def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
 
 def time_controllers(
     policy: SurrogatePolicy,
-    p: System,
+    system: System,
     sim: SimSettings,
     mpc: MPCSettings,
     s0s: np.ndarray,
@@ -143,7 +145,7 @@ def time_controllers(
     Both run the same simulator from the same single initial state, one after the other, so
     the ratio is meaningful on a noisy machine even where absolute numbers are not.
     """
-    expert = NMPC(p, mpc)
+    expert = NMPC(system, mpc)
     lat: dict[str, list[float]] = {"surrogate": [], "mpc": []}
     cpu: dict[str, list[float]] = {"surrogate": [], "mpc": []}
 
@@ -162,7 +164,7 @@ def time_controllers(
             if name == "mpc":
                 expert.reset()
             c0 = time.process_time()
-            simulate(timed(name, fn), s0, p, sim)
+            simulate(timed(name, fn), s0, system, sim)
             cpu[name].append(time.process_time() - c0)
     if not runs:
         return {}
@@ -188,7 +190,7 @@ def runtime_metrics(model: torch.nn.Module, states: np.ndarray, mpc_step_ms: flo
 
 
 def mpc_references(
-    p: System,
+    system: System,
     sim: SimSettings,
     mpc: MPCSettings,
     es: EvalSettings,
@@ -203,12 +205,12 @@ def mpc_references(
     baselines)``. The one place that decides which references an evaluation needs, so a sweep
     can compute them before its jobs start.
     """
-    refs = {c.name: mpc_rollouts(cache, p, mpc, sim, c, n_jobs) for c in cases}
-    base = baselines(cache, p, mpc, sim, cases, P, n_jobs, es.delta)
+    refs = {c.name: mpc_rollouts(cache, system, mpc, sim, c, n_jobs) for c in cases}
+    base = baselines(cache, system, mpc, sim, cases, P, n_jobs, es.delta)
     tc = None
     if es.test_cases:
         tc, _, _ = expert_rollouts(
-            cache, p, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
+            cache, system, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
         )
     return refs, tc, base
 
@@ -220,7 +222,7 @@ def _mean(per: dict[str, dict[str, float]], metric: str) -> float:
 def evaluate(
     model: torch.nn.Module,
     P: np.ndarray | None,
-    p: System,
+    system: System,
     sim: SimSettings,
     mpc: MPCSettings,
     es: EvalSettings,
@@ -239,10 +241,10 @@ def evaluate(
     ``mpc/<scenario>/<metric>`` for the expert beside, ``lyapunov/``, ``timing/``, ``latency/``.
     """
     policy = SurrogatePolicy(model)
-    splits = es.draw(p, sim, hull_points)
-    refs, tc, base = mpc_references(p, sim, mpc, es, cache, splits["test"], n_jobs, P)
-    test, rolls = benchmark_policy(policy, splits["test"], p, mpc, sim, refs, P, es.delta)
-    val, _ = benchmark_policy(policy, splits["val"], p, mpc, sim, None, P, es.delta)
+    splits = es.draw(system, sim, hull_points)
+    refs, tc, base = mpc_references(system, sim, mpc, es, cache, splits["test"], n_jobs, P)
+    test, rolls = benchmark_policy(policy, splits["test"], system, mpc, sim, refs, P, es.delta)
+    val, _ = benchmark_policy(policy, splits["val"], system, mpc, sim, None, P, es.delta)
     metrics: dict[str, float] = {}
     unfiltered = None
     if safety is not None and safety.enabled:
@@ -250,7 +252,7 @@ def evaluate(
             raise ValueError("safety=filter needs the Lyapunov profile P")
         # the run's controller is the filtered one; the network alone is logged beside it
         unfiltered = test
-        filt = SafetyFilter(policy, p, mpc, P, safety)
+        filt = SafetyFilter(policy, system, mpc, P, safety)
         test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, es.delta)
         for name, m in unfiltered.items():
             metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
@@ -273,13 +275,13 @@ def evaluate(
         metrics["mpc/lyapunov_decrease_rate"] = lyapunov_decrease_rate(refs["nominal"].states, P)
     cases = []
     if tc is not None:
-        roll = simulate(policy, tc.s0, p, sim)
+        roll = simulate(policy, tc.s0, system, sim)
         cases = [
             (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), tc)
             for i in range(len(tc.s0))
         ]
     timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
-    timing = time_controllers(policy, p, sim, mpc, timing_starts, es.timing_runs)
+    timing = time_controllers(policy, system, sim, mpc, timing_starts, es.timing_runs)
     metrics |= {f"timing/{k}": v for k, v in timing.items()}
     if timing:
         metrics["latency_ratio"] = timing["surrogate_step_ms"] / timing["mpc_step_ms"]
@@ -288,12 +290,12 @@ def evaluate(
     bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
     if unfiltered is not None:
         bench["unfiltered"] = unfiltered
-    outcomes = episode_outcomes(splits["test"], rolls, p)
+    outcomes = episode_outcomes(splits["test"], rolls, system)
     starts = {k: np.concatenate([c.s0 for c in v]) for k, v in splits.items() if v}
     return EvalResult(metrics, cases, bench, outcomes, starts)
 
 
-def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, sys: System) -> Path:
+def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, system: System) -> Path:
     """The system's plotted states over time and its phase plane (``plot_components``) with
     the goal box and the state constraints, surrogate vs MPC, for test case ``i``."""
     import matplotlib
@@ -303,31 +305,31 @@ def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, sys: System
 
     s, r = sur.states[0], ref.states[i]
     t = sur.t
-    series = sys.plot_series
+    series = system.plot_series
     fig, ax = plt.subplots(1, len(series) + 1, figsize=(4 * (len(series) + 1), 3.6))
-    lo, hi = sys.goal_lower, sys.goal_upper
+    lo, hi = system.goal_lower, system.goal_upper
     for k, j in enumerate(series):
         ax[k].plot(t, r[:, j], "k-", label="MPC")
         ax[k].plot(t, s[:, j], "C1--", label="surrogate")
         ax[k].set_xlabel("t [s]")
-        ax[k].set_ylabel(sys.state_names[j])
+        ax[k].set_ylabel(system.state_names[j])
         if np.isfinite(lo[j]) and np.isfinite(hi[j]):
             ax[k].axhspan(lo[j], hi[j], color="g", alpha=0.1, label="goal")
-    a, b = sys.plot_components
+    a, b = system.plot_components
     ph = ax[-1]
     ph.plot(r[:, a], r[:, b], "k-", label="MPC")
     ph.plot(s[:, a], s[:, b], "C1--", label="surrogate")
     gx = [np.nan_to_num(v, posinf=1e3, neginf=-1e3) for v in (lo[a], hi[a], lo[b], hi[b])]
     ph.add_patch(plt.Rectangle((gx[0], gx[2]), gx[1] - gx[0], gx[3] - gx[2], color="g", alpha=0.2))
     for j, line in ((a, ph.axvline), (b, ph.axhline)):
-        for v in (sys.state_lower[j], sys.state_upper[j]):
+        for v in (system.state_lower[j], system.state_upper[j]):
             if np.isfinite(v):
                 line(v, color="brown", lw=1)
-    ph.set_xlabel(sys.state_names[a])
-    ph.set_ylabel(sys.state_names[b])
+    ph.set_xlabel(system.state_names[a])
+    ph.set_ylabel(system.state_names[b])
     ph.legend(loc="upper right")
     s0 = ", ".join(f"{v:g}" for v in ref.s0[i])
-    fig.suptitle(f"{sys.name}, test case {i + 1}: s0 = [{s0}]")
+    fig.suptitle(f"{system.name}, test case {i + 1}: s0 = [{s0}]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -64,7 +64,7 @@ def mlp_casadi(model: Any, s: Any) -> Any:
 
 def check_function(
     model: Any,
-    sys: System,
+    system: System,
     P: np.ndarray,
     *,
     horizon: int,
@@ -76,19 +76,19 @@ def check_function(
 ) -> ca.Function:
     """``y (nx) -> out (nu + 3)``: the proposal ``u_c`` and the flags (1.0 / 0.0) of the input,
     decrease and state tests (see :meth:`pimpcs.evaluation.safety.SafetyFilter.check`)."""
-    y = ca.SX.sym("y", sys.nx)
-    plant = _plant(sys, substeps)
+    y = ca.SX.sym("y", system.nx)
+    plant = _plant(system, substeps)
     net = ca.Function("net", [y], [mlp_casadi(model, y)])
     u_c = net(y)
-    u = total_input(y, u_c, sys)
-    span = sys.u_upper - sys.u_lower
+    u = total_input(y, u_c, system)
+    span = system.u_upper - system.u_lower
     tol = np.where(np.isfinite(span), input_tol * np.nan_to_num(span, posinf=0.0), 0.0)
     ok_in = ca.SX(1.0)
-    for j in range(sys.nu):
-        if np.isfinite(sys.u_lower[j]):
-            ok_in = ca.logic_and(ok_in, u[j] >= float(sys.u_lower[j] - tol[j]))
-        if np.isfinite(sys.u_upper[j]):
-            ok_in = ca.logic_and(ok_in, u[j] <= float(sys.u_upper[j] + tol[j]))
+    for j in range(system.nu):
+        if np.isfinite(system.u_lower[j]):
+            ok_in = ca.logic_and(ok_in, u[j] >= float(system.u_lower[j] - tol[j]))
+        if np.isfinite(system.u_upper[j]):
+            ok_in = ca.logic_and(ok_in, u[j] <= float(system.u_upper[j] + tol[j]))
     Pd = ca.DM(np.asarray(P, dtype=float))
     s1, _ = plant(y, u_c)
     v0, v1 = quadratic_form(y, Pd), quadratic_form(s1, Pd)
@@ -96,7 +96,7 @@ def check_function(
     ok_st = ca.SX(1.0)
     s = s1
     for k in range(horizon):
-        g = constraint_values(s, sys)
+        g = constraint_values(s, system)
         if g.shape[0] == 0 and state_margin > 0:  # no state constraints: violation() is 0
             ok_st = ca.SX(0.0)
         for i in range(g.shape[0]):
@@ -180,9 +180,9 @@ class CompiledCheck:
     proposal and the check's verdict (``flags``: input, decrease, state tests) in one call
     (for ``B = 1`` the generated C through ctypes, else its CasADi ``map(B)``)."""
 
-    def __init__(self, model: Any, sys: System, P: np.ndarray, **settings: Any) -> None:
-        self.sys = sys
-        F = check_function(model, sys, P, **settings)
+    def __init__(self, model: Any, system: System, P: np.ndarray, **settings: Any) -> None:
+        self.system = system
+        F = check_function(model, system, P, **settings)
         key = hashlib.sha256(F.serialize().encode()).hexdigest()
         self.F, self._c = _built(key, F)
         self.compiled = self._c is not None
@@ -197,7 +197,7 @@ class CompiledCheck:
 
     def __call__(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         y = np.atleast_2d(np.asarray(y, dtype=float))
-        B, nu = len(y), self.sys.nu
+        B, nu = len(y), self.system.nu
         if B == 1 and self._c is not None:
             out = self._c(y[0])[None, :]
         else:

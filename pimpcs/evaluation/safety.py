@@ -78,9 +78,9 @@ class SafetySettings:
         return self.kind == "filter"
 
 
-def default_goal_v(P: np.ndarray, sys: System) -> float:
+def default_goal_v(P: np.ndarray, system: System) -> float:
     """The largest ``V`` over the goal box's corners at rest (``V`` is convex)."""
-    return float(V(sys.goal_corners(), P).max())
+    return float(V(system.goal_corners(), P).max())
 
 
 class SafetyFilter:
@@ -95,22 +95,22 @@ class SafetyFilter:
     def __init__(
         self,
         policy: Policy,
-        p: System,
+        system: System,
         mpc: MPCSettings,
         P: np.ndarray,
         st: SafetySettings,
         compiled: bool = True,
     ) -> None:
-        self.policy, self.p, self.P, self.st = policy, p, np.asarray(P), st
+        self.policy, self.system, self.P, self.st = policy, system, np.asarray(P), st
         self.substeps = st.substeps
-        self.goal_v = default_goal_v(self.P, p) if st.goal_v is None else st.goal_v
-        self.expert = NMPC(p, replace(mpc, fallback=None))
+        self.goal_v = default_goal_v(self.P, system) if st.goal_v is None else st.goal_v
+        self.expert = NMPC(system, replace(mpc, fallback=None))
         net = network_of(policy) if compiled else None
         self.compiled: CompiledCheck | None = None
         if net is not None:
             self.compiled = CompiledCheck(
                 net,
-                p,
+                system,
                 self.P,
                 horizon=st.horizon,
                 substeps=st.substeps,
@@ -140,20 +140,20 @@ class SafetyFilter:
         """(B,) True where the proposed corrections ``u_c`` at states ``y`` pass all checks: the
         Python reference (the policy called ``horizon - 1`` times, the plant ``horizon`` times);
         the compiled check (:mod:`~pimpcs.evaluation.filter_check`) gives the same verdicts."""
-        p, st = self.p, self.st
-        u = total_input(y, u_c, p)
-        span = p.u_upper - p.u_lower
+        system, st = self.system, self.st
+        u = total_input(y, u_c, system)
+        span = system.u_upper - system.u_lower
         tol = np.where(np.isfinite(span), st.input_tol * np.nan_to_num(span, posinf=0.0), 0.0)
-        ok = ((u >= p.u_lower - tol) & (u <= p.u_upper + tol)).all(1)
-        s1, _ = plant_step(y, u_c, p, self.substeps)
+        ok = ((u >= system.u_lower - tol) & (u <= system.u_upper + tol)).all(1)
+        s1, _ = plant_step(y, u_c, system, self.substeps)
         v0, v1 = V(y, self.P), V(s1, self.P)
         ok &= (v1 <= (1.0 - st.margin) * v0) | (v0 <= self.goal_v)
         s = s1
         for k in range(st.horizon):
-            ok &= violation(s, p) <= -st.state_margin
+            ok &= violation(s, system) <= -st.state_margin
             if k + 1 < st.horizon:
-                uc = np.asarray(self.policy(s)).reshape(-1, p.nu)
-                s, _ = plant_step(s, uc, p, self.substeps)
+                uc = np.asarray(self.policy(s)).reshape(-1, system.nu)
+                s, _ = plant_step(s, uc, system, self.substeps)
         return ok
 
     def _fallback(self, i: int, y: np.ndarray) -> np.ndarray:
@@ -172,15 +172,15 @@ class SafetyFilter:
             return u
         self._warm.pop(i, None)
         if recent and prev[1][0] is not None:  # the previous plan's input for this step
-            nx, nu = self.p.nx, self.p.nu
+            nx, nu = self.system.nx, self.system.nu
             n = nx + nu
             return np.asarray(prev[1][0][n + nx : n + nx + nu], dtype=float).copy()
-        return np.zeros(self.p.nu)  # safe default: u = u_e + K s
+        return np.zeros(self.system.nu)  # safe default: u = u_e + K s
 
     def __call__(self, y: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
         y = np.atleast_2d(np.asarray(y, dtype=float))
-        B, nu, c = len(y), self.p.nu, self.compiled
+        B, nu, c = len(y), self.system.nu, self.compiled
         act = np.ones(B, dtype=bool) if self.active is None else self.active
         if c is not None and B == 1:  # one episode, as deployed: one call, little numpy
             o = c.row(y[0])
@@ -248,7 +248,7 @@ def filter_latency(
 
     for i in range(len(s0)):
         filt.reset()
-        simulate(Timed(), s0[i : i + 1], filt.p, sim, real.take([i]))
+        simulate(Timed(), s0[i : i + 1], filt.system, sim, real.take([i]))
     a, c, f = np.array(lat) * 1e3, np.array(chk) * 1e6, np.array(fbt) * 1e3
     fb = np.array(fell, dtype=bool)
     return {

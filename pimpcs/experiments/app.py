@@ -439,9 +439,9 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
     return {k: float(v) for k, v in metrics.items()}
 
 
-def _nonfinite(res: dict, cases, policy, who: str, rolls=None, p=None, delta=0.05) -> None:
+def _nonfinite(res: dict, cases, policy, who: str, rolls=None, system=None, delta=0.05) -> None:
     """``nonfinite_rate`` per scenario: the fraction of its episodes in which the controller
-    returned NaN or infinity. With the rollouts (``rolls``, plant ``p``) such an episode
+    returned NaN or infinity. With the rollouts (``rolls``, plant ``system``) such an episode
     fails: it counts as neither successful nor safe in ``success_rate``, ``safe_rate`` and the
     certificate (the simulator would otherwise saturate the NaN command to an input bound and
     fly on). A warning names each scenario where it happened: never a silent zero violation."""
@@ -454,12 +454,12 @@ def _nonfinite(res: dict, cases, policy, who: str, rolls=None, p=None, delta=0.0
         r = rows[i : i + n] if len(rows) >= i + n else np.zeros(n, bool)
         res[c.name]["nonfinite_rate"] = float(r.mean()) if n else 0.0
         if r.any():
-            if rolls is not None and p is not None:
+            if rolls is not None and system is not None:
                 from pimpcs.evaluation.safety import certificate
                 from pimpcs.simulation.metrics import safes, successes
 
-                ok = successes(rolls[k].states, p) & ~r
-                safe = safes(rolls[k].states, p) & ~r
+                ok = successes(rolls[k].states, system) & ~r
+                safe = safes(rolls[k].states, system) & ~r
                 res[c.name] |= {"success_rate": float(ok.mean()), "safe_rate": float(safe.mean())}
                 res[c.name] |= certificate(ok, safe, delta)
             log.warning(

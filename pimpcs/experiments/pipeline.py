@@ -233,14 +233,15 @@ def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResu
             "ensemble_seeds: robust data (DAgger, DART, perturbed rollouts) depends on the seed; "
             "train those runs one by one"
         )
-    p = s0.foundation.dynamics
+    system = s0.foundation.dynamics
     # each run's own auxiliary states, as _train draws them
     auxs = [
-        sample_aux(prep.d.s, sp.aux, sp.seed, p) if sp.loss_set.uses_aux else None for sp in specs
+        sample_aux(prep.d.s, sp.aux, sp.seed, system) if sp.loss_set.uses_aux else None
+        for sp in specs
     ]
     res = train_ensemble(
         prep.d,
-        p,
+        system,
         [sp.loss_set for sp in specs],
         s0.model,
         s0.train,

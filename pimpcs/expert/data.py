@@ -57,17 +57,17 @@ class InitialStateSet:
         if (self.exclude_low is None) != (self.exclude_high is None):
             raise ValueError("dataset.exclude_low and dataset.exclude_high go together")
 
-    def for_system(self, sys: System) -> InitialStateSet:
-        """Null bounds set to the system's start box; every size checked against ``sys``."""
-        lo, hi = sys.start_box
+    def for_system(self, system: System) -> InitialStateSet:
+        """Null bounds set to the system's start box; every size checked against ``system``."""
+        lo, hi = system.start_box
         out = replace(
             self,
             low=tuple(self.low if self.low is not None else lo),
             high=tuple(self.high if self.high is not None else hi),
         )
-        what = f"one per state of {sys.name}: {list(sys.state_names)}"
+        what = f"one per state of {system.name}: {list(system.state_names)}"
         for k in ("low", "high", "exclude_low", "exclude_high"):
-            check_length(f"dataset.{k}", getattr(out, k), sys.nx, what)
+            check_length(f"dataset.{k}", getattr(out, k), system.nx, what)
         return out
 
     def states(self) -> np.ndarray:
@@ -135,7 +135,7 @@ class ExpertRollouts:
 
 
 def _rollout_chunk(
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     s0: np.ndarray,
@@ -144,7 +144,7 @@ def _rollout_chunk(
 ) -> tuple[np.ndarray, ...]:
     """Rollouts of one MPC; with ``dart = (std, seed, episode ids)`` its executed correction
     carries Gaussian noise (DART) while ``u_c`` records the clean one (the label)."""
-    expert = NMPC(p, mpc)
+    expert = NMPC(system, mpc)
     outs = []
     for i, s in enumerate(s0):
         expert.reset()
@@ -159,14 +159,14 @@ def _rollout_chunk(
                 clean.append(u[0])
                 return u + rng.normal(0.0, std, size=u.shape)
 
-        r = simulate(policy, s[None, :], p, sim, None if real is None else real.take([i]))
+        r = simulate(policy, s[None, :], system, sim, None if real is None else real.take([i]))
         st = expert.stats
         pad = sim.steps - len(st)  # periods after a crash: no solve (see SimSettings)
-        u_c = r.u_c[0] if dart is None else np.array(clean + [np.zeros(p.nu)] * pad)
+        u_c = r.u_c[0] if dart is None else np.array(clean + [np.zeros(system.nu)] * pad)
         outs.append(
             (
                 r.states[0],
-                u_c.reshape(sim.steps, p.nu),
+                u_c.reshape(sim.steps, system.nu),
                 r.u[0],
                 np.array([x.wall_s * 1e3 for x in st] + [0.0] * pad),
                 np.array([x.success for x in st] + [True] * pad),
@@ -182,7 +182,7 @@ def _indexed_chunk(i: np.ndarray, *args: object) -> tuple[np.ndarray, tuple]:
 
 
 def generate_rollouts(
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     s0: np.ndarray,
@@ -205,7 +205,7 @@ def generate_rollouts(
     jobs = (
         delayed(_indexed_chunk)(
             i,
-            p,
+            system,
             mpc,
             sim,
             s0[i],
@@ -236,7 +236,7 @@ def generate_rollouts(
 
 def expert_rollouts(
     cache: ArtifactCache,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     s0: np.ndarray,
@@ -248,7 +248,7 @@ def expert_rollouts(
 ) -> tuple[ExpertRollouts, Path, bool]:
     """Cached :func:`generate_rollouts`; returns ``(rollouts, cache_dir, hit)``."""
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
-    settings = {"format": ROLLOUT_FORMAT, "dynamics": p, "expert": mpc, "sim": sim, "s0": s0}
+    settings = {"format": ROLLOUT_FORMAT, "dynamics": system, "expert": mpc, "sim": sim, "s0": s0}
     if real is not None:
         settings["realization"] = real.digest()
     if dart_std is not None and any(dart_std):
@@ -257,7 +257,7 @@ def expert_rollouts(
         "rollouts",
         settings,
         lambda: generate_rollouts(
-            p,
+            system,
             mpc,
             sim,
             s0,
@@ -306,10 +306,10 @@ class Dataset:
             return cls(**{f.name: z[f.name] for f in fields(cls)})
 
 
-def export(dataset: Dataset, p: System, out_dir: str | Path) -> tuple[Path, Path]:
+def export(dataset: Dataset, system: System, out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``dataset.npz`` and ``system.json`` into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dataset.save_npz(out / "dataset.npz")
-    p.write_system_json(out / "system.json")
+    system.write_system_json(out / "system.json")
     return out / "dataset.npz", out / "system.json"

@@ -32,26 +32,26 @@ from pimpcs.util.cache import ArtifactCache
 log = logging.getLogger(__name__)
 
 
-def infeasible_successors(r: ExpertRollouts, sys: System) -> np.ndarray:
+def infeasible_successors(r: ExpertRollouts, system: System) -> np.ndarray:
     """(n, T) True where step k's successor (state k + 1) violates a state constraint."""
-    return ~satisfied(r.states[:, 1:], sys)
+    return ~satisfied(r.states[:, 1:], system)
 
 
-def _drop(d: Dataset, sys: System) -> Dataset:
-    keep = satisfied(d.s_plus, sys)
+def _drop(d: Dataset, system: System) -> Dataset:
+    keep = satisfied(d.s_plus, system)
     return Dataset(d.s[keep], d.u_c[keep], d.s_plus[keep], d.traj[keep], d.k[keep])
 
 
 def _resolve(
     r: ExpertRollouts,
     cache: ArtifactCache,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     n_jobs: int,
 ) -> ExpertRollouts:
     """Each trajectory with an infeasible successor continued by the constrained expert."""
-    bad = infeasible_successors(r, p)
+    bad = infeasible_successors(r, system)
     rows = np.flatnonzero(bad.any(1))
     if not len(rows):
         return r
@@ -64,7 +64,7 @@ def _resolve(
         sel = rows[(T - first) == steps]
         k0 = T - steps
         re, _, _ = expert_rollouts(
-            cache, p, mpc_c, replace(sim, steps=int(steps)), r.states[sel, k0], n_jobs,
+            cache, system, mpc_c, replace(sim, steps=int(steps)), r.states[sel, k0], n_jobs,
             desc=f"re-solve from step {k0}",
         )  # fmt: skip
         st[sel, k0:], uc[sel, k0:], u[sel, k0:] = re.states, re.u_c, re.u
@@ -75,7 +75,7 @@ def _resolve(
 def filter_dataset(
     r: ExpertRollouts,
     mode: str,
-    p: System,
+    system: System,
     cache: ArtifactCache | None = None,
     mpc: MPCSettings | None = None,
     sim: SimSettings | None = None,
@@ -86,7 +86,7 @@ def filter_dataset(
     Returns D and a report: infeasible successors and affected trajectories before, tuples
     removed, infeasible successors left (0 for every mode but ``none``).
     """
-    bad = infeasible_successors(r, p)
+    bad = infeasible_successors(r, system)
     report = {
         "infeasible_successors": float(bad.sum()),
         "infeasible_trajectories": float(bad.any(1).sum()),
@@ -94,18 +94,18 @@ def filter_dataset(
     if mode == "none":
         d = Dataset.from_rollouts(r)
     elif mode == "drop":
-        d = _drop(Dataset.from_rollouts(r), p)
+        d = _drop(Dataset.from_rollouts(r), system)
     elif mode == "project":
-        d = Dataset.from_rollouts(replace(r, states=project(r.states, p)))
+        d = Dataset.from_rollouts(replace(r, states=project(r.states, system)))
     elif mode == "resolve":
         if cache is None or mpc is None or sim is None:
             raise ValueError("filter 'resolve' needs the cache, expert and simulation")
-        d = _drop(Dataset.from_rollouts(_resolve(r, cache, p, mpc, sim, n_jobs)), p)
+        d = _drop(Dataset.from_rollouts(_resolve(r, cache, system, mpc, sim, n_jobs)), system)
     else:
         raise ValueError(f"data.filter={mode!r} is not one of none, drop, project, resolve")
     n_all = r.u_c.shape[0] * r.u_c.shape[1]
     report["removed_tuples"] = float(n_all - len(d))
-    report["infeasible_left"] = float((~satisfied(d.s_plus, p)).sum())
+    report["infeasible_left"] = float((~satisfied(d.s_plus, system)).sum())
     if report["infeasible_successors"]:
         log.info(
             "D: %d tuples in %d trajectories have a successor outside the constraints; filter %s "

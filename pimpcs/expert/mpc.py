@@ -52,12 +52,12 @@ class MPCSettings:
     def __post_init__(self) -> None:
         validate(self, "expert")
 
-    def for_system(self, sys: System) -> MPCSettings:
+    def for_system(self, system: System) -> MPCSettings:
         """These settings with null weights set to the system's defaults, sizes checked."""
-        q = self.q if self.q is not None else sys.default_q
-        r = self.r if self.r is not None else sys.default_r
-        check_length("expert.q", q, sys.nx, f"one per state of {sys.name}")
-        check_length("expert.r", r, sys.nu, f"one per input of {sys.name}")
+        q = self.q if self.q is not None else system.default_q
+        r = self.r if self.r is not None else system.default_r
+        check_length("expert.q", q, system.nx, f"one per state of {system.name}")
+        check_length("expert.r", r, system.nu, f"one per input of {system.name}")
         return replace(self, q=tuple(q), r=tuple(r))
 
 
@@ -103,26 +103,26 @@ def _solver_options(name: str, max_iter: int) -> tuple[str, dict[str, Any]]:
     raise ValueError(f"unknown solver {name!r}; valid: {list(SOLVERS)}")
 
 
-def terminal_weight(p: System, st: MPCSettings) -> np.ndarray:
+def terminal_weight(system: System, st: MPCSettings) -> np.ndarray:
     """LQR cost-to-go of the linearisation closed by the stabilizer, weights Q, R."""
-    Ad, Bd = p.linear_discrete
-    Acl = Ad + Bd @ p.K
+    Ad, Bd = system.linear_discrete
+    Acl = Ad + Bd @ system.K
     Q, R = np.diag(st.q), np.diag(st.r)
     return scipy.linalg.solve_discrete_are(Acl, Bd, Q, R)
 
 
 @lru_cache(maxsize=16)
-def _compiled(p: System, st: MPCSettings) -> tuple:
+def _compiled(system: System, st: MPCSettings) -> tuple:
     """The NLP of (system, settings) and its solvers: bounds, size, ``{name: nlpsol}``."""
     N = st.horizon
-    nx, nu = p.nx, p.nu
+    nx, nu = system.nx, system.nu
     xs = ca.SX.sym("s", nx)
     us = ca.SX.sym("uc", nu)
-    u_tot = total_input(xs, us, p)
-    step = ca.Function("step", [xs, us], [rk4(xs, u_tot, p, p.dt_c)])
+    u_tot = total_input(xs, us, system)
+    step = ca.Function("step", [xs, us], [rk4(xs, u_tot, system, system.dt_c)])
     u_fun = ca.Function("u", [xs, us], [u_tot])
     Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
-    Pf = ca.DM(terminal_weight(p, st) if st.terminal_lqr else np.diag(st.q))
+    Pf = ca.DM(terminal_weight(system, st) if st.terminal_lqr else np.diag(st.q))
 
     X = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
     U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
@@ -135,8 +135,8 @@ def _compiled(p: System, st: MPCSettings) -> tuple:
         lbg += [0.0] * nx
         ubg += [0.0] * nx
         g.append(u_fun(X[k], U[k]))
-        lbg += list(p.u_lower)
-        ubg += list(p.u_upper)
+        lbg += list(system.u_lower)
+        ubg += list(system.u_upper)
     w.append(X[N])
     J += ca.bilin(Pf, X[N], X[N])
     nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
@@ -145,7 +145,7 @@ def _compiled(p: System, st: MPCSettings) -> tuple:
     lbx = np.full(nw, -np.inf)
     ubx = np.full(nw, np.inf)
     if st.state_constraints:
-        lo, hi = p.state_lower, p.state_upper
+        lo, hi = system.state_lower, system.state_upper
         for k in range(1, N + 1):
             i = k * (nx + nu)
             lbx[i : i + nx] = np.where(np.isfinite(lo), lo + st.constraint_margin, -np.inf)

@@ -83,15 +83,15 @@ class DataSettings:
         if not self.scenarios:
             raise ValueError("data.scenarios is empty: name at least one, e.g. [nominal]")
 
-    def for_system(self, sys: System) -> DataSettings:
+    def for_system(self, system: System) -> DataSettings:
         """``dart_std`` broadcast to the system's inputs (one value, one per input, or none)."""
         d = self.dart_std
-        if len(d) not in (0, 1, sys.nu):
+        if len(d) not in (0, 1, system.nu):
             raise ValueError(
-                f"data.dart_std={list(d)} must have 0, 1 or {sys.nu} entries (inputs of "
-                f"{sys.name}: {list(sys.input_names)})"
+                f"data.dart_std={list(d)} must have 0, 1 or {system.nu} entries (inputs of "
+                f"{system.name}: {list(system.input_names)})"
             )
-        return replace(self, dart_std=tuple(d) * (sys.nu if len(d) == 1 else 1) if d else ())
+        return replace(self, dart_std=tuple(d) * (system.nu if len(d) == 1 else 1) if d else ())
 
     @property
     def robust(self) -> bool:
@@ -127,14 +127,14 @@ class Labelled:
 
 
 def _label_chunk(
-    p: System, mpc: MPCSettings, seqs: list[np.ndarray]
+    system: System, mpc: MPCSettings, seqs: list[np.ndarray]
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Expert corrections along each state sequence, warm-started along it (one MPC)."""
-    expert = NMPC(p, mpc)
+    expert = NMPC(system, mpc)
     out = []
     for seq in seqs:
         expert.reset()
-        u = np.empty((len(seq), p.nu))
+        u = np.empty((len(seq), system.nu))
         ok = np.empty(len(seq), dtype=bool)
         ms = np.empty(len(seq))
         for i, s in enumerate(seq):
@@ -145,7 +145,7 @@ def _label_chunk(
 
 
 def label_states(
-    p: System,
+    system: System,
     mpc: MPCSettings,
     seqs: list[np.ndarray],
     n_jobs: int = 2,
@@ -164,7 +164,7 @@ def label_states(
     total = sum(len(s) for s in seqs)
     with progress(total=total, desc=desc, unit="solve") as bar:
         for part, g in zip(
-            par(delayed(_label_chunk)(p, mpc, [seqs[i] for i in g]) for g in groups), groups
+            par(delayed(_label_chunk)(system, mpc, [seqs[i] for i in g]) for g in groups), groups
         ):
             res += part
             bar.update(sum(len(seqs[i]) for i in g))
@@ -177,7 +177,7 @@ def training_draws(
     seed: int,
     stream: int,
     steps: int,
-    sys: System,
+    system: System,
     hull_points: np.ndarray | None,
     plant_only: bool = False,
 ) -> tuple[np.ndarray, Realization]:
@@ -192,7 +192,7 @@ def training_draws(
     for sc, m in zip(scenarios, counts):
         if m == 0:
             continue
-        s0, real = draw_starts(sc, m, [sc.seed, seed, 7919 + stream], steps, sys, hull_points)
+        s0, real = draw_starts(sc, m, [sc.seed, seed, 7919 + stream], steps, system, hull_points)
         if plant_only:
             real.noise[:] = 0.0
             real.delay[:] = 0
@@ -201,20 +201,20 @@ def training_draws(
     return np.concatenate(s0s), Realization.concat(reals)
 
 
-def _alive(states: np.ndarray, sys: System) -> np.ndarray:
+def _alive(states: np.ndarray, system: System) -> np.ndarray:
     """(B, T+1) samples before the first one outside the constraint box or with control lost.
 
     Those are the states worth an expert label: outside the box the expert's problem (the box
     on its predictions) is infeasible, every solve fails after the fallback's full time
     budget, and the episode has failed anyway.
     """
-    bad = ~satisfied(states, sys) | sys.lost(states)
+    bad = ~satisfied(states, system) | system.lost(states)
     return ~np.logical_or.accumulate(bad, axis=1)
 
 
 def label_rollouts(
     states: np.ndarray,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     stride: int,
@@ -225,7 +225,7 @@ def label_rollouts(
     """Expert labels on the visited states of rollouts ``(B, T+1, nx)`` (every ``stride``-th
     period before a crash or flip, at most ``budget`` in all)."""
     t0 = time.perf_counter()
-    alive = _alive(states[:, :-1], p)
+    alive = _alive(states[:, :-1], system)
     seqs, idx = [], []
     left = np.inf if budget is None else budget
     for e in range(len(states)):
@@ -239,13 +239,13 @@ def label_rollouts(
     if not seqs:
         z = np.empty(0, dtype=int)
         stats = {"expert_queries": 0.0, "failed_solves": 0.0, "solve_s_total": 0.0}
-        nx, nu = p.nx, p.nu
+        nx, nu = system.nx, system.nu
         return Labelled(np.empty((0, nx)), np.empty((0, nu)), np.empty((0, nx)), z, z, stats)
-    labels, oks, ms = label_states(p, mpc, seqs, n_jobs, desc)
+    labels, oks, ms = label_states(system, mpc, seqs, n_jobs, desc)
     s, u, ok, ms_all = (np.concatenate(a) for a in (seqs, labels, oks, ms))
     ep = np.concatenate([np.full(len(ks), e) for e, ks in idx])
     kk = np.concatenate([ks for _, ks in idx])
-    sp = plant_step(s, u, p, sim.substeps)[0]
+    sp = plant_step(s, u, system, sim.substeps)[0]
     stats = {
         "expert_queries": float(len(s)),
         "failed_solves": float((~ok).sum()),
@@ -259,7 +259,7 @@ def label_rollouts(
 
 def perturbed_expert_data(
     cache: ArtifactCache,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     ds: DataSettings,
@@ -270,17 +270,17 @@ def perturbed_expert_data(
     """DART and domain randomisation: expert rollouts under the scenarios' plant perturbations
     and actuator noise; labels are the expert's clean corrections at the states reached."""
     s0, real = training_draws(
-        scenarios, ds.expert_starts, ds.seed, 0, sim.steps, p, hull_points, plant_only=True
+        scenarios, ds.expert_starts, ds.seed, 0, sim.steps, system, hull_points, plant_only=True
     )
     r, _, _ = expert_rollouts(
-        cache, p, mpc, sim, s0, n_jobs, desc="perturbed expert rollouts", real=real,
+        cache, system, mpc, sim, s0, n_jobs, desc="perturbed expert rollouts", real=real,
         dart_std=ds.dart_std, dart_seed=ds.seed,
     )  # fmt: skip
-    alive = _alive(r.states[:, :-1], p) & r.solve_ok
+    alive = _alive(r.states[:, :-1], system) & r.solve_ok
     e, k = np.nonzero(alive)
     s = r.states[e, k]
     u = r.u_c[e, k]
-    sp = plant_step(s, u, p, sim.substeps)[0]
+    sp = plant_step(s, u, system, sim.substeps)[0]
     stats = {
         "expert_queries": float(r.solve_ok.size),
         "failed_solves": float((~r.solve_ok).sum()),
@@ -324,7 +324,7 @@ def aggregate(
     cache: ArtifactCache,
     d: Dataset,
     data_key: str,
-    p: System,
+    system: System,
     mpc: MPCSettings,
     sim: SimSettings,
     ds: DataSettings,
@@ -349,7 +349,7 @@ def aggregate(
     n_traj = int(d.traj.max()) + 1 if len(d) else 0
     if ds.expert_starts:
         t0 = time.perf_counter()
-        extra = perturbed_expert_data(cache, p, mpc, sim, ds, scenarios, hull, n_jobs)
+        extra = perturbed_expert_data(cache, system, mpc, sim, ds, scenarios, hull, n_jobs)
         add = to_dataset([extra], n_traj)
         n_traj += len(np.unique(add.traj))
         d = concat(d, add)
@@ -383,16 +383,16 @@ def aggregate(
             policy = fit_policy(cur, ds.round_epochs)
             train_s = time.perf_counter() - t1
             s0, real = training_draws(
-                scenarios, ds.starts_per_round, ds.seed, r, sim.steps, p, hull
+                scenarios, ds.starts_per_round, ds.seed, r, sim.steps, system, hull
             )
-            roll = simulate(policy, s0, p, sim, real)
+            roll = simulate(policy, s0, system, sim, real)
             lab = label_rollouts(
-                roll.states, p, mpc, sim, ds.stride, budget, n_jobs, f"DAgger round {r} labels"
+                roll.states, system, mpc, sim, ds.stride, budget, n_jobs, f"DAgger round {r} labels"
             )
             lab.stats |= {
                 "learner_train_s": train_s,
-                "learner_success": float(successes(roll.states, p).mean()),
-                "learner_safe": float(safes(roll.states, p).mean()),
+                "learner_success": float(successes(roll.states, system).mean()),
+                "learner_safe": float(safes(roll.states, system).mean()),
             }
             return lab
 

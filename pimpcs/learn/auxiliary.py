@@ -33,10 +33,13 @@ class AuxSettings:
         if self.kind != "none" and self.n_in + self.n_origin == 0:
             raise ValueError(f"aux.kind={self.kind!r} needs aux.n_in + aux.n_origin > 0")
 
-    def for_system(self, sys: System) -> AuxSettings:
-        """Raise a ``ValueError`` naming the key if ``origin_halfwidth`` does not fit ``sys``."""
+    def for_system(self, system: System) -> AuxSettings:
+        """Raise a ``ValueError`` naming the key if ``origin_halfwidth`` does not fit ``system``."""
         check_length(
-            "aux.origin_halfwidth", self.origin_halfwidth, sys.nx, f"one per state of {sys.name}"
+            "aux.origin_halfwidth",
+            self.origin_halfwidth,
+            system.nx,
+            f"one per state of {system.name}",
         )
         return self
 
@@ -45,13 +48,13 @@ class AuxSettings:
         return self.kind != "none"
 
 
-def sample_aux(states: np.ndarray, st: AuxSettings, seed: int, sys: System) -> np.ndarray:
+def sample_aux(states: np.ndarray, st: AuxSettings, seed: int, system: System) -> np.ndarray:
     """Draw the auxiliary set from the states of D; empty (0, nx) for ``kind='none'``.
 
     The samples near the origin are reflected into the system's constraint box (states the
     plant may visit; a lower bound 0 maps ``y -> |y|``).
     """
-    nx = sys.nx
+    nx = system.nx
     if not st.enabled:
         return np.empty((0, nx))
     rng = np.random.default_rng(seed)
@@ -62,11 +65,11 @@ def sample_aux(states: np.ndarray, st: AuxSettings, seed: int, sys: System) -> n
         idx = rng.integers(0, len(states), size=(st.n_in, st.hull_k))
         w = rng.dirichlet(np.ones(st.hull_k), size=st.n_in)
         inner = np.einsum("nk,nkd->nd", w, states[idx])
-    hw = np.array(st.origin_halfwidth if st.origin_halfwidth is not None else sys.aux_halfwidth)
-    check_length("aux.origin_halfwidth", hw, nx, f"one per state of {sys.name}")
+    hw = np.array(st.origin_halfwidth if st.origin_halfwidth is not None else system.aux_halfwidth)
+    check_length("aux.origin_halfwidth", hw, nx, f"one per state of {system.name}")
     near = rng.uniform(-hw, hw, size=(st.n_origin, nx))
     for i in range(nx):
-        lo_i, hi_i = sys.state_lower[i], sys.state_upper[i]
+        lo_i, hi_i = system.state_lower[i], system.state_upper[i]
         if np.isfinite(lo_i):
             near[:, i] = lo_i + np.abs(near[:, i] - lo_i)
         if np.isfinite(hi_i):

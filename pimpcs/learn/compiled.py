@@ -57,7 +57,7 @@ def _base(term: str) -> int:
 
 
 def _row_functions(
-    p: System, bases: frozenset[int], forms: LossForms = PAPER_FORMS
+    system: System, bases: frozenset[int], forms: LossForms = PAPER_FORMS
 ) -> tuple[Any, Any]:
     """CasADi functions of one row: its loss values and the gradient of their weighted sum
     with respect to the network's output ``u_hat``.
@@ -72,7 +72,7 @@ def _row_functions(
     """
     import casadi as ca
 
-    nx, nu = p.nx, p.nu
+    nx, nu = system.nx, system.nu
     s, uh = ca.SX.sym("s", nx), ca.SX.sym("u_hat", nu)
     uc, sp = ca.SX.sym("u_c", nu), ca.SX.sym("s_plus", nx)
     P = ca.reshape(ca.SX.sym("P", nx * nx), nx, nx)  # row-major data: P', the same s'Ps
@@ -82,12 +82,13 @@ def _row_functions(
     def values(with_data: bool) -> list[Any]:  # pimpcs.learn.losses' terms, per row
         z = ca.SX(0)
         if with_data:
-            ls = row_values(s, uh, v, uc, sp, P, scale, p, forms, set(bases))
+            ls = row_values(s, uh, v, uc, sp, P, scale, system, forms, set(bases))
         else:  # auxiliary rows: L3~ and L4~ only
-            ls = row_values(s, uh, v, None, None, P, None, p, forms, set(bases) & {2, 3})
+            ls = row_values(s, uh, v, None, None, P, None, system, forms, set(bases) & {2, 3})
         return [z if x is None else x for x in ls]
 
-    v_val = saturate(total_input(s, uh, p), p)  # as euler_step saturates u_e + K s + u_hat
+    # as euler_step saturates u_e + K s + u_hat
+    v_val = saturate(total_input(s, uh, system), system)
     out = []
     for name, with_data in (("rows_d", True), ("rows_a", False)):
         ls = values(with_data)
@@ -206,10 +207,11 @@ def kernel_source(ks: KernelSpec) -> str:
     code_d, h_d = lane_code(rows_d, "rows_d", [True, True, True, True, False, False, False])
     code_a, h_a = lane_code(rows_a, "rows_a", [True, True, False, False])
     real = "float" if ks.dtype == "float32" else "double"
-    p = ks.system
+    system = ks.system
     subs = {
-        "DIM_S": p.nx, "DIM_U": p.nu, "H": ks.hidden, "NL": ks.depth + 1,
-        "ACT": ACT_CODES[ks.activation], "LANES": LANES, "WMAX": max(p.nx, p.nu, ks.hidden),
+        "DIM_S": system.nx, "DIM_U": system.nu, "H": ks.hidden, "NL": ks.depth + 1,
+        "ACT": ACT_CODES[ks.activation], "LANES": LANES,
+        "WMAX": max(system.nx, system.nu, ks.hidden),
         "REAL": real, "FLOAT": int(real == "float"),
         "ROWS": "\n\n".join([lane_helpers(h_d | h_a), code_d, code_a]),
     }  # fmt: skip
@@ -260,18 +262,20 @@ class CompiledStep:
         fn = self.lib.pimpcs_step
         fn.restype = ctypes.c_int
         self.fn = fn
-        p = ks.system
+        system = ks.system
         dt = D.dtype
         self.M = stacked.weights[0].shape[0]
         self.D = D.contiguous()
-        self.A = sa_flat.contiguous() if sa_flat is not None else torch.zeros(1, p.nx, dtype=dt)
-        self.P = (P if P is not None else torch.zeros(p.nx, p.nx, dtype=dt)).contiguous()
-        self.scale = l2_scale if l2_scale is not None else torch.ones(p.nx, dtype=dt)
+        self.A = (
+            sa_flat.contiguous() if sa_flat is not None else torch.zeros(1, system.nx, dtype=dt)
+        )
+        self.P = (P if P is not None else torch.zeros(system.nx, system.nx, dtype=dt)).contiguous()
+        self.scale = l2_scale if l2_scale is not None else torch.ones(system.nx, dtype=dt)
         self.scale = self.scale.contiguous()
         self.wd, self.wa = wd.contiguous(), wa.contiguous()
-        self.s_mean = stacked.s_mean.reshape(self.M, p.nx).contiguous()
-        self.s_std = stacked.s_std.reshape(self.M, p.nx).contiguous()
-        self.u_mean = stacked.u_mean.reshape(self.M, p.nu).contiguous()
+        self.s_mean = stacked.s_mean.reshape(self.M, system.nx).contiguous()
+        self.s_std = stacked.s_std.reshape(self.M, system.nx).contiguous()
+        self.u_mean = stacked.u_mean.reshape(self.M, system.nu).contiguous()
         self.u_scale = stacked.u_scale.contiguous()
         for t in (*stacked.weights, *stacked.biases):
             if not t.is_contiguous():

@@ -40,7 +40,7 @@ def diagnostic_rows(n: int, k: int, seed: int = 0) -> np.ndarray:
 
 def term_diagnostics(
     model: torch.nn.Module,
-    p: System,
+    system: System,
     lss: Sequence[LossSet],
     s: torch.Tensor,
     u_c: torch.Tensor,
@@ -62,7 +62,7 @@ def term_diagnostics(
     order = [t for t in TERMS if t in union]
     params = [q for q in model.parameters() if q.requires_grad]
     with torch.enable_grad():
-        rows = term_rows(model, p, union, s, u_c, s_plus, s_aux, P, l2_scale, lss[0].forms)
+        rows = term_rows(model, system, union, s, u_c, s_plus, s_aux, P, l2_scale, lss[0].forms)
         W = torch.tensor(
             [[q.weight(t) if t in q.terms else 0.0 for t in order] for q in lss], dtype=s.dtype
         )  # (M, terms)

@@ -171,43 +171,43 @@ def row_lyapunov_ratio(s, s_hat_plus, P, margin: float, eps: float):
     return _hinge(ratio - (1.0 - margin)) ** 2
 
 
-def row_feasibility(s_hat_plus, sys: System):
+def row_feasibility(s_hat_plus, system: System):
     """L4 of each row: the squared hinge of the state constraints ``g(s^+) <= 0``, summed."""
-    return _sumsq(_hinge(constraint_values(s_hat_plus, sys)))
+    return _sumsq(_hinge(constraint_values(s_hat_plus, system)))
 
 
-def barrier(s, v, sys: System, tau: float):
+def barrier(s, v, system: System, tau: float):
     """``b(s) = -g(s + tau f(s, v))`` per constraint (>= 0 where the look-ahead is feasible)."""
-    return -constraint_values(s + tau * sys.f(s, v), sys)
+    return -constraint_values(s + tau * system.f(s, v), system)
 
 
-def row_barrier(s, s_hat_plus, v, sys: System, tau: float, gamma: float):
+def row_barrier(s, s_hat_plus, v, system: System, tau: float, gamma: float):
     """L4 ``cbf`` of each row: ``|max((1 - gamma) b(s) - b(s^+), 0)|^2`` summed over the
     constraints (the discrete-time barrier condition ``b(s^+) >= (1 - gamma) b(s)``)."""
-    b0, b1 = barrier(s, v, sys, tau), barrier(s_hat_plus, v, sys, tau)
+    b0, b1 = barrier(s, v, system, tau), barrier(s_hat_plus, v, system, tau)
     return _sumsq(_hinge((1.0 - gamma) * b0 - b1))
 
 
-def successor(s, v, sys: System, forms: LossForms):
+def successor(s, v, system: System, forms: LossForms):
     """The predicted successor under the applied (saturated) input ``v``: Euler (paper eq. 4)
     or one RK4 step of the nominal model."""
     if forms.successor == "rk4":
-        return rk4(s, v, sys, sys.dt_c)
-    return euler_successor(s, v, sys)
+        return rk4(s, v, system, system.dt_c)
+    return euler_successor(s, v, system)
 
 
-def row_values(s, u_hat, v, u_c, s_plus, P, scale, sys: System, forms: LossForms, bases):
+def row_values(s, u_hat, v, u_c, s_plus, P, scale, system: System, forms: LossForms, bases):
     """The rows' ``[L1, L2, L3, L4]`` in the chosen forms (None where not in ``bases``, 0..3;
     ``u_c`` / ``s_plus`` None: auxiliary rows, L3 and L4 only). ``v`` is the applied input
     ``saturate(total_input(s, u_hat))``; torch and the compiled step both call this."""
-    pred = successor(s, v, sys, forms) if bases - {0} else None
+    pred = successor(s, v, system, forms) if bases - {0} else None
     out = [None, None, None, None]
     if 0 in bases and u_c is not None:
         out[0] = row_control(u_hat, u_c)
     if 1 in bases and u_c is not None:
         if forms.l2 == "matched":
-            v_e = saturate(total_input(s, u_c, sys), sys)
-            target = successor(s, v_e, sys, forms)
+            v_e = saturate(total_input(s, u_c, system), system)
+            target = successor(s, v_e, system, forms)
             if array_kind(target) == "torch":
                 target = target.detach()
         else:
@@ -220,9 +220,9 @@ def row_values(s, u_hat, v, u_c, s_plus, P, scale, sys: System, forms: LossForms
             out[2] = row_lyapunov(s, pred, P)
     if 3 in bases:
         if forms.l4 == "cbf":
-            out[3] = row_barrier(s, pred, v, sys, forms.cbf_tau, forms.cbf_gamma)
+            out[3] = row_barrier(s, pred, v, system, forms.cbf_tau, forms.cbf_gamma)
         else:
-            out[3] = row_feasibility(pred, sys)
+            out[3] = row_feasibility(pred, system)
     return out
 
 
@@ -243,14 +243,14 @@ def lyapunov_loss(s: torch.Tensor, s_hat_plus: torch.Tensor, P: torch.Tensor) ->
     return row_lyapunov(s, s_hat_plus, P).mean(-1)
 
 
-def feasibility_loss(s_hat_plus: torch.Tensor, sys: System) -> torch.Tensor:
+def feasibility_loss(s_hat_plus: torch.Tensor, system: System) -> torch.Tensor:
     """Squared hinge of the system's state constraints ``g(s^+) <= 0``, summed over them."""
-    return row_feasibility(s_hat_plus, sys).mean(-1)
+    return row_feasibility(s_hat_plus, system).mean(-1)
 
 
 def loss_terms(
     model: torch.nn.Module,
-    p: System,
+    system: System,
     ls: LossSet,
     s: torch.Tensor,
     u_c: torch.Tensor,
@@ -266,12 +266,12 @@ def loss_terms(
     One forward pass and one Euler step over the stacked batch ``[D; aux]``: the terms on D use
     the first ``len(s)`` rows, the augmented terms (L3~, L4~) all of them.
     """
-    return term_values(model, p, set(ls.terms), s, u_c, s_plus, s_aux, P, l2_scale, ls.forms)
+    return term_values(model, system, set(ls.terms), s, u_c, s_plus, s_aux, P, l2_scale, ls.forms)
 
 
 def term_values(
     model: torch.nn.Module,
-    p: System,
+    system: System,
     terms: set[str],
     s: torch.Tensor,
     u_c: torch.Tensor,
@@ -287,13 +287,13 @@ def term_values(
     The batches may carry leading axes: ``s`` (..., n, nx) and ``s_aux`` (..., n_aux, nx) with
     ``model`` mapping (..., rows, nx) to (..., rows, nu) give terms of shape (...,).
     """
-    rows = term_rows(model, p, terms, s, u_c, s_plus, s_aux, P, l2_scale, forms)
+    rows = term_rows(model, system, terms, s, u_c, s_plus, s_aux, P, l2_scale, forms)
     return {k: r.mean(-1) for k, r in rows.items()}
 
 
 def term_rows(
     model: torch.nn.Module,
-    p: System,
+    system: System,
     terms: set[str],
     s: torch.Tensor,
     u_c: torch.Tensor,
@@ -315,19 +315,19 @@ def term_rows(
         return out
     if terms & {"L3", "L3~"} and P is None:
         raise ValueError(f"{sorted(terms & {'L3', 'L3~'})} need a Lyapunov profile P")
-    v_all = saturate(total_input(s_all, u_all, p), p)
+    v_all = saturate(total_input(s_all, u_all, system), system)
     # the rows of D (L2, L3, L4) and all rows (L3~, L4~); one prediction each
     on_d = {t for t in terms if not t.endswith("~")} - {"L1"}
     if on_d:
         k = {int(t[1]) - 1 for t in on_d}
         vals = row_values(s, u_all[..., :n, :], v_all[..., :n, :], u_c, s_plus, P, l2_scale,
-                          p, forms, k)  # fmt: skip
+                          system, forms, k)  # fmt: skip
         for t in on_d:
             out[t] = vals[int(t[1]) - 1]
     on_all = {t for t in terms if t.endswith("~")}
     if on_all:
         k = {int(t[1]) - 1 for t in on_all}
-        vals = row_values(s_all, u_all, v_all, None, None, P, None, p, forms, k)
+        vals = row_values(s_all, u_all, v_all, None, None, P, None, system, forms, k)
         for t in on_all:
             out[t] = vals[int(t[1]) - 1]
     return {t: out[t] for t in TERMS if t in out}

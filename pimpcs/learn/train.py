@@ -116,7 +116,7 @@ _FALLBACK: dict[Any, str] = {}  # kernel spec -> why it could not be built (logg
 def _compiled(
     ts: TrainSettings,
     stacked: StackedMLP,
-    p: System,
+    system: System,
     ms: ModelSettings,
     order: list[str],
     lss: list[LossSet],
@@ -132,7 +132,7 @@ def _compiled(
     wd = _weights(lss, ("L1", "L2", "L3", "L4"), D.dtype)  # the means over D
     wa = _weights(lss, ("L3~", "L4~"), D.dtype)  # the means over D and the auxiliary rows
     ks = KernelSpec(
-        p, ms.hidden, ms.depth, ms.activation, base_terms(order), ts.dtype, lss[0].forms
+        system, ms.hidden, ms.depth, ms.activation, base_terms(order), ts.dtype, lss[0].forms
     )
     if ks in _FALLBACK:
         return None
@@ -146,7 +146,7 @@ def _compiled(
 
 def train(
     data: Dataset,
-    p: System,
+    system: System,
     ls: LossSet,
     ms: ModelSettings,
     ts: TrainSettings,
@@ -164,7 +164,7 @@ def train(
     """
     if ts.kernel == "compiled" and ts.val_fraction == 0 and ts.lr_schedule != "plateau":
         return train_ensemble(
-            data, p, ls, ms, ts, [seed], P=P, aux=[aux], show_progress=show_progress,
+            data, system, ls, ms, ts, [seed], P=P, aux=[aux], show_progress=show_progress,
             on_epoch=[on_epoch], kernel_cache=kernel_cache,
         )[0]  # fmt: skip
     torch.manual_seed(seed)
@@ -173,7 +173,7 @@ def train(
     dt = DTYPES[ts.dtype]
     rng = np.random.default_rng(seed)
 
-    model = MLP(ms, p.nx, p.nu).to(dt)
+    model = MLP(ms, system.nx, system.nu).to(dt)
     if ms.normalize:
         model.set_normalization(data.s, data.u_c)
 
@@ -212,7 +212,9 @@ def train(
 
     def held_out_loss() -> float:
         with torch.no_grad():
-            return total_loss(ls, loss_terms(model, p, ls, sv, uv, spv, None, Pt, l2_scale)).item()
+            return total_loss(
+                ls, loss_terms(model, system, ls, sv, uv, spv, None, Pt, l2_scale)
+            ).item()
 
     t0 = time.perf_counter()
     with progress(
@@ -228,7 +230,7 @@ def train(
                 if aux_perm is not None:
                     k = len(aux_perm) // n_batches
                     s_aux = sa[aux_perm[b * k : (b + 1) * k]]
-                terms = loss_terms(model, p, ls, s[idx], u[idx], sp[idx], s_aux, Pt, l2_scale)
+                terms = loss_terms(model, system, ls, s[idx], u[idx], sp[idx], s_aux, Pt, l2_scale)
                 loss = total_loss(ls, terms)
                 if not torch.isfinite(loss):
                     raise TrainingDiverged(
@@ -252,7 +254,7 @@ def train(
                     since += 1
                     stop = ts.patience is not None and since >= ts.patience
             if _diagnose_now(ts, epoch):
-                dg = term_diagnostics(model, p, [ls], s[di], u[di], sp[di], dsa, Pt, l2_scale)
+                dg = term_diagnostics(model, system, [ls], s[di], u[di], sp[di], dsa, Pt, l2_scale)
                 res.diagnostics.append({"epoch": epoch, **dg[0]})
             if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
                 sched.step(means["val_loss"])
@@ -277,7 +279,7 @@ def train(
 
 def train_ensemble(
     data: Dataset,
-    p: System,
+    system: System,
     ls: LossSet | Sequence[LossSet],
     ms: ModelSettings,
     ts: TrainSettings,
@@ -335,7 +337,7 @@ def train_ensemble(
     models, rngs = [], []
     for seed in seeds:  # as train() does for each seed: the same initial weights
         torch.manual_seed(seed)
-        m = MLP(ms, p.nx, p.nu).to(dt)
+        m = MLP(ms, system.nx, system.nu).to(dt)
         if ms.normalize:
             m.set_normalization(data.s, data.u_c)
         models.append(m)
@@ -345,7 +347,7 @@ def train_ensemble(
     def T(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a, dtype=dt)
 
-    nx, nu = p.nx, p.nu
+    nx, nu = system.nx, system.nu
     # s | u_c | s+ side by side: one gather per batch
     D = torch.cat([T(data.s), T(data.u_c), T(data.s_plus)], 1)
     Pt = T(P) if P is not None else None
@@ -366,7 +368,7 @@ def train_ensemble(
         """``x[i]`` for an (M, B) index: index_select, ~3x faster than advanced indexing."""
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
-    step = _compiled(ts, stacked, p, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache)
+    step = _compiled(ts, stacked, system, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache)
     # the diagnostic batch: the same rows of D for every member, each member's own aux states
     dD = D[torch.as_tensor(diagnostic_rows(n, ts.diagnostics_rows, seeds[0]))].expand(M, -1, -1)
     dsa = None
@@ -405,7 +407,7 @@ def train_ensemble(
                     batch = rows(D, idx)
                     s_aux = rows(sa_flat, aidx) if aidx is not None else None
                     terms = term_values(
-                        stacked, p, union, batch[..., :nx], batch[..., nx : nx + nu],
+                        stacked, system, union, batch[..., :nx], batch[..., nx : nx + nu],
                         batch[..., nx + nu :], s_aux, Pt, l2_scale, forms,
                     )  # fmt: skip
                     tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
@@ -434,8 +436,8 @@ def train_ensemble(
                 sched.step()
             if _diagnose_now(ts, epoch):
                 dg = term_diagnostics(
-                    stacked, p, lss, dD[..., :nx], dD[..., nx : nx + nu], dD[..., nx + nu :], dsa,
-                    Pt, l2_scale,
+                    stacked, system, lss, dD[..., :nx], dD[..., nx : nx + nu], dD[..., nx + nu :],
+                    dsa, Pt, l2_scale,
                 )  # fmt: skip
                 for r, g in zip(results, dg):
                     r.diagnostics.append({"epoch": epoch, **g})

@@ -61,7 +61,7 @@ def _settings(cfg: DictConfig, key: str, cls: type) -> Any:
         raise ConfigError(str(e)) from None
 
 
-def _box(cfg: DictConfig, p: Any) -> tuple[Any, Any]:
+def _box(cfg: DictConfig, system: Any) -> tuple[Any, Any]:
     import numpy as np
 
     from pimpcs.peers.common import state_box
@@ -77,15 +77,15 @@ def _box(cfg: DictConfig, p: Any) -> tuple[Any, Any]:
             a = np.asarray(v, dtype=float)
         except (TypeError, ValueError):
             a = None
-        if a is None or a.shape != (p.nx,) or not np.isfinite(a).all():
+        if a is None or a.shape != (system.nx,) or not np.isfinite(a).all():
             raise ConfigError(
-                f"peers.{k}={v!r} is invalid: give {p.nx} finite numbers, one per state of "
-                f"{p.name} {list(p.state_names)}, or null"
+                f"peers.{k}={v!r} is invalid: give {system.nx} finite numbers, one per state of "
+                f"{system.name} {list(system.state_names)}, or null"
             )
         given[k] = tuple(a.tolist())
-    lo, hi = state_box(p, given["box_low"], given["box_high"])
+    lo, hi = state_box(system, given["box_low"], given["box_high"])
     if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo < hi).all()):
-        bad = [n for n, a, b in zip(p.state_names, lo, hi) if not a < b]
+        bad = [n for n, a, b in zip(system.state_names, lo, hi) if not a < b]
         raise ConfigError(
             f"peers.box_low={lo.tolist()} / peers.box_high={hi.tolist()} are invalid: every "
             f"lower bound must be below its upper bound within the state constraints "
@@ -168,7 +168,7 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
     from pimpcs.util.cache import ArtifactCache
 
     spec, f = ps.spec, ps.spec.foundation
-    p = f.dynamics
+    system = f.dynamics
     cache = ArtifactCache(f.cache_dir)
     r, d, key, _ = load_data(f, cache, spec.data.filter)
     if spec.data.trajectories is not None:
@@ -179,17 +179,17 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
         trained = train_peer(ps, Path(tmp), d)
     signals.check_swallowed()  # a Ctrl-C that CasADi turned into a failed solve
     log.info("%s trained in %.1f s (with its sampling)", ps.peer, time.perf_counter() - t0)
-    probe = np.random.default_rng(ps.spec.seed).uniform(ps.box[0], ps.box[1], (64, p.nx))
-    check = export_folder(trained.policy, p, out_dir, probe, trained.own)
+    probe = np.random.default_rng(ps.spec.seed).uniform(ps.box[0], ps.box[1], (64, system.nx))
+    check = export_folder(trained.policy, system, out_dir, probe, trained.own)
     if not check["max_abs_err"] < 1e-4:
         raise ValueError(
             f"the exported controller differs from {ps.peer}'s own command by "
             f"{check['max_abs_err']:.3g} on states of the box (tolerance 1e-4)"
         )
-    policy = load_controller(out_dir, p)  # what python -m pimpcs.benchmark would load
+    policy = load_controller(out_dir, system)  # what python -m pimpcs.benchmark would load
     es = replace(spec.eval, runtime_latency=False)  # ONNX / C runtimes are pimpcs MLP exports
-    ev = evaluate(policy.model, fit.P, p, f.sim, f.expert, es, cache, hull_points(r), f.n_jobs)
-    starts = es.draw(p, f.sim, hull_points(r))["test"][0].s0
+    ev = evaluate(policy.model, fit.P, system, f.sim, f.expert, es, cache, hull_points(r), f.n_jobs)
+    starts = es.draw(system, f.sim, hull_points(r))["test"][0].s0
     metrics = {
         **ev.metrics,
         **trained.summary,

@@ -29,11 +29,11 @@ from pimpcs.systems.base import System
 class OnControlLaw(nn.Module):
     """``u_c = policy(s) - u_e - K s``: a total-input policy as pimpcs's correction (float32)."""
 
-    def __init__(self, policy: nn.Module, p: System) -> None:
+    def __init__(self, policy: nn.Module, system: System) -> None:
         super().__init__()
         self.policy = policy
-        self.register_buffer("u_e", torch.as_tensor(p.u_e, dtype=torch.float32))
-        self.register_buffer("K_T", torch.as_tensor(p.K.T.copy(), dtype=torch.float32))
+        self.register_buffer("u_e", torch.as_tensor(system.u_e, dtype=torch.float32))
+        self.register_buffer("K_T", torch.as_tensor(system.K.T.copy(), dtype=torch.float32))
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         return self.policy(s) - self.u_e - s @ self.K_T
@@ -57,7 +57,7 @@ class ScaledClipped(nn.Module):
 
 
 def state_box(
-    p: System, low: tuple[float, ...] | None, high: tuple[float, ...] | None
+    system: System, low: tuple[float, ...] | None, high: tuple[float, ...] | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """The box of states the peers sample (``peers.box_low`` / ``peers.box_high``; null: the
     smallest box holding the system's start and OOD boxes, its goal box where that is finite
@@ -65,15 +65,19 @@ def state_box(
 
     do-mpc needs finite bounds on every state to sample and to scale; the DPC draws its
     training starts from the same box."""
-    lo_s, hi_s = (np.asarray(b, float) for b in p.start_box)
-    lo_o, hi_o = (np.asarray(b, float) for b in p.ood_box)
-    g_lo, g_hi = np.asarray(p.goal_lower, float), np.asarray(p.goal_upper, float)
-    lo = np.minimum.reduce([lo_s, lo_o, np.where(np.isfinite(g_lo), g_lo, 0.0), np.zeros(p.nx)])
-    hi = np.maximum.reduce([hi_s, hi_o, np.where(np.isfinite(g_hi), g_hi, 0.0), np.zeros(p.nx)])
+    lo_s, hi_s = (np.asarray(b, float) for b in system.start_box)
+    lo_o, hi_o = (np.asarray(b, float) for b in system.ood_box)
+    g_lo, g_hi = np.asarray(system.goal_lower, float), np.asarray(system.goal_upper, float)
+    lo = np.minimum.reduce(
+        [lo_s, lo_o, np.where(np.isfinite(g_lo), g_lo, 0.0), np.zeros(system.nx)]
+    )
+    hi = np.maximum.reduce(
+        [hi_s, hi_o, np.where(np.isfinite(g_hi), g_hi, 0.0), np.zeros(system.nx)]
+    )
     lo = lo if low is None else np.asarray(low, float)
     hi = hi if high is None else np.asarray(high, float)
-    lo = np.maximum(lo, p.state_lower)  # -inf where free
-    hi = np.minimum(hi, p.state_upper)
+    lo = np.maximum(lo, system.state_lower)  # -inf where free
+    hi = np.minimum(hi, system.state_upper)
     return lo, hi
 
 
@@ -83,7 +87,7 @@ def n_parameters(m: nn.Module) -> int:
 
 def export_folder(
     policy: nn.Module,
-    p: System,
+    system: System,
     out_dir: Path,
     probe: np.ndarray,
     own: Callable[[np.ndarray], np.ndarray] | None = None,
@@ -92,19 +96,19 @@ def export_folder(
     ``system.json``; return ``max_abs_err``, the largest difference on ``probe`` between the
     plant's input from the folder (``u_e + K s + u_c``) and the peer's own command ``own(s)``
     (its API's forward; the policy itself where None)."""
-    law = OnControlLaw(policy, p).eval()
+    law = OnControlLaw(policy, system).eval()
     s32 = torch.as_tensor(probe, dtype=torch.float32)
     out_dir.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # TorchScript is deprecated in torch 2.13 but works
         traced = torch.jit.trace(law, s32[:4], check_inputs=[(s32[:1],), (s32,)])
         torch.jit.save(traced, str(out_dir / "controller.pt"))
-    p.write_system_json(out_dir / "system.json")
+    system.write_system_json(out_dir / "system.json")
     loaded = torch.jit.load(str(out_dir / "controller.pt")).eval()
     with torch.no_grad():
         u_c = loaded(s32).double().numpy()
         mine = policy(s32).double().numpy() if own is None else None
-    u = p.u_e + probe @ p.K.T + u_c
+    u = system.u_e + probe @ system.K.T + u_c
     ref = own(probe) if own is not None else mine
     return {"max_abs_err": float(np.abs(u - ref).max())}
 

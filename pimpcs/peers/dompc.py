@@ -66,38 +66,38 @@ class DoMPCSettings:
         validate(self, "peers.do_mpc")
 
 
-def model(p: System) -> Any:
+def model(system: System) -> Any:
     """The plant as a do-mpc continuous model: state ``s`` (nx), input ``u`` (nu, total)."""
     import do_mpc
 
     m = do_mpc.model.Model("continuous", "SX")
-    s = m.set_variable("_x", "s", shape=(p.nx, 1))
-    u = m.set_variable("_u", "u", shape=(p.nu, 1))
-    m.set_rhs("s", p.f(s, u))
+    s = m.set_variable("_x", "s", shape=(system.nx, 1))
+    u = m.set_variable("_u", "u", shape=(system.nu, 1))
+    m.set_rhs("s", system.f(s, u))
     m.setup()
     return m
 
 
-def mpc(p: System, st: MPCSettings, setup: bool = True) -> Any:
+def mpc(system: System, st: MPCSettings, setup: bool = True) -> Any:
     """The expert's problem as a do-mpc MPC (see the module's docstring)."""
     import casadi as ca
     import do_mpc
 
-    m = model(p)
+    m = model(system)
     c = do_mpc.controller.MPC(m)
     c.settings.n_horizon = st.horizon
-    c.settings.t_step = p.dt_c
+    c.settings.t_step = system.dt_c
     c.settings.store_full_solution = False
     c.settings.supress_ipopt_output()
     s, u = m.x["s"], m.u["u"]
-    u_c = u - (ca.DM(p.u_e) + ca.DM(p.K) @ s)
+    u_c = u - (ca.DM(system.u_e) + ca.DM(system.K) @ s)
     Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
-    Pf = ca.DM(terminal_weight(p, st) if st.terminal_lqr else np.diag(st.q))
+    Pf = ca.DM(terminal_weight(system, st) if st.terminal_lqr else np.diag(st.q))
     c.set_objective(mterm=ca.bilin(Pf, s, s), lterm=ca.bilin(Q, s, s) + ca.bilin(R, u_c, u_c))
-    c.bounds["lower", "_u", "u"] = p.u_lower
-    c.bounds["upper", "_u", "u"] = p.u_upper
+    c.bounds["lower", "_u", "u"] = system.u_lower
+    c.bounds["upper", "_u", "u"] = system.u_upper
     if st.state_constraints:
-        lo, hi = p.state_lower, p.state_upper
+        lo, hi = system.state_lower, system.state_upper
         c.bounds["lower", "_x", "s"] = np.where(np.isfinite(lo), lo + st.constraint_margin, -np.inf)
         c.bounds["upper", "_x", "s"] = np.where(np.isfinite(hi), hi - st.constraint_margin, np.inf)
     if setup:
@@ -121,7 +121,7 @@ def approx_mpc(c: Any, st: DoMPCSettings, box: tuple[np.ndarray, np.ndarray]) ->
     return a
 
 
-def policy_of(a: Any, p: System) -> ScaledClipped:
+def policy_of(a: Any, system: System) -> ScaledClipped:
     """``ApproxMPC.make_step`` (scale, network, rescale, clip) as a batch torch module."""
     return ScaledClipped(
         a.net,
@@ -129,8 +129,8 @@ def policy_of(a: Any, p: System) -> ScaledClipped:
         a.x_range.numpy(),
         a.y_shift.numpy(),
         a.y_range.numpy(),
-        p.u_lower,
-        p.u_upper,
+        system.u_lower,
+        system.u_upper,
     )
 
 
@@ -184,7 +184,7 @@ def _summary(a: Any, history: list[dict], wall: float, solves: int) -> dict:
 
 
 def train_end_to_end(
-    p: System,
+    system: System,
     expert: MPCSettings,
     st: DoMPCSettings,
     box: tuple[np.ndarray, np.ndarray],
@@ -194,7 +194,7 @@ def train_end_to_end(
     """``peer=do_mpc``: do-mpc's MPC, sampler, trainer and approximate MPC."""
     from do_mpc.approximateMPC import AMPCSampler
 
-    c = mpc(p, expert)
+    c = mpc(system, expert)
     a = approx_mpc(c, st, box)
     smp = AMPCSampler(c)
     smp.settings.closed_loop_flag = True
@@ -236,17 +236,17 @@ def train_end_to_end(
         "peer/sampler_samples": float(len(every)),
         "peer/sampler_failed": float(failed),
     }
-    return Trained(policy_of(a, p).eval(), own_forward(a), summary, history)
+    return Trained(policy_of(a, system).eval(), own_forward(a), summary, history)
 
 
-def write_dataset(d: Any, p: System, work: Path) -> Path:
+def write_dataset(d: Any, system: System, work: Path) -> Path:
     """pimpcs's D in the file do-mpc's ``Trainer`` reads: one row per trajectory, its states
     (``x0``) and the expert's total inputs (``u0 = u_e + K s + u_c``)."""
     import pandas as pd
 
     folder = work / "sampling" / DATASET
     folder.mkdir(parents=True, exist_ok=True)
-    u = p.u_e + d.s @ p.K.T + d.u_c
+    u = system.u_e + d.s @ system.K.T + d.u_c
     rows = []
     for tr in np.unique(d.traj):
         i = np.flatnonzero(d.traj == tr)
@@ -265,7 +265,7 @@ def write_dataset(d: Any, p: System, work: Path) -> Path:
 
 
 def train_on_dataset(
-    p: System,
+    system: System,
     expert: MPCSettings,
     st: DoMPCSettings,
     box: tuple[np.ndarray, np.ndarray],
@@ -274,10 +274,10 @@ def train_on_dataset(
     d: Any,
 ) -> Trained:
     """``peer=do_mpc_on_d``: do-mpc's ``Trainer`` and ``ApproxMPC`` on pimpcs's D (``d``)."""
-    c = mpc(p, expert, setup=False)  # ApproxMPC reads its sizes and bounds only
+    c = mpc(system, expert, setup=False)  # ApproxMPC reads its sizes and bounds only
     a = approx_mpc(c, st, box)
-    write_dataset(d, p, work)
+    write_dataset(d, system, work)
     history, wall = _train(a, st, work, seed)
     solves = len(d)  # the expert's solves that made D
     summary = _summary(a, history, wall, solves)
-    return Trained(policy_of(a, p).eval(), own_forward(a), summary, history)
+    return Trained(policy_of(a, system).eval(), own_forward(a), summary, history)

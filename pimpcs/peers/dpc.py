@@ -61,29 +61,29 @@ class DPCSettings:
 class _Step(nn.Module):
     """The nominal model: one RK4 step of the system's ODE over the control period."""
 
-    def __init__(self, p: System) -> None:
+    def __init__(self, system: System) -> None:
         super().__init__()
-        self.p = p
+        self.system = system
 
     def forward(self, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return rk4(s, u, self.p, self.p.dt_c)
+        return rk4(s, u, self.system, self.system.dt_c)
 
 
 class _Stage(nn.Module):
     """Per step: the expert's stage cost and the tightened constraint values (``<= 0`` holds)."""
 
-    def __init__(self, p: System, st: MPCSettings) -> None:
+    def __init__(self, system: System, st: MPCSettings) -> None:
         super().__init__()
-        self.p, self.margin = p, st.constraint_margin
+        self.system, self.margin = system, st.constraint_margin
         self.register_buffer("q", torch.tensor(st.q, dtype=torch.float32))
         self.register_buffer("r", torch.tensor(st.r, dtype=torch.float32))
-        self.register_buffer("u_e", torch.as_tensor(p.u_e, dtype=torch.float32))
-        self.register_buffer("K_T", torch.as_tensor(p.K.T.copy(), dtype=torch.float32))
+        self.register_buffer("u_e", torch.as_tensor(system.u_e, dtype=torch.float32))
+        self.register_buffer("K_T", torch.as_tensor(system.K.T.copy(), dtype=torch.float32))
 
     def forward(self, s: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         u_c = u - self.u_e - s @ self.K_T
         cost = (self.q * s * s).sum(-1, keepdim=True) + (self.r * u_c * u_c).sum(-1, keepdim=True)
-        g = constraint_values(s, self.p) + self.margin
+        g = constraint_values(s, self.system) + self.margin
         return cost, g
 
 
@@ -92,7 +92,7 @@ def _starts(box: tuple[np.ndarray, np.ndarray], n: int, rng: np.random.Generator
 
 
 def train(
-    p: System,
+    system: System,
     expert: MPCSettings,
     st: DPCSettings,
     box: tuple[np.ndarray, np.ndarray],
@@ -112,20 +112,20 @@ def train(
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 27])
     net = blocks.MLP_bounds(
-        insize=p.nx,
-        outsize=p.nu,
+        insize=system.nx,
+        outsize=system.nu,
         hsizes=list(st.hsizes),
         nonlin=ACTIVATIONS[st.activation],
-        min=torch.as_tensor(p.u_lower, dtype=torch.float32),
-        max=torch.as_tensor(p.u_upper, dtype=torch.float32),
+        min=torch.as_tensor(system.u_lower, dtype=torch.float32),
+        max=torch.as_tensor(system.u_upper, dtype=torch.float32),
     )
     policy = Node(net, ["x"], ["u"], name="policy")
-    stage = Node(_Stage(p, expert), ["x", "u"], ["cost", "g"], name="stage")
-    model = Node(_Step(p), ["x", "u"], ["x"], name="model")
+    stage = Node(_Stage(system, expert), ["x", "u"], ["cost", "g"], name="stage")
+    model = Node(_Step(system), ["x", "u"], ["x"], name="model")
     loop = Loop([policy, stage, model], nsteps=st.nsteps, name="closed_loop")
 
     x, cost, g = variable("x"), variable("cost"), variable("g")
-    Pf = torch.tensor(terminal_weight(p, expert) if expert.terminal_lqr else np.diag(expert.q))
+    Pf = torch.tensor(terminal_weight(system, expert) if expert.terminal_lqr else np.diag(expert.q))
     Pf = Pf.float()
     terminal = variable([x], lambda xs: ((xs[:, -1] @ Pf) * xs[:, -1]).sum(-1), "terminal")
     objectives = [

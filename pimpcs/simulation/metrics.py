@@ -12,56 +12,56 @@ import numpy as np
 from pimpcs.systems.base import System, quadratic_form, satisfied, violation
 
 
-def successes(states: np.ndarray, sys: System) -> np.ndarray:
+def successes(states: np.ndarray, system: System) -> np.ndarray:
     """Reached the goal set within the horizon and stayed in it to the end (bool, (B,))."""
-    inside = sys.in_goal(states)
+    inside = system.in_goal(states)
     # Stays to the end <=> every sample from some k on is inside <=> the final sample is inside
     # and the last outside sample comes before it; a suffix-all over the boolean array.
     suffix_all = np.flip(np.logical_and.accumulate(np.flip(inside, -1), -1), -1)
     return suffix_all.any(-1)
 
 
-def safes(states: np.ndarray, sys: System) -> np.ndarray:
+def safes(states: np.ndarray, system: System) -> np.ndarray:
     """No sample outside the state constraints in the whole run (bool, (B,))."""
-    return satisfied(states, sys).all(-1)
+    return satisfied(states, system).all(-1)
 
 
-def first_entry_time(states: np.ndarray, dt: float, sys: System) -> np.ndarray:
+def first_entry_time(states: np.ndarray, dt: float, system: System) -> np.ndarray:
     """Time of the first sample in the goal set (NaN where never inside), (B,)."""
-    inside = sys.in_goal(states)
+    inside = system.in_goal(states)
     t = np.argmax(inside, -1).astype(float) * dt
     t[~inside.any(-1)] = np.nan
     return t
 
 
-def tracking_errors(states: np.ndarray, reference: np.ndarray, sys: System) -> np.ndarray:
+def tracking_errors(states: np.ndarray, reference: np.ndarray, system: System) -> np.ndarray:
     """Per-run time-averaged distance of the error components to the MPC's, (B,)."""
     if states.shape != reference.shape:
         raise ValueError(f"shape mismatch {states.shape} vs reference {reference.shape}")
-    idx = list(sys.error_components)
+    idx = list(system.error_components)
     return np.linalg.norm(states[..., idx] - reference[..., idx], axis=-1).mean(-1)
 
 
 def landing_metrics(
     states: np.ndarray,
     dt: float,
-    sys: System,
+    system: System,
     reference: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Success rate, safe rate, mean landing time and mean tracking error (paper's Table I).
 
     Landing time and tracking error are averaged over successful runs only (NaN if none).
     """
-    ok = successes(states, sys)
+    ok = successes(states, system)
     out = {
         "success_rate": float(ok.mean()),
-        "safe_rate": float(safes(states, sys).mean()),
-        "landing_time": float(np.nanmean(first_entry_time(states, dt, sys)[ok]))
+        "safe_rate": float(safes(states, system).mean()),
+        "landing_time": float(np.nanmean(first_entry_time(states, dt, system)[ok]))
         if ok.any()
         else float("nan"),
     }
     if reference is not None:
-        err = tracking_errors(states, reference, sys)
+        err = tracking_errors(states, reference, system)
         out["tracking_error"] = float(err[ok].mean()) if ok.any() else float("nan")
     return out
 
@@ -78,7 +78,7 @@ def scenario_metrics(
     states: np.ndarray,
     u_c: np.ndarray,
     u: np.ndarray,
-    sys: System,
+    system: System,
     q: tuple[float, ...],
     r: tuple[float, ...],
     reference: tuple[np.ndarray, np.ndarray] | None = None,
@@ -96,15 +96,15 @@ def scenario_metrics(
     - with ``P``: ``v_nondecrease``, the fraction of steps where ``V = s'Ps`` does not decrease.
     """
     ref_states = None if reference is None else reference[0]
-    dt = sys.dt_c
-    out = landing_metrics(states, dt, sys, ref_states)
-    ok = successes(states, sys)
-    t = first_entry_time(states, dt, sys)[ok]
+    dt = system.dt_c
+    out = landing_metrics(states, dt, system, ref_states)
+    ok = successes(states, system)
+    t = first_entry_time(states, dt, system)[ok]
     for pct in (50, 90):
         out[f"landing_time_p{pct}"] = float(np.percentile(t, pct)) if ok.any() else float("nan")
-    out["max_violation"] = float(max(0.0, float(violation(states, sys).max())))
-    out["final_error"] = float(sys.error(states[:, -1]).mean())
-    out["control_effort"] = float(np.sqrt(((u - sys.u_e) ** 2).sum(-1).mean(-1)).mean())
+    out["max_violation"] = float(max(0.0, float(violation(states, system).max())))
+    out["final_error"] = float(system.error(states[:, -1]).mean())
+    out["control_effort"] = float(np.sqrt(((u - system.u_e) ** 2).sum(-1).mean(-1)).mean())
     if reference is not None:
         j = episode_cost(states, u_c, q, r)
         j_ref = episode_cost(reference[0], reference[1], q, r)

@@ -71,35 +71,36 @@ class Scenario:
             self, "param_scale", {n: tuple(map(float, r)) for n, r in self.param_scale.items()}
         )
 
-    def box(self, sys: System) -> tuple[np.ndarray, np.ndarray]:
+    def box(self, system: System) -> tuple[np.ndarray, np.ndarray]:
         """The initial-state box: the scenario's own, or the system's default."""
-        lo, hi = sys.ood_box if self.outside_hull else sys.start_box
+        lo, hi = system.ood_box if self.outside_hull else system.start_box
         return (
             np.array(self.low if self.low is not None else lo, float),
             np.array(self.high if self.high is not None else hi, float),
         )
 
-    def check(self, sys: System) -> Scenario:
-        """Raise a ``ValueError`` naming the key if a size does not fit ``sys``."""
+    def check(self, system: System) -> Scenario:
+        """Raise a ``ValueError`` naming the key if a size does not fit ``system``."""
         k = f"scenario.{self.name}"
-        what = f"one per state of {sys.name}: {list(sys.state_names)}"
-        check_length(f"{k}.low", self.low, sys.nx, what)
-        check_length(f"{k}.high", self.high, sys.nx, what)
+        what = f"one per state of {system.name}: {list(system.state_names)}"
+        check_length(f"{k}.low", self.low, system.nx, what)
+        check_length(f"{k}.high", self.high, system.nx, what)
         if self.noise_std:
-            check_length(f"{k}.noise_std", self.noise_std, sys.nx, what)
+            check_length(f"{k}.noise_std", self.noise_std, system.nx, what)
         if self.wind:
             check_length(
                 f"{k}.wind",
                 self.wind,
-                sys.nw,
-                f"one per disturbance axis of {sys.name}: {list(sys.disturbance_names)}",
+                system.nw,
+                f"one per disturbance axis of {system.name}: {list(system.disturbance_names)}",
             )
-        if self.gust_std > 0 and not sys.nw:
-            raise ValueError(f"{k}.gust_std={self.gust_std}: {sys.name} has no disturbance axes")
-        bad = sorted(set(self.param_scale) - set(sys.mismatch_params))
+        if self.gust_std > 0 and not system.nw:
+            raise ValueError(f"{k}.gust_std={self.gust_std}: {system.name} has no disturbance axes")
+        bad = sorted(set(self.param_scale) - set(system.mismatch_params))
         if bad:
             raise ValueError(
-                f"{k}.param_scale names {bad}; {sys.name} can scale {list(sys.mismatch_params)}"
+                f"{k}.param_scale names {bad}; {system.name} can scale "
+                f"{list(system.mismatch_params)}"
             )
         return self
 
@@ -157,12 +158,12 @@ class Realization:
         return cls(*(np.concatenate([getattr(r, f) for r in parts]) for f in _REAL_FIELDS))
 
     @classmethod
-    def nominal(cls, n: int, steps: int, sys: System) -> Realization:
+    def nominal(cls, n: int, steps: int, system: System) -> Realization:
         return cls(
-            scale=np.ones((n, len(sys.mismatch_params))),
-            eff=np.ones((n, sys.nu)),
-            wind=np.zeros((n, steps, sys.nw)),
-            noise=np.zeros((n, steps, sys.nx)),
+            scale=np.ones((n, len(system.mismatch_params))),
+            eff=np.ones((n, system.nu)),
+            wind=np.zeros((n, steps, system.nw)),
+            noise=np.zeros((n, steps, system.nx)),
             delay=np.zeros(n, dtype=int),
             lag=np.zeros(n),
         )
@@ -271,21 +272,21 @@ def _ou(
 
 
 def realize(
-    sc: Scenario, n: int, steps: int, dt: float, rng: np.random.Generator, sys: System
+    sc: Scenario, n: int, steps: int, dt: float, rng: np.random.Generator, system: System
 ) -> Realization:
     """Draw the perturbations of ``n`` episodes of ``steps`` periods of ``dt`` seconds."""
     scale = np.stack(
-        [rng.uniform(*sc.param_scale.get(p, (1.0, 1.0)), size=n) for p in sys.mismatch_params],
+        [rng.uniform(*sc.param_scale.get(p, (1.0, 1.0)), size=n) for p in system.mismatch_params],
         axis=1,
-    ).reshape(n, len(sys.mismatch_params))
-    eff = np.ones((n, sys.nu))
+    ).reshape(n, len(system.mismatch_params))
+    eff = np.ones((n, system.nu))
     if sc.input_loss > 0:
-        eff[np.arange(n), rng.integers(0, sys.nu, n)] = 1.0 - sc.input_loss
-    wind = np.broadcast_to(np.array(sc.wind or (0.0,) * sys.nw), (n, steps, sys.nw)).copy()
+        eff[np.arange(n), rng.integers(0, system.nu, n)] = 1.0 - sc.input_loss
+    wind = np.broadcast_to(np.array(sc.wind or (0.0,) * system.nw), (n, steps, system.nw)).copy()
     if sc.gust_std > 0:
-        wind += _ou(rng, n, steps, sc.gust_std, math.exp(-dt / sc.gust_tau), sys.nw)
-    noise_std = np.array(sc.noise_std or (0.0,) * sys.nx)
-    noise = rng.normal(0.0, 1.0, (n, steps, sys.nx)) * noise_std
+        wind += _ou(rng, n, steps, sc.gust_std, math.exp(-dt / sc.gust_tau), system.nw)
+    noise_std = np.array(sc.noise_std or (0.0,) * system.nx)
+    noise = rng.normal(0.0, 1.0, (n, steps, system.nx)) * noise_std
     lag = math.exp(-dt / sc.lag_tau) if sc.lag_tau > 0 else 0.0
     return Realization(
         scale=scale,
@@ -302,7 +303,7 @@ def draw_starts(
     n: int,
     seed: list[int],
     steps: int,
-    sys: System,
+    system: System,
     hull_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, Realization]:
     """``n`` starts of ``sc`` and their realization, from ``np.random.default_rng(seed)``.
@@ -311,14 +312,14 @@ def draw_starts(
     of ``hull_points`` (the states of D) are rejected until ``n`` remain.
     """
     rng = np.random.default_rng(seed)
-    sc.check(sys)
-    lo, hi = sc.box(sys)
+    sc.check(system)
+    lo, hi = sc.box(system)
     if sc.outside_hull:
         if hull_points is None:
             raise ValueError(f"scenario {sc.name} needs the states of D for its hull test")
         keep: list[np.ndarray] = []
         for _ in range(100):
-            cand = rng.uniform(lo, hi, size=(max(2 * n, 16), sys.nx))
+            cand = rng.uniform(lo, hi, size=(max(2 * n, 16), system.nx))
             keep += list(cand[outside_hull(hull_points, cand)])
             if len(keep) >= n:
                 break
@@ -329,8 +330,8 @@ def draw_starts(
             )
         s0 = np.array(keep[:n])
     else:
-        s0 = rng.uniform(lo, hi, size=(n, sys.nx))
-    return s0, realize(sc, n, steps, sys.dt_c, rng, sys)
+        s0 = rng.uniform(lo, hi, size=(n, system.nx))
+    return s0, realize(sc, n, steps, system.dt_c, rng, system)
 
 
 def draw(
@@ -338,13 +339,13 @@ def draw(
     split: str,
     st: SplitSettings,
     steps: int,
-    sys: System,
+    system: System,
     hull_points: np.ndarray | None = None,
 ) -> Case:
     """The episodes of ``sc`` for ``split``: seeded by (scenario seed, split seed) only."""
     if split not in SPLITS:
         raise ValueError(f"split={split!r} is not one of {list(SPLITS)}")
-    s0, real = draw_starts(sc, st.n, [sc.seed, st.seed], steps, sys, hull_points)
+    s0, real = draw_starts(sc, st.n, [sc.seed, st.seed], steps, system, hull_points)
     return Case(sc, split, s0, real)
 
 
@@ -352,12 +353,12 @@ def draw_splits(
     scenarios: tuple[Scenario, ...],
     splits: dict[str, SplitSettings],
     steps: int,
-    sys: System,
+    system: System,
     hull_points: np.ndarray | None = None,
 ) -> dict[str, list[Case]]:
     """Both splits of every scenario; raises if any start of one split appears in another."""
     out = {
-        name: [draw(sc, name, st, steps, sys, hull_points) for sc in scenarios]
+        name: [draw(sc, name, st, steps, system, hull_points) for sc in scenarios]
         for name, st in splits.items()
     }
     names = list(out)

@@ -61,33 +61,33 @@ class Rollout:
 
 
 @lru_cache(maxsize=32)
-def _plant(sys: System, substeps: int) -> ca.Function:
+def _plant(system: System, substeps: int) -> ca.Function:
     """One control period of the nominal plant, compiled by CasADi from the system's ``f``.
 
     Same expression as the numpy path, evaluated as one call instead of ~40 small numpy ops
     per step (the per-step overhead dominated single-trajectory expert rollouts).
     """
-    s, uc = ca.SX.sym("s", sys.nx), ca.SX.sym("uc", sys.nu)
-    u = saturate(total_input(s, uc, sys), sys)
-    x, h = s, sys.dt_c / substeps
+    s, uc = ca.SX.sym("s", system.nx), ca.SX.sym("uc", system.nu)
+    u = saturate(total_input(s, uc, system), system)
+    x, h = s, system.dt_c / substeps
     for _ in range(substeps):
-        x = rk4(x, u, sys, h)
+        x = rk4(x, u, system, h)
     return ca.Function("plant", [s, uc], [x, u])
 
 
 @lru_cache(maxsize=32)
-def _perturbed_plant(sys: System, substeps: int) -> ca.Function:
+def _perturbed_plant(system: System, substeps: int) -> ca.Function:
     """One period of a perturbed plant: the applied input ``u`` and ``theta`` (the scales of
     the system's ``mismatch_params``, then the external force) as inputs, so one compiled
     function serves every episode of every scenario."""
-    k = len(sys.mismatch_params)
-    s, u = ca.SX.sym("s", sys.nx), ca.SX.sym("u", sys.nu)
-    th = ca.SX.sym("theta", k + sys.nw)
-    q = sys.scaled(th[:k])
-    w = th[k:] if sys.nw else None
-    x, h = s, sys.dt_c / substeps
+    k = len(system.mismatch_params)
+    s, u = ca.SX.sym("s", system.nx), ca.SX.sym("u", system.nu)
+    th = ca.SX.sym("theta", k + system.nw)
+    q = system.scaled(th[:k])
+    w = th[k:] if system.nw else None
+    x, h = s, system.dt_c / substeps
     for _ in range(substeps):
-        x = rk4(x, u, sys, h, w, q)
+        x = rk4(x, u, system, h, w, q)
     return ca.Function("plant_perturbed", [s, u, th], [x])
 
 
@@ -98,19 +98,19 @@ _NO_CC: list[str] = []  # why compiling failed, once: then the virtual machine f
 
 
 @lru_cache(maxsize=32)
-def _batched(kind: str, sys: System, substeps: int, B: int) -> ca.Function:
+def _batched(kind: str, system: System, substeps: int, B: int) -> ca.Function:
     """The plant (``kind``: nominal / perturbed) over ``B`` columns: CasADi's ``map``, for
     ``B >= COMPILE_MIN_BATCH`` generated as C and built by the system compiler (~0.4 s once
     per process and size; then about 2x faster than CasADi's virtual machine, the same
     operations in the same order, ``-ffp-contract=off``: the same bits). Without a compiler,
     or if the build fails, the map runs in CasADi's virtual machine (logged once)."""
-    F = (_plant if kind == "nominal" else _perturbed_plant)(sys, substeps)
+    F = (_plant if kind == "nominal" else _perturbed_plant)(system, substeps)
     Fm = F.map(B) if B > 1 else F
     if B < COMPILE_MIN_BATCH or _NO_CC:
         return Fm
     try:
         d = process_dir("pimpcs-plant-")  # removed at exit
-        name = f"{Fm.name()}_{kind}_{substeps}_{B}_{abs(hash(sys))}"
+        name = f"{Fm.name()}_{kind}_{substeps}_{B}_{abs(hash(system))}"
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         cg.add(Fm)
         cg.generate(f"{d}/")
@@ -122,29 +122,29 @@ def _batched(kind: str, sys: System, substeps: int, B: int) -> ca.Function:
         return Fm
 
 
-def plant_step(s: np.ndarray, u_c: np.ndarray, sys: System, substeps: int) -> tuple:
+def plant_step(s: np.ndarray, u_c: np.ndarray, system: System, substeps: int) -> tuple:
     """Apply ``u = clip(u_e + K s + u_c)`` for one control period; return ``(s_next, u)``.
 
     ``s`` (B, nx), ``u_c`` (B, nu); the RK4 substeps integrate the true ODE with ``u`` held.
     """
-    F = _batched("nominal", sys, substeps, s.shape[0])
+    F = _batched("nominal", system, substeps, s.shape[0])
     x, u = F(s.T, u_c.T)
     return np.asarray(x).T.reshape(s.shape), np.asarray(u).T.reshape(u_c.shape)
 
 
-def plant_step_numpy(s: np.ndarray, u_c: np.ndarray, sys: System, substeps: int):
+def plant_step_numpy(s: np.ndarray, u_c: np.ndarray, system: System, substeps: int):
     """Reference numpy implementation of :func:`plant_step` (used to test it)."""
-    u = saturate(total_input(s, u_c, sys), sys)
-    h = sys.dt_c / substeps
+    u = saturate(total_input(s, u_c, system), system)
+    h = system.dt_c / substeps
     for _ in range(substeps):
-        s = rk4(s, u, sys, h)
+        s = rk4(s, u, system, h)
     return s, u
 
 
 def simulate(
     policy: Policy,
     s0: np.ndarray,
-    sys: System,
+    system: System,
     sim: SimSettings,
     real: Realization | None = None,
 ) -> Rollout:
@@ -154,25 +154,25 @@ def simulate(
     episode (see :func:`simulate_perturbed`); without, it is the nominal plant.
     """
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
-    if s0.shape[1] != sys.nx:
-        raise ValueError(f"initial states must have shape (B, {sys.nx}), got {s0.shape}")
+    if s0.shape[1] != system.nx:
+        raise ValueError(f"initial states must have shape (B, {system.nx}), got {s0.shape}")
     if real is not None:
-        return simulate_perturbed(policy, s0, sys, sim, real)
+        return simulate_perturbed(policy, s0, system, sim, real)
     B, T = s0.shape[0], sim.steps
-    states = np.empty((B, T + 1, sys.nx))
-    u_c = np.empty((B, T, sys.nu))
-    u = np.empty((B, T, sys.nu))
+    states = np.empty((B, T + 1, system.nx))
+    u_c = np.empty((B, T, system.nu))
+    u = np.empty((B, T, system.nu))
     states[:, 0] = s0
     s = s0
     for k in range(T):
-        uc = np.asarray(policy(s), dtype=float).reshape(B, sys.nu)
-        s, uk = plant_step(s, uc, sys, sim.substeps)
+        uc = np.asarray(policy(s), dtype=float).reshape(B, system.nu)
+        s, uk = plant_step(s, uc, system, sim.substeps)
         u_c[:, k], u[:, k], states[:, k + 1] = uc, uk, s
-    return Rollout(states=states, u_c=u_c, u=u, dt=sys.dt_c)
+    return Rollout(states=states, u_c=u_c, u=u, dt=system.dt_c)
 
 
 def simulate_perturbed(
-    policy: Policy, s0: np.ndarray, sys: System, sim: SimSettings, real: Realization
+    policy: Policy, s0: np.ndarray, system: System, sim: SimSettings, real: Realization
 ) -> Rollout:
     """Closed loop with the perturbations of ``real``, which the controller never sees.
 
@@ -185,37 +185,37 @@ def simulate_perturbed(
     B, T = s0.shape[0], sim.steps
     if len(real) != B or real.steps < T:
         raise ValueError(f"realization covers {len(real)} x {real.steps}, need {B} x {T}")
-    F = _batched("perturbed", sys, sim.substeps, B)
-    states = np.empty((B, T + 1, sys.nx))
-    u_c = np.empty((B, T, sys.nu))
-    u = np.empty((B, T, sys.nu))
+    F = _batched("perturbed", system, sim.substeps, B)
+    states = np.empty((B, T + 1, system.nx))
+    u_c = np.empty((B, T, system.nu))
+    u = np.empty((B, T, system.nu))
     states[:, 0] = s0
     rows = np.arange(B)
     lag = real.lag[:, None]
-    u_act = np.tile(sys.u_e, (B, 1))  # the actuators start at the equilibrium input
+    u_act = np.tile(system.u_e, (B, 1))  # the actuators start at the equilibrium input
     crashed = np.zeros(B, dtype=bool)  # far outside the constraint box: frozen
     lost = np.zeros(B, dtype=bool)  # control lost for good: zero input
     for k in range(T):
         y = states[rows, np.maximum(k - real.delay, 0)] + real.noise[:, k]
         done = crashed | lost
-        uc = np.zeros((B, sys.nu))
+        uc = np.zeros((B, system.nu))
         if not done.all():
             if hasattr(policy, "set_active"):  # e.g. the safety filter: skip finished rows
                 policy.set_active(~done)
-            uc = np.asarray(policy(y), dtype=float).reshape(B, sys.nu)
+            uc = np.asarray(policy(y), dtype=float).reshape(B, system.nu)
             uc[done] = 0.0
-        u_cmd = saturate(total_input(y, uc, sys), sys)
+        u_cmd = saturate(total_input(y, uc, system), system)
         u_act = lag * u_act + (1.0 - lag) * u_cmd
         uk = real.eff * u_act
         uk[done] = 0.0
         theta = np.hstack([real.scale, real.wind[:, k]])
-        x = np.asarray(F(states[:, k].T, uk.T, theta.T)).T.reshape(B, sys.nx)
+        x = np.asarray(F(states[:, k].T, uk.T, theta.T)).T.reshape(B, system.nx)
         x[crashed] = states[crashed, k]
         states[:, k + 1] = x
         u_c[:, k], u[:, k] = uc, uk
-        crashed |= violation(x, sys) > sim.crash_depth
-        lost |= sys.lost(x)
-    return Rollout(states=states, u_c=u_c, u=u, dt=sys.dt_c)
+        crashed |= violation(x, system) > sim.crash_depth
+        lost |= system.lost(x)
+    return Rollout(states=states, u_c=u_c, u=u, dt=system.dt_c)
 
 
 def zero_policy(nu: int) -> Policy:

@@ -271,32 +271,32 @@ class System:
 
 
 @lru_cache(maxsize=64)
-def _torch_consts(sys: System, dtype: Any) -> tuple[Any, ...]:
+def _torch_consts(system: System, dtype: Any) -> tuple[Any, ...]:
     """``K'``, ``u_e`` and the input limits as torch tensors, built once per (system, dtype)."""
     import torch
 
     def t(a: np.ndarray) -> Any:
         return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
 
-    return t(sys.K.T), t(sys.u_e), t(sys.u_lower), t(sys.u_upper)
+    return t(system.K.T), t(system.u_e), t(system.u_lower), t(system.u_upper)
 
 
-def total_input(s: Any, u_c: Any, sys: System) -> Any:
+def total_input(s: Any, u_c: Any, system: System) -> Any:
     """``u = u_e + K s + u_c`` (unsaturated), for any backend."""
     k = array_kind(s)
     if k == "casadi":
         import casadi as ca
 
-        return ca.DM(sys.u_e) + ca.DM(sys.K) @ s + u_c
+        return ca.DM(system.u_e) + ca.DM(system.K) @ s + u_c
     if k == "torch":
         import torch
 
-        K, u_e, _, _ = _torch_consts(sys, s.dtype)
+        K, u_e, _, _ = _torch_consts(system, s.dtype)
         return torch.addmm(u_e + u_c, s, K) if s.dim() == 2 else u_e + s @ K + u_c
-    return sys.u_e + s @ sys.K.T + u_c
+    return system.u_e + s @ system.K.T + u_c
 
 
-def saturate(u: Any, sys: System) -> Any:
+def saturate(u: Any, system: System) -> Any:
     """The input limits ``clip(u, u_lower, u_upper)`` the plant applies, for any backend.
 
     In torch it is a straight-through clamp: the forward value is exactly the plant's clip, so
@@ -306,56 +306,57 @@ def saturate(u: Any, sys: System) -> Any:
     """
     k = array_kind(u)
     if k == "torch":
-        _, _, lo, hi = _torch_consts(sys, u.dtype)
+        _, _, lo, hi = _torch_consts(system, u.dtype)
         return u + (u.clamp(lo, hi) - u).detach()
     if k == "casadi":
         import casadi as ca
 
-        lo, hi = np.nan_to_num(sys.u_lower, neginf=-1e300), np.nan_to_num(sys.u_upper, posinf=1e300)
+        lo = np.nan_to_num(system.u_lower, neginf=-1e300)
+        hi = np.nan_to_num(system.u_upper, posinf=1e300)
         return ca.fmin(ca.fmax(u, ca.DM(lo)), ca.DM(hi))
-    return np.clip(u, sys.u_lower, sys.u_upper)
+    return np.clip(u, system.u_lower, system.u_upper)
 
 
-def rk4(s: Any, u: Any, sys: System, h: float, w: Any = None, q: Any = None) -> Any:
+def rk4(s: Any, u: Any, system: System, h: float, w: Any = None, q: Any = None) -> Any:
     """One classical Runge-Kutta step of length ``h`` with ``u`` (and force ``w``) held."""
-    k1 = sys.f(s, u, w, q)
-    k2 = sys.f(s + 0.5 * h * k1, u, w, q)
-    k3 = sys.f(s + 0.5 * h * k2, u, w, q)
-    k4 = sys.f(s + h * k3, u, w, q)
+    k1 = system.f(s, u, w, q)
+    k2 = system.f(s + 0.5 * h * k1, u, w, q)
+    k3 = system.f(s + 0.5 * h * k2, u, w, q)
+    k4 = system.f(s + h * k3, u, w, q)
     return s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def euler_step(s: Any, u_c: Any, sys: System) -> Any:
+def euler_step(s: Any, u_c: Any, system: System) -> Any:
     """The paper's one-step Euler prediction ``s + dt_c f(s, sat(u_e + K s + u_c))`` (eq. 4).
 
     The input is saturated to its limits as in the plant (the paper leaves it unsaturated, so
     L2-L4 would predict successors the plant can never produce).
     """
-    return euler_successor(s, saturate(total_input(s, u_c, sys), sys), sys)
+    return euler_successor(s, saturate(total_input(s, u_c, system), system), system)
 
 
-def euler_successor(s: Any, u: Any, sys: System) -> Any:
+def euler_successor(s: Any, u: Any, system: System) -> Any:
     """``s + dt_c f(s, u)`` for the applied input ``u``: :func:`euler_step` once ``u`` is known
     (the compiled training step differentiates it with respect to ``u``)."""
-    return s + sys.dt_c * sys.f(s, u)
+    return s + system.dt_c * system.f(s, u)
 
 
-def _bounds(sys: System) -> tuple[list[int], list[float], list[int], list[float]]:
-    lo, hi = sys.state_lower, sys.state_upper
-    il = [i for i in range(sys.nx) if np.isfinite(lo[i])]
-    iu = [i for i in range(sys.nx) if np.isfinite(hi[i])]
+def _bounds(system: System) -> tuple[list[int], list[float], list[int], list[float]]:
+    lo, hi = system.state_lower, system.state_upper
+    il = [i for i in range(system.nx) if np.isfinite(lo[i])]
+    iu = [i for i in range(system.nx) if np.isfinite(hi[i])]
     return il, [float(lo[i]) for i in il], iu, [float(hi[i]) for i in iu]
 
 
-def n_constraints(sys: System) -> int:
-    il, _, iu, _ = _bounds(sys)
+def n_constraints(system: System) -> int:
+    il, _, iu, _ = _bounds(system)
     return len(il) + len(iu)
 
 
-def constraint_values(s: Any, sys: System) -> Any:
+def constraint_values(s: Any, system: System) -> Any:
     """``g(s)`` (..., n_constraints) with ``g <= 0`` feasible: ``lower - s_i`` for each finite
     lower bound, ``s_i - upper`` for each finite upper bound (numpy, torch; a CasADi column)."""
-    il, lo, iu, hi = _bounds(sys)
+    il, lo, iu, hi = _bounds(system)
     kind = array_kind(s)
     if kind == "np":
         s = np.asarray(s)
@@ -371,22 +372,22 @@ def constraint_values(s: Any, sys: System) -> Any:
     return s[..., :0] if kind == "torch" else np.zeros((*s.shape[:-1], 0))
 
 
-def violation(s: np.ndarray, sys: System) -> np.ndarray:
+def violation(s: np.ndarray, system: System) -> np.ndarray:
     """(...) the largest constraint value (positive: outside the constraint box)."""
-    g = constraint_values(s, sys)
+    g = constraint_values(s, system)
     if g.shape[-1] == 0:
         return np.zeros(g.shape[:-1])
     return g.max(-1)
 
 
-def satisfied(s: np.ndarray, sys: System) -> np.ndarray:
+def satisfied(s: np.ndarray, system: System) -> np.ndarray:
     """(...) True where a state satisfies every state constraint."""
-    return violation(s, sys) <= 0
+    return violation(s, system) <= 0
 
 
-def project(s: np.ndarray, sys: System) -> np.ndarray:
+def project(s: np.ndarray, system: System) -> np.ndarray:
     """The nearest state in the constraint box (componentwise clip)."""
-    return np.clip(s, sys.state_lower, sys.state_upper)
+    return np.clip(s, system.state_lower, system.state_upper)
 
 
 def check_length(key: str, value: Any, n: int, what: str) -> None:

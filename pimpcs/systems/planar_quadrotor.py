@@ -174,12 +174,12 @@ class PlanarQuadrotor(System):
 QuadrotorParams = PlanarQuadrotor
 
 
-def f(s: Any, u: Any, p: PlanarQuadrotor, w: Any = None) -> Any:
-    return p.f(s, u, w)
+def f(s: Any, u: Any, system: PlanarQuadrotor, w: Any = None) -> Any:
+    return system.f(s, u, w)
 
 
-def total_thrust(s: Any, u_c: Any, p: PlanarQuadrotor) -> Any:
-    return total_input(s, u_c, p)
+def total_thrust(s: Any, u_c: Any, system: PlanarQuadrotor) -> Any:
+    return total_input(s, u_c, system)
 
 
 __all__ = [
