@@ -60,7 +60,7 @@ def main() -> None:
             by_controller[c] = [replace(spec, seed=s) for s in a.seeds]
     specs = [sp for group in by_controller.values() for sp in group]
     prep = prepare(specs[0], ArtifactCache(specs[0].foundation.cache_dir))
-    p, x = specs[0].foundation.dynamics, torch.as_tensor(prep.d.s, dtype=torch.float32)
+    p, x = specs[0].foundation.system, torch.as_tensor(prep.d.s, dtype=torch.float32)
 
     def with_kernel(sps: list, k: str) -> list:
         return [replace(sp, train=replace(sp.train, kernel=k)) for sp in sps]

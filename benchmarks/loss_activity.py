@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = compose("config", [f"cache_dir={Path(a.cache_dir).resolve()}", *a.overrides])
     spec = build_spec(cfg)
     prep = prepare(spec, ArtifactCache(spec.foundation.cache_dir))
-    system, d = spec.foundation.dynamics, prep.d
+    system, d = spec.foundation.system, prep.d
     T = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
     s, uc, sp, P = T(d.s), T(d.u_c), T(d.s_plus), T(prep.fit.P)
     scale = T(np.maximum((d.s_plus - d.s).std(0), 1e-8))

@@ -2,20 +2,15 @@
 # Default controller: the paper's No. 7 (L1, L2, L3~ with the auxiliary set).
 defaults:
   - expert: nmpc
-  - dataset: grid
   - data: plain          # how D grows: plain | dagger | dart (conf/data)
-  - loss_set: l1_l2_l3aux
-  - aux: box
-  - controller: no7      # sets loss_set and aux to Table I row 7
+  - controller: no7      # the Table I row: selects loss_set and aux (conf/controller)
   - model: mlp
   - train: default
   - eval: default
-  # The scenario benchmark (conf/scenario): every selected scenario is evaluated on both splits.
-  - scenario: [nominal, ood, wind, gust, mismatch, noise, rotor_fault, lag, delay, low_fast]
   - safety: none         # none | filter: runtime safety filter with MPC fallback (conf/safety)
   - tracking: mlflow
-  # the plant (conf/dynamics); last, so that a system's file can select its own scenario suite
-  # and data grid (overrides of the groups above)
+  # the plant (conf/dynamics); its file also selects the system's scenario suite
+  # (conf/scenario/<system>/) and the start states of D (conf/start_states)
   - dynamics: planar_quadrotor
   - _self_
   # the forms of L2-L4 (conf/loss_forms): acting (default) | paper; after _self_ because each
@@ -46,10 +41,10 @@ sim:
 # Weights of w1 L1 + w2 L2 + w3 L3 + w4 L4 (paper: [1, 1000, 1, 100]); a term is used only if
 # the loss set names it.
 weights:
-  l1: 1.0
-  l2: 1000.0
-  l3: 1.0
-  l4: 100.0
+  w1: 1.0
+  w2: 1000.0
+  w3: 1.0
+  w4: 100.0
 
 lyapunov:
   _target_: pimpcs.learn.lyapunov.LyapunovSettings

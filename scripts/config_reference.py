@@ -383,11 +383,20 @@ def render() -> str:
         out += ["", f"## {'Top level' if sec == '' else f'`{sec}`'}", ""]
         out += _class_line(section_class(sec, cfg)[0])
         if sec == SCENARIO:
-            out += ["One section per selected scenario (`scenario=[nominal,wind]`); each takes"]
+            out += [
+                "One section per selected scenario "
+                "(`scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]`); each takes"
+            ]
             out += ["these keys, the default being the class's:", ""]
         out += _table(rows)
         if sec == SCENARIO:
-            out += ["", "The default suite (`conf/scenario/`):", "", *scenario_suite(cfg)]
+            out += [
+                "",
+                "The default suite (`conf/scenario/planar_quadrotor/`, selected by "
+                "`conf/dynamics/planar_quadrotor.yaml`):",
+                "",
+                *scenario_suite(cfg),
+            ]
         if sec == "dynamics":
             for opt in sorted(p.stem for p in (CONF / "dynamics").glob("*.yaml")):
                 if opt == groups["dynamics"]:

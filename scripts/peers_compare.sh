@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The side-by-side of docs/peers.md: pimpcs's No. 7 and No. 1 and the three peers (seed 0) on the
+# The side-by-side of docs/peers.md: pimpcs's No. 7, No. 1 and robust recipe (+experiment=robust:
+# No. 8 + DAgger, tagged recipe=robust) and the three peers (seed 0) on the
 # benchmark (the paper's D, the 10 scenarios, TEST_N test episodes each: 30 fit a shared 2-core
 # machine, the default suite has 100), each an MLflow run in one store tagged study=$STUDY, then
-# the table (python -m pimpcs.peers.table). The five runs at once; the MPC's episodes are made
+# the table (python -m pimpcs.peers.table). The six runs at once; the MPC's episodes are made
 # once, by the first run to need them, under the cache's lock (the others wait for it).
 #   bash scripts/peers_compare.sh            # from the repository root, after scripts/setup.sh
 # Environment: PY (python), STORE (MLflow URI), STUDY (tag), OUT (the table's file), TEST_N,
@@ -20,6 +21,7 @@ COMMON=("tracking.uri=$STORE" "+tracking.tags.study=$STUDY" "eval.test.n=${TEST_
 run() { echo "== $*" >&2; /usr/bin/time -f "   $* %e s wall" "$PY" -m "$@" "${COMMON[@]}"; }
 pids=()
 for args in "pimpcs controller=no7 run_name=no7-s0" "pimpcs controller=no1 run_name=no1-s0" \
+  "pimpcs +experiment=robust tracking.experiment=pimpcs run_name=robust-s0" \
   "pimpcs.peers peer=do_mpc_on_d peers.do_mpc.epochs=$ON_D_EPOCHS" "pimpcs.peers peer=do_mpc" \
   "pimpcs.peers peer=neuromancer"; do
   # shellcheck disable=SC2086 # the words of $args are the command's arguments

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 TINY = [
-    "dataset=random",
-    "dataset.n=3",
+    "start_states=random",
+    "start_states.n=3",
     "sim.steps=100",
     "train.epochs=3",
     "train.threads=1",

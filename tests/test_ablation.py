@@ -291,7 +291,7 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
             "controller=no1,no7",
             "seed=0",
             *TINY,
-            "weights.l2=1e38",
+            "weights.w2=1e38",
             "hydra.sweep.dir=multirun/fail",
         ],
         tmp_path,

@@ -168,8 +168,14 @@ MAIN = [
     ("cache_dir=afile/sub", ["cache_dir", "afile", "not a directory"]),
     ("safety=filter safety.state_margin=-10", ["safety.state_margin", "-10", ">= 0"]),
     ("safety=filter safety.state_margin=nan", ["safety.state_margin", "nan"]),
-    ("scenario=[nominal,nominal]", ["scenario", "nominal", "more than once"]),
-    ("scenario=[nominal,wind,wind]", ["scenario", "wind", "more than once"]),
+    (
+        "scenario=[planar_quadrotor/nominal,planar_quadrotor/nominal]",
+        ["scenario", "nominal", "more than once"],
+    ),
+    (
+        "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind,planar_quadrotor/wind]",
+        ["scenario", "wind", "more than once"],
+    ),
     ("data=dagger data.scenarios=[wind,wind]", ["data.scenarios", "wind", "more than once"]),
     # a closed port on 127.0.0.1: Ray 2.61 itself would call it an authentication failure
     ("backend=ray ray_address=127.0.0.1:1", ["ray_address", "127.0.0.1:1", "no Ray cluster"]),
@@ -264,7 +270,10 @@ BENCH_ARGS = [
     ("out=adir", ["out", "adir", "is a directory"]),
     ("out=afile/b.json", ["out", "afile", "not a directory"]),
     (f"cache_dir={PROC}", ["cache_dir", PROC]),
-    ("scenario=[nominal,nominal]", ["scenario", "more than once"]),
+    (
+        "scenario=[planar_quadrotor/nominal,planar_quadrotor/nominal]",
+        ["scenario", "more than once"],
+    ),
     ("safety=filter safety.state_margin=-1", ["safety.state_margin", ">= 0"]),
     ("split=train", ["split", "train", "val"]),
     ("tracking.uri=sqlite:///optuna.db", ["tracking.uri", "optuna.db"]),
@@ -384,8 +393,8 @@ DATA = [
     ("export_dir=afile", ["export_dir", "afile", "not a directory"]),
     ("export_dir=afile/sub", ["export_dir", "afile", "not a directory"]),
     (f"export_dir=out cache_dir={PROC}", ["cache_dir", PROC]),
-    ("export_dir=out dataset.n=2.5", ["dataset.n", "2.5"]),
-    ("dataset.n=3", ["export_dir", "required"]),  # export_dir not given
+    ("export_dir=out start_states.n=2.5", ["start_states.n", "2.5"]),
+    ("start_states.n=3", ["export_dir", "required"]),  # export_dir not given
 ]
 
 
@@ -589,8 +598,8 @@ def test_an_override_the_search_space_also_sets_is_refused(tmp_path):
     from pimpcs.experiments.tuning.space import overridden_dimensions
     from tests.cli import run_cli
 
-    space = {"epochs": {"key": "train.epochs"}, "w2": {"key": "weights.l2"}}
-    args = ["+sweep=tune", "train.epochs=10", "++weights.l2=3", "seed=1", "hydra.sweeper.x=1"]
+    space = {"epochs": {"key": "train.epochs"}, "w2": {"key": "weights.w2"}}
+    args = ["+sweep=tune", "train.epochs=10", "++weights.w2=3", "seed=1", "hydra.sweeper.x=1"]
     got = overridden_dimensions(space, args)
     assert len(got) == 2 and "'epochs'" in got[0] and "'w2'" in got[1]
     r = run_cli(["+sweep=tune", "-m", "train.epochs=10", "hydra.sweeper.n_trials=1"], tmp_path)

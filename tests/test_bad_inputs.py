@@ -16,7 +16,7 @@ NAN6 = "[nan,0.5,0.1,0.2,0.2,0.2]"
 CASES = [
     # fractional counts
     ("model.hidden=2.5", ["model.hidden", "2.5", "integer"]),
-    ("dataset.n=2.5", ["dataset.n", "2.5", "integer"]),
+    ("start_states.n=2.5", ["start_states.n", "2.5", "integer"]),
     ("eval.test.n=2.5", ["eval.test.n", "2.5", "integer"]),
     ("sim.steps=2.5", ["sim.steps", "2.5", "integer"]),
     ("train.threads=1.5", ["train.threads", "1.5", "integer"]),
@@ -30,9 +30,9 @@ CASES = [
     ("expert.q=[nan,1,10,5,5,0.5]", ["expert.q", "nan", "finite"]),
     ("dynamics.u_min=nan", ["dynamics.u_min", "nan", "finite"]),
     (f"aux.origin_halfwidth={NAN6}", ["aux.origin_halfwidth", "nan", "finite"]),
-    ("+dataset.spacing=nan", ["dataset.spacing", "nan", "finite"]),
-    ("weights.l1=nan", ["weights.l1", "nan", "finite"]),
-    ("weights.l3=inf", ["weights.l3", "inf", "finite"]),
+    ("+start_states.spacing=nan", ["start_states.spacing", "nan", "finite"]),
+    ("weights.w1=nan", ["weights.w1", "nan", "finite"]),
+    ("weights.w3=inf", ["weights.w3", "inf", "finite"]),
     ("train.lr=nan", ["train.lr", "nan", "finite"]),
     ("scenario.wind.wind=[nan,0]", ["scenario.wind.wind", "nan", "finite"]),
     # ranges
@@ -40,7 +40,7 @@ CASES = [
     ("expert.max_iter=0", ["expert.max_iter", "0", ">= 1"]),
     ("seed=-1", ["seed", "-1", ">= 0"]),
     ("n_jobs=0", ["n_jobs", "0", ">= 1"]),
-    ("weights.l4=-1", ["weights.l4", "-1", ">= 0"]),
+    ("weights.w4=-1", ["weights.w4", "-1", ">= 0"]),
     ("train.lr=0", ["train.lr", "0", "> 0"]),
     ("train.batch_size=0", ["train.batch_size", "0", ">= 1"]),
     ("model.depth=0", ["model.depth", "0", ">= 1"]),
@@ -61,7 +61,7 @@ CASES = [
     # lengths, types, choices
     ("expert.r=[1.0]", ["expert.r", "2 entries"]),
     ("dynamics.stab_q=[1,2,3]", ["dynamics.stab_q", "list of 4"]),
-    ("dataset.low=[0,0,0]", ["dataset.low", "6 entries"]),
+    ("start_states.low=[0,0,0]", ["start_states.low", "6 entries"]),
     ("scenario.noise.noise_std=[0.1]", ["scenario.noise.noise_std", "6 entries"]),
     ("eval.plots=nope", ["eval.plots", "nope", "true or false"]),
     ("model.normalize=maybe", ["model.normalize", "maybe", "true or false"]),

@@ -14,13 +14,13 @@ pytestmark = pytest.mark.slow
 
 # tiny suite: three scenarios, a few short episodes
 SUITE = [
-    "dataset=random",
-    "dataset.n=3",
+    "start_states=random",
+    "start_states.n=3",
     "sim.steps=60",
     "eval.test.n=4",
     "eval.val.n=2",
     "n_jobs=1",
-    "scenario=[nominal,ood,wind]",
+    "scenario=[planar_quadrotor/nominal,planar_quadrotor/ood,planar_quadrotor/wind]",
 ]
 
 

@@ -83,7 +83,8 @@ class SlidingMass(System):
 YAML = """\
 # @package _global_
 defaults:
-  - override /scenario: [generic/nominal, generic/ood]
+  - /scenario: [generic/nominal, generic/ood]
+  - /start_states: grid
 dynamics:
   _target_: tests.test_byo_system.SlidingMass
   mass: 1.0
@@ -99,7 +100,7 @@ def test_a_system_of_ones_own_runs_the_whole_pipeline(tmp_path: Path) -> None:
     args = [
         f"hydra.searchpath=[file://{conf}]",
         "dynamics=sliding_mass",
-        "dataset.spacing=0.5",  # grid p in {0.5, 1, 1.5, 2}: 4 expert rollouts
+        "start_states.spacing=0.5",  # grid p in {0.5, 1, 1.5, 2}: 4 expert rollouts
         "sim.steps=60",
         "train.epochs=5",
         "train.threads=1",

@@ -87,7 +87,8 @@ def test_cartpole_run_and_benchmark_through_the_command_line(tmp_path) -> None:
     d.mkdir()
     torch.jit.save(torch.jit.script(linear_controller(lqr.K, lqr.s_ref)), str(d / "controller.pt"))
     P.write_system_json(d / "system.json")
-    suite = ["dataset=random", "dataset.n=3", "sim.steps=60", "eval.test.n=4", "eval.val.n=2"]
+    suite = ["start_states=random", "start_states.n=3", "sim.steps=60"]
+    suite += ["eval.test.n=4", "eval.val.n=2"]
     args = ["dynamics=cartpole", *suite, "n_jobs=1", "scenario=[cartpole/nominal,cartpole/wind]"]
     b = run_cli([*args, f"controller_dir={d}"], tmp_path, module="pimpcs.benchmark")
     assert b.returncode == 0, (b.stdout + b.stderr)[-3000:]

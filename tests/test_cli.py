@@ -140,7 +140,7 @@ def test_second_run_reuses_cache(tiny_run):
 
 def test_diverged_training_is_a_failed_run(tmp_path):
     # w2 = 1e38 overflows float32: the loss is inf at the first batch
-    p = run_cli([*TINY, "weights.l2=1e38"], tmp_path)
+    p = run_cli([*TINY, "weights.w2=1e38"], tmp_path)
     assert p.returncode != 0
     assert "TrainingDiverged" in p.stderr
     _, runs = mlflow_runs(tmp_path / "mlflow.db")
@@ -154,7 +154,7 @@ def test_diverged_training_is_a_failed_run(tmp_path):
     [
         ("loss_set=l9", ["loss_set", "l9", "l1_l2_l3aux"]),
         ("aux=sobol", ["aux", "sobol", "box"]),
-        ("weights.l2=-5", ["weights.l2", "-5", ">= 0"]),
+        ("weights.w2=-5", ["weights.w2", "-5", ">= 0"]),
         ("train.epochs=0", ["train.epochs", "0", "integer >= 1"]),
         ("dynamics.dt_c=0", ["dynamics.dt_c", "0", "> 0"]),
         ("dynamics.dt_c=-0.05", ["dynamics.dt_c", "-0.05", "> 0"]),

@@ -31,8 +31,8 @@ def test_default_is_no7_with_papers_settings():
     ls = spec.loss_set
     assert (ls.w1, ls.w2, ls.w3, ls.w4) == (1.0, 1000.0, 1.0, 100.0)
     assert (spec.train.epochs, spec.train.lr) == (200, 1e-3)
-    assert spec.foundation.dynamics.dt_c == 0.05 and spec.foundation.sim.steps == 300
-    assert len(spec.foundation.dataset.states()) == 273
+    assert spec.foundation.system.dt_c == 0.05 and spec.foundation.sim.steps == 300
+    assert len(spec.foundation.start_states.states()) == 273
     assert spec.eval.test.n == 100 and spec.eval.val.n == 50
     assert spec.eval.test.seed != spec.eval.val.seed
     names = [sc.name for sc in spec.eval.scenarios]
@@ -42,16 +42,25 @@ def test_default_is_no7_with_papers_settings():
 
 
 def test_every_scenario_composes_alone_and_overrides_apply():
-    for f in sorted((CONF / "scenario").glob("*.yaml")):
-        spec = build_spec(_compose([f"scenario=[{f.stem}]"]))
+    files = sorted((CONF / "scenario" / "planar_quadrotor").glob("*.yaml"))
+    assert len(files) == 10  # the quadrotor's suite (the default system's)
+    for f in files:
+        spec = build_spec(_compose([f"scenario=[planar_quadrotor/{f.stem}]"]))
         assert [sc.name for sc in spec.eval.scenarios] == [f.stem]
-    spec = build_spec(_compose(["scenario=[wind,nominal]", "scenario.wind.wind=[0.3,0]"]))
+    spec = build_spec(
+        _compose(
+            [
+                "scenario=[planar_quadrotor/wind,planar_quadrotor/nominal]",
+                "scenario.wind.wind=[0.3,0]",
+            ]
+        )
+    )
     assert [sc.name for sc in spec.eval.scenarios] == ["wind", "nominal"]
     assert spec.eval.scenarios[0].wind == (0.3, 0.0)
 
 
 @pytest.mark.parametrize(
-    "group", ["loss_set", "aux", "dataset", "data", "expert", "model", "train"]
+    "group", ["loss_set", "aux", "start_states", "data", "expert", "model", "train"]
 )
 def test_every_option_of_every_group_composes(group):
     for f in sorted((CONF / group).glob("*.yaml")):
@@ -102,9 +111,14 @@ def test_every_experiment_composes_and_validates():
 def test_data_scenarios_come_from_the_scenario_group_and_bad_names_are_named():
     from pimpcs.experiments.config import ConfigError
 
-    spec = build_spec(_compose(["data=dagger", "scenario=[nominal]", "data.scenarios=[wind]"]))
+    spec = build_spec(
+        _compose(["data=dagger", "scenario=[planar_quadrotor/nominal]", "data.scenarios=[wind]"])
+    )
     assert [s.name for s in spec.data_scenarios] == ["wind"]
-    assert spec.data_scenarios[0].wind == (0.2, 0.0)  # conf/scenario/wind.yaml, not selected
+    assert spec.data_scenarios[0].wind == (
+        0.2,
+        0.0,
+    )  # conf/scenario/planar_quadrotor/wind.yaml, not selected
     with pytest.raises(ConfigError, match="data.scenarios names 'storm'.*valid"):
         build_spec(_compose(["data=dagger", "data.scenarios=[storm]"]))
 

@@ -8,7 +8,7 @@ pytestmark = pytest.mark.slow
 
 DAGGER = [
     *TINY,
-    "scenario=[nominal,wind]",
+    "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]",
     "data=dagger",
     "data.scenarios=[wind,mismatch]",
     "data.starts_per_round=3",

@@ -172,13 +172,13 @@ def test_export_cli(tmp_path):
         "-m",
         "pimpcs.data",
         f"export_dir={out}",
-        "dataset=random",
-        "dataset.n=2",
+        "start_states=random",
+        "start_states.n=2",
         "sim.steps=20",
         f"cache_dir={tmp_path / 'cache'}",
         f"hydra.run.dir={tmp_path / 'hydra'}",
     ]
     subprocess.run(cmd, check=True, cwd=tmp_path, capture_output=True)
-    d = Dataset.load_npz(out / "dataset.npz")
+    d = Dataset.load_npz(out / "start_states.npz")
     assert len(d) == 40
     assert json.loads((out / "system.json").read_text())["model"] == "planar_quadrotor"

@@ -99,7 +99,7 @@ def test_bad_loss_sets(terms, msg):
 
 
 def test_negative_weight_rejected():
-    with pytest.raises(ValueError, match="weights.l2"):
+    with pytest.raises(ValueError, match="weights.w2"):
         LossSet("x", ("L1",), w2=-1.0)
 
 

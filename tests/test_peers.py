@@ -23,15 +23,15 @@ from tests.cli import mlflow_runs, run_cli
 P = PlanarQuadrotor()
 EXPERT = MPCSettings().for_system(P)
 TINY = [
-    "dataset=random",
-    "dataset.n=3",
+    "start_states=random",
+    "start_states.n=3",
     "sim.steps=100",
     "eval.test.n=3",
     "eval.val.n=2",
     "eval.timing_runs=1",
     "eval.plots=false",
     "n_jobs=1",
-    "scenario=[nominal,wind]",
+    "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]",
 ]
 
 
@@ -122,6 +122,24 @@ def test_the_table_refuses_a_study_without_runs(tmp_path) -> None:
 
     assert main(["--uri", f"sqlite:///{tmp_path}/none.db", "--study", "x"]) == 2
     assert not (tmp_path / "none.db").exists()
+
+
+def test_the_table_gives_the_robust_recipe_its_own_column(tmp_path) -> None:
+    """Three FINISHED runs of one study: No. 8 plain, No. 8 tagged recipe=robust (the robust
+    recipe is No. 8 + DAgger) and a peer; each gets its own column, in the table's order."""
+    import mlflow
+
+    from pimpcs.peers.table import runs
+
+    uri = f"sqlite:///{tmp_path}/t.db"
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("pimpcs")
+    for tags in ({"controller": "8"}, {"controller": "8", "recipe": "robust"},
+                 {"controller": "do_mpc"}):  # fmt: skip
+        r = client.create_run(exp, tags={"study": "s", **tags})
+        client.set_terminated(r.info.run_id)
+    got = [(r.data.tags.get("recipe"), r.data.tags["controller"]) for r in runs(uri, "s")]
+    assert got == [("robust", "8"), (None, "do_mpc"), (None, "8")]
 
 
 # ---- do-mpc ----------------------------------------------------------------------------------

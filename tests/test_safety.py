@@ -137,7 +137,10 @@ def test_bad_safety_settings_name_the_key():
 def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
     from tests.cli import TINY, mlflow_runs, run_cli
 
-    p = run_cli([*TINY, "scenario=[nominal,wind]", "safety=filter"], tmp_path)
+    p = run_cli(
+        [*TINY, "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]", "safety=filter"],
+        tmp_path,
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     _, runs = mlflow_runs(tmp_path / "mlflow.db")
     m = runs[0].data.metrics

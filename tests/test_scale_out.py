@@ -195,7 +195,7 @@ def test_mlflow_server_mirrors_the_study(shared_study, mlflow_pg):
 def test_rollouts_on_ray_equal_loky(tmp_path, ray_head):
     """D generated as Ray tasks (joblib's Ray backend) is the same array for array as with
     loky processes; each from its own empty cache."""
-    args = ["dataset=random", "dataset.n=4", "sim.steps=60", "n_jobs=2"]
+    args = ["start_states=random", "start_states.n=4", "sim.steps=60", "n_jobs=2"]
     out = {}
     for b in ("loky", "ray"):
         r = run_cli(

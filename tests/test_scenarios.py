@@ -243,7 +243,7 @@ def test_low_fast_needs_the_ground_constraint(params):
 
     p = params
     node = yaml.safe_load(
-        (Path(__file__).parent.parent / "conf/scenario/low_fast.yaml").read_text()
+        (Path(__file__).parent.parent / "conf/scenario/planar_quadrotor/low_fast.yaml").read_text()
     )
     sc = Scenario(name="low_fast", **node)
     case = draw(sc, "test", SplitSettings(n=30, seed=2), 60, p)

@@ -21,7 +21,7 @@ pytestmark = pytest.mark.slow
 
 STOPS = [signal.SIGINT, signal.SIGTERM]
 # data, evaluation: long enough and on 2 workers, so the signal meets busy workers
-DATA = ["dataset.n=12", "dataset.seed=7", "n_jobs=2"]
+DATA = ["start_states.n=12", "start_states.seed=7", "n_jobs=2"]
 EVAL = ["eval.test.n=6", "eval.val.n=4", "n_jobs=2"]
 TRAIN = ["train.epochs=2000"]
 
@@ -395,7 +395,8 @@ def test_one_worker_sweep_stopped_after_its_first_job(cache_dir: Path, tmp_path:
 
 # The Lyapunov fit on 16 trajectories of 300 steps (4,800 pairs) with a required decrease
 # takes a few seconds: long enough to be signalled inside the solve.
-FIT = ["dataset.n=16", "dataset.seed=11", "sim.steps=300", "lyapunov.decrease=0.05", "n_jobs=2"]
+FIT = ["start_states.n=16", "start_states.seed=11", "sim.steps=300", "lyapunov.decrease=0.05"]
+FIT += ["n_jobs=2"]
 
 
 def test_lyapunov_and_logging_stages(cache_dir: Path, tmp_path: Path) -> None:

@@ -32,7 +32,7 @@ STUDY = [
     "+hydra.sweeper.heartbeat_interval=1",
     "+hydra.sweeper.grace_period=30",
 ]
-SPACE = {"w2": {"key": "weights.l2", "type": "float", "low": 1, "high": 10}}
+SPACE = {"w2": {"key": "weights.w2", "type": "float", "low": 1, "high": 10}}
 
 
 def _trials(d):
@@ -196,7 +196,7 @@ def test_recover_closes_what_any_kill_left(tmp_path, stage):
             exp_id, tags={"mlflow.parentRunId": parent, "role": "trial", **tags}
         )
     if stage in ("params_logged", "seed_started", "told", "told_fail"):
-        client.log_param(run.info.run_id, "weights.l2", t.params["weights.l2"])
+        client.log_param(run.info.run_id, "weights.w2", t.params["weights.w2"])
     if stage in ("seed_started", "told", "told_fail"):
         seed = client.create_run(exp_id, tags={"mlflow.parentRunId": run.info.run_id, **tags})
     if stage == "told":

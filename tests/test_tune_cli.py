@@ -22,7 +22,7 @@ SOURCE_EXPERIMENTS = ROOT / "conf" / "experiment"
 STUDY = "cli-probe"  # unique: a tuned_cli-probe.yaml in the source tree can only come from here
 DISTS = {
     "model.hidden": optuna.distributions.IntDistribution(6, 24),
-    "weights.l2": optuna.distributions.FloatDistribution(1.0, 1e4, log=True),
+    "weights.w2": optuna.distributions.FloatDistribution(1.0, 1e4, log=True),
 }
 
 
@@ -36,7 +36,7 @@ def storage(tmp_path_factory: pytest.TempPathFactory) -> Path:
         study_name=STUDY, storage=f"sqlite:///{db}", directions=["maximize", "maximize"]
     )
     for hidden, values in ((8, [1.0, 0.5]), (12, [0.5, 1.0]), (16, None), (20, None)):
-        study.enqueue_trial({"model.hidden": hidden, "weights.l2": 10.0})
+        study.enqueue_trial({"model.hidden": hidden, "weights.w2": 10.0})
         t = study.ask(DISTS)
         if values is not None:
             study.tell(t, values)

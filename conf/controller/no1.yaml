@@ -1,5 +1,5 @@
 # @package _global_
 # Table I, controller No. 1: loss set l1, auxiliary sampler none.
 defaults:
-  - override /loss_set: l1
-  - override /aux: none
+  - /loss_set: l1
+  - /aux: none

@@ -1,5 +1,5 @@
 # @package _global_
 # Table I, controller No. 2: loss set l1_l2, auxiliary sampler none.
 defaults:
-  - override /loss_set: l1_l2
-  - override /aux: none
+  - /loss_set: l1_l2
+  - /aux: none

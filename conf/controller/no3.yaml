@@ -1,5 +1,5 @@
 # @package _global_
 # Table I, controller No. 3: loss set l1_l2_l3_l4, auxiliary sampler none.
 defaults:
-  - override /loss_set: l1_l2_l3_l4
-  - override /aux: none
+  - /loss_set: l1_l2_l3_l4
+  - /aux: none

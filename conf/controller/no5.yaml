@@ -1,5 +1,5 @@
 # @package _global_
 # Table I, controller No. 5: loss set l1_l3, auxiliary sampler none.
 defaults:
-  - override /loss_set: l1_l3
-  - override /aux: none
+  - /loss_set: l1_l3
+  - /aux: none

@@ -1,5 +1,5 @@
 # @package _global_
 # Table I, controller No. 8: loss set l1_l3aux, auxiliary sampler box.
 defaults:
-  - override /loss_set: l1_l3aux
-  - override /aux: box
+  - /loss_set: l1_l3aux
+  - /aux: box

@@ -1,4 +1,4 @@
-# The paper's D only: MPC rollouts from the grid of dataset, nothing added.
+# The paper's D only: MPC rollouts from the start states (conf/start_states), nothing added.
 _target_: pimpcs.learn.aggregate.DataSettings
 scenarios: [nominal]
 expert_starts: 0

@@ -1,10 +1,10 @@
 # @package _global_
 # Cart-pole on a track (pimpcs/systems/cartpole.py), SI units. Selecting it also selects its
-# scenario suite and data grid (a command-line scenario=[...] or dataset=... still wins).
-# (_global_ so that its defaults list can select the scenario suite and the data grid.)
+# scenario suite and start states of D (a command-line scenario=[...] or start_states=... still wins).
+# (_global_ so that its defaults list can select the scenario suite and the start states.)
 defaults:
-  - override /scenario: [cartpole/nominal, cartpole/ood, cartpole/wind, cartpole/gust, cartpole/mismatch, cartpole/noise, cartpole/actuator_fault, cartpole/lag, cartpole/delay]
-  - override /dataset: cartpole_grid
+  - /scenario: [cartpole/nominal, cartpole/ood, cartpole/wind, cartpole/gust, cartpole/mismatch, cartpole/noise, cartpole/actuator_fault, cartpole/lag, cartpole/delay]
+  - /start_states: cartpole_grid
 dynamics:
   _target_: pimpcs.systems.cartpole.CartPole
   M: 1.0            # kg, cart

@@ -1,5 +1,5 @@
 # Closed-loop evaluation on the scenario suite (top-level group `scenario`, e.g.
-# scenario=[nominal,wind]). Each scenario draws two disjoint splits with their own seeds:
+# scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]). Each scenario draws two disjoint splits with their own seeds:
 # `val` (early stopping, the tuning objective) and `test` (every reported number).
 val: {n: 50, seed: 1}
 test: {n: 100, seed: 2}

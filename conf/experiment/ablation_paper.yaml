@@ -8,7 +8,7 @@
 defaults:
   - ablation
   - override /expert: paper
-  - override /scenario: [nominal, ood]
+  - override /scenario: [planar_quadrotor/nominal, planar_quadrotor/ood]
   - _self_
 
 hydra:

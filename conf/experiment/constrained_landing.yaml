@@ -7,11 +7,11 @@
 #   python -m pimpcs +experiment=constrained_landing -m
 defaults:
   - ablation_ensemble
-  - override /dataset: random
-  - override /scenario: [low_fast, nominal]
+  - override /start_states: random
+  - override /scenario: [planar_quadrotor/low_fast, planar_quadrotor/nominal]
   - _self_
 
-dataset:
+start_states:
   low: [-1.0, 1.0, -0.1, -3.0, -5.5, -0.5]
   high: [1.0, 2.0, 0.1, 3.0, -4.0, 0.5]
   n: 273

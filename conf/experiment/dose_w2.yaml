@@ -13,14 +13,14 @@ hydra:
   sweeper:
     params:
       ensemble_controllers: "[no2]"
-      weights.l2: 0,1e-3,1e-2,1e-1,1,10,100,1000,10000
+      weights.w2: 0,1e-3,1e-2,1e-1,1,10,100,1000,10000
   sweep:
     dir: multirun/dose_w2/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}-w2=${weights.l2}
+    subdir: ${hydra.job.num}-w2=${weights.w2}
 
 tracking:
   experiment: dose-w2
   tags:
-    cell: w2=${weights.l2}
+    cell: w2=${weights.w2}
     dose_factor: w2
-    dose_weight: ${weights.l2}
+    dose_weight: ${weights.w2}

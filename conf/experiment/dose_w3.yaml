@@ -13,14 +13,14 @@ hydra:
   sweeper:
     params:
       ensemble_controllers: "[no5]"
-      weights.l3: 0,1e-3,1e-2,1e-1,1,10,100,1000,10000
+      weights.w3: 0,1e-3,1e-2,1e-1,1,10,100,1000,10000
   sweep:
     dir: multirun/dose_w3/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}-w3=${weights.l3}
+    subdir: ${hydra.job.num}-w3=${weights.w3}
 
 tracking:
   experiment: dose-w3
   tags:
-    cell: w3=${weights.l3}
+    cell: w3=${weights.w3}
     dose_factor: w3
-    dose_weight: ${weights.l3}
+    dose_weight: ${weights.w3}

@@ -13,14 +13,14 @@ hydra:
   sweeper:
     params:
       ensemble_controllers: "[no3]"
-      weights.l4: 0,1e-3,1e-2,1e-1,1,10,100,1000,10000
+      weights.w4: 0,1e-3,1e-2,1e-1,1,10,100,1000,10000
   sweep:
     dir: multirun/dose_w4/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}-w4=${weights.l4}
+    subdir: ${hydra.job.num}-w4=${weights.w4}
 
 tracking:
   experiment: dose-w4
   tags:
-    cell: w4=${weights.l4}
+    cell: w4=${weights.w4}
     dose_factor: w4
-    dose_weight: ${weights.l4}
+    dose_weight: ${weights.w4}

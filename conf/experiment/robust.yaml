@@ -32,3 +32,5 @@ hydra:
 
 tracking:
   experiment: robust
+  tags:
+    recipe: robust   # its column in the peers' table (python -m pimpcs.peers.table)

@@ -57,7 +57,7 @@ def data_main(cfg: DictConfig) -> None:
     except Interrupted as e:
         print(f"pimpcs.data: {e}", file=sys.stderr)
         sys.exit(e.exit_code)
-    npz, sysjson = export(d, b.dynamics, str(export_dir))
+    npz, sysjson = export(d, b.system, str(export_dir))
     flagged = rollouts.failed_trajectories
     log.info(
         "D: %d trajectories, %d tuples (cache entry %s); %d trajectories with failed solves%s",
@@ -220,7 +220,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
         "loss_forms": spec.loss_set.forms.label,  # paper, or the acting forms' names
         "aux": spec.aux.kind,
         "seed": str(spec.seed),
-        "system": spec.foundation.dynamics.name,  # the plant: runs of systems side by side
+        "system": spec.foundation.system.name,  # the plant: runs of systems side by side
         **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
     }
     if parent:
@@ -283,7 +283,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             ctrl = t / "controller"
             ctrl.mkdir()
             export_all(res.model, ctrl)  # TorchScript, ONNX, dependency-free C
-            spec.foundation.dynamics.write_system_json(ctrl / "system.json")
+            spec.foundation.system.write_system_json(ctrl / "system.json")
             mlflow.log_artifacts(str(ctrl), "controller")
             ex = stages.dataset.s[:5]
             with torch.inference_mode():
@@ -291,7 +291,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             f = spec.foundation
             key = stages.data_key
             src = f.cache_dir / "rollouts" / key.split("-")[0]
-            ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.dynamics.name, src)
+            ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.system.name, src)
             # The model at the last epoch's step, so MLflow links the final losses to it (not
             # step 0's), before the evaluation metrics, which are linked to it by id; D is its
             # training input. Named after the controller and seed, registered if asked.
@@ -329,9 +329,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             if spec.eval.plots:
                 for i, (sur, ref) in enumerate(ev.cases):
                     mlflow.log_artifact(
-                        str(
-                            plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.dynamics)
-                        ),
+                        str(plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.system)),
                         "plots",
                     )
         _log_metrics(metrics)
@@ -344,7 +342,7 @@ def _what(spec, no: int | None) -> str:
     terms = " + ".join(spec.loss_set.terms)
     return (
         f"{row} ({terms}, loss forms {spec.loss_set.forms.label}, auxiliary set "
-        f"{spec.aux.kind}) on {spec.foundation.dynamics.name}, seed {spec.seed}"
+        f"{spec.aux.kind}) on {spec.foundation.system.name}, seed {spec.seed}"
     )
 
 
@@ -494,25 +492,23 @@ def run_benchmark(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
     spec, controller_dir, out, split = build_benchmark(cfg)
     f = spec.foundation
-    policy = load_controller(controller_dir, f.dynamics)  # checked before any cache entry
+    policy = load_controller(controller_dir, f.system)  # checked before any cache entry
     with f.parallel():  # the MPC references: loky processes or Ray tasks
         cache = ArtifactCache(f.cache_dir)
         r, d, key, _ = load_data(f, cache)
         fit = lyapunov_profile(spec, cache, d, key)
-        cases = spec.eval.draw(f.dynamics, f.sim, hull_points(r))[split]
+        cases = spec.eval.draw(f.system, f.sim, hull_points(r))[split]
         es = spec.eval
-        refs = {
-            c.name: mpc_rollouts(cache, f.dynamics, f.expert, f.sim, c, f.n_jobs) for c in cases
-        }
+        refs = {c.name: mpc_rollouts(cache, f.system, f.expert, f.sim, c, f.n_jobs) for c in cases}
         policy.reset()
         res, rolls = benchmark_policy(
-            policy, cases, f.dynamics, f.expert, f.sim, refs, fit.P, es.delta
+            policy, cases, f.system, f.expert, f.sim, refs, fit.P, es.delta
         )
-        _nonfinite(res, cases, policy, "controller", rolls, f.dynamics, es.delta)
+        _nonfinite(res, cases, policy, "controller", rolls, f.system, es.delta)
         result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
         result["safety"] = spec.safety.kind
         if spec.safety.enabled:
-            filt = SafetyFilter(policy, f.dynamics, f.expert, fit.P, spec.safety)
+            filt = SafetyFilter(policy, f.system, f.expert, fit.P, spec.safety)
             policy.reset()
             result["scenarios"], _ = benchmark_filtered(
                 filt, cases, f.expert, f.sim, refs, es.delta
@@ -522,7 +518,7 @@ def run_benchmark(cfg: DictConfig) -> dict:
         else:
             result["scenarios"] = res
         result["baselines"] = baselines(
-            cache, f.dynamics, f.expert, f.sim, cases, fit.P, f.n_jobs, es.delta
+            cache, f.system, f.expert, f.sim, cases, fit.P, f.n_jobs, es.delta
         )
     result["delta"] = es.delta
     result["wall_s"] = time.perf_counter() - t0

@@ -75,7 +75,7 @@ def plot_dose(t: pd.DataFrame, path: Path) -> Path:
     fig, axes = plt.subplots(rows, 2, figsize=(9.5, 3.6 * rows), sharey=True, squeeze=False)
     axes = axes.ravel()
     groups = list(t.groupby(KEYS, sort=True))
-    for ax in axes[len(rates):]:
+    for ax in axes[len(rates) :]:
         ax.set_visible(False)
     for ax, (m, lab) in zip(axes, rates.items()):
         for i, (key, g) in enumerate(groups):

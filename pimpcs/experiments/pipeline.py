@@ -47,14 +47,14 @@ def load_data(
     Returns the rollouts, D, D's key (the cache entry, plus the filter) and the filter report.
     """
     r, entry, hit = expert_rollouts(
-        cache, f.dynamics, f.expert, f.sim, f.dataset.states(), f.n_jobs, desc="dataset D"
+        cache, f.system, f.expert, f.sim, f.start_states.states(), f.n_jobs, desc="dataset D"
     )
     log.info(
         "dataset D: %d trajectories (%s cache %s)", len(r.s0), "from" if hit else "new", entry.name
     )
     if len(r.failed_trajectories):
         log.warning("D has %d trajectories with failed solves", len(r.failed_trajectories))
-    d, report = filter_dataset(r, filter, f.dynamics, cache, f.expert, f.sim, f.n_jobs)
+    d, report = filter_dataset(r, filter, f.system, cache, f.expert, f.sim, f.n_jobs)
     key = entry.name if filter == "none" else f"{entry.name}-{filter}"
     return r, d, key, report
 
@@ -126,13 +126,13 @@ def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=No
 
     ts = spec.train if epochs is None else replace(spec.train, epochs=epochs)
     aux = (
-        sample_aux(d.s, spec.aux, spec.seed, spec.foundation.dynamics)
+        sample_aux(d.s, spec.aux, spec.seed, spec.foundation.system)
         if spec.loss_set.uses_aux
         else None
     )
     res = train(
         d,
-        spec.foundation.dynamics,
+        spec.foundation.system,
         spec.loss_set,
         spec.model,
         ts,
@@ -158,7 +158,6 @@ def robust_data(
     from dataclasses import replace
 
     from pimpcs.learn.auxiliary import AuxSettings
-    from pimpcs.learn.losses import LossSet
 
     f, ds = spec.foundation, spec.data
     if not ds.robust:
@@ -166,11 +165,10 @@ def robust_data(
     lspec = spec
     if ds.learner is not None:  # a fixed learner: every controller trains on the same rounds
         terms, uses_aux = TABLE_I[ds.learner]
-        ls = spec.loss_set
-        w = {"w1": ls.w1, "w2": ls.w2, "w3": ls.w3, "w4": ls.w4}
         aux = (spec.aux if spec.aux.enabled else AuxSettings()) if uses_aux else spec.aux
         name = "_".join(x.lower().replace("~", "aux") for x in terms)  # conf/loss_set's name
-        lspec = replace(spec, loss_set=LossSet(name, terms, **w), aux=aux)
+        # the run's weights and loss forms, the learner's terms
+        lspec = replace(spec, loss_set=replace(spec.loss_set, name=name, terms=terms), aux=aux)
     learner = {
         "loss_set": lspec.loss_set,
         "model": spec.model,
@@ -184,7 +182,7 @@ def robust_data(
         return SurrogatePolicy(_train(lspec, data, fit, epochs=epochs, quiet=True)[0].model)
 
     return aggregate(
-        cache, d, key, f.dynamics, f.expert, f.sim, ds, spec.data_scenarios, learner,
+        cache, d, key, f.system, f.expert, f.sim, ds, spec.data_scenarios, learner,
         fit_policy, f.n_jobs, on_round,
     )  # fmt: skip
 
@@ -233,7 +231,7 @@ def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResu
             "ensemble_seeds: robust data (DAgger, DART, perturbed rollouts) depends on the seed; "
             "train those runs one by one"
         )
-    system = s0.foundation.dynamics
+    system = s0.foundation.system
     # each run's own auxiliary states, as _train draws them
     auxs = [
         sample_aux(prep.d.s, sp.aux, sp.seed, system) if sp.loss_set.uses_aux else None
@@ -269,7 +267,7 @@ def finish(
     ev = evaluate(
         res.model,
         fit.P,
-        f.dynamics,
+        f.system,
         f.sim,
         f.expert,
         spec.eval,

@@ -50,12 +50,12 @@ class InitialStateSet:
     exclude_high: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        validate(self, "dataset")
+        validate(self, "start_states")
         lo, hi = self.low, self.high
         if lo is not None and hi is not None and any(a > b for a, b in zip(lo, hi)):
-            raise ValueError(f"dataset.low={list(lo)} exceeds dataset.high={list(hi)}")
+            raise ValueError(f"start_states.low={list(lo)} exceeds start_states.high={list(hi)}")
         if (self.exclude_low is None) != (self.exclude_high is None):
-            raise ValueError("dataset.exclude_low and dataset.exclude_high go together")
+            raise ValueError("start_states.exclude_low and start_states.exclude_high go together")
 
     def for_system(self, system: System) -> InitialStateSet:
         """Null bounds set to the system's start box; every size checked against ``system``."""
@@ -67,12 +67,12 @@ class InitialStateSet:
         )
         what = f"one per state of {system.name}: {list(system.state_names)}"
         for k in ("low", "high", "exclude_low", "exclude_high"):
-            check_length(f"dataset.{k}", getattr(out, k), system.nx, what)
+            check_length(f"start_states.{k}", getattr(out, k), system.nx, what)
         return out
 
     def states(self) -> np.ndarray:
         if self.low is None or self.high is None:
-            raise ValueError("dataset.low/high are null: call for_system(sys) first")
+            raise ValueError("start_states.low/high are null: call for_system(system) first")
         lo, hi = np.array(self.low), np.array(self.high)
         nx = len(lo)
         if self.kind == "grid":

@@ -106,7 +106,7 @@ class LossSet:
         for w in ("w1", "w2", "w3", "w4"):
             v = getattr(self, w)
             if not (v >= 0 and v < float("inf")):
-                raise ValueError(f"weights.l{w[1]}={v!r} is invalid: must be finite and >= 0")
+                raise ValueError(f"weights.{w}={v!r} is invalid: must be finite and >= 0")
         object.__setattr__(self, "terms", tuple(self.terms))
 
     @property

@@ -117,7 +117,7 @@ def build_peer(cfg: DictConfig) -> PeerSpec:
 
     dompc = _settings(cfg, "peers.do_mpc", DoMPCSettings)
     dpc = _settings(cfg, "peers.neuromancer", DPCSettings)
-    box = _box(cfg, spec.foundation.dynamics)
+    box = _box(cfg, spec.foundation.system)
     raw = OmegaConf.select(cfg, "out_dir")
     out = None
     if raw is not None:
@@ -143,12 +143,12 @@ def train_peer(ps: PeerSpec, work: Path, d: Any) -> Any:
     if ps.peer == "neuromancer":
         from pimpcs.peers import dpc
 
-        return dpc.train(f.dynamics, f.expert, ps.settings, ps.box, ps.spec.seed)
+        return dpc.train(f.system, f.expert, ps.settings, ps.box, ps.spec.seed)
     from pimpcs.peers import dompc
 
     if ps.peer == "do_mpc":
-        return dompc.train_end_to_end(f.dynamics, f.expert, ps.settings, ps.box, work, ps.spec.seed)
-    return dompc.train_on_dataset(f.dynamics, f.expert, ps.settings, ps.box, work, ps.spec.seed, d)
+        return dompc.train_end_to_end(f.system, f.expert, ps.settings, ps.box, work, ps.spec.seed)
+    return dompc.train_on_dataset(f.system, f.expert, ps.settings, ps.box, work, ps.spec.seed, d)
 
 
 def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, Any, str]:
@@ -168,7 +168,7 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
     from pimpcs.util.cache import ArtifactCache
 
     spec, f = ps.spec, ps.spec.foundation
-    system = f.dynamics
+    system = f.system
     cache = ArtifactCache(f.cache_dir)
     r, d, key, _ = load_data(f, cache, spec.data.filter)
     if spec.data.trajectories is not None:
@@ -228,7 +228,7 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
         "peer": ps.peer,
         "controller": ps.peer,  # the report's grouping: beside No. 1-8
         "seed": str(spec.seed),
-        "system": spec.foundation.dynamics.name,
+        "system": spec.foundation.system.name,
         **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
     }
     name = cfg.run_name or f"peer-{ps.peer}-s{spec.seed}"
@@ -254,7 +254,7 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
             mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (experiments.paired)
             if spec.eval.plots:
                 for i, (sur, ref) in enumerate(ev.cases):
-                    png = plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.dynamics)
+                    png = plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.system)
                     mlflow.log_artifact(str(png), "plots")
     _print(ev, ps.peer, spec.eval.delta, spec.eval.cert_target)
     return metrics

@@ -19,8 +19,19 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-LABELS = {"do_mpc": "do-mpc", "do_mpc_on_d": "do-mpc on D", "neuromancer": "NeuroMANCER DPC"}
-ORDER = ("7", "1", "do_mpc_on_d", "do_mpc", "neuromancer")
+LABELS = {
+    "do_mpc": "do-mpc",
+    "do_mpc_on_d": "do-mpc on D",
+    "neuromancer": "NeuroMANCER DPC",
+    "robust": "pimpcs robust",  # the robust recipe (+experiment=robust: No. 8 + DAgger)
+}
+ORDER = ("7", "1", "robust", "do_mpc_on_d", "do_mpc", "neuromancer")
+
+
+def _key(r: Any) -> str:
+    """A run's column: its ``recipe`` tag (``robust``: conf/experiment/robust.yaml), else its
+    ``controller`` tag (``7``, ``do_mpc``, ...)."""
+    return r.data.tags.get("recipe") or r.data.tags.get("controller", "?")
 
 
 def _label(controller: str) -> str:
@@ -30,7 +41,8 @@ def _label(controller: str) -> str:
 
 
 def runs(uri: str, study: str, experiment: str = "pimpcs") -> list[Any]:
-    """The study's FINISHED runs, the newest per controller, in :data:`ORDER` (others after)."""
+    """The study's FINISHED runs, the newest per column (:func:`_key`), in :data:`ORDER` (others
+    after)."""
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=uri)
@@ -45,7 +57,7 @@ def runs(uri: str, study: str, experiment: str = "pimpcs") -> list[Any]:
     )
     newest: dict[str, Any] = {}
     for r in found:
-        newest.setdefault(r.data.tags.get("controller", "?"), r)
+        newest.setdefault(_key(r), r)
     if not newest:
         raise ValueError(f"--study {study}: no FINISHED run tagged study={study} in {uri}")
     rank = {c: i for i, c in enumerate(ORDER)}
@@ -99,7 +111,7 @@ def table(uri: str, study: str, experiment: str = "pimpcs") -> str:
                         f"run {r.info.run_id} ({r.data.tags.get('controller')}) was measured on "
                         f"other episodes than run {rs[0].info.run_id}: its {b} on {sc} differs"
                     )
-    names = [_label(r.data.tags.get("controller", "?")) for r in rs]
+    names = [_label(_key(r)) for r in rs]
     n = int(bench["scenarios"][scenarios[0]].get("n_episodes", 0))
     lines = [
         f"Success / safe rate on the test split ({n} episodes per scenario), with the exact "

@@ -1,4 +1,4 @@
-# pimpcs's Optuna ask-and-tell sweeper (pimpcs/experiments/tuning/); the study settings live in sweeps/.
+# pimpcs's Optuna ask-and-tell sweeper (pimpcs/experiments/tuning/); the study settings live in conf/sweep/.
 _target_: pimpcs.experiments.tuning.sweeper.OptunaSweeper  # Hydra finds plugins by module.class
 study_name: pimpcs
 storage: null            # null = sqlite:///<launch dir>/optuna.db (separate from MLflow's store)

@@ -1,7 +1,7 @@
 """Optuna tuning as a Hydra sweeper: ``python -m pimpcs +sweep=tune -m``.
 
 An ask-and-tell driver of our own (see the docs' "Tuning" for why not hydra-optuna-sweeper):
-each trial samples the search space of ``sweeps/tune.yaml``, launches one Hydra job per seed
+each trial samples the search space of ``conf/sweep/tune.yaml``, launches one Hydra job per seed
 through the configured launcher (``n_parallel`` trials at a time), and tells Optuna the mean
 over seeds of the objectives (success and safe rate by default: multi-objective). A trial with
 any failed seed is told FAIL and the study goes on.

@@ -2,7 +2,7 @@
 
 A thin class over the study's parts, as Hydra's own Optuna plugin separates its sweeper from its
 implementation: its settings (``conf/hydra/sweeper/pimpcs_optuna.yaml``, a study's in
-``sweeps/``), ``setup`` (the launcher) and ``sweep`` (open the study, recover, run, write the
+``conf/sweep/``), ``setup`` (the launcher) and ``sweep`` (open the study, recover, run, write the
 front). Asking and telling trials: :mod:`~pimpcs.experiments.tuning.trials`; scheduling them:
 :mod:`~pimpcs.experiments.tuning.scheduling`; crash recovery:
 :mod:`~pimpcs.experiments.tuning.recovery`.

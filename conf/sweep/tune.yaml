@@ -15,9 +15,9 @@ hydra:
       # The acting forms (loss_forms=acting): L2 matched (0 at perfect imitation), L3 ratio
       # (dimensionless, P's scale drops out), L4 barrier (m^2, ~1e-4 where active on the aux
       # set): each weight's gradient share is logged per trial (diag/<term>/grad_share)
-      w2: {key: weights.l2, type: float, low: 1.0, high: 1.0e4, log: true}
-      w3: {key: weights.l3, type: float, low: 1.0e-3, high: 1.0e4, log: true}
-      w4: {key: weights.l4, type: float, low: 1.0e-1, high: 1.0e8, log: true}
+      w2: {key: weights.w2, type: float, low: 1.0, high: 1.0e4, log: true}
+      w3: {key: weights.w3, type: float, low: 1.0e-3, high: 1.0e4, log: true}
+      w4: {key: weights.w4, type: float, low: 1.0e-1, high: 1.0e8, log: true}
       hidden: {key: model.hidden, type: int, low: 6, high: 24}
       depth: {key: model.depth, type: int, low: 1, high: 4}
       activation: {key: model.activation, type: categorical, choices: [sigmoid, tanh, elu]}

@@ -1,0 +1,55 @@
+"""Config at the edge: validate the composed Hydra config and build the core dataclasses.
+
+Every check names the key, the bad value and the valid choices, so a bad config fails at start,
+before any run is opened or any cache entry is written. The system is built once per config
+(:func:`build_foundation`) and handed to every builder that checks settings against it.
+
+- :mod:`.nodes`: a node checked against its schema and built (``ConfigError``, ``Top``, ``Cert``);
+- :mod:`.paths`: the MLflow store and writable folders;
+- :mod:`.suite`: scenarios, splits, the data's growth, the safety filter;
+- :mod:`.spec`: the run's settings as one :class:`RunSpec`.
+"""
+
+from pimpcs.experiments.config.nodes import Cert, ConfigError, Top, choices
+from pimpcs.experiments.config.paths import (
+    TRACKING_SCHEMES,
+    Tracking,
+    check_tracking,
+    writable_dir,
+    writable_file,
+)
+from pimpcs.experiments.config.spec import (
+    Built,
+    RunSpec,
+    Weights,
+    build_benchmark,
+    build_ensemble,
+    build_foundation,
+    build_spec,
+    build_system,
+)
+from pimpcs.experiments.config.suite import build_data, build_eval, build_safety, build_scenarios
+
+__all__ = [
+    "TRACKING_SCHEMES",
+    "Built",
+    "Cert",
+    "ConfigError",
+    "RunSpec",
+    "Top",
+    "Tracking",
+    "Weights",
+    "build_benchmark",
+    "build_data",
+    "build_ensemble",
+    "build_eval",
+    "build_foundation",
+    "build_safety",
+    "build_scenarios",
+    "build_spec",
+    "build_system",
+    "check_tracking",
+    "choices",
+    "writable_dir",
+    "writable_file",
+]

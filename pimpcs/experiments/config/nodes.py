@@ -1,0 +1,77 @@
+"""The config's nodes: checked against their declared schema and built into dataclasses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from hydra.utils import get_class
+from omegaconf import DictConfig, OmegaConf
+
+from pimpcs.util.schema import check, setting
+
+CONF = Path(__file__).resolve().parents[3] / "conf"  # the package's Hydra config groups
+
+
+class ConfigError(ValueError):
+    """A user-facing configuration error."""
+
+
+def build_node(cfg: DictConfig, key: str) -> Any:
+    """The dataclass a node's ``_target_`` names, built from its settings checked against the
+    declared schema (:mod:`pimpcs.util.schema`)."""
+    node = OmegaConf.select(cfg, key)
+    if node is None:
+        raise ConfigError(f"missing config key '{key}'")
+    raw = OmegaConf.to_container(node, resolve=True)
+    target = raw.pop("_target_", None) if isinstance(raw, dict) else None
+    if not isinstance(target, str) or not target.startswith("pimpcs."):
+        raise ConfigError(f"'{key}' must name a pimpcs settings class in _target_, got {target!r}")
+    cls = get_class(target)
+    try:
+        return cls(**check(cls, raw, key))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+@dataclass(frozen=True)
+class Top:
+    """The top-level settings of ``conf/config.yaml``."""
+
+    seed: int = setting(0, ge=0)
+    n_jobs: int = setting(2, ge=1)
+    backend: str = setting("loky", choices=("loky", "ray"))
+    ray_address: str | None = "auto"
+    cache_dir: str = ".cache/pimpcs"
+    run_name: str | None = None
+
+
+@dataclass(frozen=True)
+class Cert:
+    """``cert``: the statistical certificate's confidence and the bound to size a test for."""
+
+    delta: float = setting(0.05, gt=0, lt=1)
+    target: float = setting(0.95, gt=0, lt=1)
+
+
+def section(cfg: DictConfig, key: str | None, cls: type, skip: tuple[str, ...] = ()) -> Any:
+    """Validate a config node against a schema dataclass and build it."""
+    if key is None:  # top-level keys only (never resolve the whole config, e.g. hydra.*)
+        values = {f.name: cfg[f.name] for f in fields(cls) if f.name in cfg}
+    else:
+        node = OmegaConf.select(cfg, key)
+        if node is None:
+            raise ConfigError(f"missing config key '{key}'")
+        values = OmegaConf.to_container(node, resolve=True)
+    values = {k: v for k, v in values.items() if k not in skip}
+    try:
+        return cls(**check(cls, values, key or "config"))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def choices(group: str) -> list[str]:
+    """The names of a config group's files (``conf/<group>``, subfolders as ``a/b``)."""
+    d = CONF / group
+    return sorted(p.relative_to(d).with_suffix("").as_posix() for p in d.rglob("*.yaml"))

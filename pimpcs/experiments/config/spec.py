@@ -1,0 +1,265 @@
+"""The whole run's settings: the foundation (system, expert, start states, cache), the
+losses, the model and training, the evaluation; validated at start, before any side effect."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from hydra.utils import get_class, to_absolute_path
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from pimpcs.experiments.config.nodes import (
+    ConfigError,
+    Top,
+    build_node,
+    choices,
+    section,
+)
+from pimpcs.experiments.config.paths import Tracking, check_tracking, writable_dir, writable_file
+from pimpcs.experiments.config.suite import build_data, build_eval, build_safety
+from pimpcs.util.schema import check, setting
+
+
+@dataclass(frozen=True)
+class Weights:
+    """``w1 L1 + w2 L2 + w3 L3 + w4 L4``; a term is used only if the loss set names it."""
+
+    w1: float = setting(1.0, ge=0)
+    w2: float = setting(1000.0, ge=0)
+    w3: float = setting(1.0, ge=0)
+    w4: float = setting(100.0, ge=0)
+
+
+@dataclass
+class Built:
+    """The core objects the pipeline needs, built from a validated config."""
+
+    system: Any  # the plant (pimpcs.systems.base.System)
+    expert: Any
+    start_states: Any  # pimpcs.expert.data.InitialStateSet: where D's trajectories start
+    sim: Any
+    cache_dir: Path
+    n_jobs: int
+    backend: str = "loky"
+    ray_address: str | None = "auto"
+
+    def parallel(self):
+        """The process pool the expert's rollouts use inside (``backend``: loky or Ray)."""
+        from pimpcs.util.parallel import backend
+
+        return backend(self.backend, self.ray_address)
+
+
+def build_foundation(cfg: DictConfig) -> Built:
+    """Validate and build the system, expert, D's start states, simulation and cache settings."""
+    top = section(cfg, None, Top)
+    cache_dir = writable_dir("cache_dir", top.cache_dir)  # not ~40 s in, with a run open
+    if top.backend == "ray":  # an explicit address where nothing listens: before any work
+        from pimpcs.util.parallel import RayUnreachable, check_ray_reachable
+
+        try:
+            check_ray_reachable(top.ray_address, "ray_address")
+        except RayUnreachable as e:
+            raise ConfigError(str(e)) from None
+    system = build_system(cfg)
+    try:
+        expert = build_node(cfg, "expert").for_system(system)
+        start_states = build_node(cfg, "start_states").for_system(system)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return Built(
+        system=system,
+        expert=expert,
+        start_states=start_states,
+        sim=build_node(cfg, "sim"),
+        cache_dir=cache_dir,
+        n_jobs=top.n_jobs,
+        backend=top.backend,
+        ray_address=top.ray_address,
+    )
+
+
+def build_system(cfg: DictConfig) -> Any:
+    """``dynamics=<name>``: the plant, any :class:`~pimpcs.systems.base.System` subclass."""
+    from pimpcs.systems.base import System
+
+    node = OmegaConf.select(cfg, "dynamics")
+    target = node.get("_target_") if node is not None else None
+    if isinstance(target, str) and not target.startswith("pimpcs."):
+        # a user's own system (README: bring your own system): any importable System subclass
+        raw = OmegaConf.to_container(node, resolve=True)
+        raw.pop("_target_")
+        try:
+            cls = get_class(target)
+        except Exception as e:
+            raise ConfigError(f"dynamics._target_={target!r} cannot be imported: {e}") from None
+        if not (isinstance(cls, type) and issubclass(cls, System)):
+            raise ConfigError(f"dynamics._target_={target!r} is not a pimpcs System subclass")
+        try:
+            return cls(**check(cls, raw, "dynamics"))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    system = build_node(cfg, "dynamics")
+    if not isinstance(system, System):
+        raise ConfigError(f"dynamics must be a system config; valid: {choices('dynamics')}")
+    return system
+
+
+@dataclass
+class RunSpec:
+    """Everything one tracked run needs, validated."""
+
+    foundation: Built
+    lyapunov: Any
+    loss_set: Any
+    aux: Any
+    model: Any
+    train: Any
+    eval: Any
+    seed: int
+    safety: Any = None  # pimpcs.evaluation.safety.SafetySettings: the runtime filter
+    data: Any = None  # pimpcs.learn.aggregate.DataSettings: DAgger, DART, domain randomisation
+    data_scenarios: tuple[Any, ...] = ()  # the training-time perturbations it names
+    ensemble_seeds: tuple[int, ...] = ()  # train these seeds together (pimpcs.learn.train)
+    ensemble_controllers: tuple[str, ...] = ()  # ... and these controllers (conf/controller)
+
+
+def build_spec(cfg: DictConfig) -> RunSpec:
+    """Validate the whole config and build the run's dataclasses (no side effects)."""
+    from pimpcs.learn.auxiliary import AuxSettings
+    from pimpcs.learn.losses import LossForms, LossSet
+
+    foundation = build_foundation(cfg)
+    seed = section(cfg, None, Top).seed
+    w = section(cfg, "weights", Weights)
+    check_tracking(section(cfg, "tracking", Tracking, skip=("tags",)))
+    ls_node = OmegaConf.select(cfg, "loss_set")
+    if ls_node is None or "terms" not in ls_node:
+        raise ConfigError(f"loss_set must name its terms; valid loss sets: {choices('loss_set')}")
+    try:  # before loss_forms, whose L3 margin is lyapunov.decrease
+        lyap = build_node(cfg, "lyapunov").for_states(foundation.system.nx)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    forms = build_node(cfg, "loss_forms")
+    if not isinstance(forms, LossForms):
+        raise ConfigError(f"loss_forms must be a loss forms config; valid: {choices('loss_forms')}")
+    try:
+        loss_set = LossSet(
+            forms=forms,
+            name=str(ls_node.get("name", "custom")),
+            terms=tuple(ls_node.terms),
+            w1=w.w1,
+            w2=w.w2,
+            w3=w.w3,
+            w4=w.w4,
+        )
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    aux = build_node(cfg, "aux")
+    if not isinstance(aux, AuxSettings):
+        raise ConfigError(f"aux must be an auxiliary sampler config; valid: {choices('aux')}")
+    try:
+        aux.for_system(foundation.system)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    if loss_set.uses_aux and not aux.enabled:
+        raise ConfigError(
+            f"loss_set={loss_set.name} uses {[t for t in loss_set.terms if t.endswith('~')]} "
+            f"which need auxiliary states, but aux=none; pick aux from "
+            f"{[c for c in choices('aux') if c != 'none']} or a loss set without '~' terms"
+        )
+    es = build_eval(cfg, foundation.system)
+    data, data_scenarios = build_data(cfg, foundation.system)
+    n_traj = len(foundation.start_states.states())
+    if data.trajectories is not None and data.trajectories > n_traj:
+        raise ConfigError(
+            f"data.trajectories={data.trajectories} is invalid: D has {n_traj} trajectories "
+            f"(start_states={foundation.start_states.kind}); use 1..{n_traj} or null"
+        )
+    spec = RunSpec(
+        foundation=foundation,
+        lyapunov=lyap,
+        loss_set=loss_set,
+        aux=aux,
+        model=build_node(cfg, "model"),
+        train=build_node(cfg, "train"),
+        eval=es,
+        seed=seed,
+        data=data,
+        data_scenarios=data_scenarios,
+        safety=build_safety(cfg),
+    )
+    seeds, controllers = build_ensemble(cfg, spec)
+    return replace(spec, ensemble_seeds=seeds, ensemble_controllers=controllers)
+
+
+def build_ensemble(cfg: DictConfig, spec: RunSpec) -> tuple[tuple[int, ...], tuple[str, ...]]:
+    """``ensemble_seeds`` and ``ensemble_controllers``: null, or the seeds and controllers
+    (conf/controller names) trained together as one stacked ensemble (one MLflow run each);
+    only where that equals training them one by one."""
+    raw = OmegaConf.select(cfg, "ensemble_seeds")
+    rawc = OmegaConf.select(cfg, "ensemble_controllers")
+    if raw is None and rawc is None:
+        return (), ()
+    seeds = list(raw) if isinstance(raw, ListConfig | list | tuple) else None
+    if raw is None:
+        seeds = [spec.seed]
+    elif (
+        not seeds or any(type(x) is not int or x < 0 for x in seeds) or len(set(seeds)) < len(seeds)
+    ):
+        raise ConfigError(
+            f"ensemble_seeds={raw!r} is invalid: a non-empty list of distinct integer seeds "
+            ">= 0, or null"
+        )
+    controllers: list[str] = []
+    if rawc is not None:
+        valid = choices("controller")
+        controllers = list(rawc) if isinstance(rawc, ListConfig | list | tuple) else []
+        if (
+            not controllers
+            or any(c not in valid for c in controllers)
+            or len(set(controllers)) < len(controllers)
+        ):
+            raise ConfigError(
+                f"ensemble_controllers={rawc!r} is invalid: a non-empty list of distinct "
+                f"controllers from {valid}, or null"
+            )
+    t = spec.train
+    if (
+        spec.data.robust
+        or t.val_fraction > 0
+        or t.patience is not None
+        or (t.lr_schedule == "plateau")
+    ):
+        key = "ensemble_seeds" if raw is not None else "ensemble_controllers"
+        val = list(seeds) if raw is not None else controllers
+        raise ConfigError(
+            f"{key}={val} needs plain data and no early stopping "
+            f"(data.robust={spec.data.robust}, train.val_fraction={t.val_fraction}, "
+            f"train.patience={t.patience}, train.lr_schedule={t.lr_schedule}): the runs would "
+            f"no longer train alike; leave {key} null"
+        )
+    return tuple(seeds), tuple(controllers)
+
+
+def build_benchmark(cfg: DictConfig) -> tuple[RunSpec, Path, Path, str]:
+    """``python -m pimpcs.benchmark``: the run spec, the controller folder, the output, split."""
+    spec = build_spec(cfg)
+    raw = OmegaConf.select(cfg, "controller_dir")
+    if raw is None:
+        raise ConfigError(
+            "controller_dir is required: controller_dir=DIR (controller.pt + system.json)"
+        )
+    d = Path(to_absolute_path(str(raw)))
+    for f in ("controller.pt", "system.json"):
+        if not (d / f).is_file():
+            raise ConfigError(f"controller_dir={raw}: {d / f} does not exist")
+    split = OmegaConf.select(cfg, "split")
+    if split not in ("val", "test"):
+        raise ConfigError(f"split={split!r} is not one of ['val', 'test']")
+    out = OmegaConf.select(cfg, "out")
+    # checked now: a path that cannot be written would lose the whole benchmark's results
+    out = writable_file("out", str(out)) if out else writable_file("out", str(d / "benchmark.json"))
+    return spec, d, out, str(split)
