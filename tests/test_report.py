@@ -327,6 +327,27 @@ def _dose_runs():
     return pd.DataFrame(rows)
 
 
+def test_the_dose_is_chosen_on_the_validation_split_by_hand():
+    """val/success_rate per seed; the weight with the best mean wins, ties go to the smaller
+    weight, and a higher test figure elsewhere does not matter."""
+    rows = []
+    val = {("a", 0.0): [0.5, 0.5], ("a", 1.0): [0.7, 0.6], ("a", 100.0): [0.6, 0.7],
+           ("b", 0.0): [0.4, 0.4], ("b", 10.0): [0.3, 0.5]}  # fmt: skip
+    for (forms, w), vs in val.items():
+        for seed, v in enumerate(vs):
+            test = 0.9 if (forms, w) == ("a", 0.0) else 0.1  # the test's best is never chosen
+            rows.append({"run_id": f"{forms}{w}{seed}", "status": "FINISHED",
+                         "controller": "3", "dose_factor": "w4", "dose_weight": str(w),
+                         "loss_forms": forms, "val/success_rate": v, "success_rate": test,
+                         "safe_rate": 1.0, "suite_success_rate": test, "suite_safe_rate": 1.0})  # fmt: skip
+    t = dose.dose_table(pd.DataFrame(rows))
+    ch = dose.chosen_on_validation(t)
+    assert list(zip(ch.loss_forms, ch.weight)) == [("a", 1.0), ("b", 0.0)]  # a: 0.65 tie
+    assert ch.val_success_rate.tolist() == pytest.approx([0.65, 0.4])
+    md = "\n".join(dose.section(t))
+    assert "w4 = 1 for a forms" in md and "w4 = off for b forms" in md
+
+
 def test_dose_response_table_by_hand(tmp_path):
     df = _dose_runs()
     t = dose.dose_table(df)

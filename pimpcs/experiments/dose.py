@@ -27,6 +27,9 @@ RATES = {  # the test split's headline rates: the nominal scenario, then the who
     "suite_safe_rate": "suite safe",
 }
 KEYS = ["dose_factor", "loss_forms", "controller"]  # one line per value of these
+# what a weight is chosen on: the validation split's suite mean (the tuning study's objective),
+# never a test figure
+VAL = "val/success_rate"
 
 
 def has_dose(df: pd.DataFrame) -> bool:
@@ -48,9 +51,23 @@ def dose_table(df: pd.DataFrame) -> pd.DataFrame:
         row = dict(zip([*KEYS, "weight"], key)) | {"n_seeds": len(g)}
         for m in RATES:
             row[m], row[m + "_ci95"] = ci95(g[m].to_numpy(float) if m in g else np.array([]))
+        row["val_success_rate"] = ci95(g[VAL].to_numpy(float) if VAL in g else np.array([]))[0]
         rows.append(row)
     cols = [*KEYS, "weight", "n_seeds", *(f"{m}{s}" for m in RATES for s in ("", "_ci95"))]
-    return pd.DataFrame(rows, columns=cols)
+    return pd.DataFrame(rows, columns=[*cols, "val_success_rate"])
+
+
+def chosen_on_validation(t: pd.DataFrame) -> pd.DataFrame:
+    """Per ``KEYS`` value, the row of the weight with the highest mean ``val/success_rate``
+    (ties: the smallest weight, the least intervention); groups without validation figures are
+    left out. What the test split says at that weight is then a figure nobody selected on."""
+    ok = t[t.val_success_rate.notna()]
+    rows = [
+        g.sort_values("weight").loc[lambda x: x.val_success_rate == x.val_success_rate.max()]
+        .iloc[0]
+        for _, g in ok.groupby(KEYS, sort=True)
+    ]  # fmt: skip
+    return pd.DataFrame(rows, columns=t.columns).reset_index(drop=True)
 
 
 def _label(key: tuple[str, str, str], many_controllers: bool) -> str:
@@ -130,6 +147,7 @@ def _cell(m: float, h: float) -> str:
 def section(t: pd.DataFrame, h: str = "##") -> list[str]:
     """The dose-response table as markdown lines (heading level ``h``)."""
     head = ["factor", "loss forms", "controller", "weight", "seeds", *RATES.values()]
+    head += ["val success (suite)"]
     md = [
         f"{h} Dose-response",
         "",
@@ -144,5 +162,17 @@ def section(t: pd.DataFrame, h: str = "##") -> list[str]:
         cells = [r.dose_factor, r.loss_forms or "-", r.controller or "-"]
         cells += ["off" if r.weight == 0 else f"{r.weight:g}", str(r.n_seeds)]
         cells += [_cell(r[m], r[m + "_ci95"]) for m in RATES]
+        v = r.val_success_rate
+        cells += ["n/a" if math.isnan(v) else f"{v:.3f}"]
         md.append("| " + " | ".join(cells) + " |")
+    for _, r in chosen_on_validation(t).iterrows():
+        w = "off" if r.weight == 0 else f"{r.weight:g}"
+        md += [
+            "",
+            f"Chosen on the validation split (`{VAL}`, the suite's mean; ties: the smaller "
+            f"weight): {r.dose_factor} = {w} for {r.loss_forms or '-'} forms, No. "
+            f"{r.controller or '-'} (validation {r.val_success_rate:.3f}); the test split at "
+            f"that weight: suite success {_cell(r.suite_success_rate, r.suite_success_rate_ci95)}"
+            f", suite safe {_cell(r.suite_safe_rate, r.suite_safe_rate_ci95)}.",
+        ]
     return [*md, ""]
