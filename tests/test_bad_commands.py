@@ -198,7 +198,7 @@ def test_main_run_refuses(tmp_path, files, monkeypatch, capsys, override, expect
 def test_data_and_benchmark_refuse_an_unreachable_ray_cluster(tmp_path, files, monkeypatch, capsys):
     """``backend=ray`` with nothing listening at ``ray_address``: both other commands that run
     rollouts name the key before any work (no cache entry, no export)."""
-    from pimpcs.experiments.app import benchmark_main, data_main
+    from pimpcs.experiments.commands import benchmark_main, data_main
 
     ray = ["backend=ray", "ray_address=127.0.0.1:1"]
     for entry, name, extra in (
@@ -232,7 +232,7 @@ PT_BAD = {
 
 
 def _bench(tmp_path, args, monkeypatch, capsys):
-    from pimpcs.experiments.app import benchmark_main
+    from pimpcs.experiments.commands import benchmark_main
 
     return _hydra(benchmark_main, "pimpcs.benchmark", [*TINY, *args], tmp_path, monkeypatch, capsys)
 
@@ -306,14 +306,14 @@ def test_benchmark_signal_exits_without_traceback(
     """A signal during the benchmark (here: the moment it starts) exits 128 + signum."""
     import time
 
-    from pimpcs.experiments import app
+    from pimpcs.experiments import commands
 
     def run(cfg):
         os.kill(os.getpid(), signum)
         time.sleep(5)  # the handler raises before this ends
         raise AssertionError("not interrupted")
 
-    monkeypatch.setattr(app, "run_benchmark", run)
+    monkeypatch.setattr(commands, "run_benchmark", run)
     d = controller_dir(tmp_path / "ctrl")
     got, err = _bench(tmp_path, [f"controller_dir={d}"], monkeypatch, capsys)
     assert got == code, err[-1500:]
@@ -362,7 +362,7 @@ def test_nonfinite_controller_is_counted_and_warned(tmp_path, caplog):
     import numpy as np
 
     from pimpcs.evaluation.benchmark import load_controller
-    from pimpcs.experiments.app import _nonfinite
+    from pimpcs.experiments.commands import _nonfinite
     from pimpcs.simulation.simulate import SimSettings, simulate
     from pimpcs.systems.planar_quadrotor import QuadrotorParams
 
@@ -400,7 +400,7 @@ DATA = [
 
 @pytest.mark.parametrize("args,expect", DATA, ids=[c[0] for c in DATA])
 def test_data_refuses(tmp_path, files, monkeypatch, capsys, args, expect):
-    from pimpcs.experiments.app import data_main
+    from pimpcs.experiments.commands import data_main
 
     argv = [*TINY, *args.split()]
     code, err = _hydra(data_main, "pimpcs.data", argv, tmp_path, monkeypatch, capsys)

@@ -179,6 +179,6 @@ def test_export_cli(tmp_path):
         f"hydra.run.dir={tmp_path / 'hydra'}",
     ]
     subprocess.run(cmd, check=True, cwd=tmp_path, capture_output=True)
-    d = Dataset.load_npz(out / "start_states.npz")
+    d = Dataset.load_npz(out / "dataset.npz")
     assert len(d) == 40
     assert json.loads((out / "system.json").read_text())["model"] == "planar_quadrotor"

@@ -163,22 +163,31 @@ def test_do_mpc_solves_the_experts_problem() -> None:
         assert np.allclose(u, u_ours, atol=5e-3), (s0, u, u_ours)
 
 
-def test_do_mpc_end_to_end_on_a_tiny_budget(tmp_path) -> None:
+def _systems():
+    from pimpcs.systems.cartpole import CartPole
+
+    return [PlanarQuadrotor(), CartPole()]  # every adapter takes any System
+
+
+@pytest.mark.parametrize("system", _systems(), ids=lambda x: x.name)
+def test_do_mpc_end_to_end_on_a_tiny_budget(tmp_path, system) -> None:
     pytest.importorskip("do_mpc")
     from pimpcs.peers import dompc
 
+    expert = MPCSettings().for_system(system)
     st = dompc.DoMPCSettings(n_samples=2, trajectory_length=3, epochs=1, n_neurons=8)
-    box = common.state_box(P, None, None)
-    tr = dompc.train_end_to_end(P, EXPERT, st, box, tmp_path / "w", seed=0)
+    box = common.state_box(system, None, None)
+    tr = dompc.train_end_to_end(system, expert, st, box, tmp_path / "w", seed=0)
     assert tr.summary["peer/expert_solves"] == 2 * 3  # n_samples x trajectory_length, none failed
-    # 3 hidden layers of 8: (6*8 + 8) + 2 (8*8 + 8) + (8*2 + 2)
-    assert tr.summary["model/n_parameters"] == 56 + 144 + 18
+    # 3 hidden layers of 8: (nx*8 + 8) + 2 (8*8 + 8) + (8*nu + nu); the quadrotor: 56 + 144 + 18
+    nx, nu = system.nx, system.nu
+    assert tr.summary["model/n_parameters"] == (nx * 8 + 8) + 2 * (8 * 8 + 8) + (8 * nu + nu)
     assert len(tr.history) == 1
-    s = np.random.default_rng(1).uniform(*box, size=(5, P.nx))
-    check = common.export_folder(tr.policy, P, tmp_path / "c", s, tr.own)
+    s = np.random.default_rng(1).uniform(*box, size=(5, nx))
+    check = common.export_folder(tr.policy, system, tmp_path / "c", s, tr.own)
     assert check["max_abs_err"] < 1e-4
     u = tr.own(s)
-    assert (u >= P.u_lower - 1e-9).all() and (u <= P.u_upper + 1e-9).all()  # clipped
+    assert (u >= system.u_lower - 1e-9).all() and (u <= system.u_upper + 1e-9).all()  # clipped
 
 
 def test_do_mpc_trainer_reads_d_as_states_and_the_experts_total_inputs(tmp_path) -> None:
@@ -208,20 +217,24 @@ def test_do_mpc_trainer_reads_d_as_states_and_the_experts_total_inputs(tmp_path)
 # ---- NeuroMANCER -----------------------------------------------------------------------------
 
 
-def test_neuromancer_dpc_on_a_tiny_budget(tmp_path) -> None:
+@pytest.mark.parametrize("system", _systems(), ids=lambda x: x.name)
+def test_neuromancer_dpc_on_a_tiny_budget(tmp_path, system) -> None:
     pytest.importorskip("neuromancer")
     from pimpcs.peers import dpc
 
+    expert = MPCSettings().for_system(system)
     st = dpc.DPCSettings(n_samples=8, n_dev=4, nsteps=3, epochs=2, hsizes=(4,), batch_size=4)
-    box = common.state_box(P, None, None)
-    tr = dpc.train(P, EXPERT, st, box, seed=0)
+    box = common.state_box(system, None, None)
+    tr = dpc.train(system, expert, st, box, seed=0)
     assert tr.summary["peer/expert_solves"] == 0
-    assert tr.summary["model/n_parameters"] == (6 * 4 + 4) + (4 * 2 + 2)
+    nx, nu = system.nx, system.nu  # one hidden layer of 4; the quadrotor: 28 + 10
+    assert tr.summary["model/n_parameters"] == (nx * 4 + 4) + (4 * nu + nu)
     assert 1 <= len(tr.history) <= 2 and "dev_loss" in tr.history[0]
-    s = np.random.default_rng(3).uniform(*box, size=(9, P.nx)) * 3  # also far outside the box
+    s = np.random.default_rng(3).uniform(*box, size=(9, nx)) * 3  # also far outside the box
     u = tr.own(s)
-    assert (u >= P.u_lower).all() and (u <= P.u_upper).all()  # MLP_bounds: within the limits
-    assert common.export_folder(tr.policy, P, tmp_path / "c", s, tr.own)["max_abs_err"] < 1e-5
+    assert (u >= system.u_lower).all() and (u <= system.u_upper).all()  # MLP_bounds: in limits
+    check = common.export_folder(tr.policy, system, tmp_path / "c", s, tr.own)
+    assert check["max_abs_err"] < 1e-5
 
 
 # ---- the command, end to end ------------------------------------------------------------------

@@ -336,10 +336,11 @@ def test_the_dose_is_chosen_on_the_validation_split_by_hand():
     for (forms, w), vs in val.items():
         for seed, v in enumerate(vs):
             test = 0.9 if (forms, w) == ("a", 0.0) else 0.1  # the test's best is never chosen
+            rates = {"success_rate": test, "safe_rate": 1.0, "suite_success_rate": test,
+                     "suite_safe_rate": 1.0}  # fmt: skip
             rows.append({"run_id": f"{forms}{w}{seed}", "status": "FINISHED",
                          "controller": "3", "dose_factor": "w4", "dose_weight": str(w),
-                         "loss_forms": forms, "val/success_rate": v, "success_rate": test,
-                         "safe_rate": 1.0, "suite_success_rate": test, "suite_safe_rate": 1.0})  # fmt: skip
+                         "loss_forms": forms, "val/success_rate": v, **rates})  # fmt: skip
     t = dose.dose_table(pd.DataFrame(rows))
     ch = dose.chosen_on_validation(t)
     assert list(zip(ch.loss_forms, ch.weight)) == [("a", 1.0), ("b", 0.0)]  # a: 0.65 tie
