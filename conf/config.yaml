@@ -50,5 +50,6 @@ lyapunov:
   _target_: pimpcs.learn.lyapunov.LyapunovSettings
   trace: null         # normalisation trace(P) (null: n, the number of states): rules out P -> 0
   eps: 1.0e-3         # P >= eps I
-  decrease: 0.0       # require V(s+) <= (1 - decrease) V(s); set by loss_forms (acting: 0.05, paper: 0)
+  # decrease (require V(s+) <= (1 - decrease) V(s)) is set by loss_forms alone (conf/loss_forms:
+  # acting 0.05, paper 0), the margin of both the fit of P and L3
   solver: CLARABEL
