@@ -27,23 +27,12 @@ def _check_arguments(a: argparse.Namespace, uri: str) -> None:
         check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
     except ForeignStore as e:
         raise _BadArgument(str(e)) from None
-    out = Path(a.out)
-    p = out
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    if out.exists() and not out.is_dir():
-        raise _BadArgument(f"--out={a.out!r} is invalid: {out} is not a directory")
-    if not p.is_dir():
-        raise _BadArgument(f"--out={a.out!r} is invalid: {p} is not a directory")
-    import tempfile
+    from pimpcs.experiments.config import ConfigError, writable_dir
 
-    try:
-        with tempfile.TemporaryFile(dir=p):
-            pass
-    except OSError as e:
-        raise _BadArgument(
-            f"--out={a.out!r} is invalid: cannot create files in {p} ({e.strerror})"
-        ) from None
+    try:  # the main run's check of a folder that can be made, under the flag's name
+        writable_dir("--out", a.out)
+    except ConfigError as e:
+        raise _BadArgument(str(e)) from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -70,12 +70,12 @@ def build_data(cfg: DictConfig, system: Any) -> tuple[Any, tuple[Any, ...]]:
     own = system.name  # this system's suite: conf/scenario/<system.name>/<name>.yaml
     out = []
     for name in ds.scenarios:
+        found = next((c for c in (f"{own}/{name}", name) if c in files), None)
         if name in suite:
             node = OmegaConf.to_container(suite[name], resolve=True)
-        elif f"{own}/{name}" in files or name in files:
-            f = CONF / "scenario" / f"{own}/{name}.yaml"
-            f = f if f"{own}/{name}" in files else CONF / "scenario" / f"{name}.yaml"
-            node = OmegaConf.to_container(OmegaConf.load(f), resolve=True)
+        elif found is not None:
+            node = OmegaConf.load(CONF / "scenario" / f"{found}.yaml")
+            node = OmegaConf.to_container(node, resolve=True)
             name = Path(name).name  # generic/lag -> lag, the scenario's own name
         else:
             raise ConfigError(
