@@ -142,7 +142,7 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
         tmp_path,
     )
     assert p.returncode == 0, p.stderr[-3000:]
-    _, runs = mlflow_runs(tmp_path / "mlflow.db")
+    client, runs = mlflow_runs(tmp_path / "mlflow.db")
     m = runs[0].data.metrics
     for sc in ("nominal", "wind"):
         assert 0 <= m[f"{sc}/fallback_rate"] <= 1
@@ -156,6 +156,23 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
         k = round(m[f"{sc}/safe_rate"] * n)
         assert m[f"{sc}/safe_lcb"] == pytest.approx(lower_bound(k, int(n), 0.05))
     assert 0 <= m["filter/fallback_rate"] <= 1
+    # the run exports the filter's check as C beside controller.c, its settings in system.json
+    import json
+    from pathlib import Path
+
+    from pimpcs.deploy.export import compile_c, load_c_controller, load_c_filter
+
+    art = Path(client.download_artifacts(runs[0].info.run_id, "", str(tmp_path / "art")))
+    ctrl = art / "controller"
+    f = json.loads((ctrl / "system.json").read_text())["safety_filter"]
+    assert (f["settings"]["horizon"], f["settings"]["state_margin"]) == (10, 0.05)  # the conf's
+    np.testing.assert_array_equal(f["P"], json.loads((art / "P.json").read_text()))
+    compile_c(ctrl / "filter_check.c", tmp_path / "filter.so", ("-pedantic", "-Wall", "-Werror"))
+    compile_c(ctrl / "controller.c", tmp_path / "controller.so")
+    y = np.array([[1.0, 3.0, 0, 0, 0, 0], [0.05, 0.1, 0, 0, -2.0, 0]])
+    u, _, _ = load_c_filter(tmp_path / "filter.so", 6, NU)(y)
+    u_net = load_c_controller(tmp_path / "controller.so", 6, NU)(y)
+    np.testing.assert_allclose(u, u_net, rtol=0, atol=1e-12)  # the same network, to rounding
 
 
 # ---- the compiled check (issue 25, part 1) and the accountable fallback (part 2) -------------

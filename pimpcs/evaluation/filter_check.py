@@ -73,9 +73,11 @@ def check_function(
     goal_v: float,
     state_margin: float,
     input_tol: float,
+    name: str = "pimpcs_filter_check",
 ) -> ca.Function:
     """``y (nx) -> out (nu + 3)``: the proposal ``u_c`` and the flags (1.0 / 0.0) of the input,
-    decrease and state tests (see :meth:`pimpcs.evaluation.safety.SafetyFilter.check`)."""
+    decrease and state tests (see :meth:`pimpcs.evaluation.safety.SafetyFilter.check`); ``name``
+    is the Function's (and its generated C function's) name."""
     y = ca.SX.sym("y", system.nx)
     plant = _plant(system, substeps)
     net = ca.Function("net", [y], [mlp_casadi(model, y)])
@@ -103,7 +105,7 @@ def check_function(
             ok_st = ca.logic_and(ok_st, g[i] <= -state_margin)
         if k + 1 < horizon:
             s, _ = plant(s, net(s))
-    return ca.Function("pimpcs_filter_check", [y], [ca.vertcat(u_c, ok_in, ok_dec, ok_st)])
+    return ca.Function(name, [y], [ca.vertcat(u_c, ok_in, ok_dec, ok_st)])
 
 
 class _CKernel:

@@ -83,6 +83,21 @@ def default_goal_v(P: np.ndarray, system: System) -> float:
     return float(V(system.goal_corners(), P).max())
 
 
+def check_settings(st: SafetySettings, P: np.ndarray, system: System) -> dict[str, float | int]:
+    """The constants of the check (``goal_v`` resolved): the keywords of
+    :class:`~pimpcs.evaluation.filter_check.CompiledCheck` and of the C export's check
+    (:func:`pimpcs.deploy.export.export_filter_c`)."""
+    goal_v = default_goal_v(np.asarray(P), system) if st.goal_v is None else float(st.goal_v)
+    return {
+        "horizon": int(st.horizon),
+        "substeps": int(st.substeps),
+        "margin": float(st.margin),
+        "goal_v": goal_v,
+        "state_margin": float(st.state_margin),
+        "input_tol": float(st.input_tol),
+    }
+
+
 class SafetyFilter:
     """Batch policy ``(B, nx) -> (B, nu)``: the surrogate where its action passes the check, the
     MPC where it does not. Row ``i`` of every call is episode ``i``; call :meth:`reset` between
@@ -103,22 +118,13 @@ class SafetyFilter:
     ) -> None:
         self.policy, self.system, self.P, self.st = policy, system, np.asarray(P), st
         self.substeps = st.substeps
-        self.goal_v = default_goal_v(self.P, system) if st.goal_v is None else st.goal_v
+        settings = check_settings(st, self.P, system)
+        self.goal_v = settings["goal_v"]
         self.expert = NMPC(system, replace(mpc, fallback=None))
         net = network_of(policy) if compiled else None
         self.compiled: CompiledCheck | None = None
         if net is not None:
-            self.compiled = CompiledCheck(
-                net,
-                system,
-                self.P,
-                horizon=st.horizon,
-                substeps=st.substeps,
-                margin=st.margin,
-                goal_v=self.goal_v,
-                state_margin=st.state_margin,
-                input_tol=st.input_tol,
-            )
+            self.compiled = CompiledCheck(net, system, self.P, **settings)
         self.reset()
 
     def reset(self) -> None:

@@ -226,8 +226,9 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             t = Path(tmp)
             ctrl = t / "controller"
             ctrl.mkdir()
-            export_all(res.model, ctrl)  # TorchScript, ONNX, dependency-free C
-            spec.foundation.system.write_system_json(ctrl / "system.json")
+            # TorchScript, ONNX, dependency-free C, system.json; with safety=filter the
+            # filter's check as C beside controller.c (filter_check.c / .h)
+            export_all(res.model, ctrl, spec.foundation.system, P=stages.fit.P, safety=spec.safety)
             mlflow.log_artifacts(str(ctrl), "controller")
             ex = stages.dataset.s[:5]
             with torch.inference_mode():
