@@ -1,84 +1,154 @@
-"""Expert benchmark: per-solver solve times, full dataset wall time (cold and cached).
+"""Expert benchmark: generated vs interpreted solver, per-solver times, the dataset's wall time.
 
-    python benchmarks/bench_expert.py [--n-jobs 2] [--solver-trajs 4]
+    python benchmarks/bench_expert.py [--trajs 4] [--n-jobs 2] [--skip-full]
 
-Prints median / p95 ms per warm-started solve for each NLP solver on the same closed-loop
-landings, then generates the paper's 273-trajectory grid dataset into a fresh cache with the
-default solver, loads it back from the cache, and reports landings, landing time range and the
-minimum height in D. Timings are wall-clock on this machine: compare within one run.
+1. ``backends``: the default expert (sqpmethod + qrqp) with the CasADi-generated C solver and
+   with CasADi's interpreted one, both solving the same stored closed-loop states (an
+   interpreted landing from each start), each warm-started along its own solves, the calls
+   interleaved state by state so that the machine's load hits both alike. Reports median / p95
+   wall time per warm ``NMPC.solve`` (what every stage pays: D, the baselines, DAgger labels, the
+   filter's fallback), the ratio of the medians, the largest difference of the returned
+   corrections and how often the success flags agree; plus the one-off build of the generated
+   solver (C generation and compilation) and its load from the cache.
+2. ``solvers``: median / p95 ms per warm-started solve of every NLP solver (interpreted) on the
+   same landings.
+3. ``dataset`` (unless ``--skip-full``): the paper's 273-start grid dataset into a fresh cache
+   with the default expert (2 workers), cold and loaded back.
+
+Prints one JSON object. Timings are wall-clock on this machine: compare within one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
+from dataclasses import replace
 
 import numpy as np
 
-from pimpcs.expert import MPCSettings
+from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import Dataset, InitialStateSet, expert_rollouts, generate_rollouts
-from pimpcs.expert.mpc import SOLVERS
-from pimpcs.simulation.metrics import first_entry_time, safes, successes
+from pimpcs.expert.mpc import SOLVERS, _compiled, solver_library
+from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.simulate import SimSettings
 from pimpcs.systems.planar_quadrotor import QuadrotorParams
 from pimpcs.util.cache import ArtifactCache
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--n-jobs", type=int, default=2)
-    ap.add_argument("--solver-trajs", type=int, default=4)
-    ap.add_argument("--skip-full", action="store_true")
-    a = ap.parse_args()
-    p, sim = QuadrotorParams(), SimSettings()
-    grid = InitialStateSet().states()
-    pick = grid[np.linspace(0, len(grid) - 1, a.solver_trajs).astype(int)]
+def _ms(v: list[float]) -> dict[str, float]:
+    a = np.asarray(v) * 1e3
+    return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95))}
 
-    print(f"== solve time per solver ({len(pick)} landings x {sim.steps} warm-started solves)")
-    print(
-        f"{'solver':<10} {'median ms':>10} {'p95 ms':>8} {'max ms':>8} {'failed':>7} {'iters':>6}"
-    )
+
+def backends(system, sim, starts) -> dict:
+    st = MPCSettings(fallback=None)
+    interp_st = replace(st, backend="interpreted")
+    ref = generate_rollouts(system, interp_st, sim, starts, n_jobs=1, desc="stored states")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        _compiled.cache_clear()
+        src = _compiled(system, st.for_system(system))[-1]
+        gen_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        lib = solver_library(system, st, tmp)
+        build_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        solver_library(system, st, tmp)
+        load_s = time.perf_counter() - t0
+        gen = NMPC(system, st, library=lib)
+        interp = NMPC(system, interp_st)
+        t: dict[str, list[float]] = {"generated": [], "interpreted": []}
+        diff, agree, n = 0.0, 0, 0
+        for states in ref.states:
+            gen.reset()
+            interp.reset()
+            for s in states[:-1]:
+                t1 = time.perf_counter()
+                ug, sg = gen.solve(s)
+                t2 = time.perf_counter()
+                ui, si = interp.solve(s)
+                t3 = time.perf_counter()
+                t["generated"].append(t2 - t1)
+                t["interpreted"].append(t3 - t2)
+                diff = max(diff, float(np.max(np.abs(ug - ui))))
+                agree += sg.success == si.success
+                n += 1
+    out = {k: _ms(v) for k, v in t.items()}
+    out["ratio_of_medians"] = out["interpreted"]["median_ms"] / out["generated"]["median_ms"]
+    out |= {
+        "solves": n,
+        "max_abs_diff_u_c": diff,
+        "success_flags_agree": f"{agree}/{n}",
+        "c_source_kb": len(src) / 1e3,
+        "generate_s": gen_s,
+        "compile_s": build_s,
+        "load_from_cache_s": load_s,
+    }
+    return out
+
+
+def solvers(system, sim, starts) -> dict:
+    out = {}
     for name in SOLVERS:
-        r = generate_rollouts(p, MPCSettings(solver=name, fallback=None), sim, pick, n_jobs=1)
+        st = MPCSettings(solver=name, fallback=None, backend="interpreted")
+        r = generate_rollouts(system, st, sim, starts, n_jobs=1, desc=name)
         ms = r.solve_ms.ravel()
-        print(
-            f"{name:<10} {np.median(ms):10.3f} {np.percentile(ms, 95):8.3f} {ms.max():8.2f} "
-            f"{int((~r.solve_ok).sum()):7d} {np.mean(r.iterations):6.2f}"
-        )
-    if a.skip_full:
-        return
+        out[name] = {
+            "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)),
+            "failed": int((~r.solve_ok).sum()),
+            "mean_iterations": float(np.mean(r.iterations)),
+        }
+    return out
+
+
+def dataset(system, sim, grid, n_jobs: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cache = ArtifactCache(tmp)
         t0 = time.perf_counter()
-        r, _, hit = expert_rollouts(cache, p, MPCSettings(), sim, grid, n_jobs=a.n_jobs)
+        r, _, hit = expert_rollouts(cache, system, MPCSettings(), sim, grid, n_jobs=n_jobs)
         cold = time.perf_counter() - t0
         assert not hit
         t0 = time.perf_counter()
-        r2, _, hit = expert_rollouts(cache, p, MPCSettings(), sim, grid, n_jobs=a.n_jobs)
+        r2, _, hit = expert_rollouts(cache, system, MPCSettings(), sim, grid, n_jobs=n_jobs)
         d = Dataset.from_rollouts(r2)
         warm = time.perf_counter() - t0
         assert hit and np.array_equal(r.states, r2.states)
-    ok = successes(r.states, p)
-    t_land = first_entry_time(r.states, p.dt_c, p)
-    print(f"== full dataset: {len(grid)} trajectories x {sim.steps} = {len(d)} tuples")
-    print(f"generation with {a.n_jobs} workers (cold cache): {cold:.1f} s")
-    print(f"load from cache:                    {warm:.2f} s")
-    print(f"expert landings: {int(ok.sum())}/{len(grid)}; safe: {int(safes(r.states, p).sum())}")
-    print(f"first entry into the landing region: {np.nanmin(t_land):.2f}-{np.nanmax(t_land):.2f} s")
-    print(
-        f"minimum y in D: {d.s_plus[:, 1].min():.4f} m; final y: "
-        f"{r.states[:, -1, 1].min():.3f}-{r.states[:, -1, 1].max():.3f} m"
-    )
-    print(
-        f"failed solves: {int((~r.solve_ok).sum())}, fallbacks: {int(r.fallback.sum())}, "
-        f"trajectories flagged: {len(r.failed_trajectories)}"
-    )
     ms = r.solve_ms.ravel()
-    print(
-        f"default solver in the full run: median {np.median(ms):.3f} ms, p95 "
-        f"{np.percentile(ms, 95):.3f} ms"
-    )
+    return {
+        "trajectories": len(grid),
+        "tuples": len(d),
+        "workers": n_jobs,
+        "cold_s": cold,
+        "load_s": warm,
+        "landings": int(successes(r.states, system).sum()),
+        "safe": int(safes(r.states, system).sum()),
+        "failed_solves": int((~r.solve_ok).sum()),
+        "fallbacks": int(r.fallback.sum()),
+        "solve_median_ms": float(np.median(ms)),
+        "solve_p95_ms": float(np.percentile(ms, 95)),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n-jobs", type=int, default=2)
+    ap.add_argument("--trajs", type=int, default=4)
+    ap.add_argument("--skip-full", action="store_true")
+    a = ap.parse_args()
+    system, sim = QuadrotorParams(), SimSettings()
+    grid = InitialStateSet().for_system(system).states()
+    pick = grid[np.linspace(0, len(grid) - 1, a.trajs).astype(int)]
+    out = {
+        "stored_states": f"{len(pick)} interpreted landings x {sim.steps} steps",
+        "backends": backends(system, sim, pick),
+        "solvers": solvers(system, sim, pick),
+    }
+    if not a.skip_full:
+        out["dataset"] = dataset(system, sim, grid, a.n_jobs)
+    print(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":

@@ -277,10 +277,14 @@ def test_a_failed_fallback_solve_is_counted_and_handled_by_the_rule(params, monk
     assert filt.fallback_failures() == 3
     assert [s[2] for s in filt.solves] == [k not in fail_at for k in range(6)]
     assert filt.solves[1][3] == "Maximum_Iterations"
-    # step 1: the plan of step 0's solve, its next input; step 2: no fresh plan, u_c = 0
-    np.testing.assert_allclose(out[1], seen[0][n + params.nx : n + n])
+
+    def planned(w):  # the plan's stage-1 correction: v_1 - u_e - K x_1 (layout x0 v0 x1 v1 ..)
+        return w[n + params.nx : n + n] - params.u_e - params.K @ w[n : n + params.nx]
+
+    # step 1: the plan of step 0's solve, its next correction; step 2: no fresh plan, u_c = 0
+    np.testing.assert_allclose(out[1], planned(seen[0]))
     np.testing.assert_array_equal(out[2], np.zeros(NU))
-    np.testing.assert_allclose(out[4], seen[3][n + params.nx : n + n])
+    np.testing.assert_allclose(out[4], planned(seen[3]))
     assert not any(np.allclose(u, 123.0) for u in out)  # a failed solve's output never applied
 
 

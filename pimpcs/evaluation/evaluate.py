@@ -26,6 +26,7 @@ from pimpcs.evaluation.benchmark import (
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import ExpertRollouts, expert_rollouts
+from pimpcs.expert.mpc import solver_library
 from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.metrics import NOMINAL_HEADLINE
 from pimpcs.simulation.scenarios import Case, Scenario, SplitSettings, draw_splits
@@ -139,13 +140,14 @@ def time_controllers(
     mpc: MPCSettings,
     s0s: np.ndarray,
     runs: int,
+    cache_root: str | None = None,
 ) -> dict[str, float]:
     """Per-step latency and CPU time of whole 15 s closed-loop runs, surrogate vs MPC.
 
     Both run the same simulator from the same single initial state, one after the other, so
     the ratio is meaningful on a noisy machine even where absolute numbers are not.
     """
-    expert = NMPC(system, mpc)
+    expert = NMPC(system, mpc, library=solver_library(system, mpc, cache_root))
     lat: dict[str, list[float]] = {"surrogate": [], "mpc": []}
     cpu: dict[str, list[float]] = {"surrogate": [], "mpc": []}
 
@@ -252,7 +254,7 @@ def evaluate(
             raise ValueError("safety=filter needs the Lyapunov profile P")
         # the run's controller is the filtered one; the network alone is logged beside it
         unfiltered = test
-        filt = SafetyFilter(policy, system, mpc, P, safety)
+        filt = SafetyFilter(policy, system, mpc, P, safety, cache_root=str(cache.root))
         test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, es.delta)
         for name, m in unfiltered.items():
             metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
@@ -281,7 +283,9 @@ def evaluate(
             for i in range(len(tc.s0))
         ]
     timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
-    timing = time_controllers(policy, system, sim, mpc, timing_starts, es.timing_runs)
+    timing = time_controllers(
+        policy, system, sim, mpc, timing_starts, es.timing_runs, str(cache.root)
+    )
     metrics |= {f"timing/{k}": v for k, v in timing.items()}
     if timing:
         metrics["latency_ratio"] = timing["surrogate_step_ms"] / timing["mpc_step_ms"]

@@ -48,6 +48,7 @@ from scipy.stats import binomtest
 
 from pimpcs.evaluation.filter_check import CompiledCheck, network_of
 from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.expert.mpc import solver_library
 from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.scenarios import Realization
 from pimpcs.simulation.simulate import Policy, SimSettings, plant_step, simulate
@@ -115,12 +116,14 @@ class SafetyFilter:
         P: np.ndarray,
         st: SafetySettings,
         compiled: bool = True,
+        cache_root: str | None = None,
     ) -> None:
         self.policy, self.system, self.P, self.st = policy, system, np.asarray(P), st
         self.substeps = st.substeps
         settings = check_settings(st, self.P, system)
         self.goal_v = settings["goal_v"]
-        self.expert = NMPC(system, replace(mpc, fallback=None))
+        fb = replace(mpc, fallback=None)
+        self.expert = NMPC(system, fb, library=solver_library(system, fb, cache_root))
         net = network_of(policy) if compiled else None
         self.compiled: CompiledCheck | None = None
         if net is not None:
@@ -177,10 +180,8 @@ class SafetyFilter:
             self._warm[i] = (self.step, ex.warm_state())
             return u
         self._warm.pop(i, None)
-        if recent and prev[1][0] is not None:  # the previous plan's input for this step
-            nx, nu = self.system.nx, self.system.nu
-            n = nx + nu
-            return np.asarray(prev[1][0][n + nx : n + nx + nu], dtype=float).copy()
+        if recent and prev[1][0] is not None:  # the previous plan's correction for this step
+            return ex.planned_correction(prev[1][0], 1)
         return np.zeros(self.system.nu)  # safe default: u = u_e + K s
 
     def __call__(self, y: np.ndarray) -> np.ndarray:

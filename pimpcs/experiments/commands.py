@@ -148,7 +148,9 @@ def run_benchmark(cfg: DictConfig) -> dict:
         result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
         result["safety"] = spec.safety.kind
         if spec.safety.enabled:
-            filt = SafetyFilter(policy, f.system, f.expert, fit.P, spec.safety)
+            filt = SafetyFilter(
+                policy, f.system, f.expert, fit.P, spec.safety, cache_root=str(cache.root)
+            )
             policy.reset()
             result["scenarios"], _ = benchmark_filtered(
                 filt, cases, f.expert, f.sim, refs, es.delta

@@ -18,6 +18,7 @@ import numpy as np
 from joblib import delayed
 
 from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.expert.mpc import for_workers
 from pimpcs.simulation.scenarios import Realization
 from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.base import System, check_length
@@ -27,7 +28,9 @@ from pimpcs.util.progress import progress
 from pimpcs.util.schema import setting, validate
 
 log = logging.getLogger(__name__)
-ROLLOUT_FORMAT = 2  # bump when the generation logic changes, to invalidate old cache entries
+# bump when the generation logic changes, to invalidate old cache entries (3: the expert's NLP
+# has the applied input as its variable)
+ROLLOUT_FORMAT = 3
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,38 @@ class ExpertRollouts:
         return r
 
 
+class _ChunkExperts:
+    """Batch policy of a chunk of episodes: one MPC per row (its own warm start), solved only
+    for the rows still flying (``set_active``); with DART the executed correction carries the
+    row's Gaussian noise and the clean one is kept as the label. Simulating the chunk's episodes
+    side by side shares the plant's per-period cost between them; each row's MPC sees exactly
+    the states it would see alone."""
+
+    def __init__(self, system, mpc, library, n, dart) -> None:
+        self.experts = [NMPC(system, mpc, library=library) for _ in range(n)]
+        self.nu = system.nu
+        self.active = np.ones(n, dtype=bool)
+        self.clean: list[list[np.ndarray]] = [[] for _ in range(n)]
+        self.dart = None
+        if dart is not None:
+            std, seed, ids = dart
+            self.dart = (std, [np.random.default_rng([seed, int(i)]) for i in ids])
+
+    def set_active(self, active: np.ndarray) -> None:
+        self.active = np.asarray(active, dtype=bool)
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(y), self.nu))
+        for i in np.flatnonzero(self.active):
+            u = self.experts[i](y[i : i + 1])
+            if self.dart is not None:
+                std, rngs = self.dart
+                self.clean[i].append(u[0])
+                u = u + rngs[i].normal(0.0, std, size=u.shape)
+            out[i] = u[0]
+        return out
+
+
 def _rollout_chunk(
     system: System,
     mpc: MPCSettings,
@@ -141,33 +176,24 @@ def _rollout_chunk(
     s0: np.ndarray,
     real: Realization | None = None,
     dart: tuple[tuple[float, float], int, np.ndarray] | None = None,
+    library: str | None = None,
 ) -> tuple[np.ndarray, ...]:
-    """Rollouts of one MPC; with ``dart = (std, seed, episode ids)`` its executed correction
-    carries Gaussian noise (DART) while ``u_c`` records the clean one (the label)."""
-    expert = NMPC(system, mpc)
+    """Rollouts of a chunk of episodes, one MPC each, simulated side by side; with ``dart =
+    (std, seed, episode ids)`` the executed correction carries Gaussian noise (DART) while
+    ``u_c`` records the clean one (the label)."""
+    policy = _ChunkExperts(system, mpc, library, len(s0), dart)
+    r = simulate(policy, s0, system, sim, real)
     outs = []
-    for i, s in enumerate(s0):
-        expert.reset()
-        expert.stats = []
-        policy, clean = expert, []
-        if dart is not None:
-            std, seed, ids = dart
-            rng = np.random.default_rng([seed, int(ids[i])])
-
-            def policy(y: np.ndarray, rng=rng, clean=clean, std=std) -> np.ndarray:
-                u = expert(y)
-                clean.append(u[0])
-                return u + rng.normal(0.0, std, size=u.shape)
-
-        r = simulate(policy, s[None, :], system, sim, None if real is None else real.take([i]))
+    for i, expert in enumerate(policy.experts):
         st = expert.stats
         pad = sim.steps - len(st)  # periods after a crash: no solve (see SimSettings)
-        u_c = r.u_c[0] if dart is None else np.array(clean + [np.zeros(system.nu)] * pad)
+        clean = policy.clean[i] + [np.zeros(system.nu)] * pad
+        u_c = r.u_c[i] if dart is None else np.array(clean)
         outs.append(
             (
-                r.states[0],
+                r.states[i],
                 u_c.reshape(sim.steps, system.nu),
-                r.u[0],
+                r.u[i],
                 np.array([x.wall_s * 1e3 for x in st] + [0.0] * pad),
                 np.array([x.success for x in st] + [True] * pad),
                 np.array([x.iterations for x in st] + [0] * pad),
@@ -192,8 +218,12 @@ def generate_rollouts(
     real: Realization | None = None,
     dart_std: tuple[float, float] | None = None,
     dart_seed: int = 0,
+    cache_root: str | None = None,
 ) -> ExpertRollouts:
     """MPC closed-loop rollouts from each initial state, in parallel, with progress.
+
+    The expert's generated solver is built (or loaded from the cache under ``cache_root``)
+    once here and shared by the workers.
 
     With ``real`` each episode runs under its perturbations (a scenario); the MPC plans with
     the nominal model on the measured states. With ``dart_std`` (N, per input) the executed
@@ -202,6 +232,7 @@ def generate_rollouts(
     dart = None if dart_std is None or not any(dart_std) else (tuple(dart_std), dart_seed)
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
     idx = [np.arange(i, min(i + chunk, len(s0))) for i in range(0, len(s0), chunk)]
+    mpc, library = for_workers(system, mpc, cache_root)
     jobs = (
         delayed(_indexed_chunk)(
             i,
@@ -211,6 +242,7 @@ def generate_rollouts(
             s0[i],
             None if real is None else real.take(i),
             None if dart is None else (*dart, i),
+            library,
         )
         for i in idx
     )
@@ -266,6 +298,7 @@ def expert_rollouts(
             real=real,
             dart_std=dart_std,
             dart_seed=dart_seed,
+            cache_root=str(cache.root),
         ),
         ExpertRollouts.save,
         ExpertRollouts.load,

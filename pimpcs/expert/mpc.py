@@ -1,14 +1,20 @@
 """Nonlinear MPC expert for any system (CasADi, multiple shooting, warm-started).
 
-The decision variables are the correction ``u_c`` per stage and the states; the applied input
-``u_e + K s_k + u_c,k`` is held over each period (zero-order hold) and constrained to the input
-limits; the predicted states keep the system's state constraints, tightened by a margin. The
-prediction model is one RK4 step per period of the system's ``f`` (the same definition the
-simulator integrates). The terminal cost is the LQR cost-to-go of the stabilised
-linearisation, so a short horizon still reaches the goal.
+The decision variables are the states and the applied input ``v_k`` per stage, held over each
+period (zero-order hold) and bounded by the input limits (variable bounds); the stage cost
+weighs the states and the correction ``u_c,k = v_k - u_e - K x_k`` (the surrogate's output), and
+the first correction is returned. The predicted states keep the system's state constraints,
+tightened by a margin. The prediction model is one RK4 step per period of the system's ``f``
+(the same definition the simulator integrates). The terminal cost is the LQR cost-to-go of the
+stabilised linearisation, so a short horizon still reaches the goal.
 
-Variables are ordered ``x0, u0, x1, u1, ..., xN`` and constraints per stage "dynamics, then path"
-with the initial state fixed by variable bounds: the layout fatrop's structure detection needs.
+Variables are ordered ``x0, v0, x1, v1, ..., xN`` and the constraints are the dynamics, stage by
+stage, with the initial state fixed by variable bounds: the layout fatrop's structure detection
+needs. With every bound a variable bound, ``g`` holds only the dynamics.
+
+The solver runs interpreted in CasADi's virtual machine or, with ``backend`` ``generated`` (and
+``auto`` where a C compiler is present), as CasADi-generated C (:mod:`pimpcs.expert.codegen`):
+the same algorithm on the same NLP, about 3x faster per warm solve (benchmarks/bench_expert.py).
 """
 
 from __future__ import annotations
@@ -22,11 +28,12 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from pimpcs.systems.base import System, check_length, rk4, total_input
+from pimpcs.systems.base import System, check_length, rk4
 from pimpcs.util import signals
 from pimpcs.util.schema import setting, validate
 
 SOLVERS = ("sqpmethod", "fatrop", "ipopt")
+BACKENDS = ("auto", "generated", "interpreted")
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,9 @@ class MPCSettings:
     # retried when the main solver fails; null disables
     fallback: str | None = setting("ipopt", choices=SOLVERS)
     max_iter: int = setting(50, ge=1)
+    # How the main solver runs: CasADi-generated C (sqpmethod only) or CasADi's interpreter;
+    # auto: generated where a C compiler is present. Same solutions, so not part of cache keys.
+    backend: str = setting("auto", choices=BACKENDS, cache_key=False)
 
     def __post_init__(self) -> None:
         validate(self, "expert")
@@ -111,54 +121,97 @@ def terminal_weight(system: System, st: MPCSettings) -> np.ndarray:
     return scipy.linalg.solve_discrete_are(Acl, Bd, Q, R)
 
 
-@lru_cache(maxsize=16)
-def _compiled(system: System, st: MPCSettings) -> tuple:
-    """The NLP of (system, settings) and its solvers: bounds, size, ``{name: nlpsol}``."""
+def _nlp(system: System, st: MPCSettings) -> tuple[dict, np.ndarray, np.ndarray, int]:
+    """The NLP ``{x, f, g}`` of (system, settings), its variable bounds and size (SX)."""
     N = st.horizon
     nx, nu = system.nx, system.nu
     xs = ca.SX.sym("s", nx)
-    us = ca.SX.sym("uc", nu)
-    u_tot = total_input(xs, us, system)
-    step = ca.Function("step", [xs, us], [rk4(xs, u_tot, system, system.dt_c)])
-    u_fun = ca.Function("u", [xs, us], [u_tot])
+    vs = ca.SX.sym("v", nu)
+    step = ca.Function("step", [xs, vs], [rk4(xs, vs, system, system.dt_c)])
+    u_e, K = ca.DM(system.u_e), ca.DM(system.K)
     Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
     Pf = ca.DM(terminal_weight(system, st) if st.terminal_lqr else np.diag(st.q))
 
     X = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
-    U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
-    w, g, lbg, ubg = [], [], [], []
+    V = [ca.SX.sym(f"v{k}", nu) for k in range(N)]
+    w, g = [], []
     J = 0
     for k in range(N):
-        w += [X[k], U[k]]
-        J += ca.bilin(Q, X[k], X[k]) + ca.bilin(R, U[k], U[k])
-        g.append(X[k + 1] - step(X[k], U[k]))
-        lbg += [0.0] * nx
-        ubg += [0.0] * nx
-        g.append(u_fun(X[k], U[k]))
-        lbg += list(system.u_lower)
-        ubg += list(system.u_upper)
+        w += [X[k], V[k]]
+        u_c = V[k] - u_e - K @ X[k]
+        J += ca.bilin(Q, X[k], X[k]) + ca.bilin(R, u_c, u_c)
+        g.append(X[k + 1] - step(X[k], V[k]))
     w.append(X[N])
     J += ca.bilin(Pf, X[N], X[N])
     nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
-    lbg_a, ubg_a = np.array(lbg), np.array(ubg)
     nw = (nx + nu) * N + nx
     lbx = np.full(nw, -np.inf)
     ubx = np.full(nw, np.inf)
-    if st.state_constraints:
-        lo, hi = system.state_lower, system.state_upper
-        for k in range(1, N + 1):
-            i = k * (nx + nu)
+    lo, hi = system.state_lower, system.state_upper
+    for k in range(N + 1):
+        i = k * (nx + nu)
+        if st.state_constraints and k > 0:
             lbx[i : i + nx] = np.where(np.isfinite(lo), lo + st.constraint_margin, -np.inf)
             ubx[i : i + nx] = np.where(np.isfinite(hi), hi - st.constraint_margin, np.inf)
+        if k < N:
+            lbx[i + nx : i + nx + nu] = system.u_lower
+            ubx[i + nx : i + nx + nu] = system.u_upper
+    return nlp, lbx, ubx, nw
+
+
+@lru_cache(maxsize=16)
+def _compiled(system: System, st: MPCSettings) -> tuple:
+    """The NLP of (system, settings) and its solvers: bounds, size, ``{name: nlpsol}``, and
+    the C source of the generated main solver (None unless ``st.solver`` is sqpmethod)."""
+    nlp, lbx, ubx, nw = _nlp(system, st)
+    ng = int(nlp["g"].numel())
+    lbg_a = np.zeros(ng)  # the dynamics: g = 0
     solvers = {}
     for name in {st.solver, st.fallback} - {None}:
         plugin, opts = _solver_options(name, st.max_iter)
         if plugin == "fatrop":
-            opts["equality"] = [bool(v) for v in lbg_a == ubg_a]
+            opts["equality"] = [True] * ng
         solvers[name] = ca.nlpsol(f"mpc_{name}", plugin, nlp, opts)
-    for a in (lbg_a, ubg_a, lbx, ubx):
+    src = None
+    if st.solver == "sqpmethod" and st.backend != "interpreted":
+        from pimpcs.expert import codegen
+
+        plugin, opts = _solver_options("sqpmethod", st.max_iter)
+        solver = ca.nlpsol(codegen.NAME, plugin, nlp, opts)
+        src = codegen.generate_source(solver, codegen.kkt_function(nlp))
+    for a in (lbg_a, lbx, ubx):
         a.flags.writeable = False  # shared by every NMPC of the process
-    return lbg_a, ubg_a, nw, lbx, ubx, solvers
+    return lbg_a, lbg_a, nw, lbx, ubx, solvers, src
+
+
+def solver_library(system: System, settings: MPCSettings, cache_root: str | None) -> str | None:
+    """The generated main solver of (system, settings) as a shared library, from the artifact
+    cache under ``cache_root`` (built there on a miss; once per process without one); None
+    where the settings use the interpreted solver or no solver can be built (logged once).
+    Call it where workers are started, and give them the path (``NMPC(library=...)``)."""
+    st = settings.for_system(system)
+    src = _compiled(system, st)[-1]
+    if src is None:
+        return None
+    from pimpcs.expert import codegen
+
+    lib = codegen.library(src, cache_root)
+    if lib is None and st.backend == "generated":
+        raise RuntimeError(
+            "expert.backend=generated: the generated MPC solver could not be built (no C "
+            "compiler or a failed build; see the log); use expert.backend=auto"
+        )
+    return None if lib is None else str(lib)
+
+
+def for_workers(system: System, settings: MPCSettings, cache_root: str | None) -> tuple:
+    """``(settings, library)`` to hand to the worker processes of a parallel stage: the library
+    resolved here once, and the settings made interpreted where none can be built (so that no
+    worker retries a failed build)."""
+    lib = solver_library(system, settings, cache_root)
+    if lib is None and settings.backend != "interpreted":
+        settings = replace(settings, backend="interpreted")
+    return settings, lib
 
 
 @dataclass
@@ -167,6 +220,9 @@ class NMPC:
 
     params: System
     settings: MPCSettings = field(default_factory=MPCSettings)
+    # the generated solver's library (:func:`solver_library`, resolved once by the caller that
+    # starts workers); None: built or loaded once per process
+    library: str | None = None
 
     def __post_init__(self) -> None:
         self._build()
@@ -184,7 +240,25 @@ class NMPC:
         st = self.settings.for_system(self.params)
         self.settings = st
         built = _compiled(self.params, st)
-        self._lbg, self._ubg, self._nw, self._lbx, self._ubx, self._solvers = built
+        self._lbg, self._ubg, self._nw, self._lbx, self._ubx, self._solvers, src = built
+        self._generated = None
+        if src is not None:
+            from pimpcs.expert import codegen
+
+            lib = self.library or codegen.library(src, None)
+            if lib is None and st.backend == "generated":
+                raise RuntimeError(
+                    "expert.backend=generated: the generated MPC solver could not be built "
+                    "(no C compiler or a failed build; see the log); use expert.backend=auto"
+                )
+            if lib is not None:
+                ng = len(self._lbg)
+                self._generated = codegen.GeneratedSolver(lib, self._nw, ng, st.max_iter)
+
+    @property
+    def backend(self) -> str:
+        """The main solver's backend in use: ``generated`` or ``interpreted``."""
+        return "interpreted" if self._generated is None else "generated"
 
     # ---- online -------------------------------------------------------------------------
     def reset(self) -> None:
@@ -200,14 +274,25 @@ class NMPC:
     def set_warm_state(self, state: tuple) -> None:
         self._w0, self._lam_g0, self._lam_x0 = state
 
+    def planned_correction(self, w: np.ndarray, k: int) -> np.ndarray:
+        """Stage ``k``'s correction ``v_k - u_e - K x_k`` in a plan ``w`` (a warm state's
+        first entry)."""
+        nx, n = self.params.nx, self.params.nx + self.params.nu
+        x, v = w[k * n : k * n + nx], w[k * n + nx : (k + 1) * n]
+        return np.asarray(v - self.params.u_e - self.params.K @ x, dtype=float)
+
     def _guess(self, s0: np.ndarray) -> np.ndarray:
         """Shift the previous plan one stage (warm start), or hold ``s0`` with ``u_c = 0``."""
         nx = self.params.nx
         n = nx + self.params.nu
         if self._w0 is None:
+            system = self.params
+            v = np.clip(system.u_e + system.K @ s0, system.u_lower, system.u_upper)
             w = np.zeros(self._nw)
             for k in range(self.settings.horizon + 1):
                 w[k * n : k * n + nx] = s0
+                if k < self.settings.horizon:
+                    w[k * n + nx : (k + 1) * n] = v
             return w
         w = np.concatenate([self._w0[n:], self._w0[-n:]])
         w[-nx:] = self._w0[-nx:]
@@ -217,6 +302,13 @@ class NMPC:
     def _solve_with(self, name: str, s0: np.ndarray, w0: np.ndarray) -> tuple[Any, SolveStats]:
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[: self.params.nx] = ubx[: self.params.nx] = s0
+        if self._generated is not None and name == self.settings.solver:
+            t0 = time.perf_counter()
+            r = self._generated(w0, lbx, ubx, self._lbg, self._ubg, self._lam_x0, self._lam_g0)
+            wall = time.perf_counter() - t0
+            signals.check_swallowed()
+            stats = SolveStats(name, r.success, r.status, r.iterations, wall)
+            return {"x": r.x, "lam_g": r.lam_g, "lam_x": r.lam_x}, stats
         args: dict[str, Any] = dict(x0=w0, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
         if self._lam_g0 is not None:
             args["lam_g0"], args["lam_x0"] = self._lam_g0, self._lam_x0
@@ -251,16 +343,19 @@ class NMPC:
             stats2.wall_s += stats.wall_s
             stats2.fallback_used = True
             sol, stats = sol2, stats2
-        w = np.asarray(sol["x"]).ravel()
+        w = np.array(sol["x"], dtype=float).ravel()  # a copy: the generated solver's buffers
         if np.all(np.isfinite(w)):
             self._w0 = w
-            self._lam_g0 = np.asarray(sol["lam_g"]).ravel()
-            self._lam_x0 = np.asarray(sol["lam_x"]).ravel()
+            self._lam_g0 = np.array(sol["lam_g"], dtype=float).ravel()
+            self._lam_x0 = np.array(sol["lam_x"], dtype=float).ravel()
         else:
             self.reset()
             w = self._guess(s0)
         self.stats.append(stats)
-        return w[nx : nx + nu].copy(), stats
+        system = self.params
+        # the first correction u_c = v_0 - u_e - K s_0
+        u_c = w[nx : nx + nu] - system.u_e - system.K @ s0
+        return u_c, stats
 
     def __call__(self, s: np.ndarray) -> np.ndarray:
         """Policy interface of :func:`pimpcs.simulation.simulate.simulate` (batch of one state)."""

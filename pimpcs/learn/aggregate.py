@@ -34,6 +34,7 @@ from joblib import delayed
 
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import Dataset, expert_rollouts
+from pimpcs.expert.mpc import for_workers
 from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.scenarios import Realization, Scenario, draw_starts
 from pimpcs.simulation.simulate import SimSettings, plant_step, simulate
@@ -127,10 +128,10 @@ class Labelled:
 
 
 def _label_chunk(
-    system: System, mpc: MPCSettings, seqs: list[np.ndarray]
+    system: System, mpc: MPCSettings, seqs: list[np.ndarray], library: str | None = None
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Expert corrections along each state sequence, warm-started along it (one MPC)."""
-    expert = NMPC(system, mpc)
+    expert = NMPC(system, mpc, library=library)
     out = []
     for seq in seqs:
         expert.reset()
@@ -150,22 +151,24 @@ def label_states(
     seqs: list[np.ndarray],
     n_jobs: int = 2,
     desc: str = "expert labels",
+    cache_root: str | None = None,
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """The MPC's first correction at every state of each sequence ``(m_i, 6)``.
 
     Consecutive states of a sequence are close (a rollout), so each solve is warm-started from
     the previous one's shifted plan, as in closed loop; sequences run in parallel (joblib).
-    Returns per sequence ``(u_c (m_i, 2), ok (m_i,), solve_ms (m_i,))``.
+    Returns per sequence ``(u_c (m_i, 2), ok (m_i,), solve_ms (m_i,))``. The generated solver
+    comes from the cache under ``cache_root`` (see :func:`pimpcs.expert.mpc.for_workers`).
     """
+    mpc, library = for_workers(system, mpc, cache_root)
     chunk = max(1, min(8, len(seqs) // max(1, 2 * n_jobs)))
     groups = [list(range(i, min(i + chunk, len(seqs)))) for i in range(0, len(seqs), chunk)]
     par = pool(n_jobs, return_as="generator")  # loky processes, or Ray tasks
     res: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     total = sum(len(s) for s in seqs)
     with progress(total=total, desc=desc, unit="solve") as bar:
-        for part, g in zip(
-            par(delayed(_label_chunk)(system, mpc, [seqs[i] for i in g]) for g in groups), groups
-        ):
+        jobs = (delayed(_label_chunk)(system, mpc, [seqs[i] for i in g], library) for g in groups)
+        for part, g in zip(par(jobs), groups):
             res += part
             bar.update(sum(len(seqs[i]) for i in g))
     return [r[0] for r in res], [r[1] for r in res], [r[2] for r in res]
@@ -221,6 +224,7 @@ def label_rollouts(
     budget: int | None,
     n_jobs: int,
     desc: str,
+    cache_root: str | None = None,
 ) -> Labelled:
     """Expert labels on the visited states of rollouts ``(B, T+1, nx)`` (every ``stride``-th
     period before a crash or flip, at most ``budget`` in all)."""
@@ -241,7 +245,7 @@ def label_rollouts(
         stats = {"expert_queries": 0.0, "failed_solves": 0.0, "solve_s_total": 0.0}
         nx, nu = system.nx, system.nu
         return Labelled(np.empty((0, nx)), np.empty((0, nu)), np.empty((0, nx)), z, z, stats)
-    labels, oks, ms = label_states(system, mpc, seqs, n_jobs, desc)
+    labels, oks, ms = label_states(system, mpc, seqs, n_jobs, desc, cache_root)
     s, u, ok, ms_all = (np.concatenate(a) for a in (seqs, labels, oks, ms))
     ep = np.concatenate([np.full(len(ks), e) for e, ks in idx])
     kk = np.concatenate([ks for _, ks in idx])
@@ -387,8 +391,9 @@ def aggregate(
             )
             roll = simulate(policy, s0, system, sim, real)
             lab = label_rollouts(
-                roll.states, system, mpc, sim, ds.stride, budget, n_jobs, f"DAgger round {r} labels"
-            )
+                roll.states, system, mpc, sim, ds.stride, budget, n_jobs,
+                f"DAgger round {r} labels", str(cache.root),
+            )  # fmt: skip
             lab.stats |= {
                 "learner_train_s": train_s,
                 "learner_success": float(successes(roll.states, system).mean()),

@@ -22,7 +22,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable
-from dataclasses import asdict, is_dataclass
+from dataclasses import fields, is_dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
@@ -41,9 +41,25 @@ class CorruptEntry(Exception):
     """An entry that must not be used; the message is the reason."""
 
 
+def _fields(obj: Any) -> Any:
+    """``dataclasses.asdict`` without the fields marked ``cache_key=False`` (how a result is
+    computed, not what it is: e.g. the expert's solver backend)."""
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {
+            f.name: _fields(getattr(obj, f.name))
+            for f in fields(obj)
+            if f.metadata.get("cache_key", True)
+        }
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_fields(v) for v in obj)
+    if isinstance(obj, dict):
+        return {k: _fields(v) for k, v in obj.items()}
+    return obj
+
+
 def _jsonable(obj: Any) -> Any:
     if is_dataclass(obj) and not isinstance(obj, type):
-        return {"__type__": type(obj).__name__, **_jsonable(asdict(obj))}
+        return {"__type__": type(obj).__name__, **_jsonable(_fields(obj))}
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in sorted(obj.items())}
     if isinstance(obj, (list, tuple)):

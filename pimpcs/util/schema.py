@@ -33,13 +33,15 @@ def setting(
     lt: float | None = None,
     choices: tuple[Any, ...] | None = None,
     length: int | None = None,
+    cache_key: bool = True,
 ) -> Any:
-    """A dataclass field with its valid range (applied to every element of a tuple)."""
+    """A dataclass field with its valid range (applied to every element of a tuple); with
+    ``cache_key=False`` it is left out of the artifact cache's keys (how, not what)."""
     meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices, "length": length}
     meta = {k: v for k, v in meta.items() if v is not None}
     if isinstance(default, (list, dict, set)):
         raise TypeError("use a tuple default")
-    return dataclasses.field(default=default, metadata={"check": meta})
+    return dataclasses.field(default=default, metadata={"check": meta, "cache_key": cache_key})
 
 
 def _range_text(m: dict[str, Any]) -> str:
