@@ -19,6 +19,9 @@ TINY = [
     "aux.n_in=200",
     "aux.n_origin=100",
     "n_jobs=1",
+    # CasADi's interpreter: on tiny data its slower solves cost less than building the generated
+    # solver (~8 s) in every fresh cache (tests/test_expert_codegen.py tests the generated one)
+    "expert.backend=interpreted",
 ]
 
 # TINY for a tuning study: without the keys its search space sets (overriding those is an error)

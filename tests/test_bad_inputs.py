@@ -68,6 +68,7 @@ CASES = [
     ("train.dtype=float16", ["train.dtype", "float16", "float32"]),
     ("train.l2_scaling=meters", ["train.l2_scaling", "meters", "increments"]),
     ("expert.fallback=snopt", ["expert.fallback", "snopt", "ipopt"]),
+    ("expert.backend=jit", ["expert.backend", "jit", "generated", "interpreted"]),
     ("scenario=[]", ["scenario", "nominal"]),
     ("+model.width=3", ["model.width", "not a setting", "hidden"]),
     # tracking URIs and paths

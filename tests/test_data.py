@@ -182,3 +182,30 @@ def test_export_cli(tmp_path):
     d = Dataset.load_npz(out / "dataset.npz")
     assert len(d) == 40
     assert json.loads((out / "system.json").read_text())["model"] == "planar_quadrotor"
+    # the default expert (backend auto, a compiler here): its generated solver, in the cache
+    assert len(list((tmp_path / "cache" / "expert_solvers").glob("*/pimpcs_mpc.so"))) == 1
+
+
+def test_episodes_side_by_side_equal_episodes_alone(params):
+    """A worker simulates its chunk of episodes side by side (one MPC each): every episode's
+    states and labels equal those of the episode simulated alone (to the rounding of the batched
+    plant, ~1e-13) and so do its solver flags, under a
+    perturbed plant, sensor noise and delay (an episode crashing early stops its solves) and
+    with DART's noise on the executed correction."""
+    from pimpcs.expert.data import generate_rollouts
+    from pimpcs.simulation.scenarios import Scenario, draw_starts
+
+    sim = SimSettings(steps=60)
+    sc = Scenario(
+        name="mix", low=(-2.5, 3.0, 0, 0, 0, 0), high=(2.5, 6.5, 0, 0, 0, 0), seed=3,
+        noise_std=(0.02,) * 6, delay=2, wind=(0.3, 0.0),
+    )  # fmt: skip
+    s0, real = draw_starts(sc, 6, [1, 2], sim.steps, params)
+    kw = dict(n_jobs=1, real=real, dart_std=(0.3, 0.3), dart_seed=4)
+    alone = generate_rollouts(params, MPCSettings(), sim, s0, chunk=1, **kw)
+    together = generate_rollouts(params, MPCSettings(), sim, s0, chunk=4, **kw)
+    for f in ("states", "u_c", "u"):
+        np.testing.assert_allclose(getattr(together, f), getattr(alone, f), rtol=0, atol=1e-9)
+    for f in ("solve_ok", "fallback"):
+        np.testing.assert_array_equal(getattr(together, f), getattr(alone, f), err_msg=f)
+    assert not np.array_equal(alone.u_c[0], alone.u_c[1])

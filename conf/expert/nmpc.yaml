@@ -9,3 +9,7 @@ constraint_margin: 0.05              # tightening of every state bound (docs/pip
 solver: sqpmethod                    # sqpmethod (qrqp) | fatrop | ipopt
 fallback: ipopt                      # retried on a failed solve; null disables
 max_iter: 50
+# how the main solver runs: generated (CasADi-generated C, built once per system and settings
+# into the cache, ~2.5x faster per solve) | interpreted (CasADi's virtual machine) | auto
+# (generated where a C compiler is present). The same solutions: not part of any cache key.
+backend: auto

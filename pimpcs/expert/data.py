@@ -1,7 +1,7 @@
 """Expert rollouts and the reference dataset ``D = {(s, u_c, s_plus)}``, generated and cached.
 
-Rollouts are computed in parallel with joblib (one MPC per worker chunk, warm-started along
-each trajectory) and cached by every setting that produces them: dynamics, expert, simulation
+Rollouts are computed in parallel with joblib (one MPC per episode, warm-started along it; a
+worker's chunk of episodes simulated side by side) and cached by every setting that produces them: dynamics, expert, simulation
 and the initial states themselves. The same cached rollouts serve as training data (on the
 grid) and as MPC references for evaluation (on random initial states).
 
@@ -213,7 +213,7 @@ def generate_rollouts(
     sim: SimSettings,
     s0: np.ndarray,
     n_jobs: int = 2,
-    chunk: int = 4,
+    chunk: int | None = None,
     desc: str = "expert rollouts",
     real: Realization | None = None,
     dart_std: tuple[float, float] | None = None,
@@ -231,6 +231,8 @@ def generate_rollouts(
     """
     dart = None if dart_std is None or not any(dart_std) else (tuple(dart_std), dart_seed)
     s0 = np.atleast_2d(np.asarray(s0, dtype=float))
+    if chunk is None:  # about 4 chunks per worker, 4-32 episodes side by side in each
+        chunk = int(np.clip(np.ceil(len(s0) / (4 * max(1, n_jobs))), 4, 32))
     idx = [np.arange(i, min(i + chunk, len(s0))) for i in range(0, len(s0), chunk)]
     mpc, library = for_workers(system, mpc, cache_root)
     jobs = (
