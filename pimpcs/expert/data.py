@@ -1,9 +1,10 @@
 """Expert rollouts and the reference dataset ``D = {(s, u_c, s_plus)}``, generated and cached.
 
 Rollouts are computed in parallel with joblib (one MPC per episode, warm-started along it; a
-worker's chunk of episodes simulated side by side) and cached by every setting that produces them: dynamics, expert, simulation
-and the initial states themselves. The same cached rollouts serve as training data (on the
-grid) and as MPC references for evaluation (on random initial states).
+worker's chunk of episodes simulated side by side) and cached by every setting that produces
+them: dynamics, expert, simulation and the initial states themselves. The same cached rollouts
+serve as training data (on the grid) and as MPC references for evaluation (on random initial
+states).
 
 ``python -m pimpcs.data export_dir=DIR`` writes ``DIR/dataset.npz`` and ``DIR/system.json``.
 """
