@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,16 +16,19 @@ from typing import Any
 
 import numpy as np
 
+from pimpcs.evaluation.benchmark import mpc_rollouts
 from pimpcs.evaluation.evaluate import EvalResult, SurrogatePolicy, evaluate
 from pimpcs.experiments.config import Built, RunSpec
 from pimpcs.experiments.table_i import TABLE_I
 from pimpcs.expert.data import Dataset, ExpertRollouts, expert_rollouts
 from pimpcs.expert.feasibility import filter_dataset
+from pimpcs.expert.mpc import for_workers
 from pimpcs.learn.aggregate import RoundCallback, aggregate
 from pimpcs.learn.auxiliary import sample_aux
 from pimpcs.learn.lyapunov import LyapunovFit, fit_P
 from pimpcs.learn.train import EpochCallback, TrainResult, train, train_ensemble
 from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.progress import quiet
 from pimpcs.util.signals import call_interruptibly
 
 log = logging.getLogger(__name__)
@@ -197,17 +202,65 @@ class Prepared:
     report: dict[str, float]
     fit: LyapunovFit
     rounds: list[dict[str, float]]
+    # waits for the MPC's test-split episodes produced in the background (see
+    # :func:`references_in_background`); a no-op once they are done or where none were started
+    references: Callable[[], None] = lambda: None
+
+
+def references_in_background(spec: RunSpec, cache: ArtifactCache, r: ExpertRollouts):
+    """Start the MPC on the evaluation's test-split episodes on a background thread, into the
+    cache, while P is fitted and the network trained (they depend on D only through the OOD
+    scenario's hull); returns the function that waits for them and re-raises their error.
+
+    The longest stage of a first run (the MPC on 1,000 episodes) then fills the core the P fit
+    and the training leave idle (Clarabel and the compiled training step use one). Started
+    only where it is safe and useful: several loky workers (the thread's own work is then
+    CasADi-free: the episodes are drawn and the expert's solver built here first), no robust
+    data (DAgger's rounds use the same pool), and an episode set not yet in the cache."""
+    f = spec.foundation
+    if f.n_jobs < 2 or f.backend != "loky" or spec.data.robust:
+        return lambda: None
+    cases = spec.eval.draw(f.system, f.sim, hull_points(r))["test"]
+    for_workers(f.system, f.expert, str(cache.root))  # the build, on this thread
+    out: dict[str, BaseException] = {}
+
+    def work() -> None:
+        t0 = time.perf_counter()
+        try:
+            with quiet():
+                for c in cases:
+                    mpc_rollouts(cache, f.system, f.expert, f.sim, c, f.n_jobs)
+        except BaseException as e:  # re-raised by the waiter
+            out["error"] = e
+            return
+        log.info(
+            "MPC references: %d scenarios' test episodes in %.1f s (in the background)",
+            len(cases),
+            time.perf_counter() - t0,
+        )
+
+    t = threading.Thread(target=work, daemon=True, name="pimpcs-references")
+    t.start()
+
+    def wait() -> None:
+        while t.is_alive():
+            t.join(0.05)  # short slices: a SIGINT/SIGTERM is handled at once
+        if "error" in out:
+            raise out["error"]
+
+    return wait
 
 
 def prepare(spec: RunSpec, cache: ArtifactCache, on_round: RoundCallback | None = None) -> Prepared:
     f = spec.foundation
     rollouts, d0, key, report = load_data(f, cache, spec.data.filter)
+    references = references_in_background(spec, cache, rollouts)
     if spec.data.trajectories is not None:  # the data-efficiency study: a subset of D
         d0, key = subset_trajectories(d0, key, spec.data.trajectories, spec.data.subset_seed)
         log.info("D subset: %d trajectories, %d tuples (%s)", spec.data.trajectories, len(d0), key)
     fit = lyapunov_profile(spec, cache, d0, key)
     d, rounds = robust_data(spec, cache, d0, key, fit, on_round)
-    return Prepared(rollouts, d, key, report, fit, rounds)
+    return Prepared(rollouts, d, key, report, fit, rounds, references)
 
 
 def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResult, Any]]:
@@ -257,6 +310,7 @@ def finish(
     """Evaluate a trained run and summarise it."""
     f = spec.foundation
     rollouts, d, fit, rounds, report = prep.rollouts, prep.d, prep.fit, prep.rounds, prep.report
+    prep.references()  # the MPC's test episodes, if still being produced in the background
     log.info(
         "trained %s (seed %d) in %.1f s: final %s",
         spec.loss_set.name,
