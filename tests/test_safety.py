@@ -173,6 +173,11 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
     u, _, _ = load_c_filter(tmp_path / "filter.so", 6, NU)(y)
     u_net = load_c_controller(tmp_path / "controller.so", 6, NU)(y)
     np.testing.assert_allclose(u, u_net, rtol=0, atol=1e-12)  # the same network, to rounding
+    # and its fallback, the run's expert as C (tests/test_mpc_export.py compiles and runs it)
+    mf = json.loads((ctrl / "system.json").read_text())["mpc_fallback"]
+    assert mf["files"] == ["mpc_expert.c", "mpc_fallback.c", "mpc_fallback.h"]
+    assert all((ctrl / name).is_file() for name in mf["files"])
+    assert (mf["settings"]["horizon"], mf["settings"]["max_iter"]) == (20, 50)  # the conf's
 
 
 # ---- the compiled check (issue 25, part 1) and the accountable fallback (part 2) -------------

@@ -227,8 +227,16 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             ctrl = t / "controller"
             ctrl.mkdir()
             # TorchScript, ONNX, dependency-free C, system.json; with safety=filter the
-            # filter's check as C beside controller.c (filter_check.c / .h)
-            export_all(res.model, ctrl, spec.foundation.system, P=stages.fit.P, safety=spec.safety)
+            # filter's check as C beside controller.c (filter_check.c / .h) and its fallback,
+            # the expert's MPC as C (mpc_expert.c, mpc_fallback.c / .h)
+            export_all(
+                res.model,
+                ctrl,
+                spec.foundation.system,
+                P=stages.fit.P,
+                safety=spec.safety,
+                mpc=spec.foundation.expert,
+            )
             mlflow.log_artifacts(str(ctrl), "controller")
             ex = stages.dataset.s[:5]
             with torch.inference_mode():
