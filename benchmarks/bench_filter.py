@@ -35,8 +35,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from pimpcs.deploy.filter_check import CompiledCheck
 from pimpcs.evaluation.evaluate import SurrogatePolicy
-from pimpcs.evaluation.filter_check import CompiledCheck
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings, filter_latency
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.learn.model import MLP, ModelSettings

@@ -24,8 +24,9 @@ from pimpcs.deploy.export import (
     load_c_controller,
     load_c_filter,
 )
+from pimpcs.deploy.filter_check import check_settings
 from pimpcs.evaluation.evaluate import SurrogatePolicy
-from pimpcs.evaluation.safety import SafetyFilter, SafetySettings, check_settings
+from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
 from pimpcs.expert import MPCSettings
 from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.scenarios import Scenario, draw_starts

@@ -315,7 +315,7 @@ def test_latency_reports_the_check_apart_from_the_fallback(params):
 def test_a_torchscript_controller_is_compiled_from_its_weights(params, tmp_path):
     import torch
 
-    from pimpcs.evaluation.filter_check import network_of
+    from pimpcs.deploy.filter_check import network_of
     from pimpcs.learn.model import export_torchscript
 
     m = _mlp(seed=1, push=-0.5).float()

@@ -17,9 +17,9 @@ Where the check fails the MPC acts for that step (warm-started from its own plan
 step when it acted then, cold otherwise, without the slow ipopt retry: a fallback must be
 quick). Steps of episodes that already crashed are neither checked nor counted.
 
-**Compiled check.** Where the policy is an MLP (:func:`~pimpcs.evaluation.filter_check.network_of`)
+**Compiled check.** Where the policy is an MLP (:func:`~pimpcs.deploy.filter_check.network_of`)
 the proposal and the whole check (network and nominal plant unrolled over the horizon, the three
-tests) are one compiled CasADi function (:mod:`pimpcs.evaluation.filter_check`), called once per
+tests) are one compiled CasADi function (:mod:`pimpcs.deploy.filter_check`), called once per
 step for all episodes; the applied proposal is then that function's float64 forward pass of the
 network's weights (the torch model's, up to its dtype's rounding). Any other policy is checked by
 :meth:`SafetyFilter.check`, the Python reference the compiled check is tested against.
@@ -46,7 +46,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import binomtest
 
-from pimpcs.evaluation.filter_check import CompiledCheck, network_of
+from pimpcs.deploy.filter_check import CompiledCheck, check_settings, network_of
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.mpc import solver_library
 from pimpcs.learn.lyapunov import V
@@ -77,26 +77,6 @@ class SafetySettings:
     @property
     def enabled(self) -> bool:
         return self.kind == "filter"
-
-
-def default_goal_v(P: np.ndarray, system: System) -> float:
-    """The largest ``V`` over the goal box's corners at rest (``V`` is convex)."""
-    return float(V(system.goal_corners(), P).max())
-
-
-def check_settings(st: SafetySettings, P: np.ndarray, system: System) -> dict[str, float | int]:
-    """The constants of the check (``goal_v`` resolved): the keywords of
-    :class:`~pimpcs.evaluation.filter_check.CompiledCheck` and of the C export's check
-    (:func:`pimpcs.deploy.export.export_filter_c`)."""
-    goal_v = default_goal_v(np.asarray(P), system) if st.goal_v is None else float(st.goal_v)
-    return {
-        "horizon": int(st.horizon),
-        "substeps": int(st.substeps),
-        "margin": float(st.margin),
-        "goal_v": goal_v,
-        "state_margin": float(st.state_margin),
-        "input_tol": float(st.input_tol),
-    }
 
 
 class SafetyFilter:
@@ -148,7 +128,7 @@ class SafetyFilter:
     def check(self, y: np.ndarray, u_c: np.ndarray) -> np.ndarray:
         """(B,) True where the proposed corrections ``u_c`` at states ``y`` pass all checks: the
         Python reference (the policy called ``horizon - 1`` times, the plant ``horizon`` times);
-        the compiled check (:mod:`~pimpcs.evaluation.filter_check`) gives the same verdicts."""
+        the compiled check (:mod:`~pimpcs.deploy.filter_check`) gives the same verdicts."""
         system, st = self.system, self.st
         u = total_input(y, u_c, system)
         span = system.u_upper - system.u_lower

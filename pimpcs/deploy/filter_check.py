@@ -24,12 +24,36 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from pimpcs.deploy.export import _Activation, _weights
+from pimpcs.deploy.weights import _Activation, _weights
+from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.simulate import _plant
 from pimpcs.systems.base import System, constraint_values, quadratic_form, total_input
 from pimpcs.util.ccompile import SHARED_FLAGS, cached_library
 
 log = logging.getLogger(__name__)
+
+
+def default_goal_v(P: np.ndarray, system: System) -> float:
+    """The largest ``V`` over the goal box's corners at rest (``V`` is convex)."""
+    return float(V(system.goal_corners(), P).max())
+
+
+def check_settings(st: Any, P: np.ndarray, system: System) -> dict[str, float | int]:
+    """The constants of the check from the filter's settings ``st``
+    (:class:`~pimpcs.evaluation.safety.SafetySettings`; ``goal_v`` resolved): the keywords of
+    :class:`CompiledCheck` and of the C export's check
+    (:func:`pimpcs.deploy.export.export_filter_c`)."""
+    goal_v = default_goal_v(np.asarray(P), system) if st.goal_v is None else float(st.goal_v)
+    return {
+        "horizon": int(st.horizon),
+        "substeps": int(st.substeps),
+        "margin": float(st.margin),
+        "goal_v": goal_v,
+        "state_margin": float(st.state_margin),
+        "input_tol": float(st.input_tol),
+    }
+
+
 _NO_CC: list[str] = []  # why the build failed, once: the virtual machine from then on
 
 
