@@ -59,3 +59,30 @@ def test_bad_settings():
         LyapunovSettings(eps=2.0).for_states(6)  # eps vs trace (= n by default) needs n
     with pytest.raises(ValueError, match="solver"):
         LyapunovSettings(solver="NOPE")
+
+
+def test_a_reduced_accuracy_fit_is_logged_not_warned(monkeypatch, caplog):
+    """cvxpy's "Solution may be inaccurate" UserWarning (status optimal_inaccurate, what
+    Clarabel returns on the expert's D) becomes one explained log line; the fit is kept."""
+    import logging
+    import warnings
+
+    import cvxpy as cp
+
+    real = cp.Problem.solve
+
+    def inaccurate(self, *a, **k):
+        out = real(self, *a, **k)
+        warnings.warn("Solution may be inaccurate. Try another solver", UserWarning, stacklevel=1)
+        self._status = "optimal_inaccurate"
+        return out
+
+    monkeypatch.setattr(cp.Problem, "solve", inaccurate)
+    s, sp = _stable_linear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning escaping the fit fails the test
+        with caplog.at_level(logging.INFO, logger="pimpcs.learn.lyapunov"):
+            fit = fit_P(s, sp, LyapunovSettings())
+    assert fit.status == "optimal_inaccurate"
+    assert "reduced accuracy" in caplog.text and "optimal_inaccurate" in caplog.text
+    assert fit.decrease_rate >= 0.99

@@ -14,7 +14,9 @@ built from an N x 21 feature matrix, not from N cvxpy expressions.
 
 from __future__ import annotations
 
+import logging
 import time
+import warnings
 from dataclasses import dataclass, replace
 
 import cvxpy as cp
@@ -22,6 +24,8 @@ import numpy as np
 
 from pimpcs.systems.base import quadratic_form
 from pimpcs.util.schema import setting, validate
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -82,10 +86,22 @@ def fit_P(s: np.ndarray, s_plus: np.ndarray, st: LyapunovSettings = LyapunovSett
     cons = [P >> st.eps * np.eye(n), cp.trace(P) == st.trace]
     prob = cp.Problem(objective, cons)
     t0 = time.perf_counter()
-    prob.solve(solver=st.solver)
+    with warnings.catch_warnings():
+        # cvxpy warns "Solution may be inaccurate" for status optimal_inaccurate: said below
+        warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
+        prob.solve(solver=st.solver)
     dt = time.perf_counter() - t0
     if P.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
         raise RuntimeError(f"Lyapunov profile fit failed: cvxpy status {prob.status}")
+    if prob.status == "optimal_inaccurate":
+        log.info(
+            "Lyapunov fit: %s stopped at reduced accuracy (cvxpy status optimal_inaccurate), as "
+            "on every expert D here: the mean hinge is flat near its minimum (%.3g per pair) and "
+            "many P reach it, so the relative-gap test cannot be met; P is checked (symmetric, "
+            "positive definite) before use and its decrease rate on D is logged",
+            st.solver,
+            prob.value / scale,
+        )
     Pv = 0.5 * (P.value + P.value.T)
     return LyapunovFit(
         P=Pv,
