@@ -37,6 +37,14 @@ from pimpcs.systems.planar_quadrotor import QuadrotorParams
 from pimpcs.util.cache import ArtifactCache
 
 
+def _round(x):
+    if isinstance(x, float):
+        return float(f"{x:.4g}")
+    if isinstance(x, dict):
+        return {k: _round(v) for k, v in x.items()}
+    return x
+
+
 def _ms(v: list[float]) -> dict[str, float]:
     a = np.asarray(v) * 1e3
     return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95))}
@@ -148,7 +156,7 @@ def main() -> None:
     }
     if not a.skip_full:
         out["dataset"] = dataset(system, sim, grid, a.n_jobs)
-    print(json.dumps(out, indent=2))
+    print(json.dumps(_round(out), indent=2))
 
 
 if __name__ == "__main__":
