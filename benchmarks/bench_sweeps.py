@@ -5,8 +5,8 @@
 The tiny study of issue 11 (4 trials x 3 seeds x 10 epochs, full data and scenario suite) with
 one job per seed and with each trial's seeds as one ensemble job (`hydra.sweeper.ensemble`),
 one after the other in fresh directories sharing ``--cache-dir`` (fill it first with one
-``python -m pimpcs`` run); with ``--ablation`` also ``+experiment=ablation_ensemble`` (2 jobs:
-No. 1-5 and No. 6-8 x 5 seeds, 200 epochs). Compare the figures of one run only: the machine
+``python -m pimpcs`` run); with ``--ablation`` also ``+experiment=ablation -m`` (2 ensemble jobs:
+No. 1-5 and No. 6-8 x 10 seeds, 200 epochs). Compare the figures of one run only: the machine
 is shared.
 """
 
@@ -56,7 +56,7 @@ def main() -> None:
         if a.ablation:
             d = Path(tmp) / "ablation"
             d.mkdir()
-            res["ablation_ensemble"] = timed(["+experiment=ablation_ensemble", "-m", cache], d)
+            res["ablation"] = timed(["+experiment=ablation", "-m", cache], d)
     print(json.dumps(res, indent=1))
 
 

@@ -43,7 +43,8 @@ TIMING = re.compile(r"(_ms$|_cpu_s$|wall_s$|cpu_time_ratio|^latency|^timing/)")
 def ray_sweep(sweep, ray_head, mlflow_pg):
     """Seed 0 of the same sweep on a Ray cluster, tracked in an MLflow server on PostgreSQL
     (served artifacts), from the same launch directory (the cache D, P and MPC references came
-    from the joblib sweep)."""
+    from the joblib sweep). Its runs are jobs of their own (one seed: no ensemble), the joblib
+    sweep's members of ensembles of two seeds: the test below holds them to the same bits."""
     d, _ = sweep
     p = run_cli(
         [
@@ -174,13 +175,15 @@ def test_every_run_is_in_mlflow_with_tags(sweep):
 def test_shared_artifacts_generated_once(sweep):
     d, p = sweep
     text = p.stdout + p.stderr
-    # the parent fills the cache before the workers start; the 4 jobs only load it
+    # the parent fills the cache before the workers start; the jobs only load it
     # D, the MPC on the test split of each of the 10 scenarios, the plotted test cases
     assert text.count("cache miss: rollouts") == 12
     assert text.count("cache miss: lyapunov") == 1
     assert text.count("cache miss: baselines") == 1
+    # the 4 runs as 2 jobs, each controller's two seeds one stacked ensemble
+    assert "4 runs as 2 jobs, 2 of them stacked ensembles" in text
     logs = list((d / "multirun" / "tiny").glob("*/*.log"))
-    assert len(logs) == 4
+    assert sorted(f.parent.name for f in logs) == ["0-ensemble", "1-ensemble"]
     misses = [ln for f in logs for ln in f.read_text().splitlines() if "cache miss" in ln]
     # only the compiled training steps are built in the jobs (they depend on the job's
     # architecture and loss terms), each once: No. 1's and No. 7's, under the cache's lock
@@ -283,12 +286,13 @@ def test_report_from_tracking_server(sweep):
 
 
 def test_failed_run_does_not_stop_the_sweep(tmp_path):
-    # w2 = 1e38 overflows float32 for No. 7 (uses L2); No. 1 ignores L2 and must still finish
+    # w2 = 1e38 overflows float32 for No. 2 and No. 7 (use L2); No. 1 ignores L2 and must still
+    # finish, also beside No. 2 in their ensemble job (it diverges: the two trained one by one)
     p = run_cli(
         [
             "+experiment=ablation",
             "-m",
-            "controller=no1,no7",
+            "controller=no1,no2,no7",
             "seed=0",
             *TINY,
             "weights.w2=1e38",
@@ -304,7 +308,9 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
         for r in runs
         if r.data.tags.get("role") != "sweep_parent"
     }
-    assert status == {"1": "FINISHED", "7": "FAILED"}
+    assert status == {"1": "FINISHED", "2": "FAILED", "7": "FAILED"}
+    assert "3 runs as 2 jobs, 1 of them stacked ensembles" in p.stdout + p.stderr
+    assert "runs trained one by one" in p.stdout + p.stderr
 
 
 # ---- the MLflow UI in a real browser -------------------------------------------------------------

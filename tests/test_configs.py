@@ -77,7 +77,107 @@ def test_experiment_and_sweep_configs_compose():
     cfg = _compose(["+sweep=tune"], return_hydra_config=True)
     assert cfg.hydra.sweeper._target_ == "pimpcs.experiments.tuning.sweeper.OptunaSweeper"
     assert "w4" in cfg.hydra.sweeper.search_space
+    assert cfg.hydra.sweeper.ensemble is True  # a trial's seeds: one ensemble job
     build_spec(cfg)
+
+
+def _sweep_jobs(arguments, hydra_overrides=()):
+    """The jobs of ``python -m pimpcs <arguments> <hydra_overrides> -m``: the experiment's
+    sweeper on the composed config, each as (its overrides, the (controller, seed) of the runs
+    it trains); nothing runs."""
+    from hydra.utils import get_class
+    from omegaconf import OmegaConf
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(str(CONF)):
+        plain = [a for a in arguments if "," not in a.split("=", 1)[1]]  # the sweeps: the jobs'
+        sw = compose("config", [*plain, *hydra_overrides], return_hydra_config=True).hydra.sweeper
+        kw = {k: v for k, v in OmegaConf.to_container(sw, resolve=True).items() if k != "_target_"}
+        sweeper = get_class(sw._target_)(**kw)
+
+        def job_config(job):
+            return compose("config", overrides=list(job), return_hydra_config=True)
+
+        def members(job):
+            ov = dict(o.split("=", 1) for o in job)
+            if "ensemble_seeds" not in ov and "ensemble_controllers" not in ov:
+                return [(ov["controller"], int(ov["seed"]))]  # a plain job: that one run
+            sp = build_spec(job_config(job))
+            ctrls = sp.ensemble_controllers or (ov["controller"],)
+            return [(c, s) for c in ctrls for s in sp.ensemble_seeds]
+
+        return [(job, members(job)) for job in sweeper.jobs(arguments, job_config, hydra_overrides)]
+
+
+def test_the_ablation_sweeps_two_ensemble_jobs_or_a_job_per_run():
+    """``+experiment=ablation -m``: Table I's 8 controllers x 10 seeds as 2 stacked ensembles
+    (No. 1-5 without the auxiliary set, No. 6-8 with it), each run once;
+    ``hydra.sweeper.ensemble=false``: the same 80 runs as 80 jobs; a narrower sweep is merged
+    alike; one run without -m is that run alone; DAgger data (seeded) stays one job per run."""
+    every = sorted((f"no{c}", s) for c in range(1, 9) for s in range(10))
+    jobs = _sweep_jobs(["+experiment=ablation"])
+    assert [sorted({c for c, _ in m}) for _, m in jobs] == [
+        ["no1", "no2", "no3", "no4", "no5"],
+        ["no6", "no7", "no8"],
+    ]
+    assert sorted(r for _, m in jobs for r in m) == every
+    assert all("hydra.sweep.subdir=${hydra.job.num}-ensemble" in job for job, _ in jobs)
+
+    jobs = _sweep_jobs(["+experiment=ablation"], ["hydra.sweeper.ensemble=false"])
+    assert len(jobs) == 80 and all(len(m) == 1 for _, m in jobs)
+    assert sorted(r for _, m in jobs for r in m) == every
+
+    jobs = _sweep_jobs(["+experiment=ablation", "controller=no1,no7", "seed=0,1"])
+    assert [m for _, m in jobs] == [[("no1", 0), ("no1", 1)], [("no7", 0), ("no7", 1)]]
+    assert ["ensemble_seeds=[0,1]" in job for job, _ in jobs] == [True, True]
+    ((job, m),) = _sweep_jobs(["+experiment=ablation", "controller=no3", "seed=2"])
+    assert m == [("no3", 2)] and not any(o.startswith("ensemble") for o in job)  # a plain job
+
+    spec = build_spec(_compose(["+experiment=ablation", "controller=no3", "seed=2"]))
+    assert spec.seed == 2 and spec.loss_set.name == "l1_l2_l3_l4"  # without -m: that run alone
+    assert not spec.ensemble_seeds and not spec.ensemble_controllers
+
+    jobs = _sweep_jobs(["+experiment=ablation_dagger"])
+    assert len(jobs) == 80 and all(len(m) == 1 for _, m in jobs)
+
+
+def test_experiments_that_name_their_ensembles_keep_them():
+    """``ablation_ensemble`` (and the experiments built on it) name their ensembles: its 2
+    jobs are those of ``+experiment=ablation -m``, the dose sweeps one ensemble per weight."""
+    jobs = _sweep_jobs(["+experiment=ablation_ensemble"])
+    assert [sorted({c for c, _ in m}) for _, m in jobs] == [
+        ["no1", "no2", "no3", "no4", "no5"],
+        ["no6", "no7", "no8"],
+    ]
+    assert sorted(r for _, m in jobs for r in m) == sorted(
+        (f"no{c}", s) for c in range(1, 9) for s in range(10)
+    )
+    jobs = _sweep_jobs(["+experiment=dose_w2"])
+    assert len(jobs) == 9 and all(m == [("no2", s) for s in range(10)] for _, m in jobs)
+
+
+def test_a_study_trains_each_trial_as_one_ensemble_unless_that_cannot_train_alike():
+    """The tuning sweeper's default: one job per trial, its seeds one stacked ensemble; one job
+    per seed where the settings or the search space rule ensembles out (seeded data, early
+    stopping), which the sweep logs."""
+    from types import SimpleNamespace
+
+    from pimpcs.experiments.tuning import OptunaSweeper
+
+    space = {"w2": {"key": "weights.w2", "type": "float", "low": 1, "high": 10}}
+    sw = OptunaSweeper(study_name="x", n_trials=1, search_space=space)
+    assert sw.ensemble is True
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(str(CONF)):
+        loader = SimpleNamespace(load_sweep_config=lambda _, ov: compose("config", list(ov)))
+        sw.hydra_context, sw.config = SimpleNamespace(config_loader=loader), None
+        assert sw._no_ensemble(["+sweep=tune"]) is None
+        assert "data.robust=True" in sw._no_ensemble(["+sweep=tune", "data=dagger"])
+        why = sw._no_ensemble(["+sweep=tune", "train.val_fraction=0.2", "train.patience=3"])
+        assert "train.val_fraction=0.2" in why
+    vf = {"key": "train.val_fraction", "type": "float", "low": 0.1, "high": 0.3}
+    sw = OptunaSweeper(study_name="x", n_trials=1, search_space={**space, "vf": vf})
+    assert "train.val_fraction" in sw._no_ensemble(["+sweep=tune"])
 
 
 def test_the_sweeper_entry_point_and_its_former_module_name_one_class():
@@ -101,6 +201,14 @@ def test_the_sweeper_entry_point_and_its_former_module_name_one_class():
     cls = tuning.OptunaSweeper
     assert target == f"{cls.__module__}.{cls.__name__}"
     assert tune.OptunaSweeper is tuning.OptunaSweeper
+    # and the ablation's sweeper alike
+    from pimpcs.experiments.ensemble_sweeper import EnsembleSweeper
+
+    plugins = pyproject["project"]["entry-points"]["hydra.plugins"]
+    module, _, name = plugins["pimpcs_ensemble"].partition(":")
+    assert getattr(importlib.import_module(module), name) is EnsembleSweeper
+    target = _compose(["+experiment=ablation"], return_hydra_config=True).hydra.sweeper._target_
+    assert target == f"{EnsembleSweeper.__module__}.{EnsembleSweeper.__name__}"
 
 
 def test_every_experiment_composes_and_validates():

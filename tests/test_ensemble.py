@@ -100,13 +100,20 @@ TIMING = re.compile(r"(_ms$|_cpu_s$|wall_s$|cpu_time_ratio|^latency|^timing/)")
 def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
     """``ensemble_controllers=[no7,no1] ensemble_seeds=[0,1]``: one job, four MLflow runs,
     each with the metrics that the job of that controller and seed alone logs (float
-    tolerance: the batched training rounds differently); checked for three of them."""
+    tolerance: the batched training rounds differently); checked for three of them. The
+    members are composed with the command line's ``hydra.searchpath`` (an experiment of one's
+    own: ``+experiment=ablation -m`` on a system or experiment from a conf folder of one's own
+    trains such ensembles)."""
+    own = tmp_path / "own" / "experiment"
+    own.mkdir(parents=True)
+    (own / "ens_here.yaml").write_text("# @package _global_\ntracking:\n  experiment: ens\n")
     r = run_cli(
         [
             *TINY,
             "ensemble_controllers=[no7,no1]",
             "ensemble_seeds=[0,1]",
-            "tracking.experiment=ens",
+            f"hydra.searchpath=[file://{own.parent}]",
+            "+experiment=ens_here",
         ],
         tmp_path,
     )

@@ -323,6 +323,7 @@ def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
         "+experiment=ablation",
         "controller=no7",
         "seed=0,1",
+        "hydra.sweeper.ensemble=false",  # one job per run: two workers, each a job
         f"hydra.sweep.dir={tmp_path / 'sweep'}",
         "-m",
     ]
@@ -372,6 +373,7 @@ def test_one_worker_sweep_stopped_after_its_first_job(cache_dir: Path, tmp_path:
         f"cache_dir={cache_dir}",
         "+experiment=ablation",
         "controller=no1,no7",
+        "hydra.sweeper.ensemble=false",
         "hydra.launcher.n_jobs=1",
         f"hydra.sweep.dir={tmp_path / 'sweep'}",
         "-m",

@@ -1,8 +1,11 @@
 # @package _global_
-# Table I as in `ablation`, trained as two stacked ensembles: 2 jobs, one per core, instead of
-# 40: No. 1-5 x 10 seeds (50 members, no auxiliary states) and No. 6-8 x 10 seeds (30 members with
-# the auxiliary set: ~1.6x the cost per member), each logging its runs. Every run equals the
-# separate job of its controller and seed up to float rounding (tests/test_ensemble).
+# Table I as two stacked ensembles named here: the 2 jobs that `+experiment=ablation -m` makes
+# itself, No. 1-5 x 10 seeds (50 members, no auxiliary states) and No. 6-8 x 10 seeds (30 members
+# with the auxiliary set: ~1.6x the cost per member), each logging its runs. The base of the
+# experiments that name their ensembles (ensemble_controllers: the dose sweeps, select_forms, ...);
+# choose runs here with 'ensemble_controllers=[no3,no4]' / 'ensemble_seeds=[0,1]', not controller=
+# or seed= (which the lists replace). Every run equals the separate job of its controller and
+# seed up to float rounding (tests/test_ensemble).
 #   python -m pimpcs +experiment=ablation_ensemble -m
 defaults:
   - ablation

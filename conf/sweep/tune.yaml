@@ -1,6 +1,7 @@
 # @package _global_
 # Tune loss weights and architecture of the full PI-MPCS loss (No. 6: L1, L2, L3~, L4~ with the
-# auxiliary set) for success and safe rate, each trial the mean over 3 seeds.
+# auxiliary set) for success and safe rate, each trial the mean over 3 seeds (one job per trial,
+# its seeds as one stacked ensemble; hydra.sweeper.ensemble=false: one job per seed).
 #   python -m pimpcs +sweep=tune -m [hydra.sweeper.n_trials=60] [hydra.sweeper.study_name=NAME]
 #   narrow or widen a range: hydra.sweeper.search_space.w4.high=1e5
 defaults:

@@ -81,7 +81,10 @@ def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:
         from hydra import compose
         from hydra.core.hydra_config import HydraConfig
 
-        task = [o for o in HydraConfig.get().overrides.task if o.split("=")[0] != "controller"]
+        ov = HydraConfig.get().overrides
+        task = [o for o in ov.task if o.split("=")[0] != "controller"]
+        # the command line's search path (a system's or experiment's conf folder of one's own)
+        task = [o for o in ov.hydra if o.split("=")[0].lstrip("+") == "hydra.searchpath"] + task
         pairs = []
         for c in spec.ensemble_controllers:
             cc = compose(config_name="config", overrides=[*task, f"controller={c}"])
@@ -102,23 +105,41 @@ def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:
 def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict[str, float]:
     """An ensemble job: D and P once, the member runs trained as one stacked ensemble, then
     each evaluated and logged as its own MLflow run. Returns ``seed<s>/<metric>`` for each
-    (``<controller>/seed<s>/<metric>`` with ``ensemble_controllers``)."""
+    (``<controller>/seed<s>/<metric>`` with ``ensemble_controllers``).
+
+    Where a member diverges, the runs are trained one by one instead, each in its own run as
+    its own job would be: the diverging ones end FAILED, the others FINISHED; then the job
+    raises the first failure."""
     from pimpcs.experiments import pipeline
+    from pimpcs.learn.train import TrainingDiverged
     from pimpcs.util.cache import ArtifactCache
 
     specs = [sp for _, sp in members]
     cache = ArtifactCache(specs[0].foundation.cache_dir)
     prep = pipeline.prepare(specs[0], cache)
+    try:
+        together: list[Any] = pipeline.train_together(specs, prep)
+    except TrainingDiverged as e:
+        log.warning("ensemble: %s; its %d runs trained one by one", e, len(specs))
+        together = [None] * len(specs)
     out: dict[str, float] = {}
     names = bool(specs[0].ensemble_controllers)
-    for (c, sp), trained in zip(members, pipeline.train_together(specs, prep)):
-        if cfg.tracking.enabled:
-            m = run_tracked(c, sp, prep, trained)
-        else:
-            m = run_untracked(sp, prep, trained)
+    failed: Exception | None = None
+    for (c, sp), trained in zip(members, together):
+        try:
+            if cfg.tracking.enabled:
+                m = run_tracked(c, sp, prep, trained)
+            else:
+                m = run_untracked(sp, prep, trained)
+        except TrainingDiverged as e:  # trained alone: this run failed, the others go on
+            log.error("run failed: %s: %s", type(e).__name__, e)
+            failed = failed or e
+            continue
         no = controller_number(sp.loss_set.terms, sp.aux.enabled)
         prefix = f"{f'no{no}' if no else sp.loss_set.name}/" if names else ""
         out |= {f"{prefix}seed{sp.seed}/{k}": float(v) for k, v in m.items()}
+    if failed is not None:
+        raise failed
     return out
 
 

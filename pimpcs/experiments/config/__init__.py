@@ -27,6 +27,7 @@ from pimpcs.experiments.config.spec import (
     build_foundation,
     build_spec,
     build_system,
+    ensemble_refusal,
 )
 from pimpcs.experiments.config.suite import build_data, build_eval, build_safety, build_scenarios
 
@@ -50,6 +51,7 @@ __all__ = [
     "build_system",
     "check_tracking",
     "choices",
+    "ensemble_refusal",
     "writable_dir",
     "writable_file",
 ]

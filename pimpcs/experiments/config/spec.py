@@ -226,22 +226,33 @@ def build_ensemble(cfg: DictConfig, spec: RunSpec) -> tuple[tuple[int, ...], tup
                 f"ensemble_controllers={rawc!r} is invalid: a non-empty list of distinct "
                 f"controllers from {valid}, or null"
             )
+    why = ensemble_refusal(spec)
+    if why:
+        key = "ensemble_seeds" if raw is not None else "ensemble_controllers"
+        val = list(seeds) if raw is not None else controllers
+        raise ConfigError(
+            f"{key}={val} needs plain data and no early stopping ({why}): the runs would "
+            f"no longer train alike; leave {key} null"
+        )
+    return tuple(seeds), tuple(controllers)
+
+
+def ensemble_refusal(spec: RunSpec) -> str | None:
+    """None where runs of ``spec`` that differ only in their seed and controller train as one
+    stacked ensemble as they would one by one; else the settings that rule it out (data that
+    depends on the seed, members that would stop at different epochs)."""
     t = spec.train
     if (
         spec.data.robust
         or t.val_fraction > 0
         or t.patience is not None
-        or (t.lr_schedule == "plateau")
+        or t.lr_schedule == "plateau"
     ):
-        key = "ensemble_seeds" if raw is not None else "ensemble_controllers"
-        val = list(seeds) if raw is not None else controllers
-        raise ConfigError(
-            f"{key}={val} needs plain data and no early stopping "
-            f"(data.robust={spec.data.robust}, train.val_fraction={t.val_fraction}, "
-            f"train.patience={t.patience}, train.lr_schedule={t.lr_schedule}): the runs would "
-            f"no longer train alike; leave {key} null"
+        return (
+            f"data.robust={spec.data.robust}, train.val_fraction={t.val_fraction}, "
+            f"train.patience={t.patience}, train.lr_schedule={t.lr_schedule}"
         )
-    return tuple(seeds), tuple(controllers)
+    return None
 
 
 def build_benchmark(cfg: DictConfig) -> tuple[RunSpec, Path, Path, str]:

@@ -30,7 +30,9 @@ log = logging.getLogger(__name__)
 
 
 class OptunaSweeper(Scheduling, Sweeper):
-    """Ask-and-tell Hydra sweeper: one job per (trial, seed), the mean over seeds told Optuna.
+    """Ask-and-tell Hydra sweeper: one job per trial, its seeds trained as one stacked ensemble
+    (``ensemble=false``, or where the settings rule an ensemble out: one job per seed), the
+    mean over seeds told Optuna.
 
     ``heartbeat_interval`` / ``grace_period`` (seconds) are Optuna's heartbeat settings: a trial
     without a heartbeat for ``grace_period`` is failed and, up to ``max_retry`` times, retried.
@@ -51,7 +53,7 @@ class OptunaSweeper(Scheduling, Sweeper):
         heartbeat_interval: int = 10,
         grace_period: int = 30,
         max_retry: int | None = 3,
-        ensemble: bool = False,
+        ensemble: bool = True,
         refill: bool = True,
     ) -> None:
         super().__init__()
@@ -76,7 +78,8 @@ class OptunaSweeper(Scheduling, Sweeper):
         self.sampler_seed = sampler_seed
         self.heartbeat_interval, self.grace_period = int(heartbeat_interval), int(grace_period)
         self.max_retry = None if max_retry is None else int(max_retry)
-        # one job per trial training its seeds as one stacked ensemble (ensemble_seeds)
+        # one job per trial training its seeds as one stacked ensemble (ensemble_seeds): each
+        # seed's run as its own job's (tests/test_ensemble); false: one job per seed
         self.ensemble = bool(ensemble)
         # start the next trial when one ends (true), or n_parallel at a time (false)
         self.refill = bool(refill)
@@ -104,6 +107,10 @@ class OptunaSweeper(Scheduling, Sweeper):
             print("pimpcs: configuration error: " + "\n  ".join(clashes), file=sys.stderr)
             sys.exit(2)
         cfg = self.config
+        why = self._no_ensemble(arguments) if self.ensemble else None
+        if why:
+            log.warning("hydra.sweeper.ensemble: %s; one job per seed", why)
+            self.ensemble = False
         uri = resolve_uri(cfg.tracking.uri)
         exp_id = ensure_experiment(uri, cfg.tracking.experiment)
         client = mlflow.MlflowClient(uri)
@@ -126,7 +133,9 @@ class OptunaSweeper(Scheduling, Sweeper):
             self.n_trials,
             parent,
         )
-        job_idx = len(study.trials) * (1 if self.ensemble else len(self.seeds))
+        # past every job number a trial so far can have used (one job per trial or per seed),
+        # so that a study resumed with the other hydra.sweeper.ensemble writes no job's folder
+        job_idx = len(study.trials) * len(self.seeds)
         with self.beat:
             if self.refill:
                 self._sweep_refilling(study, client, exp_id, parent, arguments, job_idx)
@@ -134,3 +143,19 @@ class OptunaSweeper(Scheduling, Sweeper):
                 self._sweep_batches(study, client, exp_id, parent, arguments, job_idx)
         self._finish(study, client, parent, sweep_dir)
         return None
+
+    def _no_ensemble(self, arguments: list[str]) -> str | None:
+        """Why a trial's seeds cannot be one stacked ensemble (data that depends on the seed,
+        early stopping: :func:`~pimpcs.experiments.config.ensemble_refusal`), or None."""
+        from pimpcs.experiments.config import build_spec, ensemble_refusal
+
+        keys = ("train.val_fraction", "train.patience", "train.lr_schedule")
+        dims = [str(d.get("key", "")) for d in self.space.values()]
+        varied = [k for k in dims if k in keys or k.startswith("data.")]
+        if varied:
+            return f"the search space varies {varied}"
+        try:
+            loader = self.hydra_context.config_loader
+            return ensemble_refusal(build_spec(loader.load_sweep_config(self.config, arguments)))
+        except Exception:  # a bad config: each job reports it
+            return None
