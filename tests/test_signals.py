@@ -207,8 +207,11 @@ def _reach(stage: str, cli: Cli, db: Path) -> None:
     elif stage == "logging":
         cli.wait_for(r"logging metrics and artifacts")
     elif stage == "eval":
-        i = cli.wait_for(r"trained l1_l2_l3aux")
-        cli.wait_for(r"cache miss: rollouts/", after=i)  # the MPC references, on the workers
+        # the MPC references, on the workers: with 2 workers they start on a background thread
+        # right after D (pipeline.references_in_background), while P is fitted and the network
+        # trained
+        i = cli.wait_for(r"dataset D: ")
+        cli.wait_for(r"cache miss: rollouts/", after=i)
         _wait_busy_workers(cli)
     else:
         raise ValueError(stage)
