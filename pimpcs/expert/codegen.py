@@ -201,14 +201,6 @@ def _viol(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
 _BUILD_FAILED: list[str] = []  # why, once: interpreted from then on in this process
 
 
-def compiler_available() -> bool:
-    try:
-        c_compiler()
-    except RuntimeError:
-        return False
-    return not _BUILD_FAILED
-
-
 @lru_cache(maxsize=16)
 def _process_library(src: str) -> Path:
     return cached_library(src, NAME, FLAGS, cache_root=None, group="expert_solvers")
