@@ -43,7 +43,7 @@ def test_default_is_no7_with_papers_settings():
 
 def test_every_scenario_composes_alone_and_overrides_apply():
     files = sorted((CONF / "scenario" / "planar_quadrotor").glob("*.yaml"))
-    assert len(files) == 10  # the quadrotor's suite (the default system's)
+    assert len(files) == 16  # the default suite (10) and the harder one (+experiment=harder)
     for f in files:
         spec = build_spec(_compose([f"scenario=[planar_quadrotor/{f.stem}]"]))
         assert [sc.name for sc in spec.eval.scenarios] == [f.stem]

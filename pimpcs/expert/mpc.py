@@ -58,9 +58,35 @@ class MPCSettings:
     # How the main solver runs: CasADi-generated C (sqpmethod only) or CasADi's interpreter;
     # auto: generated where a C compiler is present. Same solutions, so not part of cache keys.
     backend: str = setting("auto", choices=BACKENDS, cache_key=False)
+    # Offset-free MPC (expert=offset_free; pimpcs.expert.estimation): a constant disturbance on
+    # the velocity states in the prediction model, estimated by an observer from the measured
+    # states, and the cost's steady-state target (x_s, v_s) computed from the estimate.
+    disturbance_model: bool = False
+    observer_gain: float = setting(0.2, gt=0, le=1)  # low-pass gain of the disturbance observer
+    # Delay-aware MPC: periods between measurement and action the MPC predicts across with the
+    # inputs it commanded since (0: none)
+    delay: int = setting(0, ge=0)
 
     def __post_init__(self) -> None:
         validate(self, "expert")
+        if self.disturbance_model:
+            for key, name in (("solver", self.solver), ("fallback", self.fallback)):
+                if name == "fatrop":
+                    raise ValueError(
+                        f"expert.{key}=fatrop: the offset-free MPC's parameters (the "
+                        "disturbance and the target) are not passed to fatrop here; valid with "
+                        "expert.disturbance_model=true: sqpmethod, ipopt"
+                    )
+            if self.backend == "generated":
+                raise ValueError(
+                    "expert.backend=generated: the offset-free MPC (expert.disturbance_model="
+                    "true) runs interpreted; valid: auto, interpreted"
+                )
+
+    @property
+    def estimates(self) -> bool:
+        """Whether the MPC estimates before it solves (a disturbance, or across a delay)."""
+        return self.disturbance_model or self.delay > 0
 
     def for_system(self, system: System) -> MPCSettings:
         """These settings with null weights set to the system's defaults, sizes checked."""
@@ -122,13 +148,30 @@ def terminal_weight(system: System, st: MPCSettings) -> np.ndarray:
 
 
 def _nlp(system: System, st: MPCSettings) -> tuple[dict, np.ndarray, np.ndarray, int]:
-    """The NLP ``{x, f, g}`` of (system, settings), its variable bounds and size (SX)."""
+    """The NLP ``{x, f, g}`` of (system, settings), its variable bounds and size (SX).
+
+    With ``st.disturbance_model`` the NLP has parameters ``p = (d, x_s, v_s)``: the prediction
+    is ``s' = f(s, v) + E d`` and the costs weigh deviations from the steady-state target
+    ``(x_s, v_s)`` (:func:`pimpcs.expert.estimation.target_problem`) instead of from the goal.
+    """
     N = st.horizon
     nx, nu = system.nx, system.nu
     xs = ca.SX.sym("s", nx)
     vs = ca.SX.sym("v", nu)
-    step = ca.Function("step", [xs, vs], [rk4(xs, vs, system, system.dt_c)])
-    u_e, K = ca.DM(system.u_e), ca.DM(system.K)
+    if st.disturbance_model:
+        from pimpcs.expert.estimation import rk4_disturbed
+
+        d = ca.SX.sym("d", len(system.velocity_states))
+        x_t, v_t = ca.SX.sym("x_s", nx), ca.SX.sym("v_s", nu)
+        fd = ca.Function("step", [xs, vs, d], [rk4_disturbed(system, xs, vs, d, system.dt_c)])
+
+        def step(x, v):
+            return fd(x, v, d)
+
+    else:
+        d, x_t, v_t = None, None, ca.DM(system.u_e)  # the goal (0) and its input
+        step = ca.Function("step", [xs, vs], [rk4(xs, vs, system, system.dt_c)])
+    K = ca.DM(system.K)
     Q, R = ca.DM(np.diag(st.q)), ca.DM(np.diag(st.r))
     Pf = ca.DM(terminal_weight(system, st) if st.terminal_lqr else np.diag(st.q))
 
@@ -138,12 +181,16 @@ def _nlp(system: System, st: MPCSettings) -> tuple[dict, np.ndarray, np.ndarray,
     J = 0
     for k in range(N):
         w += [X[k], V[k]]
-        u_c = V[k] - u_e - K @ X[k]
-        J += ca.bilin(Q, X[k], X[k]) + ca.bilin(R, u_c, u_c)
+        dx = X[k] - x_t if d is not None else X[k]
+        u_c = V[k] - v_t - K @ dx  # at the goal: the correction v_k - u_e - K x_k
+        J += ca.bilin(Q, dx, dx) + ca.bilin(R, u_c, u_c)
         g.append(X[k + 1] - step(X[k], V[k]))
     w.append(X[N])
-    J += ca.bilin(Pf, X[N], X[N])
+    dN = X[N] - x_t if d is not None else X[N]
+    J += ca.bilin(Pf, dN, dN)
     nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
+    if d is not None:
+        nlp["p"] = ca.vertcat(d, x_t, v_t)
     nw = (nx + nu) * N + nx
     lbx = np.full(nw, -np.inf)
     ubx = np.full(nw, np.inf)
@@ -173,7 +220,7 @@ def _compiled(system: System, st: MPCSettings) -> tuple:
             opts["equality"] = [True] * ng
         solvers[name] = ca.nlpsol(f"mpc_{name}", plugin, nlp, opts)
     src = None
-    if st.solver == "sqpmethod" and st.backend != "interpreted":
+    if st.solver == "sqpmethod" and st.backend != "interpreted" and not st.disturbance_model:
         from pimpcs.expert import codegen
 
         plugin, opts = _solver_options("sqpmethod", st.max_iter)
@@ -227,6 +274,13 @@ class NMPC:
     def __post_init__(self) -> None:
         self._build()
         self.stats: list[SolveStats] = []
+        self.estimator = None  # set below; reset() needs the attribute
+        st = self.settings
+        self._has_p = st.disturbance_model
+        if st.estimates:
+            from pimpcs.expert.estimation import Estimator
+
+            self.estimator = Estimator(self.params, st)
         self.reset()
 
     # ---- construction -------------------------------------------------------------------
@@ -262,6 +316,12 @@ class NMPC:
 
     # ---- online -------------------------------------------------------------------------
     def reset(self) -> None:
+        """Start a new trajectory: no warm start, no disturbance estimate or input history."""
+        self._forget_plan()
+        if self.estimator is not None:
+            self.estimator.reset()
+
+    def _forget_plan(self) -> None:
         self._w0: np.ndarray | None = None
         self._lam_g0: np.ndarray | None = None
         self._lam_x0: np.ndarray | None = None
@@ -302,6 +362,7 @@ class NMPC:
     def _solve_with(self, name: str, s0: np.ndarray, w0: np.ndarray) -> tuple[Any, SolveStats]:
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[: self.params.nx] = ubx[: self.params.nx] = s0
+        p = self.estimator.parameters() if self._has_p else None
         if self._generated is not None and name == self.settings.solver:
             t0 = time.perf_counter()
             r = self._generated(w0, lbx, ubx, self._lbg, self._ubg, self._lam_x0, self._lam_g0)
@@ -310,6 +371,8 @@ class NMPC:
             stats = SolveStats(name, r.success, r.status, r.iterations, wall)
             return {"x": r.x, "lam_g": r.lam_g, "lam_x": r.lam_x}, stats
         args: dict[str, Any] = dict(x0=w0, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+        if p is not None:
+            args["p"] = p
         if self._lam_g0 is not None:
             args["lam_g0"], args["lam_x0"] = self._lam_g0, self._lam_x0
         solver = self._solvers[name]
@@ -338,7 +401,7 @@ class NMPC:
         st = self.settings
         sol, stats = self._solve_with(st.solver, s0, self._guess(s0))
         if not stats.success and st.fallback is not None:
-            self.reset()
+            self._forget_plan()
             sol2, stats2 = self._solve_with(st.fallback, s0, self._guess(s0))
             stats2.wall_s += stats.wall_s
             stats2.fallback_used = True
@@ -349,7 +412,7 @@ class NMPC:
             self._lam_g0 = np.array(sol["lam_g"], dtype=float).ravel()
             self._lam_x0 = np.array(sol["lam_x"], dtype=float).ravel()
         else:
-            self.reset()
+            self._forget_plan()
             w = self._guess(s0)
         self.stats.append(stats)
         system = self.params
@@ -362,5 +425,15 @@ class NMPC:
         s = np.atleast_2d(s)
         if s.shape[0] != 1:
             raise ValueError("NMPC is a single-trajectory policy; simulate one state at a time")
-        u_c, _ = self.solve(s[0])
-        return u_c[None, :]
+        if self.estimator is None:
+            u_c, _ = self.solve(s[0])
+            return u_c[None, :]
+        # offset-free / delay-aware: solve from the estimated state, with the estimate
+        y = np.asarray(s[0], dtype=float)
+        s_hat = self.estimator.state(y)
+        u_c, _ = self.solve(s_hat)
+        system = self.params
+        v = np.clip(u_c + system.u_e + system.K @ s_hat, system.u_lower, system.u_upper)
+        self.estimator.record(v)
+        # the correction that makes the control law applied to y command v
+        return (v - system.u_e - system.K @ y)[None, :]

@@ -80,6 +80,9 @@ class System:
     input_names: ClassVar[tuple[str, ...]] = ()
     disturbance_names: ClassVar[tuple[str, ...]] = ()  # external force axes (wind), may be ()
     mismatch_params: ClassVar[tuple[str, ...]] = ()  # parameters a mismatch scenario may scale
+    # the velocity states, whose derivatives carry the disturbance an offset-free MPC estimates
+    # (pimpcs.expert.estimation); () = the system has no disturbance model
+    velocity_states: ClassVar[tuple[int, ...]] = ()
     ode: ClassVar[str] = ""  # the vector field in words, for system.json
     # MPC stage weights on s and u_c when the expert config leaves them null
     default_q: ClassVar[tuple[float, ...]] = ()

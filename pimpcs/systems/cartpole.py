@@ -38,6 +38,7 @@ class CartPole(System):
     input_names: ClassVar[tuple[str, ...]] = ("F",)
     disturbance_names: ClassVar[tuple[str, ...]] = ("F_w",)
     mismatch_params: ClassVar[tuple[str, ...]] = ("M", "m", "l")
+    velocity_states: ClassVar[tuple[int, ...]] = (2, 3)
     ode: ClassVar[str] = (
         "thdd = (g sin th - cos th (F + F_w + m l thd^2 sin th)/(M + m)) / "
         "(l (4/3 - m cos^2 th/(M + m))); xdd = (F + F_w + m l (thd^2 sin th - thdd cos th))/(M + m)"

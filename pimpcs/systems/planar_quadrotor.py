@@ -37,6 +37,7 @@ class PlanarQuadrotor(System):
     input_names: ClassVar[tuple[str, ...]] = ("u_R", "u_L")
     disturbance_names: ClassVar[tuple[str, ...]] = ("F_x", "F_y")
     mismatch_params: ClassVar[tuple[str, ...]] = ("m", "J", "L")
+    velocity_states: ClassVar[tuple[int, ...]] = (3, 4, 5)
     ode: ClassVar[str] = (
         "xdd = (-sin(th)(uR+uL) + F_x)/m; ydd = (cos(th)(uR+uL) + F_y)/m - g; thdd = L(uR-uL)/J"
     )
