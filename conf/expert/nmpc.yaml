@@ -13,3 +13,8 @@ max_iter: 50
 # into the cache, ~2.5x faster per solve) | interpreted (CasADi's virtual machine) | auto
 # (generated where a C compiler is present). The same solutions: not part of any cache key.
 backend: auto
+# Offset-free MPC (expert=offset_free sets it; docs/experts.md): a constant disturbance on the
+# velocity states, estimated by an observer, and the cost's steady-state target from it
+disturbance_model: false
+observer_gain: 0.2                   # low-pass gain of the disturbance observer
+delay: 0                             # periods between measurement and action the MPC predicts across

@@ -88,7 +88,21 @@ def fallback_settings(system: Any, mpc: MPCSettings) -> MPCSettings:
             "generates no other as C)",
             st.solver,
         )
-    return replace(st, solver="sqpmethod", fallback=None, backend="generated")
+    if st.estimates:
+        log.warning(
+            "expert.disturbance_model=%s, expert.delay=%d: the C fallback is the nominal MPC "
+            "(no disturbance observer or delay predictor in C)",
+            st.disturbance_model,
+            st.delay,
+        )
+    return replace(
+        st,
+        solver="sqpmethod",
+        fallback=None,
+        backend="generated",
+        disturbance_model=False,
+        delay=0,
+    )
 
 
 def _lit(v: float) -> str:

@@ -81,6 +81,7 @@ def target_problem(system: System, settings) -> tuple:
     the parameter ``d``: ``min x_s' Q x_s + 1e-3 (v_s - u_e)' R (v_s - u_e)`` (the small input
     term makes it unique where the states leave the input free). Returns the solver and its
     bounds ``(solver, lbx, ubx, lbg)``."""
+    settings = settings.for_system(system)  # null weights: the system's defaults
     nx, nu = system.nx, system.nu
     E = ca.DM(disturbance_matrix(system))
     x, v = ca.SX.sym("x_s", nx), ca.SX.sym("v_s", nu)
@@ -121,6 +122,7 @@ class Estimator:
     """
 
     def __init__(self, system: System, settings) -> None:
+        settings = settings.for_system(system)
         self.system = system
         self.disturbance = bool(settings.disturbance_model)
         self.gain = float(settings.observer_gain)
@@ -151,7 +153,14 @@ class Estimator:
         z0 = self._z if self._z is not None else np.concatenate([self.x_s, self.v_s])
         sol = solver(x0=np.clip(z0, lbx, ubx), p=self.d_hat, lbx=lbx, ubx=ubx, lbg=lbg, ubg=lbg)
         z = np.asarray(sol["x"], dtype=float).ravel()
-        if solver.stats().get("success", False) and np.all(np.isfinite(z)):
+        st = solver.stats()
+        # a warm start that is already the optimum (d_hat unchanged) ends in a too-small step
+        ok = st.get("success", False) or (
+            st.get("return_status") == "Search_Direction_Becomes_Too_Small"
+            and float(np.max(np.abs(np.asarray(sol["g"], dtype=float)))) < 1e-8
+            and np.all((z >= lbx - 1e-9) & (z <= ubx + 1e-9))
+        )
+        if ok and np.all(np.isfinite(z)):
             self._z = z
             nx = self.system.nx
             self.x_s, self.v_s = z[:nx], z[nx:]
