@@ -15,6 +15,7 @@ nav:
   - The pipeline: pipeline.md
   - Systems: systems.md
   - Experiments: experiments.md
+  - Offset-free and delay-aware experts: experts.md
   - The MLflow UI: ui.md
   - What the losses do: losses.md
   - Results: results.md

@@ -14,7 +14,7 @@ needs. With every bound a variable bound, ``g`` holds only the dynamics.
 
 The solver runs interpreted in CasADi's virtual machine or, with ``backend`` ``generated`` (and
 ``auto`` where a C compiler is present), as CasADi-generated C (:mod:`pimpcs.expert.codegen`):
-the same algorithm on the same NLP, about 3x faster per warm solve (benchmarks/bench_expert.py).
+the same algorithm on the same NLP, 2.1-2.5x faster per warm solve (benchmarks/bench_expert.py).
 """
 
 from __future__ import annotations
