@@ -22,7 +22,7 @@ LAYERS = (
     "experiments",
     "peers",  # other packages' controllers on the benchmark (the optional extra)
 )
-COMMANDS = {"__init__", "__main__", "benchmark", "data", "report", "tune", "ui"}
+COMMANDS = {"__init__", "__main__", "benchmark", "data", "experts", "report", "tune", "ui"}
 
 
 def _modules() -> dict[str, Path]:
