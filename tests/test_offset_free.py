@@ -243,7 +243,7 @@ def test_delay_predictor_recovers_the_true_current_state():
     real = Realization.nominal(1, steps, QUAD)
     real.delay[:] = 1
     mpc = NMPC(QUAD, replace(BASE, delay=1))
-    assert mpc.estimator is not None and not mpc._has_p
+    assert mpc.estimator is not None and not mpc.settings.disturbance_model
     pred = _record_predictions(mpc)
     r = simulate(mpc, S0[None], QUAD, SimSettings(steps=steps), real)
     pred = np.array(pred)
@@ -359,7 +359,7 @@ def test_expert_offset_free_composes():
 
 def test_default_mpc_has_no_estimator_and_calls_solve():
     a, b = NMPC(QUAD, BASE), NMPC(QUAD, BASE)
-    assert a.estimator is None and not a.settings.estimates and not a._has_p
+    assert a.estimator is None and not a.settings.estimates and not a.settings.disturbance_model
     s_a = s_b = S0[None].copy()
     for _ in range(15):
         u_call = a(s_a)

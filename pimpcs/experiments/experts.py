@@ -83,13 +83,14 @@ def _failed_rate(r) -> float:
     return float(1.0 - ok.mean()) if ok.size else 0.0
 
 
-def run(cfg: DictConfig) -> dict[str, Any]:
+def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
+    """The command on ``cfg`` (``checked``: :func:`check`'s result, if already made)."""
     from pimpcs.evaluation.baselines import BASELINES, batch_baseline
     from pimpcs.evaluation.benchmark import case_metrics, mpc_rollouts, run_cases
     from pimpcs.experiments.pipeline import hull_points, load_data
     from pimpcs.util.cache import ArtifactCache
 
-    spec, experts, split, out = check(cfg)
+    spec, experts, split, out = checked or check(cfg)
     f = spec.foundation
     t0 = time.perf_counter()
     result: dict[str, Any] = {"split": split, "experts": {}, "baselines": {}}
@@ -156,12 +157,12 @@ def main(cfg: DictConfig) -> None:
     from pimpcs.util.signals import Interrupted, interruptible
 
     try:
-        check(cfg)
+        checked = check(cfg)
     except ConfigError as e:
         exit_on_config_error(e)
     try:
         with interruptible():
-            run(cfg)
+            run(cfg, checked)
     except ConfigError as e:
         exit_on_config_error(e)
     except Interrupted as e:

@@ -45,18 +45,13 @@ def disturbance_matrix(system: System) -> np.ndarray:
 
 
 def rk4_disturbed(system: System, s, v, d, h: float):
-    """One RK4 step of ``f(s, v) + E d`` (``d`` None: of ``f``; then the same expression as
-    :func:`pimpcs.systems.base.rk4`)."""
-    if d is None:
+    """One RK4 step of ``f(s, v) + E d`` with ``v`` and ``d`` held (CasADi symbols): the
+    stages of :func:`pimpcs.systems.base.rk4`, whose ``f`` takes a force per disturbance axis
+    rather than an acceleration per velocity state."""
+    E = ca.DM(disturbance_matrix(system))
 
-        def fun(x):
-            return system.f(x, v)
-
-    else:
-        E = ca.DM(disturbance_matrix(system))
-
-        def fun(x):
-            return system.f(x, v) + E @ d
+    def fun(x):
+        return system.f(x, v) + E @ d
 
     k1 = fun(s)
     k2 = fun(s + 0.5 * h * k1)

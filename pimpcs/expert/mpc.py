@@ -276,7 +276,6 @@ class NMPC:
         self.stats: list[SolveStats] = []
         self.estimator = None  # set below; reset() needs the attribute
         st = self.settings
-        self._has_p = st.disturbance_model
         if st.estimates:
             from pimpcs.expert.estimation import Estimator
 
@@ -362,7 +361,7 @@ class NMPC:
     def _solve_with(self, name: str, s0: np.ndarray, w0: np.ndarray) -> tuple[Any, SolveStats]:
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[: self.params.nx] = ubx[: self.params.nx] = s0
-        p = self.estimator.parameters() if self._has_p else None
+        p = self.estimator.parameters() if self.settings.disturbance_model else None
         if self._generated is not None and name == self.settings.solver:
             t0 = time.perf_counter()
             r = self._generated(w0, lbx, ubx, self._lbg, self._ubg, self._lam_x0, self._lam_g0)
