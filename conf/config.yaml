@@ -17,6 +17,13 @@ defaults:
   # sets lyapunov.decrease, the margin of both the fit of P and L3
   - loss_forms: acting
 
+# What the surrogate's input holds: state (the measured state) | disturbance (the state and the
+# offset-free expert's disturbance estimate, with expert=offset_free; D's disturbances drawn
+# from |d_i| <= disturbance_bound_i, one per velocity state): conf/experiment/offset_free_surrogate.yaml
+learner:
+  inputs: state
+  disturbance_bound: null
+
 seed: 0
 n_jobs: 2                 # parallel expert rollouts (loky processes, or Ray tasks at once)
 backend: loky             # loky (this machine) | ray: rollouts and labels as Ray tasks

@@ -357,6 +357,15 @@ def _probe(model: Any, pt: Path, system: System) -> None:
         )
 
 
+def _get_path(d: Any, path: str) -> Any:
+    """``d["a"]["b"]`` for ``path="a.b"``; None where a key is missing."""
+    for k in path.split("."):
+        if not isinstance(d, dict):
+            return None
+        d = d.get(k)
+    return d
+
+
 def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
     """The TorchScript controller of an exported folder, checked against ``system.json``.
 
@@ -384,6 +393,13 @@ def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
             f"got {type(sysd).__name__}"
         )
     ours = system.system_dict()
+    if sysd.get("model") != ours["model"] and "observer" in sysd:
+        raise ValueError(
+            f"{sj}: the controller takes the state and a disturbance estimate "
+            f"({sysd['observer'].get('inputs')}), the configured one the state of "
+            f"{ours['model']!r}; benchmark it with learner.inputs=disturbance and its "
+            "learner.disturbance_bound (e.g. +experiment=offset_free_surrogate)"
+        )
     if sysd.get("model") != ours["model"]:
         raise ValueError(
             f"{sj}: the controller is for system {sysd.get('model')!r}, the configured dynamics "
@@ -393,7 +409,19 @@ def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
     if not isinstance(params, dict):
         raise ValueError(f"{sj}: 'params' must be an object of the system's parameters")
     checks = [(k, sysd.get(k), ours[k]) for k in ("dt_c", "u_e", "K", "u_lower", "u_upper")]
-    checks += [(f"params.{k}", params.get(k), v) for k, v in ours["params"].items()]
+
+    def flat(d: dict, prefix: str) -> list[tuple[str, Any, Any]]:
+        # nested parameters (an augmented system's base plant) checked leaf by leaf
+        out = []
+        for k, v in d.items():
+            theirs = _get_path(params, f"{prefix}{k}")
+            if isinstance(v, dict):
+                out += flat(v, f"{prefix}{k}.")
+            else:
+                out.append((f"params.{prefix}{k}", theirs, v))
+        return out
+
+    checks += flat(ours["params"], "")
     for k, theirs, mine in checks:
         if theirs is None:
             raise ValueError(f"{sj}: missing key {k!r}")

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -134,7 +136,7 @@ def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
 
 
 def time_controllers(
-    policy: SurrogatePolicy,
+    policy: SurrogatePolicy | Callable[[], Any],
     system: System,
     sim: SimSettings,
     mpc: MPCSettings,
@@ -146,7 +148,10 @@ def time_controllers(
 
     Both run the same simulator from the same single initial state, one after the other, so
     the ratio is meaningful on a noisy machine even where absolute numbers are not.
+    ``policy``: the surrogate, or a function that makes a fresh one for each run (a policy
+    with per-episode state, e.g. behind an observer).
     """
+    make = policy if not isinstance(policy, SurrogatePolicy) else (lambda: policy)
     expert = NMPC(system, mpc, library=solver_library(system, mpc, cache_root))
     lat: dict[str, list[float]] = {"surrogate": [], "mpc": []}
     cpu: dict[str, list[float]] = {"surrogate": [], "mpc": []}
@@ -162,7 +167,7 @@ def time_controllers(
 
     for i in range(runs):
         s0 = s0s[i % len(s0s)][None, :]
-        for name, fn in (("surrogate", policy), ("mpc", expert)):
+        for name, fn in (("surrogate", make()), ("mpc", expert)):
             if name == "mpc":
                 expert.reset()
             c0 = time.process_time()
@@ -232,6 +237,7 @@ def evaluate(
     hull_points: np.ndarray,
     n_jobs: int = 2,
     safety: SafetySettings | None = None,
+    learner: System | None = None,
 ) -> EvalResult:
     """The surrogate on both splits of the scenario suite, the baselines, plots and timing.
 
@@ -241,11 +247,38 @@ def evaluate(
     means over the suite; ``latency_ratio``), ``<scenario>/<metric>`` (test split),
     ``val/<scenario>/<metric>`` and ``val/success_rate`` / ``val/safe_rate`` (validation split),
     ``mpc/<scenario>/<metric>`` for the expert beside, ``lyapunov/``, ``timing/``, ``latency/``.
+
+    ``learner``: the system whose state the model takes where it is not the plant's
+    (:class:`~pimpcs.systems.augmented.DisturbanceAugmented`): the model then runs behind the
+    offset-free expert's observer (:class:`~pimpcs.expert.estimation.ObservedPolicy`, fresh
+    estimators for each simulation), and ``P`` (on the augmented state) enters the plant's
+    metrics and baselines as its block on the plant's states (``d = 0``).
     """
-    policy = SurrogatePolicy(model)
+    surrogate = SurrogatePolicy(model)
+    P_learner = P
+    if learner is not None:
+        from pimpcs.expert.estimation import ObservedPolicy
+
+        if safety is not None and safety.enabled:
+            raise ValueError(
+                "safety=filter with learner.inputs=disturbance: the filtered surrogate that "
+                "carries the disturbance estimate is not evaluated here; use safety=none"
+            )
+
+        def fresh():
+            return ObservedPolicy(surrogate, learner, mpc)
+
+        P = None if P is None else np.asarray(P)[: system.nx, : system.nx]
+    else:
+
+        def fresh():
+            return surrogate
+
+    policy = fresh()
     splits = es.draw(system, sim, hull_points)
     refs, tc, base = mpc_references(system, sim, mpc, es, cache, splits["test"], n_jobs, P)
     test, rolls = benchmark_policy(policy, splits["test"], system, mpc, sim, refs, P, es.delta)
+    policy = fresh()
     val, _ = benchmark_policy(policy, splits["val"], system, mpc, sim, None, P, es.delta)
     metrics: dict[str, float] = {}
     unfiltered = None
@@ -277,20 +310,23 @@ def evaluate(
         metrics["mpc/lyapunov_decrease_rate"] = lyapunov_decrease_rate(refs["nominal"].states, P)
     cases = []
     if tc is not None:
-        roll = simulate(policy, tc.s0, system, sim)
+        roll = simulate(fresh(), tc.s0, system, sim)
         cases = [
             (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), tc)
             for i in range(len(tc.s0))
         ]
     timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
     timing = time_controllers(
-        policy, system, sim, mpc, timing_starts, es.timing_runs, str(cache.root)
+        fresh, system, sim, mpc, timing_starts, es.timing_runs, str(cache.root)
     )
     metrics |= {f"timing/{k}": v for k, v in timing.items()}
     if timing:
         metrics["latency_ratio"] = timing["surrogate_step_ms"] / timing["mpc_step_ms"]
     if es.runtime_latency and es.timing_runs and timing:
-        metrics |= runtime_metrics(model, splits["test"][0].s0, timing["mpc_step_ms"])
+        states = splits["test"][0].s0
+        if learner is not None:  # the model's input: the state and a zero estimate
+            states = np.hstack([states, np.zeros((len(states), learner.nx - system.nx))])
+        metrics |= runtime_metrics(model, states, timing["mpc_step_ms"])
     bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
     if unfiltered is not None:
         bench["unfiltered"] = unfiltered

@@ -253,7 +253,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             export_all(
                 res.model,
                 ctrl,
-                spec.foundation.system,
+                spec.foundation.learner_system,  # the model's input: its system.json
                 P=stages.fit.P,
                 safety=spec.safety,
                 mpc=spec.foundation.expert,

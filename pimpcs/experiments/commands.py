@@ -132,17 +132,25 @@ def run_benchmark(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
     spec, controller_dir, out, split = build_benchmark(cfg)
     f = spec.foundation
-    policy = load_controller(controller_dir, f.system)  # checked before any cache entry
+    # checked before any cache entry; a controller that carries the disturbance estimate
+    # (learner.inputs=disturbance) runs behind the expert's observer
+    policy = load_controller(controller_dir, f.learner_system)
+    run_policy = policy
+    if f.learner is not None:
+        from pimpcs.expert.estimation import ObservedPolicy
+
+        run_policy = ObservedPolicy(policy, f.learner, f.expert)
     with f.parallel():  # the MPC references: loky processes or Ray tasks
         cache = ArtifactCache(f.cache_dir)
         r, d, key, _ = load_data(f, cache)
         fit = lyapunov_profile(spec, cache, d, key)
-        cases = spec.eval.draw(f.system, f.sim, hull_points(r))[split]
+        P = fit.P[: f.system.nx, : f.system.nx]  # the plant's profile (an augmented learner's)
+        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))[split]
         es = spec.eval
         refs = {c.name: mpc_rollouts(cache, f.system, f.expert, f.sim, c, f.n_jobs) for c in cases}
-        policy.reset()
+        run_policy.reset()
         res, rolls = benchmark_policy(
-            policy, cases, f.system, f.expert, f.sim, refs, fit.P, es.delta
+            run_policy, cases, f.system, f.expert, f.sim, refs, P, es.delta
         )
         _nonfinite(res, cases, policy, "controller", rolls, f.system, es.delta)
         result: dict[str, Any] = {"split": split, "controller_dir": str(controller_dir)}
@@ -160,7 +168,7 @@ def run_benchmark(cfg: DictConfig) -> dict:
         else:
             result["scenarios"] = res
         result["baselines"] = baselines(
-            cache, f.system, f.expert, f.sim, cases, fit.P, f.n_jobs, es.delta
+            cache, f.system, f.expert, f.sim, cases, P, f.n_jobs, es.delta
         )
     result["delta"] = es.delta
     result["wall_s"] = time.perf_counter() - t0

@@ -97,7 +97,7 @@ def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
     with f.parallel():
         cache = ArtifactCache(f.cache_dir)
         r, _, _, _ = load_data(f, cache)
-        cases = spec.eval.draw(f.system, f.sim, hull_points(r))[split]
+        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))[split]
         delta = spec.eval.delta
         for name, (st, only) in experts.items():
             res = {}

@@ -51,15 +51,16 @@ def load_data(
 
     Returns the rollouts, D, D's key (the cache entry, plus the filter) and the filter report.
     """
+    system = f.learner_system  # the plant's, or its state and disturbance (learner.inputs)
     r, entry, hit = expert_rollouts(
-        cache, f.system, f.expert, f.sim, f.start_states.states(), f.n_jobs, desc="dataset D"
+        cache, system, f.expert, f.sim, f.start_states.states(), f.n_jobs, desc="dataset D"
     )
     log.info(
         "dataset D: %d trajectories (%s cache %s)", len(r.s0), "from" if hit else "new", entry.name
     )
     if len(r.failed_trajectories):
         log.warning("D has %d trajectories with failed solves", len(r.failed_trajectories))
-    d, report = filter_dataset(r, filter, f.system, cache, f.expert, f.sim, f.n_jobs)
+    d, report = filter_dataset(r, filter, system, cache, f.expert, f.sim, f.n_jobs)
     key = entry.name if filter == "none" else f"{entry.name}-{filter}"
     return r, d, key, report
 
@@ -76,13 +77,33 @@ def subset_trajectories(d: Dataset, key: str, n: int, seed: int) -> tuple[Datase
     return sub, f"{key}-n{n}s{seed}"
 
 
-def hull_points(r: ExpertRollouts) -> np.ndarray:
-    """The states of the unfiltered D: what the benchmark's OOD scenarios are outside of."""
-    return r.states[:, :-1].reshape(-1, r.states.shape[-1])
+def hull_points(r: ExpertRollouts, system: Any = None) -> np.ndarray:
+    """The plant states of the unfiltered D: what the benchmark's OOD scenarios are outside
+    of (the first ``system.nx`` components of an augmented state)."""
+    nx = r.states.shape[-1] if system is None else system.nx
+    return r.states[:, :-1, :nx].reshape(-1, nx)
 
 
 def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: str):
-    """P fitted on D, cached by the dataset's key and the fit settings."""
+    """P fitted on D, cached by the dataset's key and the fit settings.
+
+    A learner that carries the disturbance estimate (``learner.inputs=disturbance``): P is fitted
+    on the plant's states of D and extended by ``eps I`` on the disturbance, ``V(s, d) = s' P_s s
+    + eps |d|^2``. ``d`` is constant along the model, so that term cancels in every decrease (L3
+    asks the plant's profile to decrease, as for the plain surrogate), and a fit over ``(s, d)``
+    is ill-conditioned (the disturbance spans 0..30 rad/s^2, the profile's features its square).
+    """
+    nx = spec.foundation.system.nx
+    nz = spec.foundation.learner_system.nx
+
+    def produce() -> LyapunovFit:
+        fit = call_interruptibly(fit_P, d.s[:, :nx], d.s_plus[:, :nx], spec.lyapunov)
+        if nz > nx:
+            P = np.zeros((nz, nz))
+            P[:nx, :nx] = fit.P
+            P[nx:, nx:] = spec.lyapunov.eps * np.eye(nz - nx)
+            fit = LyapunovFit(P, fit.objective, fit.decrease_rate, fit.solve_s, fit.status)
+        return fit
 
     def save(fit: LyapunovFit, path: Path) -> None:
         np.save(path / "P.npy", fit.P)
@@ -111,7 +132,7 @@ def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: 
     fit, entry, hit = cache.get_or_create(
         "lyapunov",
         {"data": data_key, "settings": spec.lyapunov},
-        lambda: call_interruptibly(fit_P, d.s, d.s_plus, spec.lyapunov),
+        produce,
         save,
         load,
         validate,
@@ -130,14 +151,11 @@ def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=No
     from dataclasses import replace
 
     ts = spec.train if epochs is None else replace(spec.train, epochs=epochs)
-    aux = (
-        sample_aux(d.s, spec.aux, spec.seed, spec.foundation.system)
-        if spec.loss_set.uses_aux
-        else None
-    )
+    system = spec.foundation.learner_system
+    aux = sample_aux(d.s, spec.aux, spec.seed, system) if spec.loss_set.uses_aux else None
     res = train(
         d,
-        spec.foundation.system,
+        system,
         spec.loss_set,
         spec.model,
         ts,
@@ -220,7 +238,7 @@ def references_in_background(spec: RunSpec, cache: ArtifactCache, r: ExpertRollo
     f = spec.foundation
     if f.n_jobs < 2 or f.backend != "loky" or spec.data.robust:
         return lambda: None
-    cases = spec.eval.draw(f.system, f.sim, hull_points(r))["test"]
+    cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))["test"]
     for_workers(f.system, f.expert, str(cache.root))  # the build, on this thread
     out: dict[str, BaseException] = {}
 
@@ -284,7 +302,7 @@ def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResu
             "ensemble_seeds: robust data (DAgger, DART, perturbed rollouts) depends on the seed; "
             "train those runs one by one"
         )
-    system = s0.foundation.system
+    system = s0.foundation.learner_system
     # each run's own auxiliary states, as _train draws them
     auxs = [
         sample_aux(prep.d.s, sp.aux, sp.seed, system) if sp.loss_set.uses_aux else None
@@ -326,9 +344,10 @@ def finish(
         f.expert,
         spec.eval,
         cache,
-        hull_points(rollouts),
+        hull_points(rollouts, f.system),
         f.n_jobs,
         spec.safety,
+        learner=f.learner,
     )
     summary = {
         "lyapunov/fit_decrease_rate": fit.decrease_rate,

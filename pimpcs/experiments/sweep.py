@@ -259,7 +259,7 @@ def prewarm(config: DictConfig) -> dict:
     with f.parallel():
         r, d, key, _ = load_data(f, cache, spec.data.filter)
         fit = lyapunov_profile(spec, cache, d, key)
-        cases = spec.eval.draw(f.system, f.sim, hull_points(r))["test"]
+        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))["test"]
         _, _, base = mpc_references(
             f.system, f.sim, f.expert, spec.eval, cache, cases, f.n_jobs, fit.P
         )

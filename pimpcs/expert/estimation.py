@@ -28,20 +28,17 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from pimpcs.systems.base import System
+from pimpcs.systems.augmented import DisturbanceAugmented, disturbance_matrix
+from pimpcs.systems.base import System, saturate, total_input
 
-
-def disturbance_matrix(system: System) -> np.ndarray:
-    """``E`` (nx, nd): where the disturbance enters, one column per velocity state."""
-    idx = tuple(system.velocity_states)
-    if not idx:
-        raise ValueError(
-            f"expert.disturbance_model=true: {system.name} declares no velocity_states (the "
-            "states whose derivatives carry the estimated disturbance)"
-        )
-    E = np.zeros((system.nx, len(idx)))
-    E[list(idx), range(len(idx))] = 1.0
-    return E
+__all__ = [
+    "Estimator",
+    "ObservedPolicy",
+    "disturbance_matrix",
+    "model_step",
+    "rk4_disturbed",
+    "target_problem",
+]
 
 
 def rk4_disturbed(system: System, s, v, d, h: float):
@@ -116,15 +113,18 @@ class Estimator:
     alone); with ``delay=0`` the MPC solves from the measurement.
     """
 
-    def __init__(self, system: System, settings) -> None:
+    def __init__(self, system: System, settings, targets: bool = True) -> None:
         settings = settings.for_system(system)
         self.system = system
         self.disturbance = bool(settings.disturbance_model)
+        # the steady-state target per estimate: the MPC's cost needs it, a surrogate that maps
+        # (s, d_hat) to its input does not (targets=False: d_hat and the predictor only)
+        self.targets = bool(targets) and self.disturbance
         self.gain = float(settings.observer_gain)
         self.delay = int(settings.delay)
         self.settings = settings
         self._step = model_step(system)
-        self._target = target_problem(system, settings) if self.disturbance else None
+        self._target = target_problem(system, settings) if self.targets else None
         self.target_failures = 0  # target solves that failed (the previous target kept)
         self.reset()
 
@@ -136,7 +136,7 @@ class Estimator:
         self.x_s = np.zeros(self.system.nx)
         self.v_s = np.array(self.system.u_e, dtype=float)
         self._z: np.ndarray | None = None  # the last target solve (warm start)
-        if self.disturbance:
+        if self.targets:
             self._solve_target()
 
     def _f(self, s: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -162,6 +162,16 @@ class Estimator:
         else:  # no steady state offsets this disturbance (beyond the input box): keep the last
             self.target_failures += 1
 
+    def set_disturbance(self, d: np.ndarray) -> None:
+        """A known disturbance instead of the observer's estimate (the expert labelling a
+        surrogate's augmented state ``(s, d)``): ``d_hat = d`` and its target."""
+        d = np.asarray(d, dtype=float).ravel()
+        if d.shape != self.d_hat.shape:
+            raise ValueError(f"disturbance of shape {d.shape}, expected {self.d_hat.shape}")
+        if self._z is None or not np.array_equal(d, self.d_hat):
+            self.d_hat = d.copy()
+            self._solve_target()
+
     def parameters(self) -> np.ndarray:
         """The offset-free NLP's parameters ``(d_hat, x_s, v_s)``."""
         return np.concatenate([self.d_hat, self.x_s, self.v_s])
@@ -177,7 +187,8 @@ class Estimator:
             step, *_ = np.linalg.lstsq(G, y - pred, rcond=None)
             if np.all(np.isfinite(step)):
                 self.d_hat = self.d_hat + self.gain * step
-                self._solve_target()
+                if self.targets:
+                    self._solve_target()
         self._y_prev = y
         s = y
         if dl:
@@ -191,3 +202,56 @@ class Estimator:
         """The input commanded at this period (after :meth:`state`)."""
         self._inputs.append(np.asarray(v, dtype=float).ravel().copy())
         self._k += 1
+
+
+class ObservedPolicy:
+    """A batch policy of the augmented state ``z = (s, d)`` (:mod:`pimpcs.systems.augmented`)
+    run on the plant: per episode an :class:`Estimator` turns each measurement into the state
+    to act from (delay-compensated with ``settings.delay``) and the disturbance estimate, the
+    policy maps ``(s_hat, d_hat)`` to a correction, and the input that correction commands is
+    recorded for the next estimate, exactly as the offset-free expert does at run time.
+
+    :meth:`reset` starts new episodes (the benchmark calls it before each simulation);
+    ``estimates`` holds the ``(B, nd)`` estimate of every call since (what a DAgger round
+    labels beside the visited states).
+    """
+
+    def __init__(self, policy, system: DisturbanceAugmented, settings) -> None:
+        self.policy = policy
+        self.system = system
+        self.plant = system.base
+        self.settings = settings
+        self.reset()
+
+    def reset(self) -> None:
+        self._estimators: list[Estimator] = []
+        self.active: np.ndarray | None = None
+        self.estimates: list[np.ndarray] = []
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
+
+    def set_active(self, active: np.ndarray) -> None:
+        self.active = np.asarray(active, dtype=bool)
+        if hasattr(self.policy, "set_active"):
+            self.policy.set_active(active)
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        y = np.atleast_2d(np.asarray(y, dtype=float))
+        B, plant = len(y), self.plant
+        if len(self._estimators) != B:  # the first call of new episodes
+            self._estimators = [Estimator(plant, self.settings, targets=False) for _ in range(B)]
+        rows = np.flatnonzero(self.active) if self.active is not None else np.arange(B)
+        z = np.zeros((B, self.system.nx))
+        z[:, : plant.nx] = y
+        for i in rows:
+            est = self._estimators[i]
+            z[i, : plant.nx] = est.state(y[i])
+            z[i, plant.nx :] = est.d_hat
+        self.estimates.append(z[:, plant.nx :].copy())
+        u_c = np.asarray(self.policy(z), dtype=float).reshape(B, plant.nu)
+        s_hat = z[:, : plant.nx]
+        v = saturate(total_input(s_hat, u_c, plant), plant)
+        for i in rows:
+            self._estimators[i].record(v[i])
+        # the correction that makes the control law applied to y command v
+        return v - plant.u_e - y @ plant.K.T

@@ -236,6 +236,9 @@ def solver_library(system: System, settings: MPCSettings, cache_root: str | None
     cache under ``cache_root`` (built there on a miss; once per process without one); None
     where the settings use the interpreted solver or no solver can be built (logged once).
     Call it where workers are started, and give them the path (``NMPC(library=...)``)."""
+    from pimpcs.systems.augmented import plant
+
+    system = plant(system)  # an augmented state's MPC is its base's
     st = settings.for_system(system)
     src = _compiled(system, st)[-1]
     if src is None:
@@ -272,6 +275,18 @@ class NMPC:
     library: str | None = None
 
     def __post_init__(self) -> None:
+        from pimpcs.systems.augmented import DisturbanceAugmented
+
+        # an augmented system's state (s, d) (a surrogate's input, learner.inputs=disturbance):
+        # the offset-free MPC of its base solves from s with d known instead of estimated
+        self.augmented: DisturbanceAugmented | None = None
+        if isinstance(self.params, DisturbanceAugmented):
+            if not self.settings.disturbance_model:
+                raise ValueError(
+                    "learner.inputs=disturbance needs the offset-free expert: set "
+                    "expert=offset_free (expert.disturbance_model=true)"
+                )
+            self.augmented, self.params = self.params, self.params.base
         self._build()
         self.stats: list[SolveStats] = []
         self.estimator = None  # set below; reset() needs the attribute
@@ -396,7 +411,10 @@ class NMPC:
         fails too the returned stats say so (``success=False``) and the caller must flag it.
         """
         nx, nu = self.params.nx, self.params.nu
-        s0 = np.asarray(s0, dtype=float).reshape(nx)
+        s0 = np.asarray(s0, dtype=float).ravel()
+        if self.augmented is not None:  # (s, d): the disturbance known, its target solved
+            self.estimator.set_disturbance(s0[nx:])
+        s0 = s0[:nx].reshape(nx) if self.augmented is not None else s0.reshape(nx)
         st = self.settings
         sol, stats = self._solve_with(st.solver, s0, self._guess(s0))
         if not stats.success and st.fallback is not None:
@@ -424,7 +442,7 @@ class NMPC:
         s = np.atleast_2d(s)
         if s.shape[0] != 1:
             raise ValueError("NMPC is a single-trajectory policy; simulate one state at a time")
-        if self.estimator is None:
+        if self.estimator is None or self.augmented is not None:
             u_c, _ = self.solve(s[0])
             return u_c[None, :]
         # offset-free / delay-aware: solve from the estimated state, with the estimate

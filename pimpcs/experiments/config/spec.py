@@ -32,6 +32,19 @@ class Weights:
     w4: float = setting(100.0, ge=0)
 
 
+@dataclass(frozen=True)
+class Learner:
+    """``learner``: what the surrogate's input holds.
+
+    ``state`` (the default): the measured state. ``disturbance``: the state and the offset-free
+    expert's disturbance estimate (:mod:`pimpcs.systems.augmented`), D's disturbances drawn
+    from ``|d_i| <= disturbance_bound_i`` (one per velocity state, m/s^2 or rad/s^2).
+    """
+
+    inputs: str = setting("state", choices=("state", "disturbance"))
+    disturbance_bound: tuple[float, ...] | None = None
+
+
 @dataclass
 class Built:
     """The core objects the pipeline needs, built from a validated config."""
@@ -44,6 +57,14 @@ class Built:
     n_jobs: int
     backend: str = "loky"
     ray_address: str | None = "auto"
+    # the system whose state the surrogate sees (learner.inputs=disturbance: the plant's state
+    # and the disturbance estimate, pimpcs.systems.augmented); None: the plant's
+    learner: Any = None
+
+    @property
+    def learner_system(self) -> Any:
+        """The system D, P, the losses and the exports are written for."""
+        return self.system if self.learner is None else self.learner
 
     def parallel(self):
         """The process pool the expert's rollouts use inside (``backend``: loky or Ray)."""
@@ -66,10 +87,15 @@ def build_foundation(cfg: DictConfig) -> Built:
     system = build_system(cfg)
     try:
         expert = build_node(cfg, "expert").for_system(system)
-        start_states = build_node(cfg, "start_states").for_system(system)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    learner = build_learner(cfg, system, expert)
+    try:
+        start_states = build_node(cfg, "start_states").for_system(learner or system)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     return Built(
+        learner=learner,
         system=system,
         expert=expert,
         start_states=start_states,
@@ -79,6 +105,31 @@ def build_foundation(cfg: DictConfig) -> Built:
         backend=top.backend,
         ray_address=top.ray_address,
     )
+
+
+def build_learner(cfg: DictConfig, system: Any, expert: Any) -> Any:
+    """``learner.inputs=disturbance``: the augmented system the surrogate is trained on (None
+    for the plain state-feedback surrogate)."""
+    from pimpcs.systems.augmented import DisturbanceAugmented
+
+    node = OmegaConf.select(cfg, "learner")
+    ls = section(cfg, "learner", Learner) if node is not None else Learner()
+    if ls.inputs == "state":
+        return None
+    if not expert.disturbance_model:
+        raise ConfigError(
+            "learner.inputs=disturbance carries the offset-free expert's disturbance estimate: "
+            "it needs expert=offset_free (expert.disturbance_model=true)"
+        )
+    if ls.disturbance_bound is None:
+        raise ConfigError(
+            "learner.inputs=disturbance needs learner.disturbance_bound: one bound per "
+            f"velocity state of {system.name} (see conf/experiment/offset_free_surrogate.yaml)"
+        )
+    try:
+        return DisturbanceAugmented(base=system, bound=tuple(map(float, ls.disturbance_bound)))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 def build_system(cfg: DictConfig) -> Any:
@@ -139,6 +190,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     if ls_node is None or "terms" not in ls_node:
         raise ConfigError(f"loss_set must name its terms; valid loss sets: {choices('loss_set')}")
     try:  # before loss_forms, whose L3 margin is lyapunov.decrease
+        # P is the plant's profile (an augmented learner's P: pimpcs.experiments.pipeline)
         lyap = build_node(cfg, "lyapunov").for_states(foundation.system.nx)
     except ValueError as e:
         raise ConfigError(str(e)) from None
@@ -161,7 +213,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     if not isinstance(aux, AuxSettings):
         raise ConfigError(f"aux must be an auxiliary sampler config; valid: {choices('aux')}")
     try:
-        aux.for_system(foundation.system)
+        aux.for_system(foundation.learner_system)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     if loss_set.uses_aux and not aux.enabled:
@@ -172,11 +224,23 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         )
     es = build_eval(cfg, foundation.system)
     data, data_scenarios = build_data(cfg, foundation.system)
+    if foundation.learner is not None and data.robust:
+        raise ConfigError(
+            f"data.rounds={data.rounds}, data.expert_starts={data.expert_starts} with "
+            "learner.inputs=disturbance: robust data (DAgger, DART, perturbed rollouts) for the "
+            "surrogate that carries the disturbance estimate is not built; use data=plain"
+        )
     n_traj = len(foundation.start_states.states())
     if data.trajectories is not None and data.trajectories > n_traj:
         raise ConfigError(
             f"data.trajectories={data.trajectories} is invalid: D has {n_traj} trajectories "
             f"(start_states={foundation.start_states.kind}); use 1..{n_traj} or null"
+        )
+    safety = build_safety(cfg)
+    if foundation.learner is not None and safety.enabled:
+        raise ConfigError(
+            "safety=filter with learner.inputs=disturbance: the filtered surrogate that carries "
+            "the disturbance estimate is not evaluated; use safety=none"
         )
     spec = RunSpec(
         foundation=foundation,
@@ -189,7 +253,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         seed=seed,
         data=data,
         data_scenarios=data_scenarios,
-        safety=build_safety(cfg),
+        safety=safety,
     )
     seeds, controllers = build_ensemble(cfg, spec)
     return replace(spec, ensemble_seeds=seeds, ensemble_controllers=controllers)
