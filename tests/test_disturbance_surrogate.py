@@ -178,7 +178,7 @@ def test_the_run_trains_on_the_augmented_state_and_exports_take_the_estimate(tmp
         (["learner.disturbance_bound=[1.0,2.0]"], ["learner.disturbance_bound=[1.0, 2.0]", "3"]),
         (["learner.inputs=estimate"], ["learner.inputs", "estimate", "disturbance"]),
         (["safety=filter"], ["safety=filter", "learner.inputs=disturbance"]),
-        (["data=dagger"], ["learner.inputs=disturbance", "data=plain"]),
+        (["data=dart"], ["data.expert_starts=280", "learner.inputs=disturbance", "dagger"]),
     ],
 )
 def test_bad_learner_settings_are_named_before_anything_is_written(tmp_path, args, words):
@@ -208,3 +208,52 @@ def test_an_augmented_controllers_dataset_holds_the_disturbance_it_was_labelled_
     u_c, st = mpc.solve(s0[0, :6])
     assert st.success
     np.testing.assert_allclose(d.u_c[0], u_c, atol=1e-6)
+
+
+def test_a_dagger_round_labels_the_learners_estimate_with_the_expert_told_it(tmp_path):
+    # the round's learner (here the stabilizer alone, u_c = 0) flies the heavy plant behind
+    # the observer; each added tuple is (s, d_hat) of a visited period, labelled by the
+    # expert's solve with d_hat as the known disturbance, its successor the augmented model's
+    from pimpcs.expert.data import Dataset, generate_rollouts
+    from pimpcs.learn.aggregate import DataSettings, aggregate
+    from pimpcs.simulation.scenarios import Scenario
+    from pimpcs.simulation.simulate import SimSettings, plant_step_numpy
+    from pimpcs.util.cache import ArtifactCache
+
+    sim = SimSettings(steps=30)
+    s0 = np.array([[1.0, 5.0, 0, 0, 0, 0, 0.0, 0.0, 0.0]])
+    d0 = Dataset.from_rollouts(generate_rollouts(AUG, OFFSET_FREE, sim, s0, n_jobs=1))
+    sc = Scenario(name="heavy", param_scale={"m": (1.3, 1.3)}, seed=5)
+    ds = DataSettings(scenarios=("heavy",), rounds=1, starts_per_round=2, stride=3)
+
+    def fit_policy(data, epochs):
+        assert data.s.shape[1] == 9  # the round's learner trains on (s, d)
+        return lambda z: np.zeros((len(z), 2))
+
+    d, recs = aggregate(
+        ArtifactCache(tmp_path), d0, "k", QUAD, OFFSET_FREE, sim, ds, (sc,), {"t": 1},
+        fit_policy, n_jobs=1, learner=AUG,
+    )  # fmt: skip
+    added = slice(len(d0), len(d))
+    s, u, sp = d.s[added], d.u_c[added], d.s_plus[added]
+    assert recs[-1]["added"] == len(s) > 0 and s.shape[1] == 9
+    # a 30% heavier vehicle: the observer's estimate of y'' is negative and grows along the
+    # episode (towards g (1/1.3 - 1) = -2.26 m/s^2 at hover)
+    first = d.traj[added] == d.traj[added][0]
+    dz = s[first, 7]
+    assert dz[0] <= 0 and dz[-1] < -0.5 and np.all(np.diff(dz) <= 1e-9), dz
+    # the successor: the augmented model (d kept) under the label
+    np.testing.assert_allclose(sp, plant_step_numpy(s, u, AUG, sim.substeps)[0], atol=1e-9)
+    np.testing.assert_array_equal(sp[:, 6:], s[:, 6:])
+    # the label at one visited state: the offset-free MPC's solve with d_hat known
+    i = int(np.flatnonzero(first)[-1])
+    mpc = NMPC(QUAD, OFFSET_FREE)
+    mpc.estimator.set_disturbance(s[i, 6:])
+    direct, st = mpc.solve(s[i, :6])
+    assert st.success
+    np.testing.assert_allclose(u[i], direct, atol=2e-3)  # the label was warm-started
+    with pytest.raises(ValueError, match="data.expert_starts=2"):
+        aggregate(
+            ArtifactCache(tmp_path), d0, "k", QUAD, OFFSET_FREE, sim,
+            replace(ds, expert_starts=2), (sc,), {"t": 1}, fit_policy, n_jobs=1, learner=AUG,
+        )  # fmt: skip

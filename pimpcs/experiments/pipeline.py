@@ -206,7 +206,7 @@ def robust_data(
 
     return aggregate(
         cache, d, key, f.system, f.expert, f.sim, ds, spec.data_scenarios, learner,
-        fit_policy, f.n_jobs, on_round,
+        fit_policy, f.n_jobs, on_round, learner=f.learner,
     )  # fmt: skip
 
 

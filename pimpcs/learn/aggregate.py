@@ -337,6 +337,7 @@ def aggregate(
     fit_policy: Trainer,
     n_jobs: int = 2,
     on_round: RoundCallback | None = None,
+    learner: System | None = None,
 ) -> tuple[Dataset, list[dict[str, float]]]:
     """D grown by perturbed expert rollouts and ``ds.rounds`` DAgger rounds.
 
@@ -345,10 +346,23 @@ def aggregate(
     is cached by (base data, data settings, learner settings, round) and a rerun resumes from
     the rounds already done. Returns the grown D and one record per round (round 0: the
     perturbed expert rollouts) of dataset size, expert solves, failures and wall time.
+
+    ``learner``: the system whose state the surrogate takes where it is not the plant's
+    (:class:`~pimpcs.systems.augmented.DisturbanceAugmented`): each round's learner then flies
+    the plant ``system`` behind the offset-free expert's observer
+    (:class:`~pimpcs.expert.estimation.ObservedPolicy`), and the expert labels the visited
+    ``(s, d_hat)``: its solve from ``s`` with the learner's estimate as the known disturbance,
+    the successor the augmented model's. Perturbed expert rollouts are not built for it.
     """
+    if learner is not None and ds.expert_starts:
+        raise ValueError(
+            f"data.expert_starts={ds.expert_starts} with learner.inputs=disturbance: perturbed "
+            "expert rollouts for the surrogate that carries the estimate are not built; use "
+            "DAgger rounds (data=dagger, data.expert_starts=0)"
+        )
     base = {"format": AGGREGATE_FORMAT, "data": data_key, "sim": sim, "expert": mpc}
     base |= {"scenarios": scenarios, "dart_std": ds.dart_std, "seed": ds.seed}
-    hull = d.s
+    hull = d.s[:, : system.nx]  # the plant's states (of an augmented learner's D too)
     records: list[dict[str, float]] = []
     n_traj = int(d.traj.max()) + 1 if len(d) else 0
     if ds.expert_starts:
@@ -389,9 +403,25 @@ def aggregate(
             s0, real = training_draws(
                 scenarios, ds.starts_per_round, ds.seed, r, sim.steps, system, hull
             )
-            roll = simulate(policy, s0, system, sim, real)
+            states, labeller = None, system
+            if learner is None:
+                roll = simulate(policy, s0, system, sim, real)
+                states = roll.states
+            else:  # behind the observer; the labels at the visited (s, d_hat)
+                from pimpcs.expert.estimation import ObservedPolicy
+
+                observed = ObservedPolicy(policy, learner, mpc)
+                roll = simulate(observed, s0, system, sim, real)
+                nd = learner.nx - system.nx
+                est = np.zeros((len(s0), 1, nd))
+                if observed.estimates:  # (B, calls, nd); no calls once every episode crashed
+                    est = np.stack(observed.estimates, axis=1)
+                # the states after the last call (never labelled: crashed) keep its estimate
+                pad = roll.states.shape[1] - est.shape[1]
+                est = np.concatenate([est, np.repeat(est[:, -1:], pad, axis=1)], axis=1)
+                states, labeller = np.concatenate([roll.states, est], axis=-1), learner
             lab = label_rollouts(
-                roll.states, system, mpc, sim, ds.stride, budget, n_jobs,
+                states, labeller, mpc, sim, ds.stride, budget, n_jobs,
                 f"DAgger round {r} labels", str(cache.root),
             )  # fmt: skip
             lab.stats |= {

@@ -224,11 +224,12 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         )
     es = build_eval(cfg, foundation.system)
     data, data_scenarios = build_data(cfg, foundation.system)
-    if foundation.learner is not None and data.robust:
+    if foundation.learner is not None and data.expert_starts:
         raise ConfigError(
-            f"data.rounds={data.rounds}, data.expert_starts={data.expert_starts} with "
-            "learner.inputs=disturbance: robust data (DAgger, DART, perturbed rollouts) for the "
-            "surrogate that carries the disturbance estimate is not built; use data=plain"
+            f"data.expert_starts={data.expert_starts} with learner.inputs=disturbance: "
+            "perturbed expert rollouts (DART, domain randomisation) for the surrogate that "
+            "carries the disturbance estimate are not built; use data=plain or DAgger rounds "
+            "(data=dagger)"
         )
     n_traj = len(foundation.start_states.states())
     if data.trajectories is not None and data.trajectories > n_traj:
