@@ -257,3 +257,39 @@ def test_a_dagger_round_labels_the_learners_estimate_with_the_expert_told_it(tmp
             ArtifactCache(tmp_path), d0, "k", QUAD, OFFSET_FREE, sim,
             replace(ds, expert_starts=2), (sc,), {"t": 1}, fit_policy, n_jobs=1, learner=AUG,
         )  # fmt: skip
+
+
+def test_the_exported_filter_check_takes_the_state_and_the_estimate(tmp_path):
+    # the safety filter's C check of a surrogate on (s, d): the augmented model is its plant,
+    # so the check unrolls F(s, u, d_hat) over the horizon; its verdicts equal the Python
+    # filter's and the module doc's tests recomputed with the numpy augmented model
+    from pimpcs.deploy.export import compile_c, export_all, load_c_filter
+    from pimpcs.deploy.filter_check import check_settings
+    from pimpcs.evaluation.evaluate import SurrogatePolicy
+    from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
+    from tests.test_filter_export import FLAGS, _mlp, _quad_states, _reference_flags
+
+    P = np.zeros((9, 9))
+    P[:6, :6] = np.diag(np.linspace(1.0, 2.0, 6))
+    P[6:, 6:] = 1e-3 * np.eye(3)
+    model = _mlp(9, 2, push=-0.5)
+    st = SafetySettings(kind="filter", horizon=10, state_margin=0.05)
+    paths = export_all(model, tmp_path, AUG, P=P, safety=st)
+    compile_c(paths["filter_source"], tmp_path / "filter_check.so", FLAGS)
+    check = load_c_filter(tmp_path / "filter_check.so", 9, 2)
+    rng = np.random.default_rng(3)
+    y = np.hstack([_quad_states(300), rng.uniform(-1, 1, (300, 3)) * np.array(AUG.bound)])
+    u, ok, flags = check(y)
+    policy = SurrogatePolicy(model)
+    prop = policy(y)
+    assert 0 < ok.sum() < len(ok)
+    filt = SafetyFilter(policy, AUG, OFFSET_FREE, P, st, compiled=False)
+    np.testing.assert_array_equal(ok, filt.check(y, prop))
+    kw = check_settings(st, P, AUG)
+    np.testing.assert_array_equal(flags, _reference_flags(y, prop, policy, AUG, P, kw))
+    # the disturbance changes the verdict somewhere: the same states with d_hat = 0
+    y0 = y.copy()
+    y0[:, 6:] = 0.0
+    assert (check(y0)[1] != ok).any()
+    sysd = json.loads((tmp_path / "system.json").read_text())
+    assert sysd["safety_filter"] and sysd["observer"]["inputs"][0] == "d_xdot"

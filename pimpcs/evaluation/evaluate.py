@@ -11,8 +11,8 @@ import hashlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -255,7 +255,6 @@ def evaluate(
     metrics and baselines as its block on the plant's states (``d = 0``).
     """
     surrogate = SurrogatePolicy(model)
-    P_learner = P
     if learner is not None:
         from pimpcs.expert.estimation import ObservedPolicy
 
