@@ -139,6 +139,10 @@ def test_the_run_trains_on_the_augmented_state_and_exports_take_the_estimate(tmp
     sess = ort.InferenceSession(str(ctrl / "controller.onnx"))
     assert sess.get_inputs()[0].shape[1] == 9
     assert "#define PIMPCS_NX 9" in (ctrl / "controller.h").read_text()
+    # the observer that makes d_hat, as C beside the controller, and its settings
+    assert "pimpcs_observer_update" in (ctrl / "observer.h").read_text()
+    assert (ctrl / "observer.c").is_file()
+    assert sysd["observer"]["gain"] == 0.2 and sysd["observer"]["delay"] == 0
     ts = torch.jit.load(str(ctrl / "controller.pt"))
     z = np.random.default_rng(0).normal(size=(5, 9)).astype(np.float32)
 
@@ -293,3 +297,44 @@ def test_the_exported_filter_check_takes_the_state_and_the_estimate(tmp_path):
     assert (check(y0)[1] != ok).any()
     sysd = json.loads((tmp_path / "system.json").read_text())
     assert sysd["safety_filter"] and sysd["observer"]["inputs"][0] == "d_xdot"
+
+
+def test_the_exported_observer_in_c_gives_the_estimators_estimates(tmp_path):
+    # observer.c, compiled as plain C99, fed the measurements and inputs of a closed loop under
+    # a steady force: the same d_hat as the Python Estimator at every period, converging to F/m
+    import ctypes
+
+    from pimpcs.deploy.observer_export import export_observer_c
+    from pimpcs.expert.estimation import Estimator
+    from pimpcs.util.ccompile import build
+
+    _, c = export_observer_c(AUG, OFFSET_FREE, tmp_path)
+    so = tmp_path / "observer.so"
+    build([str(c)], so, ("-std=c99", "-pedantic", "-Wall", "-Werror", "-O2", "-shared", "-fPIC"))
+    lib = ctypes.CDLL(str(so))
+    dp = ctypes.POINTER(ctypes.c_double)
+
+    def ptr(a):
+        return a.ctypes.data_as(dp)
+
+    est = Estimator(QUAD, OFFSET_FREE, targets=False)
+    F = np.array([0.4, -0.6])
+    y = np.array([1.5, 5.0, 0.1, 0.0, 0.0, 0.0])
+    d_c = np.zeros(3)
+    y_prev = u_prev = None
+    for k in range(120):
+        est.state(y)
+        if y_prev is not None:
+            assert lib.pimpcs_observer_update(ptr(y), ptr(y_prev), ptr(u_prev), ptr(d_c)) == 0
+        np.testing.assert_allclose(d_c, est.d_hat, rtol=1e-9, atol=1e-12)
+        u = saturate(total_input(y, np.array([0.02 * np.sin(k), 0.0]), QUAD), QUAD)
+        est.record(u)
+        y_prev, u_prev = y.copy(), u.copy()
+        for _ in range(10):
+            y = rk4(y, u, QUAD, QUAD.dt_c / 10, w=F)
+    np.testing.assert_allclose(d_c[:2], F / M, atol=5e-3)
+    # the model step: the plant under the equivalent force, one period
+    s_next = np.zeros(6)
+    d = np.array([0.7, -0.3, 0.0])
+    assert lib.pimpcs_model_step(ptr(y), ptr(u), ptr(d), ptr(s_next)) == 0
+    np.testing.assert_allclose(s_next, rk4(y, u, QUAD, QUAD.dt_c, w=M * d[:2]), atol=1e-12)

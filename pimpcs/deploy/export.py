@@ -655,7 +655,11 @@ def export_all(
     ``mpc`` (:class:`~pimpcs.expert.MPCSettings`) also the MPC fallback as C,
     ``mpc_expert.c`` + ``mpc_fallback.c`` / ``.h``
     (:func:`~pimpcs.deploy.mpc_export.export_mpc_c`), said under ``system.json``'s
-    ``mpc_fallback`` (:func:`~pimpcs.deploy.mpc_export.mpc_manifest`)."""
+    ``mpc_fallback`` (:func:`~pimpcs.deploy.mpc_export.mpc_manifest`). A model of an augmented
+    system's state ``(s, d_hat)`` (``learner.inputs=disturbance``) with ``mpc`` also gets the
+    observer that makes ``d_hat``, ``observer.c`` / ``.h``
+    (:func:`~pimpcs.deploy.observer_export.export_observer_c`), its gain and API in
+    ``system.json``'s ``observer``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     export_torchscript(model, str(out / "controller.pt"))
@@ -679,8 +683,21 @@ def export_all(
             paths["mpc_solver"], paths["mpc_header"], paths["mpc_source"] = export_mpc_c(
                 system, mpc, out
             )
+    from pimpcs.systems.augmented import DisturbanceAugmented
+
+    observed = isinstance(system, DisturbanceAugmented) and mpc is not None
+    if observed:  # the model takes (s, d_hat): the observer that makes d_hat, as C
+        from pimpcs.deploy.observer_export import export_observer_c
+
+        paths["observer_header"], paths["observer_source"] = export_observer_c(system, mpc, out)
     if system is not None:
         sysd = system.system_dict()
+        if observed:
+            sysd["observer"] |= {
+                "gain": float(mpc.observer_gain),
+                "delay": int(mpc.delay),
+                "c_api": "observer.h: pimpcs_observer_update, pimpcs_model_step",
+            }
         if filtered:
             sysd["safety_filter"] = filter_manifest(system, P, safety)
             if mpc is not None:
