@@ -83,7 +83,7 @@ def sections() -> dict[str, tuple[type, bool]]:
     """Config sections built without a ``_target_`` -> (their settings class, whether every
     field is a key); the others name their class in ``_target_``."""
     from pimpcs.evaluation.evaluate import EvalSettings
-    from pimpcs.experiments.config import Cert, Top, Tracking, Weights
+    from pimpcs.experiments.config import Cert, Learner, Top, Tracking, Weights
     from pimpcs.learn.losses import LossSet
     from pimpcs.simulation.scenarios import Scenario, SplitSettings
 
@@ -92,6 +92,7 @@ def sections() -> dict[str, tuple[type, bool]]:
         "weights": (Weights, True),
         "tracking": (Tracking, True),
         "cert": (Cert, True),
+        "learner": (Learner, True),
         "loss_set": (LossSet, False),  # name and terms; the weights come from `weights`
         "eval": (EvalSettings, False),  # the scenarios, splits and cert are set from elsewhere
         "eval.val": (SplitSettings, False),  # n and seed (key: the name in messages)

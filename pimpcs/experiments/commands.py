@@ -42,7 +42,7 @@ def data_main(cfg: DictConfig) -> None:
     except Interrupted as e:
         print(f"pimpcs.data: {e}", file=sys.stderr)
         sys.exit(e.exit_code)
-    npz, sysjson = export(d, b.system, str(export_dir))
+    npz, sysjson = export(d, b.learner_system, str(export_dir))  # D's columns: its system
     flagged = rollouts.failed_trajectories
     log.info(
         "D: %d trajectories, %d tuples (cache entry %s); %d trajectories with failed solves%s",

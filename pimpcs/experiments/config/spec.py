@@ -41,7 +41,9 @@ class Learner:
     from ``|d_i| <= disturbance_bound_i`` (one per velocity state, m/s^2 or rad/s^2).
     """
 
+    # state: the measured state | disturbance: the state and the offset-free expert's estimate
     inputs: str = setting("state", choices=("state", "disturbance"))
+    # with inputs=disturbance: D's disturbances |d_i| <= bound_i, one per velocity state
     disturbance_bound: tuple[float, ...] | None = None
 
 
