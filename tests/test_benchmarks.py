@@ -24,3 +24,20 @@ def test_bench_controller_prints_its_json() -> None:
     assert set(out["mpc_over"]) == {"torchscript", "onnxruntime", "numpy", "c_ctypes", "c_loop"}
     # every runtime computes the same network as the numpy forward
     assert all(v <= 1e-5 for v in out["max_abs_diff_vs_numpy"].values())
+
+
+def test_disturbance_range_reports_the_observers_estimates_on_the_val_split() -> None:
+    # a 0.5 N steady wind on a 0.486 kg vehicle is ~1.03 m/s^2 on x' (plus a 0.1 N gust)
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "disturbance_range.py"), "--episodes", "1",
+         "sim.steps=80", "eval.val.n=1", "expert.backend=interpreted",
+         "scenario=[planar_quadrotor/nominal,planar_quadrotor/strong_wind,planar_quadrotor/delay]"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout[r.stdout.index("{") :])
+    assert out["split"] == "val" and out["components"] == ["xdot", "ydot", "thetadot"]
+    assert set(out["scenarios"]) == {"nominal", "strong_wind"}  # the delay needs no bound
+    assert out["scenarios"]["nominal"]["max"] == [0.0, 0.0, 0.0]
+    assert 0.8 < out["scenarios"]["strong_wind"]["max"][0] < 1.4
+    assert out["suggested_bound"][0] == round(1.25 * out["suite_max"][0], 2)
