@@ -20,14 +20,14 @@ from pimpcs.experiments.config.paths import (
 )
 from pimpcs.experiments.config.spec import (
     Built,
+    Learner,
     RunSpec,
     Weights,
     build_benchmark,
     build_ensemble,
     build_foundation,
-    build_spec,
-    Learner,
     build_learner,
+    build_spec,
     build_system,
     ensemble_refusal,
 )
