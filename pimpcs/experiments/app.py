@@ -265,7 +265,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             f = spec.foundation
             key = stages.data_key
             src = f.cache_dir / "rollouts" / key.split("-")[0]
-            ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.system.name, src)
+            ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.learner_system.name, src)
             # The model at the last epoch's step, so MLflow links the final losses to it (not
             # step 0's), before the evaluation metrics, which are linked to it by id; D is its
             # training input. Named after the controller and seed, registered if asked.
