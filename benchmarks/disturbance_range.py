@@ -37,9 +37,7 @@ def main(argv: list[str] | None = None) -> dict:
     from pimpcs.simulation.simulate import simulate
 
     with initialize_config_dir(str(ROOT / "conf")):
-        cfg = compose(
-            "config", [f"+experiment={a.experiment}", "expert=offset_free", *a.overrides]
-        )
+        cfg = compose("config", [f"+experiment={a.experiment}", "expert=offset_free", *a.overrides])
     spec = build_spec(cfg)
     f = spec.foundation
     system, expert = f.system, f.expert
