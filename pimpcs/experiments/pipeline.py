@@ -93,8 +93,9 @@ def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: 
     asks the plant's profile to decrease, as for the plain surrogate), and a fit over ``(s, d)``
     is ill-conditioned (the disturbance spans 0..30 rad/s^2, the profile's features its square).
     """
-    nx = spec.foundation.system.nx
-    nz = spec.foundation.learner_system.nx
+    nz = d.s.shape[1]  # D's states: the plant's, or the plant's and the disturbance
+    f = getattr(spec, "foundation", None)  # (a spec of the Lyapunov settings alone: the plant's)
+    nx = f.system.nx if f is not None else nz
 
     def produce() -> LyapunovFit:
         fit = call_interruptibly(fit_P, d.s[:, :nx], d.s_plus[:, :nx], spec.lyapunov)
