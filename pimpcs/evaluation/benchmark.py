@@ -357,13 +357,16 @@ def _probe(model: Any, pt: Path, system: System) -> None:
         )
 
 
-def _get_path(d: Any, path: str) -> Any:
-    """``d["a"]["b"]`` for ``path="a.b"``; None where a key is missing."""
-    for k in path.split("."):
-        if not isinstance(d, dict):
-            return None
-        d = d.get(k)
-    return d
+def _leaves(d: dict, prefix: str = "") -> dict[str, Any]:
+    """``{"a.b": v}`` for ``{"a": {"b": v}}``: nested parameters (an augmented system's base
+    plant's) as dotted keys."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _leaves(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
@@ -409,19 +412,8 @@ def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
     if not isinstance(params, dict):
         raise ValueError(f"{sj}: 'params' must be an object of the system's parameters")
     checks = [(k, sysd.get(k), ours[k]) for k in ("dt_c", "u_e", "K", "u_lower", "u_upper")]
-
-    def flat(d: dict, prefix: str) -> list[tuple[str, Any, Any]]:
-        # nested parameters (an augmented system's base plant) checked leaf by leaf
-        out = []
-        for k, v in d.items():
-            theirs = _get_path(params, f"{prefix}{k}")
-            if isinstance(v, dict):
-                out += flat(v, f"{prefix}{k}.")
-            else:
-                out.append((f"params.{prefix}{k}", theirs, v))
-        return out
-
-    checks += flat(ours["params"], "")
+    theirs_params = _leaves(params)
+    checks += [(f"params.{k}", theirs_params.get(k), v) for k, v in _leaves(ours["params"]).items()]
     for k, theirs, mine in checks:
         if theirs is None:
             raise ValueError(f"{sj}: missing key {k!r}")

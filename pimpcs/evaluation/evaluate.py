@@ -136,7 +136,7 @@ def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
 
 
 def time_controllers(
-    policy: SurrogatePolicy | Callable[[], Any],
+    make_policy: Callable[[], Any],
     system: System,
     sim: SimSettings,
     mpc: MPCSettings,
@@ -148,10 +148,9 @@ def time_controllers(
 
     Both run the same simulator from the same single initial state, one after the other, so
     the ratio is meaningful on a noisy machine even where absolute numbers are not.
-    ``policy``: the surrogate, or a function that makes a fresh one for each run (a policy
-    with per-episode state, e.g. behind an observer).
+    ``make_policy()`` gives the surrogate's policy for each run (a fresh one where it keeps
+    per-episode state, e.g. behind an observer).
     """
-    make = policy if not isinstance(policy, SurrogatePolicy) else (lambda: policy)
     expert = NMPC(system, mpc, library=solver_library(system, mpc, cache_root))
     lat: dict[str, list[float]] = {"surrogate": [], "mpc": []}
     cpu: dict[str, list[float]] = {"surrogate": [], "mpc": []}
@@ -167,7 +166,7 @@ def time_controllers(
 
     for i in range(runs):
         s0 = s0s[i % len(s0s)][None, :]
-        for name, fn in (("surrogate", make()), ("mpc", expert)):
+        for name, fn in (("surrogate", make_policy()), ("mpc", expert)):
             if name == "mpc":
                 expert.reset()
             c0 = time.process_time()
@@ -254,25 +253,21 @@ def evaluate(
     estimators for each simulation), and ``P`` (on the augmented state) enters the plant's
     metrics and baselines as its block on the plant's states (``d = 0``).
     """
-    surrogate = SurrogatePolicy(model)
-    if learner is not None:
-        from pimpcs.expert.estimation import ObservedPolicy
+    from pimpcs.expert.estimation import ObservedPolicy
 
+    surrogate = SurrogatePolicy(model)
+
+    def fresh() -> Any:
+        """The policy of one simulation (behind new estimators where the model takes d_hat)."""
+        return surrogate if learner is None else ObservedPolicy(surrogate, learner, mpc)
+
+    if learner is not None:
         if safety is not None and safety.enabled:
             raise ValueError(
                 "safety=filter with learner.inputs=disturbance: the filtered surrogate that "
                 "carries the disturbance estimate is not evaluated here; use safety=none"
             )
-
-        def fresh():
-            return ObservedPolicy(surrogate, learner, mpc)
-
         P = None if P is None else np.asarray(P)[: system.nx, : system.nx]
-    else:
-
-        def fresh():
-            return surrogate
-
     policy = fresh()
     splits = es.draw(system, sim, hull_points)
     refs, tc, base = mpc_references(system, sim, mpc, es, cache, splits["test"], n_jobs, P)

@@ -403,10 +403,9 @@ def aggregate(
             s0, real = training_draws(
                 scenarios, ds.starts_per_round, ds.seed, r, sim.steps, system, hull
             )
-            states, labeller = None, system
             if learner is None:
                 roll = simulate(policy, s0, system, sim, real)
-                states = roll.states
+                states, labeller = roll.states, system
             else:  # behind the observer; the labels at the visited (s, d_hat)
                 from pimpcs.expert.estimation import ObservedPolicy
 

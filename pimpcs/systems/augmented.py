@@ -36,6 +36,11 @@ def disturbance_matrix(system: System) -> np.ndarray:
     return E
 
 
+def _from_base(name: str) -> Any:
+    """A read-only attribute that is the base plant's ``name``."""
+    return property(lambda self: getattr(self.base, name), doc=f"The base plant's ``{name}``.")
+
+
 def _placeholder() -> System:
     raise TypeError("DisturbanceAugmented needs base=<a System>")
 
@@ -64,6 +69,19 @@ class DisturbanceAugmented(System):
         object.__setattr__(self, "dt_c", self.base.dt_c)
         object.__setattr__(self, "_E", E)
 
+    # ---- the base plant's, unchanged: names of inputs and forces, MPC weights, what the
+    # metrics and plots read, the input and its limits (the same control law)
+    input_names = _from_base("input_names")
+    disturbance_names = _from_base("disturbance_names")
+    default_q = _from_base("default_q")
+    default_r = _from_base("default_r")
+    error_components = _from_base("error_components")
+    plot_components = _from_base("plot_components")
+    plot_series = _from_base("plot_series")
+    u_e = _from_base("u_e")
+    u_lower = _from_base("u_lower")
+    u_upper = _from_base("u_upper")
+
     # ---- names and sizes ----------------------------------------------------------------
     @property
     def name(self) -> str:  # type: ignore[override]
@@ -82,39 +100,11 @@ class DisturbanceAugmented(System):
         return tuple(self.base.state_names) + self.disturbance_state_names
 
     @property
-    def input_names(self) -> tuple[str, ...]:  # type: ignore[override]
-        return self.base.input_names
-
-    @property
-    def disturbance_names(self) -> tuple[str, ...]:  # type: ignore[override]
-        return self.base.disturbance_names
-
-    @property
     def ode(self) -> str:  # type: ignore[override]
         return (
             f"{self.base.ode}; plus E d on the velocity states {list(self.base.velocity_states)} "
             "with d' = 0 (the constant disturbance the offset-free MPC estimates)"
         )
-
-    @property
-    def default_q(self) -> tuple[float, ...]:  # type: ignore[override]
-        return self.base.default_q
-
-    @property
-    def default_r(self) -> tuple[float, ...]:  # type: ignore[override]
-        return self.base.default_r
-
-    @property
-    def error_components(self) -> tuple[int, ...]:  # type: ignore[override]
-        return self.base.error_components
-
-    @property
-    def plot_components(self) -> tuple[int, int]:  # type: ignore[override]
-        return self.base.plot_components
-
-    @property
-    def plot_series(self) -> tuple[int, ...]:  # type: ignore[override]
-        return self.base.plot_series
 
     # ---- the model ----------------------------------------------------------------------
     def f(self, s: Any, u: Any, w: Any = None, q: Any = None) -> Any:
@@ -133,18 +123,6 @@ class DisturbanceAugmented(System):
             return torch.cat([self.base.f(x, u, w, q) + d @ E, torch.zeros_like(d)], -1)
         x, d = np.asarray(x), np.asarray(d)
         return np.concatenate([self.base.f(x, u, w, q) + d @ self._E.T, np.zeros_like(d)], -1)
-
-    @property
-    def u_e(self) -> np.ndarray:
-        return self.base.u_e
-
-    @property
-    def u_lower(self) -> np.ndarray:
-        return self.base.u_lower
-
-    @property
-    def u_upper(self) -> np.ndarray:
-        return self.base.u_upper
 
     def _free(self, a: np.ndarray, v: float) -> np.ndarray:
         return np.concatenate([np.asarray(a, dtype=float), np.full(self.nd, v)])
@@ -165,15 +143,18 @@ class DisturbanceAugmented(System):
     def goal_upper(self) -> np.ndarray:
         return self._free(self.base.goal_upper, np.inf)
 
-    @property
-    def start_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        lo, hi = self.base.start_box
+    def _with_bound(self, box: tuple) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """A box of the plant's states times the disturbance box ``|d_i| <= bound_i``."""
+        lo, hi = box
         return tuple(lo) + tuple(-b for b in self.bound), tuple(hi) + tuple(self.bound)
 
     @property
+    def start_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return self._with_bound(self.base.start_box)
+
+    @property
     def ood_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        lo, hi = self.base.ood_box
-        return tuple(lo) + tuple(-b for b in self.bound), tuple(hi) + tuple(self.bound)
+        return self._with_bound(self.base.ood_box)
 
     @property
     def test_cases(self) -> tuple[tuple[float, ...], ...]:
