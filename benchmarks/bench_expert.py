@@ -1,15 +1,18 @@
 """Expert benchmark: generated vs interpreted solver, per-solver times, the dataset's wall time.
 
-    python benchmarks/bench_expert.py [--trajs 4] [--n-jobs 2] [--skip-full]
+    python benchmarks/bench_expert.py [--trajs 6] [--n-jobs 2] [--skip-full]
 
-1. ``backends``: the default expert (sqpmethod + qrqp) with the CasADi-generated C solver and
-   with CasADi's interpreted one, both solving the same stored closed-loop states (an
-   interpreted landing from each start), each warm-started along its own solves, the calls
-   interleaved state by state so that the machine's load hits both alike. Reports median / p95
+1. ``backends``: the default expert (sqpmethod + qrqp) with the CasADi-generated C solver
+   (``generated``, what ``backend=auto`` runs: qrqp's factorization reused while its active set
+   is unchanged), the same generated C without that reuse (``generated_as_casadi_emits``) and
+   CasADi's interpreted solver, all three solving the same stored closed-loop states (an
+   interpreted landing from each start), each warm-started along its own solves, one landing
+   per backend in turn with the order rotated, so that each runs as in use (one solver along a
+   trajectory) and the machine's load drifts over all alike. Reports median / p95
    wall time per warm ``NMPC.solve`` (what every stage pays: D, the baselines, DAgger labels, the
-   filter's fallback), the ratio of the medians, the largest difference of the returned
-   corrections and how often the success flags agree; plus the one-off build of the generated
-   solver (C generation and compilation) and its load from the cache.
+   filter's fallback), the ratios of the medians to the interpreted one, the largest difference
+   of the returned corrections and how often the success flags agree; plus the one-off build of
+   the generated solver (C generation and compilation) and its load from the cache.
 2. ``solvers``: median / p95 ms per warm-started solve of every NLP solver (interpreted) on the
    same landings.
 3. ``dataset`` (unless ``--skip-full``): the paper's 273-start grid dataset into a fresh cache
@@ -28,9 +31,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.expert import NMPC, MPCSettings, codegen
 from pimpcs.expert.data import Dataset, InitialStateSet, expert_rollouts, generate_rollouts
-from pimpcs.expert.mpc import SOLVERS, _compiled, solver_library
+from pimpcs.expert.mpc import SOLVERS, _compiled, _nlp, generated_source, solver_library
 from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.simulate import SimSettings
 from pimpcs.systems.planar_quadrotor import QuadrotorParams
@@ -65,36 +68,50 @@ def backends(system, sim, starts) -> dict:
         t0 = time.perf_counter()
         solver_library(system, st, tmp)
         load_s = time.perf_counter() - t0
-        gen = NMPC(system, st, library=lib)
-        interp = NMPC(system, interp_st)
-        t: dict[str, list[float]] = {"generated": [], "interpreted": []}
-        diff, agree, n = 0.0, 0, 0
-        for states in ref.states:
-            gen.reset()
-            interp.reset()
-            for s in states[:-1]:
-                t1 = time.perf_counter()
-                ug, sg = gen.solve(s)
-                t2 = time.perf_counter()
-                ui, si = interp.solve(s)
-                t3 = time.perf_counter()
-                t["generated"].append(t2 - t1)
-                t["interpreted"].append(t3 - t2)
-                diff = max(diff, float(np.max(np.abs(ug - ui))))
-                agree += sg.success == si.success
+        full = st.for_system(system)
+        plain_src = generated_source(_nlp(system, full)[0], full.max_iter, False)
+        plain = codegen.library(plain_src, tmp)
+        mpcs = {
+            "generated": NMPC(system, st, library=lib),
+            "generated_as_casadi_emits": NMPC(system, st, library=str(plain)),
+            "interpreted": NMPC(system, interp_st),
+        }
+        t: dict[str, list[float]] = {k: [] for k in mpcs}
+        diff = {k: 0.0 for k in mpcs if k != "interpreted"}
+        agree = {k: 0 for k in diff}
+        n = 0
+        names = list(mpcs)
+        for i, states in enumerate(ref.states):
+            out: dict[str, list] = {}
+            # one landing per backend in turn, the order rotated landing by landing: each
+            # backend runs as it does in use (one solver along a trajectory, its code and data
+            # in the caches), and the machine's load drifts over all alike
+            for k in names[i % 3 :] + names[: i % 3]:
+                m = mpcs[k]
+                m.reset()
+                out[k] = []
+                for s in states[:-1]:
+                    t1 = time.perf_counter()
+                    out[k].append(m.solve(s))
+                    t[k].append(time.perf_counter() - t1)
+            for j, (ui, si) in enumerate(out["interpreted"]):
+                for k in diff:
+                    diff[k] = max(diff[k], float(np.max(np.abs(out[k][j][0] - ui))))
+                    agree[k] += out[k][j][1].success == si.success
                 n += 1
-    out = {k: _ms(v) for k, v in t.items()}
-    out["ratio_of_medians"] = out["interpreted"]["median_ms"] / out["generated"]["median_ms"]
-    out |= {
+    res = {k: _ms(v) for k, v in t.items()}
+    med = res["interpreted"]["median_ms"]
+    res["ratio_of_medians"] = {k: med / res[k]["median_ms"] for k in diff}
+    res |= {
         "solves": n,
         "max_abs_diff_u_c": diff,
-        "success_flags_agree": f"{agree}/{n}",
+        "success_flags_agree": {k: f"{v}/{n}" for k, v in agree.items()},
         "c_source_kb": len(src) / 1e3,
         "generate_s": gen_s,
         "compile_s": build_s,
         "load_from_cache_s": load_s,
     }
-    return out
+    return res
 
 
 def solvers(system, sim, starts) -> dict:
@@ -143,7 +160,7 @@ def dataset(system, sim, grid, n_jobs: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n-jobs", type=int, default=2)
-    ap.add_argument("--trajs", type=int, default=4)
+    ap.add_argument("--trajs", type=int, default=6)  # a multiple of 3: each order alike
     ap.add_argument("--skip-full", action="store_true")
     a = ap.parse_args()
     system, sim = QuadrotorParams(), SimSettings()

@@ -139,3 +139,96 @@ def test_filter_fallback_uses_the_generated_solver(params, tmp_path):
     )  # fmt: skip
     assert filt.expert.backend == "generated"
     assert list((tmp_path / "expert_solvers").glob("*/pimpcs_mpc.so"))
+
+
+def _counting(src: str) -> str:
+    """``src`` counting its QR factorizations and its QPs (qrqp's resets) in two globals."""
+    for fn, counter in (("void casadi_qr(", "qrs"), ("int casadi_qrqp_reset(", "qps")):
+        i = src.index(fn)
+        body = src.index("{", i) + 1
+        src = f"{src[:i]}long long test_{counter} = 0;\n{src[i:body]} test_{counter}++;{src[body:]}"
+    return src
+
+
+def test_the_reused_factorization_changes_no_iterate_and_saves_qrs(params, tmp_path):
+    """Generated with and without the reuse (both counting their QRs and QPs), along stored
+    closed-loop states: the same iterates and multipliers bit for bit; every QP factorizes at
+    least once, and fewer QRs in all. Hovering 3 m above the goal, where the warm QP is one
+    full step that changes no bound, CasADi's loop factorizes twice (the step, then the pass
+    that confirms it) and the reuse once."""
+    import ctypes
+
+    from pimpcs.expert.mpc import _compiled, _nlp, generated_source
+    from pimpcs.util.ccompile import build
+
+    st = MPCSettings(horizon=10, fallback=None).for_system(params)
+    nlp = _nlp(params, st)[0]
+    assert codegen.reuses_factorization(_compiled(params, st)[-1])
+    libs = {}
+    for reuse in (True, False):
+        src = generated_source(nlp, st.max_iter, reuse_factorization=reuse)
+        assert codegen.reuses_factorization(src) == reuse
+        c = tmp_path / f"reuse_{reuse}.c"
+        c.write_text(_counting(src))
+        flags = ["-std=c99", "-O1", "-shared", "-fPIC", codegen.FLAGS[-1]]
+        libs[reuse] = str(build([c], tmp_path / f"reuse_{reuse}.so", flags))
+    mpcs = {k: NMPC(params, st, library=v) for k, v in libs.items()}
+    count = {
+        k: {n: ctypes.c_longlong.in_dll(m._generated.lib, f"test_{n}") for n in ("qrs", "qps")}
+        for k, m in mpcs.items()
+    }
+    ref = generate_rollouts(
+        params, MPCSettings(horizon=10, fallback=None, backend="interpreted"), SIM,
+        np.array([[-2.5, 6.5, 0, 0, 0, 0], [2.0, 3.5, 0.3, 0.5, -0.5, 0.0]]), n_jobs=1,
+    )  # fmt: skip
+    for states in ref.states:
+        for m in mpcs.values():
+            m.reset()
+        for s in states[:-1]:
+            before = {k: c["qrs"].value for k, c in count.items()}
+            qps = count[True]["qps"].value
+            (ua, sa), (ub, sb) = mpcs[True].solve(s), mpcs[False].solve(s)
+            np.testing.assert_array_equal(ua, ub)
+            for w in ("_w0", "_lam_g0", "_lam_x0"):
+                np.testing.assert_array_equal(getattr(mpcs[True], w), getattr(mpcs[False], w))
+            assert (sa.success, sa.iterations) == (sb.success, sb.iterations)
+            assert count[True]["qrs"].value - before[True] >= count[True]["qps"].value - qps
+    assert count[True]["qps"].value == count[False]["qps"].value > 0
+    assert count[True]["qrs"].value < 0.75 * count[False]["qrs"].value
+    hover = np.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.0])
+    for m in mpcs.values():
+        m.reset()
+        m.solve(hover)  # the warm start of the next solve
+    before = {k: (c["qrs"].value, c["qps"].value) for k, c in count.items()}
+    for m in mpcs.values():
+        assert m.solve(hover)[1].success
+    qrs = {k: c["qrs"].value - before[k][0] for k, c in count.items()}
+    qps = {k: c["qps"].value - before[k][1] for k, c in count.items()}
+    assert qps == {True: 1, False: 1} and qrs == {True: 1, False: 2}
+
+
+def test_the_success_check_is_sqpmethods_criterion(params):
+    """The generated check against numpy on CasADi's interpreted KKT function: the largest
+    bound violation of x and g, the largest entry of the Lagrangian's gradient; a NaN anywhere
+    fails the solve whatever the maxima say."""
+    m = NMPC(params, MPCSettings(fallback=None, backend="generated"))
+    gen = m._generated
+    from pimpcs.expert.mpc import _compiled, _nlp
+
+    st = m.settings
+    kkt = codegen.kkt_function(_nlp(params, st)[0])
+    rng = np.random.default_rng(3)
+    for scale in (1e-9, 1e-3, 1.0):
+        gen.x[:] = rng.normal(size=gen.nw) * 3
+        gen.lam_g[:] = rng.normal(size=gen.ng) * scale
+        gen.lam_x[:] = rng.normal(size=gen.nw) * scale
+        gen.check()
+        g, grad = (np.asarray(v).ravel() for v in kkt(gen.x, gen.lam_g, gen.lam_x))
+        pr = max(np.max(gen.lbx - gen.x), np.max(gen.x - gen.ubx), np.max(gen.lbg - g),
+                 np.max(g - gen.ubg), 0.0)  # fmt: skip
+        np.testing.assert_allclose(gen.residuals[:2], [pr, np.max(np.abs(grad))], rtol=1e-12)
+        assert np.isfinite(gen.residuals[2])
+    gen.x[5] = np.nan
+    gen.check()
+    assert not np.isfinite(gen.residuals[2])
+    assert _compiled(params, st)[-1] is not None

@@ -1,5 +1,6 @@
 """The expert's MPC exported as C, the safety filter's fallback (issue 25, item 4):
-``mpc_expert.c`` (CasADi's generated solver, unchanged) + ``mpc_fallback.c`` / ``.h`` (the API).
+``mpc_expert.c`` (CasADi's generated solver, ``generate_source``'s file) + ``mpc_fallback.c`` /
+``.h`` (the API).
 
 The export is compiled with the system compiler (a missing compiler is a failure, not a skip),
 called through ctypes and compared with ``NMPC(backend="interpreted")``: CasADi's own virtual
@@ -211,7 +212,7 @@ def test_max_iter_1_from_a_far_state_fails(params, tmp_path):
 
 def test_the_exported_files_and_settings(mpc):
     d, system, st, sz = mpc["dir"], mpc["system"], mpc["st"], mpc["sizes"]
-    # mpc_expert.c is generate_source's output for the fallback settings, unchanged
+    # mpc_expert.c is generate_source's output for the fallback settings, as it is
     fb = fallback_settings(system, st)
     assert (fb.solver, fb.fallback) == ("sqpmethod", None)
     assert (d / "mpc_expert.c").read_text() == _compiled(system, fb)[-1]

@@ -3,8 +3,9 @@
 With the safety filter configured, the export writes beside ``filter_check.c``
 
 * ``mpc_expert.c``: CasADi's generated C of the expert's ``sqpmethod`` + ``qrqp`` solver and its
-  KKT function, exactly as :func:`pimpcs.expert.codegen.generate_source` produces it for the
-  run's expert settings (the file :class:`~pimpcs.expert.codegen.GeneratedSolver` builds);
+  KKT and check functions, with the iteration count and the reused factorization, exactly as
+  :func:`pimpcs.expert.codegen.generate_source` produces it for the run's expert settings (the
+  file :class:`~pimpcs.expert.codegen.GeneratedSolver` builds);
 * ``mpc_fallback.h`` + ``mpc_fallback.c``: a small hand-written API around it, so that a
   firmware user needs nothing of CasADi's calling convention::
 
@@ -496,10 +497,11 @@ def export_mpc_c(
     out_dir: str | os.PathLike[str],
     name: str = C_NAME,
 ) -> tuple[Path, Path, Path]:
-    """Write ``mpc_expert.c`` (CasADi's generated solver of the expert's NLP, unchanged),
-    ``mpc_fallback.h`` and ``mpc_fallback.c`` (the API, module doc) for ``system`` and the
-    expert settings ``mpc`` (:func:`fallback_settings`); no compiler is needed. Returns the
-    paths ``(mpc_expert.c, mpc_fallback.h, mpc_fallback.c)``."""
+    """Write ``mpc_expert.c`` (CasADi's generated solver of the expert's NLP, as
+    :func:`pimpcs.expert.codegen.generate_source` writes it), ``mpc_fallback.h`` and
+    ``mpc_fallback.c`` (the API, module doc) for ``system`` and the expert settings ``mpc``
+    (:func:`fallback_settings`); no compiler is needed. Returns the paths ``(mpc_expert.c,
+    mpc_fallback.h, mpc_fallback.c)``."""
     st = fallback_settings(system, mpc)
     src, header, c, _ = _sources(system, st, name)
     out = Path(out_dir)

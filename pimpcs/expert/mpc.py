@@ -14,7 +14,8 @@ needs. With every bound a variable bound, ``g`` holds only the dynamics.
 
 The solver runs interpreted in CasADi's virtual machine or, with ``backend`` ``generated`` (and
 ``auto`` where a C compiler is present), as CasADi-generated C (:mod:`pimpcs.expert.codegen`):
-the same algorithm on the same NLP, 2.1-2.5x faster per warm solve (benchmarks/bench_expert.py).
+the same algorithm on the same NLP, with qrqp's factorization reused while its active set is
+unchanged (:mod:`pimpcs.expert.codegen`), faster per warm solve (benchmarks/bench_expert.py).
 """
 
 from __future__ import annotations
@@ -221,14 +222,21 @@ def _compiled(system: System, st: MPCSettings) -> tuple:
         solvers[name] = ca.nlpsol(f"mpc_{name}", plugin, nlp, opts)
     src = None
     if st.solver == "sqpmethod" and st.backend != "interpreted" and not st.disturbance_model:
-        from pimpcs.expert import codegen
-
-        plugin, opts = _solver_options("sqpmethod", st.max_iter)
-        solver = ca.nlpsol(codegen.NAME, plugin, nlp, opts)
-        src = codegen.generate_source(solver, codegen.kkt_function(nlp))
+        src = generated_source(nlp, st.max_iter)
     for a in (lbg_a, lbx, ubx):
         a.flags.writeable = False  # shared by every NMPC of the process
     return lbg_a, lbg_a, nw, lbx, ubx, solvers, src
+
+
+def generated_source(nlp: dict, max_iter: int, reuse_factorization: bool = True) -> str:
+    """The C source of ``nlp``'s sqpmethod + qrqp solver with its KKT and check functions
+    (:func:`pimpcs.expert.codegen.generate_source`)."""
+    from pimpcs.expert import codegen
+
+    plugin, opts = _solver_options("sqpmethod", max_iter)
+    solver = ca.nlpsol(codegen.NAME, plugin, nlp, opts)
+    kkt = codegen.kkt_function(nlp)
+    return codegen.generate_source(solver, kkt, codegen.check_function(kkt), reuse_factorization)
 
 
 def solver_library(system: System, settings: MPCSettings, cache_root: str | None) -> str | None:
@@ -320,8 +328,9 @@ class NMPC:
                     "(no C compiler or a failed build; see the log); use expert.backend=auto"
                 )
             if lib is not None:
-                ng = len(self._lbg)
-                self._generated = codegen.GeneratedSolver(lib, self._nw, ng, st.max_iter)
+                bounds = (self._lbx, self._ubx, self._lbg, self._ubg)
+                nx = self.params.nx
+                self._generated = codegen.GeneratedSolver(lib, bounds, nx, st.max_iter)
 
     @property
     def backend(self) -> str:
@@ -374,16 +383,16 @@ class NMPC:
         return w
 
     def _solve_with(self, name: str, s0: np.ndarray, w0: np.ndarray) -> tuple[Any, SolveStats]:
-        lbx, ubx = self._lbx.copy(), self._ubx.copy()
-        lbx[: self.params.nx] = ubx[: self.params.nx] = s0
-        p = self.estimator.parameters() if self.settings.disturbance_model else None
         if self._generated is not None and name == self.settings.solver:
             t0 = time.perf_counter()
-            r = self._generated(w0, lbx, ubx, self._lbg, self._ubg, self._lam_x0, self._lam_g0)
+            r = self._generated.solve(s0, w0, self._lam_x0, self._lam_g0)
             wall = time.perf_counter() - t0
             signals.check_swallowed()
             stats = SolveStats(name, r.success, r.status, r.iterations, wall)
             return {"x": r.x, "lam_g": r.lam_g, "lam_x": r.lam_x}, stats
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        lbx[: self.params.nx] = ubx[: self.params.nx] = s0
+        p = self.estimator.parameters() if self.settings.disturbance_model else None
         args: dict[str, Any] = dict(x0=w0, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
         if p is not None:
             args["p"] = p
