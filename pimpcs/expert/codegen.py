@@ -359,7 +359,7 @@ def library(src: str, cache_root: str | None) -> Path | None:
         _BUILD_FAILED.append(str(e))
         log.warning(
             "expert.backend: the generated MPC solver could not be built (%s); using the "
-            "interpreted CasADi solver (same solutions, 2-2.5x slower per solve)",
+            "interpreted CasADi solver (same solutions, 3-4x slower per warm solve)",
             str(e).splitlines()[0],
         )
         return None
