@@ -1,6 +1,6 @@
 """Safety filter latency: the compiled check against the Python check and the MPC it protects.
 
-    python benchmarks/bench_filter.py [--calls 3000] [--steps 300] [--horizon 10]
+    python benchmarks/bench_filter.py [--calls 3000] [--steps 300] [--horizon 10] [--c-repeats 20]
 
 Prints JSON, all timed in one process on one (1, 6) state per call (B = 1, as deployed):
 
@@ -11,10 +11,17 @@ Prints JSON, all timed in one process on one (1, 6) state per call (B = 1, as de
   evaluation logs, :func:`pimpcs.evaluation.safety.filter_latency`): the whole step, the check
   alone, the steps that did not fall back, the fallback's solves where it acted, with
   ``fallback_rate`` and ``fallback_failures`` (failed fallback solves);
-- ``mpc``: the warm-started solve of the expert over the same landing;
+- ``mpc``: the expert over the same landing, timed like the filter as a whole policy step
+  (``step_*``: the call the controller makes) and as its solve alone (``warm_*``), with the
+  generated solver (the default, ``backend=auto``) and CasADi's interpreted one (the MPC
+  issue 25 measured at 1.3 ms);
+- ``deployed_c``: the exported files as a C user builds them (``filter_check.c``,
+  ``mpc_fallback.c`` + ``mpc_expert.c``, ``-O2 -ffp-contract=off``), timed in a C program:
+  ``<prefix>_filtered`` (a step that passes is exactly this call) on the landing's states and
+  ``<prefix>_mpc_solve`` along the landing, warm-started (``--c-repeats`` passes; medians);
 - ``targets``: check <= 50 us (median, compiled: on the random states and in the landing) and
-  MPC warm solve / non-fallback filtered step >= 20 (medians of the same landing; medians
-  resist the spikes of a loaded machine, the means are printed beside them).
+  MPC step / non-fallback filtered step >= 20, per MPC (medians of the same landing; medians
+  resist the spikes of a loaded machine, the means are printed beside them) and in C.
 
 The network is the paper's 6-10-10-10-2 sigmoid MLP, random hidden layers and a small output
 layer (it proposes ~0: the fixed stabilizer flies), P a Lyapunov matrix of the stabilized
@@ -29,13 +36,19 @@ import datetime
 import json
 import os
 import platform
+import subprocess
+import tempfile
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import scipy.linalg
 import torch
 
+from pimpcs.deploy.export import export_filter_c
 from pimpcs.deploy.filter_check import CompiledCheck
+from pimpcs.deploy.mpc_export import export_mpc_c
 from pimpcs.evaluation.evaluate import SurrogatePolicy
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings, filter_latency
 from pimpcs.expert import NMPC, MPCSettings
@@ -43,6 +56,7 @@ from pimpcs.learn.model import MLP, ModelSettings
 from pimpcs.simulation.scenarios import Realization
 from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.planar_quadrotor import QuadrotorParams
+from pimpcs.util.ccompile import build
 
 S0 = np.array([[2.0, 6.0, 0.15, 0.5, -1.0, 0.0]])
 
@@ -63,6 +77,127 @@ def per_call_us(fn, s: np.ndarray, warmup: int = 100) -> dict[str, float]:
         fn(row)
         t[i] = time.perf_counter_ns() - t0
     return {"median": float(np.median(t) / 1e3), "p95": float(np.percentile(t, 95) / 1e3)}
+
+
+def mpc_steps(p: QuadrotorParams, st: MPCSettings, sim: SimSettings) -> tuple[dict, np.ndarray]:
+    """The MPC flying the landing from ``S0``: per warm step the whole policy call and the
+    solve alone (us), and the landing's states."""
+    expert = NMPC(p, st)
+    lat: list[float] = []
+
+    def step(y: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        out = expert(y)
+        lat.append(time.perf_counter() - t0)
+        return out
+
+    roll = simulate(step, S0, p, sim)
+    steps = np.array(lat[1:]) * 1e6  # [0] is the cold start
+    warm = np.array([x.wall_s for x in expert.stats[1:]]) * 1e6
+    return {
+        "backend": expert.backend,
+        "solver": expert.settings.solver,
+        "solves": len(expert.stats),
+        "step_median_us": float(np.median(steps)),
+        "step_mean_us": float(steps.mean()),
+        "warm_median_us": float(np.median(warm)),
+        "warm_mean_us": float(warm.mean()),
+        "failed": sum(not x.success for x in expert.stats),
+    }, roll.states[0]
+
+
+_C_MAIN = r"""#define _POSIX_C_SOURCE 199309L /* clock_gettime under -std=c99 */
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+
+#include "filter_check.h"
+#include "mpc_fallback.h"
+
+static double now_ns(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec * 1e9 + (double)t.tv_nsec;
+}
+
+static int cmp(const void *a, const void *b)
+{
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static pimpcs_mpc_state m;
+
+int main(int argc, char **argv)
+{
+    FILE *f = fopen(argv[1], "rb");
+    int repeats = atoi(argv[2]), n, r, i, k = 0, j = 0, passes = 0, failures = 0;
+    double *y, *tc, *tm, u_c[PIMPCS_FILTER_NU], sc = 0, sm = 0, t0;
+    volatile double sink = 0;
+    fseek(f, 0, SEEK_END);
+    n = (int)(ftell(f) / (long)(sizeof(double) * PIMPCS_FILTER_NX));
+    fseek(f, 0, SEEK_SET);
+    y = malloc(sizeof(double) * PIMPCS_FILTER_NX * n);
+    if (fread(y, sizeof(double) * PIMPCS_FILTER_NX, n, f) != (size_t)n) return 1;
+    tc = malloc(sizeof(double) * n * repeats);
+    tm = malloc(sizeof(double) * n * repeats);
+    for (r = 0; r < repeats; ++r) {
+        for (i = 0; i < n; ++i) {
+            t0 = now_ns();
+            passes += pimpcs_filtered(y + i * PIMPCS_FILTER_NX, u_c);
+            tc[k] = now_ns() - t0;
+            sc += tc[k++];
+            sink += u_c[0];
+        }
+    }
+    for (r = 0; r < repeats; ++r) {
+        pimpcs_mpc_reset(&m);
+        for (i = 0; i < n; ++i) {
+            t0 = now_ns();
+            failures += !pimpcs_mpc_solve(&m, y + i * PIMPCS_FILTER_NX, u_c);
+            t0 = now_ns() - t0;
+            sink += u_c[0];
+            if (i > 0) { /* the first solve of a landing is cold */
+                tm[j] = t0;
+                sm += tm[j++];
+            }
+        }
+    }
+    qsort(tc, k, sizeof(double), cmp);
+    qsort(tm, j, sizeof(double), cmp);
+    printf("%.1f %.1f %.1f %.1f", tc[k / 2], sc / k, tm[j / 2], sm / j);
+    printf(" %d %d %d\n", passes, failures, k);
+    return 0;
+}
+"""
+
+
+def deployed_c(model, p, P, st: SafetySettings, mpc_st: MPCSettings, landing, repeats) -> dict:
+    """``filter_check.c`` and the MPC fallback built as a C user builds them and timed in C."""
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        export_filter_c(model, p, P, st, d)
+        export_mpc_c(p, mpc_st, d)
+        (d / "main.c").write_text(_C_MAIN)
+        np.ascontiguousarray(landing, dtype=np.float64).tofile(d / "states.bin")
+        sources = [d / f for f in ("main.c", "filter_check.c", "mpc_fallback.c", "mpc_expert.c")]
+        exe = build(sources, d / "bench", ("-std=c99", "-O2", "-ffp-contract=off", "-I", tmp))
+        out = subprocess.run(
+            [str(exe), str(d / "states.bin"), str(repeats)],
+            capture_output=True, text=True, check=True,
+        ).stdout.split()  # fmt: skip
+    c_med, c_mean, m_med, m_mean = (float(v) / 1e3 for v in out[:4])
+    passes, failures, calls = (int(v) for v in out[4:])
+    return {
+        "check_median_us": c_med,
+        "check_mean_us": c_mean,
+        "mpc_solve_median_us": m_med,
+        "mpc_solve_mean_us": m_mean,
+        "check_calls": calls,
+        "check_passes": passes,
+        "mpc_failed_solves": failures,
+    }
 
 
 def lyapunov_P(p: QuadrotorParams) -> np.ndarray:
@@ -91,6 +226,7 @@ def main() -> None:
     ap.add_argument("--py-calls", type=int, default=300, help="timed calls of the Python check")
     ap.add_argument("--steps", type=int, default=300, help="steps of the closed-loop landing")
     ap.add_argument("--horizon", type=int, default=10, help="the check's horizon")
+    ap.add_argument("--c-repeats", type=int, default=20, help="passes of the C program")
     a = ap.parse_args()
 
     torch.set_num_threads(1)
@@ -131,26 +267,25 @@ def main() -> None:
         m["fallback_solves"] = len(filt.solves)
         loop[name] = m
 
-    expert = NMPC(p, mpc_st)
-    simulate(expert, S0, p, sim)
-    warm = np.array([x.wall_s for x in expert.stats[1:]]) * 1e6
-    mpc = {
-        "solver": expert.settings.solver,
-        "solves": len(expert.stats),
-        "warm_mean_us": float(warm.mean()),
-        "warm_median_us": float(np.median(warm)),
-        "failed": sum(not x.success for x in expert.stats),
-    }
+    mpc, landing = {}, None
+    for name, backend in (("generated", "auto"), ("interpreted", "interpreted")):
+        mpc[name], states_ = mpc_steps(p, replace(mpc_st, backend=backend), sim)
+        landing = states_ if landing is None else landing
     c = loop["compiled"]
-    ratio = mpc["warm_median_us"] / c["filter_pass_us_median"]
+    pass_us = c["filter_pass_us_median"]
+    cdep = deployed_c(model, p, P, st, mpc_st, landing, a.c_repeats)
     targets = {
         "check_us_median_compiled": check_us["compiled"]["median"],
         "check_us_median_closed_loop": c["filter_check_us_median"],
         "check_le_50us": max(check_us["compiled"]["median"], c["filter_check_us_median"]) <= 50,
-        "mpc_over_pass_step": ratio,
-        "pass_step_ge_20x_below_mpc": ratio >= 20.0,
         "python_over_compiled_check": check_us["python"]["median"] / check_us["compiled"]["median"],
     }
+    for name, m in mpc.items():
+        targets[f"{name}_mpc_step_over_pass_step"] = m["step_median_us"] / pass_us
+        targets[f"pass_step_ge_20x_below_{name}_mpc"] = m["step_median_us"] / pass_us >= 20.0
+    ratio_c = cdep["mpc_solve_median_us"] / cdep["check_median_us"]
+    targets["c_mpc_solve_over_c_check"] = ratio_c
+    targets["c_check_ge_20x_below_c_mpc"] = ratio_c >= 20.0
     out = {
         "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": {
@@ -164,6 +299,7 @@ def main() -> None:
         "check_us": check_us,
         "closed_loop": loop,
         "mpc": mpc,
+        "deployed_c": cdep,
         "targets": targets,
     }
     print(json.dumps(_round(out), indent=2))

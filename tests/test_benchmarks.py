@@ -26,6 +26,24 @@ def test_bench_controller_prints_its_json() -> None:
     assert all(v <= 1e-5 for v in out["max_abs_diff_vs_numpy"].values())
 
 
+@pytest.mark.slow
+def test_bench_filter_prints_its_json() -> None:
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_filter.py"), "--calls", "200",
+         "--py-calls", "20", "--steps", "40", "--c-repeats", "1"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout[r.stdout.index("{") :])
+    assert out["check_us"]["verdicts_agree"] and out["check_us"]["compiled_is_c"]
+    assert set(out["mpc"]) == {"generated", "interpreted"}
+    assert out["mpc"]["generated"]["backend"] == "generated"
+    # the C program ran the check on every landing state and the MPC along the landing
+    c = out["deployed_c"]
+    assert c["check_calls"] == 41 and c["mpc_failed_solves"] == 0
+    assert 0 < c["check_median_us"] < c["mpc_solve_median_us"]
+
+
 def test_disturbance_range_reports_the_observers_estimates_on_the_val_split() -> None:
     # a 0.5 N steady wind on a 0.486 kg vehicle is ~1.03 m/s^2 on x' (plus a 0.1 N gust)
     r = subprocess.run(

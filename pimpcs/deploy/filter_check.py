@@ -212,6 +212,9 @@ class CompiledCheck:
         key = hashlib.sha256(F.serialize().encode()).hexdigest()
         self.F, self._c = _built(key, F)
         self.compiled = self._c is not None
+        # one state (nx,) -> the output row in the kernel's buffer (overwritten by the next
+        # call); None without a compiler
+        self.kernel = self._c
         self._maps: dict[int, ca.Function] = {1: self.F}
 
     def row(self, y: np.ndarray) -> list[float]:

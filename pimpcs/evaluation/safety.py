@@ -79,6 +79,10 @@ class SafetySettings:
         return self.kind == "filter"
 
 
+_ROW_TRUE, _ROW_FALSE = np.ones(1, dtype=bool), np.zeros(1, dtype=bool)
+_ROW_TRUE.flags.writeable = _ROW_FALSE.flags.writeable = False
+
+
 class SafetyFilter:
     """Batch policy ``(B, nx) -> (B, nu)``: the surrogate where its action passes the check, the
     MPC where it does not. Row ``i`` of every call is episode ``i``; call :meth:`reset` between
@@ -166,14 +170,13 @@ class SafetyFilter:
 
     def __call__(self, y: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
+        c = self.compiled
+        if c is not None and c.kernel is not None and np.ndim(y) == 2 and len(y) == 1:
+            return self._one(t0, y)
         y = np.atleast_2d(np.asarray(y, dtype=float))
-        B, nu, c = len(y), self.system.nu, self.compiled
+        B, nu = len(y), self.system.nu
         act = np.ones(B, dtype=bool) if self.active is None else self.active
-        if c is not None and B == 1:  # one episode, as deployed: one call, little numpy
-            o = c.row(y[0])
-            u = np.array([o[:nu]])
-            ok = np.array([bool(act[0]) and min(o[nu:]) > 0.5])
-        elif c is not None:
+        if c is not None:
             u, ok, _ = c(y)
             ok &= act
         else:
@@ -190,6 +193,26 @@ class SafetyFilter:
         self.fallback_s.append(time.perf_counter() - t1)
         self.checks.append(ok)
         self.fallbacks.append(fb)
+        self.step += 1
+        self.active = None
+        return u
+
+    def _one(self, t0: float, y: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` for one episode with the generated check, as deployed: one C call
+        and a few scalar operations (the records are shared read-only one-row arrays)."""
+        nu = self.system.nu
+        o = self.compiled.kernel(y[0])  # [*u_c, input_ok, decrease_ok, state_ok], its buffer
+        flying = self.active is None or bool(self.active[0])
+        ok = flying and o[nu] > 0.5 and o[nu + 1] > 0.5 and o[nu + 2] > 0.5
+        u = o[None, :nu].copy()
+        t1 = time.perf_counter()
+        fb = flying and not ok
+        if fb:
+            u[0] = self._fallback(0, np.asarray(y[0], dtype=float))
+        self.check_s.append(t1 - t0)
+        self.fallback_s.append(time.perf_counter() - t1)
+        self.checks.append(_ROW_TRUE if ok else _ROW_FALSE)
+        self.fallbacks.append(_ROW_TRUE if fb else _ROW_FALSE)
         self.step += 1
         self.active = None
         return u
