@@ -69,7 +69,7 @@ _I = ctypes.c_longlong  # casadi_int
 
 _END_OF_SQP = re.compile(r"\n(\s*)casadi_copy\(d_nlp\.z, \d+, d_nlp\.x\);")
 
-# qrqp's runtime as CasADi 3.7 emits it: the data struct's last field, the two functions that
+# qrqp's runtime as CasADi 3.8 emits it: the data struct's last field, the two functions that
 # start a QP and a singular step, and the factorization (the texts the reuse is added at)
 _QRQP_DATA = "struct casadi_qrqp_data {"
 _QRQP_DATA_END = "  casadi_int iter;\n};\n"
