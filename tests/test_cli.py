@@ -131,6 +131,42 @@ def test_exported_controller_runs_without_pimpcs(tiny_run):
     assert u.shape == (5, 2) and len(sysd["K"]) == 2
 
 
+def test_pyfunc_model_loads_without_pimpcs(tiny_run):
+    """The pyfunc model is stored as code (MLflow's models-from-code), not a pickle of a pimpcs
+    class: it loads and predicts controller.pt's output in a process that cannot import pimpcs,
+    and logging it printed no pickling notice."""
+    import subprocess
+    import sys
+
+    import mlflow
+    import numpy as np
+
+    d, out = tiny_run
+    assert "cloudpickle" not in (out.stdout + out.stderr).lower()
+    _, runs = mlflow_runs(d / "mlflow.db")
+    uri = f"sqlite:///{d / 'mlflow.db'}"
+    mlflow.set_tracking_uri(uri)
+    (lm,) = mlflow.search_logged_models(
+        experiment_ids=[runs[0].info.experiment_id], output_format="list"
+    )
+    s = np.random.default_rng(3).normal(size=(8, 6)).astype(np.float32)
+    np.save(d / "states.npy", s)
+    code = (
+        "import sys; sys.modules['pimpcs'] = None\n"  # any import of pimpcs fails
+        "import mlflow, numpy as np\n"
+        f"mlflow.set_tracking_uri({uri!r})\n"
+        f"m = mlflow.pyfunc.load_model({lm.model_uri!r})\n"
+        f"np.save({str(d / 'u.npy')!r}, m.predict(np.load({str(d / 'states.npy')!r})))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=d, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    local = mlflow.artifacts.download_artifacts(
+        run_id=runs[0].info.run_id, artifact_path="controller", dst_path=str(d / "dl_code")
+    )
+    ts = torch.jit.load(str(Path(local) / "controller.pt"))
+    np.testing.assert_array_equal(np.load(d / "u.npy"), ts(torch.from_numpy(s)).detach().numpy())
+
+
 def test_second_run_reuses_cache(tiny_run):
     d, _ = tiny_run
     p = run_cli([*TINY, "seed=2", "train.epochs=1"], d)

@@ -3,50 +3,22 @@ under a run's "Models" and "Datasets used".
 
 ``mlflow.pyfunc.load_model(<model uri>).predict(states)`` returns the exported TorchScript
 controller's corrections for a batch of states: ``(B, nx)`` float32 in, ``(B, nu)`` out, the
-signature and an input example logged with it.
+signature and an input example logged with it. The model is logged as code
+(``controller_pyfunc.py``, MLflow's models-from-code), so loading it needs no pimpcs.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import mlflow
 import numpy as np
 
-
-class ControllerModel(mlflow.pyfunc.PythonModel):
-    """``u_c = h(s)`` from the run's ``controller.pt`` (TorchScript, float32)."""
-
-    def load_context(self, context: Any) -> None:
-        import torch
-
-        self._torch = torch
-        self._model = torch.jit.load(context.artifacts["torchscript"]).eval()
-
-    def predict(self, context, model_input: np.ndarray, params=None):
-        # np.ndarray: a hint MLflow infers no schema from, so it neither wraps predict nor warns
-        # ("add type hints"); the signature is given explicitly when the model is logged
-        s = np.asarray(model_input, dtype=np.float32)
-        with self._torch.inference_mode():
-            return self._model(self._torch.from_numpy(np.atleast_2d(s))).numpy()
-
-
-@contextlib.contextmanager
-def _quiet_pyfunc() -> Iterator[None]:
-    """MLflow's notices while it logs our model: that a Python object is pickled (a class
-    of this importable module: pickled by reference) and that it checks the input example."""
-    lg = logging.getLogger("mlflow.pyfunc")
-    level = lg.level
-    lg.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        lg.setLevel(level)
+# the model as code (MLflow's models-from-code), loaded by MLflow, not imported here
+CONTROLLER_MODEL_CODE = Path(__file__).with_name("controller_pyfunc.py")
 
 
 def log_controller_model(
@@ -63,9 +35,13 @@ def log_controller_model(
     becomes the model's training input; with ``registered_model_name`` a new version of that
     registered model. Returns the model's id."""
     x = np.ascontiguousarray(example, dtype=np.float32)
-    with warnings.catch_warnings(), _quiet_pyfunc():  # the signature is explicit
-        warnings.simplefilter("ignore")
+    pyfunc_log = logging.getLogger("mlflow.pyfunc")
+    level = pyfunc_log.level
+    pyfunc_log.setLevel(logging.WARNING)  # its per-model INFO line on checking the input example
+    try:
         info = _log(x, u_example, ctrl_dir, name, step, registered_model_name)
+    finally:
+        pyfunc_log.setLevel(level)
     if dataset is not None:
         from mlflow.entities import LoggedModelInput
 
@@ -86,7 +62,7 @@ def _log(
 
     return mlflow.pyfunc.log_model(
         name=name,
-        python_model=ControllerModel(),
+        python_model=str(CONTROLLER_MODEL_CODE),
         artifacts={
             "torchscript": str(ctrl_dir / "controller.pt"),
             "system": str(ctrl_dir / "system.json"),
@@ -103,8 +79,10 @@ def _log(
 def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, source: Path) -> Any:
     """D as the run's training input (MLflow computes its digest from the arrays); ``source``
     is the cache entry it was built from. Returns the dataset (for the model's input)."""
-    with warnings.catch_warnings():  # a local path "can be interpreted in multiple ways"
-        warnings.simplefilter("ignore")
+    with warnings.catch_warnings():
+        # MLflow registers its local-file dataset source twice (for the schemes "" and "file")
+        # and warns that a local path matches both: the same class either way
+        warnings.filterwarnings("ignore", "The specified dataset source can be interpreted")
         ds = mlflow.data.from_numpy(
             features=np.asarray(states), targets=np.asarray(u_c), name=f"D-{system}-{key}",
             source=str(source),
@@ -118,6 +96,4 @@ def episodes_dataset(starts: np.ndarray, split: str, settings: Any) -> Any:
     evaluation metrics of that split were computed on, named by the split and its draw."""
     draw = getattr(settings, split, None)
     label = f"{split}-n{getattr(draw, 'n', len(starts))}-seed{getattr(draw, 'seed', 0)}"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return mlflow.data.from_numpy(features=np.asarray(starts), name=f"episodes-{label}")
+    return mlflow.data.from_numpy(features=np.asarray(starts), name=f"episodes-{label}")
