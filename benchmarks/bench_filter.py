@@ -267,10 +267,9 @@ def main() -> None:
         m["fallback_solves"] = len(filt.solves)
         loop[name] = m
 
-    mpc, landing = {}, None
-    for name, backend in (("generated", "auto"), ("interpreted", "interpreted")):
-        mpc[name], states_ = mpc_steps(p, replace(mpc_st, backend=backend), sim)
-        landing = states_ if landing is None else landing
+    mpc: dict[str, dict] = {}
+    mpc["generated"], landing = mpc_steps(p, replace(mpc_st, backend="auto"), sim)
+    mpc["interpreted"], _ = mpc_steps(p, replace(mpc_st, backend="interpreted"), sim)
     c = loop["compiled"]
     pass_us = c["filter_pass_us_median"]
     cdep = deployed_c(model, p, P, st, mpc_st, landing, a.c_repeats)

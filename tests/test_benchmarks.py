@@ -12,15 +12,22 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
-def test_bench_controller_prints_its_json() -> None:
+def run_json(script: str, *args: str, timeout: int = 300) -> dict:
+    """``benchmarks/<script>`` with ``args``: it exits 0 and prints its JSON last."""
     r = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_controller.py"), "--calls", "200",
-         "--c-calls", "2000", "--c-runs", "1", "--mpc-steps", "5"],
-        capture_output=True, text=True, timeout=300,
+        [sys.executable, str(ROOT / "benchmarks" / script), *args],
+        capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout[r.stdout.index("{") :])
+    return json.loads(r.stdout[r.stdout.index("{") :])
+
+
+@pytest.mark.slow
+def test_bench_controller_prints_its_json() -> None:
+    out = run_json(
+        "bench_controller.py", "--calls", "200", "--c-calls", "2000", "--c-runs", "1",
+        "--mpc-steps", "5",
+    )  # fmt: skip
     assert set(out["mpc_over"]) == {"torchscript", "onnxruntime", "numpy", "c_ctypes", "c_loop"}
     # every runtime computes the same network as the numpy forward
     assert all(v <= 1e-5 for v in out["max_abs_diff_vs_numpy"].values())
@@ -28,13 +35,10 @@ def test_bench_controller_prints_its_json() -> None:
 
 @pytest.mark.slow
 def test_bench_filter_prints_its_json() -> None:
-    r = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_filter.py"), "--calls", "200",
-         "--py-calls", "20", "--steps", "40", "--c-repeats", "1"],
-        capture_output=True, text=True, timeout=600,
+    out = run_json(
+        "bench_filter.py", "--calls", "200", "--py-calls", "20", "--steps", "40",
+        "--c-repeats", "1", timeout=600,
     )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout[r.stdout.index("{") :])
     assert out["check_us"]["verdicts_agree"] and out["check_us"]["compiled_is_c"]
     assert set(out["mpc"]) == {"generated", "interpreted"}
     assert out["mpc"]["generated"]["backend"] == "generated"
@@ -46,14 +50,11 @@ def test_bench_filter_prints_its_json() -> None:
 
 def test_disturbance_range_reports_the_observers_estimates_on_the_val_split() -> None:
     # a 0.5 N steady wind on a 0.486 kg vehicle is ~1.03 m/s^2 on x' (plus a 0.1 N gust)
-    r = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "disturbance_range.py"), "--episodes", "1",
-         "sim.steps=80", "eval.val.n=1", "expert.backend=interpreted",
-         "scenario=[planar_quadrotor/nominal,planar_quadrotor/strong_wind,planar_quadrotor/delay]"],
-        capture_output=True, text=True, timeout=300,
+    out = run_json(
+        "disturbance_range.py", "--episodes", "1", "sim.steps=80", "eval.val.n=1",
+        "expert.backend=interpreted",
+        "scenario=[planar_quadrotor/nominal,planar_quadrotor/strong_wind,planar_quadrotor/delay]",
     )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout[r.stdout.index("{") :])
     assert out["split"] == "val" and out["components"] == ["xdot", "ydot", "thetadot"]
     assert set(out["scenarios"]) == {"nominal", "strong_wind"}  # the delay needs no bound
     assert out["scenarios"]["nominal"]["max"] == [0.0, 0.0, 0.0]

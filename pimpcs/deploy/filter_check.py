@@ -210,25 +210,18 @@ class CompiledCheck:
         self.system = system
         F = check_function(model, system, P, **settings)
         key = hashlib.sha256(F.serialize().encode()).hexdigest()
-        self.F, self._c = _built(key, F)
-        self.compiled = self._c is not None
-        # one state (nx,) -> the output row in the kernel's buffer (overwritten by the next
-        # call); None without a compiler
-        self.kernel = self._c
+        # kernel: one state (nx,) -> ``[*u_c, input_ok, decrease_ok, state_ok]`` in the
+        # kernel's buffer (overwritten by the next call), the fast path of a single episode;
+        # None without a compiler
+        self.F, self.kernel = _built(key, F)
+        self.compiled = self.kernel is not None
         self._maps: dict[int, ca.Function] = {1: self.F}
-
-    def row(self, y: np.ndarray) -> list[float]:
-        """One state (nx,) -> ``[*u_c, input_ok, decrease_ok, state_ok]`` as floats: the
-        fast path of a single episode (the generated C through ctypes where there is one)."""
-        if self._c is not None:
-            return self._c(y).tolist()
-        return np.asarray(self.F(y)).ravel().tolist()
 
     def __call__(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         y = np.atleast_2d(np.asarray(y, dtype=float))
         B, nu = len(y), self.system.nu
-        if B == 1 and self._c is not None:
-            out = self._c(y[0])[None, :]
+        if B == 1 and self.kernel is not None:
+            out = self.kernel(y[0])[None, :]
         else:
             Fm = self._maps.get(B)
             if Fm is None:

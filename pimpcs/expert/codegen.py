@@ -312,11 +312,11 @@ class GeneratedSolver:
         iters, mem = self._iters, self.solver.mem
         if iters is not None:
             iters[mem] = -1
-        rc = self.solver._call()
+        rc = self.solver()
         it = -1 if iters is None else int(iters[mem])
         if rc != 0:
             return self._result(False, f"error {rc}", np.inf, np.inf, it)
-        self.check._call()
+        self.check()
         pr, du, total = self.residuals.tolist()
         if not math.isfinite(total):
             return self._result(False, "error: non-finite point", np.inf, np.inf, it)
