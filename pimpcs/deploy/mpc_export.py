@@ -3,7 +3,7 @@
 With the safety filter configured, the export writes beside ``filter_check.c``
 
 * ``mpc_expert.c``: CasADi's generated C of the expert's ``sqpmethod`` + ``qrqp`` solver and its
-  KKT and check functions, with the iteration count and the reused factorization, exactly as
+  success check, with the iteration count and the reused factorization, exactly as
   :func:`pimpcs.expert.codegen.generate_source` produces it for the run's expert settings (the
   file :class:`~pimpcs.expert.codegen.GeneratedSolver` builds);
 * ``mpc_fallback.h`` + ``mpc_fallback.c``: a small hand-written API around it, so that a
@@ -30,8 +30,7 @@ literals; no heap. The solver's work arrays are static in ``mpc_fallback.c`` and
 memory slot is global, so one solve runs at a time.
 
 The prefix is the controller's C name less ``_controller`` (``pimpcs``), like the filter's;
-the generated solver keeps its own names (``pimpcs_mpc``, ``pimpcs_mpc_kkt``,
-``pimpcs_mpc_check``).
+the generated solver keeps its own names (``pimpcs_mpc``, ``pimpcs_mpc_check``).
 """
 
 from __future__ import annotations

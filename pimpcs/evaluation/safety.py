@@ -189,12 +189,7 @@ class SafetyFilter:
         if fb.any():
             for i in np.flatnonzero(fb):
                 u[i] = self._fallback(int(i), y[i])
-        self.check_s.append(t1 - t0)
-        self.fallback_s.append(time.perf_counter() - t1)
-        self.checks.append(ok)
-        self.fallbacks.append(fb)
-        self.step += 1
-        self.active = None
+        self._record(t0, t1, ok, fb)
         return u
 
     def _one(self, t0: float, y: np.ndarray) -> np.ndarray:
@@ -209,13 +204,18 @@ class SafetyFilter:
         fb = flying and not ok
         if fb:
             u[0] = self._fallback(0, np.asarray(y[0], dtype=float))
+        self._record(t0, t1, _ROW_TRUE if ok else _ROW_FALSE, _ROW_TRUE if fb else _ROW_FALSE)
+        return u
+
+    def _record(self, t0: float, t1: float, ok: np.ndarray, fb: np.ndarray) -> None:
+        """One step's records: the check's time (``t0`` to ``t1``), the fallback's (to now),
+        which rows passed and which fell back."""
         self.check_s.append(t1 - t0)
         self.fallback_s.append(time.perf_counter() - t1)
-        self.checks.append(_ROW_TRUE if ok else _ROW_FALSE)
-        self.fallbacks.append(_ROW_TRUE if fb else _ROW_FALSE)
+        self.checks.append(ok)
+        self.fallbacks.append(fb)
         self.step += 1
         self.active = None
-        return u
 
     def fallback_failures(self, rows: slice = slice(None)) -> int:
         """Failed fallback solves (of episodes ``rows``) since :meth:`reset`."""

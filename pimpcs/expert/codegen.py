@@ -2,8 +2,8 @@
 
 CasADi generates the whole ``sqpmethod`` + ``qrqp`` solver of an NLP as one C file (the SQP
 loop, the QP solver and the NLP's functions and derivatives as straight-line code); with it this
-module generates ``<name>_kkt``, the constraints and the gradient of the Lagrangian, and
-``<name>_check``, the solver's success criterion at a returned point, because the generated
+module generates ``<name>_check``, the solver's success criterion at a returned point (from the
+constraints and the gradient of the Lagrangian, :func:`kkt_function`), because the generated
 solver returns no status: it stops at convergence, at ``max_iter`` or on a tiny step, and says
 nothing about which. :class:`GeneratedSolver` therefore decides success itself with the
 interpreted solver's own criterion, ``pr_inf < tol_pr`` and ``du_inf < tol_du`` (CasADi's
@@ -57,7 +57,7 @@ from pimpcs.util.ccompile import c_compiler, cached_library
 
 log = logging.getLogger(__name__)
 
-NAME = "pimpcs_mpc"  # C symbols: pimpcs_mpc (the solver), pimpcs_mpc_kkt
+NAME = "pimpcs_mpc"  # C symbols: pimpcs_mpc (the solver), pimpcs_mpc_check
 # memory slots: one per live solver of a process (each NMPC checks one out, freed with it)
 SLOTS = 256
 FLAGS = ("-std=c99", "-O2", "-shared", "-fPIC", f"-DCASADI_MAX_NUM_THREADS={SLOTS}")
@@ -149,14 +149,13 @@ static int casadi_qrqp_pimpcs_same(struct casadi_qrqp_data* d) {{
 
 
 def generate_source(
-    solver: ca.Function, kkt: ca.Function, check: ca.Function, reuse_factorization: bool = True
+    solver: ca.Function, check: ca.Function, reuse_factorization: bool = True
 ) -> str:
-    """The C source of the interpreted ``solver`` (an ``nlpsol``), ``kkt`` and ``check``, one
-    file, with the iteration count and (``reuse_factorization``) the factorization reuse added
-    (module docstring)."""
+    """The C source of the interpreted ``solver`` (an ``nlpsol``) and ``check``
+    (:func:`check_function`), one file, with the iteration count and (``reuse_factorization``)
+    the factorization reuse added (module docstring)."""
     cg = ca.CodeGenerator(f"{NAME}.c", {"with_header": False})
     cg.add(solver)
-    cg.add(kkt)
     cg.add(check)
     src = _store_iterations(cg.dump())
     if reuse_factorization:
@@ -186,9 +185,8 @@ def check_function(kkt: ca.Function) -> ca.Function:
     ``fmax`` in the maxima drops a NaN)."""
     nw, ng = kkt.numel_in(0), kkt.numel_in(1)
     x, lam_g, lam_x = ca.MX.sym("x", nw), ca.MX.sym("lam_g", ng), ca.MX.sym("lam_x", nw)
-    lbx, ubx, lbg, ubg = (
-        ca.MX.sym(k, n) for k, n in (("lbx", nw), ("ubx", nw)) + (("lbg", ng), ("ubg", ng))
-    )
+    lbx, ubx = ca.MX.sym("lbx", nw), ca.MX.sym("ubx", nw)
+    lbg, ubg = ca.MX.sym("lbg", ng), ca.MX.sym("ubg", ng)
     g, grad = kkt(x, lam_g, lam_x)
     pr = ca.mmax(ca.vertcat(lbx - x, x - ubx, lbg - g, g - ubg, 0))
     du = ca.norm_inf(grad)

@@ -229,14 +229,14 @@ def _compiled(system: System, st: MPCSettings) -> tuple:
 
 
 def generated_source(nlp: dict, max_iter: int, reuse_factorization: bool = True) -> str:
-    """The C source of ``nlp``'s sqpmethod + qrqp solver with its KKT and check functions
+    """The C source of ``nlp``'s sqpmethod + qrqp solver with its success check
     (:func:`pimpcs.expert.codegen.generate_source`)."""
     from pimpcs.expert import codegen
 
     plugin, opts = _solver_options("sqpmethod", max_iter)
     solver = ca.nlpsol(codegen.NAME, plugin, nlp, opts)
-    kkt = codegen.kkt_function(nlp)
-    return codegen.generate_source(solver, kkt, codegen.check_function(kkt), reuse_factorization)
+    check = codegen.check_function(codegen.kkt_function(nlp))
+    return codegen.generate_source(solver, check, reuse_factorization)
 
 
 def solver_library(system: System, settings: MPCSettings, cache_root: str | None) -> str | None:
