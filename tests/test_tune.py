@@ -91,7 +91,9 @@ def test_resume_loses_and_duplicates_nothing(resumed):
     for t in interrupted:  # the interrupted parameters were evaluated after all
         if not t.params:
             continue  # killed between ask and suggest: nothing had started
-        assert retried[t.number].params == t.params
+        # killed between two suggestions, the retry fixes those made and samples the rest
+        # (Optuna's retry callback enqueues the parameters the trial has)
+        assert t.params.items() <= retried[t.number].params.items()
 
 
 def test_optuna_and_mlflow_agree(resumed):
