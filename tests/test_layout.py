@@ -19,10 +19,11 @@ LAYERS = (
     "learn",
     "deploy",
     "evaluation",
+    "verification",  # proofs of the learned closed loop (regions of attraction, certificates)
     "experiments",
     "peers",  # other packages' controllers on the benchmark (the optional extra)
 )
-COMMANDS = {"__init__", "__main__", "benchmark", "data", "experts", "report", "tune", "ui"}
+COMMANDS = {"__init__", "__main__", "benchmark", "data", "experts", "report", "tune", "ui", "verify"}
 
 
 def _modules() -> dict[str, Path]:
