@@ -167,6 +167,34 @@ def test_hull_against_delaunay_in_5d_near_the_boundary():
     np.testing.assert_array_equal(outside_hull(pts, q), expect)
 
 
+def test_hull_rounds_exhausted_fall_back_to_the_exact_lp(monkeypatch):
+    # one constraint-generation round cannot decide the queries near the boundary: the LP over
+    # all points must, and agree with qhull (issue 45: "hull test did not converge" crashed
+    # expert=offset_free on the default suite)
+    import pimpcs.simulation.scenarios as scenarios
+
+    monkeypatch.setattr(scenarios, "HULL_ROUNDS", 1)
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(250, 4))
+    q = pts[rng.integers(0, 250, 120)] * rng.uniform(0.95, 1.25, (120, 1))
+    expect = Delaunay(pts).find_simplex(q) < 0
+    assert 0.2 < expect.mean() < 0.8
+    np.testing.assert_array_equal(outside_hull(pts, q), expect)
+
+
+def test_hull_on_a_flat_cloud_never_cycles():
+    # points on a 3-D plane inside 6-D (D's states of a hover-heavy expert are nearly flat in
+    # some directions): queries on and just off the plane are decided, never left cycling
+    rng = np.random.default_rng(6)
+    basis = np.linalg.qr(rng.normal(size=(6, 3)))[0]
+    pts = rng.normal(size=(400, 3)) @ basis.T
+    on = (rng.normal(size=(60, 3)) * 0.5) @ basis.T
+    off = on + 1e-3 * np.linalg.svd(basis.T)[2][-1]  # a normal of the plane
+    inner = on[np.linalg.norm(on @ basis, axis=1) < 1.0]  # well inside the cloud's hull
+    assert len(inner) > 20 and not outside_hull(pts, inner).any()
+    assert outside_hull(pts, off).all()
+
+
 def test_hull_of_the_6d_cube():
     corners = np.array(np.meshgrid(*[[0.0, 1.0]] * 6)).reshape(6, -1).T
     rng = np.random.default_rng(1)

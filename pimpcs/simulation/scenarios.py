@@ -207,6 +207,9 @@ def _hull_probes(digest: str, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return _PROBES[digest]
 
 
+HULL_ROUNDS = 200  # constraint-generation rounds before the exact LP over all points
+
+
 def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Which ``queries`` lie outside the convex hull of ``points`` (bool, exact up to ``tol``).
 
@@ -215,12 +218,30 @@ def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> 
     generation, because an LP over all ~82,000 points of D costs ~0.6 s per query: solve on a
     few points (the extremes along the axes and random directions), add the points the
     hyperplane violates most, repeat until it violates none (then the restricted optimum is
-    the full one). Exact, and a few ms per query; a query beyond the points' support along one
+    the full one). Where it has not converged after ``HULL_ROUNDS`` rounds (queries within
+    ``tol`` of the hull's boundary can add a few points per round for long), the LP over all
+    points decides. Exact, and a few ms per query; a query beyond the points' support along one
     of a few hundred fixed directions is outside without an LP.
     """
     P = np.ascontiguousarray(points, dtype=float)
     Q = np.asarray(queries, dtype=float)
     d = P.shape[1]
+    bounds = [(-1.0, 1.0)] * d + [(None, None)]
+
+    def separation(q: np.ndarray, rows: np.ndarray) -> tuple[float, np.ndarray, float]:
+        """The LP on the points ``rows``: the largest margin ``w.q - b`` and its ``w``, ``b``."""
+        A = np.hstack([P[rows], -np.ones((len(rows), 1))])  # w.p - b <= 0
+        res = linprog(
+            -np.append(q, -1.0),  # maximise w.q - b
+            A_ub=A,
+            b_ub=np.zeros(len(rows)),
+            bounds=bounds,
+            method="highs",
+        )
+        if res.status != 0:
+            raise RuntimeError(f"hull test LP ended with status {res.status}: {res.message}")
+        return -res.fun, res.x[:d], res.x[d]
+
     base, probe, support = _hull_probes(hashlib.sha1(P).hexdigest(), P)
     # Cheap certificates first: q beyond the support of the points along some direction is
     # outside (exact; most OOD candidates fall here, so few need an LP).
@@ -228,22 +249,15 @@ def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> 
     for i in np.flatnonzero(~out):
         q = Q[i]
         active = base
-        for _ in range(200):
-            A = np.hstack([P[active], -np.ones((len(active), 1))])  # w.p - b <= 0
-            res = linprog(
-                -np.append(q, -1.0),  # maximise w.q - b
-                A_ub=A,
-                b_ub=np.zeros(len(active)),
-                bounds=[(-1.0, 1.0)] * d + [(None, None)],
-                method="highs",
-            )
-            if res.status != 0:
-                raise RuntimeError(f"hull test LP ended with status {res.status}: {res.message}")
-            w, b = res.x[:d], res.x[d]
-            if -res.fun <= tol:  # q inside the hull of a subset, hence of all points
+        for _ in range(HULL_ROUNDS):
+            margin, w, b = separation(q, active)
+            if margin <= tol:  # q inside the hull of a subset, hence of all points
                 out[i] = False
                 break
             viol = P @ w - b
+            # only points not yet in the LP: those in it may violate by HiGHS's own feasibility
+            # tolerance (~1e-7 > tol), and re-adding them would never end the rounds
+            viol[active] = -np.inf
             worst = (
                 np.argpartition(viol, -2 * d)[-2 * d :]
                 if len(viol) > 2 * d
@@ -254,8 +268,8 @@ def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> 
                 out[i] = True
                 break
             active = np.union1d(active, worst)
-        else:
-            raise RuntimeError("hull test did not converge in 200 rounds")
+        else:  # near the hull's boundary the rounds can crawl: the LP over all points decides
+            out[i] = separation(q, np.arange(len(P)))[0] > tol
     return out
 
 
