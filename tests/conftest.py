@@ -1,11 +1,17 @@
 import os
+import time
+import uuid
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("PIMPCS_PROGRESS", "0")
+# Every process the tests start inherits this mark (servers, clusters, commands, browsers), so
+# the end of the run can tell whether any of them is still alive (pytest_sessionfinish).
+SESSION_MARK = f"PIMPCS_TEST_SESSION={uuid.uuid4().hex}"
+os.environ["PIMPCS_TEST_SESSION"] = SESSION_MARK.split("=", 1)[1]
 
-from pimpcs.systems.planar_quadrotor import QuadrotorParams
+from pimpcs.systems.planar_quadrotor import QuadrotorParams  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -53,3 +59,24 @@ def ray_head():
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """No server, cluster or command the tests started outlives the run: whatever still carries
+    this session's mark after a grace period is named, stopped, and fails the run."""
+    from tests.servers import CLUSTER_DIRS, _stop_processes_naming, process_name, processes_marked
+
+    marks = [SESSION_MARK, *CLUSTER_DIRS]
+
+    def left() -> list[int]:
+        return sorted({pid for m in marks for pid in processes_marked(m)})
+
+    t_end = time.monotonic() + 15
+    while (pids := left()) and time.monotonic() < t_end:
+        time.sleep(0.5)
+    if pids:
+        names = "\n  ".join(f"{pid}: {process_name(pid)}" for pid in pids)
+        for m in marks:
+            _stop_processes_naming(m)
+        print(f"\nprocesses the tests started are still running after the run:\n  {names}")
+        session.exitstatus = 1

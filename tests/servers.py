@@ -124,6 +124,9 @@ def mlflow_server(backend: str, workdir: Path) -> Iterator[MlflowServer]:
         proc.wait(timeout=30)
 
 
+CLUSTER_DIRS: list[str] = []  # every Ray temp dir of this run, checked again at its end
+
+
 @dataclass
 class RayCluster:
     address: str
@@ -151,6 +154,7 @@ def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
     token.write_text(secrets.token_hex(32))  # what `ray get-auth-token --generate` writes
     token.chmod(0o600)
     cluster = RayCluster(f"127.0.0.1:{port}", tmp, token)
+    CLUSTER_DIRS.append(str(tmp))
     env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PIMPCS_PROGRESS="0", **cluster.env)
     ray = [str(BIN / "ray")]
     cmd = [
@@ -170,19 +174,51 @@ def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def processes_marked(marker: str) -> list[int]:
+    """The processes (not this one) whose command line or environment names ``marker``. The
+    environment or the files it holds open name ``marker`` (:func:`_traits`)."""
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit() and int(p.name) != os.getpid():
+            with contextlib.suppress(OSError):
+                if (p / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                    continue  # a zombie has no process left to stop
+                if any(marker in t for t in _traits(p)):
+                    out.append(int(p.name))
+    return out
+
+
+def _traits(p: Path) -> Iterator[str]:
+    """What a process shows of itself: its command line, its environment, its open files.
+    Ray's agents overwrite both the command line and the environment with a title
+    (setproctitle), but keep their logs under the cluster's temp dir open."""
+    for part in ("cmdline", "environ"):
+        with contextlib.suppress(OSError):
+            yield (p / part).read_bytes().decode(errors="replace")
+    with contextlib.suppress(OSError):
+        for fd in (p / "fd").iterdir():
+            with contextlib.suppress(OSError):
+                yield os.readlink(fd)
+
+
+def process_name(pid: int) -> str:
+    with contextlib.suppress(OSError):
+        return (
+            (Path("/proc") / str(pid) / "cmdline")
+            .read_bytes()
+            .replace(b"\0", b" ")
+            .decode(errors="replace")[:120]
+        )
+    return "?"
+
+
 def _stop_processes_naming(marker: str, grace: float = 10.0) -> None:
-    """SIGTERM, then SIGKILL, the processes whose command line names ``marker``: this cluster's
-    GCS, raylet and workers (they all carry its temp dir). ``ray stop`` would stop every Ray
-    cluster on the machine, a developer's own included."""
+    """SIGTERM, then SIGKILL, the processes that name ``marker`` (:func:`processes_marked`):
+    this cluster's GCS, raylet, agents and workers (they all carry its temp dir). ``ray stop``
+    would stop every Ray cluster on the machine, a developer's own included."""
 
     def pids() -> list[int]:
-        out = []
-        for p in Path("/proc").iterdir():
-            if p.name.isdigit() and int(p.name) != os.getpid():
-                with contextlib.suppress(OSError):
-                    if marker in (p / "cmdline").read_bytes().decode(errors="replace"):
-                        out.append(int(p.name))
-        return out
+        return processes_marked(marker)
 
     for sig, wait in ((15, grace), (9, 5.0)):
         for pid in pids():
