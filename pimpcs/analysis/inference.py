@@ -34,12 +34,14 @@ false-positive rate at 0.05 below it.
 
 Why this and not the alternatives of the statistics notes:
 
-- The *pigeonhole bootstrap* (Owen, 2007, Ann. Appl. Stat. 1(1), 246-276: resample seeds and
-  episodes independently with replacement, keep every crossed cell) estimates the same variance
-  but over-counts the interaction (its expectation carries about ``3 sigma_c^2 / (S N)``, Owen's
-  Theorem 2), needs thousands of resamples per comparison and cannot go below its resolution.
-  It is here (:func:`pigeonhole`, ``method=PIGEONHOLE``) as the check of the closed form: on the
-  hand cases the two agree (``tests/test_inference.py``).
+- The *pigeonhole bootstrap* (Owen, 2007, Ann. Appl. Stat. 1(2), 386-411: resample seeds and
+  episodes independently with replacement, keep every crossed cell) targets the same variance
+  and is mildly conservative: the seed means and the episode means it resamples each carry the
+  interaction once more, so its expectation holds about ``3 sigma_c^2 / (S N)`` where the
+  variance has one. It needs thousands of resamples per comparison (a simulation of the test's
+  false-positive rate, thousands of those). It is here (:func:`pigeonhole`,
+  ``method=PIGEONHOLE``) as the check of the closed form: its variance is computed exactly in
+  ``tests/test_inference.py`` and lies between the moment estimate and three times it.
 - A crossed random-effects logistic model (statsmodels ``BinomialBayesMixedGLM``) is a
   variational Bayes fit whose posterior is not a calibrated frequentist test and breaks down at
   rates near 0 and 1, where the ablation's scenarios mostly are; a linear mixed model on the
@@ -162,8 +164,8 @@ def _constant(t: np.ndarray) -> bool:
 
 @dataclass(frozen=True)
 class _Parts:
-    """Per-design pieces of the variance: seed term, episode term, cell term (observed), the
-    cell term with binomial variances (for the MDE), and the episode term for the MDE."""
+    """The estimate's variance in parts: from the seeds, the episodes and the cells (observed,
+    truncated moments), and the cell part with the binomial variances of the rates (the MDE's)."""
 
     seed: float
     episode: float
