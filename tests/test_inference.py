@@ -19,6 +19,7 @@ from pimpcs.analysis.inference import (
     holm,
     mde,
     pigeonhole,
+    rate,
     verdict,
 )
 
@@ -294,3 +295,33 @@ def test_holm_over_one_named_family():
     assert [o.p_holm for o in out[:4]] == pytest.approx([0.03, 0.06, 0.06, 0.02])
     assert math.isnan(out[4].p_holm) and {o.family for o in out} == {"report X: 4 comparisons"}
     assert verdict(out[3]) == "higher" and verdict(out[1]) == "no difference detected"
+
+
+def test_one_controllers_rate_with_seeds_and_episodes_random():
+    import statsmodels.formula.api as smf
+    from statsmodels.stats.anova import anova_lm
+
+    rng = np.random.default_rng(11)
+    y = _null_designs(rng, 1, 6, 40, 1.0, 1.0, 0.0)[0, 0]
+    s, e = np.indices(y.shape)
+    df = pd.DataFrame({"y": y.ravel(), "seed": s.ravel(), "ep": e.ravel()})
+    ms = anova_lm(smf.ols("y ~ C(seed) + C(ep)", df).fit())["mean_sq"]
+    ms_s, ms_e, ms_r = ms["C(seed)"], ms["C(ep)"], ms["Residual"]
+    r = rate(y)
+    assert r.estimate == pytest.approx(y.mean()) and r.df == 5
+    assert r.se**2 == pytest.approx(
+        (max(0, ms_s - ms_r) + max(0, ms_e - ms_r) + ms_r) / y.size, rel=1e-9
+    )
+    assert r.ci_low == pytest.approx(y.mean() - stats.t.ppf(0.975, 5) * r.se)
+    # all landed: not a zero-width interval
+    r = rate(np.ones((5, 50), int))
+    assert r.estimate == 1.0 and r.ci_high == 1.0 and 0.98 < r.ci_low < 1.0
+    # coverage: success probability 0.5 + u_s + v_e (uniform seed and episode effects, so the
+    # rate over seeds and episodes is exactly 0.5)
+    u = rng.uniform(-0.03, 0.03, (300, 10, 1))
+    v = rng.uniform(-0.45, 0.45, (300, 1, 100))
+    ys = (rng.random((300, 10, 100)) < 0.5 + u + v).astype(int)
+    cover = np.mean([(r := rate(t)).ci_low <= 0.5 <= r.ci_high for t in ys])
+    # the t interval over seed rates alone holds the episodes fixed: it covers far less often
+    m, h = ys.mean(2).mean(1), stats.t.ppf(0.975, 9) * ys.mean(2).std(1, ddof=1) / math.sqrt(10)
+    assert cover >= 0.93 and np.mean(np.abs(m - 0.5) <= h) < 0.85

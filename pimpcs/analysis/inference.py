@@ -233,18 +233,21 @@ def _weights(tabs: list[np.ndarray], weight: str) -> np.ndarray:
     raise ValueError(f"weight must be 'scenario' or 'episode', got {weight!r}")
 
 
+def _fr_weights(tabs: list[np.ndarray], weight: str) -> list[Fraction]:
+    """:func:`_weights` as exact fractions."""
+    total = sum(t.shape[1] for t in tabs)
+    if weight == "scenario":
+        return [Fraction(1, len(tabs))] * len(tabs)
+    return [Fraction(t.shape[1], total) for t in tabs]
+
+
 def _estimate(a: list[np.ndarray], b: list[np.ndarray], weight: str) -> Fraction:
     """The weighted difference in rate, exactly (the outcomes are integers)."""
-    k = len(a)
-    total = sum(t.shape[1] for t in a)
-    out = Fraction(0)
-    for x, y in zip(a, b):
-        n = x.shape[1]
-        wk = Fraction(1, k) if weight == "scenario" else Fraction(n, total)
-        out += wk * (
-            Fraction(int(x.sum()), x.shape[0] * n) - Fraction(int(y.sum()), y.shape[0] * n)
-        )
-    return out
+    return sum(
+        (wk * (Fraction(int(x.sum()), x.size) - Fraction(int(y.sum()), y.size))
+         for wk, x, y in zip(_fr_weights(a, weight), a, b)),
+        Fraction(0),
+    )  # fmt: skip
 
 
 def _tq(alpha: float, power: float, df: float) -> tuple[float, float]:
@@ -423,6 +426,56 @@ def compare(
         est, est - ta * se, est + ta * se, p, m, se=se, df=df, var_seed=float(vs),
         var_episode=float(ve), var_cell=float(vc), note="; ".join(notes), **common,
     )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Rate:
+    """One controller's success rate over its seeds and the episodes, both random."""
+
+    estimate: float
+    ci_low: float  # two-sided 1 - alpha interval, clipped to [0, 1]
+    ci_high: float
+    se: float
+    df: float
+    n_seeds: int
+    n_episodes: int  # per seed, all scenarios together
+    method: str
+    note: str = ""
+
+
+def rate(
+    a: Table, shared_episodes: bool = True, weight: str = "scenario", alpha: float = ALPHA
+) -> Rate:
+    """The (weighted) success rate of one controller's (seeds, episodes) tables and its
+    interval with seeds and episodes random: the same moments as :func:`compare` on one table,
+    ``Var = max(0, var(seed rates) - Q) / S + sum_k w_k^2 max(0, var(episode rates) -
+    MS_res / S) / N_k + Q / S`` (``Q = sum_k w_k^2 MS_res,k / N_k``), t on ``min(S, N) - 1``
+    degrees of freedom (``shared_episodes=False``: the seed rates alone, ``S - 1``); tables
+    constant within every scenario (e.g. all 1.00) use the smoothed binomial variance."""
+    a = _tables(a)
+    w = _weights(a, weight)
+    s, n_ep = a[0].shape[0], sum(t.shape[1] for t in a)
+    est = float(
+        sum(wk * Fraction(int(t.sum()), t.size) for wk, t in zip(_fr_weights(a, weight), a))
+    )
+    method = MOMENTS if shared_episodes else NESTED
+    if s < 2 or min(t.shape[1] for t in a) < 2:
+        return Rate(est, math.nan, math.nan, math.nan, math.nan, s, n_ep, method, "one seed")
+    note = ""
+    if all(_constant(t) for t in a):
+        var = sum(wk**2 * _jeffreys_var(t) / t.size for wk, t in zip(w, a))
+        note = "constant outcomes: the smoothed binomial variance"
+    else:
+        vs, qs = _seed_term(a, w, nested=not shared_episodes)
+        var = max(0.0, vs - qs) + qs
+        if shared_episodes:
+            for wk, t in zip(w, a):
+                within = _resid_ms(t) / s
+                var += wk**2 * max(0.0, float(_var(t.mean(0))) - within) / t.shape[1]
+    df = float(min(s, n_ep) - 1 if shared_episodes else s - 1)
+    se = math.sqrt(var)
+    h = float(stats.t.ppf(1 - alpha / 2, df)) * se
+    return Rate(est, max(0.0, est - h), min(1.0, est + h), se, df, s, n_ep, method, note)
 
 
 def significant(r: Inference, alpha: float | None = None) -> bool:
