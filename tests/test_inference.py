@@ -15,9 +15,11 @@ from pimpcs.analysis.inference import (
     MOMENTS,
     NESTED,
     PIGEONHOLE,
+    EpisodeMismatch,
     compare,
     holm,
     mde,
+    outcome_tables,
     pigeonhole,
     rate,
     verdict,
@@ -325,3 +327,27 @@ def test_one_controllers_rate_with_seeds_and_episodes_random():
     # the t interval over seed rates alone holds the episodes fixed: it covers far less often
     m, h = ys.mean(2).mean(1), stats.t.ppf(0.975, 9) * ys.mean(2).std(1, ddof=1) / math.sqrt(10)
     assert cover >= 0.93 and np.mean(np.abs(m - 0.5) <= h) < 0.85
+
+
+def _run(keys: dict[str, str], success: dict[str, list[int]]) -> dict:
+    return {"scenarios": {sc: {"key": keys[sc], "success": success[sc]} for sc in keys}}
+
+
+def test_outcome_tables_from_runs():
+    a = [_run({"x": "k", "y": "m"}, {"x": [1, 0, 1], "y": [1, 1]}) for _ in range(3)]
+    b = [_run({"x": "k", "y": "m"}, {"x": [0, 0, 1], "y": [0, 1]}) for _ in range(3)]
+    ta, tb, shared = outcome_tables(a, b, ["x", "y"], "success")
+    assert shared and [t.shape for t in ta] == [(3, 3), (3, 2)]
+    assert (ta[0][1] == [1, 0, 1]).all() and (tb[1][2] == [0, 1]).all()
+    # each seed its own episodes, the two controllers' seed s alike: nested
+    a = [_run({"x": f"k{s}"}, {"x": [1, 0]}) for s in range(3)]
+    b = [_run({"x": f"k{s}"}, {"x": [0, 0]}) for s in range(3)]
+    assert outcome_tables(a, b, ["x"], "success")[2] is False
+    with pytest.raises(EpisodeMismatch, match="different episodes"):
+        outcome_tables(a, b, ["x"], "success", paired_seeds=False)
+    with pytest.raises(EpisodeMismatch, match="different episodes"):
+        outcome_tables(a, b[::-1], ["x"], "success")
+    with pytest.raises(EpisodeMismatch, match="missing"):
+        outcome_tables(a, b, ["x", "y"], "success")
+    with pytest.raises(EpisodeMismatch, match="numbers of episodes"):
+        outcome_tables(a, [_run({"x": "k0"}, {"x": [0]})] * 3, ["x"], "success")
