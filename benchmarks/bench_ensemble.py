@@ -25,10 +25,10 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from pimpcs.experiments.config import build_spec
-from pimpcs.experiments.pipeline import prepare, train_together
+from pimpcs.config import build_spec
 from pimpcs.learn.auxiliary import sample_aux
 from pimpcs.learn.train import train
+from pimpcs.runs.pipeline import prepare, train_together
 from pimpcs.util.cache import ArtifactCache
 
 CONF = Path(__file__).resolve().parents[1] / "conf"

@@ -35,12 +35,16 @@ ROOT = Path(__file__).resolve().parents[1]
 JOB = ["seed=0", "train.epochs=10"]
 # stage -> (file suffix, function name) alternatives; the first found is taken
 STAGES = {
-    "job": [("experiments/app.py", "main")],
-    "tracked_run": [("experiments/app.py", "run_tracked")],
-    "pipeline": [("experiments/pipeline.py", "run")],
-    "data_and_P": [("experiments/pipeline.py", "prepare")],
-    "load_data": [("experiments/pipeline.py", "load_data")],
-    "lyapunov_profile": [("experiments/pipeline.py", "lyapunov_profile")],
+    # (the experiments/ paths: a baseline from before the split by role)
+    "job": [("cli/main.py", "main"), ("experiments/app.py", "main")],
+    "tracked_run": [("runs/tracked.py", "run_tracked"), ("experiments/app.py", "run_tracked")],
+    "pipeline": [("runs/pipeline.py", "run"), ("experiments/pipeline.py", "run")],
+    "data_and_P": [("runs/pipeline.py", "prepare"), ("experiments/pipeline.py", "prepare")],
+    "load_data": [("runs/pipeline.py", "load_data"), ("experiments/pipeline.py", "load_data")],
+    "lyapunov_profile": [
+        ("runs/pipeline.py", "lyapunov_profile"),
+        ("experiments/pipeline.py", "lyapunov_profile"),
+    ],
     "train": [("learn/train.py", "train"), ("learn/train.py", "train_ensemble")],
     "evaluate": [("evaluation/evaluate.py", "evaluate")],
     "draw_splits": [("simulation/scenarios.py", "draw_splits")],

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("overrides", nargs="*")
     a = ap.parse_args(argv)
-    from pimpcs.experiments.config import build_spec
+    from pimpcs.config import build_spec
     from pimpcs.expert import NMPC
     from pimpcs.simulation.simulate import simulate
 

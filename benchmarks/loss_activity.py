@@ -55,10 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     from hydra import compose, initialize_config_dir
 
-    from pimpcs.experiments.config import build_spec
-    from pimpcs.experiments.pipeline import prepare
+    from pimpcs.config import build_spec
     from pimpcs.learn.auxiliary import sample_aux
     from pimpcs.learn.losses import PAPER_FORMS
+    from pimpcs.runs.pipeline import prepare
     from pimpcs.util.cache import ArtifactCache
 
     with initialize_config_dir(str(ROOT / "conf"), version_base=None):

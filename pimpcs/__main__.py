@@ -1,6 +1,6 @@
 """``python -m pimpcs``: one tracked run (data -> P -> train -> evaluate)."""
 
-from pimpcs.experiments.app import main
+from pimpcs.cli.main import main
 
 if __name__ == "__main__":
     main()

@@ -1,7 +1,7 @@
 """``python -m pimpcs.experts``: MPC experts side by side on the scenario suite
-(:mod:`pimpcs.experiments.experts`)."""
+(:mod:`pimpcs.cli.experts`)."""
 
-from pimpcs.experiments.experts import main
+from pimpcs.cli.experts import main
 
 if __name__ == "__main__":
     main()

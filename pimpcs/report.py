@@ -1,9 +1,9 @@
 """``python -m pimpcs.report``: the ablation report from MLflow
-(:mod:`pimpcs.experiments.report`)."""
+(:mod:`pimpcs.analysis.report`)."""
 
 import sys
 
-from pimpcs.experiments.report_cli import main
+from pimpcs.cli.report import main
 
 if __name__ == "__main__":
     sys.exit(main())

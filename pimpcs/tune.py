@@ -1,9 +1,9 @@
 """``python -m pimpcs.tune show|export``: look up and export tuning studies
-(:mod:`pimpcs.experiments.tuning.cli`)."""
+(:mod:`pimpcs.cli.tune`)."""
 
 import sys
 
-from pimpcs.experiments.tuning.cli import main
+from pimpcs.cli.tune import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -185,7 +185,7 @@ MAIN = [
 
 @pytest.mark.parametrize("override,expect", MAIN, ids=[c[0] for c in MAIN])
 def test_main_run_refuses(tmp_path, files, monkeypatch, capsys, override, expect):
-    from pimpcs.experiments.app import main
+    from pimpcs.cli.main import main
 
     code, err = _hydra(main, "pimpcs", [*TINY, *override.split()], tmp_path, monkeypatch, capsys)
     assert code == 2, (override, code, err[-1500:])
@@ -198,7 +198,7 @@ def test_main_run_refuses(tmp_path, files, monkeypatch, capsys, override, expect
 def test_data_and_benchmark_refuse_an_unreachable_ray_cluster(tmp_path, files, monkeypatch, capsys):
     """``backend=ray`` with nothing listening at ``ray_address``: both other commands that run
     rollouts name the key before any work (no cache entry, no export)."""
-    from pimpcs.experiments.commands import benchmark_main, data_main
+    from pimpcs.cli.commands import benchmark_main, data_main
 
     ray = ["backend=ray", "ray_address=127.0.0.1:1"]
     for entry, name, extra in (
@@ -232,7 +232,7 @@ PT_BAD = {
 
 
 def _bench(tmp_path, args, monkeypatch, capsys):
-    from pimpcs.experiments.commands import benchmark_main
+    from pimpcs.cli.commands import benchmark_main
 
     return _hydra(benchmark_main, "pimpcs.benchmark", [*TINY, *args], tmp_path, monkeypatch, capsys)
 
@@ -306,7 +306,7 @@ def test_benchmark_signal_exits_without_traceback(
     """A signal during the benchmark (here: the moment it starts) exits 128 + signum."""
     import time
 
-    from pimpcs.experiments import commands
+    from pimpcs.cli import commands
 
     def run(cfg):
         os.kill(os.getpid(), signum)
@@ -338,8 +338,8 @@ def test_report_and_tune_signal_exits_without_traceback(
 ):
     """A signal while the report reads the store, or while ``tune show`` loads the study:
     128 + signum, the signal's name, no traceback, the store unchanged."""
-    from pimpcs.experiments import report_cli
-    from pimpcs.experiments.tuning import cli as tune_cli
+    from pimpcs.cli import report as report_cli
+    from pimpcs.plugins.tuning import cli as tune_cli
 
     before = sha(mlflow_store)
     monkeypatch.setattr(report_cli, "build_report", _signals_itself(signum))
@@ -361,8 +361,8 @@ def test_nonfinite_controller_is_counted_and_warned(tmp_path, caplog):
 
     import numpy as np
 
+    from pimpcs.cli.commands import _nonfinite
     from pimpcs.evaluation.benchmark import load_controller
-    from pimpcs.experiments.commands import _nonfinite
     from pimpcs.simulation.simulate import SimSettings, simulate
     from pimpcs.systems.planar_quadrotor import QuadrotorParams
 
@@ -400,7 +400,7 @@ DATA = [
 
 @pytest.mark.parametrize("args,expect", DATA, ids=[c[0] for c in DATA])
 def test_data_refuses(tmp_path, files, monkeypatch, capsys, args, expect):
-    from pimpcs.experiments.commands import data_main
+    from pimpcs.cli.commands import data_main
 
     argv = [*TINY, *args.split()]
     code, err = _hydra(data_main, "pimpcs.data", argv, tmp_path, monkeypatch, capsys)
@@ -415,7 +415,7 @@ def test_data_refuses(tmp_path, files, monkeypatch, capsys, args, expect):
 @pytest.fixture(scope="module")
 def mlflow_store(tmp_path_factory):
     """An MLflow store with one experiment and no sweep."""
-    from pimpcs.experiments.tracking import ensure_experiment
+    from pimpcs.tracking.store import ensure_experiment
 
     d = tmp_path_factory.mktemp("store")
     ensure_experiment(f"sqlite:///{d / 'mlflow.db'}", "ablation")
@@ -435,7 +435,7 @@ REPORT = [
 
 @pytest.mark.parametrize("args", REPORT, ids=[" ".join(c[0]) or "default" for c in REPORT])
 def test_report_refuses_store(tmp_path, files, monkeypatch, capsys, args):
-    from pimpcs.experiments.report_cli import main
+    from pimpcs.cli.report import main
 
     argv, expect = args
     code, err = _argparse(main, [*argv, "--out", "rep"], tmp_path, monkeypatch, capsys)
@@ -455,7 +455,7 @@ def test_report_refuses_store(tmp_path, files, monkeypatch, capsys, args):
     ],
 )
 def test_report_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, args, expect):
-    from pimpcs.experiments.report_cli import main
+    from pimpcs.cli.report import main
 
     before = sha(mlflow_store)
     argv = ["--tracking-uri", f"sqlite:///{mlflow_store}", *args]
@@ -482,7 +482,7 @@ def _listening() -> tuple[object, int]:
 @pytest.mark.parametrize("args", REPORT[:6], ids=[" ".join(c[0]) for c in REPORT[:6]])
 def test_ui_refuses_store(tmp_path, files, monkeypatch, capsys, args):
     """The UI serves an MLflow store only: never one it would create or add tables to."""
-    from pimpcs.experiments.ui import main
+    from pimpcs.cli.ui import main
 
     argv, expect = args
     code, err = _argparse(main, [*argv, "--port", "1"], tmp_path, monkeypatch, capsys)
@@ -496,7 +496,7 @@ def test_ui_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, whi
     """A port in use (a listening socket on 127.0.0.1) or out of range, a URI that is no store,
     or a tracking server that does not answer (a closed port) is refused before any server
     starts."""
-    from pimpcs.experiments.ui import main
+    from pimpcs.cli.ui import main
 
     sock, busy = _listening()
     before = sha(mlflow_store)
@@ -540,7 +540,7 @@ TUNE = [
 
 @pytest.mark.parametrize("args,expect", TUNE, ids=[" ".join(c[0]) for c in TUNE])
 def test_tune_refuses(tmp_path, files, monkeypatch, capsys, args, expect):
-    from pimpcs.experiments.tuning.cli import main
+    from pimpcs.cli.tune import main
 
     code, err = _argparse(main, args, tmp_path, monkeypatch, capsys)
     _assert_refused(code, err, expect, args)
@@ -552,7 +552,7 @@ def test_tune_refuses(tmp_path, files, monkeypatch, capsys, args, expect):
 
 
 def test_ensure_experiment_never_touches_a_foreign_store(tmp_path, files):
-    from pimpcs.experiments.tracking import ForeignStore, ensure_experiment
+    from pimpcs.tracking.store import ForeignStore, ensure_experiment
 
     for f in ("optuna.db", "other.db", "junk.db"):
         with pytest.raises(ForeignStore, match="tracking.uri"):
@@ -562,7 +562,7 @@ def test_ensure_experiment_never_touches_a_foreign_store(tmp_path, files):
 
 
 def test_check_store_accepts_new_empty_and_mlflow(tmp_path, mlflow_store):
-    from pimpcs.experiments.tracking import ForeignStore, check_store
+    from pimpcs.tracking.store import ForeignStore, check_store
 
     (tmp_path / "empty.db").write_bytes(b"")
     sqlite3.connect(tmp_path / "tables0.db").close()  # an SQLite file with no tables yet
@@ -576,7 +576,7 @@ def test_check_store_accepts_new_empty_and_mlflow(tmp_path, mlflow_store):
 
 
 def test_writable_dir_leaves_nothing_behind(tmp_path):
-    from pimpcs.experiments.config import ConfigError, writable_dir, writable_file
+    from pimpcs.config import ConfigError, writable_dir, writable_file
 
     d = writable_dir("cache_dir", str(tmp_path / "a" / "b" / "c"))
     assert d == tmp_path / "a" / "b" / "c" and not (tmp_path / "a").exists()
@@ -595,7 +595,7 @@ def test_an_override_the_search_space_also_sets_is_refused(tmp_path):
     """``+sweep=tune -m train.epochs=10``: the study would replace train.epochs in every trial
     (its dimension ``epochs``): exit 2 naming the override and the dimension, before any study
     or run exists. Unit: the overrides of space keys, by hand."""
-    from pimpcs.experiments.tuning.space import overridden_dimensions
+    from pimpcs.plugins.tuning.space import overridden_dimensions
     from tests.cli import run_cli
 
     space = {"epochs": {"key": "train.epochs"}, "w2": {"key": "weights.w2"}}

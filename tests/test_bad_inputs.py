@@ -82,7 +82,7 @@ CASES = [
 def _main_in_process(args: list[str], cwd, monkeypatch, capsys) -> tuple[int, str]:
     from hydra.core.global_hydra import GlobalHydra
 
-    from pimpcs.experiments.app import main
+    from pimpcs.cli.main import main
 
     monkeypatch.chdir(cwd)
     monkeypatch.setattr(sys, "argv", ["pimpcs", *args])

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pimpcs.experiments.pipeline import lyapunov_profile
 from pimpcs.expert.data import Dataset, ExpertRollouts
 from pimpcs.learn.lyapunov import LyapunovSettings
+from pimpcs.runs.pipeline import lyapunov_profile
 from pimpcs.util.cache import CORRUPT_DIR, MANIFEST, ArtifactCache, verify_entry, write_manifest
 
 SETTINGS = {"a": 1}

@@ -6,8 +6,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from pimpcs.experiments.config import build_spec
-from pimpcs.experiments.table_i import TABLE_I, controller_number
+from pimpcs.analysis.table_i import TABLE_I, controller_number
+from pimpcs.config import build_spec
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
@@ -75,7 +75,7 @@ def test_experiment_and_sweep_configs_compose():
     assert cfg.hydra.sweeper.params.controller.count("no") == 8
     assert cfg.train.threads == 1
     cfg = _compose(["+sweep=tune"], return_hydra_config=True)
-    assert cfg.hydra.sweeper._target_ == "pimpcs.experiments.tuning.sweeper.OptunaSweeper"
+    assert cfg.hydra.sweeper._target_ == "pimpcs.plugins.tuning.sweeper.OptunaSweeper"
     assert "w4" in cfg.hydra.sweeper.search_space
     assert cfg.hydra.sweeper.ensemble is True  # a trial's seeds: one ensemble job
     build_spec(cfg)
@@ -162,7 +162,7 @@ def test_a_study_trains_each_trial_as_one_ensemble_unless_that_cannot_train_alik
     stopping), which the sweep logs."""
     from types import SimpleNamespace
 
-    from pimpcs.experiments.tuning import OptunaSweeper
+    from pimpcs.plugins.tuning import OptunaSweeper
 
     space = {"w2": {"key": "weights.w2", "type": "float", "low": 1, "high": 10}}
     sw = OptunaSweeper(study_name="x", n_trials=1, search_space=space)
@@ -180,35 +180,69 @@ def test_a_study_trains_each_trial_as_one_ensemble_unless_that_cannot_train_alik
     assert "train.val_fraction" in sw._no_ensemble(["+sweep=tune"])
 
 
-def test_the_sweeper_entry_point_and_its_former_module_name_one_class():
-    """pyproject's ``hydra.plugins`` entry point, the sweeper config's ``_target_`` and the
-    former module ``pimpcs.experiments.tune`` (kept for installs made before the split) all
-    name :class:`pimpcs.experiments.tuning.OptunaSweeper`; Hydra looks a plugin up by its
-    class's own ``module.name``, so that is what ``_target_`` says."""
+def test_the_plugins_entry_points_and_their_config_targets_one_class():
+    """pyproject's ``hydra.plugins`` entry points and the sweepers' and launcher's config
+    ``_target_`` name the same classes; Hydra looks a plugin up by its class's own
+    ``module.name``, so that is what ``_target_`` says."""
     import importlib
     import tomllib
 
     from hydra.utils import get_class
+    from omegaconf import OmegaConf
 
-    from pimpcs.experiments import tune, tuning
+    from pimpcs.plugins.ensemble_sweeper import EnsembleSweeper
+    from pimpcs.plugins.ray_launcher import RayLauncher
+    from pimpcs.plugins.search_path import SweepsSearchPath
+    from pimpcs.plugins.tuning import OptunaSweeper
 
-    pyproject = tomllib.loads((CONF.parent / "pyproject.toml").read_text())
-    entry = pyproject["project"]["entry-points"]["hydra.plugins"]["pimpcs_optuna"]
-    module, _, name = entry.partition(":")
-    assert getattr(importlib.import_module(module), name) is tuning.OptunaSweeper
-    target = _compose(["+sweep=tune"], return_hydra_config=True).hydra.sweeper._target_
-    assert get_class(target) is tuning.OptunaSweeper
-    cls = tuning.OptunaSweeper
-    assert target == f"{cls.__module__}.{cls.__name__}"
-    assert tune.OptunaSweeper is tuning.OptunaSweeper
-    # and the ablation's sweeper alike
-    from pimpcs.experiments.ensemble_sweeper import EnsembleSweeper
+    plugins = tomllib.loads((CONF.parent / "pyproject.toml").read_text())["project"][
+        "entry-points"
+    ]["hydra.plugins"]
+    expect = {
+        "pimpcs_optuna": OptunaSweeper,
+        "pimpcs_ensemble": EnsembleSweeper,
+        "pimpcs_ray": RayLauncher,
+        "pimpcs_sweeps": SweepsSearchPath,
+    }
+    assert set(plugins) == set(expect)
+    for key, cls in expect.items():
+        module, _, name = plugins[key].partition(":")
+        assert getattr(importlib.import_module(module), name) is cls
+    for overrides, cls in (
+        (["+sweep=tune"], OptunaSweeper),
+        (["+experiment=ablation"], EnsembleSweeper),
+    ):
+        target = _compose(overrides, return_hydra_config=True).hydra.sweeper._target_
+        assert get_class(target) is cls
+        assert target == f"{cls.__module__}.{cls.__name__}"
+    launcher = OmegaConf.load(CONF / "hydra" / "launcher" / "pimpcs_ray.yaml")._target_
+    assert launcher == f"{RayLauncher.__module__}.{RayLauncher.__name__}"
 
-    plugins = pyproject["project"]["entry-points"]["hydra.plugins"]
-    module, _, name = plugins["pimpcs_ensemble"].partition(":")
-    assert getattr(importlib.import_module(module), name) is EnsembleSweeper
-    target = _compose(["+experiment=ablation"], return_hydra_config=True).hydra.sweeper._target_
-    assert target == f"{EnsembleSweeper.__module__}.{EnsembleSweeper.__name__}"
+
+def test_the_sweeps_are_on_the_search_path_from_any_directory(tmp_path, monkeypatch):
+    """``sweeps/`` (a real folder at the top level, the one home of the sweep definitions) is on
+    the search path of pimpcs's configs from any working directory, beside a command line's own
+    ``hydra.searchpath``; no other config folder gets it."""
+    from pimpcs.config import SWEEPS
+
+    assert SWEEPS.is_dir() and not SWEEPS.is_symlink() and SWEEPS.parent == CONF.parent
+    assert not (CONF / "sweep").exists()
+    assert (SWEEPS / "sweep" / "tune.yaml").is_file()
+    monkeypatch.chdir(tmp_path)
+    own = tmp_path / "own"
+    (own / "experiment").mkdir(parents=True)
+    (own / "experiment" / "mine.yaml").write_text("# @package _global_\nseed: 7\n")
+    overrides = ["+sweep=tune", "+experiment=mine", f"hydra.searchpath=[file://{own}]"]
+    cfg = _compose(overrides, return_hydra_config=True)
+    assert cfg.seed == 7 and "w4" in cfg.hydra.sweeper.search_space
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.yaml").write_text("a: 1\n")
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(other), version_base=None):
+        # no group sweep there: Hydra takes the override as a plain value
+        cfg = compose(config_name="config", overrides=["+sweep=tune"], return_hydra_config=True)
+    assert cfg.sweep == "tune" and "search_space" not in cfg.hydra.sweeper
 
 
 def test_every_experiment_composes_and_validates():
@@ -217,7 +251,7 @@ def test_every_experiment_composes_and_validates():
 
 
 def test_data_scenarios_come_from_the_scenario_group_and_bad_names_are_named():
-    from pimpcs.experiments.config import ConfigError
+    from pimpcs.config import ConfigError
 
     spec = build_spec(
         _compose(["data=dagger", "scenario=[planar_quadrotor/nominal]", "data.scenarios=[wind]"])

@@ -20,10 +20,25 @@ LAYERS = (
     "deploy",
     "evaluation",
     "verification",  # proofs of the learned closed loop (regions of attraction, certificates)
-    "experiments",
+    "tracking",  # the MLflow store, what a run records (before config: it checks the store)
+    "config",  # the composed config checked and built into a run's settings
+    "analysis",  # Table I and the report's statistics, from the runs' records
+    "runs",  # a run's stages, the tracked run, a sweep's parent run
+    "plugins",  # Hydra's sweepers and launcher, the sweeps' search path
+    "cli",  # the commands' bodies (the top-level command modules import them)
     "peers",  # other packages' controllers on the benchmark (the optional extra)
 )
-COMMANDS = {"__init__", "__main__", "benchmark", "data", "experts", "report", "tune", "ui", "verify"}
+COMMANDS = {
+    "__init__",
+    "__main__",
+    "benchmark",
+    "data",
+    "experts",
+    "report",
+    "tune",
+    "ui",
+    "verify",
+}
 
 
 def _modules() -> dict[str, Path]:

@@ -340,7 +340,7 @@ def test_offset_free_runs_interpreted_under_auto():
 
 
 def test_expert_offset_free_composes():
-    from pimpcs.experiments.config import ConfigError, build_spec
+    from pimpcs.config import ConfigError, build_spec
     from tests.test_configs import _compose
 
     st = build_spec(_compose(["expert=offset_free"])).foundation.expert

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from pimpcs.evaluation.benchmark import episode_key, episode_outcomes, run_cases
-from pimpcs.experiments.paired import (
+from pimpcs.analysis.paired import (
     SEEDS_EPISODES,
     EpisodeMismatch,
     discordant,
@@ -19,6 +18,7 @@ from pimpcs.experiments.paired import (
     paired_seeds,
     welch,
 )
+from pimpcs.evaluation.benchmark import episode_key, episode_outcomes, run_cases
 from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.scenarios import Scenario, SplitSettings, draw
 from pimpcs.simulation.simulate import SimSettings

@@ -17,8 +17,8 @@ import optuna
 import pytest
 from hydra.core.utils import JobReturn, JobStatus
 
-from pimpcs.experiments.tracking import ensure_experiment
-from pimpcs.experiments.tuning import OptunaSweeper
+from pimpcs.plugins.tuning import OptunaSweeper
+from pimpcs.tracking.store import ensure_experiment
 
 N_TRIALS = 10  # NSGA-II generations of 8: trials 8 and 9 are the second generation
 BESIDE = (1, 2, 3, 4)  # refilling, these run and end while trial 0 is still running

@@ -7,9 +7,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pimpcs.experiments import dose
-from pimpcs.experiments.paired import SEEDS_EPISODES
-from pimpcs.experiments.report import (
+from pimpcs.analysis import dose
+from pimpcs.analysis.paired import SEEDS_EPISODES
+from pimpcs.analysis.report import (
     PAPER,
     _fmt,
     build_report,
@@ -20,7 +20,7 @@ from pimpcs.experiments.report import (
     summarise,
     write_report,
 )
-from pimpcs.experiments.verdicts import verdict_sets, verdicts
+from pimpcs.analysis.verdicts import verdict_sets, verdicts
 
 
 def _runs(rows):

@@ -9,7 +9,7 @@ N = 4
 
 def _worker(uri: str, barrier, i: int, q) -> None:
     try:
-        from pimpcs.experiments.tracking import tracked_run
+        from pimpcs.tracking.store import tracked_run
 
         barrier.wait(timeout=60)  # all four create the store and the experiment at once
         with tracked_run(uri, "concurrent", f"run{i}", {"i": str(i)}):

@@ -12,7 +12,7 @@ from contextlib import closing
 import optuna
 import pytest
 
-from pimpcs.experiments.tuning.recovery import interrupted_trials
+from pimpcs.plugins.tuning.recovery import interrupted_trials
 from tests.cli import TINY, TINY_SPACE, TINY_TUNE, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
@@ -173,9 +173,9 @@ def test_recover_closes_what_any_kill_left(tmp_path, stage):
     ``fail_stale_trials`` fails the trial and its retry callback re-enqueues the parameters."""
     import mlflow
 
-    from pimpcs.experiments.tracking import ensure_experiment
-    from pimpcs.experiments.tuning import OptunaSweeper
-    from pimpcs.experiments.tuning.storage import retry_class as _retry_class
+    from pimpcs.plugins.tuning import OptunaSweeper
+    from pimpcs.plugins.tuning.storage import retry_class as _retry_class
+    from pimpcs.tracking.store import ensure_experiment
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     sw = OptunaSweeper(
@@ -229,7 +229,7 @@ def test_recover_closes_what_any_kill_left(tmp_path, stage):
 
 def _first_use(storage: str, barrier) -> None:
     """One of four tuning drivers that open a new study at the same instant."""
-    from pimpcs.experiments.tuning import OptunaSweeper
+    from pimpcs.plugins.tuning import OptunaSweeper
 
     sw = OptunaSweeper(study_name="c", n_trials=4, search_space=SPACE, storage=storage, seeds=[0])
     barrier.wait()

@@ -22,7 +22,7 @@ hydra:
     verbose: 10     # joblib prints each finished job: progress on the jobs
   callbacks:
     mlflow_sweep:
-      _target_: pimpcs.experiments.sweep.MLflowSweepCallback
+      _target_: pimpcs.runs.sweep.MLflowSweepCallback
   sweep:
     dir: multirun/ablation/${now:%Y-%m-%d_%H-%M-%S}
     # a job of one run; an ensemble job's is <num>-ensemble (hydra.sweeper.ensemble_subdir)

@@ -25,7 +25,7 @@ hydra:
     n_jobs: 2
   callbacks:
     mlflow_sweep:
-      _target_: pimpcs.experiments.sweep.MLflowSweepCallback
+      _target_: pimpcs.runs.sweep.MLflowSweepCallback
   sweep:
     dir: multirun/robust/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}-seed${seed}

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pimpcs.experiments.paired import ci95
+from pimpcs.analysis.paired import ci95
 
 RATES = {  # the test split's headline rates: the nominal scenario, then the whole suite's mean
     "success_rate": "nominal success",

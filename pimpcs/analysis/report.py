@@ -3,21 +3,21 @@
     python -m pimpcs.report [--tracking-uri URI] [--experiment ablation] [--sweep-id ID]
                             [--out DIR] [--no-log] [--by cell]
 
-The command line is :mod:`pimpcs.experiments.report_cli`. Reads the child runs of a sweep
-back from the tracking store (a SQLite file or an
-``http://`` tracking server), groups them by the ``controller`` tag and writes
-``table_I.md``, ``table_I.csv``, ``table_I_ood.csv``, ``comparisons.csv`` and ``rates.png`` to
-``--out``; unless ``--no-log``, the files are logged to the sweep's parent run. Without
-``--sweep-id`` the latest sweep of the experiment is used. The verdicts test the training
-recipe: a paired t test over seeds of the per-seed differences, on the same test episodes
-(the runs' ``outcomes.json``; :mod:`pimpcs.experiments.paired`), Holm over the report.
+The command line is :mod:`pimpcs.cli.report`. Reads the child runs of a sweep back from the
+tracking store (a SQLite file or an ``http://`` tracking server), groups them by the
+``controller`` tag and writes ``table_I.md``, ``table_I.csv``, ``table_I_ood.csv``,
+``comparisons.csv`` and ``rates.png`` to ``--out``; unless ``--no-log``, the files are logged
+to the sweep's parent run. Without ``--sweep-id`` the latest sweep of the experiment is used.
+The verdicts test the training recipe: a paired t test over seeds of the per-seed differences,
+on the same test episodes (the runs' ``outcomes.json``; :mod:`pimpcs.analysis.paired`), Holm
+over the report.
 
 ``--by cell``: the runs of one sweep may belong to different cells (the run tag ``cell``, e.g.
 ``n5`` in a data-efficiency study, ``w4=100`` in a dose-response): one Table I and its verdicts
 per cell, as sections of ``table_I.md``, a ``cell`` column in the CSVs and ``rates_<cell>.png``;
 without ``cell`` tags the report is the plain one. Runs tagged ``dose_factor`` and
 ``dose_weight`` also get ``dose_response.csv`` and ``dose_response.png``
-(:mod:`pimpcs.experiments.dose`).
+(:mod:`pimpcs.analysis.dose`).
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pimpcs.experiments import dose
-from pimpcs.experiments.paired import OUTCOMES, ci95
-from pimpcs.experiments.table_i import LOSSES, PAPER
-from pimpcs.experiments.verdicts import (
+from pimpcs.analysis import dose
+from pimpcs.analysis.paired import OUTCOMES, ci95
+from pimpcs.analysis.table_i import LOSSES, PAPER
+from pimpcs.analysis.verdicts import (
     PREFIXES,
     comparison_rows,
     verdict_cells,
@@ -68,7 +68,7 @@ def load_runs(
     client = mlflow.MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
-        raise SystemExit(f"pimpcs.experiments.report: no experiment {experiment!r} in {uri}")
+        raise SystemExit(f"pimpcs.analysis.report: no experiment {experiment!r} in {uri}")
     parents = client.search_runs(
         [exp.experiment_id],
         "tags.role = 'sweep_parent'",
@@ -77,9 +77,7 @@ def load_runs(
     )
     if sweep_id is None:
         if not parents:
-            raise SystemExit(
-                f"pimpcs.experiments.report: no sweep found in experiment {experiment!r}"
-            )
+            raise SystemExit(f"pimpcs.analysis.report: no sweep found in experiment {experiment!r}")
         sweep_id = parents[0].data.tags["sweep_id"]
     parent = next((p.info.run_id for p in parents if p.data.tags.get("sweep_id") == sweep_id), None)
     runs = client.search_runs(
@@ -102,7 +100,7 @@ def load_runs(
         rows.append(row)
     df = pd.DataFrame(rows)
     if not rows:
-        raise SystemExit(f"pimpcs.experiments.report: sweep {sweep_id} has no runs")
+        raise SystemExit(f"pimpcs.analysis.report: sweep {sweep_id} has no runs")
     return df, sweep_id, parent
 
 
@@ -403,7 +401,7 @@ def write_report(
 ) -> Report:
     """The report of the runs ``df`` (:func:`load_runs`) into ``out``: one Table I and its
     verdicts, or one per cell (:func:`split_cells`; Holm over all of them), and the
-    dose-response where the runs carry its tags (:mod:`pimpcs.experiments.dose`)."""
+    dose-response where the runs carry its tags (:mod:`pimpcs.analysis.dose`)."""
     out.mkdir(parents=True, exist_ok=True)
     cells = split_cells(df, by)
     sets = verdict_cells([g for _, g in cells], PREFIXES, outcomes)

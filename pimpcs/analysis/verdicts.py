@@ -1,7 +1,7 @@
 """The paper's conclusions tested on a sweep's runs (part of the report).
 
 Each conclusion is a set of (treatment, control) controller pairs on a metric; each pair is one
-:class:`~pimpcs.experiments.paired.Comparison`, tested over training seeds (a paired t test over
+:class:`~pimpcs.analysis.paired.Comparison`, tested over training seeds (a paired t test over
 seeds of the per-seed differences, on the same test episodes for rates), Holm over every
 comparison of one report. A conclusion is *supported* (*contradicted*) where more than half of
 its comparisons are significant after Holm in (against) the claimed direction.
@@ -14,8 +14,8 @@ from dataclasses import asdict
 
 import pandas as pd
 
-from pimpcs.experiments import paired
-from pimpcs.experiments.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
+from pimpcs.analysis import paired
+from pimpcs.analysis.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
 
 PREFIXES = ["", "suite_"]  # the nominal scenario (the paper's evaluation), the whole suite
 

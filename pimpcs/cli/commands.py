@@ -13,17 +13,17 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.experiments.app import CONF, exit_on_config_error
-from pimpcs.experiments.config import ConfigError, build_foundation
+from pimpcs.cli import CONF, exit_on_config_error
+from pimpcs.config import ConfigError, build_foundation
 
 log = logging.getLogger("pimpcs")
 
 
 @hydra.main(config_path=CONF, config_name="export")
 def data_main(cfg: DictConfig) -> None:
-    from pimpcs.experiments.config import writable_dir
-    from pimpcs.experiments.pipeline import load_data
+    from pimpcs.config import writable_dir
     from pimpcs.expert.data import export
+    from pimpcs.runs.pipeline import load_data
     from pimpcs.util.cache import ArtifactCache
 
     try:
@@ -58,7 +58,7 @@ def data_main(cfg: DictConfig) -> None:
 @hydra.main(config_path=CONF, config_name="benchmark")
 def benchmark_main(cfg: DictConfig) -> None:
     """``python -m pimpcs.benchmark controller_dir=DIR``: see :mod:`pimpcs.evaluation.benchmark`."""
-    from pimpcs.experiments.config import build_benchmark
+    from pimpcs.config import build_benchmark
 
     try:
         build_benchmark(cfg)  # validate everything before any cache entry is written
@@ -113,7 +113,8 @@ def _nonfinite(res: dict, cases, policy, who: str, rolls=None, system=None, delt
 
 
 def run_benchmark(cfg: DictConfig) -> dict:
-    """The benchmark command once the config is validated (see :func:`pimpcs.experiments.app`)."""
+    """The benchmark command once the config is validated (see :func:`benchmark_main`)."""
+    from pimpcs.config import build_benchmark
     from pimpcs.evaluation.benchmark import (
         baselines,
         benchmark_filtered,
@@ -125,8 +126,7 @@ def run_benchmark(cfg: DictConfig) -> dict:
         to_json,
     )
     from pimpcs.evaluation.safety import SafetyFilter
-    from pimpcs.experiments.config import build_benchmark
-    from pimpcs.experiments.pipeline import hull_points, load_data, lyapunov_profile
+    from pimpcs.runs.pipeline import hull_points, load_data, lyapunov_profile
     from pimpcs.util.cache import ArtifactCache
 
     t0 = time.perf_counter()

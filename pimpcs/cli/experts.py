@@ -22,8 +22,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.experiments.app import CONF, exit_on_config_error
-from pimpcs.experiments.config import ConfigError, build_spec
+from pimpcs.cli import CONF, exit_on_config_error
+from pimpcs.config import ConfigError, build_spec
 from pimpcs.expert import MPCSettings
 
 COLUMNS = ("success_rate", "success_lcb", "safe_rate", "tracking_error", "failed_solve_rate")
@@ -61,7 +61,7 @@ def variants(cfg: DictConfig, base: MPCSettings) -> dict[str, tuple[MPCSettings,
 def check(cfg: DictConfig) -> tuple:
     """The whole command line validated before anything is simulated or cached: ``(spec,
     variants, split, out)``; a bad value raises ConfigError naming its key."""
-    from pimpcs.experiments.config import writable_file
+    from pimpcs.config import writable_file
 
     spec = build_spec(cfg)
     experts = variants(cfg, spec.foundation.expert)
@@ -87,7 +87,7 @@ def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
     """The command on ``cfg`` (``checked``: :func:`check`'s result, if already made)."""
     from pimpcs.evaluation.baselines import BASELINES, batch_baseline
     from pimpcs.evaluation.benchmark import case_metrics, mpc_rollouts, run_cases
-    from pimpcs.experiments.pipeline import hull_points, load_data
+    from pimpcs.runs.pipeline import hull_points, load_data
     from pimpcs.util.cache import ArtifactCache
 
     spec, experts, split, out = checked or check(cfg)

@@ -1,4 +1,4 @@
-"""The report's command line: ``python -m pimpcs.report`` (see :mod:`pimpcs.experiments.report`).
+"""The report's command line: ``python -m pimpcs.report`` (see :mod:`pimpcs.analysis.report`).
 
 Every argument is checked before MLflow opens anything; a bad one is one line on stderr and
 exit 2.
@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from pimpcs.experiments.report import build_report, load_runs
+from pimpcs.analysis.report import build_report, load_runs
 
 
 class _BadArgument(ValueError):
@@ -21,13 +21,13 @@ def _check_arguments(a: argparse.Namespace, uri: str) -> None:
     """Before MLflow opens anything: the store exists and is MLflow's (a report reads, so it
     never creates one, nor adds MLflow's tables to another program's database), ``--out`` is
     a directory that can be made."""
-    from pimpcs.experiments.tracking import ForeignStore, check_store
+    from pimpcs.tracking.store import ForeignStore, check_store
 
     try:
         check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
     except ForeignStore as e:
         raise _BadArgument(str(e)) from None
-    from pimpcs.experiments.config import ConfigError, writable_dir
+    from pimpcs.config import ConfigError, writable_dir
 
     try:  # the main run's check of a folder that can be made, under the flag's name
         writable_dir("--out", a.out)
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
-    from pimpcs.experiments.tracking import resolve_uri
+    from pimpcs.tracking.store import resolve_uri
 
     uri = resolve_uri(a.tracking_uri)
     try:
@@ -78,7 +78,7 @@ def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         if not isinstance(e.code, str):
             raise
         print(
-            f"{ap.prog}: error: {e.code.removeprefix('pimpcs.experiments.report: ')}",
+            f"{ap.prog}: error: {e.code.removeprefix('pimpcs.analysis.report: ')}",
             file=sys.stderr,
         )
         return 2

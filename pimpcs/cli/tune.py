@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING, Any
 
 from omegaconf import OmegaConf
 
-from pimpcs.experiments.tuning.results import front_trials
-from pimpcs.experiments.tuning.storage import (
+from pimpcs.plugins.tuning.results import front_trials
+from pimpcs.plugins.tuning.storage import (
     OPTUNA_TABLES,
     default_storage,
     rdb_storage,

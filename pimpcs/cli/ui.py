@@ -5,7 +5,7 @@ toggle that ignores the experiment's ``mlflow.experimentKind`` tag) and its runs
 no metric column. This command serves the store with ``mlflow server`` (SQLite by default,
 any tracking URI) and prints, per experiment, the link to its **runs table** in pimpcs's view
 (``?workflowType=machine_learning&viewStateShareKey=pimpcs``: the headline metric columns,
-sorted by the suite's success rate; see :mod:`pimpcs.experiments.run_record`); a tracking
+sorted by the suite's success rate; see :mod:`pimpcs.tracking.run_record`); a tracking
 server's URI (``http://...``) gets the links to its own UI. With
 ``--optuna-storage`` it also serves the tuning studies with optuna-dashboard. Ctrl-C stops
 both. Written by hand because neither server prints such links; the serving is theirs.
@@ -25,7 +25,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from pimpcs.experiments.run_record import runs_view_url
+from pimpcs.tracking.run_record import runs_view_url
 
 
 class BadArgument(ValueError):
@@ -121,7 +121,7 @@ def stop(procs: list[subprocess.Popen]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pimpcs.experiments.tracking import ForeignStore, check_store, resolve_uri
+    from pimpcs.tracking.store import ForeignStore, check_store, resolve_uri
 
     ap = argparse.ArgumentParser(prog="python -m pimpcs.ui", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip

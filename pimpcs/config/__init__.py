@@ -10,15 +10,15 @@ before any run is opened or any cache entry is written. The system is built once
 - :mod:`.spec`: the run's settings as one :class:`RunSpec`.
 """
 
-from pimpcs.experiments.config.nodes import Cert, ConfigError, Top, choices
-from pimpcs.experiments.config.paths import (
+from pimpcs.config.nodes import CONF, SWEEPS, Cert, ConfigError, Top, choices
+from pimpcs.config.paths import (
     TRACKING_SCHEMES,
     Tracking,
     check_tracking,
     writable_dir,
     writable_file,
 )
-from pimpcs.experiments.config.spec import (
+from pimpcs.config.spec import (
     Built,
     Learner,
     RunSpec,
@@ -31,9 +31,11 @@ from pimpcs.experiments.config.spec import (
     build_system,
     ensemble_refusal,
 )
-from pimpcs.experiments.config.suite import build_data, build_eval, build_safety, build_scenarios
+from pimpcs.config.suite import build_data, build_eval, build_safety, build_scenarios
 
 __all__ = [
+    "CONF",
+    "SWEEPS",
     "TRACKING_SCHEMES",
     "Built",
     "Cert",

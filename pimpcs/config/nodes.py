@@ -11,7 +11,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.util.schema import check, setting
 
-CONF = Path(__file__).resolve().parents[3] / "conf"  # the package's Hydra config groups
+CONF = Path(__file__).resolve().parents[2] / "conf"  # the package's Hydra config groups
+SWEEPS = CONF.parent / "sweeps"  # the sweep definitions: a second config root (group sweep/)
 
 
 class ConfigError(ValueError):

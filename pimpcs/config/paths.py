@@ -8,7 +8,7 @@ from pathlib import Path
 
 from hydra.utils import to_absolute_path
 
-from pimpcs.experiments.config.nodes import ConfigError
+from pimpcs.config.nodes import ConfigError
 
 TRACKING_SCHEMES = ("sqlite", "http", "https", "postgresql", "postgresql+psycopg2", "mysql")
 
@@ -46,7 +46,7 @@ def check_tracking(t: Tracking) -> None:
                 f"tracking.uri={t.uri!r} is invalid: cannot create files in {path.parent} "
                 f"({e.strerror}); give a writable path, e.g. sqlite:////abs/dir/mlflow.db"
             ) from None
-        from pimpcs.experiments.tracking import ForeignStore, check_store
+        from pimpcs.tracking.store import ForeignStore, check_store
 
         try:  # an Optuna study or any other program's database: MLflow must not touch it
             check_store(f"sqlite:///{path}", value=t.uri)

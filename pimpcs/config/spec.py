@@ -10,15 +10,15 @@ from typing import Any
 from hydra.utils import get_class, to_absolute_path
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from pimpcs.experiments.config.nodes import (
+from pimpcs.config.nodes import (
     ConfigError,
     Top,
     build_node,
     choices,
     section,
 )
-from pimpcs.experiments.config.paths import Tracking, check_tracking, writable_dir, writable_file
-from pimpcs.experiments.config.suite import build_data, build_eval, build_safety
+from pimpcs.config.paths import Tracking, check_tracking, writable_dir, writable_file
+from pimpcs.config.suite import build_data, build_eval, build_safety
 from pimpcs.util.schema import check, setting
 
 
@@ -192,7 +192,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     if ls_node is None or "terms" not in ls_node:
         raise ConfigError(f"loss_set must name its terms; valid loss sets: {choices('loss_set')}")
     try:  # before loss_forms, whose L3 margin is lyapunov.decrease
-        # P is the plant's profile (an augmented learner's P: pimpcs.experiments.pipeline)
+        # P is the plant's profile (an augmented learner's P: pimpcs.runs.pipeline)
         lyap = build_node(cfg, "lyapunov").for_states(foundation.system.nx)
     except ValueError as e:
         raise ConfigError(str(e)) from None

@@ -1,5 +1,5 @@
 """The evaluation's scenarios and splits, the data's growth and the safety filter, built
-against the run's system (built once, by :func:`pimpcs.experiments.config.build_foundation`)."""
+against the run's system (built once, by :func:`pimpcs.config.build_foundation`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.experiments.config.nodes import (
+from pimpcs.config.nodes import (
     CONF,
     Cert,
     ConfigError,

@@ -295,7 +295,7 @@ def certificate_summary(result: dict[str, Any], delta: float, target: float) -> 
 class ControllerPolicy:
     """A loaded TorchScript controller as a batch policy ``(B, nx) -> (B, nu)`` that records
     the episodes (rows of the batch it first sees after :meth:`reset`) in which it returned a
-    non-finite value: such an episode fails, and :func:`pimpcs.experiments.commands.run_benchmark`
+    non-finite value: such an episode fails, and :func:`pimpcs.cli.commands.run_benchmark`
     reports it as ``nonfinite_rate`` with a warning, never as a silent zero violation."""
 
     def __init__(self, model: Any, nu: int, source: Path) -> None:

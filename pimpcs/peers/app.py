@@ -1,7 +1,7 @@
 """``python -m pimpcs.peers peer=<name>``: train a peer's controller with its own API, export it
 as a controller folder and measure it on the scenario benchmark in an MLflow run.
 
-The run is one of pimpcs's (:func:`pimpcs.experiments.tracking.tracked_run`, the configured
+The run is one of pimpcs's (:func:`pimpcs.tracking.store.tracked_run`, the configured
 store and experiment), tagged ``peer=<name>`` and ``controller=<name>``, with the metrics under
 the names pimpcs's runs use (``<scenario>/success_rate``, ``suite_success_rate``,
 ``timing/surrogate_step_ms``, ``train/wall_s``, ``model/n_parameters``, ...;
@@ -26,8 +26,8 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.experiments.app import CONF
-from pimpcs.experiments.config import ConfigError, build_spec, writable_dir
+from pimpcs.cli import CONF
+from pimpcs.config import ConfigError, build_spec, writable_dir
 from pimpcs.peers import PACKAGES, PEERS
 
 log = logging.getLogger("pimpcs")
@@ -157,13 +157,13 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
 
     from pimpcs.evaluation.benchmark import load_controller
     from pimpcs.evaluation.evaluate import evaluate
-    from pimpcs.experiments.pipeline import (
+    from pimpcs.peers.common import export_folder, torchscript_us
+    from pimpcs.runs.pipeline import (
         hull_points,
         load_data,
         lyapunov_profile,
         subset_trajectories,
     )
-    from pimpcs.peers.common import export_folder, torchscript_us
     from pimpcs.util import signals
     from pimpcs.util.cache import ArtifactCache
 
@@ -213,8 +213,8 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
 
     from pimpcs.evaluation.benchmark import markdown, to_json
     from pimpcs.evaluation.evaluate import plot_case
-    from pimpcs.experiments.run_record import defined
-    from pimpcs.experiments.tracking import flatten, resolve_uri, tracked_run
+    from pimpcs.tracking.run_record import defined
+    from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
 
     try:
         from hydra.utils import get_original_cwd
@@ -251,7 +251,7 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
             (t / "history.json").write_text(json.dumps(trained.history))
             for fn in ("benchmark.json", "benchmark.md", "history.json"):
                 mlflow.log_artifact(str(t / fn))
-            mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (experiments.paired)
+            mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (pimpcs.analysis.paired)
             if spec.eval.plots:
                 for i, (sur, ref) in enumerate(ev.cases):
                     png = plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.system)

@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--experiment", default="pimpcs")
     a = ap.parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    from pimpcs.experiments.tracking import ForeignStore, check_store
+    from pimpcs.tracking.store import ForeignStore, check_store
 
     try:
         check_store(a.uri, key="--uri", must_exist=True)

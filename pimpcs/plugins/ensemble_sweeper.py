@@ -6,7 +6,7 @@ sweeps), then grouped by everything but ``controller`` and ``seed``. Each group'
 are split into classes whose runs can share one ensemble (the same auxiliary set: a member
 without one beside members with one would compute the auxiliary rows too, ~1.6x its cost; the
 same everything else), and each class becomes one job, ``ensemble_controllers`` x
-``ensemble_seeds``, that logs one MLflow run per member (:func:`pimpcs.experiments.app.
+``ensemble_seeds``, that logs one MLflow run per member (:func:`pimpcs.runs.tracked.
 run_ensemble`), each equal to the job of its controller and seed (``tests/test_ensemble.py``).
 Table I's 80 runs are 2 jobs (No. 1-5 and No. 6-8, every seed), one per core.
 
@@ -63,7 +63,7 @@ def merge_jobs(
 def _merge_group(
     jobs: list[list[str]], compose: Callable[[list[str]], DictConfig]
 ) -> list[list[str]]:
-    from pimpcs.experiments.config import ConfigError, build_spec, ensemble_refusal
+    from pimpcs.config import ConfigError, build_spec, ensemble_refusal
 
     ctrls = [_value(j, "controller") for j in jobs]
     seeds = [_value(j, "seed") for j in jobs]

@@ -1,6 +1,6 @@
 """One PI-MPCS run as pure stages: data -> P -> auxiliary states -> train -> evaluate.
 
-Stages take the validated :class:`~pimpcs.experiments.config.RunSpec` and an artifact cache;
+Stages take the validated :class:`~pimpcs.config.RunSpec` and an artifact cache;
 logging is injected as callbacks, so the pipeline knows nothing of MLflow or Hydra."""
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from pimpcs.analysis.table_i import TABLE_I
+from pimpcs.config import Built, RunSpec
 from pimpcs.evaluation.benchmark import mpc_rollouts
 from pimpcs.evaluation.evaluate import EvalResult, SurrogatePolicy, evaluate
-from pimpcs.experiments.config import Built, RunSpec
-from pimpcs.experiments.table_i import TABLE_I
 from pimpcs.expert.data import Dataset, ExpertRollouts, expert_rollouts
 from pimpcs.expert.feasibility import filter_dataset
 from pimpcs.expert.mpc import for_workers

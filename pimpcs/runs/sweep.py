@@ -44,8 +44,8 @@ class MLflowSweepCallback(Callback):
 
         _joblib_sequential_progress_fix()
 
-        from pimpcs.experiments.run_record import split_settings
-        from pimpcs.experiments.tracking import ensure_experiment, process_tags, resolve_uri
+        from pimpcs.tracking.run_record import split_settings
+        from pimpcs.tracking.store import ensure_experiment, process_tags, resolve_uri
         from pimpcs.util import signals
 
         if not config.tracking.enabled:
@@ -82,7 +82,7 @@ class MLflowSweepCallback(Callback):
         log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
         if self.prewarm:
             try:
-                from pimpcs.experiments.report import SCENARIO_COLUMNS
+                from pimpcs.analysis.report import SCENARIO_COLUMNS
 
                 with signals.worker_watchdog():  # its rollout workers die with this process
                     base = prewarm(config)
@@ -107,7 +107,7 @@ class MLflowSweepCallback(Callback):
             return
         import mlflow
 
-        from pimpcs.experiments.tracking import close_stale_runs
+        from pimpcs.tracking.store import close_stale_runs
         from pimpcs.util import signals
 
         client = mlflow.MlflowClient(self.uri)
@@ -156,7 +156,7 @@ class MLflowSweepCallback(Callback):
         if self.report:
             from hydra.utils import to_absolute_path
 
-            from pimpcs.experiments.report import build_report
+            from pimpcs.analysis.report import build_report
 
             out = Path(to_absolute_path(config.hydra.sweep.dir)) / "report"
             try:
@@ -187,7 +187,7 @@ class MLflowSweepCallback(Callback):
         """Counts and per-controller means of the jobs' metrics on the parent run."""
         import mlflow
 
-        from pimpcs.experiments.report import load_runs, summary_metrics
+        from pimpcs.analysis.report import load_runs, summary_metrics
 
         try:
             df, _, _ = load_runs(self.uri, config.tracking.experiment, self.sweep_id)
@@ -223,7 +223,7 @@ def sweep_params(overrides: list[str]) -> dict[str, str]:
 
 def sweep_description(sweep_id: str, overrides: list[str]) -> str:
     """The parent run's description: what the sweep ran and how to run it again."""
-    from pimpcs.experiments.run_record import command_line
+    from pimpcs.tracking.run_record import command_line
 
     return (
         f"**Sweep {sweep_id}**: one child run per job; its headline metrics are the means "
@@ -248,9 +248,9 @@ def prewarm(config: DictConfig) -> dict:
 
     Returns the baselines of the test split ``{baseline: {scenario: metrics}}``.
     """
+    from pimpcs.config import build_spec
     from pimpcs.evaluation.evaluate import mpc_references
-    from pimpcs.experiments.config import build_spec
-    from pimpcs.experiments.pipeline import hull_points, load_data, lyapunov_profile
+    from pimpcs.runs.pipeline import hull_points, load_data, lyapunov_profile
     from pimpcs.util.cache import ArtifactCache
 
     spec = build_spec(config)

@@ -1,47 +1,30 @@
-"""Hydra entry point of ``python -m pimpcs``: one tracked run, an ensemble, a sweep's job.
+"""The tracked run: one run of the pipeline inside an MLflow run, an ensemble job's member runs,
+and the untracked form (``tracking.enabled=false``).
 
-The other commands (``python -m pimpcs.data``, ``python -m pimpcs.benchmark``) are in
-:mod:`pimpcs.experiments.commands`."""
+The command that calls them is :mod:`pimpcs.cli.main` (``python -m pimpcs``)."""
 
 from __future__ import annotations
 
 import logging
 import os
-import sys
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
-import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.experiments.config import ConfigError, build_spec
-from pimpcs.experiments.table_i import controller_number
+from pimpcs.analysis.table_i import controller_number
+from pimpcs.config import build_spec
 from pimpcs.simulation.metrics import HEADLINE
 
 log = logging.getLogger("pimpcs")
-CONF = str(Path(__file__).resolve().parents[2] / "conf")
-# Hydra 1.4 instantiates the callbacks of conf/ without an execution whitelist (its own call,
-# hydra/_internal/callbacks.py) and warns that config-controlled targets can run any code: for
-# pimpcs's own classes, named by pimpcs's own configs, that is no news to the user.
-warnings.filterwarnings(
-    "ignore",
-    message=r"hydra\.utils\.instantiate\(\) resolved _target_='pimpcs\.",
-    category=UserWarning,
-)
-
-
-def exit_on_config_error(e: Exception) -> None:
-    print(f"pimpcs: configuration error: {e}", file=sys.stderr)
-    sys.exit(2)
 
 
 def _log_metrics(metrics: dict[str, float]) -> None:
     log.info("metrics: %s", ", ".join(f"{k}={metrics[k]:.4g}" for k in HEADLINE if k in metrics))
 
 
-def _is_multirun() -> bool:
+def is_multirun() -> bool:
     from hydra.core.hydra_config import HydraConfig
 
     try:
@@ -52,7 +35,7 @@ def _is_multirun() -> bool:
 
 def _sweep_parent() -> dict[str, str] | None:
     """The sweep's parent MLflow run, written by
-    :class:`pimpcs.experiments.sweep.MLflowSweepCallback`."""
+    :class:`pimpcs.runs.sweep.MLflowSweepCallback`."""
     import json
 
     from hydra.core.hydra_config import HydraConfig
@@ -61,7 +44,7 @@ def _sweep_parent() -> dict[str, str] | None:
         f = Path(HydraConfig.get().sweep.dir) / "mlflow_parent.json"
     except ValueError:
         return None
-    return json.loads(f.read_text()) if _is_multirun() and f.exists() else None
+    return json.loads(f.read_text()) if is_multirun() and f.exists() else None
 
 
 def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:
@@ -110,8 +93,8 @@ def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict
     Where a member diverges, the runs are trained one by one instead, each in its own run as
     its own job would be: the diverging ones end FAILED, the others FINISHED; then the job
     raises the first failure."""
-    from pimpcs.experiments import pipeline
     from pimpcs.learn.train import TrainingDiverged
+    from pimpcs.runs import pipeline
     from pimpcs.util.cache import ArtifactCache
 
     specs = [sp for _, sp in members]
@@ -156,11 +139,11 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
 
     from pimpcs.deploy.export import export_all
     from pimpcs.evaluation.evaluate import plot_case
-    from pimpcs.experiments import pipeline
-    from pimpcs.experiments.mlflow_model import episodes_dataset, log_controller_model, log_dataset
-    from pimpcs.experiments.run_record import by_split, defined, run_description, split_settings
-    from pimpcs.experiments.tracking import flatten, resolve_uri, tracked_run
     from pimpcs.learn.model import n_parameters
+    from pimpcs.runs import pipeline
+    from pimpcs.tracking.mlflow_model import episodes_dataset, log_controller_model, log_dataset
+    from pimpcs.tracking.run_record import by_split, defined, run_description, split_settings
+    from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
     from pimpcs.util.cache import ArtifactCache
 
     try:
@@ -299,7 +282,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             (t / "benchmark.md").write_text(markdown(ev.benchmark) + "\n")
             mlflow.log_artifact(str(t / "benchmark.json"))
             mlflow.log_artifact(str(t / "benchmark.md"))
-            mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (experiments.paired)
+            mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (pimpcs.analysis.paired)
             if spec.eval.plots:
                 for i, (sur, ref) in enumerate(ev.cases):
                     mlflow.log_artifact(
@@ -368,7 +351,7 @@ def _log_diagnostics(run_id: str, uri: str, diag: list[dict], tmp: Path, title: 
 
 def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:
     """``tracking.enabled=false``: the same pipeline, metrics to the log only."""
-    from pimpcs.experiments import pipeline
+    from pimpcs.runs import pipeline
     from pimpcs.util.cache import ArtifactCache
 
     cache = ArtifactCache(spec.foundation.cache_dir)
@@ -376,36 +359,3 @@ def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:
     metrics = {**ev.metrics, **summary}
     _log_metrics(metrics)
     return metrics
-
-
-@hydra.main(config_path=CONF, config_name="config")
-def main(cfg: DictConfig) -> dict[str, float] | None:
-    """``python -m pimpcs``: validate, then data -> P -> train -> evaluate in an MLflow run."""
-    try:
-        spec = build_spec(cfg)
-        members = ensemble_members(cfg, spec) if spec.ensemble_seeds else None
-    except ConfigError as e:
-        exit_on_config_error(e)
-    from pimpcs.util.signals import Interrupted, exit_now_if_abandoned, interruptible
-
-    try:
-        # SIGINT/SIGTERM end the run KILLED and stop the workers
-        with interruptible(), spec.foundation.parallel():
-            if members:
-                metrics = run_ensemble(cfg, members)
-            elif cfg.tracking.enabled:
-                metrics = run_tracked(cfg, spec)
-            else:
-                metrics = run_untracked(spec)
-    except Interrupted as e:  # also in a sweep: a signal stops it, it does not skip a job
-        print(f"pimpcs: {e}", file=sys.stderr)
-        if not _is_multirun():
-            exit_now_if_abandoned(e.exit_code)
-        sys.exit(e.exit_code)
-    except Exception as e:
-        if _is_multirun():  # a failed run is recorded as FAILED and the sweep goes on
-            log.error("run failed: %s: %s", type(e).__name__, e)
-            return None
-        print(f"pimpcs: run failed: {type(e).__name__}: {e}", file=sys.stderr)
-        sys.exit(1)
-    return {k: float(v) for k, v in metrics.items()}

@@ -7,7 +7,7 @@ default view of the runs table.
   comparison varies. **Launch settings** (where the caches and the store are, how many
   workers, the backend, the run's name) change no result: they are tags under
   ``pimpcs.launch.``, beside the process bookkeeping under ``pimpcs.process.`` (see
-  :func:`pimpcs.experiments.tracking.process_tags`), so the Compare view's plots default to
+  :func:`pimpcs.tracking.store.process_tags`), so the Compare view's plots default to
   what was varied.
 - **Metrics**: a metric whose value is undefined (NaN: e.g. the landing time of a scenario in
   which no episode landed) is not logged; MLflow would show ``NaN`` and sort it as a number.

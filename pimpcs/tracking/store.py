@@ -132,7 +132,7 @@ PROCESS_PREFIX = "pimpcs.process."
 
 def experiment_tags(name: str) -> dict[str, str]:
     """What every pimpcs experiment carries: its kind, its description and the runs view."""
-    from pimpcs.experiments.run_record import VIEW_TAG, experiment_description, view_state
+    from pimpcs.tracking.run_record import VIEW_TAG, experiment_description, view_state
 
     return {
         EXPERIMENT_KIND[0]: EXPERIMENT_KIND[1],

@@ -1,6 +1,6 @@
 # Hydra's basic sweeper whose runs that differ only in controller and seed are trained as stacked
-# ensembles, one job per ensemble (pimpcs/experiments/ensemble_sweeper.py); +experiment=ablation.
-_target_: pimpcs.experiments.ensemble_sweeper.EnsembleSweeper  # Hydra finds plugins by module.class
+# ensembles, one job per ensemble (pimpcs/plugins/ensemble_sweeper.py); +experiment=ablation.
+_target_: pimpcs.plugins.ensemble_sweeper.EnsembleSweeper  # Hydra finds plugins by module.class
 max_batch_size: null
 params: null
 ensemble: true           # false: one job per run (Hydra's basic sweeper)

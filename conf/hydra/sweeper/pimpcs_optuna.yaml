@@ -1,5 +1,5 @@
-# pimpcs's Optuna ask-and-tell sweeper (pimpcs/experiments/tuning/); the study settings live in conf/sweep/.
-_target_: pimpcs.experiments.tuning.sweeper.OptunaSweeper  # Hydra finds plugins by module.class
+# pimpcs's Optuna ask-and-tell sweeper (pimpcs/plugins/tuning/); the studies live in sweeps/sweep/.
+_target_: pimpcs.plugins.tuning.sweeper.OptunaSweeper  # Hydra finds plugins by module.class
 study_name: pimpcs
 storage: null            # null = sqlite:///<launch dir>/optuna.db (separate from MLflow's store)
 n_trials: 30

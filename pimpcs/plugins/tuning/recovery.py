@@ -17,7 +17,7 @@ import time
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
-from pimpcs.experiments.tuning.storage import quiet, retry_class
+from pimpcs.plugins.tuning.storage import quiet, retry_class
 
 if TYPE_CHECKING:
     import optuna
@@ -145,10 +145,10 @@ def terminate_if_running(client, run_id: str, status: str) -> None:
 
 
 class Recovery:
-    """The sweeper's recovery steps (a mixin of :class:`~pimpcs.experiments.tuning.OptunaSweeper`).
+    """The sweeper's recovery steps (a mixin of :class:`~pimpcs.plugins.tuning.OptunaSweeper`).
 
     Uses the sweeper's ``study_name``, ``grace_period``, ``rdb`` (the heartbeat storage) and its
-    ``_trial_id`` / ``_trial_run`` (:class:`~pimpcs.experiments.tuning.trials.Trials`).
+    ``_trial_id`` / ``_trial_run`` (:class:`~pimpcs.plugins.tuning.trials.Trials`).
     """
 
     study_name: str

@@ -6,11 +6,11 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from pimpcs.experiments.tuning.trials import Trials
+from pimpcs.plugins.tuning.trials import Trials
 
 
 class Scheduling(Trials):
-    """The sweeper's scheduling loops (a mixin of :class:`~pimpcs.experiments.tuning.OptunaSweeper`;
+    """The sweeper's scheduling loops (a mixin of :class:`~pimpcs.plugins.tuning.OptunaSweeper`;
     ``launcher`` is the Hydra launcher it set up)."""
 
     n_parallel: int

@@ -1,5 +1,5 @@
 """The search space: ``hydra.sweeper.search_space`` entries (``key``, ``type`` and a range or
-choices, ``conf/sweep/tune.yaml``) as Optuna distributions."""
+choices, ``sweeps/sweep/tune.yaml``) as Optuna distributions."""
 
 from __future__ import annotations
 

@@ -2,10 +2,10 @@
 
 A thin class over the study's parts, as Hydra's own Optuna plugin separates its sweeper from its
 implementation: its settings (``conf/hydra/sweeper/pimpcs_optuna.yaml``, a study's in
-``conf/sweep/``), ``setup`` (the launcher) and ``sweep`` (open the study, recover, run, write the
-front). Asking and telling trials: :mod:`~pimpcs.experiments.tuning.trials`; scheduling them:
-:mod:`~pimpcs.experiments.tuning.scheduling`; crash recovery:
-:mod:`~pimpcs.experiments.tuning.recovery`.
+``sweeps/sweep/``), ``setup`` (the launcher) and ``sweep`` (open the study, recover, run, write the
+front). Asking and telling trials: :mod:`~pimpcs.plugins.tuning.trials`; scheduling them:
+:mod:`~pimpcs.plugins.tuning.scheduling`; crash recovery:
+:mod:`~pimpcs.plugins.tuning.recovery`.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.experiments.tuning.recovery import terminate_if_running
-from pimpcs.experiments.tuning.scheduling import Scheduling
-from pimpcs.experiments.tuning.space import distributions, overridden_dimensions
-from pimpcs.experiments.tuning.storage import first_use_lock
+from pimpcs.plugins.tuning.recovery import terminate_if_running
+from pimpcs.plugins.tuning.scheduling import Scheduling
+from pimpcs.plugins.tuning.space import distributions, overridden_dimensions
+from pimpcs.plugins.tuning.storage import first_use_lock
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +99,7 @@ class OptunaSweeper(Scheduling, Sweeper):
     def sweep(self, arguments: list[str]) -> Any:
         import mlflow
 
-        from pimpcs.experiments.tracking import ensure_experiment, resolve_uri
+        from pimpcs.tracking.store import ensure_experiment, resolve_uri
 
         assert self.config is not None and self.launcher is not None
         clashes = overridden_dimensions(self.space, arguments)
@@ -122,7 +122,7 @@ class OptunaSweeper(Scheduling, Sweeper):
         sweep_dir = Path(cfg.hydra.sweep.dir)
         sweep_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, sweep_dir / "multirun.yaml")
-        from pimpcs.experiments.sweep import prewarm
+        from pimpcs.runs.sweep import prewarm
 
         prewarm(cfg)  # D, P and MPC references once, before parallel jobs
         log.info(
@@ -146,8 +146,8 @@ class OptunaSweeper(Scheduling, Sweeper):
 
     def _no_ensemble(self, arguments: list[str]) -> str | None:
         """Why a trial's seeds cannot be one stacked ensemble (data that depends on the seed,
-        early stopping: :func:`~pimpcs.experiments.config.ensemble_refusal`), or None."""
-        from pimpcs.experiments.config import build_spec, ensemble_refusal
+        early stopping: :func:`~pimpcs.config.ensemble_refusal`), or None."""
+        from pimpcs.config import build_spec, ensemble_refusal
 
         keys = ("train.val_fraction", "train.patience", "train.lr_schedule")
         dims = [str(d.get("key", "")) for d in self.space.values()]

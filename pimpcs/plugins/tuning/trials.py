@@ -16,9 +16,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pimpcs.experiments.tuning.recovery import Heartbeat, Recovery, RetryInterrupted
-from pimpcs.experiments.tuning.results import study_summary, write_front
-from pimpcs.experiments.tuning.storage import default_storage, first_use_lock, quiet, rdb_storage
+from pimpcs.plugins.tuning.recovery import Heartbeat, Recovery, RetryInterrupted
+from pimpcs.plugins.tuning.results import study_summary, write_front
+from pimpcs.plugins.tuning.storage import default_storage, first_use_lock, quiet, rdb_storage
 
 if TYPE_CHECKING:
     import optuna
@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 class Trials(Recovery):
     """Asking, telling and recording trials (a mixin of
-    :class:`~pimpcs.experiments.tuning.OptunaSweeper`, whose ``__init__`` sets the settings
+    :class:`~pimpcs.plugins.tuning.OptunaSweeper`, whose ``__init__`` sets the settings
     read here)."""
 
     storage: str | None
