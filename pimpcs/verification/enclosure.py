@@ -1,0 +1,288 @@
+"""The closed loop ``s+ = F(s)`` and sound enclosures of the decrease ``V(F(s)) - (1-alpha) V(s)``.
+
+``F`` is one control period of the nominal plant as the simulator integrates it
+(:func:`pimpcs.simulation.simulate.plant_step_numpy`): ``u = clip(u_e + K s + pi(s))`` held,
+``substeps`` RK4 steps of the system's own vector field. The same ``F`` is written once over
+three number types: numpy floats (simulation, sampling), torch float64 (gradient
+falsification) and :class:`~pimpcs.verification.intervals.Iv` (the proof), because the plant's
+``f`` and :func:`pimpcs.systems.base.rk4` are generic over them.
+
+The network: the exported controller is TorchScript in float32. :class:`Network` holds its
+weights as float64 (exactly the float32 values) and evaluates the network in real arithmetic;
+``u_tol`` (``Network.float32_error``) bounds how far torch's float32 evaluation can be from it,
+and the proof covers every network output within that tolerance (an extra input ``delta``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pimpcs.systems.base import System, rk4
+from pimpcs.verification.intervals import U64, Iv, clip, itanh, relu, sigmoid
+
+ACTS = ("sigmoid", "tanh", "relu", "identity")
+U32 = 2.0**-24  # unit roundoff of float32
+ACT_ULPS32 = 16  # torch's float32 sigmoid/tanh: a few ulps; 16 of magnitude <= 1, absolute
+
+
+@dataclass(frozen=True, eq=False)
+class Network:
+    """``u = u_mean + u_scale @ net((s - s_mean) / s_std)``, ``net`` affine/activation layers."""
+
+    s_mean: np.ndarray
+    s_std: np.ndarray
+    u_mean: np.ndarray
+    u_scale: np.ndarray
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...]
+    act: str = "sigmoid"
+
+    def __post_init__(self) -> None:
+        if self.act not in ACTS:
+            raise ValueError(f"activation {self.act!r}: the verifier supports {ACTS}")
+
+    @classmethod
+    def linear(cls, G: np.ndarray) -> Network:
+        """``u = G s``: one affine layer (tests, linear controllers)."""
+        G = np.asarray(G, float)
+        m, n = G.shape
+        return cls(np.zeros(n), np.ones(n), np.zeros(m), np.eye(m), ((G, np.zeros(m)),), "identity")
+
+    @classmethod
+    def from_module(cls, model: Any) -> Network:
+        """From :class:`pimpcs.learn.model.MLP` or its TorchScript export (``controller.pt``)."""
+        sd = {k: v.detach().double().cpu().numpy() for k, v in model.state_dict().items()}
+        kids = list(model.net.named_children())
+        layers, acts = [], set()
+        for name, mod in kids:
+            kind = getattr(mod, "original_name", type(mod).__name__).lower()
+            if kind == "linear":
+                b = sd.get(f"net.{name}.bias")
+                W = sd[f"net.{name}.weight"]
+                layers.append((W, b if b is not None else np.zeros(W.shape[0])))
+            else:
+                acts.add(kind)
+        if len(acts) > 1:
+            raise ValueError(f"mixed activations {sorted(acts)}: the verifier takes one")
+        act = acts.pop() if acts else "identity"
+        return cls(sd["s_mean"], sd["s_std"], sd["u_mean"], sd["u_scale"], tuple(layers), act)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {"s_mean": self.s_mean, "s_std": self.s_std, "u_mean": self.u_mean}
+        out["u_scale"] = self.u_scale
+        for i, (W, b) in enumerate(self.layers):
+            out[f"W{i}"], out[f"b{i}"] = W, b
+        return out
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray], act: str) -> Network:
+        k = sum(1 for n in a if n.startswith("W"))
+        layers = tuple((np.asarray(a[f"W{i}"]), np.asarray(a[f"b{i}"])) for i in range(k))
+        return cls(
+            *(np.asarray(a[n]) for n in ("s_mean", "s_std", "u_mean", "u_scale")), layers, act
+        )
+
+    # ---- evaluation over any number type ------------------------------------------------
+    def _act(self, z: Any) -> Any:
+        if isinstance(z, Iv):
+            return {"sigmoid": sigmoid, "tanh": itanh, "relu": relu}.get(self.act, lambda x: x)(z)
+        if type(z).__module__.startswith("torch"):
+            import torch
+
+            f = {"sigmoid": torch.sigmoid, "tanh": torch.tanh, "relu": torch.relu}
+            return f.get(self.act, lambda x: x)(z)
+        if self.act == "sigmoid":
+            with np.errstate(over="ignore"):
+                return 1.0 / (1.0 + np.exp(-z))
+        return {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0)}.get(self.act, lambda x: x)(z)
+
+    def __call__(self, s: Any) -> Any:
+        torchy = type(s).__module__.startswith("torch")
+        if torchy:
+            import torch
+
+            def mat(M: np.ndarray) -> Any:
+                return torch.as_tensor(M, dtype=s.dtype)
+        else:
+
+            def mat(M: np.ndarray) -> Any:
+                return M
+
+        z = (s - mat(self.s_mean)) / mat(self.s_std)
+        last = len(self.layers) - 1
+        for j, (W, b) in enumerate(self.layers):
+            z = z @ mat(W.T) + mat(b)
+            if j < last:
+                z = self._act(z)
+        return z @ mat(self.u_scale.T) + mat(self.u_mean)
+
+    def float32_error(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(nu,) a bound on ``|torch's float32 u(s) - u(s)|`` for ``s`` in the box ``[lo, hi]``.
+
+        A priori forward error analysis: each float32 op errs by at most u32 = 2^-24 relative;
+        an affine layer of fan-in k errs by gamma_k (|W| |z| + |b|); an error e entering a layer
+        leaves it at most |W| L e (L the activation's Lipschitz constant: 1/4 sigmoid, 1 tanh /
+        relu); activations add 16 ulps (torch's float32 sigmoid/tanh, magnitudes <= 1). The
+        magnitudes are bounded with intervals over the box. Doubled for the bound's own rounding.
+        """
+        lip = {"sigmoid": 0.25, "tanh": 1.0, "relu": 1.0, "identity": 1.0}[self.act]
+        x = Iv(np.asarray(lo, float), np.asarray(hi, float))
+        mag = x.mag()
+        # input cast to float32, the subtraction and the division: three roundings
+        e = 3 * U32 * (mag + np.abs(self.s_mean)) / self.s_std * 2
+        z = (x - self.s_mean) / self.s_std
+        last = len(self.layers) - 1
+        for j, (W, b) in enumerate(self.layers):
+            k = W.shape[1] + 1
+            zmag = z.mag() + e
+            gam = k * U32 / (1 - k * U32)
+            e = np.abs(W) @ e + gam * (np.abs(W) @ zmag + np.abs(b))
+            z = z @ W.T + b
+            if j < last:
+                e = lip * e + ACT_ULPS32 * U32
+                z = self._act(z)
+        k = self.u_scale.shape[1] + 1
+        gam = k * U32 / (1 - k * U32)
+        zmag = z.mag() + e
+        e = np.abs(self.u_scale) @ e + gam * (np.abs(self.u_scale) @ zmag + np.abs(self.u_mean))
+        return 2.0 * e * (1 + 8 * U64) + 1e-30
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoop:
+    """``F(s)``: one period of the nominal plant under ``clip(u_e + K s + pi(s) + delta)``,
+    ``|delta| <= u_tol`` (the float32 evaluation of ``pi``)."""
+
+    system: System
+    net: Network
+    substeps: int = 10
+    u_tol: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def nx(self) -> int:
+        return self.system.nx
+
+    @property
+    def nu(self) -> int:
+        return self.system.nu
+
+    @property
+    def tol(self) -> np.ndarray:
+        t = np.asarray(self.u_tol, float)
+        return np.zeros(self.nu) if t.size == 0 else t
+
+    def _input(self, s: Any, u_c: Any) -> Any:
+        sy = self.system
+        if type(s).__module__.startswith("torch"):
+            import torch
+
+            K = torch.as_tensor(sy.K.T, dtype=s.dtype)
+            u = torch.as_tensor(sy.u_e, dtype=s.dtype) + s @ K + u_c
+            lo = torch.as_tensor(np.nan_to_num(sy.u_lower, neginf=-1e300), dtype=s.dtype)
+            hi = torch.as_tensor(np.nan_to_num(sy.u_upper, posinf=1e300), dtype=s.dtype)
+            return torch.minimum(torch.maximum(u, lo), hi)
+        u = (s @ sy.K.T + sy.u_e) + u_c
+        if isinstance(u, Iv):
+            return clip(u, sy.u_lower, sy.u_upper)
+        return np.clip(u, sy.u_lower, sy.u_upper)
+
+    def step(self, s: Any, delta: Any = None) -> Any:
+        """``F(s)`` for numpy (B, nx), torch (B, nx) or :class:`Iv` boxes (with ``delta`` the
+        network-output perturbation, an :class:`Iv` of shape (B, nu) or None)."""
+        u_c = self.net(s)
+        if delta is not None:
+            u_c = u_c + delta
+        u = self._input(s, u_c)
+        h = self.system.dt_c / self.substeps
+        x = s
+        for _ in range(self.substeps):
+            x = rk4(x, u, self.system, h)
+        return x
+
+    def A_cl(self) -> np.ndarray:
+        """The linearisation ``dF/ds`` at the origin (torch autograd, float64)."""
+        import torch
+
+        s = torch.zeros(1, self.nx, dtype=torch.float64)
+        J = torch.autograd.functional.jacobian(lambda x: self.step(x[None])[0], s[0])
+        return J.numpy()
+
+
+def quad(x: Any, P: np.ndarray) -> Any:
+    """``x' P x`` over the last axis for numpy, torch or :class:`Iv` (value and gradient)."""
+    if isinstance(x, Iv):
+        return _sum_last(x * (x @ P))
+    if type(x).__module__.startswith("torch"):
+        import torch
+
+        return ((x @ torch.as_tensor(P, dtype=x.dtype)) * x).sum(-1)
+    return ((x @ P) * x).sum(-1)
+
+
+def _sum_last(x: Iv) -> Iv:
+    out = x[..., 0]
+    for i in range(1, x.shape[-1]):
+        out = out + x[..., i]
+    return out
+
+
+def v_bounds(lo: np.ndarray, hi: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sound ``[min, max]`` of ``V(s) = s'Ps`` over boxes (B, n): the exact expansion around
+    the centre ``m``, ``V = V(m) + 2 (Pm)'d + d'Pd`` with ``|d| <= r``, bounded by intervals
+    (``d'Pd >= 0`` since ``P > 0``), intersected with the natural interval extension."""
+    m, r = 0.5 * lo + 0.5 * hi, None
+    M = Iv(m)
+    r = np.maximum(np.nextafter(hi - m, np.inf), np.nextafter(m - lo, np.inf))
+    vm = quad(M, P)
+    g = M @ (2.0 * P)  # exact: 2P is a power-of-two scaling
+    lin = np.nextafter((g.mag() * r).sum(-1) * (1 + 4 * (lo.shape[-1] + 2) * U64), np.inf)
+    D = Iv(-r, r)
+    qd = quad(D, P)
+    lo_c = np.nextafter(vm.lo - lin, -np.inf)
+    hi_c = np.nextafter(np.nextafter(vm.hi + lin, np.inf) + qd.hi, np.inf)
+    nat = quad(Iv(lo, hi), P)
+    return np.maximum(np.maximum(lo_c, nat.lo), 0.0), np.minimum(hi_c, nat.hi)
+
+
+def decrease_bounds(
+    cl: ClosedLoop, P: np.ndarray, alpha: float, lo: np.ndarray, hi: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Sound enclosures over boxes (B, nx) of ``g(s) = V(F(s)) - (1-alpha) V(s)`` and of
+    ``V(F(s))``, each the intersection of the natural interval extension and the mean-value
+    form ``g(m, 0) + [dg/d(s, delta)](box) . (box - m, delta)``; also the gradient enclosure's
+    magnitude per state (the split heuristic)."""
+    B, n = lo.shape
+    nu = cl.nu
+    tol = cl.tol
+    # the box with gradient directions for the nx states and the nu network perturbations
+    eye = np.eye(n + nu)
+    X = Iv(
+        lo, hi, np.broadcast_to(eye[:n], (B, n, n + nu)), np.broadcast_to(eye[:n], (B, n, n + nu))
+    )
+    d0 = np.broadcast_to(eye[n:], (B, nu, n + nu))
+    Dl = Iv(np.broadcast_to(-tol, (B, nu)), np.broadcast_to(tol, (B, nu)), d0, d0)
+    F = cl.step(X, Dl)
+    VF = quad(F, P)
+    g = VF - quad(X, P) * (1.0 - alpha)
+    # the centre, as a point (exact float) with delta = 0
+    m = 0.5 * lo + 0.5 * hi
+    Fm = cl.step(Iv(m), None)
+    VFm = quad(Fm, P)
+    gm = VFm - quad(Iv(m), P) * (1.0 - alpha)
+    dev_l = np.concatenate([lo - m, np.broadcast_to(-tol, (B, nu))], 1)
+    dev_h = np.concatenate([hi - m, np.broadcast_to(tol, (B, nu))], 1)
+    dev = Iv(np.nextafter(dev_l, -np.inf), np.nextafter(dev_h, np.inf))
+
+    def mean_value(center: Iv, grad: Iv) -> Iv:
+        t = Iv(grad.dl, grad.dh) * dev
+        return center + _sum_last(t)
+
+    gmv = mean_value(gm, g).intersect(Iv(g.lo, g.hi))
+    vmv = mean_value(VFm, VF).intersect(Iv(VF.lo, VF.hi))
+    gmag = np.maximum(np.abs(g.dl[:, :n]), np.abs(g.dh[:, :n]))
+    return {"g_lo": gmv.lo, "g_hi": gmv.hi, "vf_hi": vmv.hi, "g_center_lo": gm.lo, "gmag": gmag}
+
+
+__all__ = ["ClosedLoop", "Network", "decrease_bounds", "quad", "v_bounds"]

@@ -1,0 +1,209 @@
+"""The largest provable region: falsification picks the band of levels worth trying, then
+shells ``[c_0, c_1], [c_1, c_2], ...`` (``c_{k+1} = rho c_k``) are proved outward by
+:func:`~pimpcs.verification.search.prove_shell` until one fails, whose upper level is then
+bisected (in log scale) a few times.
+
+What the shells prove together (``c_0`` the inner level, ``c_K`` the proved level): every
+``s`` with ``c_0 <= V(s) <= c_K`` has ``V(F(s)) <= (1-alpha) V(s)``, and ``{V <= c_0}`` maps
+into ``{V <= c_1}``. So ``{V <= c_K}`` is forward invariant, every trajectory from it enters
+``{V <= c_0}`` within ``log(c_0/V(s_0)) / log(1-alpha)`` periods and never leaves
+``{V <= c_1}`` afterwards (ultimate boundedness; asymptotic stability of the origin itself would
+need ``F(0) = 0``, which a network with ``pi(0) != 0`` does not have).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pimpcs.verification.enclosure import ClosedLoop
+from pimpcs.verification.falsify import Counterexample, falsify, report_state, scan_levels
+from pimpcs.verification.search import Shell, prove_shell
+
+log = logging.getLogger(__name__)
+METHOD = (
+    "branch-and-bound over boxes; sound interval bounds (numpy float64, outward rounding) of "
+    "V(F(s)) - (1-alpha) V(s): natural extension intersected with the mean-value form "
+    "(forward-mode interval gradients through the network, the clip and the RK4 substeps)"
+)
+
+
+@dataclass
+class RegionProof:
+    level: float  # c_K: the proved level (0 when nothing was proved)
+    inner_level: float  # c_0
+    alpha: float
+    P: np.ndarray
+    shells: list[Shell]
+    wall_s: float
+    boxes: int
+    scan: dict = field(default_factory=dict)
+    falsified: Counterexample | None = None  # the worst state found above the proved level
+    failure: str = ""
+    history: list[dict] = field(default_factory=list)  # per shell: levels, boxes, seconds, ok
+
+    @property
+    def inner_image_level(self) -> float:
+        return self.shells[0].inner_image if self.shells else float("nan")
+
+
+def choose_band(
+    cl: ClosedLoop, P: np.ndarray, alpha: float, c_top: float, n_dir: int = 256, seed: int = 0
+):
+    """``(c_in, c_max, scan)``: sampled ``V(F)/V`` on 40 levels from ``1e-8 c_top`` to
+    ``c_top``; the widest run of levels without a sampled violation, its lower end moved up
+    one level (margin) and its upper end the first violating level."""
+    levels = np.geomspace(c_top * 1e-8, c_top, 41)
+    worst = scan_levels(cl, P, levels, n_dir=n_dir, seed=seed)
+    good = worst <= (1 - alpha) * (1 - 1e-9)
+    best, cur = (0, 0), None
+    for i, g in enumerate(good):
+        if g and cur is None:
+            cur = i
+        if (not g or i == len(good) - 1) and cur is not None:
+            end = i if g else i - 1
+            if end - cur > best[1] - best[0]:
+                best = (cur, end)
+            cur = None
+    lo_i, hi_i = best
+    if not good[lo_i]:
+        return None, None, {"levels": levels.tolist(), "worst_ratio": worst.tolist()}
+    c_in = levels[min(lo_i + 1, hi_i)] if lo_i > 0 else levels[0]
+    c_max = levels[hi_i + 1] if hi_i + 1 < len(levels) else levels[-1]
+    return float(c_in), float(c_max), {"levels": levels.tolist(), "worst_ratio": worst.tolist()}
+
+
+def prove_region(
+    cl: ClosedLoop,
+    P: np.ndarray,
+    alpha: float = 1e-3,
+    *,
+    c_in: float | None = None,
+    c_max: float | None = None,
+    c_top: float = 1e3,
+    rho: float = 4.0,
+    refine: int = 3,
+    max_boxes: int = 2_000_000,
+    time_limit: float = 600.0,
+    batch: int = 4096,
+    seed: int = 0,
+) -> RegionProof:
+    """Prove the largest level it can (see the module docstring): ``c_in`` / ``c_max`` default
+    to :func:`choose_band`'s; the inner level is raised (x rho, up to 4 times) while the
+    innermost shell fails on a violation near it."""
+    t0 = time.perf_counter()
+    P = np.asarray(P, float)
+    scan: dict = {}
+    if c_in is None or c_max is None:
+        ci, cm, scan = choose_band(cl, P, alpha, c_top, seed=seed)
+        if ci is None:
+            fx = falsify(cl, P, alpha, c_top * 1e-8, c_top, seed=seed)
+            return RegionProof(
+                0.0,
+                0.0,
+                alpha,
+                P,
+                [],
+                time.perf_counter() - t0,
+                0,
+                scan,
+                fx,
+                "no level without a sampled violation",
+            )
+        c_in = ci if c_in is None else c_in
+        c_max = cm if c_max is None else c_max
+    shells: list[Shell] = []
+    history: list[dict] = []
+    boxes, failure = 0, ""
+    a, tries_in = c_in, 0
+    step = rho
+    left = refine
+    cex = None
+    while a < c_max * (1 - 1e-12):
+        b = min(a * step, c_max)
+        remaining = time_limit - (time.perf_counter() - t0)
+        if remaining <= 0:
+            failure = f"time limit {time_limit:.0f} s"
+            break
+        res = prove_shell(
+            cl,
+            P,
+            alpha,
+            a,
+            b,
+            innermost=not shells,
+            max_boxes=max_boxes,
+            batch=batch,
+            time_limit=remaining,
+        )
+        boxes += res.boxes
+        history.append(
+            {
+                "a": a,
+                "b": b,
+                "ok": res.ok,
+                "boxes": res.boxes,
+                "wall_s": res.wall_s,
+                "reason": res.reason,
+            }
+        )
+        log.info(
+            "shell [%.4g, %.4g]: %s, %d boxes, %.1f s %s",
+            a,
+            b,
+            "proved" if res.ok else "failed",
+            res.boxes,
+            res.wall_s,
+            res.reason,
+        )
+        if res.ok:
+            shells.append(res.shell)
+            a = b  # keep the step: after a failure the boundary is near
+            continue
+        if res.counterexample is not None:
+            cex = res.counterexample
+        if not shells and tries_in < 4 and res.counterexample is not None:
+            from pimpcs.verification.enclosure import quad
+
+            if quad(res.counterexample, P) < np.sqrt(a * b):  # a violation near the inner end
+                a, tries_in = a * rho, tries_in + 1
+                continue
+        if left <= 0:
+            failure = res.reason
+            break
+        left -= 1
+        step = np.sqrt(step)
+        failure = res.reason
+    level = shells[-1].b if shells else 0.0
+    inner = shells[0].a if shells else 0.0
+    fx = None
+    top = level if level > 0 else c_in
+    if cex is not None:
+        fx = report_state(cl, P, alpha, cex)
+    else:
+        fx = falsify(cl, P, alpha, top, max(top * rho, c_max), seed=seed)
+    return RegionProof(
+        level, inner, alpha, P, shells, time.perf_counter() - t0, boxes, scan, fx, failure, history
+    )
+
+
+def fit_closed_loop_P(
+    cl: ClosedLoop, Q: np.ndarray | None = None, trace: float | None = None
+) -> np.ndarray:
+    """``P`` of the learned closed loop's linearisation at the origin: ``A' P A - P = -Q``
+    (``scipy.linalg.solve_discrete_lyapunov``), scaled to ``trace(P) = nx`` like the run's."""
+    import scipy.linalg
+
+    A = cl.A_cl()
+    Q = np.eye(cl.nx) if Q is None else Q
+    if np.max(np.abs(np.linalg.eigvals(A))) >= 1:
+        raise ValueError("the closed loop's linearisation is not Schur stable: no Lyapunov P")
+    P = scipy.linalg.solve_discrete_lyapunov(A.T, Q)
+    P = 0.5 * (P + P.T)
+    return P * ((trace or cl.nx) / np.trace(P))
+
+
+__all__ = ["METHOD", "RegionProof", "choose_band", "fit_closed_loop_P", "prove_region"]

@@ -1,0 +1,208 @@
+"""Branch-and-bound proof of the decrease on one shell ``a <= V(s) <= b``, and the shells up to
+the largest provable level.
+
+One shell's proof is a bisection tree over the root box ``R`` (the bounding box of
+``{V <= b}``, 2% larger): every leaf is
+
+- ``OUT``: a sound lower bound of ``V`` over the leaf exceeds ``b``;
+- ``IN``: a sound upper bound of ``V`` is below ``a`` (and, for the innermost shell, a sound
+  upper bound of ``V(F(s))`` is at most ``b``: ``{V <= a}`` maps into ``{V <= b}``);
+- ``DEC``: a sound upper bound of ``g(s) = V(F(s)) - (1-alpha) V(s)`` is ``<= 0``.
+
+The leaves tile ``R`` by construction (each split halves a box at one coordinate), every leaf
+touching ``R``'s boundary is then ``OUT`` (``V > b`` there), so the convex ``{V <= b}``, which
+contains the origin, lies inside ``R``; every state of the shell is in a leaf that is neither
+``OUT`` nor ``IN``, i.e. ``DEC``. Boxes are processed in batches (vectorised bounds); the one
+to split is halved along the state whose gradient-enclosure magnitude times width is largest.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pimpcs.verification.enclosure import ClosedLoop, decrease_bounds, v_bounds
+
+DEC, OUT, IN = 0, 1, 2
+ROOT_MARGIN = 1.02
+
+
+@dataclass
+class Shell:
+    """One shell's proof: the root box and the bisection tree (node 0 the root; node ``i``
+    split at ``dim[i]`` / ``val[i]`` into ``child[i]`` (lower half) and ``child[i] + 1``;
+    a leaf has ``dim = -1`` and its ``label``)."""
+
+    a: float
+    b: float
+    root_lo: np.ndarray
+    root_hi: np.ndarray
+    dim: np.ndarray
+    val: np.ndarray
+    child: np.ndarray
+    label: np.ndarray
+    inner_image: float = 0.0  # the largest bound of V(F) found on the IN leaves (shell 0)
+    wall_s: float = 0.0
+
+    @property
+    def n_leaves(self) -> int:
+        return int((self.dim < 0).sum())
+
+
+@dataclass
+class ShellResult:
+    ok: bool
+    shell: Shell | None
+    reason: str = ""
+    counterexample: np.ndarray | None = None
+    boxes: int = 0
+    wall_s: float = 0.0
+
+
+def root_box(P: np.ndarray, b: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box of ``{s'Ps <= b}`` enlarged by :data:`ROOT_MARGIN` (need not be exact:
+    the proof checks that ``V > b`` on its boundary)."""
+    h = np.sqrt(b * np.diag(np.linalg.inv(P))) * ROOT_MARGIN
+    return -h, h
+
+
+@dataclass
+class _Tree:
+    dim: list = field(default_factory=list)
+    val: list = field(default_factory=list)
+    child: list = field(default_factory=list)
+    label: list = field(default_factory=list)
+    n: int = 1
+
+    def record(self, ids, dim, val, child, label):
+        self.dim.append((ids, dim))
+        self.val.append((ids, val))
+        self.child.append((ids, child))
+        self.label.append((ids, label))
+
+    def arrays(self):
+        out = []
+        for parts, dtype, fill in (
+            (self.dim, np.int8, -1),
+            (self.val, float, 0.0),
+            (self.child, np.int64, -1),
+            (self.label, np.int8, -1),
+        ):
+            a = np.full(self.n, fill, dtype=dtype)
+            for ids, v in parts:
+                a[ids] = v
+            out.append(a)
+        return out
+
+
+def prove_shell(
+    cl: ClosedLoop,
+    P: np.ndarray,
+    alpha: float,
+    a: float,
+    b: float,
+    innermost: bool,
+    max_boxes: int = 2_000_000,
+    batch: int = 4096,
+    time_limit: float = np.inf,
+) -> ShellResult:
+    """Prove the decrease on ``a <= V <= b`` (and, if ``innermost``, that ``{V <= a}`` maps into
+    ``{V <= b}``) by branch and bound; fails on a genuine violation at a box centre, on the
+    box budget or on the time limit."""
+    t0 = time.perf_counter()
+    lo0, hi0 = root_box(P, b)
+    width0 = hi0 - lo0
+    tree = _Tree()
+    pend_ids, pend_lo, pend_hi = [np.array([0])], [lo0[None]], [hi0[None]]
+    evaluated, inner_image = 0, 0.0
+
+    def fail(reason: str, cex: np.ndarray | None = None) -> ShellResult:
+        dt = time.perf_counter() - t0
+        return ShellResult(False, None, reason, cex, evaluated, dt)
+
+    while pend_ids:
+        ids, lo, hi = _take(pend_ids, pend_lo, pend_hi, batch)
+        evaluated += len(ids)
+        if evaluated > max_boxes:
+            return fail(f"box budget {max_boxes} exhausted at levels [{a:.4g}, {b:.4g}]")
+        if time.perf_counter() - t0 > time_limit:
+            return fail(f"time limit {time_limit:.0f} s at levels [{a:.4g}, {b:.4g}]")
+        vl, vh = v_bounds(lo, hi, P)
+        label = np.full(len(ids), -1, np.int8)
+        label[vl > b] = OUT
+        touches = (lo <= lo0).any(1) | (hi >= hi0).any(1)
+        cand_in = vh < a
+        if not innermost:
+            label[cand_in & (label < 0)] = IN
+        need = label < 0
+        score = np.zeros(lo.shape)
+        if need.any():
+            r = decrease_bounds(cl, P, alpha, lo[need], hi[need])
+            lab = np.full(need.sum(), -1, np.int8)
+            lab[r["g_hi"] <= 0] = DEC
+            if innermost:
+                ok_in = cand_in[need] & (r["vf_hi"] <= b)
+                lab[ok_in] = IN
+                if ok_in.any():
+                    inner_image = max(inner_image, float(r["vf_hi"][ok_in].max()))
+            label[need] = lab
+            # a genuine violation: the centre lies in the shell and g > 0 there for sure
+            m = 0.5 * lo[need] + 0.5 * hi[need]
+            cvl, cvh = v_bounds(m, m, P)
+            bad = (r["g_center_lo"] > 0) & (cvl >= a) & (cvh <= b)
+            if bad.any():
+                return fail(
+                    f"V does not decrease at a state with V in [{a:.4g}, {b:.4g}]", m[bad][0]
+                )
+            sc = r["gmag"] * (hi[need] - lo[need])
+            sc = np.where(np.isfinite(sc), sc, 0.0)
+            score[need] = sc
+        # a leaf on the root's boundary must be OUT (so {V <= b} lies inside the root)
+        label[touches & (label != OUT) & (label >= 0)] = -1
+        split = label < 0
+        tree.record(
+            ids, np.full(len(ids), -1, np.int8), np.zeros(len(ids)), np.full(len(ids), -1), label
+        )
+        if not split.any():
+            continue
+        s_lo, s_hi, s_ids = lo[split], hi[split], ids[split]
+        w = s_hi - s_lo
+        sc = score[split] + 1e-12 * w / width0  # ties and zero gradients: the widest
+        d = np.argmax(sc, 1)
+        rows = np.arange(len(d))
+        mid = 0.5 * s_lo[rows, d] + 0.5 * s_hi[rows, d]
+        if not ((mid > s_lo[rows, d]) & (mid < s_hi[rows, d])).all():
+            return fail("boxes at floating-point resolution: not provable")
+        first = tree.n + 2 * np.arange(len(d))
+        tree.n += 2 * len(d)
+        tree.record(s_ids, d.astype(np.int8), mid, first, np.full(len(d), -1, np.int8))
+        lo_a, hi_a = s_lo.copy(), s_hi.copy()
+        hi_a[rows, d] = mid
+        lo_b, hi_b = s_lo.copy(), s_hi.copy()
+        lo_b[rows, d] = mid
+        kid_ids = np.stack([first, first + 1], 1).ravel()
+        kid_lo = np.stack([lo_a, lo_b], 1).reshape(-1, lo.shape[1])
+        kid_hi = np.stack([hi_a, hi_b], 1).reshape(-1, lo.shape[1])
+        pend_ids.append(kid_ids)
+        pend_lo.append(kid_lo)
+        pend_hi.append(kid_hi)
+    dim, val, child, label = tree.arrays()
+    dt = time.perf_counter() - t0
+    sh = Shell(a, b, lo0, hi0, dim, val, child, label, inner_image, dt)
+    return ShellResult(True, sh, "", None, evaluated, dt)
+
+
+def _take(ids_q: list, lo_q: list, hi_q: list, batch: int):
+    """Up to ``batch`` pending boxes, newest first (depth first keeps the queue short)."""
+    ids, lo, hi = ids_q.pop(), lo_q.pop(), hi_q.pop()
+    if len(ids) > batch:
+        ids_q.append(ids[batch:])
+        lo_q.append(lo[batch:])
+        hi_q.append(hi[batch:])
+        ids, lo, hi = ids[:batch], lo[:batch], hi[:batch]
+    return ids, lo, hi
+
+
+__all__ = ["DEC", "IN", "OUT", "Shell", "ShellResult", "prove_shell", "root_box"]
