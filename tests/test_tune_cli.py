@@ -38,12 +38,16 @@ def storage(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for hidden, values in ((8, [1.0, 0.5]), (12, [0.5, 1.0]), (16, None), (20, None)):
         study.enqueue_trial({"model.hidden": hidden, "weights.w2": 10.0})
         t = study.ask(DISTS)
+        t.set_user_attr("mlflow_run_id", f"run{hidden}")  # what pimpcs's sweeper records
         if values is not None:
             study.tell(t, values)
         elif hidden == 16:
             study.tell(t, state=optuna.trial.TrialState.FAIL)
         # hidden 20: left RUNNING
     optuna.create_study(study_name="empty", storage=f"sqlite:///{db}")
+    other = optuna.create_study(study_name="other-program", storage=f"sqlite:///{db}")
+    other.enqueue_trial({"x": 0.5})
+    other.tell(other.ask({"x": optuna.distributions.FloatDistribution(0, 1)}), 1.0)
     with sqlite3.connect(d / "plain.db") as con:
         con.execute("CREATE TABLE runs (id INTEGER)")
     con.close()
@@ -88,14 +92,14 @@ ERRORS = [
         ["show", "--study", "nope", "--storage", "sqlite:///{db}"],
         "--study",
         "nope",
-        f"studies: {STUDY}, empty",
+        f"studies: {STUDY}, empty, other-program",
     ),
     (
         "export-no-study",
         ["export", "--study", "nope", "--storage", "sqlite:///{db}"],
         "--study",
         "nope",
-        f"studies: {STUDY}, empty",
+        f"studies: {STUDY}, empty, other-program",
     ),
     (
         "trial-too-big",
@@ -126,6 +130,41 @@ ERRORS = [
         "is RUNNING, not COMPLETE; COMPLETE trials: 0-1",
     ),
     (
+        "out-onto-the-storage",
+        ["export", "--study", STUDY, "--storage", "sqlite:///{db}", "--out", "{db}"],
+        "--out",
+        "optuna.db",
+        "would overwrite",
+    ),
+    (
+        "out-onto-the-storage-by-a-link",
+        ["export", "--study", STUDY, "--storage", "sqlite:///{db}", "--out", "{link}"],
+        "--out",
+        "link.db",
+        "the store of --storage",
+    ),
+    (
+        "out-onto-the-storage-journal",
+        ["export", "--study", STUDY, "--storage", "sqlite:///{db}", "--out", "{db}-wal"],
+        "--out",
+        "optuna.db-wal",
+        "would overwrite",
+    ),
+    (
+        "study-name-escapes-tuned",
+        ["export", "--study", "../../escape", "--storage", "sqlite:///{db}"],
+        "--study",
+        "../../escape",
+        "outside ./tuned",
+    ),
+    (
+        "foreign-study",
+        ["export", "--study", "other-program", "--storage", "sqlite:///{db}"],
+        "--study",
+        "other-program",
+        "not made by pimpcs's tuning sweeper",
+    ),
+    (
         "no-complete-trial",
         ["export", "--study", "empty", "--storage", "sqlite:///{db}"],
         "--study",
@@ -141,7 +180,10 @@ ERRORS = [
 def test_failed_lookup_exits_2_and_creates_nothing(
     storage: Path, tmp_path: Path, argv: list[str], option: str, value: str, valid: str
 ) -> None:
-    argv = [a.format(db=storage / "optuna.db", plain=storage / "plain.db") for a in argv]
+    link = storage / "link.db"
+    if not link.exists():
+        link.symlink_to(storage / "optuna.db")
+    argv = [a.format(db=storage / "optuna.db", plain=storage / "plain.db", link=link) for a in argv]
     studies, source = _tree(storage), _source_experiments()
     r = run_cli(argv, tmp_path, module="pimpcs.tune")
     assert r.returncode == 2, (r.stdout, r.stderr)

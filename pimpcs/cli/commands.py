@@ -19,12 +19,18 @@ from pimpcs.config import ConfigError, build_foundation
 log = logging.getLogger("pimpcs")
 
 
+def _uri(cfg: DictConfig) -> str | None:
+    uri = OmegaConf.select(cfg, "tracking.uri")
+    return None if uri is None else str(uri)
+
+
 @hydra.main(config_path=CONF, config_name="export")
 def data_main(cfg: DictConfig) -> None:
-    from pimpcs.config import writable_dir
-    from pimpcs.expert.data import export
+    from pimpcs.config import check_writes, store_sources, writable_dir
+    from pimpcs.expert.data import EXPORT_FILES, export
     from pimpcs.runs.pipeline import load_data
     from pimpcs.util.cache import ArtifactCache
+    from pimpcs.util.outputs import Output
 
     try:
         b = build_foundation(cfg)
@@ -32,6 +38,10 @@ def data_main(cfg: DictConfig) -> None:
         if raw is None:
             raise ConfigError("export_dir is required: export_dir=DIR (D.npz + system.json)")
         export_dir = writable_dir("export_dir", str(raw))  # before D is generated
+        check_writes(
+            [Output("export_dir", str(raw), export_dir, "dir", EXPORT_FILES)],
+            store_sources(str(b.cache_dir), _uri(cfg), "tracking.uri"),
+        )
     except ConfigError as e:
         exit_on_config_error(e)
     from pimpcs.util.signals import Interrupted, interruptible
@@ -128,6 +138,7 @@ def run_benchmark(cfg: DictConfig) -> dict:
     from pimpcs.evaluation.safety import SafetyFilter
     from pimpcs.runs.pipeline import hull_points, load_data, lyapunov_profile
     from pimpcs.util.cache import ArtifactCache
+    from pimpcs.util.outputs import atomic_write
 
     t0 = time.perf_counter()
     spec, controller_dir, out, split = build_benchmark(cfg)
@@ -172,8 +183,7 @@ def run_benchmark(cfg: DictConfig) -> dict:
         )
     result["delta"] = es.delta
     result["wall_s"] = time.perf_counter() - t0
-    out.parent.mkdir(parents=True, exist_ok=True)  # checked writable at start
-    out.write_text(to_json(result))
+    atomic_write(out, to_json(result))  # checked writable, and no input, at start
     print(markdown(result, split=split))
     print(certificate_summary(result, es.delta, es.cert_target))
     print(f"wrote {out} in {result['wall_s']:.1f} s", file=sys.stderr)

@@ -61,7 +61,8 @@ def variants(cfg: DictConfig, base: MPCSettings) -> dict[str, tuple[MPCSettings,
 def check(cfg: DictConfig) -> tuple:
     """The whole command line validated before anything is simulated or cached: ``(spec,
     variants, split, out)``; a bad value raises ConfigError naming its key."""
-    from pimpcs.config import writable_file
+    from pimpcs.config import check_writes, store_sources, writable_file
+    from pimpcs.util.outputs import Output
 
     spec = build_spec(cfg)
     experts = variants(cfg, spec.foundation.expert)
@@ -73,7 +74,13 @@ def check(cfg: DictConfig) -> tuple:
     split = OmegaConf.select(cfg, "split")
     if split not in ("val", "test"):
         raise ConfigError(f"split={split!r} is not one of ['val', 'test']")
-    out = writable_file("out", str(OmegaConf.select(cfg, "out") or "experts.json"))
+    raw = OmegaConf.select(cfg, "out")
+    out = writable_file("out", str(raw or "experts.json"))
+    uri = OmegaConf.select(cfg, "tracking.uri")
+    check_writes(
+        [Output("out", str(raw or "experts.json (the default)"), out)],
+        store_sources(str(spec.foundation.cache_dir), uri and str(uri), "tracking.uri"),
+    )
     return spec, experts, split, out
 
 
@@ -117,7 +124,9 @@ def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
             }
     result["wall_s"] = time.perf_counter() - t0
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1, default=float))
+    from pimpcs.util.outputs import atomic_write
+
+    atomic_write(out, json.dumps(result, indent=1, default=float))
     print(markdown(result))
     print(f"wrote {out} in {result['wall_s']:.1f} s", file=sys.stderr)
     return result

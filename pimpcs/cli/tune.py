@@ -144,7 +144,16 @@ def export_trial(
 
     Raises LookupFailed (nothing written) for a missing storage, study or trial.
     """
-    t = pick_trial(load_existing_study(storage, study_name), trial)
+    study = load_existing_study(storage, study_name)
+    t = pick_trial(study, trial)
+    if "mlflow_run_id" not in t.user_attrs:  # every pimpcs trial records its MLflow run
+        raise LookupFailed(
+            "--study",
+            study_name,
+            f"was not made by pimpcs's tuning sweeper (trial {t.number} records no "
+            f"mlflow_run_id); its parameters {sorted(t.params)} are not known to be pimpcs "
+            f"settings, so it is not exported as a pimpcs experiment",
+        )
     nested: dict[str, Any] = {}
     for k, v in t.params.items():
         node = nested
@@ -158,9 +167,9 @@ def export_trial(
     )
     if base:
         header += f"defaults:\n  - override /controller: {base}\n"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(header + OmegaConf.to_yaml(OmegaConf.create(nested)))
-    return out
+    from pimpcs.util.outputs import atomic_write
+
+    return atomic_write(out, header + OmegaConf.to_yaml(OmegaConf.create(nested)))
 
 
 def default_export(study_name: str, base: str | Path | None = None) -> Path:
@@ -174,7 +183,9 @@ def default_export(study_name: str, base: str | Path | None = None) -> Path:
 def _run_hint(path: Path) -> str:
     """How to run an exported config: the search path its ``experiment/`` folder needs."""
     path = path.resolve()
-    conf = Path(__file__).resolve().parents[3] / "conf"
+    from pimpcs.config import CONF
+
+    conf = CONF
     cmd = f"python -m pimpcs +experiment={path.stem}"
     if path.parent == conf / "experiment":
         return f"run it with: {cmd}"
@@ -183,12 +194,40 @@ def _run_hint(path: Path) -> str:
     return f"to run it, put it in a folder experiment/ of a Hydra search path and use {cmd}"
 
 
-def check_export_args(out: Path, base: str | None, given: bool = True) -> None:
-    """``--out`` a file that can be written (not a directory, its folder creatable) and
-    ``--base`` a controller config that exists, or the written file could not be composed."""
+def check_study_name(name: str, given_out: bool) -> None:
+    """A study name that makes a file name: the default ``--out`` is
+    ``./tuned/experiment/tuned_<study>.yaml``, which a name with ``/`` or ``..`` would move
+    outside ``./tuned``."""
+    if not given_out and ("/" in name or "\\" in name or ".." in name or "\0" in name):
+        raise LookupFailed(
+            "--study",
+            name,
+            "cannot name the default output tuned/experiment/tuned_<study>.yaml (it holds "
+            "'/', '\\' or '..', so the file would land outside ./tuned); give --out FILE",
+        )
+
+
+def check_export_args(
+    out: Path, base: str | None, given: bool = True, storage: str | None = None
+) -> None:
+    """``--out`` a file that can be written (not a directory, its folder creatable), never the
+    study's own storage (or its companions), and ``--base`` a controller config that exists,
+    or the written file could not be composed."""
+    from pimpcs.util.outputs import Output, OutputClash, check_outputs, sqlite_store
+
+    db = sqlite_path(storage) if storage else None
+    if db is not None:
+        try:
+            check_outputs(
+                [Output("--out", str(out), out)], [sqlite_store("--storage", storage, db)]
+            )
+        except OutputClash as e:
+            raise LookupFailed("--out", str(out), str(e).split(" is invalid: ", 1)[1]) from None
     import tempfile
 
-    conf = Path(__file__).resolve().parents[3] / "conf" / "controller"
+    from pimpcs.config import CONF
+
+    conf = CONF / "controller"
     valid = sorted(p.stem for p in conf.glob("*.yaml"))
     if base and base not in valid:
         raise LookupFailed("--base", base, f"no such controller config; valid: {', '.join(valid)}")
@@ -234,8 +273,9 @@ def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     storage = a.storage or default_storage()
     try:
         if a.cmd == "export":
+            check_study_name(a.study, a.out is not None)
             out = Path(a.out) if a.out else default_export(a.study)
-            check_export_args(out, a.base, a.out is not None)  # before any look-up
+            check_export_args(out, a.base, a.out is not None, storage)  # before any look-up
             path = export_trial(storage, a.study, a.trial, out, a.base)
             print(f"wrote {path}; {_run_hint(path)}")
         else:

@@ -15,6 +15,8 @@ from pimpcs.config.paths import (
     TRACKING_SCHEMES,
     Tracking,
     check_tracking,
+    check_writes,
+    store_sources,
     writable_dir,
     writable_file,
 )
@@ -56,8 +58,10 @@ __all__ = [
     "build_spec",
     "build_system",
     "check_tracking",
+    "check_writes",
     "choices",
     "ensemble_refusal",
+    "store_sources",
     "writable_dir",
     "writable_file",
 ]

@@ -95,3 +95,31 @@ def writable_file(key: str, value: str) -> Path:
         return f
     writable_dir(key, str(f.parent))
     return f
+
+
+def store_sources(cache_dir: str | None, tracking_uri: str | None, tracking_key: str) -> list:
+    """The stores a command uses, as :class:`pimpcs.util.outputs.Source`: the artifact cache
+    (its whole folder) and the MLflow store (``tracking_uri``; None: ``./mlflow.db``, the
+    default every command resolves) with its companions and ``mlartifacts/``."""
+    from pimpcs.tracking.store import resolve_uri, sqlite_file
+    from pimpcs.util.outputs import Source, sqlite_store
+
+    out = []
+    if cache_dir:
+        d = Path(to_absolute_path(str(cache_dir)))
+        out.append(Source("cache_dir", str(cache_dir), d.resolve(), "store"))
+    db = sqlite_file(resolve_uri(tracking_uri))
+    if db is not None:
+        shown = tracking_uri or "sqlite:///./mlflow.db (the default)"
+        out.append(sqlite_store(tracking_key, shown, db, mlflow=True))
+    return out
+
+
+def check_writes(outputs: list, sources: list) -> None:
+    """:func:`pimpcs.util.outputs.check_outputs` as a :class:`ConfigError` (exit 2 at start)."""
+    from pimpcs.util.outputs import OutputClash, check_outputs
+
+    try:
+        check_outputs(outputs, sources)
+    except OutputClash as e:
+        raise ConfigError(str(e)) from None

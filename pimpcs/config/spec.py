@@ -17,8 +17,16 @@ from pimpcs.config.nodes import (
     choices,
     section,
 )
-from pimpcs.config.paths import Tracking, check_tracking, writable_dir, writable_file
+from pimpcs.config.paths import (
+    Tracking,
+    check_tracking,
+    check_writes,
+    store_sources,
+    writable_dir,
+    writable_file,
+)
 from pimpcs.config.suite import build_data, build_eval, build_safety
+from pimpcs.util.outputs import Output, read_dir
 from pimpcs.util.schema import check, setting
 
 
@@ -337,7 +345,25 @@ def build_benchmark(cfg: DictConfig) -> tuple[RunSpec, Path, Path, str]:
     split = OmegaConf.select(cfg, "split")
     if split not in ("val", "test"):
         raise ConfigError(f"split={split!r} is not one of ['val', 'test']")
-    out = OmegaConf.select(cfg, "out")
+    raw_out = OmegaConf.select(cfg, "out")
     # checked now: a path that cannot be written would lose the whole benchmark's results
-    out = writable_file("out", str(out)) if out else writable_file("out", str(d / "benchmark.json"))
+    out = writable_file("out", str(raw_out or d / BENCHMARK_JSON))
+    # the controller folder's files (the controller, its exports; an earlier benchmark.json may
+    # be replaced) and the stores: never overwritten by the results
+    kept = tuple(f.name for f in d.iterdir() if f.name != BENCHMARK_JSON)
+    check_writes(
+        [Output("out", str(raw_out or f"{raw}/{BENCHMARK_JSON} (the default)"), out)],
+        [
+            read_dir("controller_dir", str(raw), d, kept),
+            *store_sources(str(spec.foundation.cache_dir), _tracking_uri(cfg), "tracking.uri"),
+        ],
+    )
     return spec, d, out, str(split)
+
+
+BENCHMARK_JSON = "benchmark.json"  # the benchmark's results beside the controller by default
+
+
+def _tracking_uri(cfg: DictConfig) -> str | None:
+    uri = OmegaConf.select(cfg, "tracking.uri")
+    return None if uri is None else str(uri)

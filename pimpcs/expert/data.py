@@ -342,10 +342,19 @@ class Dataset:
             return cls(**{f.name: z[f.name] for f in fields(cls)})
 
 
+EXPORT_FILES = ("dataset.npz", "system.json")  # what :func:`export` writes
+
+
 def export(dataset: Dataset, system: System, out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``dataset.npz`` and ``system.json`` into ``out_dir``."""
+    """Write ``dataset.npz`` and ``system.json`` into ``out_dir``, each through a temporary
+    file renamed into place (a crash never leaves half a file)."""
+    from pimpcs.util.outputs import atomic_path
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    dataset.save_npz(out / "dataset.npz")
-    system.write_system_json(out / "system.json")
-    return out / "dataset.npz", out / "system.json"
+    npz, sysjson = (out / f for f in EXPORT_FILES)
+    with atomic_path(npz) as tmp, open(tmp, "wb") as fh:  # np.savez would add .npz to a name
+        dataset.save_npz(fh)
+    with atomic_path(sysjson) as tmp:
+        system.write_system_json(tmp)
+    return npz, sysjson

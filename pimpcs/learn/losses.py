@@ -108,6 +108,14 @@ class LossSet:
             if not (v >= 0 and v < float("inf")):
                 raise ValueError(f"weights.{w}={v!r} is invalid: must be finite and >= 0")
         object.__setattr__(self, "terms", tuple(self.terms))
+        if all(self.weight(t) == 0 for t in self.terms):
+            used = sorted({"w" + t[1] for t in self.terms})
+            raise ValueError(
+                f"weights {', '.join(f'{w}=0' for w in used)} are invalid for "
+                f"loss_set={self.name} (terms {list(self.terms)}): every term it trains on has "
+                f"weight 0, so the network would stay untrained; give at least one of them a "
+                f"weight > 0"
+            )
 
     @property
     def uses_aux(self) -> bool:

@@ -37,6 +37,13 @@ class ModelSettings:
         validate(self, "model")
 
 
+def parameter_count(st: ModelSettings, n_in: int, n_out: int) -> int:
+    """The number of weights and biases of :class:`MLP` ``(st, n_in, n_out)``, without making it
+    (a size check before anything is allocated)."""
+    widths = [n_in] + [st.hidden] * st.depth + [n_out]
+    return sum(a * b + b for a, b in zip(widths[:-1], widths[1:]))
+
+
 class MLP(nn.Module):
     """``h_k o sigma o ... o sigma o h_1`` with affine input/output standardisation."""
 
