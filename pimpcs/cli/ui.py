@@ -60,6 +60,23 @@ def _wait(url: str, proc: subprocess.Popen, what: str, timeout: float = 120.0) -
             time.sleep(0.5)
 
 
+def _optuna_storage(url: str) -> None:
+    """A study storage that exists and is Optuna's: optuna-dashboard would create a missing
+    SQLite file and add its tables to another program's."""
+    from pimpcs.plugins.tuning.storage import ForeignStorage, check_study_storage, sqlite_path
+
+    try:
+        check_study_storage(url, "--optuna-storage")
+        path = sqlite_path(url)
+    except ForeignStorage as e:
+        raise BadArgument(str(e)) from None
+    if path is not None and (not path.exists() or path.stat().st_size == 0):
+        raise BadArgument(
+            f"--optuna-storage={url!r} is invalid: {path} holds no study (missing or empty); "
+            "give the storage a tuning sweep wrote (e.g. sqlite:///optuna.db)"
+        )
+
+
 def experiment_links(uri: str, base: str) -> list[tuple[str, str]]:
     """``(experiment name, runs-view link)`` of every experiment of the store with runs."""
     import mlflow
@@ -73,37 +90,71 @@ def experiment_links(uri: str, base: str) -> list[tuple[str, str]]:
 
 
 def serve(
-    uri: str, host: str, port: int, optuna: str | None, optuna_port: int, artifacts: str | None
-) -> tuple[list[subprocess.Popen], list[str]]:
-    """Start ``mlflow server`` (and optuna-dashboard); returns the processes and the lines
-    to print once both answer."""
+    procs: list[subprocess.Popen],
+    uri: str,
+    host: str,
+    port: int,
+    optuna: str | None,
+    optuna_port: int,
+    artifacts: str | None,
+) -> list[str]:
+    """Start ``mlflow server`` (and optuna-dashboard), appending each to ``procs`` as it starts
+    (the caller stops them, whatever happens); returns the lines to print once both answer."""
     bin_dir = Path(sys.executable).parent
     mlflow_bin = shutil.which("mlflow", path=str(bin_dir)) or "mlflow"
     cmd = [mlflow_bin, "server", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
     if artifacts:
         cmd += ["--artifacts-destination", artifacts]
-    # each server in a session of its own (its workers too): stopped once, by stop(), whether
-    # this command got a terminal's Ctrl-C or a SIGTERM; their logs go to stderr
-    opts = {"stdin": subprocess.DEVNULL, "stdout": sys.stderr, "start_new_session": True}
-    procs = [subprocess.Popen(cmd, **opts)]
     base = f"http://{host}:{port}"
     lines = []
+    start(procs, cmd)
+    _wait(f"{base}/health", procs[0], "mlflow server")
+    links = experiment_links(uri, base)
+    lines.append(f"MLflow UI on {uri}: {base}")
+    lines += [f"  {name}: {link}" for name, link in links] or ["  (no runs yet)"]
+    if optuna:
+        dash = shutil.which("optuna-dashboard", path=str(bin_dir)) or "optuna-dashboard"
+        start(procs, [dash, optuna, "--host", host, "--port", str(optuna_port)])
+        url = f"http://{host}:{optuna_port}"
+        _wait(f"{url}/api/studies", procs[1], "optuna-dashboard")
+        lines.append(f"optuna-dashboard on {optuna}: {url}/dashboard")
+    return lines
+
+
+STOPPING = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class Stopped(BaseException):
+    """A stopping signal arrived (raised by the handlers :func:`main` installs first)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.code = 130 if signum == signal.SIGINT else 128 + signum
+
+
+def _raise_stopped(signum, frame):
+    raise Stopped(signum)
+
+
+def start(procs: list[subprocess.Popen], cmd: list[str]) -> None:
+    """Start ``cmd`` in a session of its own (its workers too) and append it to ``procs`` with
+    the stopping signals blocked meanwhile: a signal arriving during the start is delivered
+    once the server is in ``procs``, so the handler's unwinding always finds it to stop. The
+    child unblocks them before it runs (it inherits the mask otherwise). Logs go to stderr."""
+
+    def child() -> None:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPPING)
+
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOPPING)
     try:
-        _wait(f"{base}/health", procs[0], "mlflow server")
-        links = experiment_links(uri, base)
-        lines.append(f"MLflow UI on {uri}: {base}")
-        lines += [f"  {name}: {link}" for name, link in links] or ["  (no runs yet)"]
-        if optuna:
-            dash = shutil.which("optuna-dashboard", path=str(bin_dir)) or "optuna-dashboard"
-            cmd = [dash, optuna, "--host", host, "--port", str(optuna_port)]
-            procs.append(subprocess.Popen(cmd, **opts))
-            url = f"http://{host}:{optuna_port}"
-            _wait(f"{url}/api/studies", procs[1], "optuna-dashboard")
-            lines.append(f"optuna-dashboard on {optuna}: {url}/dashboard")
-    except BaseException:
-        stop(procs)
-        raise
-    return procs, lines
+        procs.append(
+            subprocess.Popen(
+                cmd, stdin=subprocess.DEVNULL, stdout=sys.stderr, start_new_session=True,
+                preexec_fn=child,
+            )
+        )  # fmt: skip
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def stop(procs: list[subprocess.Popen]) -> None:
@@ -160,33 +211,34 @@ def main(argv: list[str] | None = None) -> int:
         check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
         _port("--port", a.port, a.host)
         if a.optuna_storage:
+            _optuna_storage(a.optuna_storage)
             _port("--optuna-port", a.optuna_port, a.host)
         if a.artifacts is None and uri.startswith("sqlite:///"):
             a.artifacts = str(Path(uri[len("sqlite:///") :]).parent / "mlartifacts")
     except (BadArgument, ForeignStore) as e:
         print(f"pimpcs.ui: {e}", file=sys.stderr)
         return 2
+    # the handlers before any server starts: a signal at any phase of the start-up unwinds
+    # to the finally below, which stops every server started (start() adds each atomically)
+    previous = {sig: signal.signal(sig, _raise_stopped) for sig in STOPPING}
+    procs: list[subprocess.Popen] = []
     try:
-        procs, lines = serve(uri, a.host, a.port, a.optuna_storage, a.optuna_port, a.artifacts)
-    except RuntimeError as e:
-        print(f"pimpcs.ui: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 130
-    print("\n".join(lines), flush=True)
-    print("Ctrl-C stops the servers.", flush=True)
-
-    def terminated(signum, frame):
-        raise SystemExit(143)
-
-    signal.signal(signal.SIGTERM, terminated)
-    try:
+        try:
+            lines = serve(procs, uri, a.host, a.port, a.optuna_storage, a.optuna_port, a.artifacts)
+        except RuntimeError as e:
+            print(f"pimpcs.ui: {e}", file=sys.stderr)
+            return 1
+        print("\n".join(lines), flush=True)
+        print("Ctrl-C stops the servers.", flush=True)
         while all(p.poll() is None for p in procs):
             time.sleep(0.5)
-    except KeyboardInterrupt:
-        return 130
+        return 1  # a server exited by itself
+    except Stopped as e:
+        print(f"pimpcs.ui: stopped by {signal.Signals(e.args[0]).name}", file=sys.stderr)
+        return e.code
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: still stop them
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        for sig in STOPPING:  # a second signal while stopping: still stop them
+            signal.signal(sig, signal.SIG_IGN)
         stop(procs)
-    return 1  # a server exited by itself
+        for sig, h in previous.items():
+            signal.signal(sig, h)

@@ -39,6 +39,51 @@ def sqlite_path(url: str) -> Path | None:
     return Path(u.database)
 
 
+class ForeignStorage(ValueError):
+    """A study storage that is not Optuna's: another program's SQLite file, or not SQLite."""
+
+
+def check_study_storage(url: str, key: str = "hydra.sweeper.storage") -> None:
+    """Refuse, before Optuna opens it, an SQLite storage Optuna must not adopt: valid are a
+    missing or empty file, an SQLite file without tables, or one holding Optuna's tables
+    (``studies``, ``trials``, ``version_info``). Another program's database (MLflow's store
+    included) or a file that is not SQLite raises :class:`ForeignStorage` naming ``key``, the
+    value and what is valid; the file is opened read only, so it is left byte for byte as it
+    was. No-op for servers (PostgreSQL, MySQL)."""
+    from sqlalchemy.exc import ArgumentError
+
+    valid = "a new or empty file, or an Optuna storage (e.g. sqlite:///optuna.db)"
+    try:
+        path = sqlite_path(url)
+    except ArgumentError:
+        raise ForeignStorage(
+            f"{key}={url!r} is invalid: not a database URL; give {valid}"
+        ) from None
+    if path is None or not path.exists():
+        return
+    if not path.is_file():
+        raise ForeignStorage(f"{key}={url!r} is invalid: {path} is not a file; give {valid}")
+    if path.stat().st_size == 0:
+        return
+    try:
+        with contextlib.closing(
+            sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        ) as con:
+            tables = {
+                r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
+            }
+    except sqlite3.Error as e:
+        raise ForeignStorage(
+            f"{key}={url!r} is invalid: {path} is not an SQLite database ({e}); give {valid}"
+        ) from None
+    if tables and not OPTUNA_TABLES.issubset(tables):
+        shown = ", ".join(sorted(tables)[:6]) + (", ..." if len(tables) > 6 else "")
+        raise ForeignStorage(
+            f"{key}={url!r} is invalid: {path} is another program's SQLite database (tables: "
+            f"{shown}), not an Optuna storage; Optuna would add its tables to it. Give {valid}"
+        )
+
+
 @contextlib.contextmanager
 def first_use_lock(url: str) -> Iterator[None]:
     """Serialise opening (and so creating) an SQLite study storage across processes.

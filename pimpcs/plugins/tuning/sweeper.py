@@ -24,7 +24,13 @@ from omegaconf import DictConfig, OmegaConf
 from pimpcs.plugins.tuning.recovery import terminate_if_running
 from pimpcs.plugins.tuning.scheduling import Scheduling
 from pimpcs.plugins.tuning.space import distributions, overridden_dimensions
-from pimpcs.plugins.tuning.storage import first_use_lock
+from pimpcs.plugins.tuning.storage import (
+    ForeignStorage,
+    check_study_storage,
+    default_storage,
+    first_use_lock,
+    sqlite_path,
+)
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +113,13 @@ class OptunaSweeper(Scheduling, Sweeper):
             print("pimpcs: configuration error: " + "\n  ".join(clashes), file=sys.stderr)
             sys.exit(2)
         cfg = self.config
+        self.storage = self.storage or default_storage()
+        try:  # another program's database is never adopted (before MLflow or Optuna open it)
+            check_study_storage(self.storage)
+            _not_the_tracking_store(self.storage, cfg.tracking.uri)
+        except ForeignStorage as e:
+            print(f"pimpcs: configuration error: {e}", file=sys.stderr)
+            sys.exit(2)
         why = self._no_ensemble(arguments) if self.ensemble else None
         if why:
             log.warning("hydra.sweeper.ensemble: %s; one job per seed", why)
@@ -159,3 +172,15 @@ class OptunaSweeper(Scheduling, Sweeper):
             return ensemble_refusal(build_spec(loader.load_sweep_config(self.config, arguments)))
         except Exception:  # a bad config: each job reports it
             return None
+
+
+def _not_the_tracking_store(storage: str, tracking_uri: str | None) -> None:
+    """The study's storage and MLflow's store are two files: one program's tables each."""
+    from pimpcs.tracking.store import resolve_uri, sqlite_file
+
+    db, mlflow_db = sqlite_path(storage), sqlite_file(resolve_uri(tracking_uri))
+    if db is not None and mlflow_db is not None and db.resolve() == mlflow_db.resolve():
+        raise ForeignStorage(
+            f"hydra.sweeper.storage={storage!r} is invalid: it is the MLflow store of "
+            f"tracking.uri={tracking_uri!r}; give the study its own file (e.g. optuna.db)"
+        )
