@@ -53,6 +53,7 @@ def save(path: Path, cl: ClosedLoop, proof: Any, system_json: dict, controller: 
         "meta": np.array(json.dumps(meta)),
         "P": proof.P,
         "u_tol": cl.tol,
+        "center": cl.c,
     }
     arrays |= {f"net_{k}": v for k, v in cl.net.arrays().items()}
     for i, sh in enumerate(proof.shells):
@@ -89,7 +90,7 @@ def load(path: Path) -> Loaded:
         {k[4:]: v for k, v in a.items() if k.startswith("net_")}, meta["activation"]
     )
     system = system_from_dict(meta["system"])
-    cl = ClosedLoop(system, net, int(meta["substeps"]), a["u_tol"])
+    cl = ClosedLoop(system, net, int(meta["substeps"]), a["u_tol"], a["center"])
     shells = []
     for i in range(int(meta["shells"])):
         lv = a[f"s{i}_levels"]

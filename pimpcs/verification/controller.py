@@ -76,6 +76,7 @@ def summarize(pr: RegionProof, cl: ClosedLoop, states: np.ndarray | None) -> dic
         "wall_s": pr.wall_s,
         "log_volume": log_volume(pr.P, pr.level),
         "u_tol": cl.tol.tolist(),
+        "center": cl.c.tolist(),
         "failure": pr.failure,
         "shells": [
             {k: (float(v) if isinstance(v, np.floating) else v) for k, v in h.items()}
@@ -84,7 +85,7 @@ def summarize(pr: RegionProof, cl: ClosedLoop, states: np.ndarray | None) -> dic
         "falsification": pr.falsified.as_dict() if pr.falsified is not None else None,
     }
     if states is not None:
-        out["fraction_of_D"] = fraction_inside(states, pr.P, pr.level)
+        out["fraction_of_D"] = fraction_inside(states - cl.c, pr.P, pr.level)
     return out
 
 
@@ -109,6 +110,7 @@ def verify_controller_dir(
     system, model, sysd = load_controller_dir(d)
     net = Network.from_module(model)
     cl0 = ClosedLoop(system, net, substeps)
+    cl0 = dataclasses.replace(cl0, center=cl0.fixed_point())
     Ps: dict[str, tuple[np.ndarray, str]] = {}
     if which in ("run", "both"):
         P, src = find_P(d)
@@ -156,7 +158,8 @@ def verify_controller_dir(
             "results": results,
             "claim": (
                 "for every s with inner_level <= V(s) <= level: V(F(s)) <= (1 - alpha) V(s); "
-                "{V <= inner_level} maps into {V <= shells[0].b}; V(s) = s' P s, F one control "
+                "{V <= inner_level} maps into {V <= shells[0].b}; V(s) = (s - center)' P "
+                "(s - center), F one control "
                 "period of the nominal plant (RK4 substeps) under clip(u_e + K s + pi(s))"
             ),
         }

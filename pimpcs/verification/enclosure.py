@@ -159,6 +159,9 @@ class ClosedLoop:
     net: Network
     substeps: int = 10
     u_tol: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # the centre s* of V(s) = (s - s*)' P (s - s*): the learned loop's fixed point (pi(0) != 0
+    # moves it off the origin); the verifier works in z = s - s*
+    center: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def nx(self) -> int:
@@ -172,6 +175,44 @@ class ClosedLoop:
     def tol(self) -> np.ndarray:
         t = np.asarray(self.u_tol, float)
         return np.zeros(self.nu) if t.size == 0 else t
+
+    @property
+    def c(self) -> np.ndarray:
+        t = np.asarray(self.center, float)
+        return np.zeros(self.nx) if t.size == 0 else t
+
+    def map(self, z: Any, delta: Any = None) -> Any:
+        """``G(z) = F(z + s*) - s*``: the closed loop in coordinates centred at ``s*``."""
+        c = self.c
+        if not c.any():
+            return self.step(z, delta)
+        if type(z).__module__.startswith("torch"):
+            import torch
+
+            ct = torch.as_tensor(c, dtype=z.dtype)
+            return self.step(z + ct, delta) - ct
+        return self.step(z + c, delta) - c
+
+    def fixed_point(self, iters: int = 30) -> np.ndarray:
+        """A fixed point of ``F`` near the origin (Newton, torch float64), or the origin if
+        Newton does not converge to one within the system's ``aux_halfwidth``."""
+        import torch
+
+        s = torch.zeros(self.nx, dtype=torch.float64)
+
+        def res(x: Any) -> Any:
+            return self.step(x[None])[0] - x
+
+        for _ in range(iters):
+            J = torch.autograd.functional.jacobian(res, s)
+            try:
+                s = s - torch.linalg.solve(J, res(s).detach())
+            except RuntimeError:
+                return np.zeros(self.nx)
+        x = s.numpy()
+        ok = np.isfinite(x).all() and float(res(s).abs().max()) < 1e-9
+        near = np.all(np.abs(x) <= np.asarray(self.system.aux_halfwidth, float))
+        return x if ok and near else np.zeros(self.nx)
 
     def _input(self, s: Any, u_c: Any) -> Any:
         sy = self.system
@@ -202,11 +243,11 @@ class ClosedLoop:
         return x
 
     def A_cl(self) -> np.ndarray:
-        """The linearisation ``dF/ds`` at the origin (torch autograd, float64)."""
+        """The linearisation ``dF/ds`` at the centre ``s*`` (torch autograd, float64)."""
         import torch
 
-        s = torch.zeros(1, self.nx, dtype=torch.float64)
-        J = torch.autograd.functional.jacobian(lambda x: self.step(x[None])[0], s[0])
+        s = torch.as_tensor(self.c, dtype=torch.float64)
+        J = torch.autograd.functional.jacobian(lambda x: self.step(x[None])[0], s)
         return J.numpy()
 
 
@@ -263,12 +304,12 @@ def decrease_bounds(
     )
     d0 = np.broadcast_to(eye[n:], (B, nu, n + nu))
     Dl = Iv(np.broadcast_to(-tol, (B, nu)), np.broadcast_to(tol, (B, nu)), d0, d0)
-    F = cl.step(X, Dl)
+    F = cl.map(X, Dl)
     VF = quad(F, P)
     g = VF - quad(X, P) * (1.0 - alpha)
     # the centre, as a point (exact float) with delta = 0
     m = 0.5 * lo + 0.5 * hi
-    Fm = cl.step(Iv(m), None)
+    Fm = cl.map(Iv(m), None)
     VFm = quad(Fm, P)
     gm = VFm - quad(Iv(m), P) * (1.0 - alpha)
     dev_l = np.concatenate([lo - m, np.broadcast_to(-tol, (B, nu))], 1)

@@ -36,12 +36,12 @@ def in_set(
 
 def ratio(cl: ClosedLoop, P: np.ndarray, s: np.ndarray) -> np.ndarray:
     """``V(F(s)) / V(s)`` (numpy)."""
-    return quad(cl.step(s), P) / quad(s, P)
+    return quad(cl.map(s), P) / quad(s, P)
 
 
 @dataclass
 class Counterexample:
-    state: np.ndarray
+    state: np.ndarray  # in z = s - s* (the centre of V); add ``center`` for the plant's state
     v: float
     v_next: float
     ratio: float
@@ -86,7 +86,7 @@ def refine(
     best_r = torch.full((len(s0),), -np.inf, dtype=torch.float64)
     for _ in range(steps):
         v = ((s @ Pt) * s).sum(-1)
-        f = cl.step(s)
+        f = cl.map(s)
         r = ((f @ Pt) * f).sum(-1) / v
         with torch.no_grad():
             better = r > best_r
@@ -132,7 +132,7 @@ def _report(
     traj = [np.asarray(s, float)]
     x = traj[0][None]
     for _ in range(horizon):
-        x = cl.step(x)
+        x = cl.map(x)
         traj.append(x[0])
     tr = np.array(traj)
     vt = quad(tr, P)

@@ -193,15 +193,21 @@ def prove_region(
 def fit_closed_loop_P(
     cl: ClosedLoop, Q: np.ndarray | None = None, trace: float | None = None
 ) -> np.ndarray:
-    """``P`` of the learned closed loop's linearisation at the origin: ``A' P A - P = -Q``
-    (``scipy.linalg.solve_discrete_lyapunov``), scaled to ``trace(P) = nx`` like the run's."""
+    """``P`` of the learned closed loop's linearisation ``A = dF/ds(s*)`` at its centre:
+    ``(A/gamma)' P (A/gamma) - P = -Q`` (``scipy.linalg.solve_discrete_lyapunov``) with
+    ``gamma = (1 + rho(A)) / 2``, so ``V(As) <= gamma^2 V(s)``: a decrease margin halfway to the
+    best the linearisation allows (``gamma = 1``, the plain ``A'PA - P = -Q``, leaves a margin
+    of only ``lambda_min(Q) / lambda_max(P)``, which a slow mode makes tiny); scaled to
+    ``trace(P) = nx`` like the run's."""
     import scipy.linalg
 
     A = cl.A_cl()
     Q = np.eye(cl.nx) if Q is None else Q
-    if np.max(np.abs(np.linalg.eigvals(A))) >= 1:
-        raise ValueError("the closed loop's linearisation is not Schur stable: no Lyapunov P")
-    P = scipy.linalg.solve_discrete_lyapunov(A.T, Q)
+    rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+    if rho >= 1:
+        raise ValueError(f"the linearised closed loop has spectral radius {rho:.4g} >= 1: no P")
+    gamma = 0.5 * (1 + rho)
+    P = scipy.linalg.solve_discrete_lyapunov((A / gamma).T, Q)
     P = 0.5 * (P + P.T)
     return P * ((trace or cl.nx) / np.trace(P))
 

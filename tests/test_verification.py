@@ -1,0 +1,355 @@
+"""The verifier (pimpcs.verification): a closed-form level, a planted hole, soundness on 10^6
+samples, tampered certificates, the interval arithmetic, CEGIS on a tiny case, the command."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import pytest
+import torch
+
+from pimpcs.systems.base import System, backend
+from pimpcs.verification import certificate
+from pimpcs.verification.enclosure import ClosedLoop, Network, quad
+from pimpcs.verification.falsify import falsify, in_set
+from pimpcs.verification.intervals import Iv, icos, iexp, isin, sigmoid
+from pimpcs.verification.region import prove_region
+
+ALPHA = 1e-3
+
+
+@dataclass(frozen=True)
+class Decoupled(System):
+    """Two unstable scalar plants ``x_i' = a_i x_i + u_i``, ``|u_i| <= 1``."""
+
+    name: ClassVar[str] = "decoupled"
+    state_names: ClassVar[tuple[str, ...]] = ("x1", "x2")
+    input_names: ClassVar[tuple[str, ...]] = ("u1", "u2")
+    dt_c: float = 0.1
+    a1: float = 0.5
+    a2: float = 1.0
+
+    def f(self, s, u, w=None, q=None):
+        _, _, c, stack = backend(s)
+        return stack([self.a1 * c(s, 0) + c(u, 0), self.a2 * c(s, 1) + c(u, 1)])
+
+    u_e = property(lambda self: np.zeros(2))
+    u_lower = property(lambda self: -np.ones(2))
+    u_upper = property(lambda self: np.ones(2))
+
+
+@dataclass(frozen=True)
+class Integrators(System):
+    """``x_i' = u_i`` with the fixed stabiliser ``K = -2 I``."""
+
+    name: ClassVar[str] = "integrators"
+    state_names: ClassVar[tuple[str, ...]] = ("x1", "x2")
+    input_names: ClassVar[tuple[str, ...]] = ("u1", "u2")
+    dt_c: float = 0.1
+
+    def f(self, s, u, w=None, q=None):
+        _, _, c, stack = backend(s)
+        return stack([c(u, 0), c(u, 1)])
+
+    u_e = property(lambda self: np.zeros(2))
+    K = property(lambda self: -2.0 * np.eye(2))
+    u_lower = property(lambda self: -10.0 * np.ones(2))
+    u_upper = property(lambda self: 10.0 * np.ones(2))
+    aux_halfwidth = property(lambda self: (0.5, 0.5))
+
+
+def closed_form_level(
+    sy: Decoupled, k: tuple[float, float], p: tuple[float, float], N: int
+) -> float:
+    """The largest c with V(F(s)) <= (1-alpha) V(s) on {V <= c}, V = p1 x1^2 + p2 x2^2, for
+    u_i = clip(-k_i x_i): per axis, RK4's exact linear recursion; saturated, the decrease holds
+    up to x* = Gamma / (Phi - sqrt(1-alpha)); a violation needs |x_i| > x_i*, so
+    c* = min_i p_i x_i*^2 (attained on an axis)."""
+    h, q, out = sy.dt_c / N, np.sqrt(1 - ALPHA), []
+    for a, ki, pi in zip((sy.a1, sy.a2), k, p):
+        z = a * h
+        R = 1 + z + z * z / 2 + z**3 / 6 + z**4 / 24
+        S = 1 + z / 2 + z * z / 6 + z**3 / 24
+        Phi, Gam = R**N, h * S * (R**N - 1) / (R - 1)
+        assert abs(Phi - Gam * ki) < q  # the linear region contracts
+        xs = Gam / (Phi - q)
+        assert xs > 1 / ki  # the decrease ends inside the saturated region
+        out.append(pi * xs * xs)
+    return min(out)
+
+
+def sysjson(sy: System) -> dict:
+    return {"class": f"{type(sy).__module__}:{type(sy).__qualname__}", "params": asdict(sy)}
+
+
+def hole_network(beta: float = 5.0, w: float = 100.0) -> Network:
+    """Zero except on the small box x1 in [0.4, 0.5], |x2| <= 0.05, where it pushes x1 outward
+    with force beta (sigmoid edges of slope w, an AND neuron)."""
+    W1 = np.array([[w, 0], [-w, 0], [0, w], [0, -w]], float)
+    b1 = np.array([-0.4 * w, 0.5 * w, 0.05 * w, 0.05 * w])
+    W2, b2 = 20.0 * np.ones((1, 4)), np.array([-70.0])
+    W3, b3 = np.array([[beta], [0.0]]), np.zeros(2)
+    z = np.zeros(2)
+    return Network(z, np.ones(2), z, np.eye(2), ((W1, b1), (W2, b2), (W3, b3)), "sigmoid")
+
+
+def sound_on_samples(cl: ClosedLoop, pr, n: int = 1_000_000, seed: int = 0) -> tuple[int, int]:
+    """(violations, samples) of the proved claim on n states uniform in {V <= level}."""
+    P = pr.P
+    z = in_set(P, pr.level, n, np.random.default_rng(seed))
+    v = quad(z, P)
+    vf = quad(cl.map(z), P)
+    ann = v >= pr.inner_level
+    bad = ann & (vf > (1 - pr.alpha) * v + 1e-12 * v)
+    bad |= ~ann & (vf > pr.shells[0].b * (1 + 1e-12))
+    return int(bad.sum()), n
+
+
+@pytest.fixture(scope="module")
+def linear_proof():
+    sy = Decoupled()
+    P = np.diag([1.0, 2.0])
+    cstar = closed_form_level(sy, (2.0, 3.0), (1.0, 2.0), 10)
+    cl = ClosedLoop(sy, Network.linear(np.diag([-2.0, -3.0])), 10)
+    pr = prove_region(
+        cl, P, ALPHA, c_in=cstar * 1e-3, c_max=cstar * 10, refine=6, max_boxes=100_000
+    )
+    return sy, cl, pr, cstar
+
+
+def test_linear_plant_level_matches_closed_form(linear_proof) -> None:
+    _, _, pr, cstar = linear_proof
+    assert pr.level <= cstar  # never above what holds
+    assert pr.level >= 0.95 * cstar  # within a few %
+    assert (
+        pr.falsified is not None and pr.falsified.violates and pr.falsified.v >= cstar * (1 - 1e-9)
+    )
+
+
+def test_proved_sets_hold_on_a_million_samples(linear_proof, hole_proof) -> None:
+    for cl, pr in ((linear_proof[1], linear_proof[2]), (hole_proof[0], hole_proof[1])):
+        bad, n = sound_on_samples(cl, pr)
+        assert n == 1_000_000 and bad == 0
+
+
+@pytest.fixture(scope="module")
+def hole_proof():
+    sy = Integrators()
+    cl = ClosedLoop(sy, hole_network(), 10)
+    cl = ClosedLoop(sy, cl.net, 10, center=cl.fixed_point())
+    P = np.eye(2)
+    pr = prove_region(cl, P, ALPHA, c_in=1e-3, c_max=1.0, refine=3, max_boxes=100_000)
+    return cl, pr
+
+
+def test_planted_hole_is_found_and_not_proved(hole_proof) -> None:
+    cl, pr = hole_proof
+    P = pr.P
+    cex = falsify(cl, P, ALPHA, 1e-3, 1.0, n=20000, seed=1)
+    s = cex.state + cl.c
+    assert cex.violates and cex.ratio > 1.0
+    assert 0.38 <= s[0] <= 0.52 and abs(s[1]) <= 0.07, s  # inside the hole
+    hole_min_v = 0.4**2
+    assert 0 < pr.level < hole_min_v  # the proof stops short of the hole
+    assert pr.level < cex.v
+
+
+def test_certificate_check_and_tampering(linear_proof, tmp_path: Path) -> None:
+    sy, cl, pr, _ = linear_proof
+    f = certificate.save(tmp_path / "c.cert.npz", cl, pr, sysjson(sy), {})
+    assert certificate.check(f)["holds"]
+    from pimpcs.verify import main
+
+    assert main([f"check={f}"]) == 0
+
+    def tampered(name: str, edit) -> Path:
+        with np.load(f) as z:
+            a = {k: z[k].copy() for k in z.files}
+        edit(a)
+        g = tmp_path / f"{name}.cert.npz"
+        np.savez(g, **a)
+        return g
+
+    def raise_level(a):
+        m = json.loads(str(a["meta"]))
+        m["level"] *= 1.5
+        a["meta"] = np.array(json.dumps(m))
+
+    def raise_level_and_shell(a):
+        raise_level(a)
+        k = int(json.loads(str(a["meta"]))["shells"]) - 1
+        a[f"s{k}_levels"][1] *= 1.5
+
+    def shrink_root(a):
+        a["s0_root_lo"] *= 0.5
+        a["s0_root_hi"] *= 0.5
+
+    def move_split(a):  # one box: a split moved to the edge of its box (a child grows)
+        k = int(json.loads(str(a["meta"]))["shells"]) - 1
+        dim, val = a[f"s{k}_dim"], a[f"s{k}_val"]
+        i = int(np.flatnonzero(dim >= 0)[-1])  # the last split made
+        lo, hi = _node_box(a, k, i)
+        val[i] = lo[dim[i]] + 1e-9 * (hi[dim[i]] - lo[dim[i]])
+
+    def prune(a):  # a node made a leaf: its subtree dangles
+        k = int(json.loads(str(a["meta"]))["shells"]) - 1
+        a[f"s{k}_dim"][0] = -1
+
+    def weights(a):
+        a["net_W0"] *= -1.0  # the feedback's sign flipped: the claim is false
+
+    for name, edit in [
+        ("level", raise_level),
+        ("level_shell", raise_level_and_shell),
+        ("root", shrink_root),
+        ("split", move_split),
+        ("prune", prune),
+        ("weights", weights),
+    ]:
+        g = tampered(name, edit)
+        assert not certificate.check(g)["holds"], name
+        assert main([f"check={g}"]) != 0, name
+
+
+def _node_box(a: dict, k: int, i: int) -> tuple[np.ndarray, np.ndarray]:
+    dim, val, child = a[f"s{k}_dim"], a[f"s{k}_val"], a[f"s{k}_child"]
+    parent = {}
+    for j in np.flatnonzero(dim >= 0):
+        parent[int(child[j])], parent[int(child[j]) + 1] = (int(j), 0), (int(j), 1)
+    path, n = [], i
+    while n != 0:
+        path.append(parent[n])
+        n = parent[n][0]
+    lo, hi = a[f"s{k}_root_lo"].copy(), a[f"s{k}_root_hi"].copy()
+    for j, side in reversed(path):
+        if side == 0:
+            hi[dim[j]] = val[j]
+        else:
+            lo[dim[j]] = val[j]
+    return lo, hi
+
+
+def test_intervals_enclose_and_round_outward() -> None:
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(-20, 20, 20000)
+    hi = lo + rng.exponential(1.0, 20000)
+    X = Iv(lo, hi)
+    pts = lo + (hi - lo) * rng.random((16, 20000))
+    for fi, fn in (
+        (isin, np.sin),
+        (icos, np.cos),
+        (iexp, np.exp),
+        (sigmoid, lambda x: 1 / (1 + np.exp(-x))),
+    ):
+        with np.errstate(over="ignore"):
+            Y, y = fi(X), fn(pts)
+        assert (Y.lo <= y.min(0)).all() and (Y.hi >= y.max(0)).all(), fi.__name__
+    # 0.1 + 0.2 is not exact: the enclosure of the real sum must be strictly around the float
+    s = Iv(np.array([0.1])) + Iv(np.array([0.2]))
+    assert s.lo[0] < 0.1 + 0.2 < s.hi[0]
+    # products and quotients of random intervals contain all products of their points
+    A, B = Iv(lo, hi), Iv(hi + 0.5, hi + 2.0)
+    a, b = pts, hi + 0.5 + 1.5 * rng.random((16, 20000))
+    for op in ("__mul__", "__truediv__", "__sub__"):
+        Y, y = getattr(A, op)(B), getattr(a, op)(b)
+        assert (Y.lo <= y.min(0)).all() and (Y.hi >= y.max(0)).all(), op
+
+
+def test_mean_value_bound_encloses_the_decrease() -> None:
+    from pimpcs.verification.enclosure import decrease_bounds
+
+    sy = Integrators()
+    cl = ClosedLoop(sy, hole_network(), 10, u_tol=np.array([1e-6, 1e-6]))
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-0.6, 0.6, (500, 2))
+    w = rng.uniform(0.001, 0.05, (500, 2))
+    r = decrease_bounds(cl, np.eye(2), ALPHA, c - w, c + w)
+    pts = c + w * rng.uniform(-1, 1, (64, 500, 2))
+    g = quad(cl.map(pts.reshape(-1, 2)), np.eye(2)) - (1 - ALPHA) * quad(
+        pts.reshape(-1, 2), np.eye(2)
+    )
+    g = g.reshape(64, 500)
+    assert (r["g_lo"] <= g.min(0)).all() and (r["g_hi"] >= g.max(0)).all()
+
+
+def test_network_reads_the_exported_mlp(tmp_path: Path) -> None:
+    from pimpcs.learn.model import MLP, ModelSettings, export_torchscript
+
+    torch.manual_seed(0)
+    m = MLP(ModelSettings(hidden=5, depth=2), 3, 2)
+    m.set_normalization(
+        np.random.default_rng(0).normal(size=(50, 3)), np.random.default_rng(1).normal(size=(50, 2))
+    )
+    export_torchscript(m, str(tmp_path / "c.pt"))
+    net = Network.from_module(torch.jit.load(str(tmp_path / "c.pt")))
+    s = np.random.default_rng(2).normal(size=(100, 3))
+    u_t = m(torch.as_tensor(s, dtype=torch.float32)).detach().numpy()
+    err = np.abs(net(s) - u_t)
+    tol = net.float32_error(s.min(0), s.max(0))
+    assert (err <= tol).all() and err.max() > 0  # the float32 bound covers torch's float32
+    U = net(Iv(s))
+    assert (U.lo <= net(s)).all() and (U.hi >= net(s)).all()
+
+
+def test_cegis_grows_the_proved_level() -> None:
+    from pimpcs.expert.data import Dataset
+    from pimpcs.learn.losses import LossSet
+    from pimpcs.learn.model import MLP, ModelSettings
+    from pimpcs.verification.cegis import cegis
+
+    sy = Integrators()
+    torch.manual_seed(0)
+    m = MLP(ModelSettings(hidden=4, depth=2, normalize=False), 2, 2).double()
+    hn = hole_network(beta=2.0)
+    with torch.no_grad():
+        for lin, (W, b) in zip(m.linears, hn.layers):
+            lin.weight.zero_()
+            lin.bias.zero_()
+            lin.weight[: W.shape[0], : W.shape[1]] = torch.as_tensor(W)
+            lin.bias[: len(b)] = torch.as_tensor(b)
+        m.linears[1].bias[1:] = -30.0  # the unused hidden units off
+    rng = np.random.default_rng(0)
+    s = rng.uniform(-0.6, 0.6, (2000, 2))
+    data = Dataset(s, np.zeros((2000, 2)), s, np.zeros(2000, int), np.zeros(2000, int))
+    ls = LossSet("cegis", ("L1", "L3~"), w1=1.0, w3=100.0)
+    aux = rng.uniform(-0.1, 0.1, (500, 2))
+    res = cegis(
+        m, sy, data, ls, np.eye(2), aux, rounds=2, epochs=20, lr=0.05, n_cex=64,
+        c_in=1e-3, c_max=1.0, prove={"refine": 2, "max_boxes": 50_000},
+    )  # fmt: skip
+    lv = res.levels
+    assert len(lv) == 3 and lv[0] < 0.16  # round 0: the hole bounds the proof
+    assert lv[-1] > lv[0] and res.rounds[0]["counterexamples"] > 0
+
+
+def test_command_rejects_bad_input_and_writes_nothing(tmp_path: Path, capsys) -> None:
+    from pimpcs.verify import main
+
+    d = tmp_path / "ctrl"
+    d.mkdir()
+    (d / "controller.pt").write_bytes(b"x")
+    (d / "system.json").write_text("{}")
+    (d / "P.npy").write_bytes(b"x")
+    cases = [
+        ([f"controller_dir={d}", "alpha=2"], "alpha=2"),
+        ([f"controller_dir={d}", "alpha=nan"], "alpha=nan"),
+        ([f"controller_dir={d}", "substeps=0"], "substeps=0"),
+        ([f"controller_dir={d}", "P=mine"], "P=mine"),
+        ([f"controller_dir={d}", "colour=red"], "colour=red"),
+        ([f"controller_dir={d}", f"out={d / 'P.npy'}"], "out="),
+        ([f"controller_dir={d}", f"out={d / 'system.json'}"], "out="),
+        ([f"controller_dir={tmp_path / 'none'}"], "controller_dir="),
+        ([f"check={tmp_path / 'none.npz'}"], "check="),
+        ([], "controller_dir"),
+    ]
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    for argv, key in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert key in err and len(err.splitlines()) == 1, err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+    assert (d / "P.npy").read_bytes() == b"x"
