@@ -165,3 +165,24 @@ def test_episode_outcomes_are_what_a_run_logs(params):
     assert o["key"] != episode_key(draw(sc, "test", SplitSettings(6, 3), sim.steps, p))
     other = Scenario(name="nominal", seed=1)
     assert o["key"] != episode_key(draw(other, "test", SplitSettings(6, 2), sim.steps, p))
+
+
+def test_the_reports_rate_test_treats_seeds_and_episodes_as_random():
+    """paired.binary (the report's default) against paired_binary (the former: a t over seeds
+    that holds the episodes fixed) on the issue's hand cases: 10 seeds, 100 episodes, one
+    extra landing per seed."""
+    from pimpcs.analysis.paired import RANDOM, binary, random_effects
+
+    b = np.tile(np.arange(100) < 50, (10, 1))
+    same, spread = b.copy(), b.copy()
+    same[:, 60] = True  # the same episode in every seed
+    spread[np.arange(10), 60 + np.arange(10)] = True  # 10 different episodes
+    for a in (same, spread):
+        old = paired_binary(list(zip(a, b)))
+        assert old.effect == pytest.approx(0.01) and (old.p < 1e-100 or old.p == 0.0)
+    c = binary([same.astype(int)], [b.astype(int)])
+    assert random_effects(c) and c.test.startswith(RANDOM) and c.p > 0.05
+    assert (c.n10, c.n01, c.n_pairs, c.n_seeds) == (10, 0, 1000, 10)
+    assert c.p_episodes == pytest.approx(2 * 0.5**10)  # McNemar: these networks differ
+    c = binary([spread.astype(int)], [b.astype(int)])
+    assert c.p >= stats.binomtest(10, 10).pvalue and c.mde > 0 and not c.at_ceiling

@@ -6,9 +6,11 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
 from pimpcs.analysis import dose
-from pimpcs.analysis.paired import SEEDS_EPISODES
+from pimpcs.analysis.inference import MOMENTS, NESTED
+from pimpcs.analysis.paired import RANDOM, random_effects
 from pimpcs.analysis.report import (
     PAPER,
     _fmt,
@@ -20,7 +22,7 @@ from pimpcs.analysis.report import (
     summarise,
     write_report,
 )
-from pimpcs.analysis.verdicts import verdict_sets, verdicts
+from pimpcs.analysis.verdicts import verdict_legend, verdict_sets, verdict_table, verdicts
 
 
 def _runs(rows):
@@ -134,36 +136,85 @@ def _paired_sweep(keys=("k", "k")):
     return pd.DataFrame(rows), outcomes
 
 
-# the paired t over seeds of d = 0.3, 0.1: t = 0.2 / (0.1414 / sqrt 2) = 2, 1 dof (Cauchy)
-P_SEEDS = 1 - 2 / math.pi * math.atan(2)
+# seeds and episodes random on _paired_sweep's outcomes (2 seeds x 10 episodes): the two-way
+# mean squares of the differences D (seed, episode) are MS_seed = 10 * var(0.3, 0.1) = 0.2,
+# MS_episode = 2 * var(episode means -1, 0, 0, 0, 0, 1, 1, .5, .5, 0) = 0.68889 and
+# MS_res = 0.8 / 9; Var = (max(0, MS_s - MS_r) + max(0, MS_e - MS_r) + MS_r) / 20 = 0.04:
+# se 0.2, t = 0.2 / 0.2 = 1 on min(2, 10) - 1 = 1 dof (Cauchy): p = 0.5
+P_RANDOM = 0.5
+SE_RANDOM = 0.2
 
 
-def test_verdicts_test_seeds_on_the_same_episodes_with_holm():
+def test_verdicts_with_seeds_and_episodes_random_with_holm():
     df, outcomes = _paired_sweep()
     v, v_all = verdict_sets(df, ["", "suite_"], outcomes)
     (c,) = v[0]["tests"]  # claim 1 with No. 1 and 2 only: success No. 2 - No. 1
-    assert c.test == SEEDS_EPISODES and (c.n10, c.n01, c.n_pairs, c.n_seeds) == (6, 2, 20, 2)
-    assert c.effect == pytest.approx(0.2) and c.p == pytest.approx(P_SEEDS)
-    assert c.ci == pytest.approx((0.2 - 12.706205 * 0.1, 0.2 + 12.706205 * 0.1))
-    # (t_{0.975, 1} + t_{0.8, 1}) sd / sqrt(2) = (12.706205 + 1.376382) * 0.1
-    assert c.mde == pytest.approx(14.082587 * 0.1)
+    assert random_effects(c) and (c.n10, c.n01, c.n_pairs, c.n_seeds) == (6, 2, 20, 2)
+    assert c.test == f"{RANDOM} ({MOMENTS}, paired seeds)" and c.df == 1
+    assert c.effect == pytest.approx(0.2) and c.p == pytest.approx(P_RANDOM)
+    assert c.ci == pytest.approx((0.2 - 12.706205 * SE_RANDOM, 0.2 + 12.706205 * SE_RANDOM))
+    # the design's MDE: the seed (0.2 - MS_r) / 20 and episode (0.68889 - MS_r) / 20 components
+    # and the binomial variance of the smoothed rates 14.5/21 and 10.5/21 over the 20 cells
+    pa, pb = 14.5 / 21, 10.5 / 21
+    v_design = (0.2 - 0.8 / 9) / 20 + (3.1 / 9 * 2 - 0.8 / 9) / 20
+    v_design += (pa * (1 - pa) + pb * (1 - pb)) / 20
+    assert c.mde == pytest.approx((12.706205 + 1.376382) * math.sqrt(v_design), rel=1e-6)
     # beside it, McNemar: 2 * sum_{k >= 6} C(8, k) / 2^8 = 2 * 37 / 256
     assert c.p_episodes == pytest.approx(74 / 256)
-    # the family is the whole report: nominal and suite_ (the same discordant episodes: both
-    # controllers land every wind episode; per-seed differences 0.15, 0.05: the same t),
-    # two p-values of P_SEEDS; Holm: 2 p each
-    assert c.p_holm == pytest.approx(2 * P_SEEDS)
+    # the family is the whole report: nominal and suite_ (wind: both land every episode, at
+    # the ceiling there; the suite's mean halves the effect and the standard error: the same
+    # t), two p-values of 0.5; Holm: min(1, 2 p) each, the family named
+    assert c.p_holm == pytest.approx(min(1.0, 2 * P_RANDOM))
+    assert c.family == "every comparison of the Table I verdicts (nominal and suite; 2 comparisons)"
     (c_all,) = v_all[0]["tests"]
-    assert (c_all.n10, c_all.n01, c_all.n_pairs) == (6, 2, 40)
-    assert c_all.effect == pytest.approx(0.1) and c_all.p_holm == pytest.approx(2 * P_SEEDS)
-    assert v[0]["verdict"] == "not supported"  # p_holm 0.59: not significant
+    assert (c_all.n10, c_all.n01, c_all.n_pairs) == (6, 2, 40) and not c_all.at_ceiling
+    assert c_all.effect == pytest.approx(0.1) and c_all.p == pytest.approx(P_RANDOM)
+    assert c_all.family == c.family
+    assert v[0]["verdict"] == "not supported"
     line = v[0]["evidence"][0]
     assert line.startswith("success_rate No.2 - No.1 = +0.2 [")
-    assert "paired t (seeds, same episodes): p=0.3, Holm p=0.59, MDE 1.4, " in line
+    assert f"{RANDOM} ({MOMENTS}, paired seeds): p=0.5, Holm p=1, MDE 3.4, " in line
     tail = "20 paired episodes, 2 seeds (n10=6, n01=2; these networks differ (episodes): "
     assert tail + "McNemar p=0.29, not the verdict)" in line
     # alone, the nominal verdicts are their own family: Holm p = raw p
-    assert verdicts(df, "", outcomes)[0]["tests"][0].p_holm == pytest.approx(P_SEEDS)
+    alone = verdicts(df, "", outcomes)[0]["tests"][0]
+    assert alone.p_holm == pytest.approx(P_RANDOM) and "(nominal; 1 comparisons)" in alone.family
+    # the legend says what was tested: two-sided, seeds and episodes random, the family
+    legend = " ".join(verdict_legend(v + v_all))
+    assert "two-sided; seeds and episodes random" in legend and c.family in legend
+
+
+def test_the_ceiling_is_said_in_the_report():
+    # both controllers land every episode of every seed: at the ceiling, no MDE of 0
+    df, outcomes = _paired_sweep()
+    one = {rid: _outcome("k", [1] * 10, [1] * 10) for rid in outcomes}
+    df = df.assign(success_rate=1.0)
+    (c,) = verdicts(df, "", one)[0]["tests"]
+    assert c.at_ceiling and math.isnan(c.mde) and c.p == 1.0
+    assert "at the ceiling" in verdicts(df, "", one)[0]["evidence"][0]
+    table = "\n".join(verdict_table([c]))
+    assert "| at the ceiling |" in table
+
+
+def test_seeds_in_common_or_not():
+    # no seed in common: the two controllers' seeds are independent draws, the episodes shared
+    df, outcomes = _paired_sweep()
+    df.loc[df.controller == "2", "seed"] = ["7", "8"]
+    (c,) = verdicts(df, "", outcomes)[0]["tests"]
+    assert c.test == f"{RANDOM} ({MOMENTS}, unpaired seeds)" and c.n_pairs == 0
+    assert c.effect == pytest.approx(0.2) and math.isnan(c.p_episodes)
+    # each seed its own episodes, the two controllers' seed s alike: nested
+    df, outcomes = _paired_sweep()
+    for rid in outcomes:
+        for o in outcomes[rid]["scenarios"].values():
+            o["key"] += rid[-1]  # the seed's own episodes
+    (c,) = verdicts(df, "", outcomes)[0]["tests"]
+    assert c.test == f"{RANDOM} ({NESTED}, paired seeds)" and c.effect == pytest.approx(0.2)
+    # the t over the seeds' differences 0.3, 0.1 (variance 0.02) on 1 dof, the variance of a
+    # seed's difference no smaller than its own episodes' (the within-seed variances 4.1 / 9
+    # and 2.9 / 9 over 10 episodes: 0.0389): se^2 = 0.0389 / 2
+    se = math.sqrt(max(0.02, (4.1 / 9 + 2.9 / 9) / 2 / 10) / 2)
+    assert c.p == pytest.approx(2 * stats.t.sf(0.2 / se, 1))
 
 
 def _sweep_of(flips: list[tuple[int, int]], n: int = 100):
@@ -184,19 +235,20 @@ def _sweep_of(flips: list[tuple[int, int]], n: int = 100):
 
 def test_one_lucky_seed_does_not_support_a_claim():
     # seed 0: No. 2 lands 50 more episodes; seeds 1-4 trade 5 for 5: McNemar on 70 against 20
-    # says these networks differ (p ~ 1e-7), the recipe's seed-level test does not (p = 0.37)
+    # says these networks differ (p ~ 1e-7), the test over seeds and episodes does not
     df, outcomes = _sweep_of([(50, 0)] + [(5, 5)] * 4)
     (x,) = [x for x in verdicts(df, "", outcomes) if x["tests"]]
     (c,) = x["tests"]
-    assert c.p_episodes < 1e-6 and c.p == pytest.approx(0.3739, abs=1e-4)
+    assert c.p_episodes < 1e-6 and c.p > 0.3
     assert x["verdict"] == "not supported" and x["significant_for"] == 0
-    # the reverse, McNemar far from significant (136 against 125) and small, consistent gains
-    # in every seed: the verdict follows the seed-level test
+    # small gains in every seed, all on the same 2-3 episodes among 25 losses and 25 gains on
+    # the same episodes in every seed: the per-seed t saw them (p < 0.01), but over new
+    # episodes they are 3 in 100: not significant
     df, outcomes = _sweep_of([(27, 25), (28, 25), (26, 25), (28, 25), (27, 25)])
     (x,) = [x for x in verdicts(df, "", outcomes) if x["tests"]]
     (c,) = x["tests"]
-    assert c.p_episodes > 0.5 and c.p_holm < 0.01 and x["verdict"] == "supported"
-    # a claim is never supported on McNemar alone: supported <=> seed-level Holm p < alpha
+    assert c.effect == pytest.approx(0.022) and c.p > 0.5 and x["verdict"] == "not supported"
+    # a claim is never supported on McNemar alone: supported <=> Holm p < alpha
     rng = np.random.default_rng(0)
     mcnemar_only = 0
     for _ in range(15):
@@ -300,8 +352,9 @@ def test_one_table_and_verdicts_per_cell(tmp_path):
         "all",
     ]
     # Holm within each cell (one Table I): 2 equal p-values per cell, each min(1, 2 p)
-    assert comp.p_holm.tolist() == pytest.approx([min(1.0, 2 * P_SEEDS)] * 4)
-    assert comp.p.tolist() == pytest.approx([P_SEEDS] * 4)
+    assert comp.p_holm.tolist() == pytest.approx([min(1.0, 2 * P_RANDOM)] * 4)
+    assert comp.p.tolist() == pytest.approx([P_RANDOM] * 4)
+    assert comp.family.str.contains("of cell `n3`").tolist() == [True, True, False, False]
     assert {"rates_n3.png", "rates_n10.png"} <= {f.name for f in rep.files}
     assert all(f.exists() for f in rep.files)
 
@@ -415,3 +468,34 @@ def test_report_from_mlflow_reads_the_cell_and_dose_tags(tmp_path):
     runs = pd.read_csv(tmp_path / "out" / "runs.csv")
     assert {"cell", "dose_factor", "dose_weight", "loss_forms"} <= set(runs.columns)
     assert parent.info.run_id not in set(runs.run_id)
+
+
+def test_dose_and_table_i_intervals_with_seeds_and_episodes_random(tmp_path):
+    """Runs with per-episode outcomes: the dose points' and Table I's rate intervals are the
+    seeds-and-episodes-random ones (inference.rate on the runs' tables); without: t over seeds."""
+    from pimpcs.analysis.inference import rate
+
+    df = _dose_runs()
+    outcomes = {}
+    for rid, r in zip(df.run_id, df.itertuples()):
+        x = (np.arange(20) < round(20 * r.success_rate)).astype(int).tolist()
+        outcomes[rid] = _outcome("k", x, x)
+    df = df.assign(success_rate=[np.mean(outcomes[r]["scenarios"]["nominal"]["success"])
+                                 for r in df.run_id])  # fmt: skip
+    t = dose.dose_table(df, outcomes)
+    assert set(t.ci) == {dose.RANDOM}
+    row = t.iloc[2]  # acting, 100: 3 seeds
+    runs = df[(df.dose_weight == "100.0") & (df.loss_forms == "acting")].run_id
+    tab = np.array([outcomes[r]["scenarios"]["nominal"]["success"] for r in runs])
+    want = rate(tab)
+    assert row.success_rate == pytest.approx(want.estimate)
+    assert row.success_rate_ci95 == pytest.approx(stats.t.ppf(0.975, want.df) * want.se)
+    assert "seeds and episodes random" in "\n".join(dose.section(t))
+    # no outcomes: the t interval over seeds, said so
+    t0 = dose.dose_table(df)
+    assert set(t0.ci) == {dose.OVER_SEEDS} and "t over seeds" in "\n".join(dose.section(t0))
+    # Table I
+    s = summarise(df[df.cell == "w4=100.0"], "", outcomes)
+    assert set(s.rate_ci) == {dose.RANDOM}
+    rep = write_report(df, outcomes, {}, tmp_path, by="cell")
+    assert "success and safe rates with seeds and episodes random" in rep.markdown

@@ -8,6 +8,11 @@ controller and weight the mean over seeds (runs) of the test split's ``success_r
 over the scenario suite, where the controllers differ: nominal is at the ceiling for most) with
 the half-width of the 95% t interval over seeds; :func:`plot_dose` draws them
 against the weight on a log axis, weight 0 as a separate marker at the left ("off").
+
+The intervals: where every run of a point logged its per-episode outcomes (``outcomes.json``),
+the 95% interval of the rate with the seeds and the test episodes both random
+(:func:`pimpcs.analysis.inference.rate`); otherwise the t interval over the seeds' rates, which
+holds the episodes fixed (the ``ci`` column says which).
 """
 
 from __future__ import annotations
@@ -17,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
-from pimpcs.analysis.paired import ci95
+from pimpcs.analysis import inference
+from pimpcs.analysis.paired import OUTCOMES, ci95
 
 RATES = {  # the test split's headline rates: the nominal scenario, then the whole suite's mean
     "success_rate": "nominal success",
@@ -26,6 +33,14 @@ RATES = {  # the test split's headline rates: the nominal scenario, then the who
     "suite_success_rate": "suite success",
     "suite_safe_rate": "suite safe",
 }
+# rate -> (the scenarios it averages, None: every one; the outcomes.json field)
+OUTCOME_OF = {
+    "success_rate": (["nominal"], "success"),
+    "safe_rate": (["nominal"], "safe"),
+    "suite_success_rate": (None, "success"),
+    "suite_safe_rate": (None, "safe"),
+}
+RANDOM, OVER_SEEDS = "seeds and episodes random", "t over seeds"  # the ci column's values
 KEYS = ["dose_factor", "loss_forms", "controller"]  # one line per value of these
 # what a weight is chosen on: the validation split's suite mean (the tuning study's objective),
 # never a test figure
@@ -37,9 +52,32 @@ def has_dose(df: pd.DataFrame) -> bool:
     return "dose_weight" in df and df["dose_weight"].notna().any()
 
 
-def dose_table(df: pd.DataFrame) -> pd.DataFrame:
+def rate_interval(
+    runs: list[str], metric: str, outcomes: dict | None, scenarios: list[str] | None = None
+) -> tuple[float, float] | None:
+    """The mean and 95% half-width of ``metric`` (a key of :data:`OUTCOME_OF`; ``scenarios``:
+    others than its own) over the runs ``runs`` with seeds and episodes random, from their
+    ``outcomes.json``; None where a run has none or the runs' episodes cannot be laid side by
+    side (neither the same for all nor each run its own)."""
+    got = [(outcomes or {}).get(r) for r in runs]
+    if not got or any(o is None for o in got):
+        return None
+    own, field = OUTCOME_OF[metric]
+    scenarios = scenarios or own or sorted(got[0]["scenarios"])
+    try:
+        tabs, _, shared = inference.outcome_tables(got, got, scenarios, field)
+    except inference.EpisodeMismatch:
+        return None
+    r = inference.rate(tabs, shared_episodes=shared)
+    half = r.se * float(stats.t.ppf(0.975, r.df)) if r.df >= 1 else math.nan
+    return r.estimate, half
+
+
+def dose_table(df: pd.DataFrame, outcomes: dict | None = None) -> pd.DataFrame:
     """Per ``KEYS`` and weight (ascending), over the FINISHED runs tagged ``dose_weight``:
-    ``n_seeds`` and each rate's mean and 95% t half-width over seeds (``<rate>_ci95``)."""
+    ``n_seeds`` and each rate's mean and 95% half-width (``<rate>_ci95``): seeds and episodes
+    random where every run has ``outcomes`` (:func:`rate_interval`), else the t interval over
+    seeds; ``ci`` says which (one value where every rate of the point agrees)."""
     ok = df[df["dose_weight"].notna()]
     ok = ok[ok["status"] == "FINISHED"] if "status" in ok else ok
     ok = ok.assign(
@@ -49,12 +87,21 @@ def dose_table(df: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for key, g in ok.groupby([*KEYS, "weight"], sort=True):
         row = dict(zip([*KEYS, "weight"], key)) | {"n_seeds": len(g)}
+        kinds = set()
         for m in RATES:
-            row[m], row[m + "_ci95"] = ci95(g[m].to_numpy(float) if m in g else np.array([]))
+            crossed = (
+                rate_interval(list(g.run_id), m, outcomes) if "run_id" in g and m in g else None
+            )
+            if crossed is None:
+                row[m], row[m + "_ci95"] = ci95(g[m].to_numpy(float) if m in g else np.array([]))
+            else:
+                row[m], row[m + "_ci95"] = crossed
+            kinds.add(OVER_SEEDS if crossed is None else RANDOM)
+        row["ci"] = kinds.pop() if len(kinds) == 1 else "mixed"
         row["val_success_rate"] = ci95(g[VAL].to_numpy(float) if VAL in g else np.array([]))[0]
         rows.append(row)
     cols = [*KEYS, "weight", "n_seeds", *(f"{m}{s}" for m in RATES for s in ("", "_ci95"))]
-    return pd.DataFrame(rows, columns=[*cols, "val_success_rate"])
+    return pd.DataFrame(rows, columns=[*cols, "val_success_rate", "ci"])
 
 
 def chosen_on_validation(t: pd.DataFrame) -> pd.DataFrame:
@@ -121,8 +168,9 @@ def plot_dose(t: pd.DataFrame, path: Path) -> Path:
         ax.set_xlabel(f"{factors} (log scale; off: the term's weight 0)")
         ax.set_title(f"{lab} (test split)")
         ax.set_ylim(-0.03, 1.03)
+    how = "seeds and episodes random" if (t.ci == RANDOM).all() else "over seeds"
     for ax in axes[::2]:
-        ax.set_ylabel("rate (mean, 95% CI over seeds)")
+        ax.set_ylabel(f"rate (mean, 95% CI: {how})")
     axes[0].legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -130,9 +178,10 @@ def plot_dose(t: pd.DataFrame, path: Path) -> Path:
     return path
 
 
-def write(df: pd.DataFrame, csv: Path, png: Path) -> pd.DataFrame:
-    """``dose_response.csv`` and ``dose_response.png`` of the runs ``df``; returns the table."""
-    t = dose_table(df)
+def write(df: pd.DataFrame, csv: Path, png: Path, outcomes: dict | None = None) -> pd.DataFrame:
+    """``dose_response.csv`` and ``dose_response.png`` of the runs ``df`` (their ``outcomes``
+    where logged); returns the table."""
+    t = dose_table(df, outcomes)
     t.to_csv(csv, index=False)
     plot_dose(t, png)
     return t
@@ -144,6 +193,19 @@ def _cell(m: float, h: float) -> str:
     return f"{m:.2f} ± {h:.2f}" if not math.isnan(h) else f"{m:.2f} ± n/a (1 seed)"
 
 
+def _how(t: pd.DataFrame) -> str:
+    """How the dose table's intervals were computed, in words."""
+    ci = t["ci"] if "ci" in t else pd.Series([OVER_SEEDS] * len(t))
+    random = (
+        f"seeds and episodes random ({inference.MOMENTS}, from the runs' per-episode `{OUTCOMES}`)"
+    )
+    if (ci == RANDOM).all():
+        return random
+    if (ci == OVER_SEEDS).all():
+        return f"t over seeds (the runs logged no per-episode `{OUTCOMES}`: the episodes fixed)"
+    return f"{random} where every run of a point logged them, else t over seeds (`ci` column)"
+
+
 def section(t: pd.DataFrame, h: str = "##") -> list[str]:
     """The dose-response table as markdown lines (heading level ``h``)."""
     head = ["factor", "loss forms", "controller", "weight", "seeds", *RATES.values()]
@@ -152,8 +214,9 @@ def section(t: pd.DataFrame, h: str = "##") -> list[str]:
         f"{h} Dose-response",
         "",
         "Success and safe rate on the test split (the nominal scenario, and the mean over the "
-        "scenario suite) against the loss term's weight, mean ± 95% CI (t) over seeds; weight 0: "
-        "the term off (`dose_response.png`, `dose_response.csv`).",
+        "scenario suite) against the loss term's weight, mean ± 95% CI, two-sided: "
+        + _how(t)
+        + "; weight 0: the term off (`dose_response.png`, `dose_response.csv`).",
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),

@@ -1,4 +1,4 @@
-"""Paired comparisons of two controllers scored on the same test episodes.
+"""Comparisons of two controllers scored on the same test episodes.
 
 Every run of a sweep logs ``outcomes.json`` (:func:`pimpcs.evaluation.benchmark.episode_outcomes`):
 per scenario the success and safe outcome of each test episode, in episode order, and the
@@ -6,24 +6,25 @@ episodes' key. The test episodes are drawn from the scenario and split seeds onl
 of one sweep, whatever their controller or seed, meet the same episodes; the key checks it, and
 runs whose keys differ are not paired (:class:`EpisodeMismatch`).
 
-The question a comparison answers is about the training *recipe* (does loss term X help?), whose
-seed-to-seed variation is large, not about the trained networks at hand. So the verdict's test
-is at the level of the seeds:
+The question a comparison answers is about the training *recipe* (does loss term X help?) on
+the *distribution* of episodes, so both the training seeds and the test episodes are samples:
 
-- Rates (success, safe; :func:`paired_binary`): per seed the difference in rate between the two
-  controllers on the same episodes, ``d_s = (n10_s - n01_s) / N_s`` (``n10``: episodes only the
-  treatment succeeds on, ``n01``: only the control), and a **paired t test over seeds** of the
-  ``d_s``: effect = their mean, 95% t CI, p, and the design's minimum detectable effect
-  (:func:`mde`). It is conditional on the test episodes (the same for every seed) and carries the
-  seed-to-seed spread; the episode noise within a seed is in ``sd(d_s)`` too. Beside it,
-  ``p_episodes``: the exact McNemar test on the discordant episodes pooled over seeds (binomial
-  test of ``n10`` of ``n10 + n01`` at 1/2). McNemar holds the trained networks fixed: it says
-  whether *these* networks differ on the episode distribution, and one lucky seed can make it
-  tiny; it is reported, never used for the verdict.
-- Continuous metrics (tracking error, landing time; :func:`paired_seeds`): the same paired t test
-  over seeds of the per-run values (Wilcoxon's exact test cannot go below p = 0.0625 with 5
-  seeds).
-- Holm's correction over all the comparisons of one report (:func:`holm`).
+- Rates (success, safe; :func:`binary`, the default): the per-(seed, episode) outcomes of the
+  two controllers as (seeds, episodes) tables per scenario, and the test of
+  :mod:`pimpcs.analysis.inference` with seeds and episodes random (crossed: the method of
+  moments of the two-way design, t on min(seeds, episodes) - 1 degrees of freedom; episodes
+  nested in the seeds where each seed met its own): effect, CI, two-sided p, the design's MDE
+  (``at_ceiling`` where both controllers are at the same bound in every scenario). Beside it,
+  ``p_episodes``: the exact McNemar test on the discordant episodes pooled over seeds; it holds
+  the trained networks fixed, one lucky seed can make it tiny, and it is never the verdict.
+- :func:`paired_binary`: the former test, a paired t over the seeds' differences in rate, which
+  holds the episodes fixed (one extra landing per seed on each of 10 seeds: p ~ 1e-143); kept
+  for comparison, not used by the report.
+- Continuous metrics (tracking error, landing time; :func:`paired_seeds`): a paired t test over
+  seeds of the per-run values (their per-episode values are not logged: the episodes fixed).
+- Runs without ``outcomes.json``: the unpaired Welch test over seeds (:func:`welch`).
+- Holm's correction over all the comparisons of one report (:func:`holm`, :func:`with_holm`,
+  the family named).
 """
 
 from __future__ import annotations
@@ -34,16 +35,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import stats
 
+from pimpcs.analysis import inference
+from pimpcs.analysis.inference import EpisodeMismatch  # runs whose episodes cannot be paired
+
 ALPHA, POWER = 0.05, 0.8
 OUTCOMES = "outcomes.json"  # the run artifact
 BINARY = {"success_rate": "success", "safe_rate": "safe"}  # metric -> outcomes.json field
-SEEDS_EPISODES = "paired t (seeds, same episodes)"  # rates: per-seed paired differences
+SEEDS_EPISODES = "paired t (seeds, same episodes)"  # rates, the former test (paired_binary)
+RANDOM = "seeds and episodes random"  # rates, the default (binary): the test column's prefix
 SEEDS = "paired t (seeds)"  # continuous metrics: per-run values
 WELCH = "Welch (unpaired)"
-
-
-class EpisodeMismatch(ValueError):
-    """Two runs did not meet the same episodes: their outcomes cannot be paired."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class Comparison:
     metric: str
     treatment: str
     control: str
-    test: str  # SEEDS_EPISODES, SEEDS or WELCH
+    test: str  # RANDOM (with the design), SEEDS_EPISODES, SEEDS or WELCH
     effect: float  # mean over seeds of the difference (treatment - control)
     ci: tuple[float, float]  # its 95% CI
     p: float  # two-sided, uncorrected
@@ -66,6 +67,14 @@ class Comparison:
     p_episodes: float = math.nan  # pooled exact McNemar: do *these* networks differ? not a verdict
     p_holm: float = math.nan
     note: str = ""  # why the comparison is not paired, if it is not
+    at_ceiling: bool = False  # both at the same bound (all 1 or all 0): no MDE, "at the ceiling"
+    df: float = math.nan  # degrees of freedom of the t reference
+    family: str = ""  # the Holm family p_holm was corrected in
+
+
+def random_effects(c: Comparison) -> bool:
+    """Whether ``c`` was tested with seeds and episodes random (:func:`binary`)."""
+    return c.test.startswith(RANDOM)
 
 
 def ci95(x: np.ndarray) -> tuple[float, float]:
@@ -123,9 +132,11 @@ def holm(p: list[float]) -> list[float]:
     return out.tolist()
 
 
-def with_holm(comps: list[Comparison]) -> list[Comparison]:
-    """The comparisons with ``p_holm`` set, Holm over all of them (one family)."""
-    return [replace(c, p_holm=q) for c, q in zip(comps, holm([c.p for c in comps]))]
+def with_holm(comps: list[Comparison], family: str = "") -> list[Comparison]:
+    """The comparisons with ``p_holm`` set, Holm over all of them (one family, named
+    ``family``)."""
+    qs = holm([c.p for c in comps])
+    return [replace(c, p_holm=q, family=family) for c, q in zip(comps, qs)]
 
 
 def pair_outcomes(a: dict, b: dict, scenarios: list[str], field: str) -> tuple[np.ndarray, ...]:
@@ -185,6 +196,33 @@ def paired_binary(
     return _seed_test(
         d, SEEDS_EPISODES, {"metric": metric, "treatment": treatment, "control": control},
         n_pairs=sum(len(a) for a, _ in pairs), n10=n10, n01=n01, p_episodes=mcnemar_p(n10, n01),
+    )  # fmt: skip
+
+
+def binary(
+    a: list[np.ndarray],
+    b: list[np.ndarray],
+    paired_seeds: bool = True,
+    shared_episodes: bool = True,
+    metric: str = "",
+    treatment: str = "",
+    control: str = "",
+) -> Comparison:
+    """Rates, the report's test: treatment ``a`` minus control ``b`` with seeds and episodes
+    random (:func:`pimpcs.analysis.inference.compare`; per scenario a (seeds, episodes) 0/1
+    table, the scenarios weighted alike as the ``suite_`` means are). With paired seeds,
+    McNemar's ``p_episodes`` on the discordant (seed, episode) cells beside it."""
+    r = inference.compare(a, b, paired_seeds=paired_seeds, shared_episodes=shared_episodes)
+    n10 = n01 = 0
+    if paired_seeds:
+        n10 = int(sum(((x == 1) & (y == 0)).sum() for x, y in zip(a, b)))
+        n01 = int(sum(((x == 0) & (y == 1)).sum() for x, y in zip(a, b)))
+    return Comparison(
+        metric, treatment, control, f"{RANDOM} ({r.method})", r.estimate, (r.ci_low, r.ci_high),
+        r.p, r.mde, r.n_seeds * r.n_episodes if paired_seeds else 0,
+        min(r.n_seeds, r.n_seeds_control), n10, n01,
+        mcnemar_p(n10, n01) if paired_seeds else math.nan, note="" if r.at_ceiling else r.note,
+        at_ceiling=r.at_ceiling, df=r.df,
     )  # fmt: skip
 
 

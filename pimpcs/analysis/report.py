@@ -8,9 +8,11 @@ tracking store (a SQLite file or an ``http://`` tracking server), groups them by
 ``controller`` tag and writes ``table_I.md``, ``table_I.csv``, ``table_I_ood.csv``,
 ``comparisons.csv`` and ``rates.png`` to ``--out``; unless ``--no-log``, the files are logged
 to the sweep's parent run. Without ``--sweep-id`` the latest sweep of the experiment is used.
-The verdicts test the training recipe: a paired t test over seeds of the per-seed differences,
-on the same test episodes (the runs' ``outcomes.json``; :mod:`pimpcs.analysis.paired`), Holm
-over the report.
+The verdicts test the training recipe, two-sided, with the seeds and the test episodes both
+random (the runs' per-episode ``outcomes.json``; :mod:`pimpcs.analysis.inference`,
+:mod:`pimpcs.analysis.paired`), Holm over every comparison of one Table I, the family named;
+Table I's success and safe intervals are the same model's (t over seeds where the runs lack
+the outcomes).
 
 ``--by cell``: the runs of one sweep may belong to different cells (the run tag ``cell``, e.g.
 ``n5`` in a data-efficiency study, ``w4=100`` in a dose-response): one Table I and its verdicts
@@ -138,8 +140,16 @@ def _fmt(m: float, h: float, prec: int) -> str:
     return f"{m:.{prec}f} ± {h:.{prec}f}" if not math.isnan(h) else f"{m:.{prec}f} ± n/a (1 seed)"
 
 
-def summarise(df: pd.DataFrame, prefix: str = "") -> pd.DataFrame:
+RATE_METRICS = ("success_rate", "safe_rate")
+
+
+def summarise(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) -> pd.DataFrame:
+    """Per controller the mean and 95% half-width (``<metric>_ci95``) of each metric over its
+    FINISHED runs: the rates of the nominal (``prefix`` ""), or ``ood/``, scenario with seeds
+    and episodes random where every run has ``outcomes`` (``rate_ci``: which), else t over
+    seeds."""
     ok = df[df.status == "FINISHED"]
+    scen = {"": "nominal", "ood/": "ood"}.get(prefix)
     out = []
     for c in sorted(df.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3))):
         sub = ok[ok.controller == c]
@@ -150,10 +160,16 @@ def summarise(df: pd.DataFrame, prefix: str = "") -> pd.DataFrame:
             "n_seeds": len(sub),
             "n_failed": int((df[df.controller == c].status != "FINISHED").sum()),
         }
+        row["rate_ci"] = dose.OVER_SEEDS
         for m in METRICS:
             col = prefix + m
             vals = sub[col].to_numpy(float) if col in sub else np.array([])
             row[m], row[m + "_ci95"] = ci95(vals)
+            if m in RATE_METRICS and scen and col in sub and "run_id" in sub and len(sub):
+                crossed = dose.rate_interval(list(sub.run_id), m, outcomes, [scen])
+                if crossed is not None:
+                    row[m], row[m + "_ci95"] = crossed
+                    row["rate_ci"] = dose.RANDOM
             if c.isdigit() and int(c) in PAPER and not prefix:
                 row["paper_" + m] = PAPER[int(c)][METRICS.index(m)]
         out.append(row)
@@ -256,7 +272,7 @@ def plot_rates(t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None) ->
             )
     ax.set_xticks(x, [f"No. {c}" for c in t.controller])
     ax.set_ylim(0, 1.1)
-    ax.set_ylabel("rate (mean, 95% CI over seeds)")
+    ax.set_ylabel("rate (mean, 95% CI; dots: seeds)")
     ax.legend(loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -343,11 +359,12 @@ def split_cells(df: pd.DataFrame, by: str | None) -> list[tuple[str | None, pd.D
 
 
 def section(
-    df: pd.DataFrame, v: list[dict], v_all: list[dict], base: dict, legend: list[str], h: str
-) -> tuple[list[str], pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    df: pd.DataFrame, v: list[dict], v_all: list[dict], base: dict, legend: list[str], h: str,
+    outcomes: dict | None = None,
+) -> tuple[list[str], pd.DataFrame, pd.DataFrame, pd.DataFrame]:  # fmt: skip
     """Table I of ``df`` (nominal, out of distribution, per scenario) and its verdicts as
     markdown lines (headings at level ``h``), with the nominal, OOD and scenario frames."""
-    t, tood = summarise(df), summarise(df, "ood/")
+    t, tood = summarise(df, "", outcomes), summarise(df, "ood/", outcomes)
     scen_md, scen = scenario_tables(df, base, h + "#")
     md = [
         markdown_table(t, paper=True),
@@ -377,9 +394,24 @@ def section(
 
 INTRO = (
     "Every number is from the **test split** (episodes never used for training, tuning or "
-    "early stopping). Mean ± 95% CI (t) over seeds; best per column in bold; the paper's "
-    "single-model values (its Table I) beside ours."
+    "early stopping). Mean ± 95% CI: success and safe rates {how}; time and tracking t over "
+    "seeds; best per column in bold; the paper's single-model values (its Table I) beside ours."
 )
+
+
+def _intro(df: pd.DataFrame, outcomes: dict) -> str:
+    """INTRO with how Table I's rate intervals were computed."""
+    t = summarise(df, "", outcomes)
+    if len(t) and (t.rate_ci == dose.RANDOM).all():
+        how = "with seeds and episodes random (from the runs' per-episode outcomes)"
+    elif len(t) and (t.rate_ci == dose.RANDOM).any():
+        how = (
+            "with seeds and episodes random where every run of a controller logged per-episode "
+            "outcomes (`rate_ci` in `table_I.csv`), else t over seeds"
+        )
+    else:
+        how = f"t over seeds (no per-episode `{OUTCOMES}`: the episodes fixed)"
+    return INTRO.format(how=how)
 
 
 def _with_cell(f: pd.DataFrame, cell: str | None) -> pd.DataFrame:
@@ -404,26 +436,26 @@ def write_report(
     dose-response where the runs carry its tags (:mod:`pimpcs.analysis.dose`)."""
     out.mkdir(parents=True, exist_ok=True)
     cells = split_cells(df, by)
-    sets = verdict_cells([g for _, g in cells], PREFIXES, outcomes)
+    sets = verdict_cells([g for _, g in cells], PREFIXES, outcomes, [c for c, _ in cells])
     named = cells[0][0] is not None
     legend = verdict_legend([x for cell in sets for s in cell for x in s], len(cells))
     md = [title, ""]
     if named:
         names = ", ".join(f"`{c}`" for c, _ in cells)
-        md += [f"{INTRO} One section per cell (run tag `{by}`): {names}.", ""]
+        md += [f"{_intro(df, outcomes)} One section per cell (run tag `{by}`): {names}.", ""]
         md += ["## How the verdicts are tested", "", *legend, ""]
     else:
-        md += [f"{INTRO} Nominal scenario:", ""]
+        md += [f"{_intro(df, outcomes)} Nominal scenario:", ""]
     files = [out / "dose_response.csv", out / "dose_response.png"] if dose.has_dose(df) else []
     if files:
-        md += dose.section(dose.write(df, files[0], files[1]), "##")
+        md += dose.section(dose.write(df, files[0], files[1], outcomes), "##")
     frames: dict[str, list[pd.DataFrame]] = {k: [] for k in ("I", "ood", "scen", "comp")}
     pngs, verdict_list = [], []
     for (name, g), (v, v_all) in zip(cells, sets):
         if named:
             md += [f"## Cell `{name}` ({len(g)} runs)", "", "Nominal scenario:", ""]
         h = "###" if named else "##"
-        lines, t, tood, scen = section(g, v, v_all, base, [] if named else legend, h)
+        lines, t, tood, scen = section(g, v, v_all, base, [] if named else legend, h, outcomes)
         md += lines + ([""] if named else [])
         for k, f in zip(frames, (t, tood, scen, comparison_rows(v, v_all))):
             frames[k].append(_with_cell(f, name))

@@ -1,9 +1,11 @@
 """The paper's conclusions tested on a sweep's runs (part of the report).
 
 Each conclusion is a set of (treatment, control) controller pairs on a metric; each pair is one
-:class:`~pimpcs.analysis.paired.Comparison`, tested over training seeds (a paired t test over
-seeds of the per-seed differences, on the same test episodes for rates), Holm over every
-comparison of one report. A conclusion is *supported* (*contradicted*) where more than half of
+:class:`~pimpcs.analysis.paired.Comparison`. Rates are tested with the training seeds and the
+test episodes both random, two-sided (:func:`pimpcs.analysis.paired.binary`, from the runs'
+per-episode ``outcomes.json``; runs without it: Welch over seeds); continuous metrics with a
+paired t test over seeds. Holm over every comparison of one report (of one cell), the family
+named on each comparison. A conclusion is *supported* (*contradicted*) where more than half of
 its comparisons are significant after Holm in (against) the claimed direction.
 """
 
@@ -14,7 +16,7 @@ from dataclasses import asdict
 
 import pandas as pd
 
-from pimpcs.analysis import paired
+from pimpcs.analysis import inference, paired
 from pimpcs.analysis.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
 
 PREFIXES = ["", "suite_"]  # the nominal scenario (the paper's evaluation), the whole suite
@@ -51,11 +53,13 @@ def _scenarios(prefix: str, outcomes: dict) -> list[str]:
 def compare(
     ok: pd.DataFrame, a: str, b: str, metric: str, prefix: str = "", outcomes: dict | None = None
 ) -> Comparison:
-    """No. ``a`` minus No. ``b`` on ``prefix + metric`` over the FINISHED runs ``ok``, the
-    paired t test over the seeds both have: of the per-seed differences in rate on the same
-    episodes (rates, where every seed of both has ``outcomes.json`` on the same episodes; with
-    McNemar's ``p_episodes`` beside it) or of the per-run values (continuous metrics); else the
-    unpaired Welch test, whose ``note`` says why."""
+    """No. ``a`` minus No. ``b`` on ``prefix + metric`` over the FINISHED runs ``ok``.
+
+    Rates, where every run has ``outcomes.json`` and the runs met the same episodes (or each
+    seed its own, alike for both controllers): seeds and episodes random
+    (:func:`paired.binary`), paired by seed over the seeds both have, unpaired over all their
+    seeds where they share none. Continuous metrics: the paired t test over the seeds both
+    have. Otherwise the unpaired Welch test over seeds, whose ``note`` says why."""
     col = prefix + metric
     ra, rb = ok[ok.controller == a], ok[ok.controller == b]
     names = {"metric": col, "treatment": a, "control": b}
@@ -63,31 +67,42 @@ def compare(
     def unpaired(note: str) -> Comparison:
         return paired.welch(ra[col].to_numpy(float), rb[col].to_numpy(float), **names, note=note)
 
+    binary = metric in paired.BINARY
+    outcomes = outcomes or {}
+
+    def tables(runs_a: list, runs_b: list, by_seed: bool) -> Comparison:
+        if any(outcomes.get(x) is None for x in (*runs_a, *runs_b)):
+            return unpaired(f"runs without {OUTCOMES}")
+        oa, ob = [outcomes[x] for x in runs_a], [outcomes[x] for x in runs_b]
+        try:
+            ta, tb, shared = inference.outcome_tables(
+                oa, ob, _scenarios(prefix, oa[0]), paired.BINARY[metric], paired_seeds=by_seed
+            )
+        except EpisodeMismatch as e:
+            return unpaired(f"not paired: {e}")
+        return paired.binary(ta, tb, by_seed, shared, **names)
+
+    has_ids = "run_id" in ok
     if "seed" not in ok:
+        if binary and has_ids and len(ra) and len(rb):
+            return tables(list(ra.run_id), list(rb.run_id), False)
         return unpaired("no seed tags")
     first = {c: r.drop_duplicates("seed").set_index("seed") for c, r in ((a, ra), (b, rb))}
     seeds = sorted(set(first[a].index) & set(first[b].index), key=str)
     if not seeds:
+        if binary and has_ids and len(ra) and len(rb):
+            return tables(list(first[a].run_id), list(first[b].run_id), False)
         return unpaired("no seed in common")
-    if metric not in paired.BINARY:
+    if not binary:
         return paired.paired_seeds(
             first[a].loc[seeds, col].to_numpy(float), first[b].loc[seeds, col].to_numpy(float),
             **names,
         )  # fmt: skip
-    outcomes = outcomes or {}
-    runs = [(first[a].loc[s].get("run_id"), first[b].loc[s].get("run_id")) for s in seeds]
-    if any(outcomes.get(x) is None for r in runs for x in r):
+    if not has_ids:
         return unpaired(f"runs without {OUTCOMES}")
-    try:
-        pairs = [
-            paired.pair_outcomes(
-                outcomes[x], outcomes[y], _scenarios(prefix, outcomes[x]), paired.BINARY[metric]
-            )
-            for x, y in runs
-        ]
-    except EpisodeMismatch as e:
-        return unpaired(f"not paired: {e}")
-    return paired.paired_binary(pairs, **names)
+    return tables(
+        [first[a].loc[s, "run_id"] for s in seeds], [first[b].loc[s, "run_id"] for s in seeds], True
+    )
 
 
 def claim_comparisons(
@@ -115,17 +130,23 @@ def _g(x: float, spec: str = ".2g") -> str:
     return "n/a" if x is None or math.isnan(x) else format(x, spec)
 
 
+def _mde(c: Comparison, spec: str = ".2g") -> str:
+    """The MDE, or ``at the ceiling`` where both controllers are at the same bound."""
+    return inference.CEILING if c.at_ceiling else _g(c.mde, spec)
+
+
 def evidence(c: Comparison) -> str:
     """One comparison as a line: effect, CI, test, raw and Holm p, MDE, pairs, seeds."""
     lo, hi = c.ci
     ci = "n/a" if math.isnan(lo) else f"[{lo:+.3g}, {hi:+.3g}]"
+    mde = inference.CEILING if c.at_ceiling else f"MDE {_g(c.mde)}"
     txt = (
         f"{c.metric} No.{c.treatment} - No.{c.control} = {_g(c.effect, '+.3g')} {ci}; {c.test}"
         + (f" ({c.note})" if c.note else "")
-        + f": p={_g(c.p)}, Holm p={_g(c.p_holm)}, MDE {_g(c.mde)}, "
+        + f": p={_g(c.p)}, Holm p={_g(c.p_holm)}, {mde}, "
         f"{c.n_pairs} paired episodes, {c.n_seeds} seeds"
     )
-    if c.test == paired.SEEDS_EPISODES:
+    if c.test == paired.SEEDS_EPISODES or (paired.random_effects(c) and c.n_pairs):
         txt += f" (n10={c.n10}, n01={c.n01}; these networks differ (episodes): McNemar p="
         txt += f"{_g(c.p_episodes)}, not the verdict)"
     return txt
@@ -163,16 +184,27 @@ def judge(per_claim: list[list[Comparison]]) -> list[dict]:
     return out
 
 
+def family(n: int, prefixes: list[str], cell: str | None = None) -> str:
+    """The name of one Holm family: every comparison of one Table I's verdicts."""
+    scopes = " and ".join({"": "nominal", "suite_": "suite"}.get(p, p) for p in prefixes)
+    where = f" of cell `{cell}`" if cell is not None else ""
+    return f"every comparison of the Table I verdicts{where} ({scopes}; {n} comparisons)"
+
+
 def verdict_cells(
-    frames: list[pd.DataFrame], prefixes: list[str], outcomes: dict | None = None
+    frames: list[pd.DataFrame],
+    prefixes: list[str],
+    outcomes: dict | None = None,
+    names: list[str | None] | None = None,
 ) -> list[list[list[dict]]]:
-    """Per frame (a cell's runs), the verdicts on each metric prefix; Holm's correction over
-    each cell's comparisons, all its prefixes together (the family of one Table I: a cell, e.g.
-    one data size, is its own question)."""
+    """Per frame (a cell's runs, named ``names``), the verdicts on each metric prefix; Holm's
+    correction over each cell's comparisons, all its prefixes together (the family of one
+    Table I: a cell, e.g. one data size, is its own question), the family named."""
     out = []
-    for f in frames:
+    for f, name in zip(frames, names or [None] * len(frames)):
         cell = [claim_comparisons(f, p, outcomes) for p in prefixes]
-        flat = iter(with_holm([c for s in cell for cl in s for c in cl]))
+        comps = [c for s in cell for cl in s for c in cl]
+        flat = iter(with_holm(comps, family(len(comps), prefixes, name)))
         out.append([judge([[next(flat) for _ in cl] for cl in s]) for s in cell])
     return out
 
@@ -191,34 +223,51 @@ def verdicts(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) -
 
 
 def verdict_legend(vs: list[dict], n_cells: int = 1) -> list[str]:
-    """What the verdict tables' columns mean, and which tests the report fell back on."""
+    """What the verdict tables' columns mean: the tests (two-sided; rates with seeds and
+    episodes random), the Holm family, and which comparisons fell back on older tests."""
     comps = [c for x in vs for c in x["tests"]]
     n_welch = sum(c.test == paired.WELCH for c in comps)
+    n_random = sum(paired.random_effects(c) for c in comps)
+    n_seeds_t = sum(c.test == paired.SEEDS for c in comps)
+    fams = sorted({c.family for c in comps if c.family})
     cells = f", within each of the {n_cells} cells" if n_cells > 1 else ""
+    fam = "; ".join(f"*{f}*" for f in fams) if fams else "none"
+    a, pw = paired.ALPHA, paired.POWER
     lines = [
         f"Each comparison is treatment - control and asks about the training recipe (does the "
-        f"loss term help?), so it is tested over training seeds: per seed the difference "
-        f"between the two controllers (rates: on the same test episodes, (n10 - n01) / "
-        f"episodes, with n10 the episodes only the treatment succeeds on and n01 only the "
-        f"control; tracking error: the runs' values), then a paired t test over seeds "
-        f"of these differences. Effect: their mean; 95% CI: t interval over seeds; p: the paired "
-        f"t p; Holm p: Holm's correction over the comparisons of one Table I{cells} "
-        f"({len(comps)} in all); "
-        f"MDE = (t(0.975, n-1) + t({paired.POWER}, n-1)) sd / sqrt(n) over the n seeds' "
-        f"differences, the smallest effect detected with power {paired.POWER} at alpha "
-        f"{paired.ALPHA} (uncorrected). A comparison counts for its claim where its Holm p is "
-        f"below {paired.ALPHA}; one seed gives no test (p n/a). The last column, *these "
-        f"networks differ (episodes)*, is the exact McNemar p on the discordant episodes pooled "
-        f"over seeds: it holds the trained networks fixed, so it says whether these particular "
-        f"networks differ, and one lucky seed can make it tiny; it is not used for the verdict.",
+        f"loss term help?) on the distribution of episodes. Rates: two-sided; seeds and "
+        f"episodes random ({inference.MOMENTS}: the per-(seed, episode) outcomes of the runs' "
+        f"`{OUTCOMES}`, paired by seed on the same test episodes; the estimate's variance from "
+        f"the between-seed, between-episode and seed x episode components of the two-way design, "
+        f"each estimated by the method of moments and truncated at 0; t on min(seeds, episodes) "
+        f"- 1 degrees of freedom; where each seed met its own episodes, the t over seeds). "
+        f"Effect: the difference in rate (suite: the scenarios' mean); 95% CI and p from that "
+        f"test; MDE: the smallest difference the design detects two-sided at alpha {a} with "
+        f"power {pw} (uncorrected), from the seed and episode components and the binomial "
+        f"variance of the two rates, never 0; *{inference.CEILING}* where both controllers are "
+        f"at the same bound (all 1.00 or all 0.00) in every scenario compared. Holm p: Holm's "
+        f"correction over every comparison of one Table I{cells} ({len(comps)} in all); the "
+        f"family: {fam}. A comparison counts for its claim where its Holm p is below {a}; one "
+        f"seed gives no test (p n/a). *These networks differ (episodes)*: the exact McNemar p on "
+        f"the discordant (seed, episode) pairs; it holds the trained networks fixed (one lucky "
+        f"seed can make it tiny) and is not used for the verdict.",
     ]
+    if n_seeds_t:
+        lines += [
+            "",
+            f"Tracking error ({n_seeds_t} comparisons): a paired t test over seeds of the runs' "
+            f"values, two-sided; the runs log no per-episode values, so these hold the episodes "
+            f"fixed.",
+        ]
     if n_welch:
         lines += [
             "",
             f"**{n_welch} comparisons fell back to the unpaired Welch test over seeds** (reason "
             f"in the test column: runs logged before `{OUTCOMES}`, or runs that met different "
-            f"episodes).",
+            f"episodes): these treat the episodes as fixed.",
         ]
+    if not n_random and comps:
+        lines += ["", "No comparison here had per-episode outcomes (seeds and episodes random)."]
     return lines
 
 
@@ -229,7 +278,7 @@ def verdict_table(comps: list[Comparison]) -> list[str]:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in comps:
         lo, hi = c.ci
-        by_episode = c.test == paired.SEEDS_EPISODES
+        by_episode = c.test == paired.SEEDS_EPISODES or (paired.random_effects(c) and c.n_pairs)
         cells = [
             f"{c.metric} No.{c.treatment} - No.{c.control}",
             c.test + (f": {c.note}" if c.note else ""),
@@ -237,7 +286,7 @@ def verdict_table(comps: list[Comparison]) -> list[str]:
             "n/a" if math.isnan(lo) else f"[{lo:+.3f}, {hi:+.3f}]",
             _g(c.p, ".2g"),
             _g(c.p_holm, ".2g"),
-            _g(c.mde, ".3f"),
+            _mde(c, ".3f"),
             str(c.n_seeds),
             str(c.n_pairs) if c.n_pairs else "-",
             f"{c.n10} / {c.n01}" if by_episode else "-",
