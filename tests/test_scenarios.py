@@ -245,6 +245,30 @@ def test_splits_with_one_seed_are_refused(params):
         draw_splits(sc, {"val": SplitSettings(5, 3), "test": SplitSettings(5, 3)}, 5, params)
 
 
+def test_per_seed_test_episodes_are_each_seeds_own_and_stay_disjoint(params):
+    scs = (Scenario(name="nominal", seed=1), Scenario(name="wind", wind=(0.3, 0), seed=2))
+    shared = {"val": SplitSettings(n=10, seed=1), "test": SplitSettings(n=12, seed=2)}
+    own = {"val": shared["val"], "test": SplitSettings(n=12, seed=2, per_seed=True)}
+    # off (the default): the training seed changes nothing
+    a, b = (draw_splits(scs, shared, 10, params, train_seed=s) for s in (0, 1))
+    np.testing.assert_array_equal(a["test"][0].s0, b["test"][0].s0)
+    # on: each training seed its own test episodes, reproducible, the val split as before
+    s0, s1, s0b = (draw_splits(scs, own, 10, params, train_seed=s) for s in (0, 1, 0))
+    for k in range(len(scs)):
+        np.testing.assert_array_equal(s0["test"][k].s0, s0b["test"][k].s0)
+        assert s0["test"][k].real.digest() == s0b["test"][k].real.digest()
+        assert not {tuple(r) for r in s0["test"][k].s0} & {tuple(r) for r in s1["test"][k].s0}
+        assert s0["test"][k].real.digest() != s1["test"][k].real.digest()
+        assert not np.allclose(s0["test"][k].s0, a["test"][k].s0)  # not the shared draw
+        np.testing.assert_array_equal(s0["val"][k].s0, a["val"][k].s0)
+    with pytest.raises(ValueError, match=r"eval.split.per_seed=true: .* training seed"):
+        draw_splits(scs, own, 10, params)
+    # the splits' disjointness is checked as ever: both per seed with one split seed collide
+    both = {k: SplitSettings(n=5, seed=3, per_seed=True) for k in ("val", "test")}
+    with pytest.raises(ValueError, match="share"):
+        draw_splits(scs[:1], both, 5, params, train_seed=4)
+
+
 @pytest.mark.parametrize(
     "kw,key",
     [

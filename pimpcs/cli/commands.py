@@ -13,7 +13,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.cli import CONF, exit_on_config_error
+from pimpcs.cli import CONF, exit_on_config_error, guarded
 from pimpcs.config import ConfigError, build_foundation
 
 log = logging.getLogger("pimpcs")
@@ -25,6 +25,7 @@ def _uri(cfg: DictConfig) -> str | None:
 
 
 @hydra.main(config_path=CONF, config_name="export")
+@guarded("pimpcs.data")
 def data_main(cfg: DictConfig) -> None:
     from pimpcs.config import check_writes, store_sources, writable_dir
     from pimpcs.expert.data import EXPORT_FILES, export
@@ -66,6 +67,7 @@ def data_main(cfg: DictConfig) -> None:
 
 
 @hydra.main(config_path=CONF, config_name="benchmark")
+@guarded("pimpcs.benchmark")
 def benchmark_main(cfg: DictConfig) -> None:
     """``python -m pimpcs.benchmark controller_dir=DIR``: see :mod:`pimpcs.evaluation.benchmark`."""
     from pimpcs.config import build_benchmark
@@ -156,7 +158,7 @@ def run_benchmark(cfg: DictConfig) -> dict:
         r, d, key, _ = load_data(f, cache)
         fit = lyapunov_profile(spec, cache, d, key)
         P = fit.P[: f.system.nx, : f.system.nx]  # the plant's profile (an augmented learner's)
-        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))[split]
+        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system), spec.seed)[split]
         es = spec.eval
         refs = {c.name: mpc_rollouts(cache, f.system, f.expert, f.sim, c, f.n_jobs) for c in cases}
         run_policy.reset()

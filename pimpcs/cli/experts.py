@@ -22,7 +22,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.cli import CONF, exit_on_config_error
+from pimpcs.cli import CONF, exit_on_config_error, guarded
 from pimpcs.config import ConfigError, build_spec
 from pimpcs.expert import MPCSettings
 
@@ -104,7 +104,7 @@ def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
     with f.parallel():
         cache = ArtifactCache(f.cache_dir)
         r, _, _, _ = load_data(f, cache)
-        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))[split]
+        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system), spec.seed)[split]
         delta = spec.eval.delta
         for name, (st, only) in experts.items():
             res = {}
@@ -162,6 +162,7 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 @hydra.main(config_path=CONF, config_name="experts")
+@guarded("pimpcs.experts")
 def main(cfg: DictConfig) -> None:
     from pimpcs.util.signals import Interrupted, interruptible
 

@@ -80,19 +80,31 @@ class EvalSettings:
             )
         return replace(self, test_cases=tuple(tuple(map(float, c)) for c in tc))
 
+    @property
+    def per_seed(self) -> bool:
+        """Whether a split draws each training seed's own episodes (``eval.<split>.per_seed``)."""
+        return self.val.per_seed or self.test.per_seed
+
     def draw(
-        self, system: System, sim: SimSettings, hull_points: np.ndarray
+        self,
+        system: System,
+        sim: SimSettings,
+        hull_points: np.ndarray,
+        train_seed: int | None = None,
     ) -> dict[str, list[Case]]:
-        """Both splits of every scenario (the OOD test against the hull of ``hull_points``).
+        """Both splits of every scenario (the OOD test against the hull of ``hull_points``; a
+        ``per_seed`` split: ``train_seed``'s own episodes, disjointness checked as ever).
 
         Drawn once per process for the same settings and points (the seeds of an ensemble job
-        and the jobs of a worker evaluate on the same episodes); the arrays are read-only.
+        and the jobs of a worker evaluate on the same episodes, unless per seed); the arrays
+        are read-only.
         """
         hull = np.ascontiguousarray(hull_points, dtype=float)
-        key = (repr(self), system, sim.steps, hashlib.sha256(hull).hexdigest())
+        seed = train_seed if self.per_seed else None
+        key = (repr(self), system, sim.steps, hashlib.sha256(hull).hexdigest(), seed)
         if key not in _DRAWS:
             splits = {"val": self.val, "test": self.test}
-            out = draw_splits(self.scenarios, splits, sim.steps, system, hull)
+            out = draw_splits(self.scenarios, splits, sim.steps, system, hull, seed)
             for case in (c for cs in out.values() for c in cs):
                 for a in (case.s0, *vars(case.real).values()):
                     a.setflags(write=False)
@@ -237,6 +249,7 @@ def evaluate(
     n_jobs: int = 2,
     safety: SafetySettings | None = None,
     learner: System | None = None,
+    train_seed: int | None = None,
 ) -> EvalResult:
     """The surrogate on both splits of the scenario suite, the baselines, plots and timing.
 
@@ -246,6 +259,7 @@ def evaluate(
     means over the suite; ``latency_ratio``), ``<scenario>/<metric>`` (test split),
     ``val/<scenario>/<metric>`` and ``val/success_rate`` / ``val/safe_rate`` (validation split),
     ``mpc/<scenario>/<metric>`` for the expert beside, ``lyapunov/``, ``timing/``, ``latency/``.
+    ``train_seed``: the run's training seed, whose own episodes a ``per_seed`` split draws.
 
     ``learner``: the system whose state the model takes where it is not the plant's
     (:class:`~pimpcs.systems.augmented.DisturbanceAugmented`): the model then runs behind the
@@ -269,7 +283,7 @@ def evaluate(
             )
         P = None if P is None else np.asarray(P)[: system.nx, : system.nx]
     policy = fresh()
-    splits = es.draw(system, sim, hull_points)
+    splits = es.draw(system, sim, hull_points, train_seed)  # per_seed splits: the seed's own
     refs, tc, base = mpc_references(system, sim, mpc, es, cache, splits["test"], n_jobs, P)
     test, rolls = benchmark_policy(policy, splits["test"], system, mpc, sim, refs, P, es.delta)
     policy = fresh()

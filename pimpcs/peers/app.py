@@ -26,7 +26,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.cli import CONF
+from pimpcs.cli import CONF, guarded
 from pimpcs.config import ConfigError, build_spec, writable_dir
 from pimpcs.peers import PACKAGES, PEERS
 
@@ -188,8 +188,11 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
         )
     policy = load_controller(out_dir, system)  # what python -m pimpcs.benchmark would load
     es = replace(spec.eval, runtime_latency=False)  # ONNX / C runtimes are pimpcs MLP exports
-    ev = evaluate(policy.model, fit.P, system, f.sim, f.expert, es, cache, hull_points(r), f.n_jobs)
-    starts = es.draw(system, f.sim, hull_points(r))["test"][0].s0
+    ev = evaluate(
+        policy.model, fit.P, system, f.sim, f.expert, es, cache, hull_points(r), f.n_jobs,
+        train_seed=spec.seed,
+    )  # fmt: skip
+    starts = es.draw(system, f.sim, hull_points(r), spec.seed)["test"][0].s0
     metrics = {
         **ev.metrics,
         **trained.summary,
@@ -278,6 +281,7 @@ SUMMARY = (
 
 
 @hydra.main(config_path=CONF, config_name="peers")
+@guarded("pimpcs.peers")
 def main(cfg: DictConfig) -> None:
     """``python -m pimpcs.peers peer=<name>``: validate, then train, export, benchmark, log."""
     try:

@@ -237,8 +237,8 @@ def references_in_background(spec: RunSpec, cache: ArtifactCache, r: ExpertRollo
     CasADi-free: the episodes are drawn and the expert's solver built here first), no robust
     data (DAgger's rounds use the same pool), and an episode set not yet in the cache."""
     f = spec.foundation
-    if f.n_jobs < 2 or f.backend != "loky" or spec.data.robust:
-        return lambda: None
+    if f.n_jobs < 2 or f.backend != "loky" or spec.data.robust or spec.eval.per_seed:
+        return lambda: None  # per_seed: each seed's own episodes, its MPC run in evaluate
     cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))["test"]
     for_workers(f.system, f.expert, str(cache.root))  # the build, on this thread
     out: dict[str, BaseException] = {}
@@ -349,6 +349,7 @@ def finish(
         f.n_jobs,
         spec.safety,
         learner=f.learner,
+        train_seed=spec.seed,
     )
     summary = {
         "lyapunov/fit_decrease_rate": fit.decrease_rate,

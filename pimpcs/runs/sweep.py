@@ -259,7 +259,8 @@ def prewarm(config: DictConfig) -> dict:
     with f.parallel():
         r, d, key, _ = load_data(f, cache, spec.data.filter)
         fit = lyapunov_profile(spec, cache, d, key)
-        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system))["test"]
+        # per_seed test episodes: the baselines on the configured seed's own
+        cases = spec.eval.draw(f.system, f.sim, hull_points(r, f.system), spec.seed)["test"]
         _, _, base = mpc_references(
             f.system, f.sim, f.expert, spec.eval, cache, cases, f.n_jobs, fit.P
         )

@@ -105,12 +105,18 @@ class Scenario:
         return self
 
 
+PER_SEED_TAG = 7919  # the last seed word of a per_seed split's draws (see draw)
+
+
 @dataclass(frozen=True)
 class SplitSettings:
     """How many episodes a split draws per scenario, and the seed that makes it its own."""
 
     n: int = setting(100, ge=1)
     seed: int = setting(0, ge=0)
+    # each training seed draws its own episodes (seeded by scenario, split and training seed),
+    # so a claim holds for new episodes; false: every seed meets the same ones (paired)
+    per_seed: bool = False
     key: str = "eval.split"  # the config key the messages name
 
     def __post_init__(self) -> None:
@@ -355,11 +361,21 @@ def draw(
     steps: int,
     system: System,
     hull_points: np.ndarray | None = None,
+    train_seed: int | None = None,
 ) -> Case:
-    """The episodes of ``sc`` for ``split``: seeded by (scenario seed, split seed) only."""
+    """The episodes of ``sc`` for ``split``: seeded by (scenario seed, split seed) only, or with
+    ``st.per_seed`` by (scenario seed, split seed, ``train_seed``, :data:`PER_SEED_TAG`): each
+    training seed its own."""
     if split not in SPLITS:
         raise ValueError(f"split={split!r} is not one of {list(SPLITS)}")
-    s0, real = draw_starts(sc, st.n, [sc.seed, st.seed], steps, system, hull_points)
+    seeds = [sc.seed, st.seed]
+    if st.per_seed:
+        if train_seed is None:
+            raise ValueError(f"{st.key}.per_seed=true: the episodes need the run's training seed")
+        # a last word that is not 0: SeedSequence([a, b, 0]) is SeedSequence([a, b]), so
+        # training seed 0 would otherwise meet the shared episodes
+        seeds += [int(train_seed), PER_SEED_TAG]
+    s0, real = draw_starts(sc, st.n, seeds, steps, system, hull_points)
     return Case(sc, split, s0, real)
 
 
@@ -369,10 +385,12 @@ def draw_splits(
     steps: int,
     system: System,
     hull_points: np.ndarray | None = None,
+    train_seed: int | None = None,
 ) -> dict[str, list[Case]]:
-    """Both splits of every scenario; raises if any start of one split appears in another."""
+    """Both splits of every scenario (a ``per_seed`` split: ``train_seed``'s own episodes);
+    raises if any start of one split appears in another."""
     out = {
-        name: [draw(sc, name, st, steps, system, hull_points) for sc in scenarios]
+        name: [draw(sc, name, st, steps, system, hull_points, train_seed) for sc in scenarios]
         for name, st in splits.items()
     }
     names = list(out)

@@ -96,4 +96,5 @@ def episodes_dataset(starts: np.ndarray, split: str, settings: Any) -> Any:
     evaluation metrics of that split were computed on, named by the split and its draw."""
     draw = getattr(settings, split, None)
     label = f"{split}-n{getattr(draw, 'n', len(starts))}-seed{getattr(draw, 'seed', 0)}"
+    label += "-per-seed" if getattr(draw, "per_seed", False) else ""  # each run its own
     return mlflow.data.from_numpy(features=np.asarray(starts), name=f"episodes-{label}")
