@@ -50,7 +50,7 @@ WELCH = "Welch (unpaired)"
 @dataclass(frozen=True)
 class Comparison:
     """Treatment minus control on one metric (``test`` says how it was tested); ``effect``,
-    ``ci``, ``p``, ``mde`` and ``p_holm`` are the seed-level test's, the verdict's."""
+    ``ci``, ``p``, ``mde`` and ``p_holm`` are the verdict's test's (``test`` names it)."""
 
     metric: str
     treatment: str

@@ -153,7 +153,7 @@ def evidence(c: Comparison) -> str:
 
 
 def judge(per_claim: list[list[Comparison]]) -> list[dict]:
-    """The verdict of each claim from its comparisons' Holm-corrected seed-level p-values
+    """The verdict of each claim from its comparisons' Holm-corrected p-values
     (``p_holm``; never McNemar's ``p_episodes``): supported (contradicted) where more than half
     are significant in (against) the claimed direction."""
     out = []
