@@ -60,3 +60,9 @@ lyapunov:
   # decrease (require V(s+) <= (1 - decrease) V(s)) is set by loss_forms alone (conf/loss_forms:
   # acting 0.05, paper 0), the margin of both the fit of P and L3
   solver: CLARABEL
+
+# Hydra's own settings checked before Hydra acts on them (output folders, launcher n_jobs)
+hydra:
+  callbacks:
+    pimpcs_start_checks:
+      _target_: pimpcs.plugins.start_checks.StartChecks

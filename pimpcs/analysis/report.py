@@ -57,7 +57,22 @@ HIGHER_IS_BETTER = {
     "landing_time": False,
     "tracking_error": False,
 }
-TAGS = ("cell", "dose_factor", "dose_weight", "loss_forms")  # columns only where a run has them
+TAGS = ("cell", "dose_factor", "dose_weight", "loss_forms")
+# the tables write_report writes into its folder (beside rates*.png and dose_response.*)
+REPORT_TABLES = (
+    "table_I.md",
+    "table_I.csv",
+    "table_I_ood.csv",
+    "runs.csv",
+    "scenarios.csv",
+    "comparisons.csv",
+)
+REPORT_FILES = (
+    *REPORT_TABLES,
+    "rates.png",
+    "dose_response.csv",
+    "dose_response.png",
+)  # columns only where a run has them
 
 
 def load_runs(
@@ -85,10 +100,11 @@ def load_runs(
     runs = client.search_runs(
         [exp.experiment_id], f"tags.sweep_id = '{sweep_id}'", max_results=5000
     )
-    rows = []
+    rows, tag_names = [], set()
     for r in runs:
         if r.data.tags.get("role") == "sweep_parent":
             continue
+        tag_names |= {k for k in r.data.tags if not k.startswith(("mlflow.", "pimpcs.process"))}
         row = {
             "run_id": r.info.run_id,
             "status": r.info.status,
@@ -103,6 +119,7 @@ def load_runs(
     df = pd.DataFrame(rows)
     if not rows:
         raise SystemExit(f"pimpcs.analysis.report: sweep {sweep_id} has no runs")
+    df.attrs["tags"] = sorted(tag_names)  # every tag its runs carry (--by checks against them)
     return df, sweep_id, parent
 
 
@@ -464,8 +481,7 @@ def write_report(
         verdict_list += [x | {"cell": name} for x in v] if named else v
     text = "\n".join(md) + "\n"
     t, tood, scen, comp = (pd.concat(frames[k], ignore_index=True) for k in frames)
-    names = ["table_I.md", "table_I.csv", "table_I_ood.csv", "runs.csv", "scenarios.csv"]
-    head = [out / n for n in [*names, "comparisons.csv"]]
+    head = [out / n for n in REPORT_TABLES]
     head[0].write_text(text)
     for f, path in zip((t, tood, df, scen, comp), head[1:]):
         f.to_csv(path, index=False)
@@ -473,12 +489,23 @@ def write_report(
 
 
 def build_report(
-    uri: str, experiment: str, sweep_id: str | None, out: Path, by: str | None = None
+    uri: str,
+    experiment: str,
+    sweep_id: str | None,
+    out: Path,
+    by: str | None = None,
+    strict_by: bool = False,
 ) -> Report:
-    """The report of a sweep read back from MLflow (:func:`write_report`)."""
+    """The report of a sweep read back from MLflow (:func:`write_report`). With ``strict_by``
+    (a user's explicit ``--by``) a tag that no run carries is an error, not one plain cell."""
     df, sweep_id, parent = load_runs(
         uri, experiment, sweep_id, TAGS + ((by,) if by and by not in TAGS else ())
     )
+    if strict_by and by and (by not in df or df[by].isna().all()):
+        raise SystemExit(
+            f"pimpcs.analysis.report: --by={by!r} is invalid: no run of sweep {sweep_id} "
+            f"carries the tag {by!r}; its runs' tags: {', '.join(df.attrs.get('tags', []))}"
+        )
     outcomes = load_outcomes(uri, list(df.run_id)) if "run_id" in df else {}
     title = f"# Table I regenerated (sweep {sweep_id}, experiment {experiment})"
     return write_report(df, outcomes, load_baselines(uri, parent), out, title, by)

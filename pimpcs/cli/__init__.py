@@ -12,8 +12,11 @@ The modules ``pimpcs/<command>.py`` only import their ``main`` from here.
 
 from __future__ import annotations
 
+import functools
 import sys
 import warnings
+from collections.abc import Callable
+from typing import Any
 
 from pimpcs.config import CONF as _CONF
 
@@ -31,3 +34,44 @@ warnings.filterwarnings(
 def exit_on_config_error(e: Exception) -> None:
     print(f"pimpcs: configuration error: {e}", file=sys.stderr)
     sys.exit(2)
+
+
+def guarded(prog: str) -> Callable[[Callable[[Any], Any]], Callable[[Any], Any]]:
+    """A Hydra command's body under one handler: a config error (pimpcs's or OmegaConf's, e.g.
+    an unresolved interpolation) is one line and exit 2; an unexpected exception is one line
+    naming the command, the overrides and the log file holding the traceback (the job's
+    output folder), exit 1. Never a traceback on the console."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    from pimpcs.config import ConfigError
+
+    def wrap(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
+        @functools.wraps(fn)
+        def body(cfg: Any) -> Any:
+            try:
+                return fn(cfg)
+            except ConfigError as e:
+                print(f"{prog}: configuration error: {e}", file=sys.stderr)
+                sys.exit(2)
+            except OmegaConfBaseException as e:  # e.g. ${...} that does not resolve: one line
+                key = getattr(e, "full_key", None)
+                first = str(e).splitlines()[0] if str(e) else type(e).__name__
+                where = f"{key}: " if key else ""
+                print(f"{prog}: configuration error: {where}{first}", file=sys.stderr)
+                sys.exit(2)
+            except Exception as e:
+                from pimpcs.util.signals import crash_report
+
+                inputs, out = "", None
+                try:
+                    from hydra.core.hydra_config import HydraConfig
+
+                    hc = HydraConfig.get()
+                    inputs, out = " ".join(hc.overrides.task), hc.runtime.output_dir
+                except Exception:  # no Hydra context (a direct call)
+                    pass
+                sys.exit(crash_report(prog, e, inputs, out))
+
+        return body
+
+    return wrap

@@ -9,7 +9,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from pimpcs.cli import CONF, exit_on_config_error
+from pimpcs.cli import CONF, exit_on_config_error, guarded
 from pimpcs.config import ConfigError, build_spec
 from pimpcs.runs.tracked import (
     ensemble_members,
@@ -23,6 +23,7 @@ log = logging.getLogger("pimpcs")
 
 
 @hydra.main(config_path=CONF, config_name="config")
+@guarded("pimpcs")
 def main(cfg: DictConfig) -> dict[str, float] | None:
     """``python -m pimpcs``: validate, then data -> P -> train -> evaluate in an MLflow run."""
     try:
@@ -50,6 +51,5 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
         if is_multirun():  # a failed run is recorded as FAILED and the sweep goes on
             log.error("run failed: %s: %s", type(e).__name__, e)
             return None
-        print(f"pimpcs: run failed: {type(e).__name__}: {e}", file=sys.stderr)
-        sys.exit(1)
+        raise  # guarded(): one line, the traceback in the job's log folder, exit 1
     return {k: float(v) for k, v in metrics.items()}

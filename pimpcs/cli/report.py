@@ -21,17 +21,27 @@ def _check_arguments(a: argparse.Namespace, uri: str) -> None:
     """Before MLflow opens anything: the store exists and is MLflow's (a report reads, so it
     never creates one, nor adds MLflow's tables to another program's database), ``--out`` is
     a directory that can be made."""
-    from pimpcs.tracking.store import ForeignStore, check_store
+    from pimpcs.tracking.store import ForeignStore, check_store, sqlite_file
 
     try:
         check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
     except ForeignStore as e:
         raise _BadArgument(str(e)) from None
+    from pimpcs.analysis.report import REPORT_FILES
     from pimpcs.config import ConfigError, writable_dir
+    from pimpcs.util.outputs import Output, OutputClash, check_outputs, sqlite_store
 
     try:  # the main run's check of a folder that can be made, under the flag's name
-        writable_dir("--out", a.out)
+        out = writable_dir("--out", a.out)
     except ConfigError as e:
+        raise _BadArgument(str(e)) from None
+    db = sqlite_file(uri)
+    try:  # never into the store it reads (its file, journals, mlartifacts/)
+        check_outputs(
+            [Output("--out", a.out, out, "dir", REPORT_FILES)],
+            [sqlite_store("--tracking-uri", a.tracking_uri or uri, db, mlflow=True)] if db else [],
+        )
+    except OutputClash as e:
         raise _BadArgument(str(e)) from None
 
 
@@ -62,7 +72,7 @@ def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     uri = resolve_uri(a.tracking_uri)
     try:
         _check_arguments(a, uri)
-        rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out), a.by)
+        rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out), a.by, strict_by=True)
         if not a.no_log:
             import mlflow
 

@@ -40,8 +40,9 @@ def build_node(cfg: DictConfig, key: str) -> Any:
 class Top:
     """The top-level settings of ``conf/config.yaml``."""
 
-    seed: int = setting(0, ge=0)
-    n_jobs: int = setting(2, ge=1)
+    # seeds are offset per member and episode: within numpy's and torch's 32-bit range
+    seed: int = setting(0, ge=0, le=2**31 - 1)
+    n_jobs: int = setting(2, ge=1, le=1024)
     backend: str = setting("loky", choices=("loky", "ray"))
     ray_address: str | None = "auto"
     cache_dir: str = ".cache/pimpcs"
@@ -76,3 +77,33 @@ def choices(group: str) -> list[str]:
     """The names of a config group's files (``conf/<group>``, subfolders as ``a/b``)."""
     d = CONF / group
     return sorted(p.relative_to(d).with_suffix("").as_posix() for p in d.rglob("*.yaml"))
+
+
+def known_top_level_keys() -> set[str]:
+    """The top-level keys some pimpcs config defines: the primary configs' own keys (the main
+    run's and every command's), the config groups, and Hydra's node."""
+    import yaml
+
+    keys = {"hydra"} | {p.name for p in CONF.iterdir() if p.is_dir()}
+    for f in CONF.glob("*.yaml"):
+        node = yaml.safe_load(f.read_text()) or {}
+        keys |= {str(k) for k in node if k != "defaults"}
+    return keys
+
+
+def check_top_level_keys(cfg: DictConfig) -> None:
+    """A top-level key no pimpcs config defines (``+sed=3`` for ``seed=3``) is refused, with
+    the nearest known keys: Hydra's ``+`` adds any key, which pimpcs would silently ignore."""
+    import difflib
+
+    known = known_top_level_keys()
+    unknown = sorted(k for k in cfg if k not in known)
+    if unknown:
+        k = unknown[0]
+        near = difflib.get_close_matches(k, sorted(known), n=3)
+        hint = f"; did you mean {' or '.join(near)}?" if near else ""
+        raise ConfigError(
+            f"{k}={OmegaConf.select(cfg, k, throw_on_resolution_failure=False)!r} is invalid: "
+            f"no pimpcs "
+            f"setting is called '{k}'{hint} (known top-level keys: {', '.join(sorted(known))})"
+        )

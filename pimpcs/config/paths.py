@@ -25,9 +25,74 @@ class Tracking:
 
 
 def check_tracking(t: Tracking) -> None:
-    """A URI MLflow can use, and for SQLite a directory that exists and is writable."""
-    if t.uri is None:
-        return
+    """A URI MLflow can use (for SQLite a directory that exists and is writable, for a server
+    one that answers), a registered-model name MLflow accepts, and a parent run that exists:
+    all before the run's work, not after it."""
+    if t.register_model is not None:
+        _check_model_name(t.register_model)
+    if t.uri is not None:
+        _check_uri(t)
+    if t.parent_run_id is not None:
+        _check_parent(t)
+
+
+def _check_model_name(name: str) -> None:
+    from mlflow.exceptions import MlflowException
+    from mlflow.utils.validation import _validate_model_name  # MLflow's own rule
+
+    why = None
+    try:
+        _validate_model_name(name)
+    except MlflowException as e:
+        why = e.message
+    if why is None and len(name) > 256:  # the model registry's name column
+        why = f"{len(name)} characters; at most 256"
+    if why is not None:
+        raise ConfigError(
+            f"tracking.register_model={name!r} is invalid: {why} (a registered model's name: "
+            "no '/' or ':', at most 256 characters)"
+        )
+
+
+def _check_parent(t: Tracking) -> None:
+    """The parent run exists in the store (read only for SQLite: a missing store has none)."""
+    import sqlite3
+
+    from pimpcs.tracking.store import resolve_uri, sqlite_file
+
+    uri = resolve_uri(t.uri)
+    db = sqlite_file(uri)
+    found: bool | None = None
+    if db is not None:
+        found = False
+        if db.is_file() and db.stat().st_size:
+            try:
+                with sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True) as con:
+                    row = con.execute(
+                        "SELECT lifecycle_stage FROM runs WHERE run_uuid = ?", (t.parent_run_id,)
+                    ).fetchone()
+                con.close()
+                found = row is not None and row[0] == "active"
+            except sqlite3.Error:
+                found = False
+    else:
+        import mlflow
+        from mlflow.exceptions import MlflowException
+
+        try:
+            found = mlflow.MlflowClient(uri).get_run(t.parent_run_id).info.lifecycle_stage == (
+                "active"
+            )
+        except MlflowException:
+            found = False
+    if not found:
+        raise ConfigError(
+            f"tracking.parent_run_id={t.parent_run_id!r} is invalid: no such (active) run in "
+            f"{t.uri or uri}; give the id of a run of this store, or leave it null"
+        )
+
+
+def _check_uri(t: Tracking) -> None:
     scheme = t.uri.split("://", 1)[0] if "://" in t.uri else ""
     if scheme not in TRACKING_SCHEMES:
         raise ConfigError(
@@ -52,6 +117,19 @@ def check_tracking(t: Tracking) -> None:
             check_store(f"sqlite:///{path}", value=t.uri)
         except ForeignStore as e:
             raise ConfigError(str(e)) from None
+    elif scheme in ("http", "https"):  # MLflow's client retries a closed port for minutes
+        import socket
+        from urllib.parse import urlsplit
+
+        u = urlsplit(t.uri)
+        try:
+            port = u.port or (443 if scheme == "https" else 80)
+            socket.create_connection((u.hostname, port), timeout=5).close()
+        except (OSError, ValueError) as e:
+            raise ConfigError(
+                f"tracking.uri={t.uri!r} is invalid: no tracking server answers there "
+                f"({getattr(e, 'strerror', None) or e}); start it or give another URI"
+            ) from None
 
 
 def writable_dir(key: str, value: str) -> Path:
@@ -60,6 +138,11 @@ def writable_dir(key: str, value: str) -> Path:
     (where its folders would be made: root passes ``os.access`` everywhere, even under /proc).
     Nothing is created, so concurrent first users of a new directory never race with the
     check. ConfigError names ``key`` otherwise."""
+    if not str(value).strip():
+        raise ConfigError(
+            f"{key}={value!r} is invalid: an empty path would mean the launch directory; give "
+            "a folder (e.g. .cache/pimpcs)"
+        )
     d = Path(to_absolute_path(str(value)))
     if d.exists() and not d.is_dir():
         raise ConfigError(f"{key}={value!r} is invalid: {d} is not a directory")
@@ -81,6 +164,8 @@ def writable_dir(key: str, value: str) -> Path:
 
 def writable_file(key: str, value: str) -> Path:
     """``value`` as a file path that can be written: not a directory, its folder writable."""
+    if not str(value).strip():
+        raise ConfigError(f"{key}={value!r} is invalid: an empty path; give a file path")
     f = Path(to_absolute_path(str(value)))
     if f.is_dir():
         raise ConfigError(f"{key}={value!r} is invalid: {f} is a directory; give a file path")

@@ -14,6 +14,7 @@ from pimpcs.config.nodes import (
     ConfigError,
     Top,
     build_node,
+    check_top_level_keys,
     choices,
     section,
 )
@@ -87,6 +88,14 @@ def build_foundation(cfg: DictConfig) -> Built:
     """Validate and build the system, expert, D's start states, simulation and cache settings."""
     top = section(cfg, None, Top)
     cache_dir = writable_dir("cache_dir", top.cache_dir)  # not ~40 s in, with a run open
+    if cache_dir.is_dir():  # the cache's groups are folders: a file in their place is no cache
+        files = sorted(p.name for p in cache_dir.iterdir() if not p.is_dir() and p.name[0] != ".")
+        if files:
+            raise ConfigError(
+                f"cache_dir={top.cache_dir!r} is invalid: {cache_dir} holds files where the "
+                f"cache keeps its folders ({', '.join(files[:5])}); it is not a pimpcs cache "
+                "(or was damaged): move them away or give another cache_dir"
+            )
     if top.backend == "ray":  # an explicit address where nothing listens: before any work
         from pimpcs.util.parallel import RayUnreachable, check_ray_reachable
 
@@ -99,6 +108,16 @@ def build_foundation(cfg: DictConfig) -> Built:
         expert = build_node(cfg, "expert").for_system(system)
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if expert.backend == "generated":  # asked for explicitly: never quietly interpreted
+        from pimpcs.util.ccompile import c_compiler
+
+        try:
+            c_compiler()
+        except RuntimeError as e:
+            raise ConfigError(
+                f"expert.backend=generated is invalid here: {e}; give expert.backend=auto "
+                "(generated where a compiler is found) or interpreted"
+            ) from None
     learner = build_learner(cfg, system, expert)
     try:
         start_states = build_node(cfg, "start_states").for_system(learner or system)
@@ -192,6 +211,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     from pimpcs.learn.auxiliary import AuxSettings
     from pimpcs.learn.losses import LossForms, LossSet
 
+    check_top_level_keys(cfg)
     foundation = build_foundation(cfg)
     seed = section(cfg, None, Top).seed
     w = section(cfg, "weights", Weights)
@@ -267,7 +287,46 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         safety=safety,
     )
     seeds, controllers = build_ensemble(cfg, spec)
-    return replace(spec, ensemble_seeds=seeds, ensemble_controllers=controllers)
+    spec = replace(spec, ensemble_seeds=seeds, ensemble_controllers=controllers)
+    _check_training_split(spec, data.trajectories or n_traj)
+    _check_model_fits(spec)
+    return spec
+
+
+def _check_training_split(spec: RunSpec, n_traj: int) -> None:
+    """train.val_fraction holds out whole trajectories of D: at least one must be left."""
+    vf = spec.train.val_fraction
+    if vf > 0 and max(1, round(vf * n_traj)) >= n_traj:
+        raise ConfigError(
+            f"train.val_fraction={vf} is invalid: it holds out "
+            f"{max(1, round(vf * n_traj))} of D's {n_traj} trajectories, leaving none to train "
+            f"on; give a smaller fraction or more trajectories"
+        )
+
+
+def _check_model_fits(spec: RunSpec) -> None:
+    """The networks' training memory (weights, gradients, Adam's two moments, and a batch's
+    activations forward and back), estimated before anything is allocated, against half of
+    this machine's memory."""
+    import os
+
+    from pimpcs.learn.model import parameter_count
+
+    sys_ = spec.foundation.learner_system
+    m = spec.model
+    members = max(1, len(spec.ensemble_seeds)) * max(1, len(spec.ensemble_controllers))
+    n_params = parameter_count(m, sys_.nx, sys_.nu) * members
+    width = 8 if spec.train.dtype == "float64" else 4
+    act = spec.train.batch_size * m.hidden * m.depth * members * 3
+    need = (4 * n_params + act) * width
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > have / 2:
+        raise ConfigError(
+            f"model.hidden={m.hidden}, model.depth={m.depth} is invalid: {members} network(s) "
+            f"of {n_params // members:,} parameters need about {need / 2**30:.1f} GiB to train "
+            f"(batch {spec.train.batch_size}), more than half of this machine's "
+            f"{have / 2**30:.1f} GiB; give a smaller network or train.batch_size"
+        )
 
 
 def build_ensemble(cfg: DictConfig, spec: RunSpec) -> tuple[tuple[int, ...], tuple[str, ...]]:

@@ -396,6 +396,12 @@ def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
             f"got {type(sysd).__name__}"
         )
     ours = system.system_dict()
+    if "observer" in sysd and not isinstance(sysd["observer"], dict):
+        raise ValueError(
+            f"{sj}: 'observer' must be an object (the disturbance observer an export writes: "
+            f"keys inputs, gain, ...), got {type(sysd['observer']).__name__} "
+            f"{str(sysd['observer'])[:60]!r}"
+        )
     if sysd.get("model") != ours["model"] and "observer" in sysd:
         raise ValueError(
             f"{sj}: the controller takes the state and a disturbance estimate "
@@ -408,6 +414,12 @@ def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
             f"{sj}: the controller is for system {sysd.get('model')!r}, the configured dynamics "
             f"is {ours['model']!r}; benchmark it with dynamics={sysd.get('model')}"
         )
+    for k in ("nx", "nu", "state", "input"):  # the sizes and names the controller was made for
+        if k in sysd and sysd[k] != ours.get(k):
+            raise ValueError(
+                f"{sj}: {k}={sysd[k]!r} disagrees with the configured {ours['model']!r} "
+                f"({k}={ours.get(k)!r}): the controller was exported for another state or input"
+            )
     params = sysd.get("params", {})
     if not isinstance(params, dict):
         raise ValueError(f"{sj}: 'params' must be an object of the system's parameters")

@@ -12,6 +12,7 @@ states).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -34,6 +35,9 @@ log = logging.getLogger(__name__)
 ROLLOUT_FORMAT = 3
 
 
+MAX_STARTS = 100_000  # D's trajectories: each is a closed-loop MPC landing
+
+
 @dataclass(frozen=True)
 class InitialStateSet:
     """Initial states: a grid or uniform samples in a box (null bounds: the system's start box).
@@ -48,8 +52,8 @@ class InitialStateSet:
     low: tuple[float, ...] | None = None
     high: tuple[float, ...] | None = None
     spacing: float = setting(0.25, gt=0)
-    n: int = setting(100, ge=1)
-    seed: int = setting(0, ge=0)
+    n: int = setting(100, ge=1, le=100_000)
+    seed: int = setting(0, ge=0, le=2**32 - 1)
     exclude_low: tuple[float, ...] | None = None
     exclude_high: tuple[float, ...] | None = None
 
@@ -72,6 +76,19 @@ class InitialStateSet:
         what = f"one per state of {system.name}: {list(system.state_names)}"
         for k in ("low", "high", "exclude_low", "exclude_high"):
             check_length(f"start_states.{k}", getattr(out, k), system.nx, what)
+        if out.kind == "grid":  # counted before numpy is asked for the grid
+            counts = [
+                math.floor((b - a) / out.spacing + 1e-9) + 1
+                for a, b in zip(out.low, out.high)
+                if b > a
+            ]
+            n = math.prod(counts)
+            if n > MAX_STARTS:
+                raise ValueError(
+                    f"start_states.spacing={out.spacing} is invalid: the grid over "
+                    f"start_states.low..high has {' x '.join(map(str, counts))} = {n:,} starts "
+                    f"(one MPC landing each); at most {MAX_STARTS:,}: give a larger spacing"
+                )
         return out
 
     def states(self) -> np.ndarray:

@@ -70,6 +70,12 @@ class MPCSettings:
 
     def __post_init__(self) -> None:
         validate(self, "expert")
+        if self.backend == "generated" and self.solver != "sqpmethod":
+            raise ValueError(
+                f"expert.backend=generated with expert.solver={self.solver}: only sqpmethod is "
+                "generated as C; valid: expert.solver=sqpmethod, or expert.backend=auto / "
+                "interpreted"
+            )
         if self.disturbance_model:
             for key, name in (("solver", self.solver), ("fallback", self.fallback)):
                 if name == "fatrop":

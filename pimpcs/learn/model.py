@@ -28,8 +28,8 @@ ACTIVATIONS = {
 
 @dataclass(frozen=True)
 class ModelSettings:
-    hidden: int = setting(10, ge=1)
-    depth: int = setting(3, ge=1)  # hidden layers: linear layers k = depth + 1
+    hidden: int = setting(10, ge=1, le=65_536)
+    depth: int = setting(3, ge=1, le=64)  # hidden layers: linear layers k = depth + 1
     activation: str = setting("sigmoid", choices=tuple(ACTIVATIONS))
     normalize: bool = True
 

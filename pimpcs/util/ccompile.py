@@ -28,7 +28,12 @@ STDERR_TAIL = 4000  # characters of the compiler's messages kept in the error
 
 def c_compiler() -> str:
     """``$CC``, else ``cc`` or ``gcc`` on the PATH."""
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    env = os.environ.get("CC")
+    if env:
+        if not shutil.which(env.split()[0]):
+            raise RuntimeError(f"$CC={env!r} is not an executable on the PATH")
+        return env
+    cc = shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise RuntimeError("no C compiler found: install gcc or set $CC")
     return cc

@@ -417,12 +417,43 @@ def _watch_own_parent_if_worker() -> None:
     _own_watch.start()
 
 
-def command(prog: str, body: Callable[[], int]) -> int:
+def crash_report(prog: str, exc: BaseException, inputs: str, log_dir: str | None = None) -> int:
+    """An unexpected exception as one line on stderr (the command, the error, its input and
+    where the traceback is) and the traceback in ``<log_dir>/<prog>-error.log`` (a new file in
+    the temporary directory without one); returns the exit code 1."""
+    import tempfile
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    name = prog.replace(" ", "-").replace("python -m ", "")
+    try:
+        if log_dir is None:
+            raise OSError
+        path = os.path.join(log_dir, f"{name}-error.log")
+        with open(path, "a") as fh:
+            fh.write(text)
+    except OSError:
+        fd, path = tempfile.mkstemp(prefix=f"{name}-error-", suffix=".log")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+    first = str(exc).splitlines()[0] if str(exc) else ""
+    print(
+        f"{prog}: unexpected error: {type(exc).__name__}: {first} "
+        f"(input: {inputs or 'the defaults'}; the traceback is in {path}; please report it)",
+        file=sys.stderr,
+    )
+    return 1
+
+
+def command(prog: str, body: Callable[[], int], inputs: str = "") -> int:
     """Run a short command's ``body`` so that SIGINT / SIGTERM end it with 130 / 143 and one
-    line on stderr, never a traceback (what :func:`interruptible` does for the long ones)."""
+    line on stderr, never a traceback (what :func:`interruptible` does for the long ones); an
+    unexpected exception is :func:`crash_report`'s one line and exit 1."""
     try:
         with interruptible():
             return body()
     except Interrupted as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return e.exit_code
+    except Exception as e:
+        return crash_report(prog, e, inputs or " ".join(sys.argv[1:]))
