@@ -93,6 +93,8 @@ MAIN = [
     # Hydra's own folders and launcher, before Hydra acts on them
     (f"hydra.run.dir={PROC}/run", ["hydra.run.dir", PROC, "cannot create files"]),
     ("hydra.run.dir=afile/run", ["hydra.run.dir", "afile", "not a directory"]),
+    ("hydra.run.dir=.cache/pimpcs/r", ["hydra.run.dir", "the store of cache_dir"]),
+    ("hydra.run.dir=mlartifacts/r", ["hydra.run.dir", "the store of tracking.uri"]),
 ]
 
 

@@ -19,7 +19,10 @@ def _refuse(message: str) -> None:
 
 
 def _folder(config: DictConfig, key: str) -> None:
-    from pimpcs.config import ConfigError, writable_dir
+    """``key``'s folder can be made, and it is not inside a store the run uses (the cache,
+    the MLflow store's files and artifacts): Hydra writes its ``.hydra/`` and log there."""
+    from pimpcs.config import ConfigError, check_writes, store_sources, writable_dir
+    from pimpcs.util.outputs import Output
 
     try:
         value = OmegaConf.select(config, key)
@@ -29,9 +32,21 @@ def _folder(config: DictConfig, key: str) -> None:
     if value is None:
         return
     try:
-        writable_dir(key, str(value))
+        path = writable_dir(key, str(value))
+        uri = OmegaConf.select(config, "tracking.uri", default=None)
+        job = OmegaConf.select(config, "hydra.job.name", default=None) or "main"
+        check_writes(
+            [Output(key, str(value), path, "dir", (".hydra", f"{job}.log", "multirun.yaml"))],
+            store_sources(
+                OmegaConf.select(config, "cache_dir", default=None),
+                None if uri is None else str(uri),
+                "tracking.uri",
+            ),
+        )
     except ConfigError as e:
         _refuse(str(e))
+    except Exception as e:  # an interpolation among the stores' keys: the config checks say
+        _refuse(f"{key}: {str(e).splitlines()[0]}")
 
 
 class StartChecks(Callback):
