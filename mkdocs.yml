@@ -22,6 +22,7 @@ nav:
   - Side by side with the peers: peers.md
   - Performance: performance.md
   - Configuration reference: configuration.md
+  - Your data is safe: your-data.md
   - Python API: api.md
   - Development: development.md
 markdown_extensions:
