@@ -30,8 +30,11 @@ def test_tracked_run_logs_everything(tiny_run):
     assert top <= {
         "success_rate", "safe_rate", "landing_time", "tracking_error",
         "suite_success_rate", "suite_safe_rate", "latency_ratio",
+        "suite_success_rate_expert_solved", "suite_safe_rate_expert_solved",
+        "suite_success_rate_beyond_expert", "suite_safe_rate_beyond_expert",
     }  # fmt: skip
     assert {"success_rate", "suite_success_rate", "latency_ratio"} <= top
+    assert "suite_success_rate_expert_solved" in top  # the MPC lands the nominal starts
     for k in ("ood/success_rate", "mpc/nominal/success_rate", "lyapunov/decrease_rate",
               "timing/surrogate_step_ms", "timing/mpc_step_ms", "model/n_parameters"):  # fmt: skip
         assert k in r.data.metrics, k

@@ -499,3 +499,51 @@ def test_dose_and_table_i_intervals_with_seeds_and_episodes_random(tmp_path):
     assert set(s.rate_ci) == {dose.RANDOM}
     rep = write_report(df, outcomes, {}, tmp_path, by="cell")
     assert "success and safe rates with seeds and episodes random" in rep.markdown
+
+
+def test_suite_split_by_what_the_expert_solves():
+    """Issue 41, item 3: the suite apart where the MPC lands >= 0.9 (measured in the run)."""
+    from pimpcs.analysis.report import suite_split
+    from pimpcs.analysis.verdicts import PREFIXES, base_metric, column
+    from pimpcs.simulation.metrics import expert_split, split_means
+
+    split = expert_split({"nominal": 1.0, "wind": 0.9, "delay": 0.0, "gust": 0.57})
+    assert split == {"expert_solved": ["nominal", "wind"], "beyond_expert": ["delay", "gust"]}
+    per = {"nominal": {"success_rate": 1.0, "safe_rate": 1.0},
+           "wind": {"success_rate": 0.5, "safe_rate": 1.0},
+           "delay": {"success_rate": 1.0, "safe_rate": 0.0},
+           "gust": {"success_rate": 0.0, "safe_rate": 0.0}}  # fmt: skip
+    m = split_means(per, split)
+    assert m["suite_success_rate_expert_solved"] == 0.75
+    assert m["suite_success_rate_beyond_expert"] == 0.5
+    assert m["suite_safe_rate_beyond_expert"] == 0.0
+    assert "suite_success_rate_beyond_expert" not in split_means(per, expert_split({"a": 1.0}))
+    assert column("expert_solved", "success_rate") == "suite_success_rate_expert_solved"
+    assert base_metric("suite_safe_rate_beyond_expert") == "safe_rate"
+    assert base_metric("suite_success_rate") == "success_rate"
+    assert PREFIXES == ["", "suite_", "expert_solved", "beyond_expert"]
+    # the report: nominal is the expert's (solved), wind beyond it; the verdicts per part
+    df, outcomes = _paired_sweep()
+    for o in outcomes.values():
+        o["expert_split"] = {"expert_solved": ["nominal"], "beyond_expert": ["wind"]}
+    for i, r in df.iterrows():
+        o = outcomes[r.run_id]["scenarios"]
+        df.loc[i, "suite_success_rate_expert_solved"] = np.mean(o["nominal"]["success"])
+        df.loc[i, "suite_safe_rate_expert_solved"] = 1.0
+        df.loc[i, "suite_success_rate_beyond_expert"] = np.mean(o["wind"]["success"])
+        df.loc[i, "suite_safe_rate_beyond_expert"] = 1.0
+    sets = verdict_sets(df, PREFIXES, outcomes)
+    (solved,) = sets[2][0]["tests"]
+    (nominal,) = sets[0][0]["tests"]
+    assert solved.metric == "suite_success_rate_expert_solved"
+    assert solved.effect == pytest.approx(nominal.effect) and solved.p == pytest.approx(nominal.p)
+    assert "beyond the expert" in solved.family and solved.family == nominal.family
+    t = suite_split(df, outcomes)
+    one = t[t.controller == "1"].iloc[0]
+    assert one.expert_solved == "nominal" and one.beyond_expert == "wind"
+    assert one["expert_solved/success_rate"] == pytest.approx(0.5)
+    assert one.rate_ci == dose.RANDOM
+    # runs that disagree on the split are not laid side by side
+    outcomes["r20"]["expert_split"] = {"expert_solved": ["nominal", "wind"], "beyond_expert": []}
+    (c,) = verdict_sets(df, PREFIXES, outcomes)[2][0]["tests"]
+    assert "expert split" in c.note or "different scenarios" in c.note

@@ -37,12 +37,16 @@ from pimpcs.analysis.paired import OUTCOMES, ci95
 from pimpcs.analysis.table_i import LOSSES, PAPER
 from pimpcs.analysis.verdicts import (
     PREFIXES,
+    SCOPE_NAMES,
+    SplitMismatch,
+    column,
     comparison_rows,
+    split_scenarios,
     verdict_cells,
     verdict_legend,
     verdict_lines,
 )
-from pimpcs.simulation.metrics import HEADLINE
+from pimpcs.simulation.metrics import EXPERT_SOLVED, HEADLINE, SUITE_SPLITS
 
 METRICS = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 LABELS = {
@@ -66,6 +70,7 @@ REPORT_TABLES = (
     "runs.csv",
     "scenarios.csv",
     "comparisons.csv",
+    "suite_split.csv",
 )
 REPORT_FILES = (
     *REPORT_TABLES,
@@ -375,13 +380,93 @@ def split_cells(df: pd.DataFrame, by: str | None) -> list[tuple[str | None, pd.D
     return [(c, df[col == c]) for c in sorted(col.unique(), key=cell_key)]
 
 
+SPLIT_COLUMNS = ("suite_", *SUITE_SPLITS)  # the suite table's scopes, in its column order
+
+
+def suite_split(df: pd.DataFrame, outcomes: dict | None = None) -> pd.DataFrame:
+    """Per controller its suite success and safe rate over every scenario, over the scenarios
+    the expert solves and beyond the expert (:func:`~pimpcs.simulation.metrics.expert_split`,
+    from the runs' own MPC on the same test episodes): mean and 95% half-width, seeds and
+    episodes random where every run has ``outcomes`` with one split (``rate_ci``), else t over
+    the seeds' logged values; ``expert_solved`` / ``beyond_expert``: the scenarios of each part
+    (where the runs agree)."""
+    ok = df[df.status == "FINISHED"]
+    out = []
+    for c in sorted(df.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3))):
+        sub = ok[ok.controller == c]
+        row: dict = {"controller": c, "n_seeds": len(sub), "rate_ci": dose.OVER_SEEDS}
+        outs = [(outcomes or {}).get(r) for r in sub.run_id] if "run_id" in sub else []
+        have = bool(outs) and all(o is not None for o in outs)
+        for part in SUITE_SPLITS:
+            try:
+                row[part] = ",".join(split_scenarios(part, outs)) if have else ""
+            except SplitMismatch:
+                row[part] = "(the runs differ)"
+        for p in SPLIT_COLUMNS:
+            for m in RATE_METRICS:
+                col = column(p, m)
+                key = f"{p.rstrip('_')}/{m}"
+                vals = sub[col].to_numpy(float) if col in sub else np.array([])
+                row[key], row[key + "_ci95"] = ci95(vals)
+                if have and col in sub:
+                    try:
+                        scen = sorted(outs[0]["scenarios"]) if p == "suite_" else (
+                            split_scenarios(p, outs))  # fmt: skip
+                    except SplitMismatch:
+                        continue
+                    crossed = dose.rate_interval(list(sub.run_id), m, outcomes, scen)
+                    if crossed is not None:
+                        row[key], row[key + "_ci95"] = crossed
+                        row["rate_ci"] = dose.RANDOM
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def split_markdown(t: pd.DataFrame) -> list[str]:
+    """:func:`suite_split` as a markdown table and a line naming each part's scenarios."""
+    if t.empty:
+        return []
+    head = ["No.", "seeds"]
+    for p in SPLIT_COLUMNS:
+        for m in RATE_METRICS:
+            head.append(f"{SCOPE_NAMES[p]}: {LABELS[m]}")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for _, r in t.iterrows():
+        cells = [str(r.controller), str(r.n_seeds)]
+        for p in SPLIT_COLUMNS:
+            for m in RATE_METRICS:
+                k = f"{p.rstrip('_')}/{m}"
+                cells.append(_fmt(r[k], r[k + "_ci95"], 2))
+        lines.append("| " + " | ".join(cells) + " |")
+    parts = {p: sorted(set(t[p].dropna())) for p in SUITE_SPLITS if p in t}
+    names = "; ".join(
+        f"{SCOPE_NAMES[p]}: " + (", ".join(f"`{x or '(none)'}`" for x in v) or "n/a")
+        for p, v in parts.items()
+    )
+    return [
+        *lines,
+        "",
+        f"The split is the runs' own: a scenario is expert-solved where the MPC lands >= "
+        f"{EXPERT_SOLVED:g} of the same test episodes (`mpc/<scenario>/success_rate` of the run), "
+        f"else beyond the expert. Scenarios: {names}. Intervals: "
+        + (
+            "seeds and episodes random."
+            if len(t) and (t.rate_ci == dose.RANDOM).all()
+            else "seeds and episodes random where every run of a controller has per-episode "
+            "outcomes with one split (`rate_ci` in `suite_split.csv`), else t over seeds."
+        ),
+    ]
+
+
 def section(
     df: pd.DataFrame, v: list[dict], v_all: list[dict], base: dict, legend: list[str], h: str,
-    outcomes: dict | None = None,
-) -> tuple[list[str], pd.DataFrame, pd.DataFrame, pd.DataFrame]:  # fmt: skip
-    """Table I of ``df`` (nominal, out of distribution, per scenario) and its verdicts as
-    markdown lines (headings at level ``h``), with the nominal, OOD and scenario frames."""
+    outcomes: dict | None = None, v_split: list[list[dict]] | None = None,
+) -> tuple[list[str], pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame]:  # fmt: skip
+    """Table I of ``df`` (nominal, out of distribution, the suite split by what the expert
+    solves, per scenario) and its verdicts as markdown lines (headings at level ``h``), with
+    the nominal, OOD, scenario and suite-split (:func:`suite_split`) frames."""
     t, tood = summarise(df, "", outcomes), summarise(df, "ood/", outcomes)
+    split = suite_split(df, outcomes)
     scen_md, scen = scenario_tables(df, base, h + "#")
     md = [
         markdown_table(t, paper=True),
@@ -389,6 +474,10 @@ def section(
         f"{h} Out of distribution (starts outside the convex hull of D)",
         "",
         markdown_table(tood, paper=False),
+        "",
+        f"{h} The suite, expert-solved and beyond the expert (test split)",
+        "",
+        *split_markdown(split),
         "",
         f"{h} Scenarios (test split; baselines: the MPC expert, a full-state LQR, no correction)",
         "",
@@ -406,7 +495,15 @@ def section(
         "",
         *verdict_lines(v_all),
     ]
-    return md, t, tood, scen
+    for part, vs in zip(SUITE_SPLITS, v_split or []):
+        what = {
+            "expert_solved": "On the scenarios the expert solves (`suite_<rate>_expert_solved`: "
+            "the MPC lands >= 0.9 of the episodes; the imitation question):",
+            "beyond_expert": "Beyond the expert (`suite_<rate>_beyond_expert`: the scenarios "
+            "where the MPC lands < 0.9; a surrogate that wins here departs from its expert):",
+        }[part]
+        md += ["", what, "", *(verdict_lines(vs) or ["- not tested (no run has this part)"])]
+    return md, t, tood, scen, split
 
 
 INTRO = (
@@ -466,24 +563,27 @@ def write_report(
     files = [out / "dose_response.csv", out / "dose_response.png"] if dose.has_dose(df) else []
     if files:
         md += dose.section(dose.write(df, files[0], files[1], outcomes), "##")
-    frames: dict[str, list[pd.DataFrame]] = {k: [] for k in ("I", "ood", "scen", "comp")}
+    frames: dict[str, list[pd.DataFrame]] = {k: [] for k in ("I", "ood", "scen", "comp", "split")}
     pngs, verdict_list = [], []
-    for (name, g), (v, v_all) in zip(cells, sets):
+    for (name, g), (v, v_all, *v_split) in zip(cells, sets):
         if named:
             md += [f"## Cell `{name}` ({len(g)} runs)", "", "Nominal scenario:", ""]
         h = "###" if named else "##"
-        lines, t, tood, scen = section(g, v, v_all, base, [] if named else legend, h, outcomes)
+        lines, t, tood, scen, split = section(
+            g, v, v_all, base, [] if named else legend, h, outcomes, v_split
+        )
         md += lines + ([""] if named else [])
-        for k, f in zip(frames, (t, tood, scen, comparison_rows(v, v_all))):
+        frames["split"].append(_with_cell(split, name))
+        for k, f in zip(frames, (t, tood, scen, comparison_rows(v, v_all, *v_split))):
             frames[k].append(_with_cell(f, name))
         png = "rates.png" if not named else f"rates_{re.sub(r'[^A-Za-z0-9._-]+', '_', name)}.png"
         pngs.append(plot_rates(t, out / png, g))
         verdict_list += [x | {"cell": name} for x in v] if named else v
     text = "\n".join(md) + "\n"
-    t, tood, scen, comp = (pd.concat(frames[k], ignore_index=True) for k in frames)
+    t, tood, scen, comp, split = (pd.concat(frames[k], ignore_index=True) for k in frames)
     head = [out / n for n in REPORT_TABLES]
     head[0].write_text(text)
-    for f, path in zip((t, tood, df, scen, comp), head[1:]):
+    for f, path in zip((t, tood, df, scen, comp, split), head[1:]):
         f.to_csv(path, index=False)
     return Report(t, tood, verdict_list, text, head + pngs + files)
 

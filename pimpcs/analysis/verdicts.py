@@ -18,8 +18,50 @@ import pandas as pd
 
 from pimpcs.analysis import inference, paired
 from pimpcs.analysis.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
+from pimpcs.simulation.metrics import SUITE_SPLITS
 
-PREFIXES = ["", "suite_"]  # the nominal scenario (the paper's evaluation), the whole suite
+# the nominal scenario (the paper's evaluation), the whole suite, and the suite split by what the
+# expert does (pimpcs.simulation.metrics.expert_split): where the MPC lands >= 0.9 of the
+# episodes, and beyond the expert (the rest)
+PREFIXES = ["", "suite_", *SUITE_SPLITS]
+SCOPE_NAMES = {
+    "": "nominal",
+    "suite_": "suite",
+    "expert_solved": "suite, expert-solved scenarios",
+    "beyond_expert": "suite, beyond the expert",
+}
+
+
+def column(prefix: str, metric: str) -> str:
+    """The runs' column of ``metric`` in a scope: ``<prefix><metric>``, or for a part of the
+    expert split ``suite_<metric>_<part>`` (e.g. ``suite_success_rate_expert_solved``)."""
+    return f"suite_{metric}_{prefix}" if prefix in SUITE_SPLITS else prefix + metric
+
+
+def base_metric(col: str) -> str:
+    """The metric of a scope's column (:func:`column` undone)."""
+    for part in SUITE_SPLITS:
+        if col.startswith("suite_") and col.endswith("_" + part):
+            return col[len("suite_") : -len(part) - 1]
+    return col.removeprefix("suite_")
+
+
+class SplitMismatch(EpisodeMismatch):
+    """Runs whose expert splits (the scenarios their MPC solves) differ."""
+
+
+def split_scenarios(part: str, outcomes: list[dict]) -> list[str]:
+    """The scenarios of ``part`` (``expert_solved`` / ``beyond_expert``) that every run's
+    ``outcomes.json`` names alike; raises :class:`SplitMismatch` where they differ or a run has
+    none (logged before the split existed)."""
+    got = {tuple(o.get("expert_split", {}).get(part, ())) if "expert_split" in o else None
+           for o in outcomes}  # fmt: skip
+    if None in got:
+        raise SplitMismatch("a run's outcomes carry no expert split")
+    if len(got) != 1:
+        raise SplitMismatch(f"the runs' MPC solved different scenarios ({part})")
+    return list(next(iter(got)))
+
 
 # The paper's four conclusions as (claim, metric, direction, [(treatment, control), ...])
 CONCLUSIONS = [
@@ -43,8 +85,13 @@ CONCLUSIONS = [
 ]
 
 
-def _scenarios(prefix: str, outcomes: dict) -> list[str]:
-    """The scenarios whose episodes a metric prefix averages (``suite_``: every one)."""
+def _scenarios(prefix: str, outcomes: dict | list[dict]) -> list[str]:
+    """The scenarios whose episodes a metric prefix averages (``suite_``: every one; a part of
+    the expert split: its scenarios, alike in every run of ``outcomes``)."""
+    outs = outcomes if isinstance(outcomes, list) else [outcomes]
+    if prefix in SUITE_SPLITS:
+        return split_scenarios(prefix, outs)
+    outcomes = outs[0]
     if prefix == "suite_":
         return sorted(outcomes["scenarios"])
     return {"": ["nominal"]}.get(prefix, [prefix.rstrip("/")])
@@ -60,7 +107,7 @@ def compare(
     (:func:`paired.binary`), paired by seed over the seeds both have, unpaired over all their
     seeds where they share none. Continuous metrics: the paired t test over the seeds both
     have. Otherwise the unpaired Welch test over seeds, whose ``note`` says why."""
-    col = prefix + metric
+    col = column(prefix, metric)
     ra, rb = ok[ok.controller == a], ok[ok.controller == b]
     names = {"metric": col, "treatment": a, "control": b}
 
@@ -76,7 +123,7 @@ def compare(
         oa, ob = [outcomes[x] for x in runs_a], [outcomes[x] for x in runs_b]
         try:
             ta, tb, shared = inference.outcome_tables(
-                oa, ob, _scenarios(prefix, oa[0]), paired.BINARY[metric], paired_seeds=by_seed
+                oa, ob, _scenarios(prefix, oa + ob), paired.BINARY[metric], paired_seeds=by_seed
             )
         except EpisodeMismatch as e:
             return unpaired(f"not paired: {e}")
@@ -118,7 +165,7 @@ def claim_comparisons(
             [
                 compare(ok, str(a), str(b), metric, prefix, outcomes)
                 for metric, _, pairs in parts
-                if prefix + metric in ok.columns
+                if column(prefix, metric) in ok.columns
                 for a, b in pairs
                 if str(a) in present and str(b) in present
             ]
@@ -160,7 +207,8 @@ def judge(per_claim: list[list[Comparison]]) -> list[dict]:
     for (claim, parts), comps in zip(CONCLUSIONS, per_claim):
         sig = [c for c in comps if not math.isnan(c.p_holm) and c.p_holm < paired.ALPHA]
         # the claimed direction of each comparison's metric (prefix + metric)
-        signed = [c.effect * next(s for m, s, _ in parts if c.metric.endswith(m)) for c in sig]
+        sign = {m: s for m, s, _ in parts}
+        signed = [c.effect * sign[base_metric(c.metric)] for c in sig]
         n_for, n_against = sum(x > 0 for x in signed), sum(x < 0 for x in signed)
         if not comps:
             verdict = "not tested (controllers missing)"
@@ -186,7 +234,7 @@ def judge(per_claim: list[list[Comparison]]) -> list[dict]:
 
 def family(n: int, prefixes: list[str], cell: str | None = None) -> str:
     """The name of one Holm family: every comparison of one Table I's verdicts."""
-    scopes = " and ".join({"": "nominal", "suite_": "suite"}.get(p, p) for p in prefixes)
+    scopes = " and ".join(SCOPE_NAMES.get(p, p) for p in prefixes)
     where = f" of cell `{cell}`" if cell is not None else ""
     return f"every comparison of the Table I verdicts{where} ({scopes}; {n} comparisons)"
 
@@ -310,10 +358,17 @@ def verdict_lines(vs: list[dict]) -> list[str]:
     return lines
 
 
-def comparison_rows(v: list[dict], v_all: list[dict]) -> pd.DataFrame:
-    """Every comparison of the verdicts on the nominal scenario and the suite, one per row."""
+SCOPE_ROWS = {"": "nominal", "suite_": "all", "expert_solved": "expert_solved",
+              "beyond_expert": "beyond_expert"}  # fmt: skip  # comparisons.csv's scope column
+
+
+def comparison_rows(*sets: list[dict], prefixes: list[str] | None = None) -> pd.DataFrame:
+    """Every comparison of the verdicts on each scope (``prefixes``, default
+    :data:`PREFIXES` in order: nominal, the suite, expert-solved, beyond the expert), one per
+    row, its scope in ``scope``."""
     rows = []
-    for scope, vs in (("nominal", v), ("all", v_all)):
+    prefixes = prefixes or PREFIXES
+    for scope, vs in zip((SCOPE_ROWS.get(p, p) for p in prefixes), sets):
         for x in vs:
             for c in x["tests"]:
                 row = {"scope": scope, "claim": x["claim"], **asdict(c)}

@@ -30,7 +30,7 @@ from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import ExpertRollouts, expert_rollouts
 from pimpcs.expert.mpc import solver_library
 from pimpcs.learn.lyapunov import V
-from pimpcs.simulation.metrics import NOMINAL_HEADLINE
+from pimpcs.simulation.metrics import NOMINAL_HEADLINE, expert_split, split_means
 from pimpcs.simulation.scenarios import Case, Scenario, SplitSettings, draw_splits
 from pimpcs.simulation.simulate import Rollout, SimSettings, simulate
 from pimpcs.systems.base import System
@@ -256,7 +256,10 @@ def evaluate(
     Metric names (:mod:`pimpcs.simulation.metrics`, ``HEADLINE`` and ``PREFIXES``): the
     headline figures at the top level (the nominal scenario's ``success_rate``, ``safe_rate``,
     ``landing_time``, ``tracking_error``; ``suite_success_rate`` / ``suite_safe_rate``, the
-    means over the suite; ``latency_ratio``), ``<scenario>/<metric>`` (test split),
+    means over the suite, and ``suite_<rate>_expert_solved`` / ``suite_<rate>_beyond_expert``
+    over the scenarios where the MPC lands >= 0.9 of these episodes and the others
+    (:func:`~pimpcs.simulation.metrics.expert_split`); ``latency_ratio``),
+    ``<scenario>/<metric>`` (test split),
     ``val/<scenario>/<metric>`` and ``val/success_rate`` / ``val/safe_rate`` (validation split),
     ``mpc/<scenario>/<metric>`` for the expert beside, ``lyapunov/``, ``timing/``, ``latency/``.
     ``train_seed``: the run's training seed, whose own episodes a ``per_seed`` split draws.
@@ -312,6 +315,12 @@ def evaluate(
     for name in ("nominal", "ood"):
         if name in test:
             metrics |= {f"mpc/{name}/{k}": base["mpc"][name][k] for k in NOMINAL_HEADLINE[:3]}
+    # the MPC on every scenario's same test episodes, and the suite split by what it solves
+    mpc_success = {name: base["mpc"][name]["success_rate"] for name in test if name in base["mpc"]}
+    for name in mpc_success:
+        metrics |= {f"mpc/{name}/{k}": base["mpc"][name][k] for k in ("success_rate", "safe_rate")}
+    split = expert_split(mpc_success)
+    metrics |= split_means(test, split)
     if P is not None and "nominal" in test:
         i = [c.name for c in splits["test"]].index("nominal")
         metrics["lyapunov/decrease_rate"] = lyapunov_decrease_rate(rolls[i].states, P)
@@ -339,6 +348,8 @@ def evaluate(
     if unfiltered is not None:
         bench["unfiltered"] = unfiltered
     outcomes = episode_outcomes(splits["test"], rolls, system)
+    outcomes["mpc_success"] = mpc_success  # the expert on these episodes: the report's split
+    outcomes["expert_split"] = split
     starts = {k: np.concatenate([c.s0 for c in v]) for k, v in splits.items() if v}
     return EvalResult(metrics, cases, bench, outcomes, starts)
 

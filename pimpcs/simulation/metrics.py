@@ -115,6 +115,42 @@ def scenario_metrics(
     return out
 
 
+# The suite split by what the expert does (issue 41, item 3): a scenario is *expert-solved* where
+# the MPC lands at least EXPERT_SOLVED of the same test episodes the run was scored on (its
+# ``mpc/<scenario>/success_rate``, measured in the run), else *beyond the expert*. The headline
+# ``suite_<rate>`` mixes the two; ``suite_<rate>_expert_solved`` is the imitation question (does
+# the surrogate do what its expert does?), ``suite_<rate>_beyond_expert`` a different one (does
+# it do what its expert cannot, e.g. the delay scenario?), each the mean over its scenarios
+# (undefined, not logged, where it has none).
+EXPERT_SOLVED = 0.9
+SUITE_SPLITS = ("expert_solved", "beyond_expert")
+
+
+def expert_split(
+    mpc_success: dict[str, float], threshold: float = EXPERT_SOLVED
+) -> dict[str, list[str]]:
+    """``{"expert_solved": [...], "beyond_expert": [...]}``: the scenarios (sorted) where the
+    MPC's success rate ``mpc_success[scenario]`` is ``>= threshold``, and the others."""
+    solved = sorted(k for k, v in mpc_success.items() if v >= threshold)
+    return {"expert_solved": solved, "beyond_expert": sorted(set(mpc_success) - set(solved))}
+
+
+def split_means(
+    per: dict[str, dict[str, float]],
+    split: dict[str, list[str]],
+    rates: tuple[str, ...] = ("success_rate", "safe_rate"),
+) -> dict[str, float]:
+    """``suite_<rate>_<part>``: the mean of each scenario's ``rate`` over each part of
+    :func:`expert_split` (a part without scenarios is left out)."""
+    out = {}
+    for part, names in split.items():
+        for k in rates:
+            vals = [per[n][k] for n in names if n in per]
+            if vals:
+                out[f"suite_{k}_{part}"] = float(np.mean(vals))
+    return out
+
+
 # The nominal scenario's figures that a run also shows at the top level (the paper's evaluation).
 NOMINAL_HEADLINE = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 # The headline metrics: a run's only metrics without a prefix (test split), in the order the
@@ -124,6 +160,10 @@ HEADLINE = (
     *NOMINAL_HEADLINE,
     "suite_success_rate",
     "suite_safe_rate",
+    "suite_success_rate_expert_solved",
+    "suite_success_rate_beyond_expert",
+    "suite_safe_rate_expert_solved",
+    "suite_safe_rate_beyond_expert",
     "latency_ratio",
 )
 # What a run logs under each prefix (docs/tracking.md shows the table).
