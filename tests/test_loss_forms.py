@@ -9,6 +9,8 @@ hand and against finite differences; the compiled step against torch's autograd.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -17,7 +19,7 @@ import torch
 from pimpcs.learn.diagnostics import plot_shares, term_diagnostics
 from pimpcs.learn.losses import PAPER_FORMS, LossForms, LossSet, row_values, term_values
 from pimpcs.learn.model import MLP, ModelSettings, StackedMLP
-from pimpcs.systems.base import rk4, saturate, total_input
+from pimpcs.systems.base import System, array_kind, rk4, saturate, total_input
 from pimpcs.systems.cartpole import CartPole
 from pimpcs.systems.planar_quadrotor import PlanarQuadrotor
 
@@ -271,3 +273,115 @@ def test_bad_forms_name_the_key() -> None:
         LossForms(l4="foo")
     with pytest.raises(ValueError, match="loss_forms.l3_margin"):
         LossForms(l3_margin=1.5)
+
+
+@dataclass(frozen=True)
+class _LinearPlant(System):
+    """``ds/dt = A s + B u``: the plant on which the matched L2 is a weighted L1 exactly."""
+
+    name: ClassVar[str] = "linear"
+    state_names: ClassVar[tuple[str, ...]] = ("a", "b", "c")
+    input_names: ClassVar[tuple[str, ...]] = ("u1", "u2")
+    dt_c: float = 0.1
+
+    _A: ClassVar[np.ndarray] = np.array([[0.0, 1.0, 0.0], [-2.0, -0.3, 0.5], [0.1, 0.0, -1.0]])
+    _B: ClassVar[np.ndarray] = np.array([[0.0, 0.2], [1.0, 0.0], [0.3, -2.0]])
+
+    def f(self, s, u, w=None, q=None):
+        if array_kind(s) == "casadi":
+            import casadi as ca
+
+            return ca.DM(self._A) @ s + ca.DM(self._B) @ u
+        A, B = (torch.as_tensor(m, dtype=s.dtype) for m in (self._A, self._B))
+        return s @ A.T + u @ B.T
+
+    @property
+    def u_e(self) -> np.ndarray:
+        return np.array([0.5, -0.1])
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[-1.0, 0.2, 0.0], [0.0, -0.5, 0.3]])
+
+
+L1J = LossForms(l1="jacobian")
+
+
+@pytest.mark.parametrize("succ", ["euler", "rk4"])
+def test_jacobian_l1_equals_the_matched_l2_of_a_linear_plant(succ) -> None:
+    """Issue 41, item 4: on a plant linear in (s, u) inside its limits the matched L2 is
+    ``du' J' S^-2 J du`` with J the input Jacobian of one step (Euler: dt B; RK4: its
+    polynomial in A times B), which the Jacobian-weighted L1 computes without the model's
+    prediction of the network's action."""
+    sys = _LinearPlant()
+    rng = np.random.default_rng(3)
+    s, u_c, u_hat = (torch.as_tensor(rng.normal(size=(20, k)), dtype=D64) for k in (3, 2, 2))
+    scale = torch.tensor([0.3, 2.0, 0.7], dtype=D64)
+    forms = LossForms(successor=succ, l2="matched", l1="jacobian")
+    v = saturate(total_input(s, u_hat, sys), sys)
+    l1w, l2 = row_values(s, u_hat, v, u_c, s, None, scale, sys, forms, {0, 1})[:2]
+    torch.testing.assert_close(l1w, l2, rtol=1e-12, atol=1e-14)
+    if succ == "euler":  # closed form: J = dt B
+        r = (u_hat - u_c) @ torch.as_tensor(sys.dt_c * sys._B.T, dtype=D64) / scale
+        torch.testing.assert_close(l1w, (r**2).sum(-1), rtol=1e-12, atol=1e-14)
+    plain = row_values(s, u_hat, v, u_c, s, None, scale, sys, LossForms(), {0})[0]
+    assert not torch.allclose(plain, l1w)  # a different metric from the plain L1
+
+
+def test_jacobian_l1_is_the_matched_l2_to_second_order_on_the_quadrotor() -> None:
+    """Nonlinear plant: the input Jacobian against central differences of the RK4 successor,
+    and the two terms agree as the action error shrinks (relative gap O(|du|))."""
+    from pimpcs.learn.losses import input_jacobian, successor
+
+    forms = LossForms(successor="rk4", l2="matched", l1="jacobian")
+    rng = np.random.default_rng(4)
+    s = torch.as_tensor(rng.uniform(-0.5, 0.5, (8, 6)), dtype=D64)
+    s[:, 1] += 1.0
+    u_c = torch.as_tensor(rng.normal(0, 0.3, (8, 2)), dtype=D64)
+    v_e = saturate(total_input(s, u_c, QUAD), QUAD)
+    J = input_jacobian(s, v_e, QUAD, forms)
+    h = 1e-6
+    for k in range(2):
+        e = torch.zeros(2, dtype=D64)
+        e[k] = h
+        fd = (successor(s, v_e + e, QUAD, forms) - successor(s, v_e - e, QUAD, forms)) / (2 * h)
+        torch.testing.assert_close(J[..., k], fd, rtol=1e-6, atol=1e-9)
+    d = torch.as_tensor(rng.normal(size=(8, 2)), dtype=D64)
+    gaps = []
+    for eps in (1e-2, 1e-3):
+        u_hat = u_c + eps * d
+        v = saturate(total_input(s, u_hat, QUAD), QUAD)
+        l1w, l2 = row_values(s, u_hat, v, u_c, s, None, None, QUAD, forms, {0, 1})[:2]
+        gaps.append(float(((l1w - l2).abs() / l2).max()))
+    assert gaps[1] < gaps[0] / 5 and gaps[1] < 1e-2
+
+
+def test_compiled_step_equals_torch_with_the_jacobian_l1() -> None:
+    """The generated C of the Jacobian-weighted L1 (CasADi's Jacobian of the RK4 successor)
+    against torch's forward-mode Jacobian and autograd, alone and beside the matched L2."""
+    from pimpcs.learn.compiled import CompiledStep, KernelSpec, base_terms, term_columns
+    from tests.test_compiled import _problem
+
+    forms = LossForms(l1="jacobian", successor="rk4", l2="matched", l3="ratio", l4="cbf")
+    ms = ModelSettings(6, 1, "sigmoid")
+    lss = [LossSet("l1w", ("L1",), forms=forms), LossSet("l1w_l2", ("L1", "L2"), forms=forms)]
+    models, prob = _problem(QUAD, ms, lss, "float64", 19, 0)
+    st = StackedMLP(models)
+    D, nx, nu = prob["D"], QUAD.nx, QUAD.nu
+    b = D.index_select(0, prob["idx"].reshape(-1)).view(*prob["idx"].shape, D.shape[1])
+    terms = term_values(st, QUAD, {"L1", "L2"}, b[..., :nx], b[..., nx : nx + nu],
+                        b[..., nx + nu :], None, None, prob["scale"], forms)  # fmt: skip
+    w = torch.tensor([[1.0, 0.0], [1.0, 1000.0]], dtype=D64)
+    (w * torch.stack([terms["L1"], terms["L2"]], -1)).sum().backward()
+    g_ref = [t.grad for t in (*st.weights, *st.biases)]
+    st2 = StackedMLP(models)
+    wd = torch.cat([w, torch.zeros(2, 2, dtype=D64)], 1)
+    wa = torch.zeros(2, 2, dtype=D64)
+    ks = KernelSpec(QUAD, 6, 1, "sigmoid", base_terms(["L1", "L2"]), "float64", forms)
+    step = CompiledStep(st2, ks, D, None, None, prob["scale"], wd, wa, None)
+    cols = term_columns(step(prob["idx"], None).copy(), ["L1", "L2"], 19, 0)
+    for gc, gr in zip((t.grad for t in step.params), g_ref):
+        np.testing.assert_allclose(gc.numpy(), gr.numpy(), rtol=0,
+                                   atol=1e-10 * float(gr.abs().max()))  # fmt: skip
+    assert cols[:, 0] == pytest.approx(terms["L1"].detach().numpy(), rel=1e-9)
+    assert forms.label == "l1=jacobian/rk4/matched/ratio/cbf" and not forms.is_paper

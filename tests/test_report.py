@@ -547,3 +547,17 @@ def test_suite_split_by_what_the_expert_solves():
     outcomes["r20"]["expert_split"] = {"expert_solved": ["nominal", "wind"], "beyond_expert": []}
     (c,) = verdict_sets(df, PREFIXES, outcomes)[2][0]["tests"]
     assert "expert split" in c.note or "different scenarios" in c.note
+
+
+def test_controls_are_labelled_rows_with_their_own_claims(tmp_path):
+    """Issue 41, item 4: No. 1w / 1t are tested against No. 2 and labelled as controls."""
+    df, outcomes = _paired_sweep()
+    df["controller"] = df.controller.replace({"1": "1w"})
+    v = verdicts(df)
+    by = {x["claim"][:2]: x for x in v}
+    assert by["1."]["comparisons"] == 0 and by["5."]["comparisons"] == 2  # success, safe
+    assert [c.control for c in by["5."]["tests"]] == ["1w", "1w"]
+    t = summarise(df, "", outcomes)
+    assert t[t.controller == "1w"].losses.iloc[0].startswith("control: L1 Jacobian")
+    rep = write_report(df, outcomes, {}, tmp_path)
+    assert "| 1w | control: L1 Jacobian-weighted" in rep.markdown

@@ -34,7 +34,7 @@ import pandas as pd
 
 from pimpcs.analysis import dose
 from pimpcs.analysis.paired import OUTCOMES, ci95
-from pimpcs.analysis.table_i import LOSSES, PAPER
+from pimpcs.analysis.table_i import CONTROLS, LOSSES, PAPER
 from pimpcs.analysis.verdicts import (
     PREFIXES,
     SCOPE_NAMES,
@@ -177,7 +177,7 @@ def summarise(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) 
         sub = ok[ok.controller == c]
         row = {
             "controller": c,
-            "losses": LOSSES.get(int(c), "") if c.isdigit() else c,
+            "losses": LOSSES.get(int(c), "") if c.isdigit() else CONTROLS.get(c, c),
             "aux": "Yes" if c.isdigit() and int(c) >= 6 else "",
             "n_seeds": len(sub),
             "n_failed": int((df[df.controller == c].status != "FINISHED").sum()),

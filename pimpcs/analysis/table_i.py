@@ -28,6 +28,13 @@ ROWS: dict[int, Row] = {
     7: Row(("L1", "L2", "L3~"), True, (1.00, 0.61, 6.26, 0.013)),
     8: Row(("L1", "L3~"), True, (0.87, 0.53, 6.74, 0.043)),
 }
+# Controls beside Table I's rows (issue 41, item 4; conf/controller/no1w.yaml, no1t.yaml): their
+# run tag ``controller`` read back without its ``no`` and the report's label. Not rows of the
+# paper: no printed values.
+CONTROLS: dict[str, str] = {
+    "1w": "control: L1 Jacobian-weighted (the matched L2's metric, no model)",
+    "1t": "control: L1, lr / epochs / schedule tuned on val (same budget)",
+}
 TABLE_I = {no: (r.terms, r.aux) for no, r in ROWS.items()}  # number -> (terms, uses aux)
 LOSSES = {no: ",".join(r.terms) for no, r in ROWS.items()}  # number -> "L1,L2,..."
 PAPER = {no: r.paper for no, r in ROWS.items()}  # number -> the paper's printed values

@@ -82,6 +82,16 @@ CONCLUSIONS = [
             ("tracking_error", -1, [(6, 3), (7, 4), (8, 5)]),
         ],
     ),
+    # the controls (pimpcs.analysis.table_i.CONTROLS): tested only where the sweep ran them
+    (
+        "5. (control) L2 helps beyond a re-weighted imitation metric: No. 2 over No. 1w "
+        "(L1 weighted by the matched L2's metric)",
+        [("success_rate", +1, [(2, "1w")]), ("safe_rate", +1, [(2, "1w")])],
+    ),
+    (
+        "6. (control) the physics-informed rows beat an L1 given its own tuning (No. 1t)",
+        [("success_rate", +1, [(k, "1t") for k in range(2, 9)])],
+    ),
 ]
 
 

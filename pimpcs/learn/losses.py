@@ -20,6 +20,14 @@ group ``loss_forms``: ``paper`` reproduces the paper, ``acting`` is the default)
   the paper's form keeps the Euler-vs-plant mismatch as a floor the network cannot change.
 - L3 ``ratio``: ``max(V(s^+) / (V(s) + eps tr P) - (1 - margin), 0)^2``: invariant to P's
   scale (P is fitted only up to one), with the decrease margin the fit required.
+- L1 ``jacobian`` (a control, issue 41 item 4): ``||S^-1 J (h(s) - u_c)||^2`` with ``J = d s^+ /
+  d v`` the input Jacobian of the successor (the chosen one: Euler or RK4) at the expert's
+  applied input ``v_e = sat(u_e + K s + u_c)`` and ``S`` the L2 scaling (``train.l2_scaling``),
+  ``J`` held fixed (no gradient). It is the matched L2's metric without the model's prediction
+  of the network's action: to first order in ``h - u_c`` the matched L2 *is* this re-weighted
+  L1, exactly so for a plant linear in the input inside its limits (``tests/test_loss_forms.py``
+  checks equality on a linear plant and agreement to second order on the quadrotor). A verdict
+  "L2 helps" that this control matches is "a better imitation metric", not physics.
 - L4 ``cbf``: the discrete-time barrier condition ``b(s^+) >= (1 - gamma) b(s)`` with
   ``b = -g(s + tau f(s, u))`` (for ``y >= 0``: ``b = y + tau ydot``), a condition on the next
   velocity and so on the control.
@@ -56,6 +64,7 @@ TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
 class LossForms:
     """Which form of each term (see the module's docstring); the defaults are the paper's."""
 
+    l1: str = setting("plain", choices=("plain", "jacobian"))  # jacobian: the matched-L2 metric
     successor: str = setting("euler", choices=("euler", "rk4"))  # the prediction s^+
     l2: str = setting("paper", choices=("paper", "matched"))
     l3: str = setting("paper", choices=("paper", "ratio"))
@@ -70,12 +79,17 @@ class LossForms:
 
     @property
     def is_paper(self) -> bool:
-        return (self.successor, self.l2, self.l3, self.l4) == ("euler", "paper", "paper", "paper")
+        forms = (self.l1, self.successor, self.l2, self.l3, self.l4)
+        return forms == ("plain", "euler", "paper", "paper", "paper")
 
     @property
     def label(self) -> str:
-        """``paper``, or ``successor/l2/l3/l4`` (e.g. ``rk4/matched/ratio/cbf``): a run's tag."""
-        return "paper" if self.is_paper else f"{self.successor}/{self.l2}/{self.l3}/{self.l4}"
+        """``paper``, or ``successor/l2/l3/l4`` (e.g. ``rk4/matched/ratio/cbf``; with the
+        Jacobian-weighted L1, ``l1=jacobian/`` before it): a run's tag."""
+        if self.is_paper:
+            return "paper"
+        tail = f"{self.successor}/{self.l2}/{self.l3}/{self.l4}"
+        return f"l1=jacobian/{tail}" if self.l1 == "jacobian" else tail
 
 
 PAPER_FORMS = LossForms()
@@ -150,6 +164,38 @@ def row_control(u_hat, u_c):
     return _sumsq(u_c - u_hat)
 
 
+def input_jacobian(s, v, system: System, forms: LossForms):
+    """``J = d s^+ / d v`` of the successor (:func:`successor`, the chosen form) at ``(s, v)``:
+    (..., nx, nu) in torch (forward-mode, one pass per input, no gradient kept), an nx x nu
+    expression in CasADi."""
+    if array_kind(s) == "casadi":
+        import casadi as ca
+
+        vs = ca.SX.sym("v_jac", system.nu)
+        return ca.substitute(ca.jacobian(successor(s, vs, system, forms), vs), vs, v)
+    s, v = s.detach(), v.detach()
+    cols = []
+    for k in range(system.nu):
+        e = torch.zeros_like(v)
+        e[..., k] = 1.0
+        cols.append(torch.func.jvp(lambda x: successor(s, x, system, forms), (v,), (e,))[1])
+    return torch.stack(cols, -1)
+
+
+def row_control_jacobian(u_hat, u_c, J, scale=None):
+    """L1 ``jacobian`` of each row: ``||S^-1 J (u_hat - u_c)||^2`` (``J`` from
+    :func:`input_jacobian`, ``scale`` the L2 scaling ``S``, None: physical units)."""
+    if array_kind(u_hat) == "casadi":
+        import casadi as ca
+
+        r = ca.mtimes(J, u_hat - u_c)
+    else:
+        r = (J @ (u_hat - u_c)[..., None])[..., 0]
+    if scale is not None:
+        r = r / scale
+    return _sumsq(r)
+
+
 def row_dynamics(s_hat_plus, s_plus, scale=None):
     """L2 of each row: ``||(s+ - s^+) / scale||^2`` (``scale`` None: physical units). The
     ``matched`` form passes the model's successor under the expert's action as ``s_plus``."""
@@ -210,11 +256,17 @@ def row_values(s, u_hat, v, u_c, s_plus, P, scale, system: System, forms: LossFo
     ``saturate(total_input(s, u_hat))``; torch and the compiled step both call this."""
     pred = successor(s, v, system, forms) if bases - {0} else None
     out = [None, None, None, None]
+    v_e = None  # the expert's applied input (the matched L2 and the Jacobian-weighted L1)
+    if u_c is not None and (forms.l2 == "matched" and 1 in bases or forms.l1 == "jacobian"):
+        v_e = saturate(total_input(s, u_c, system), system)
     if 0 in bases and u_c is not None:
-        out[0] = row_control(u_hat, u_c)
+        if forms.l1 == "jacobian":
+            J = input_jacobian(s, v_e, system, forms)
+            out[0] = row_control_jacobian(u_hat, u_c, J, scale)
+        else:
+            out[0] = row_control(u_hat, u_c)
     if 1 in bases and u_c is not None:
         if forms.l2 == "matched":
-            v_e = saturate(total_input(s, u_c, system), system)
             target = successor(s, v_e, system, forms)
             if array_kind(target) == "torch":
                 target = target.detach()
@@ -317,7 +369,10 @@ def term_rows(
     s_all = torch.cat([s, s_aux], -2) if with_aux else s
     u_all = model(s_all)
     out: dict[str, torch.Tensor] = {}
-    if "L1" in terms:
+    if "L1" in terms and forms.l1 == "jacobian":
+        out["L1"] = row_values(s, u_all[..., :n, :], None, u_c, s_plus, P, l2_scale, system,
+                               forms, {0})[0]  # fmt: skip
+    elif "L1" in terms:
         out["L1"] = row_control(u_all[..., :n, :], u_c)
     if terms == {"L1"}:
         return out
