@@ -28,18 +28,15 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from pimpcs.deploy.export import (
-    c_loop_latency,
-    compile_c,
-    export_c,
-    export_onnx,
-    load_c_controller,
-    numpy_forward,
-)
+from pimpcs.deploy.c_export import export_c, load_c_controller
+from pimpcs.deploy.c_latency import c_loop_latency
+from pimpcs.deploy.numpy_runtime import numpy_forward
+from pimpcs.deploy.onnx_export import export_onnx
 from pimpcs.expert import NMPC
 from pimpcs.learn.model import MLP, ModelSettings, export_torchscript
 from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.planar_quadrotor import QuadrotorParams
+from pimpcs.util.ccompile import compile_c
 
 
 def states(n: int, seed: int = 0) -> np.ndarray:

@@ -46,8 +46,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from pimpcs.deploy.export import export_filter_c
 from pimpcs.deploy.filter_check import CompiledCheck
+from pimpcs.deploy.filter_export import export_filter_c
 from pimpcs.deploy.mpc_export import export_mpc_c
 from pimpcs.evaluation.evaluate import SurrogatePolicy
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings, filter_latency

@@ -18,16 +18,13 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from pimpcs.deploy.export import (
-    c_loop_latency,
-    compile_c,
-    export_all,
-    export_c,
-    export_onnx,
-    load_c_controller,
-    numpy_forward,
-)
+from pimpcs.deploy.c_export import export_c, load_c_controller
+from pimpcs.deploy.c_latency import c_loop_latency
+from pimpcs.deploy.export import export_all
+from pimpcs.deploy.numpy_runtime import numpy_forward
+from pimpcs.deploy.onnx_export import export_onnx
 from pimpcs.learn.model import MLP, ModelSettings, export_torchscript
+from pimpcs.util.ccompile import compile_c
 
 N_STATES = 1000
 STRICT = ("-Wall", "-Wextra", "-pedantic", "-Werror")

@@ -267,10 +267,12 @@ def test_the_exported_filter_check_takes_the_state_and_the_estimate(tmp_path):
     # the safety filter's C check of a surrogate on (s, d): the augmented model is its plant,
     # so the check unrolls F(s, u, d_hat) over the horizon; its verdicts equal the Python
     # filter's and the module doc's tests recomputed with the numpy augmented model
-    from pimpcs.deploy.export import compile_c, export_all, load_c_filter
+    from pimpcs.deploy.export import export_all
     from pimpcs.deploy.filter_check import check_settings
+    from pimpcs.deploy.filter_export import load_c_filter
     from pimpcs.evaluation.evaluate import SurrogatePolicy
     from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
+    from pimpcs.util.ccompile import compile_c
     from tests.test_filter_export import FLAGS, _mlp, _quad_states, _reference_flags
 
     P = np.zeros((9, 9))

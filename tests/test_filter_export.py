@@ -16,15 +16,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from pimpcs.deploy.export import (
-    FilterCNames,
-    compile_c,
-    export_all,
-    export_filter_c,
-    load_c_controller,
-    load_c_filter,
-)
+from pimpcs.deploy.c_export import load_c_controller
+from pimpcs.deploy.export import export_all
 from pimpcs.deploy.filter_check import check_settings
+from pimpcs.deploy.filter_export import FilterCNames, export_filter_c, load_c_filter
 from pimpcs.evaluation.evaluate import SurrogatePolicy
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
 from pimpcs.expert import MPCSettings
@@ -33,7 +28,7 @@ from pimpcs.simulation.scenarios import Scenario, draw_starts
 from pimpcs.simulation.simulate import SimSettings, plant_step_numpy, simulate
 from pimpcs.systems.base import total_input, violation
 from pimpcs.systems.cartpole import CartPole
-from pimpcs.util.ccompile import build
+from pimpcs.util.ccompile import build, compile_c
 
 # the build the verdicts are compared under: the compiled check's own flags (no FMA contraction,
 # so the float operations run in the order the Python reference's run)

@@ -160,7 +160,9 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
     import json
     from pathlib import Path
 
-    from pimpcs.deploy.export import compile_c, load_c_controller, load_c_filter
+    from pimpcs.deploy.c_export import load_c_controller
+    from pimpcs.deploy.filter_export import load_c_filter
+    from pimpcs.util.ccompile import compile_c
 
     art = Path(client.download_artifacts(runs[0].info.run_id, "", str(tmp_path / "art")))
     ctrl = art / "controller"

@@ -42,7 +42,7 @@ def check_settings(st: Any, P: np.ndarray, system: System) -> dict[str, float | 
     """The constants of the check from the filter's settings ``st``
     (:class:`~pimpcs.evaluation.safety.SafetySettings`; ``goal_v`` resolved): the keywords of
     :class:`CompiledCheck` and of the C export's check
-    (:func:`pimpcs.deploy.export.export_filter_c`)."""
+    (:func:`pimpcs.deploy.filter_export.export_filter_c`)."""
     goal_v = default_goal_v(np.asarray(P), system) if st.goal_v is None else float(st.goal_v)
     return {
         "horizon": int(st.horizon),

@@ -17,15 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pimpcs.deploy.export import (
-    c_loop_latency,
-    compile_c,
-    export_c,
-    export_onnx,
-    load_c_controller,
-    numpy_forward,
-)
+from pimpcs.deploy.c_export import export_c, load_c_controller
+from pimpcs.deploy.c_latency import c_loop_latency
+from pimpcs.deploy.numpy_runtime import numpy_forward
+from pimpcs.deploy.onnx_export import export_onnx
 from pimpcs.learn.model import MLP, export_torchscript
+from pimpcs.util.ccompile import compile_c
 
 RUNTIMES = ("torchscript", "onnx", "numpy", "c_ctypes", "c_loop")
 

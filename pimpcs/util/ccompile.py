@@ -3,7 +3,7 @@
 Three parts of pimpcs build C: the compiled training step (:mod:`pimpcs.learn.compiled`, cached
 across processes in the artifact cache), the simulator's compiled plant
 (:mod:`pimpcs.simulation.simulate`, built once per process) and the C controller export
-(:mod:`pimpcs.deploy.export`: loaded into Python to test it against the other runtimes, and timed
+(:mod:`pimpcs.deploy.c_export`: loaded into Python to test it against the other runtimes, and timed
 in a C loop; a firmware build compiles ``controller.c`` with its own toolchain instead).
 """
 
