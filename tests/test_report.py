@@ -63,7 +63,7 @@ def test_verdict_with_one_seed_says_so():
     )
     ev = verdicts(df)[0]["evidence"]
     assert ev == [
-        "success_rate No.2 - No.1 = +0.1 n/a; Welch (unpaired) (no seed tags): p=n/a, "
+        "success_rate no2 - no1 = +0.1 n/a; Welch (unpaired) (no seed tags): p=n/a, "
         "Holm p=n/a, MDE n/a, 0 paired episodes, 1 seeds"
     ]
 
@@ -94,7 +94,7 @@ def test_scenario_table_rows_are_controllers_then_baselines():
     md, t = scenario_tables(df, base)
     assert "### wind" in md and "### val" not in md and "### all" not in md
     assert "### gust" in md  # every scenario's heading, not only the first
-    assert "| No. 1 | 2 | 0.60 ± 1.27 | 1.00 ± 0.00 |" in md
+    assert "| no1 | 2 | 0.60 ± 1.27 | 1.00 ± 0.00 |" in md
     assert "| mpc (baseline) | - | 1.00 | 1.00 | 1.000 | n/a | n/a |" in md
     assert list(t[t.scenario == "wind"].controller) == ["1", "mpc"]
 
@@ -172,7 +172,7 @@ def test_verdicts_with_seeds_and_episodes_random_with_holm():
     assert c_all.family == c.family
     assert v[0]["verdict"] == "not supported"
     line = v[0]["evidence"][0]
-    assert line.startswith("success_rate No.2 - No.1 = +0.2 [")
+    assert line.startswith("success_rate no2 - no1 = +0.2 [")
     assert f"{RANDOM} ({MOMENTS}, paired seeds): p=0.5, Holm p=1, MDE 3.4, " in line
     tail = "20 paired episodes, 2 seeds (n10=6, n01=2; these networks differ (episodes): "
     assert tail + "McNemar p=0.29, not the verdict)" in line
@@ -301,7 +301,7 @@ def test_nominal_table_shows_the_papers_values():
     # the paper's printed Table I, rows No. 1 and No. 7 (success, safe, time, tracking)
     printed = {1: ["0.76", "0.9", "6.65", "0.035"], 7: ["1", "0.61", "6.26", "0.013"]}
     for c in PAPER:
-        row = next(r for r in md.splitlines() if r.startswith(f"| {c} |"))
+        row = next(r for r in md.splitlines() if r.startswith(f"| no{c} |"))
         cells = [x.strip() for x in row.split("|")]
         paper = [cells[6], cells[8], cells[10], cells[12]]
         assert all(paper) and paper == printed.get(c, paper)

@@ -120,7 +120,7 @@ def chosen_on_validation(t: pd.DataFrame) -> pd.DataFrame:
 def _label(key: tuple[str, str, str], many_controllers: bool) -> str:
     factor, forms, controller = key
     name = f"{forms} forms" if forms else factor
-    return name + (f", No. {controller}" if many_controllers else "")
+    return name + (f", no{controller}" if many_controllers else "")
 
 
 def plot_dose(t: pd.DataFrame, path: Path) -> Path:
@@ -233,8 +233,9 @@ def section(t: pd.DataFrame, h: str = "##") -> list[str]:
         md += [
             "",
             f"Chosen on the validation split (`{VAL}`, the suite's mean; ties: the smaller "
-            f"weight): {r.dose_factor} = {w} for {r.loss_forms or '-'} forms, No. "
-            f"{r.controller or '-'} (validation {r.val_success_rate:.3f}); the test split at "
+            f"weight): {r.dose_factor} = {w} for {r.loss_forms or '-'} forms, "
+            f"{'no' + r.controller if r.controller else '-'} "
+            f"(validation {r.val_success_rate:.3f}); the test split at "
             f"that weight: suite success {_cell(r.suite_success_rate, r.suite_success_rate_ci95)}"
             f", suite safe {_cell(r.suite_safe_rate, r.suite_safe_rate_ci95)}.",
         ]

@@ -33,8 +33,15 @@ import numpy as np
 import pandas as pd
 
 from pimpcs.analysis import dose
+from pimpcs.analysis.aggregates import is_aggregate
 from pimpcs.analysis.paired import OUTCOMES, ci95
-from pimpcs.analysis.table_i import CONTROLS, LOSSES, PAPER
+from pimpcs.analysis.table_i import (
+    CONTROLS,
+    LOSSES,
+    PAPER,
+    controller_label,
+    controller_number_of,
+)
 from pimpcs.analysis.verdicts import (
     PREFIXES,
     SCOPE_NAMES,
@@ -46,7 +53,7 @@ from pimpcs.analysis.verdicts import (
     verdict_legend,
     verdict_lines,
 )
-from pimpcs.simulation.metrics import EXPERT_SOLVED, HEADLINE, SUITE_SPLITS
+from pimpcs.simulation.metrics import EXPERT_SOLVED, SUITE_SPLITS
 
 METRICS = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 LABELS = {
@@ -61,7 +68,7 @@ HIGHER_IS_BETTER = {
     "landing_time": False,
     "tracking_error": False,
 }
-TAGS = ("cell", "dose_factor", "dose_weight", "loss_forms")
+TAGS = ("cell", "dose_factor", "dose_weight", "loss_forms", "l2_scaling", "trained_on", "held_out")
 # the tables write_report writes into its folder (beside rates*.png and dose_response.*)
 REPORT_TABLES = (
     "table_I.md",
@@ -107,13 +114,14 @@ def load_runs(
     )
     rows, tag_names = [], set()
     for r in runs:
-        if r.data.tags.get("role") == "sweep_parent":
+        if is_aggregate(r.data.tags):  # the sweep's parent: its means, not a controller's run
             continue
         tag_names |= {k for k in r.data.tags if not k.startswith(("mlflow.", "pimpcs.process"))}
         row = {
             "run_id": r.info.run_id,
             "status": r.info.status,
-            "controller": r.data.tags.get("controller"),
+            # "no7" (older runs: "7") read as the row's number, the report's key
+            "controller": controller_number_of(r.data.tags.get("controller")),
             "seed": r.data.tags.get("seed"),
             "loss_set": r.data.tags.get("loss_set"),
             "aux": r.data.tags.get("aux"),
@@ -128,22 +136,9 @@ def load_runs(
     return df, sweep_id, parent
 
 
-def summary_metrics(df: pd.DataFrame) -> dict[str, float]:
-    """What a sweep's parent run carries, so the MLflow runs table reads it beside its
-    children: under the children's headline names (``HEADLINE``) the means over its FINISHED
-    runs, per controller under ``no<k>/<metric>`` (a custom loss set: ``<name>/<metric>``),
-    and the number of FINISHED and other runs (``runs/finished``, ``runs/not_finished``).
-    A mean with no defined value is not logged."""
-    done = df[df.status == "FINISHED"] if "status" in df else df
-    out = {"runs/finished": float(len(done)), "runs/not_finished": float(len(df) - len(done))}
-    for k in HEADLINE:
-        if k not in done or done[k].isna().all():
-            continue
-        out[k] = float(done[k].mean())
-        for c, g in done.groupby("controller", dropna=True):
-            if g[k].notna().any():
-                out[f"no{c}/{k}" if str(c).isdigit() else f"{c}/{k}"] = float(g[k].mean())
-    return out
+def _label(c) -> str:
+    """A controller's name in the report: a row's ``no7``, any other tag as it is."""
+    return controller_label(c) if str(c).isdigit() else str(c)
 
 
 @dataclass
@@ -212,7 +207,7 @@ def markdown_table(t: pd.DataFrame, paper: bool) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for _, r in t.iterrows():
         cells = [
-            str(r.controller),
+            _label(r.controller),
             r.losses,
             r.aux,
             f"{r.n_seeds}" + (f" ({r.n_failed} failed)" if r.n_failed else ""),
@@ -252,15 +247,19 @@ def load_outcomes(uri: str, run_ids: list[str]) -> dict[str, dict | None]:
     return out
 
 
-def plot_rates(t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None) -> Path:
-    """Success and safe rate per controller: mean bars, 95% CI, each seed as a dot, paper's x."""
+def plot_rates(
+    t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None, cell: str | None = None
+) -> Path:
+    """Success and safe rate per controller on the nominal scenario (test split): mean bars,
+    95% CI, each seed as a dot, the paper's as x; the title names the scenario, the split and
+    the cell, the legend sits outside the bars."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     x = np.arange(len(t))
-    fig, ax = plt.subplots(figsize=(8, 3.8))
+    fig, ax = plt.subplots(figsize=(9.5, 3.8))
     for k, (m, lab) in enumerate([("success_rate", "success"), ("safe_rate", "safe")]):
         ax.bar(
             x + (k - 0.5) * 0.38,
@@ -292,10 +291,16 @@ def plot_rates(t: pd.DataFrame, path: Path, runs: pd.DataFrame | None = None) ->
                 zorder=3,
                 label="paper" if k == 0 else None,
             )
-    ax.set_xticks(x, [f"No. {c}" for c in t.controller])
+    ax.set_xticks(x, [_label(c) for c in t.controller])
     ax.set_ylim(0, 1.1)
-    ax.set_ylabel("rate (mean, 95% CI; dots: seeds)")
-    ax.legend(loc="lower right")
+    ax.set_ylabel("fraction of episodes (mean, 95% CI)")
+    ax.set_title(
+        "Table I: success and safe rates, nominal scenario, test split"
+        + (f", cell {cell}" if cell else "")
+        + " (dots: seeds; x: the paper's)",
+        fontsize=10,
+    )
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -314,14 +319,25 @@ def scenario_names(df: pd.DataFrame) -> list[str]:
     ]
 
 
+BASELINES = "baselines.json"  # the sweep parent's artifact: the baselines on the test split
+
+
 def load_baselines(uri: str, parent: str | None) -> dict[str, dict[str, dict[str, float]]]:
-    """``{baseline: {scenario: {metric: value}}}`` from the parent's ``baseline/...`` metrics."""
+    """``{baseline: {scenario: {metric: value}}}`` from the parent's artifact ``baselines.json``
+    (older sweeps: its ``baseline/<baseline>/<scenario>/<metric>`` metrics)."""
+    import json
+    import tempfile
+
     import mlflow
 
     if parent is None:
         return {}
+    client = mlflow.MlflowClient(uri)
+    if BASELINES in {a.path for a in client.list_artifacts(parent)}:
+        with tempfile.TemporaryDirectory() as tmp:
+            return json.loads(Path(client.download_artifacts(parent, BASELINES, tmp)).read_text())
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for k, v in mlflow.MlflowClient(uri).get_run(parent).data.metrics.items():
+    for k, v in client.get_run(parent).data.metrics.items():
         parts = k.split("/")
         if len(parts) == 4 and parts[0] == "baseline":
             out.setdefault(parts[1], {}).setdefault(parts[2], {})[parts[3]] = v
@@ -340,7 +356,7 @@ def scenario_tables(df: pd.DataFrame, base: dict, heading: str = "###") -> tuple
         ctrls = sorted(ok.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3)))
         for c in ctrls:
             sub = ok[ok.controller == c]
-            cells, row = [f"No. {c}" if c.isdigit() else c, str(len(sub))], {"scenario": sc}
+            cells, row = [_label(c), str(len(sub))], {"scenario": sc}
             row |= {"controller": c, "n_seeds": len(sub)}
             for m in SCENARIO_COLUMNS:
                 col = f"{sc}/{m}"
@@ -577,7 +593,7 @@ def write_report(
         for k, f in zip(frames, (t, tood, scen, comparison_rows(v, v_all, *v_split))):
             frames[k].append(_with_cell(f, name))
         png = "rates.png" if not named else f"rates_{re.sub(r'[^A-Za-z0-9._-]+', '_', name)}.png"
-        pngs.append(plot_rates(t, out / png, g))
+        pngs.append(plot_rates(t, out / png, g, name))
         verdict_list += [x | {"cell": name} for x in v] if named else v
     text = "\n".join(md) + "\n"
     t, tood, scen, comp, split = (pd.concat(frames[k], ignore_index=True) for k in frames)

@@ -36,7 +36,38 @@ CONTROLS: dict[str, str] = {
     "1t": "control: L1, lr / epochs / schedule tuned on val (same budget)",
 }
 TABLE_I = {no: (r.terms, r.aux) for no, r in ROWS.items()}  # number -> (terms, uses aux)
-LOSSES = {no: ",".join(r.terms) for no, r in ROWS.items()}  # number -> "L1,L2,..."
+
+
+def term_label(term: str) -> str:
+    """A loss term's one name wherever a person reads it (tags, parameters, metrics, reports,
+    plots, docs): ``L3~`` -> ``L3_aux`` (MLflow's metric names cannot hold ``~``)."""
+    return term.replace("~", "_aux")
+
+
+def term_from_label(name: str) -> str:
+    """The term a name means, either spelling: ``L3_aux`` or ``L3~`` -> ``L3~``."""
+    return name[: -len("_aux")] + "~" if name.endswith("_aux") else name
+
+
+def controller_label(no: int | str) -> str:
+    """A Table I row's one name (the Hydra choice ``controller=no7``): tags, parameters, run
+    and model names, metric prefixes, reports and docs."""
+    return f"no{no}"
+
+
+def controller_number_of(name: str | None) -> str | None:
+    """A ``controller`` tag read back as its row number (``no7`` and the older ``7``, ``No. 7``
+    -> ``7``); any other name (a custom loss set, a peer) unchanged."""
+    if name is None:
+        return None
+    s = str(name).strip()
+    for p in ("No. ", "no"):  # a row (no7) or a control beside the rows (no1w)
+        if s.startswith(p) and s[len(p) : len(p) + 1].isdigit():
+            return s[len(p) :]
+    return s
+
+
+LOSSES = {no: ",".join(map(term_label, r.terms)) for no, r in ROWS.items()}  # "L1,L2,L3_aux"
 PAPER = {no: r.paper for no, r in ROWS.items()}  # number -> the paper's printed values
 
 

@@ -70,7 +70,7 @@ CONCLUSIONS = [
         [("success_rate", +1, [(k, 1) for k in range(2, 9)])],
     ),
     (
-        "2. the Lyapunov loss L3 raises success (vs No. 2, L1+L2)",
+        "2. the Lyapunov loss L3 raises success (vs no2, L1+L2)",
         [("success_rate", +1, [(k, 2) for k in (3, 4, 5, 6, 7, 8)])],
     ),
     ("3. the feasibility loss L4 raises the safe rate", [("safe_rate", +1, [(3, 4), (6, 7)])]),
@@ -198,7 +198,7 @@ def evidence(c: Comparison) -> str:
     ci = "n/a" if math.isnan(lo) else f"[{lo:+.3g}, {hi:+.3g}]"
     mde = inference.CEILING if c.at_ceiling else f"MDE {_g(c.mde)}"
     txt = (
-        f"{c.metric} No.{c.treatment} - No.{c.control} = {_g(c.effect, '+.3g')} {ci}; {c.test}"
+        f"{c.metric} no{c.treatment} - no{c.control} = {_g(c.effect, '+.3g')} {ci}; {c.test}"
         + (f" ({c.note})" if c.note else "")
         + f": p={_g(c.p)}, Holm p={_g(c.p_holm)}, {mde}, "
         f"{c.n_pairs} paired episodes, {c.n_seeds} seeds"
@@ -338,7 +338,7 @@ def verdict_table(comps: list[Comparison]) -> list[str]:
         lo, hi = c.ci
         by_episode = c.test == paired.SEEDS_EPISODES or (paired.random_effects(c) and c.n_pairs)
         cells = [
-            f"{c.metric} No.{c.treatment} - No.{c.control}",
+            f"{c.metric} no{c.treatment} - no{c.control}",
             c.test + (f": {c.note}" if c.note else ""),
             _g(c.effect, "+.3f"),
             "n/a" if math.isnan(lo) else f"[{lo:+.3f}, {hi:+.3f}]",

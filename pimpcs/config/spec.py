@@ -208,6 +208,7 @@ class RunSpec:
 
 def build_spec(cfg: DictConfig) -> RunSpec:
     """Validate the whole config and build the run's dataclasses (no side effects)."""
+    from pimpcs.analysis.table_i import term_from_label
     from pimpcs.learn.auxiliary import AuxSettings
     from pimpcs.learn.losses import LossForms, LossSet
 
@@ -231,7 +232,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         loss_set = LossSet(
             forms=forms,
             name=str(ls_node.get("name", "custom")),
-            terms=tuple(ls_node.terms),
+            terms=tuple(term_from_label(str(t)) for t in ls_node.terms),  # L3_aux: L3~
             w1=w.w1,
             w2=w.w2,
             w3=w.w3,
@@ -376,14 +377,17 @@ def ensemble_refusal(spec: RunSpec) -> str | None:
     stacked ensemble as they would one by one; else the settings that rule it out (data that
     depends on the seed, members that would stop at different epochs)."""
     t = spec.train
+    per_seed_subset = spec.data.trajectories is not None and spec.data.subset_seed is None
     if (
         spec.data.robust
+        or per_seed_subset
         or t.val_fraction > 0
         or t.patience is not None
         or t.lr_schedule == "plateau"
     ):
         return (
-            f"data.robust={spec.data.robust}, train.val_fraction={t.val_fraction}, "
+            f"data.robust={spec.data.robust}, data.subset_seed={spec.data.subset_seed} (null: "
+            f"each seed its own subset), train.val_fraction={t.val_fraction}, "
             f"train.patience={t.patience}, train.lr_schedule={t.lr_schedule}"
         )
     return None

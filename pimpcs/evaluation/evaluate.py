@@ -354,6 +354,13 @@ def evaluate(
     return EvalResult(metrics, cases, bench, outcomes, starts)
 
 
+def state_axis(system: System, j: int) -> str:
+    """A state's axis title with its unit (``theta [rad]``) where the system names them."""
+    units = getattr(system, "state_units", ())
+    name = system.state_names[j]
+    return f"{name} [{units[j]}]" if j < len(units) and units[j] else name
+
+
 def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, system: System) -> Path:
     """The system's plotted states over time and its phase plane (``plot_components``) with
     the goal box and the state constraints, surrogate vs MPC, for test case ``i``."""
@@ -371,7 +378,7 @@ def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, system: Sys
         ax[k].plot(t, r[:, j], "k-", label="MPC")
         ax[k].plot(t, s[:, j], "C1--", label="surrogate")
         ax[k].set_xlabel("t [s]")
-        ax[k].set_ylabel(system.state_names[j])
+        ax[k].set_ylabel(state_axis(system, j))
         if np.isfinite(lo[j]) and np.isfinite(hi[j]):
             ax[k].axhspan(lo[j], hi[j], color="g", alpha=0.1, label="goal")
     a, b = system.plot_components
@@ -384,11 +391,15 @@ def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, system: Sys
         for v in (system.state_lower[j], system.state_upper[j]):
             if np.isfinite(v):
                 line(v, color="brown", lw=1)
-    ph.set_xlabel(system.state_names[a])
-    ph.set_ylabel(system.state_names[b])
-    ph.legend(loc="upper right")
+    ph.set_xlabel(state_axis(system, a))
+    ph.set_ylabel(state_axis(system, b))
+    ax[0].legend(loc="upper left", bbox_to_anchor=(0.0, -0.22), ncol=3, fontsize=8)
     s0 = ", ".join(f"{v:g}" for v in ref.s0[i])
-    fig.suptitle(f"{system.name}, test case {i + 1}: s0 = [{s0}]")
+    fig.suptitle(
+        f"{system.name}, test case {i + 1} (eval.test_cases, nominal plant): surrogate vs MPC from "
+        f"s0 = [{s0}] (goal box green, constraints brown)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -77,7 +77,13 @@ class DataSettings:
     # the data-efficiency study: keep this many of D's trajectories (a seeded choice, the same
     # for every controller and seed of a run's settings; P is fitted on them); null: all
     trajectories: int | None = setting(None, ge=1)
-    subset_seed: int = setting(0, ge=0)
+    # the subset's seed; null: the run's training seed (each seed its own subset, so a study
+    # over seeds is one over subsets too: issue 41, item 8; such runs never share an ensemble)
+    subset_seed: int | None = setting(0, ge=0)
+
+    def subset_seed_of(self, seed: int) -> int:
+        """The seed that draws the subset of D for a run of training seed ``seed``."""
+        return seed if self.subset_seed is None else self.subset_seed
 
     def __post_init__(self) -> None:
         validate(self, "data")

@@ -107,29 +107,47 @@ def term_diagnostics(
 
 
 def plot_shares(history: Sequence[dict[str, float]], path, title: str = ""):
-    """Each term's gradient share (and, dashed, its active fraction) against the epoch, from
-    the ``diagnostics`` of a :class:`~pimpcs.learn.train.TrainResult`."""
+    """Each term's gradient share (and, dashed, its active fraction) and gradient norm against
+    the epoch, from the ``diagnostics`` of a :class:`~pimpcs.learn.train.TrainResult`: integer
+    epoch ticks, legends outside the axes, a norm of exactly 0 drawn as an open marker on the
+    axis's floor (a log axis has no 0)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
-    epochs = [h["epoch"] for h in history]
+    from pimpcs.analysis.table_i import term_label
+
+    epochs = np.array([h["epoch"] for h in history], dtype=int)
     terms = [t for t in TERMS if any(f"{t}/grad_share" in h for h in history)]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    for t in terms:
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.0), constrained_layout=True)
+    norms = {t: np.array([h.get(f"{t}/grad_norm", np.nan) for h in history]) for t in terms}
+    pos = np.concatenate([v[v > 0] for v in norms.values()] or [np.array([1.0])])
+    floor = float(pos.min()) / 10 if len(pos) else 1e-12
+    for k, t in enumerate(terms):
+        c, lab = f"C{k}", term_label(t)
         axes[0].plot(epochs, [h.get(f"{t}/grad_share", np.nan) for h in history], "-o", ms=3,
-                     label=t)  # fmt: skip
-        axes[1].semilogy(epochs, [max(h.get(f"{t}/grad_norm", np.nan), 1e-30) for h in history],
-                         "-o", ms=3, label=t)  # fmt: skip
+                     color=c, label=lab)  # fmt: skip
         if t in HINGES:
             axes[0].plot(epochs, [h.get(f"{t}/active", np.nan) for h in history], "--",
-                         label=f"{t} active rows")  # fmt: skip
-    axes[0].set(xlabel="epoch", ylabel="share of gradient norm", ylim=(-0.02, 1.02))
-    axes[1].set(xlabel="epoch", ylabel="||d(w t)/d theta|| (1e-30: exactly 0)")
-    axes[0].legend(fontsize=8)
-    axes[1].legend(fontsize=8)
-    fig.suptitle(title or "loss terms: gradient shares and norms (diagnostic batch)")
+                         color=c, label=f"{lab}: fraction of rows active")  # fmt: skip
+        v = norms[t]
+        axes[1].semilogy(epochs, np.where(v > 0, v, np.nan), "-o", ms=3, color=c, label=lab)
+        zero = v == 0
+        if zero.any():
+            axes[1].plot(epochs[zero], np.full(zero.sum(), floor), "o", mfc="none", color=c,
+                         label=f"{lab}: exactly 0")  # fmt: skip
+    axes[0].set(xlabel="epoch", ylabel="share of the gradient norm (0-1)", ylim=(-0.02, 1.02))
+    axes[1].set(xlabel="epoch", ylabel="gradient norm ||d(w t)/d theta|| (log)")
+    for ax in axes:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    fig.suptitle(
+        (title or "loss terms")
+        + f": gradient shares and norms on the diagnostic batch of D (training data), "
+        f"{len(epochs)} epochs diagnosed"
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

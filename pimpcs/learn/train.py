@@ -55,7 +55,7 @@ class TrainSettings:
     kernel: str = setting("compiled", choices=("compiled", "torch"))
     # per-term diagnostics (pimpcs.learn.diagnostics) every this many epochs and at the last
     # one, on a fixed batch of `diagnostics_rows` rows of D (and as many auxiliary states); 0: off
-    diagnostics_every: int = setting(10, ge=0)
+    diagnostics_every: int = setting(1, ge=0)
     diagnostics_rows: int = setting(2048, ge=1)
 
     def __post_init__(self) -> None:
@@ -159,122 +159,14 @@ def train(
 ) -> TrainResult:
     """Fit the surrogate; ``on_epoch(epoch, {term: mean, 'loss': mean})`` after each epoch.
 
-    With the compiled step and no held-out loss this is :func:`train_ensemble` of one member
-    (the same draws, so a run trained alone equals its ensemble member bit for bit).
+    The ensemble's loop with one member (so a run trained alone equals its ensemble member bit
+    for bit), plus what only a run alone can have: the held-out split, early stopping and the
+    plateau schedule (``train.val_fraction``, ``patience``, ``lr_schedule=plateau``; these
+    train with torch's autograd).
     """
-    if ts.kernel == "compiled" and ts.val_fraction == 0 and ts.lr_schedule != "plateau":
-        return train_ensemble(
-            data, system, ls, ms, ts, [seed], P=P, aux=[aux], show_progress=show_progress,
-            on_epoch=[on_epoch], kernel_cache=kernel_cache,
-        )[0]  # fmt: skip
-    torch.manual_seed(seed)
-    torch.set_num_threads(ts.threads)
-    torch.use_deterministic_algorithms(True)
-    dt = DTYPES[ts.dtype]
-    rng = np.random.default_rng(seed)
-
-    model = MLP(ms, system.nx, system.nu).to(dt)
-    if ms.normalize:
-        model.set_normalization(data.s, data.u_c)
-
-    def T(a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(a, dtype=dt)
-
-    s, u, sp = T(data.s), T(data.u_c), T(data.s_plus)
-    held = np.zeros(len(data.s), dtype=bool)
-    if ts.val_fraction > 0:
-        trajs = np.unique(data.traj)
-        k = max(1, round(ts.val_fraction * len(trajs)))
-        pick = np.random.default_rng([seed, 2718]).choice(trajs, size=k, replace=False)
-        held = np.isin(data.traj, pick)
-    sv, uv, spv = s[held], u[held], sp[held]
-    s, u, sp = s[~held], u[~held], sp[~held]
-    Pt = T(P) if P is not None else None
-    l2_scale = _l2_scale(data, ts, dt)
-    use_aux = ls.uses_aux and aux is not None and len(aux) > 0
-    sa = T(aux) if use_aux else None
-    n = len(s)
-    n_batches = max(1, math.ceil(n / ts.batch_size))
-    opt = torch.optim.Adam(model.parameters(), lr=ts.lr, fused=True)
-    sched: Any = _cosine(opt, ts)
-    if ts.lr_schedule == "plateau":
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            opt,
-            factor=0.5,
-            patience=max(1, (ts.patience or 2) // 2),
-            min_lr=ts.lr * ts.min_lr_factor,
-        )
-    res = TrainResult(model=model)
-    best, best_state, since = math.inf, None, 0
-
-    di = torch.as_tensor(diagnostic_rows(n, ts.diagnostics_rows, seed))
-    dsa = sa[: ts.diagnostics_rows] if use_aux else None
-
-    def held_out_loss() -> float:
-        with torch.no_grad():
-            return total_loss(
-                ls, loss_terms(model, system, ls, sv, uv, spv, None, Pt, l2_scale)
-            ).item()
-
-    t0 = time.perf_counter()
-    with progress(
-        total=ts.epochs, desc=f"train {ls.name}", unit="epoch", disable=not show_progress
-    ) as bar:
-        for epoch in range(ts.epochs):
-            perm = torch.as_tensor(rng.permutation(n))
-            aux_perm = torch.as_tensor(rng.permutation(len(sa))) if use_aux else None
-            sums: dict[str, float] = {}
-            for b in range(n_batches):
-                idx = perm[b * ts.batch_size : (b + 1) * ts.batch_size]
-                s_aux = None
-                if aux_perm is not None:
-                    k = len(aux_perm) // n_batches
-                    s_aux = sa[aux_perm[b * k : (b + 1) * k]]
-                terms = loss_terms(model, system, ls, s[idx], u[idx], sp[idx], s_aux, Pt, l2_scale)
-                loss = total_loss(ls, terms)
-                if not torch.isfinite(loss):
-                    raise TrainingDiverged(
-                        f"loss became {loss.item()} at epoch {epoch}, batch {b} "
-                        f"(terms: { {k: v.item() for k, v in terms.items()} })"
-                    )
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + v.item()
-                sums["loss"] = sums.get("loss", 0.0) + loss.item()
-            means = {k: v / n_batches for k, v in sums.items()}
-            stop = False
-            if len(sv):
-                means["val_loss"] = vl = held_out_loss()
-                if vl < best:
-                    best, since, res.best_epoch = vl, 0, epoch
-                    best_state = copy.deepcopy(model.state_dict())
-                else:
-                    since += 1
-                    stop = ts.patience is not None and since >= ts.patience
-            if _diagnose_now(ts, epoch):
-                dg = term_diagnostics(model, system, [ls], s[di], u[di], sp[di], dsa, Pt, l2_scale)
-                res.diagnostics.append({"epoch": epoch, **dg[0]})
-            if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
-                sched.step(means["val_loss"])
-            elif sched is not None:
-                sched.step()
-            if sched is not None:
-                means["lr"] = opt.param_groups[0]["lr"]
-            res.history.append(means)
-            res.epochs = epoch + 1
-            if on_epoch is not None:
-                on_epoch(epoch, means)
-            bar.update(1)
-            bar.set_postfix(loss=f"{means['loss']:.3g}")
-            if stop:
-                break
-    if best_state is not None and ts.patience is not None:
-        model.load_state_dict(best_state)  # the weights of the best held-out loss
-    res.wall_s = time.perf_counter() - t0
-    model.eval()
-    return res
+    return _fit(
+        data, system, [ls], ms, ts, [seed], P, [aux], [on_epoch], show_progress, kernel_cache
+    )[0]
 
 
 def train_ensemble(
@@ -308,7 +200,7 @@ def train_ensemble(
     the same terms and gradients per member; torch's autograd where it cannot be built.
     ``on_epoch[i]``: member ``i``'s callback after each epoch, as in :func:`train`.
     """
-    if ts.val_fraction > 0 or ts.patience is not None or ts.lr_schedule == "plateau":
+    if _alone(ts):
         raise ValueError(
             "train_ensemble: train.val_fraction / patience / lr_schedule=plateau stop members at "
             "different epochs; train those runs one by one"
@@ -318,8 +210,30 @@ def train_ensemble(
     M = len(seeds)
     lss = list(ls) if isinstance(ls, (list, tuple)) else [ls] * M
     auxs = list(aux) if aux is not None else [None] * M
+    ons = list(on_epoch) if on_epoch is not None else [None] * M
     if len(lss) != M or len(auxs) != M:
         raise ValueError(f"train_ensemble: {M} seeds, {len(lss)} loss sets, {len(auxs)} aux sets")
+    return _fit(data, system, lss, ms, ts, seeds, P, auxs, ons, show_progress, kernel_cache)
+
+
+def _alone(ts: TrainSettings) -> bool:
+    """Settings that stop a run at its own epoch: a held-out split, early stopping, plateau."""
+    return ts.val_fraction > 0 or ts.patience is not None or ts.lr_schedule == "plateau"
+
+
+def _held_out(data: Dataset, ts: TrainSettings, seed: int) -> np.ndarray:
+    """The rows of D's held-out trajectories (``train.val_fraction`` of them, seeded)."""
+    held = np.zeros(len(data.s), dtype=bool)
+    if ts.val_fraction > 0:
+        trajs = np.unique(data.traj)
+        k = max(1, round(ts.val_fraction * len(trajs)))
+        pick = np.random.default_rng([seed, 2718]).choice(trajs, size=k, replace=False)
+        held = np.isin(data.traj, pick)
+    return held
+
+
+def _aux_sets(lss: list[LossSet], auxs: list[np.ndarray | None]) -> tuple[list[bool], int | None]:
+    """Which members use their auxiliary states, and the one size of those sets."""
     uses = [bool(q.uses_aux and a is not None and len(a) > 0) for q, a in zip(lss, auxs)]
     n_aux = {len(a) for a, u in zip(auxs, uses) if u}  # type: ignore[arg-type]
     if len(n_aux) > 1:
@@ -328,14 +242,48 @@ def train_ensemble(
         raise ValueError("train_ensemble: a member with L3~ / L4~ lacks its auxiliary states")
     if len({q.forms for q in lss}) > 1:
         raise ValueError("train_ensemble: the members' loss forms differ; train those apart")
-    forms = lss[0].forms
+    return uses, (n_aux.pop() if n_aux else None)
+
+
+def _scheduler(opt: torch.optim.Optimizer, ts: TrainSettings) -> Any:
+    """``train.lr_schedule``: None (constant), cosine, or plateau on the held-out loss."""
+    if ts.lr_schedule == "plateau":
+        return torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt,
+            factor=0.5,
+            patience=max(1, (ts.patience or 2) // 2),
+            min_lr=ts.lr * ts.min_lr_factor,
+        )
+    return _cosine(opt, ts)
+
+
+def _fit(
+    data: Dataset,
+    system: System,
+    lss: list[LossSet],
+    ms: ModelSettings,
+    ts: TrainSettings,
+    seeds: list[int],
+    P: np.ndarray | None,
+    auxs: list[np.ndarray | None],
+    on_epoch: list[EpochCallback | None],
+    show_progress: bool,
+    kernel_cache: str | None,
+) -> list[TrainResult]:
+    """The one training loop: ``len(seeds)`` members stacked (:func:`train_ensemble`); one
+    member alone may hold out trajectories and stop early (:func:`train`).
+
+    Long for a reason: one epoch's steps, held-out loss, diagnostics, schedule and records in
+    one place, so a member alone and a member of an ensemble cannot drift apart."""
+    M = len(seeds)
+    uses, k_aux = _aux_sets(lss, auxs)
     union = set().union(*(q.terms for q in lss))
     order = [t for t in TERMS if t in union]
     torch.set_num_threads(ts.threads)
     torch.use_deterministic_algorithms(True)
     dt = DTYPES[ts.dtype]
     models, rngs = [], []
-    for seed in seeds:  # as train() does for each seed: the same initial weights
+    for seed in seeds:  # each member's own initial weights and draws
         torch.manual_seed(seed)
         m = MLP(ms, system.nx, system.nu).to(dt)
         if ms.normalize:
@@ -348,16 +296,16 @@ def train_ensemble(
         return torch.as_tensor(a, dtype=dt)
 
     nx, nu = system.nx, system.nu
-    # s | u_c | s+ side by side: one gather per batch
-    D = torch.cat([T(data.s), T(data.u_c), T(data.s_plus)], 1)
+    # s | u_c | s+ side by side: one gather per batch; held-out rows apart (a run alone)
+    held = _held_out(data, ts, seeds[0])
+    D_all = torch.cat([T(data.s), T(data.u_c), T(data.s_plus)], 1)
+    D, D_val = D_all[~held], D_all[held]
     Pt = T(P) if P is not None else None
     l2_scale = _l2_scale(data, ts, dt)
     # per member and term: its weight, 0 where its loss set has no such term
     W = _weights(lss, order, dt)
-    use_aux = any(uses)
     sa_flat = None
-    if use_aux:  # (M * n_aux, nx); zeros for members without auxiliary terms (weighted 0)
-        k_aux = n_aux.pop()
+    if k_aux is not None:  # (M * n_aux, nx); zeros for members without auxiliary terms
         sa_flat = torch.cat([T(a) if u else torch.zeros(k_aux, nx, dtype=dt)
                              for a, u in zip(auxs, uses)])  # fmt: skip
         aux_base = (torch.arange(M) * k_aux)[:, None]  # member i's rows of sa_flat
@@ -368,25 +316,30 @@ def train_ensemble(
         """``x[i]`` for an (M, B) index: index_select, ~3x faster than advanced indexing."""
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
-    step = _compiled(ts, stacked, system, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache)
+    step = None  # the compiled step as before: not for the runs that hold out or plateau
+    if not _alone(ts):
+        step = _compiled(
+            ts, stacked, system, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache
+        )
     # the diagnostic batch: the same rows of D for every member, each member's own aux states
     dD = D[torch.as_tensor(diagnostic_rows(n, ts.diagnostics_rows, seeds[0]))].expand(M, -1, -1)
     dsa = None
     if sa_flat is not None:
-        kd = min(k_aux, ts.diagnostics_rows)
-        dsa = sa_flat.view(M, k_aux, nx)[:, :kd]
+        dsa = sa_flat.view(M, k_aux, nx)[:, : min(k_aux, ts.diagnostics_rows)]
     np_dt, W_np = W.numpy().dtype.type, W.numpy()
     opt = torch.optim.Adam(list(stacked.parameters()), lr=ts.lr, fused=True)
-    sched: Any = _cosine(opt, ts)
+    sched: Any = _scheduler(opt, ts)
     results = [TrainResult(model=m) for m in models]
+    best, best_state, since = math.inf, None, 0
     names = sorted({q.name for q in lss})
-    desc = f"train {names[0] if len(names) == 1 else f'{len(names)} loss sets'} x{M}"
+    desc = f"train {names[0] if len(names) == 1 else f'{len(names)} loss sets'}"
+    desc += f" x{M}" if M > 1 else ""
     t0 = time.perf_counter()
     with progress(total=ts.epochs, desc=desc, unit="epoch", disable=not show_progress) as bar:
         for epoch in range(ts.epochs):
             perms = torch.stack([torch.as_tensor(r.permutation(n)) for r in rngs])
             aux_perms = None
-            if sa_flat is not None:  # drawn only by members that use aux, as in train()
+            if sa_flat is not None:  # drawn only by members that use aux
                 aux_perms = torch.stack([
                     torch.as_tensor(r.permutation(k_aux) if u else np.arange(k_aux))
                     for r, u in zip(rngs, uses)
@@ -408,7 +361,7 @@ def train_ensemble(
                     s_aux = rows(sa_flat, aidx) if aidx is not None else None
                     terms = term_values(
                         stacked, system, union, batch[..., :nx], batch[..., nx : nx + nu],
-                        batch[..., nx + nu :], s_aux, Pt, l2_scale, forms,
+                        batch[..., nx + nu :], s_aux, Pt, l2_scale, lss[0].forms,
                     )  # fmt: skip
                     tv = torch.stack([terms[t] for t in order], -1)  # (M, terms)
                     loss = (W * tv).sum(-1)
@@ -432,8 +385,22 @@ def train_ensemble(
                     for k, v in member[i].items():
                         sums[i][k] = sums[i].get(k, 0.0) + v
                     sums[i]["loss"] = sums[i].get("loss", 0.0) + lv[i]
-            if sched is not None:
-                sched.step()
+            means = [{k: v / n_batches for k, v in sums[i].items()} for i in range(M)]
+            stop = False
+            if len(D_val):  # a run alone: its held-out loss, the best weights kept
+                stacked.unstack(models)
+                with torch.no_grad():
+                    vl = total_loss(lss[0], loss_terms(
+                        models[0], system, lss[0], D_val[:, :nx], D_val[:, nx : nx + nu],
+                        D_val[:, nx + nu :], None, Pt, l2_scale,
+                    )).item()  # fmt: skip
+                means[0]["val_loss"] = vl
+                if vl < best:
+                    best, since, results[0].best_epoch = vl, 0, epoch
+                    best_state = copy.deepcopy(models[0].state_dict())
+                else:
+                    since += 1
+                    stop = ts.patience is not None and since >= ts.patience
             if _diagnose_now(ts, epoch):
                 dg = term_diagnostics(
                     stacked, system, lss, dD[..., :nx], dD[..., nx : nx + nu], dD[..., nx + nu :],
@@ -441,19 +408,26 @@ def train_ensemble(
                 )  # fmt: skip
                 for r, g in zip(results, dg):
                     r.diagnostics.append({"epoch": epoch, **g})
+            if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
+                sched.step(means[0]["val_loss"])
+            elif sched is not None:
+                sched.step()
             for i, r in enumerate(results):
-                means = {k: v / n_batches for k, v in sums[i].items()}
                 if sched is not None:
-                    means["lr"] = opt.param_groups[0]["lr"]
-                r.history.append(means)
+                    means[i]["lr"] = opt.param_groups[0]["lr"]
+                r.history.append(means[i])
                 r.epochs = epoch + 1
-                if on_epoch is not None and on_epoch[i] is not None:
-                    on_epoch[i](epoch, means)
+                if on_epoch[i] is not None:
+                    on_epoch[i](epoch, means[i])  # type: ignore[misc]
             bar.update(1)
             if M == 1:
                 bar.set_postfix(loss=f"{results[0].history[-1]['loss']:.3g}")
+            if stop:
+                break
     wall = time.perf_counter() - t0
     stacked.unstack(models)  # the trained weights back into each member's own module
+    if best_state is not None and ts.patience is not None:
+        models[0].load_state_dict(best_state)  # the weights of the best held-out loss
     for m, r in zip(models, results):
         m.eval()
         r.wall_s = wall / M

@@ -172,7 +172,9 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
     cache = ArtifactCache(f.cache_dir)
     r, d, key, _ = load_data(f, cache, spec.data.filter)
     if spec.data.trajectories is not None:
-        d, key = subset_trajectories(d, key, spec.data.trajectories, spec.data.subset_seed)
+        d, key = subset_trajectories(
+            d, key, spec.data.trajectories, spec.data.subset_seed_of(spec.seed)
+        )
     fit = lyapunov_profile(spec, cache, d, key)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="pimpcs-peer-") as tmp:
@@ -216,7 +218,7 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
 
     from pimpcs.evaluation.benchmark import markdown, to_json
     from pimpcs.evaluation.evaluate import plot_case
-    from pimpcs.tracking.run_record import defined
+    from pimpcs.tracking.run_record import CONTROLLER_RUN, ROW_KIND, defined
     from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
 
     try:
@@ -229,14 +231,15 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
     uri = resolve_uri(cfg.tracking.uri, base)
     tags = {
         "peer": ps.peer,
-        "controller": ps.peer,  # the report's grouping: beside No. 1-8
+        "controller": ps.peer,  # the report's grouping: beside no1-no8
+        ROW_KIND: CONTROLLER_RUN,
         "seed": str(spec.seed),
         "system": spec.foundation.system.name,
         **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
     }
     name = cfg.run_name or f"peer-{ps.peer}-s{spec.seed}"
     resolved = OmegaConf.to_container(cfg, resolve=True)
-    with tracked_run(uri, cfg.tracking.experiment, name, tags) as run:
+    with tracked_run(uri, cfg.tracking.experiment, name, tags, default_kind="peers") as run:
         exp = cfg.tracking.experiment
         log.info("MLflow run %s in %s (experiment %s)", run.info.run_id, uri, exp)
         mlflow.log_params(flatten(resolved))

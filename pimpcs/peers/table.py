@@ -36,7 +36,7 @@ def _key(r: Any) -> str:
 
 def _label(controller: str) -> str:
     if controller.isdigit():
-        return f"pimpcs No. {controller}"
+        return f"pimpcs no{controller}"
     return LABELS.get(controller, controller)
 
 

@@ -275,7 +275,9 @@ def prepare(spec: RunSpec, cache: ArtifactCache, on_round: RoundCallback | None 
     rollouts, d0, key, report = load_data(f, cache, spec.data.filter)
     references = references_in_background(spec, cache, rollouts)
     if spec.data.trajectories is not None:  # the data-efficiency study: a subset of D
-        d0, key = subset_trajectories(d0, key, spec.data.trajectories, spec.data.subset_seed)
+        d0, key = subset_trajectories(
+            d0, key, spec.data.trajectories, spec.data.subset_seed_of(spec.seed)
+        )
         log.info("D subset: %d trajectories, %d tuples (%s)", spec.data.trajectories, len(d0), key)
     fit = lyapunov_profile(spec, cache, d0, key)
     d, rounds = robust_data(spec, cache, d0, key, fit, on_round)

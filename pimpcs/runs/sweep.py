@@ -44,7 +44,8 @@ class MLflowSweepCallback(Callback):
 
         _joblib_sequential_progress_fix()
 
-        from pimpcs.tracking.run_record import split_settings
+        from pimpcs.analysis.aggregates import AGGREGATE, ROW_KIND
+        from pimpcs.tracking.run_record import set_view, split_settings, sweep_kind
         from pimpcs.tracking.store import ensure_experiment, process_tags, resolve_uri
         from pimpcs.util import signals
 
@@ -53,17 +54,25 @@ class MLflowSweepCallback(Callback):
         self._handlers = signals.install_exit_handlers()  # so that atexit runs on SIGTERM
         self.uri = resolve_uri(config.tracking.uri)
         exp_id = self.exp_id = ensure_experiment(self.uri, config.tracking.experiment)
+        overrides = list(config.hydra.overrides.task)
+        # the experiment's runs view for what this sweep is (ablation, dose, data efficiency)
+        set_view(self.uri, exp_id, sweep_kind(config.tracking.get("tags") or {}, overrides))
         self.sweep_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
         client = mlflow.MlflowClient(self.uri)
         run = client.create_run(
             exp_id,
             run_name=f"sweep-{self.sweep_id}",
-            tags={"sweep_id": self.sweep_id, "role": "sweep_parent", **process_tags()},
+            tags={
+                "sweep_id": self.sweep_id,
+                "role": "sweep_parent",
+                ROW_KIND: AGGREGATE,  # its metrics are means over its runs (filterable apart)
+                **process_tags(),
+            },
         )
         self.run_id = run.info.run_id
         atexit.register(self._end_if_open, "KILLED")
-        overrides = list(config.hydra.overrides.task)
         self._description = sweep_description(self.sweep_id, overrides)
+        self._overrides = overrides
         # the sweep's overrides (its varied factors and fixed settings) as parameters
         params, launch = split_settings(sweep_params(overrides))  # launch settings: tags
         client.log_batch(
@@ -82,20 +91,21 @@ class MLflowSweepCallback(Callback):
         log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
         if self.prewarm:
             try:
-                from pimpcs.analysis.report import SCENARIO_COLUMNS
+                from pimpcs.analysis.report import BASELINES, SCENARIO_COLUMNS
 
                 with signals.worker_watchdog():  # its rollout workers die with this process
                     base = prewarm(config)
-                client.log_batch(
+                # an artifact, not ~140 one-point metrics crowding the parent's charts
+                client.log_dict(
                     self.run_id,
-                    metrics=[
-                        mlflow.entities.Metric(f"baseline/{b}/{sc}/{k}", v, 0, 0)
+                    {
+                        b: {
+                            sc: {k: v for k, v in mm.items() if k in SCENARIO_COLUMNS and v == v}
+                            for sc, mm in per.items()
+                        }  # what the report's scenario tables show; NaN: undefined, left out
                         for b, per in base.items()
-                        for sc, mm in per.items()
-                        for k, v in mm.items()
-                        # what the report's scenario tables show; NaN: undefined, not logged
-                        if k in SCENARIO_COLUMNS and v == v
-                    ],
+                    },
+                    BASELINES,
                 )
             except Exception as e:  # a bad base config: each job will report it too
                 log.warning("prewarm skipped: %s", e)
@@ -166,7 +176,9 @@ class MLflowSweepCallback(Callback):
                 )
                 for f in rep.files:
                     client.log_artifact(self.run_id, str(f), "report")
-                note = with_report(self._description, rep.markdown)
+                note = parent_description(
+                    self._description, rep, self.exp_id, self.run_id, self._overrides
+                )
                 client.set_tag(self.run_id, "mlflow.note.content", note)
                 log.info(
                     "ablation report for sweep %s written to %s and logged to run %s",
@@ -187,7 +199,8 @@ class MLflowSweepCallback(Callback):
         """Counts and per-controller means of the jobs' metrics on the parent run."""
         import mlflow
 
-        from pimpcs.analysis.report import load_runs, summary_metrics
+        from pimpcs.analysis.aggregates import summary_metrics
+        from pimpcs.analysis.report import load_runs
 
         try:
             df, _, _ = load_runs(self.uri, config.tracking.experiment, self.sweep_id)
@@ -222,25 +235,95 @@ def sweep_params(overrides: list[str]) -> dict[str, str]:
 
 
 def sweep_description(sweep_id: str, overrides: list[str]) -> str:
-    """The parent run's description: what the sweep ran and how to run it again."""
+    """The parent run's description before its report: what the sweep ran, what its metrics
+    are and how to run it again."""
     from pimpcs.tracking.run_record import command_line
 
     return (
-        f"**Sweep {sweep_id}**: one child run per job; its headline metrics are the means "
-        "over the FINISHED children, per controller under `no<k>/`.\n\n"
+        f"**Sweep {sweep_id}**: one child run per job (`row_kind = controller_run`); this "
+        "run is their aggregate (`row_kind = aggregate`): `mean/<metric>` over the FINISHED "
+        "runs, `mean/<controller>/<metric>` per controller, `mean_where_defined/<metric>` (with "
+        "`runs_defined/<metric>`) where some runs have no value. `success_rate`, `safe_rate`, "
+        "`landing_time`, `tracking_error` are the nominal scenario's (test split), `suite_...` "
+        "every scenario's.\n\n"
         f"Reproduce (from the launch directory):\n\n```\n"
         f"{command_line(['-m', *overrides])}\n```\n"
     )
 
 
-def with_report(description: str, report: str, limit: int = 7800) -> str:
-    """The description followed by the sweep's report (Table I and its verdicts), cut to
-    MLflow's 8,000-character tag limit (the whole report: the artifact ``report/``)."""
-    text = f"{description}\n{report}"
-    if len(text) <= limit:
-        return text
-    tail = "\n\n*(cut here: the full report is the run's artifact `report/table_I.md`)*"
-    return text[: limit - len(tail)] + tail
+# MLflow's limit on a tag's value (mlflow.utils.validation.MAX_TAG_VAL_LENGTH: 8,000), with room
+DESCRIPTION_LIMIT = 7900
+
+
+def artifact_link(experiment_id: str | None, run_id: str | None, path: str) -> str:
+    """A markdown link to a run's artifact in the MLflow UI (relative: the same server)."""
+    if experiment_id is None or run_id is None:
+        return f"`{path}`"
+    return f"[`{path}`](#/experiments/{experiment_id}/runs/{run_id}/artifacts/{path})"
+
+
+def _rate(v: float) -> str:
+    return "n/a" if v != v else f"{v:.2f}"
+
+
+def table_i_line(table, cell: str | None = None) -> str:
+    """Table I in one line: the controllers by nominal success rate, best first, with their
+    safe rate (means over seeds, test split)."""
+    from pimpcs.analysis.table_i import controller_label
+
+    t = table if cell is None else table[table.cell == cell]
+    t = t.sort_values(["success_rate", "safe_rate"], ascending=False, na_position="last")
+    parts = [
+        f"{controller_label(c) if str(c).isdigit() else c} {_rate(r)} (safe {_rate(f)})"
+        for c, r, f in zip(t.controller, t.success_rate, t.safe_rate)
+    ]
+    return " > ".join(parts) if parts else "no runs"
+
+
+def parent_description(
+    description: str,
+    rep,
+    experiment_id: str | None,
+    run_id: str | None,
+    overrides: list[str],
+    limit: int = DESCRIPTION_LIMIT,
+) -> str:
+    """The sweep parent's description, within MLflow's tag limit: the verdicts first (the
+    paper's conclusions on the nominal scenario, per cell where the sweep has cells), Table I
+    in one line, the link to the full report (the artifact ``report/table_I.md``), then what
+    the sweep is and its command, then as much of the report as fits."""
+    full = artifact_link(experiment_id, run_id, "report/table_I.md")
+    cells = [None]
+    if "cell" in rep.table and rep.table.cell.notna().any():
+        cells = list(dict.fromkeys(rep.table.cell))
+    head = ["## Verdicts (nominal scenario, test split)", ""]
+    for c in cells:
+        vs = [v for v in rep.verdicts if c is None or v.get("cell") == c]
+        if c is not None:
+            head += [f"**Cell `{c}`**", ""]
+        head += [
+            f"- **{v['claim']}**: {v['verdict']} ({v['significant_for']} of {v['comparisons']} "
+            f"comparisons significantly for, {v['significant_against']} against, after Holm)"
+            for v in vs
+        ] or ["- no verdict (no comparison ran)"]
+        head += [
+            "",
+            f"Table I in one line (success rate, best first): {table_i_line(rep.table, c)}",
+            "",
+        ]
+    head += [f"Full tables, every comparison and the plots: {full} (artifacts `report/`).", ""]
+    text = "\n".join(head) + "\n" + description
+    rest = "\n## The report\n\n" + rep.markdown
+    tail = f"\n\n*(cut here to fit MLflow's description limit: the whole report is {full})*"
+    if len(text) > limit:  # the verdicts alone are too long: their bullets without the tables
+        text = text[: limit - len(tail)] + tail
+    elif len(text) + len(rest) <= limit:
+        text += rest
+    else:
+        cut = rest[: limit - len(text) - len(tail)]
+        cut = cut[: cut.rfind("\n")] if "\n" in cut else ""  # never mid-row
+        text += cut + tail
+    return text
 
 
 def prewarm(config: DictConfig) -> dict:

@@ -13,9 +13,10 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from pimpcs.analysis.table_i import controller_number
+from pimpcs.analysis.table_i import controller_label, controller_number, term_label
 from pimpcs.config import build_spec
 from pimpcs.simulation.metrics import HEADLINE
+from pimpcs.tracking.run_record import CONTROLLER_RUN, ROW_KIND
 
 log = logging.getLogger("pimpcs")
 
@@ -119,7 +120,7 @@ def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict
             failed = failed or e
             continue
         no = controller_number(sp.loss_set.terms, sp.aux.enabled)
-        prefix = f"{f'no{no}' if no else sp.loss_set.name}/" if names else ""
+        prefix = f"{controller_label(no) if no else sp.loss_set.name}/" if names else ""
         out |= {f"{prefix}seed{sp.seed}/{k}": float(v) for k, v in m.items()}
     if failed is not None:
         raise failed
@@ -163,21 +164,34 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
         }
     no = controller_number(spec.loss_set.terms, spec.aux.enabled)
     tags = {
-        "controller": str(no) if no else "custom",
+        "controller": controller_label(no) if no else "custom",  # as controller=no7
         "loss_set": spec.loss_set.name,
         "loss_forms": spec.loss_set.forms.label,  # paper, or the acting forms' names
+        "l2_scaling": spec.train.l2_scaling,  # L2's units: paper = physical (issue 41, item 7)
+        # the scenarios its data were drawn under (pimpcs.analysis.distribution: the report
+        # marks each test scenario in-distribution, same family or held-out)
+        "trained_on": ",".join(spec.data.scenarios if spec.data.robust else ("nominal",)),
+        **(  # the data-efficiency study: which subset of D (issue 41, item 8)
+            {"subset_seed": str(spec.data.subset_seed_of(spec.seed))}
+            if spec.data.trajectories is not None
+            else {}
+        ),
         "aux": spec.aux.kind,
         "seed": str(spec.seed),
         "system": spec.foundation.system.name,  # the plant: runs of systems side by side
+        ROW_KIND: CONTROLLER_RUN,  # not an aggregate (pimpcs.analysis.aggregates)
         **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
     }
     if parent:
         tags["sweep_id"] = parent["sweep_id"]
-    name = cfg.run_name or f"no{no or 'x'}-{spec.loss_set.name}-{spec.aux.kind}-s{spec.seed}"
+    label = controller_label(no) if no else "custom"
+    name = cfg.run_name or f"{label}-{spec.loss_set.name}-{spec.aux.kind}-seed{spec.seed}"
     cache = ArtifactCache(spec.foundation.cache_dir)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     params, launch = split_settings(flatten(resolved))  # launch settings: tags, not parameters
-    params["controller"] = f"No. {no}" if no else "custom"  # the factor an ablation varies
+    params["controller"] = label  # the factor an ablation varies, named as the tag
+    if "loss_set.terms" in params:  # the terms as the metrics name them (L3_aux, read as L3~)
+        params["loss_set.terms"] = str([term_label(t) for t in spec.loss_set.terms])
     with tracked_run(
         uri, cfg.tracking.experiment, name, {**tags, **launch}, parent["run_id"] if parent else None
     ) as run:
@@ -189,7 +203,7 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
         last_epoch = [0]  # the step the model is logged at: its page shows the final losses
 
         def train_metrics(terms: dict[str, float]) -> dict[str, float]:
-            return defined({f"train/{k.replace('~', '_aux')}": v for k, v in terms.items()})
+            return defined({f"train/{term_label(k)}": v for k, v in terms.items()})
 
         def on_epoch(epoch: int, terms: dict[str, float]) -> None:
             last_epoch[0] = max(last_epoch[0], epoch)
@@ -249,21 +263,22 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
             key = stages.data_key
             src = f.cache_dir / "rollouts" / key.split("-")[0]
             ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.learner_system.name, src)
-            # The model at the last epoch's step, so MLflow links the final losses to it (not
-            # step 0's), before the evaluation metrics, which are linked to it by id; D is its
-            # training input. Named after the controller and seed, registered if asked.
+            # The model, the run's output, at the last epoch's step, so MLflow links the final
+            # losses to it (not step 0's), before the evaluation metrics, which are linked to it
+            # by id. Named after the controller and seed, registered if asked.
             model_id = log_controller_model(
                 ctrl,
                 ex,
                 u_ex,
-                name=f"no{no}-seed{spec.seed}" if no else f"{spec.loss_set.name}-seed{spec.seed}",
+                name=f"{label if no else spec.loss_set.name}-seed{spec.seed}",
                 step=last_epoch[0],
-                dataset=ds,
                 registered_model_name=cfg.tracking.get("register_model"),
             )
-            # each metric linked to the model and to the episodes it was computed on (the
-            # model page's "Datasets used"); NaN (undefined) is not logged
+            # each metric linked to the model and to the data it was computed on (the model
+            # page's "Datasets used": D for the training's, the episodes for the evaluation's);
+            # NaN (undefined) is not logged
             split_sets = {k: episodes_dataset(v, k, spec.eval) for k, v in ev.starts.items()}
+            split_sets["train"] = ds
             for split, ms in by_split(defined(metrics)).items():
                 mlflow.log_metrics(ms, model_id=model_id, dataset=split_sets.get(split))
             mlflow.set_tag(
@@ -295,8 +310,8 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
 
 def _what(spec, no: int | None) -> str:
     """One line: which controller, on which plant, how it was trained."""
-    row = f"Table I row {no}" if no else "a custom loss set"
-    terms = " + ".join(spec.loss_set.terms)
+    row = f"Table I row {controller_label(no)}" if no else "a custom loss set"
+    terms = " + ".join(map(term_label, spec.loss_set.terms))
     return (
         f"{row} ({terms}, loss forms {spec.loss_set.forms.label}, auxiliary set "
         f"{spec.aux.kind}) on {spec.foundation.system.name}, seed {spec.seed}"
@@ -316,7 +331,9 @@ def _overrides(spec) -> list[str]:
     out = [o for o in task if o.split("=")[0].lstrip("+~") not in keys]
     if any(o.startswith("ensemble_controllers=") for o in task):
         no = controller_number(spec.loss_set.terms, spec.aux.enabled)
-        out = [o for o in out if not o.startswith("controller=")] + [f"controller=no{no}"]
+        out = [o for o in out if not o.startswith("controller=")] + [
+            f"controller={controller_label(no)}"
+        ]
     return [*out, f"seed={spec.seed}"]
 
 
@@ -333,7 +350,7 @@ def _log_diagnostics(run_id: str, uri: str, diag: list[dict], tmp: Path, title: 
     now = int(time.time() * 1000)
 
     def key(k: str) -> str:
-        return "diag/" + k.replace("~", "_aux")
+        return "diag/" + term_label(k)
 
     ms = [
         Metric(key(k), float(v), now, int(d["epoch"]))

@@ -77,6 +77,7 @@ class System:
 
     name: ClassVar[str] = "system"
     state_names: ClassVar[tuple[str, ...]] = ()
+    state_units: ClassVar[tuple[str, ...]] = ()  # each state's unit (plots' axes), may be ()
     input_names: ClassVar[tuple[str, ...]] = ()
     disturbance_names: ClassVar[tuple[str, ...]] = ()  # external force axes (wind), may be ()
     mismatch_params: ClassVar[tuple[str, ...]] = ()  # parameters a mismatch scenario may scale

@@ -35,6 +35,7 @@ class CartPole(System):
 
     name: ClassVar[str] = "cartpole"
     state_names: ClassVar[tuple[str, ...]] = ("x", "theta", "xdot", "thetadot")
+    state_units: ClassVar[tuple[str, ...]] = ("m", "rad", "m/s", "rad/s")
     input_names: ClassVar[tuple[str, ...]] = ("F",)
     disturbance_names: ClassVar[tuple[str, ...]] = ("F_w",)
     mismatch_params: ClassVar[tuple[str, ...]] = ("M", "m", "l")

@@ -34,6 +34,7 @@ class PlanarQuadrotor(System):
 
     name: ClassVar[str] = "planar_quadrotor"
     state_names: ClassVar[tuple[str, ...]] = STATE_NAMES
+    state_units: ClassVar[tuple[str, ...]] = ("m", "m", "rad", "m/s", "m/s", "rad/s")
     input_names: ClassVar[tuple[str, ...]] = ("u_R", "u_L")
     disturbance_names: ClassVar[tuple[str, ...]] = ("F_x", "F_y")
     mismatch_params: ClassVar[tuple[str, ...]] = ("m", "J", "L")

@@ -1,5 +1,5 @@
-"""The controller as an MLflow model (pyfunc) and D as a run input: what the MLflow UI shows
-under a run's "Models" and "Datasets used".
+"""The controller as an MLflow model (pyfunc), the run's output, and D as the run's input: what
+the MLflow UI shows under a run's "Logged models" and "Datasets used", and on the model's page.
 
 ``mlflow.pyfunc.load_model(<model uri>).predict(states)`` returns the exported TorchScript
 controller's corrections for a batch of states: ``(B, nx)`` float32 in, ``(B, nu)`` out, the
@@ -27,13 +27,17 @@ def log_controller_model(
     u_example: np.ndarray,
     name: str = "controller_model",
     step: int = 0,
-    dataset: Any = None,
     registered_model_name: str | None = None,
 ) -> str:
     """Log the controller folder's TorchScript and system.json as the run's pyfunc model
-    ``name`` at ``step`` (MLflow links the run's metrics at that step to it); ``dataset`` (D)
-    becomes the model's training input; with ``registered_model_name`` a new version of that
-    registered model. Returns the model's id."""
+    ``name`` at ``step``: the run's **output** (MLflow's ``log_model`` records it with
+    ``log_outputs``, at that step, and links the run's metrics at that step to it); with
+    ``registered_model_name`` a new version of that registered model. Returns the model's id.
+
+    The model's datasets (its page's "Datasets used") are those of the metrics linked to it:
+    the caller logs the training metrics with D and the evaluation metrics with the episodes
+    (:func:`pimpcs.tracking.run_record.by_split`); ``log_input(D, model=...)`` would record
+    the run's own model as one of its inputs."""
     x = np.ascontiguousarray(example, dtype=np.float32)
     pyfunc_log = logging.getLogger("mlflow.pyfunc")
     level = pyfunc_log.level
@@ -42,10 +46,6 @@ def log_controller_model(
         info = _log(x, u_example, ctrl_dir, name, step, registered_model_name)
     finally:
         pyfunc_log.setLevel(level)
-    if dataset is not None:
-        from mlflow.entities import LoggedModelInput
-
-        mlflow.log_input(dataset, context="training", model=LoggedModelInput(info.model_id))
     return info.model_id
 
 

@@ -45,9 +45,14 @@ LAUNCH_KEYS = (
     "eval.plots",
 )
 VIEW_KEY = "pimpcs"  # ?viewStateShareKey=pimpcs
-VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"
+VIEW_PREFIX = "mlflow.sharedViewState."  # MLflow's saved (and shared) views of the runs table
+VIEW_TAG = f"{VIEW_PREFIX}{VIEW_KEY}"
+# a tuning experiment's objectives and search space (its view's columns), JSON
+VIEW_COLUMNS_TAG = "pimpcs.view_columns"
+# the tag that tells a controller's run from an aggregate row (pimpcs.analysis.aggregates)
+ROW_KIND, CONTROLLER_RUN, AGGREGATE = "row_kind", "controller_run", "aggregate"
 # the tags a run table shows beside the headline metrics
-VIEW_TAGS = ("controller", "loss_set", "loss_forms", "seed", "system")
+VIEW_TAGS = ("controller", "loss_set", "loss_forms", "seed", "system", "peer")
 
 
 def is_launch_key(key: str) -> bool:
@@ -80,18 +85,23 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None or not math.isfinite(v) else f"{v:.4g}"
 
 
-# metrics that no evaluation split computes (the fit, the training, the data, the clock)
-_NOT_EVALUATION = ("train/", "data/", "model/", "timing/", "latency/", "dagger/", "diag/")
+# metrics of the training on D (its size, the epochs, the aggregation rounds that grew it)
+_TRAINING = ("train/", "data/", "dagger/")
+# metrics that no dataset computes (the network, the clock, the fit of P)
+_NOT_EVALUATION = ("model/", "timing/", "latency/", "diag/")
 
 
 def by_split(metrics: Mapping[str, float]) -> dict[str | None, dict[str, float]]:
-    """The metrics by the split whose episodes they were computed on: ``"val"`` (``val/``),
-    ``"test"`` (the rest of the evaluation) and ``None`` (training, data, timing, the fit of P),
-    so that each is logged linked to its dataset."""
-    out: dict[str | None, dict[str, float]] = {"test": {}, "val": {}, None: {}}
+    """The metrics by the dataset they were computed on: ``"val"`` (``val/``), ``"test"``
+    (the rest of the evaluation), ``"train"`` (the training on D: ``train/``, ``data/``,
+    ``dagger/``) and ``None`` (the network, timing, the fit of P), so that each is logged
+    linked to its dataset (the model page's "Datasets used" lists D and the episodes)."""
+    out: dict[str | None, dict[str, float]] = {"test": {}, "val": {}, "train": {}, None: {}}
     for k, v in metrics.items():
         if k.startswith("val/"):
             out["val"][k] = v
+        elif k.startswith(_TRAINING):
+            out["train"][k] = v
         elif k.startswith(_NOT_EVALUATION) or k.startswith("lyapunov/fit_"):
             out[None][k] = v
         else:
@@ -125,17 +135,199 @@ def experiment_description(name: str) -> str:
     )
 
 
-def view_state() -> str:
-    """The runs table pimpcs opens on (the JSON of an MLflow shared view): the headline metric
-    columns and the identifying tags, sorted by the suite's success rate, best first."""
-    cols = [f"metrics.`{k}`" for k in HEADLINE] + [f"tags.`{t}`" for t in VIEW_TAGS]
-    return json.dumps(
-        {
-            "orderByKey": "metrics.`suite_success_rate`",
-            "orderByAsc": False,
-            "selectedColumns": ["attributes.`Run Name`", "attributes.`Created`", *cols],
+# The kinds of experiment pimpcs makes, each with its runs view (the experiment tag KIND_TAG
+# says which; a sweep, a study or a peer run sets it, a plain run keeps it)
+KIND_TAG = "pimpcs.kind"
+KINDS = ("ablation", "dose", "data_efficiency", "tuning", "peers")
+_SUITE = ("suite_success_rate", "suite_safe_rate")
+_NOMINAL = ("success_rate", "safe_rate", "landing_time", "tracking_error")
+
+
+def _kind_columns(
+    kind: str, objectives: tuple[str, ...] = (), params: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """What each kind's view shows: metric, parameter and tag columns (in this order), and
+    the sort column (best first)."""
+    if kind == "tuning":
+        objs = objectives or ("val/success_rate", "val/safe_rate")
+        return {
+            "metrics": (*objs, *(f"best/{o}" for o in objs), "trials_complete"),
+            "params": ("optuna_trial", *params),
+            "tags": ("role", ROW_KIND, "optuna_study"),
+            "sort": objs[0],
         }
-    )
+    if kind == "dose":
+        return {
+            "metrics": (*_NOMINAL[:2], *_SUITE, *_NOMINAL[2:]),
+            "params": (),
+            "tags": (
+                "cell",
+                "dose_factor",
+                "dose_weight",
+                "controller",
+                "loss_forms",
+                "seed",
+                ROW_KIND,
+            ),  # fmt: skip
+            "sort": "success_rate",
+        }
+    if kind == "data_efficiency":
+        return {
+            "metrics": (*_NOMINAL[:2], *_SUITE, "data/n_tuples", *_NOMINAL[2:]),
+            "params": ("data.trajectories",),
+            "tags": ("cell", "controller", "seed", ROW_KIND),
+            "sort": "success_rate",
+        }
+    if kind == "peers":
+        return {
+            "metrics": (*_SUITE, *_NOMINAL),
+            "params": (),
+            "tags": ("peer", "controller", "seed", "system", ROW_KIND),
+            "sort": "suite_success_rate",
+        }
+    return {  # an ablation (the default)
+        "metrics": (*_SUITE, *[k for k in HEADLINE if k not in _SUITE]),
+        "params": (),
+        "tags": (*VIEW_TAGS, ROW_KIND),
+        "sort": "suite_success_rate",
+    }
+
+
+def _col(kind: str, name: str) -> str:
+    return f"{kind}.`{name}`"
+
+
+def _width(name: str) -> int:
+    """A column wide enough for its header (MLflow cuts a long one with an ellipsis)."""
+    return max(110, 8 * len(name) + 40)
+
+
+def view_state(
+    kind: str = "ablation",
+    objectives: tuple[str, ...] = (),
+    controller_runs_only: bool = False,
+    params: tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """The runs table pimpcs opens on for ``kind`` (:data:`KINDS`; the state of an MLflow
+    shared view): the run name, then the kind's headline metric columns, its parameters and
+    its identifying tags, in that order and wide enough for their headers, sorted by its
+    headline metric, best first. ``controller_runs_only``: the aggregate rows (parents,
+    trials) filtered out."""
+    c = _kind_columns(kind, objectives, params)
+    cols = [
+        *(_col("metrics", k) for k in c["metrics"]),
+        *(_col("params", k) for k in c["params"]),
+        *(_col("tags", k) for k in c["tags"]),
+    ]
+    first = ["attributes.`Run Name`"]
+    state: dict[str, Any] = {
+        "orderByKey": _col("metrics", c["sort"]),
+        "orderByAsc": False,
+        "selectedColumns": [*first, *cols, "attributes.`Created`"],
+        "columnOrder": [*first, *cols, "attributes.`Created`"],
+        "columnWidths": {col: _width(col.split("`")[1]) for col in cols},
+        "hideEmptyCharts": True,
+    }
+    if controller_runs_only:
+        state["searchFilter"] = f"tags.{ROW_KIND} = '{CONTROLLER_RUN}'"
+    return state
+
+
+VIEW_NAMES = {
+    VIEW_KEY: "pimpcs: {kind}",
+    f"{VIEW_KEY}-runs": "pimpcs: {kind}, controller runs only",
+}
+
+
+def view_tags(
+    kind: str = "ablation",
+    objectives: tuple[str, ...] = (),
+    created_ms: int = 0,
+    params: tuple[str, ...] = (),
+) -> dict[str, str]:
+    """The experiment tags of pimpcs's saved views (MLflow's ``mlflow.sharedViewState.<key>``
+    in its saved-view form ``{name, createdAt, updatedAt, state}``, so the runs page's "Views"
+    menu lists them by name and ``?viewStateShareKey=<key>`` opens them): ``pimpcs`` (every
+    row) and ``pimpcs-runs`` (the controllers' runs only)."""
+    out = {}
+    for key, name in VIEW_NAMES.items():
+        state = view_state(kind, objectives, key != VIEW_KEY, params)
+        out[f"{VIEW_PREFIX}{key}"] = json.dumps(
+            {
+                "name": name.format(kind=kind.replace("_", " ")),
+                "createdAt": created_ms,
+                "updatedAt": created_ms,
+                "state": json.dumps(state),
+            }
+        )
+    return out
+
+
+def same_view(a: str | None, b: str) -> bool:
+    """Two saved-view tag values that show the same (their times aside)."""
+    try:
+        ja, jb = json.loads(a or ""), json.loads(b)
+    except ValueError:
+        return False
+    if not isinstance(ja, dict):
+        return False
+    return (ja.get("name"), ja.get("state")) == (jb.get("name"), jb.get("state"))
+
+
+def sweep_kind(tags: Mapping[str, Any], overrides: Iterable[str]) -> str:
+    """The kind of experiment a sweep makes, from its run tags and overrides: a dose-response
+    (``dose_factor``), a data-efficiency study (``data.trajectories`` varied, or cells without
+    a dose), else an ablation."""
+    keys = {str(o).split("=")[0].lstrip("+~") for o in overrides}
+    if "dose_factor" in tags:
+        return "dose"
+    if "data.trajectories" in keys or "cell" in tags:
+        return "data_efficiency"
+    return "ablation"
+
+
+def set_view(
+    uri: str,
+    experiment_id: str,
+    kind: str,
+    objectives: tuple[str, ...] = (),
+    params: tuple[str, ...] = (),
+) -> None:
+    """Give the experiment the runs views of ``kind`` (tuning: with the study's objectives
+    and search-space parameters as columns) and record the kind and the columns, so that the
+    runs that follow keep them (:func:`pimpcs.tracking.store.ensure_experiment`)."""
+    import time
+
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    tags = client.get_experiment(experiment_id).tags
+    want = {
+        KIND_TAG: kind,
+        VIEW_COLUMNS_TAG: json.dumps({"objectives": list(objectives), "params": list(params)}),
+        **view_tags(kind, objectives, int(time.time() * 1000), params),
+    }
+    for k, v in changed_tags(tags, want).items():
+        client.set_experiment_tag(experiment_id, k, v)
+
+
+def view_columns(tags: Mapping[str, str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(objectives, params)`` an experiment's view was given (:func:`set_view`)."""
+    try:
+        d = json.loads(tags.get(VIEW_COLUMNS_TAG, "{}"))
+    except ValueError:
+        d = {}
+    return tuple(d.get("objectives", ())), tuple(d.get("params", ()))
+
+
+def changed_tags(have: Mapping[str, str], want: Mapping[str, str]) -> dict[str, str]:
+    """The tags of ``want`` that ``have`` lacks or holds otherwise (a saved view that shows
+    the same, saved at another time, is kept)."""
+    return {
+        k: v
+        for k, v in want.items()
+        if have.get(k) != v and not (k.startswith(VIEW_PREFIX) and same_view(have.get(k), v))
+    }
 
 
 def runs_view_url(base: str, experiment_id: str) -> str:

@@ -18,6 +18,7 @@ import logging
 import os
 import socket
 import sqlite3
+import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -130,19 +131,30 @@ EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
 PROCESS_PREFIX = "pimpcs.process."
 
 
-def experiment_tags(name: str) -> dict[str, str]:
-    """What every pimpcs experiment carries: its kind, its description and the runs view."""
-    from pimpcs.tracking.run_record import VIEW_TAG, experiment_description, view_state
+def experiment_tags(
+    name: str,
+    kind: str = "ablation",
+    objectives: tuple[str, ...] = (),
+    params: tuple[str, ...] = (),
+) -> dict[str, str]:
+    """What every pimpcs experiment carries: its MLflow kind, its description, its pimpcs
+    kind (ablation, dose, ...) and that kind's saved runs views."""
+    from pimpcs.tracking.run_record import KIND_TAG, experiment_description, view_tags
 
     return {
         EXPERIMENT_KIND[0]: EXPERIMENT_KIND[1],
         "mlflow.note.content": experiment_description(name),
-        VIEW_TAG: view_state(),
+        KIND_TAG: kind,
+        **view_tags(kind, objectives, int(time.time() * 1000), params),
     }
 
 
-def ensure_experiment(uri: str, name: str) -> str:
-    """Create (once) or fetch the experiment; returns its id.
+def ensure_experiment(
+    uri: str, name: str, kind: str | None = None, default_kind: str | None = None
+) -> str:
+    """Create (once) or fetch the experiment; returns its id. ``kind``: what the experiment
+    is (:data:`pimpcs.tracking.run_record.KINDS`, its runs view); None keeps the one it has,
+    else ``default_kind`` (a peer's run: ``peers``), else an ablation.
 
     Every writer (run, sweep, tuning driver) comes through here first, so this is where a new
     SQLite store is created: under an exclusive file lock, because MLflow creates and migrates
@@ -157,17 +169,22 @@ def ensure_experiment(uri: str, name: str) -> str:
         check_store(uri)  # and not to one created meanwhile
         client = mlflow.MlflowClient(tracking_uri=uri)
         exp = client.get_experiment_by_name(name)  # the first call creates/migrates the schema
+    from pimpcs.tracking.run_record import KIND_TAG, changed_tags, view_columns
+
     if exp is not None:
-        for k, v in experiment_tags(name).items():  # made before a tag was set, or another
-            if exp.tags.get(k) != v:  # version's view: the current one
-                client.set_experiment_tag(exp.experiment_id, k, v)
+        kind = kind or exp.tags.get(KIND_TAG) or default_kind or "ablation"
+        objectives, params = view_columns(exp.tags)
+        want = experiment_tags(name, kind, objectives, params)
+        # made before a tag was set, or another version's view: the current one
+        for k, v in changed_tags(exp.tags, want).items():
+            client.set_experiment_tag(exp.experiment_id, k, v)
         return exp.experiment_id
     root = artifact_root(uri)
     try:
         return client.create_experiment(
             name,
             artifact_location=f"{root}/{name}" if root else None,
-            tags=experiment_tags(name),
+            tags=experiment_tags(name, kind or default_kind or "ablation"),
         )
     except MlflowException:  # created concurrently by another process
         exp = client.get_experiment_by_name(name)
@@ -320,6 +337,7 @@ def tracked_run(
     run_name: str | None = None,
     tags: dict[str, str] | None = None,
     parent_run_id: str | None = None,
+    default_kind: str | None = None,
 ) -> Iterator[Any]:
     """An MLflow run that ends FINISHED, FAILED with ``failure_reason`` on an exception, or KILLED
     when a signal stopped it (:class:`pimpcs.util.signals.Interrupted`, KeyboardInterrupt, or any
@@ -334,7 +352,7 @@ def tracked_run(
     from pimpcs.util import signals
 
     mlflow.set_tracking_uri(uri)
-    exp_id = ensure_experiment(uri, experiment)
+    exp_id = ensure_experiment(uri, experiment, default_kind=default_kind)
     try:
         close_stale_runs(uri, exp_id)
     except Exception as e:  # best effort: repairing others' runs must not stop this one

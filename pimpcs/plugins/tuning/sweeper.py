@@ -105,6 +105,7 @@ class OptunaSweeper(Scheduling, Sweeper):
     def sweep(self, arguments: list[str]) -> Any:
         import mlflow
 
+        from pimpcs.tracking.run_record import command_line, set_view
         from pimpcs.tracking.store import ensure_experiment, resolve_uri
 
         assert self.config is not None and self.launcher is not None
@@ -126,7 +127,11 @@ class OptunaSweeper(Scheduling, Sweeper):
             self.ensemble = False
         uri = resolve_uri(cfg.tracking.uri)
         exp_id = ensure_experiment(uri, cfg.tracking.experiment)
+        # the tuning view: the objectives, the best values, the search space's parameters
+        objs = ("objective",) if self.weighted else tuple(self.objectives)
+        set_view(uri, exp_id, "tuning", objs, tuple(self.dists))
         client = mlflow.MlflowClient(uri)
+        self.command = command_line(["-m", *cfg.hydra.overrides.task])
         study = self._study()
         with first_use_lock(self.storage):  # drivers starting together make one parent run
             parent = self._mlflow_parent(client, exp_id)

@@ -17,8 +17,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pimpcs.plugins.tuning.recovery import Heartbeat, Recovery, RetryInterrupted
-from pimpcs.plugins.tuning.results import study_summary, write_front
+from pimpcs.plugins.tuning.results import study_description, study_summary, write_front
 from pimpcs.plugins.tuning.storage import default_storage, first_use_lock, quiet, rdb_storage
+from pimpcs.tracking.run_record import AGGREGATE, ROW_KIND
 
 if TYPE_CHECKING:
     import optuna
@@ -123,6 +124,7 @@ class Trials(Recovery):
             run_name=f"study-{self.study_name}",
             tags={
                 "role": "study_parent",
+                ROW_KIND: AGGREGATE,  # its metrics are the study's best (filterable apart)
                 "optuna_study": self.study_name,
                 "optuna_storage": self.storage,
             },
@@ -136,6 +138,7 @@ class Trials(Recovery):
             tags={
                 "mlflow.parentRunId": parent,
                 "role": "trial",
+                ROW_KIND: AGGREGATE,  # its metrics are means over its seeds' runs
                 "optuna_trial": str(t.number),
                 "optuna_study": self.study_name,
             },
@@ -228,6 +231,11 @@ class Trials(Recovery):
             client.log_artifact(parent, str(f), "study")
         for k, v in study_summary(study, self.objectives, self.directions).items():
             client.log_metric(parent, k, v)
+        exp_id = client.get_run(parent).info.experiment_id
+        note = study_description(
+            study, self.objectives, self.directions, getattr(self, "command", ""), exp_id, parent
+        )
+        client.set_tag(parent, "mlflow.note.content", note)
         client.set_terminated(parent, "FINISHED")
         print((out / "pareto.md").read_text())
 
