@@ -339,7 +339,7 @@ def test_report_and_tune_signal_exits_without_traceback(
     """A signal while the report reads the store, or while ``tune show`` loads the study:
     128 + signum, the signal's name, no traceback, the store unchanged."""
     from pimpcs.cli import report as report_cli
-    from pimpcs.plugins.tuning import cli as tune_cli
+    from pimpcs.cli import tune as tune_cli
 
     before = sha(mlflow_store)
     monkeypatch.setattr(report_cli, "build_report", _signals_itself(signum))
