@@ -269,3 +269,55 @@ def test_paper_regime_expert_has_no_ground_constraint():
     spec = build_spec(_compose(["+experiment=ablation_paper"]))
     assert spec.foundation.expert.state_constraints is False
     assert [s.name for s in spec.eval.scenarios] == ["nominal", "ood"]
+
+
+def test_paper_forms_are_the_papers_units_and_the_increments_knob_is_named():
+    """Issue 41, item 7: loss_forms=paper is the paper exactly (L2 in physical units);
+    loss_forms=paper_increments is the former meaning, by name."""
+    paper = build_spec(_compose(["loss_forms=paper"]))
+    assert paper.loss_set.forms.is_paper and paper.train.l2_scaling == "physical"
+    inc = build_spec(_compose(["loss_forms=paper_increments"]))
+    assert inc.loss_set.forms.is_paper and inc.train.l2_scaling == "increments"
+    assert build_spec(_compose([])).train.l2_scaling == "increments"  # the acting default
+    w = build_spec(_compose(["controller=no1w", "loss_forms=paper"]))
+    assert w.loss_set.forms.l1 == "jacobian" and w.loss_set.terms == ("L1",)
+
+
+def test_data_efficiency_draws_each_seeds_own_subset_and_never_stacks_it():
+    """Issue 41, item 8: data.subset_seed null -> the run's seed (>= 5 subsets per size),
+    one job per run (a stacked ensemble shares one D)."""
+    from pimpcs.config import ensemble_refusal
+
+    sp = build_spec(_compose(["+experiment=data_efficiency", "data.trajectories=5", "seed=3"]))
+    assert sp.data.subset_seed is None and sp.data.subset_seed_of(sp.seed) == 3
+    assert "subset_seed" in ensemble_refusal(sp)
+    jobs = _sweep_jobs(["+experiment=data_efficiency", "data.trajectories=5", "seed=0,1,2,3,4",
+                        "controller=no1,no2"])  # fmt: skip
+    assert sorted(m for _, ms in jobs for m in ms) == [
+        (c, s) for c in ("no1", "no2") for s in range(5)
+    ]
+    assert all(len(ms) == 1 for _, ms in jobs)
+    fixed = build_spec(_compose(["+experiment=data_efficiency", "data.subset_seed=0"]))
+    assert fixed.data.subset_seed_of(7) == 0
+
+
+def test_robust_lofo_leaves_one_family_out_per_job():
+    """Issue 41, item 5: each job's training scenarios lack exactly one family of the
+    recipe's; the test suite is unchanged."""
+    from pimpcs.analysis.distribution import HELD_OUT, IN, family, label
+
+    cfg = _compose(["+experiment=robust_lofo"], return_hydra_config=True)
+    lists = [x.strip() for x in cfg.hydra.sweeper.params["data.scenarios"].split("],")]
+    recipe = set(build_spec(_compose(["+experiment=robust"])).data.scenarios)
+    left = []
+    for x in lists:
+        names = x.strip("[]").split(",")
+        sp = build_spec(
+            _compose(["+experiment=robust_lofo", f"data.scenarios=[{','.join(names)}]"])
+        )
+        assert sp.data.robust and set(sp.data.scenarios) < recipe
+        (out,) = {family(s) for s in recipe - set(names)}
+        left.append(out)
+        assert label(next(iter(recipe - set(names))), names) == HELD_OUT
+    assert sorted(left) == ["lag", "low_fast", "mass", "noise", "ood", "rotor", "wind"]
+    assert label("gust", recipe) != IN and label("delay", recipe) == HELD_OUT

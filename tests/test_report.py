@@ -561,3 +561,23 @@ def test_controls_are_labelled_rows_with_their_own_claims(tmp_path):
     assert t[t.controller == "1w"].losses.iloc[0].startswith("control: L1 Jacobian")
     rep = write_report(df, outcomes, {}, tmp_path)
     assert "| 1w | control: L1 Jacobian-weighted" in rep.markdown
+
+
+def test_scenarios_are_labelled_by_what_the_runs_trained_on():
+    """Issue 41, item 5: the report marks each scenario in-distribution / same family /
+    held-out from the runs' `trained_on` tags."""
+    from pimpcs.analysis.distribution import scenario_labels
+
+    lab = scenario_labels(["nominal,wind,mismatch", "nominal,wind,mismatch"],
+                          ["nominal", "gust", "mismatch", "delay"])  # fmt: skip
+    assert lab == {"nominal": "in-distribution", "gust": "same family",
+                   "mismatch": "in-distribution", "delay": "held-out"}  # fmt: skip
+    assert scenario_labels(["nominal", "nominal,wind"], ["wind"]) == {
+        "wind": "mixed (1 of 2 runs held-out)"
+    }
+    assert scenario_labels([None, float("nan")], ["wind"]) == {}
+    df = _runs([{"controller": "8", "status": "FINISHED", "trained_on": "nominal,wind",
+                 "wind/success_rate": 1.0, "delay/success_rate": 0.0}])  # fmt: skip
+    md, t = scenario_tables(df, {})
+    assert "### wind (in-distribution)" in md and "### delay (held-out)" in md
+    assert set(t.distribution) == {"in-distribution", "held-out"}

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pimpcs.analysis import dose
+from pimpcs.analysis import distribution, dose
 from pimpcs.analysis.aggregates import is_aggregate
 from pimpcs.analysis.paired import OUTCOMES, ci95
 from pimpcs.analysis.table_i import (
@@ -350,9 +350,12 @@ def scenario_tables(df: pd.DataFrame, base: dict, heading: str = "###") -> tuple
     ok = df[df.status == "FINISHED"]
     prec = {"success_rate": 2, "safe_rate": 2}
     md, rows = [], []
+    trained = list(ok.trained_on) if "trained_on" in ok else []
+    dist = distribution.scenario_labels(trained, scenario_names(df))
     for sc in scenario_names(df):
         head = ["controller", "seeds", *SCENARIO_COLUMNS]
-        md += [f"{heading} {sc}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        title = f"{heading} {sc}" + (f" ({dist[sc]})" if sc in dist else "")
+        md += [title, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         ctrls = sorted(ok.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3)))
         for c in ctrls:
             sub = ok[ok.controller == c]
@@ -364,7 +367,7 @@ def scenario_tables(df: pd.DataFrame, base: dict, heading: str = "###") -> tuple
                 mean, h = ci95(vals)
                 row[m], row[m + "_ci95"] = mean, h
                 cells.append(_fmt(mean, h, prec.get(m, 3)))
-            rows.append(row)
+            rows.append(row | {"distribution": dist.get(sc, "")})
             md.append("| " + " | ".join(cells) + " |")
         for b, per in base.items():
             mm = per.get(sc, {})
@@ -474,6 +477,21 @@ def split_markdown(t: pd.DataFrame) -> list[str]:
     ]
 
 
+def _distribution_lines(df: pd.DataFrame) -> list[str]:
+    """What the runs trained on (their ``trained_on`` tags) and what each heading's label
+    means (:mod:`pimpcs.analysis.distribution`); nothing for runs without the tag."""
+    if "trained_on" not in df or df.trained_on.isna().all():
+        return []
+    sets = sorted(set(df.trained_on.dropna().astype(str)))
+    return [
+        "Training data drawn under: " + "; ".join(f"`{s}`" for s in sets) + ". Each scenario's "
+        f"heading says whether that was *{distribution.IN}* (its own definition), *"
+        f"{distribution.FAMILY}* (another of its family, e.g. wind for gust) or *"
+        f"{distribution.HELD_OUT}*; no test episode is a training episode in any case.",
+        "",
+    ]
+
+
 def section(
     df: pd.DataFrame, v: list[dict], v_all: list[dict], base: dict, legend: list[str], h: str,
     outcomes: dict | None = None, v_split: list[list[dict]] | None = None,
@@ -497,6 +515,7 @@ def section(
         "",
         f"{h} Scenarios (test split; baselines: the MPC expert, a full-state LQR, no correction)",
         "",
+        *_distribution_lines(df),
         scen_md,
         "",
         f"{h} The paper's conclusions",

@@ -139,7 +139,13 @@ def experiment_description(name: str) -> str:
 # says which; a sweep, a study or a peer run sets it, a plain run keeps it)
 KIND_TAG = "pimpcs.kind"
 KINDS = ("ablation", "dose", "data_efficiency", "tuning", "peers")
-_SUITE = ("suite_success_rate", "suite_safe_rate")
+# the suite, then apart where the MPC lands >= 0.9 and beyond the expert (issue 41, item 3)
+_SUITE = (
+    "suite_success_rate",
+    "suite_safe_rate",
+    "suite_success_rate_expert_solved",
+    "suite_success_rate_beyond_expert",
+)
 _NOMINAL = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 
 
