@@ -130,20 +130,13 @@ def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict
 def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str, float]:
     """Run the pipeline inside an MLflow run and log everything the UI needs (``prepared`` /
     ``trained``: an ensemble's shared stages and this run's member)."""
-    import json
-    import tempfile
 
     import mlflow
-    import numpy as np
-    import torch
     from hydra.utils import get_original_cwd
 
-    from pimpcs.deploy.export import export_all
-    from pimpcs.evaluation.evaluate import plot_case
     from pimpcs.learn.model import n_parameters
     from pimpcs.runs import pipeline
-    from pimpcs.tracking.mlflow_model import episodes_dataset, log_controller_model, log_dataset
-    from pimpcs.tracking.run_record import by_split, defined, run_description, split_settings
+    from pimpcs.tracking.run_record import split_settings
     from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
     from pimpcs.util.cache import ArtifactCache
 
@@ -154,36 +147,9 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
     uri = resolve_uri(cfg.tracking.uri, base)
     # MLflow's download bars while it checks the input example against the signature: noise
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    parent = _sweep_parent()
-    if cfg.tracking.get("parent_run_id"):  # e.g. an Optuna trial's run
-        parent = {
-            "run_id": cfg.tracking.parent_run_id,
-            "sweep_id": parent["sweep_id"]
-            if parent
-            else str(cfg.tracking.get("tags", {}).get("optuna_study", "tune")),
-        }
+    parent = _parent(cfg)
     no = controller_number(spec.loss_set.terms, spec.aux.enabled)
-    tags = {
-        "controller": controller_label(no) if no else "custom",  # as controller=no7
-        "loss_set": spec.loss_set.name,
-        "loss_forms": spec.loss_set.forms.label,  # paper, or the acting forms' names
-        "l2_scaling": spec.train.l2_scaling,  # L2's units: paper = physical (issue 41, item 7)
-        # the scenarios its data were drawn under (pimpcs.analysis.distribution: the report
-        # marks each test scenario in-distribution, same family or held-out)
-        "trained_on": ",".join(spec.data.scenarios if spec.data.robust else ("nominal",)),
-        **(  # the data-efficiency study: which subset of D (issue 41, item 8)
-            {"subset_seed": str(spec.data.subset_seed_of(spec.seed))}
-            if spec.data.trajectories is not None
-            else {}
-        ),
-        "aux": spec.aux.kind,
-        "seed": str(spec.seed),
-        "system": spec.foundation.system.name,  # the plant: runs of systems side by side
-        ROW_KIND: CONTROLLER_RUN,  # not an aggregate (pimpcs.analysis.aggregates)
-        **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
-    }
-    if parent:
-        tags["sweep_id"] = parent["sweep_id"]
+    tags = _run_tags(cfg, spec, no, parent)
     label = controller_label(no) if no else "custom"
     name = cfg.run_name or f"{label}-{spec.loss_set.name}-{spec.aux.kind}-seed{spec.seed}"
     cache = ArtifactCache(spec.foundation.cache_dir)
@@ -200,115 +166,231 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
         )
         mlflow.log_params(params)
         mlflow.log_dict(resolved, "config.yaml")
-        last_epoch = [0]  # the step the model is logged at: its page shows the final losses
-
-        def train_metrics(terms: dict[str, float]) -> dict[str, float]:
-            return defined({f"train/{term_label(k)}": v for k, v in terms.items()})
-
-        def on_epoch(epoch: int, terms: dict[str, float]) -> None:
-            last_epoch[0] = max(last_epoch[0], epoch)
-            mlflow.log_metrics(train_metrics(terms), step=epoch)
-
-        def on_history(history: list[dict[str, float]]) -> None:
-            """An ensemble member's epochs in batches of MLflow's 1,000-metric limit (one
-            write per epoch cost ~7 ms each on SQLite: 1.4 s per 200-epoch run)."""
-            from mlflow.entities import Metric
-
-            now = int(time.time() * 1000)
-            last_epoch[0] = max(last_epoch[0], len(history) - 1)
-            ms = [
-                Metric(k, float(v), now, epoch)
-                for epoch, terms in enumerate(history)
-                for k, v in train_metrics(terms).items()
-            ]
-            client = mlflow.MlflowClient(uri)
-            for i in range(0, len(ms), 1000):
-                client.log_batch(run.info.run_id, metrics=ms[i : i + 1000], synchronous=True)
-
-        def on_round(r: int, rec: dict[str, float]) -> None:
-            """Dataset growth and expert cost per aggregation round (0: perturbed rollouts)."""
-            mlflow.log_metrics({f"dagger/{k}": v for k, v in rec.items()}, step=r)
-
+        loggers = _TrainingLog(uri, run.info.run_id)
         stages, res, ev, summary = pipeline.run(
             spec,
             cache,
-            on_epoch=on_epoch,
-            on_round=on_round,
+            on_epoch=loggers.on_epoch,
+            on_round=loggers.on_round,
             prepared=prepared,
             trained=trained,
-            on_history=on_history,
+            on_history=loggers.on_history,
         )
         log.info("logging metrics and artifacts to run %s", run.info.run_id)
         metrics = {**ev.metrics, **summary, "model/n_parameters": n_parameters(res.model)}
-        with tempfile.TemporaryDirectory() as tmp:
-            t = Path(tmp)
-            ctrl = t / "controller"
-            ctrl.mkdir()
-            # TorchScript, ONNX, dependency-free C, system.json; with safety=filter the
-            # filter's check as C beside controller.c (filter_check.c / .h) and its fallback,
-            # the expert's MPC as C (mpc_expert.c, mpc_fallback.c / .h)
-            export_all(
-                res.model,
-                ctrl,
-                spec.foundation.learner_system,  # the model's input: its system.json
-                P=stages.fit.P,
-                safety=spec.safety,
-                mpc=spec.foundation.expert,
-            )
-            mlflow.log_artifacts(str(ctrl), "controller")
-            ex = stages.dataset.s[:5]
-            with torch.inference_mode():
-                u_ex = res.model(torch.as_tensor(ex, dtype=torch.float32)).numpy()
-            f = spec.foundation
-            key = stages.data_key
-            src = f.cache_dir / "rollouts" / key.split("-")[0]
-            ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.learner_system.name, src)
-            # The model, the run's output, at the last epoch's step, so MLflow links the final
-            # losses to it (not step 0's), before the evaluation metrics, which are linked to it
-            # by id. Named after the controller and seed, registered if asked.
-            model_id = log_controller_model(
-                ctrl,
-                ex,
-                u_ex,
-                name=f"{label if no else spec.loss_set.name}-seed{spec.seed}",
-                step=last_epoch[0],
-                registered_model_name=cfg.tracking.get("register_model"),
-            )
-            # each metric linked to the model and to the data it was computed on (the model
-            # page's "Datasets used": D for the training's, the episodes for the evaluation's);
-            # NaN (undefined) is not logged
-            split_sets = {k: episodes_dataset(v, k, spec.eval) for k, v in ev.starts.items()}
-            split_sets["train"] = ds
-            for split, ms in by_split(defined(metrics)).items():
-                mlflow.log_metrics(ms, model_id=model_id, dataset=split_sets.get(split))
-            mlflow.set_tag(
-                "mlflow.note.content",
-                run_description(name, _what(spec, no), _overrides(spec), metrics),
-            )
-            np.save(t / "P.npy", stages.fit.P)
-            (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
-            mlflow.log_artifact(str(t / "P.npy"))
-            mlflow.log_artifact(str(t / "P.json"))
-            if res.diagnostics:  # what each loss term did (pimpcs.learn.diagnostics)
-                _log_diagnostics(run.info.run_id, uri, res.diagnostics, t, name)
-            from pimpcs.evaluation.benchmark import markdown, to_json
-
-            (t / "benchmark.json").write_text(to_json(ev.benchmark))
-            (t / "benchmark.md").write_text(markdown(ev.benchmark) + "\n")
-            mlflow.log_artifact(str(t / "benchmark.json"))
-            mlflow.log_artifact(str(t / "benchmark.md"))
-            mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (pimpcs.analysis.paired)
-            if spec.eval.plots:
-                for i, (sur, ref) in enumerate(ev.cases):
-                    mlflow.log_artifact(
-                        str(plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.system)),
-                        "plots",
-                    )
+        _log_outputs(
+            cfg,
+            spec,
+            no,
+            label,
+            name,
+            uri,
+            run.info.run_id,
+            loggers.last_epoch,
+            stages,
+            res,
+            ev,
+            metrics,
+        )
         _log_metrics(metrics)
     return metrics
 
 
-def _what(spec, no: int | None) -> str:
+def _parent(cfg: DictConfig) -> dict[str, str] | None:
+    """The run's parent: the sweep's (``pimpcs.runs.sweep``) or ``tracking.parent_run_id``
+    (e.g. an Optuna trial's run)."""
+    parent = _sweep_parent()
+    if cfg.tracking.get("parent_run_id"):  # e.g. an Optuna trial's run
+        parent = {
+            "run_id": cfg.tracking.parent_run_id,
+            "sweep_id": parent["sweep_id"]
+            if parent
+            else str(cfg.tracking.get("tags", {}).get("optuna_study", "tune")),
+        }
+    return parent
+
+
+def _run_tags(cfg: DictConfig, spec, no: int | None, parent: dict[str, str] | None) -> dict:
+    """The run's tags: what the report groups and filters by."""
+    tags = {
+        "controller": controller_label(no) if no else "custom",  # as controller=no7
+        "loss_set": spec.loss_set.name,
+        "loss_forms": spec.loss_set.forms.label,  # paper, or the acting forms' names
+        "l2_scaling": spec.train.l2_scaling,  # L2's units: paper = physical (issue 41, item 7)
+        # the scenarios its data were drawn under (pimpcs.analysis.distribution: the report
+        # marks each test scenario in-distribution, same family or held-out)
+        "trained_on": ",".join(spec.data.scenarios if spec.data.robust else ("nominal",)),
+        # the data-efficiency study: which subset of D (issue 41, item 8)
+        **(
+            {"subset_seed": str(spec.data.subset_seed_of(spec.seed))}
+            if spec.data.trajectories is not None
+            else {}
+        ),
+        "aux": spec.aux.kind,
+        "seed": str(spec.seed),
+        "system": spec.foundation.system.name,  # the plant: runs of systems side by side
+        ROW_KIND: CONTROLLER_RUN,  # not an aggregate (pimpcs.analysis.aggregates)
+        **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
+    }
+    if parent:
+        tags["sweep_id"] = parent["sweep_id"]
+    if parent:
+        tags["sweep_id"] = parent["sweep_id"]
+    return tags
+
+
+class _TrainingLog:
+    """The training's records into the MLflow run: per epoch (a run alone), an ensemble
+    member's history at once, DAgger's rounds; ``last_epoch``: the step the model is logged
+    at, so its page shows the final losses."""
+
+    def __init__(self, uri: str, run_id: str) -> None:
+        self.uri, self.run_id, self.last_epoch = uri, run_id, 0
+
+    @staticmethod
+    def _metrics(terms: dict[str, float]) -> dict[str, float]:
+        from pimpcs.tracking.run_record import defined
+
+        return defined({f"train/{term_label(k)}": v for k, v in terms.items()})
+
+    def on_epoch(self, epoch: int, terms: dict[str, float]) -> None:
+        import mlflow
+
+        self.last_epoch = max(self.last_epoch, epoch)
+        mlflow.log_metrics(self._metrics(terms), step=epoch)
+
+    def on_history(self, history: list[dict[str, float]]) -> None:
+        """An ensemble member's epochs in batches of MLflow's 1,000-metric limit (one
+        write per epoch cost ~7 ms each on SQLite: 1.4 s per 200-epoch run)."""
+        import mlflow
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        self.last_epoch = max(self.last_epoch, len(history) - 1)
+        records = [
+            Metric(k, float(v), now, epoch)
+            for epoch, terms in enumerate(history)
+            for k, v in self._metrics(terms).items()
+        ]
+        client = mlflow.MlflowClient(self.uri)
+        for i in range(0, len(records), 1000):
+            client.log_batch(self.run_id, metrics=records[i : i + 1000], synchronous=True)
+
+    @staticmethod
+    def on_round(r: int, rec: dict[str, float]) -> None:
+        """Dataset growth and expert cost per aggregation round (0: perturbed rollouts)."""
+        import mlflow
+
+        mlflow.log_metrics({f"dagger/{k}": v for k, v in rec.items()}, step=r)
+
+
+def _log_outputs(
+    cfg: DictConfig,
+    spec,
+    no: int | None,
+    label: str,
+    name: str,
+    uri: str,
+    run_id: str,
+    last_epoch: int,
+    stages: Any,
+    res: Any,
+    ev: Any,
+    metrics: dict[str, float],
+) -> None:
+    """The run's outputs into its MLflow run: the controller in every deployable form, the
+    logged model, the metrics linked to it and their data, P, diagnostics, the benchmark, the
+    outcomes and the plots."""
+    import tempfile
+
+    import mlflow
+    import torch
+
+    from pimpcs.deploy.export import export_all
+    from pimpcs.tracking.mlflow_model import episodes_dataset, log_controller_model, log_dataset
+    from pimpcs.tracking.run_record import by_split, defined, run_description
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        ctrl = t / "controller"
+        ctrl.mkdir()
+        # TorchScript, ONNX, dependency-free C, system.json; with safety=filter the
+        # filter's check as C beside controller.c (filter_check.c / .h) and its fallback,
+        # the expert's MPC as C (mpc_expert.c, mpc_fallback.c / .h)
+        export_all(
+            res.model,
+            ctrl,
+            spec.foundation.learner_system,  # the model's input: its system.json
+            P=stages.fit.P,
+            safety=spec.safety,
+            mpc=spec.foundation.expert,
+        )
+        mlflow.log_artifacts(str(ctrl), "controller")
+        ex = stages.dataset.s[:5]
+        with torch.inference_mode():
+            u_ex = res.model(torch.as_tensor(ex, dtype=torch.float32)).numpy()
+        f = spec.foundation
+        key = stages.data_key
+        src = f.cache_dir / "rollouts" / key.split("-")[0]
+        ds = log_dataset(stages.dataset.s, stages.dataset.u_c, key, f.learner_system.name, src)
+        # The model, the run's output, at the last epoch's step, so MLflow links the final
+        # losses to it (not step 0's), before the evaluation metrics, which are linked to it
+        # by id. Named after the controller and seed, registered if asked.
+        model_id = log_controller_model(
+            ctrl,
+            ex,
+            u_ex,
+            name=f"{label if no else spec.loss_set.name}-seed{spec.seed}",
+            step=last_epoch,
+            registered_model_name=cfg.tracking.get("register_model"),
+        )
+        # each metric linked to the model and to the data it was computed on (the model
+        # page's "Datasets used": D for the training's, the episodes for the evaluation's);
+        # NaN (undefined) is not logged
+        split_sets = {k: episodes_dataset(v, k, spec.eval) for k, v in ev.starts.items()}
+        split_sets["train"] = ds
+        for split, ms in by_split(defined(metrics)).items():
+            mlflow.log_metrics(ms, model_id=model_id, dataset=split_sets.get(split))
+        mlflow.set_tag(
+            "mlflow.note.content",
+            run_description(name, _run_summary(spec, no), _overrides(spec), metrics),
+        )
+        _log_files(spec, name, uri, run_id, stages, res, ev, t)
+
+
+def _log_files(
+    spec, name: str, uri: str, run_id: str, stages: Any, res: Any, ev: Any, t: Path
+) -> None:
+    """P, the per-term diagnostics, the benchmark, the outcomes and the plots, written in ``t``
+    and logged as the run's artifacts."""
+    import json
+
+    import mlflow
+    import numpy as np
+
+    from pimpcs.evaluation.benchmark import markdown, to_json
+    from pimpcs.evaluation.evaluate import plot_case
+
+    np.save(t / "P.npy", stages.fit.P)
+    (t / "P.json").write_text(json.dumps(stages.fit.P.tolist()))
+    mlflow.log_artifact(str(t / "P.npy"))
+    mlflow.log_artifact(str(t / "P.json"))
+    if res.diagnostics:  # what each loss term did (pimpcs.learn.diagnostics)
+        _log_diagnostics(run_id, uri, res.diagnostics, t, name)
+    (t / "benchmark.json").write_text(to_json(ev.benchmark))
+    (t / "benchmark.md").write_text(markdown(ev.benchmark) + "\n")
+    mlflow.log_artifact(str(t / "benchmark.json"))
+    mlflow.log_artifact(str(t / "benchmark.md"))
+    mlflow.log_dict(ev.outcomes, "outcomes.json")  # paired tests (pimpcs.analysis.paired)
+    if spec.eval.plots:
+        for i, (sur, ref) in enumerate(ev.cases):
+            mlflow.log_artifact(
+                str(plot_case(sur, ref, i, t / f"case{i + 1}.png", spec.foundation.system)),
+                "plots",
+            )
+
+
+def _run_summary(spec, no: int | None) -> str:
     """One line: which controller, on which plant, how it was trained."""
     row = f"Table I row {controller_label(no)}" if no else "a custom loss set"
     terms = " + ".join(map(term_label, spec.loss_set.terms))
