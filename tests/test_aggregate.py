@@ -7,9 +7,10 @@ from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import expert_rollouts
 from pimpcs.learn.aggregate import DataSettings, label_rollouts, to_dataset, training_draws
 from pimpcs.simulation.scenarios import Scenario, SplitSettings, draw
-from pimpcs.simulation.simulate import SimSettings, plant_step_numpy
+from pimpcs.simulation.simulate import SimSettings
 from pimpcs.systems.planar_quadrotor import total_thrust
 from pimpcs.util.cache import ArtifactCache
+from tests.reference import plant_step_numpy
 
 SIM = SimSettings(steps=30)
 

@@ -221,8 +221,9 @@ def test_a_dagger_round_labels_the_learners_estimate_with_the_expert_told_it(tmp
     from pimpcs.expert.data import Dataset, generate_rollouts
     from pimpcs.learn.aggregate import DataSettings, aggregate
     from pimpcs.simulation.scenarios import Scenario
-    from pimpcs.simulation.simulate import SimSettings, plant_step_numpy
+    from pimpcs.simulation.simulate import SimSettings
     from pimpcs.util.cache import ArtifactCache
+    from tests.reference import plant_step_numpy
 
     sim = SimSettings(steps=30)
     s0 = np.array([[1.0, 5.0, 0, 0, 0, 0, 0.0, 0.0, 0.0]])

@@ -4,6 +4,7 @@ import torch
 
 from pimpcs.simulation.simulate import SimSettings, simulate, zero_policy
 from pimpcs.systems.planar_quadrotor import NU, NX, QuadrotorParams, euler_step, f, total_thrust
+from tests.reference import plant_step_numpy
 
 
 def _random(rng, n=50):
@@ -70,7 +71,7 @@ def test_invalid_params_rejected():
 
 
 def test_compiled_plant_step_matches_numpy(params, rng):
-    from pimpcs.simulation.simulate import plant_step, plant_step_numpy
+    from pimpcs.simulation.simulate import plant_step
 
     s, u = _random(rng, 30)
     u = u - 3.0  # some totals saturate at u_min: the clip must agree too
@@ -94,7 +95,7 @@ def test_plant_as_compiled_c_matches_numpy_and_the_virtual_machine(params, rng, 
     F = sim_mod._batched("nominal", params, 10, B)
     assert F.class_name() == "External"  # compiled, not CasADi's Map
     a, ua = sim_mod.plant_step(s, u, params, 10)
-    b, ub = sim_mod.plant_step_numpy(s, u, params, 10)
+    b, ub = plant_step_numpy(s, u, params, 10)
     np.testing.assert_allclose(a, b, atol=1e-12)
     np.testing.assert_allclose(ua, ub, atol=1e-12)
     vm = sim_mod._plant(params, 10).map(B)

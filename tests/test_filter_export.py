@@ -25,10 +25,11 @@ from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
 from pimpcs.expert import MPCSettings
 from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.scenarios import Scenario, draw_starts
-from pimpcs.simulation.simulate import SimSettings, plant_step_numpy, simulate
+from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.base import total_input, violation
 from pimpcs.systems.cartpole import CartPole
 from pimpcs.util.ccompile import build, compile_c
+from tests.reference import plant_step_numpy
 
 # the build the verdicts are compared under: the compiled check's own flags (no FMA contraction,
 # so the float operations run in the order the Python reference's run)

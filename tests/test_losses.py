@@ -2,16 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from pimpcs.learn.losses import (
-    LossSet,
-    control_loss,
-    dynamics_loss,
-    feasibility_loss,
-    loss_terms,
-    lyapunov_loss,
-    total_loss,
-)
+from pimpcs.learn.losses import LossSet, loss_terms, total_loss
 from pimpcs.systems.planar_quadrotor import NX, QuadrotorParams, euler_step
+from tests.reference import control_loss, dynamics_loss, feasibility_loss, lyapunov_loss
 
 P_ID = torch.eye(NX, dtype=torch.float64)
 

@@ -35,9 +35,9 @@ from pimpcs.evaluation.evaluate import SurrogatePolicy
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.mpc import _compiled
-from pimpcs.simulation.simulate import plant_step_numpy
 from pimpcs.systems.cartpole import CartPole
 from pimpcs.util.ccompile import build
+from tests.reference import plant_step_numpy
 
 PLAIN_C99 = ("-std=c99", "-pedantic", "-Wall", "-Werror", "-O2")
 OBJECT = ("-std=c99", "-O2", "-fPIC", "-c")  # mpc_expert.c: compiled once per export

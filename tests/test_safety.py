@@ -18,9 +18,10 @@ from pimpcs.expert.data import expert_rollouts
 from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.scenarios import Realization, Scenario, draw_starts
-from pimpcs.simulation.simulate import SimSettings, plant_step_numpy, simulate
+from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.planar_quadrotor import NU
 from pimpcs.util.cache import ArtifactCache
+from tests.reference import plant_step_numpy
 
 P = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
 

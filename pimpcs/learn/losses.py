@@ -289,25 +289,6 @@ def row_values(s, u_hat, v, u_c, s_plus, P, scale, system: System, forms: LossFo
 HINGES = ("L3", "L3~", "L4", "L4~")  # terms whose rows are a hinge: active where > 0
 
 
-def control_loss(u_hat: torch.Tensor, u_c: torch.Tensor) -> torch.Tensor:
-    return row_control(u_hat, u_c).mean(-1)
-
-
-def dynamics_loss(
-    s_hat_plus: torch.Tensor, s_plus: torch.Tensor, scale: torch.Tensor | None = None
-) -> torch.Tensor:
-    return row_dynamics(s_hat_plus, s_plus, scale).mean(-1)
-
-
-def lyapunov_loss(s: torch.Tensor, s_hat_plus: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-    return row_lyapunov(s, s_hat_plus, P).mean(-1)
-
-
-def feasibility_loss(s_hat_plus: torch.Tensor, system: System) -> torch.Tensor:
-    """Squared hinge of the system's state constraints ``g(s^+) <= 0``, summed over them."""
-    return row_feasibility(s_hat_plus, system).mean(-1)
-
-
 def loss_terms(
     model: torch.nn.Module,
     system: System,

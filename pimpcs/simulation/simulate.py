@@ -132,15 +132,6 @@ def plant_step(s: np.ndarray, u_c: np.ndarray, system: System, substeps: int) ->
     return np.asarray(x).T.reshape(s.shape), np.asarray(u).T.reshape(u_c.shape)
 
 
-def plant_step_numpy(s: np.ndarray, u_c: np.ndarray, system: System, substeps: int):
-    """Reference numpy implementation of :func:`plant_step` (used to test it)."""
-    u = saturate(total_input(s, u_c, system), system)
-    h = system.dt_c / substeps
-    for _ in range(substeps):
-        s = rk4(s, u, system, h)
-    return s, u
-
-
 def simulate(
     policy: Policy,
     s0: np.ndarray,
