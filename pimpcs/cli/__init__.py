@@ -60,7 +60,7 @@ def guarded(prog: str) -> Callable[[Callable[[Any], Any]], Callable[[Any], Any]]
                 print(f"{prog}: configuration error: {where}{first}", file=sys.stderr)
                 sys.exit(2)
             except Exception as e:
-                from pimpcs.util.signals import crash_report
+                from pimpcs.util.interrupts import crash_report
 
                 inputs, out = "", None
                 try:

@@ -24,7 +24,7 @@ def _uri(cfg: DictConfig) -> str | None:
     return None if uri is None else str(uri)
 
 
-@hydra.main(config_path=CONF, config_name="export")
+@hydra.main(config_path=CONF, config_name="data_export")
 @guarded("pimpcs.data")
 def data_main(cfg: DictConfig) -> None:
     from pimpcs.config import check_writes, store_sources, writable_dir
@@ -45,7 +45,7 @@ def data_main(cfg: DictConfig) -> None:
         )
     except ConfigError as e:
         exit_on_config_error(e)
-    from pimpcs.util.signals import Interrupted, interruptible
+    from pimpcs.util.interrupts import Interrupted, interruptible
 
     try:
         with interruptible(), b.parallel():
@@ -76,7 +76,7 @@ def benchmark_main(cfg: DictConfig) -> None:
         build_benchmark(cfg)  # validate everything before any cache entry is written
     except ConfigError as e:
         exit_on_config_error(e)
-    from pimpcs.util.signals import Interrupted, interruptible
+    from pimpcs.util.interrupts import Interrupted, interruptible
 
     try:
         with interruptible():  # Ctrl-C / SIGTERM: exit 130 / 143, no traceback

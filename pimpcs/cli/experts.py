@@ -164,7 +164,7 @@ def markdown(result: dict[str, Any]) -> str:
 @hydra.main(config_path=CONF, config_name="experts")
 @guarded("pimpcs.experts")
 def main(cfg: DictConfig) -> None:
-    from pimpcs.util.signals import Interrupted, interruptible
+    from pimpcs.util.interrupts import Interrupted, interruptible
 
     try:
         checked = check(cfg)

@@ -31,7 +31,7 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
         members = ensemble_members(cfg, spec) if spec.ensemble_seeds else None
     except ConfigError as e:
         exit_on_config_error(e)
-    from pimpcs.util.signals import Interrupted, exit_now_if_abandoned, interruptible
+    from pimpcs.util.interrupts import Interrupted, exit_now_if_abandoned, interruptible
 
     try:
         # SIGINT/SIGTERM end the run KILLED and stop the workers

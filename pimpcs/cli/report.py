@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         "--by", default=None, metavar="TAG", help="one Table I per value of this run tag (cell)"
     )
     a = ap.parse_args(argv)
-    from pimpcs.util.signals import command
+    from pimpcs.util.interrupts import command
 
     return command(ap.prog, lambda: _run(ap, a))
 

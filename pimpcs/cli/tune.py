@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     sh.add_argument("--study", required=True)
     sh.add_argument("--storage", default=None, help="default: sqlite:///./optuna.db")
     a = ap.parse_args(argv)
-    from pimpcs.util.signals import command
+    from pimpcs.util.interrupts import command
 
     return command(f"{ap.prog} {a.cmd}", lambda: _run(ap, a))
 

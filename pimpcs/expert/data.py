@@ -267,7 +267,7 @@ def generate_rollouts(
         for i in idx
     )
     parts: dict[int, tuple] = {}
-    # workers die with this process, even on SIGKILL (pimpcs.util.signals.worker_init)
+    # workers die with this process, even on SIGKILL (pimpcs.util.interrupts.worker_init)
     par = pool(n_jobs, return_as="generator_unordered")  # loky processes, or Ray tasks
     with progress(total=len(s0), desc=desc, unit="traj") as bar:
         for i, res in par(jobs):

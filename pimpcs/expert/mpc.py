@@ -30,7 +30,7 @@ import numpy as np
 import scipy.linalg
 
 from pimpcs.systems.base import System, check_length, rk4
-from pimpcs.util import signals
+from pimpcs.util import interrupts
 from pimpcs.util.schema import setting, validate
 
 SOLVERS = ("sqpmethod", "fatrop", "ipopt")
@@ -393,7 +393,7 @@ class NMPC:
             t0 = time.perf_counter()
             r = self._generated.solve(s0, w0, self._lam_x0, self._lam_g0)
             wall = time.perf_counter() - t0
-            signals.check_swallowed()
+            interrupts.check_swallowed()
             stats = SolveStats(name, r.success, r.status, r.iterations, wall)
             return {"x": r.x, "lam_g": r.lam_g, "lam_x": r.lam_x}, stats
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
@@ -408,7 +408,7 @@ class NMPC:
         t0 = time.perf_counter()
         sol = solver(**args)
         wall = time.perf_counter() - t0
-        signals.check_swallowed()  # a Ctrl-C the solver turned into a failed status
+        interrupts.check_swallowed()  # a Ctrl-C the solver turned into a failed status
         st = solver.stats()
         stats = SolveStats(
             solver=name,

@@ -164,7 +164,7 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
         lyapunov_profile,
         subset_trajectories,
     )
-    from pimpcs.util import signals
+    from pimpcs.util import interrupts
     from pimpcs.util.cache import ArtifactCache
 
     spec, f = ps.spec, ps.spec.foundation
@@ -179,7 +179,7 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="pimpcs-peer-") as tmp:
         trained = train_peer(ps, Path(tmp), d)
-    signals.check_swallowed()  # a Ctrl-C that CasADi turned into a failed solve
+    interrupts.check_swallowed()  # a Ctrl-C that CasADi turned into a failed solve
     log.info("%s trained in %.1f s (with its sampling)", ps.peer, time.perf_counter() - t0)
     probe = np.random.default_rng(ps.spec.seed).uniform(ps.box[0], ps.box[1], (64, system.nx))
     check = export_folder(trained.policy, system, out_dir, probe, trained.own)
@@ -294,7 +294,7 @@ def main(cfg: DictConfig) -> None:
         sys.exit(2)
     from hydra.core.hydra_config import HydraConfig
 
-    from pimpcs.util.signals import Interrupted, interruptible
+    from pimpcs.util.interrupts import Interrupted, interruptible
 
     out_dir = ps.out_dir or Path(HydraConfig.get().runtime.output_dir) / "controller"
     try:

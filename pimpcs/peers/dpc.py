@@ -30,7 +30,7 @@ from torch import nn
 from pimpcs.expert.mpc import MPCSettings, terminal_weight
 from pimpcs.peers.common import Trained, n_parameters
 from pimpcs.systems.base import System, constraint_values, rk4
-from pimpcs.util import signals
+from pimpcs.util import interrupts
 from pimpcs.util.schema import setting, validate
 
 log = logging.getLogger(__name__)
@@ -152,7 +152,7 @@ def train(
         def end_epoch(self, trainer, output):
             keys = {"mean_train_loss": "train_loss", "mean_dev_loss": "dev_loss"}
             history.append({v: float(output[k]) for k, v in keys.items() if k in output})
-            signals.check_swallowed()
+            interrupts.check_swallowed()
 
     trainer = Trainer(
         problem,

@@ -28,8 +28,8 @@ from pimpcs.learn.auxiliary import sample_aux
 from pimpcs.learn.lyapunov import LyapunovFit, fit_P
 from pimpcs.learn.train import EpochCallback, TrainResult, train, train_ensemble
 from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.interrupts import call_interruptibly
 from pimpcs.util.progress import quiet
-from pimpcs.util.signals import call_interruptibly
 
 log = logging.getLogger(__name__)
 

@@ -47,11 +47,11 @@ class MLflowSweepCallback(Callback):
         from pimpcs.analysis.aggregates import AGGREGATE, ROW_KIND
         from pimpcs.tracking.run_record import set_view, split_settings, sweep_kind
         from pimpcs.tracking.store import ensure_experiment, process_tags, resolve_uri
-        from pimpcs.util import signals
+        from pimpcs.util import interrupts
 
         if not config.tracking.enabled:
             return
-        self._handlers = signals.install_exit_handlers()  # so that atexit runs on SIGTERM
+        self._handlers = interrupts.install_exit_handlers()  # so that atexit runs on SIGTERM
         self.uri = resolve_uri(config.tracking.uri)
         exp_id = self.exp_id = ensure_experiment(self.uri, config.tracking.experiment)
         overrides = list(config.hydra.overrides.task)
@@ -93,7 +93,7 @@ class MLflowSweepCallback(Callback):
             try:
                 from pimpcs.analysis.report import BASELINES, SCENARIO_COLUMNS
 
-                with signals.worker_watchdog():  # its rollout workers die with this process
+                with interrupts.worker_watchdog():  # its rollout workers die with this process
                     base = prewarm(config)
                 # an artifact, not ~140 one-point metrics crowding the parent's charts
                 client.log_dict(
@@ -118,13 +118,13 @@ class MLflowSweepCallback(Callback):
         import mlflow
 
         from pimpcs.tracking.store import close_stale_runs
-        from pimpcs.util import signals
+        from pimpcs.util import interrupts
 
         client = mlflow.MlflowClient(self.uri)
-        signum = signals.last_signal if signum is None else signum
+        signum = interrupts.last_signal if signum is None else signum
         if client.get_run(self.run_id).info.status == "RUNNING":
             if signum is not None:
-                reason = f"interrupted by {signals.signal_name(signum)}"
+                reason = f"interrupted by {interrupts.signal_name(signum)}"
                 client.set_tag(self.run_id, "failure_reason", reason)
             client.set_terminated(self.run_id, status)
         if self.exp_id is None:
@@ -143,15 +143,15 @@ class MLflowSweepCallback(Callback):
             return
         import mlflow
 
-        from pimpcs.util import signals
+        from pimpcs.util import interrupts
 
         # Hydra calls this from a `finally`: a sweep stopped by a signal (here, or in a job that
         # exited 130/143) is being unwound; it gets no report and ends KILLED, with its jobs.
-        signum = signals.stopping_signal(sys.exc_info()[1])
+        signum = interrupts.stopping_signal(sys.exc_info()[1])
         if signum is not None:
             self._end_if_open("KILLED", signum)
             self.run_id = None
-            signals.restore_handlers(self._handlers)
+            interrupts.restore_handlers(self._handlers)
             return
         client = mlflow.MlflowClient(self.uri)
         error = sys.exc_info()[1]
@@ -159,7 +159,7 @@ class MLflowSweepCallback(Callback):
             client.set_tag(self.run_id, "failure_reason", f"{type(error).__name__}: {error}")
             client.set_terminated(self.run_id, "FAILED")
             self.run_id = None
-            signals.restore_handlers(self._handlers)
+            interrupts.restore_handlers(self._handlers)
             return
         status = "FINISHED"
         self._log_summary(client, config)
@@ -193,7 +193,7 @@ class MLflowSweepCallback(Callback):
                 status = "FAILED"
         client.set_terminated(self.run_id, status)
         self.run_id = None
-        signals.restore_handlers(self._handlers)  # a signal until here still ends the parent run
+        interrupts.restore_handlers(self._handlers)  # a signal until here still ends the parent run
 
     def _log_summary(self, client, config: DictConfig) -> None:
         """Counts and per-controller means of the jobs' metrics on the parent run."""

@@ -340,7 +340,7 @@ def tracked_run(
     default_kind: str | None = None,
 ) -> Iterator[Any]:
     """An MLflow run that ends FINISHED, FAILED with ``failure_reason`` on an exception, or KILLED
-    when a signal stopped it (:class:`pimpcs.util.signals.Interrupted`, KeyboardInterrupt, or any
+    when a signal stopped it (:class:`pimpcs.util.interrupts.Interrupted`, KeyboardInterrupt, or any
     exception escaping after a signal arrived); never left RUNNING by this process.
 
     Before the run starts, runs that dead processes of this host left RUNNING are closed KILLED.
@@ -349,7 +349,7 @@ def tracked_run(
     """
     import mlflow
 
-    from pimpcs.util import signals
+    from pimpcs.util import interrupts
 
     mlflow.set_tracking_uri(uri)
     exp_id = ensure_experiment(uri, experiment, default_kind=default_kind)
@@ -360,26 +360,26 @@ def tracked_run(
     all_tags = {**(tags or {}), **process_tags()}
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
-    with signals.shielded():
+    with interrupts.shielded():
         run = mlflow.start_run(experiment_id=exp_id, run_name=run_name, tags=all_tags)
     try:
-        signals.check()  # a signal held back while the run was being created
+        interrupts.check()  # a signal held back while the run was being created
         yield run
     except BaseException as e:
-        signum = signals.signal_of(e)
+        signum = interrupts.signal_of(e)
         if signum is None:
             status, reason = "FAILED", f"{type(e).__name__}: {e}"
-        elif isinstance(e, signals.Interrupted):
+        elif isinstance(e, interrupts.Interrupted):
             status, reason = "KILLED", str(e)
         else:
-            status, reason = "KILLED", f"interrupted by {signals.signal_name(signum)}"
+            status, reason = "KILLED", f"interrupted by {interrupts.signal_name(signum)}"
             if not isinstance(e, KeyboardInterrupt):  # e.g. what CasADi made of it
                 reason += f" (surfaced as {type(e).__name__}: {e})"
-        with signals.shielded():
+        with interrupts.shielded():
             with contextlib.suppress(Exception):
                 mlflow.set_tag("failure_reason", reason[:5000])
             mlflow.end_run(status=status)
         raise
     else:
-        with signals.shielded():
+        with interrupts.shielded():
             mlflow.end_run(status="FINISHED")

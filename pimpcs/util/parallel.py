@@ -1,7 +1,7 @@
 """The process pool of the expert's rollouts and labels: loky here, or Ray on a cluster.
 
 Core code calls :func:`pool` and never names a backend: ``loky`` processes by default (never
-threads: CasADi objects are not thread-safe), each running :func:`~pimpcs.util.signals.
+threads: CasADi objects are not thread-safe), each running :func:`~pimpcs.util.interrupts.
 worker_init` so it dies with this process; inside ``with ray_backend(address)`` (the commands'
 ``backend=ray``) the same ``Parallel`` calls become Ray tasks through joblib's Ray backend
 (``ray.util.joblib``), spread over the cluster's CPUs. Results are the same either way: each
@@ -19,7 +19,7 @@ from typing import Any
 
 from joblib import Parallel
 
-from pimpcs.util.signals import worker_init
+from pimpcs.util.interrupts import worker_init
 
 log = logging.getLogger(__name__)
 BACKENDS = ("loky", "ray")

@@ -103,11 +103,11 @@ class Scheduling(Trials):
         except BaseException:
             # SIGINT / SIGTERM (SystemExit) or a failed launch: stop the other trials' jobs,
             # as a launcher stops its own batch when interrupted in the calling thread
-            from pimpcs.util import signals
+            from pimpcs.util import interrupts
 
             if inflight:
                 cancel = getattr(self.launcher, "cancel", None)
                 if cancel is not None:
                     cancel()
-                signals.stop_workers()
+                interrupts.stop_workers()
             raise
