@@ -214,6 +214,35 @@ def test_do_mpc_trainer_reads_d_as_states_and_the_experts_total_inputs(tmp_path)
     assert tr.summary["peer/expert_solves"] == n and len(tr.history) == 2
 
 
+def test_do_mpc_like_for_like_is_pimpcs_network_on_u_c_with_its_step_budget(tmp_path) -> None:
+    """Issue 41, item 6: do-mpc's Trainer with pimpcs's network (312 parameters, sigmoid), the
+    correction u_c as its target and a pimpcs run's step budget; exported on the control law."""
+    pytest.importorskip("do_mpc")
+    from pimpcs.expert.data import Dataset
+    from pimpcs.peers import dompc
+
+    st = dompc.like_settings(dompc.DoMPCSettings(), 81_900, 200, 1024)
+    assert (st.n_hidden_layers, st.n_neurons, st.act_fn) == (3, 10, "sigmoid")
+    # pimpcs: 200 epochs x 80 batches = 16,000 steps; the Trainer: 65,520 training rows in
+    # batches of 1,000 = 66 steps an epoch, so 243 epochs (16,038 steps)
+    assert st.epochs == 243
+    rng = np.random.default_rng(5)
+    n = 40
+    s = rng.normal(size=(n, P.nx)) * 0.3
+    u_c = rng.normal(size=(n, P.nu)) * 0.5
+    d = Dataset(s, u_c, s, np.repeat(np.arange(4), 10), np.tile(np.arange(10), 4))
+    box = common.state_box(P, None, None)
+    tr = dompc.train_like_for_like(P, EXPERT, dompc.DoMPCSettings(batch_size=8), box,
+                                   tmp_path, 0, d, epochs=2, batch_size=20)  # fmt: skip
+    assert tr.summary["model/n_parameters"] == 312
+    assert tr.summary["peer/budget_steps"] == 4 and tr.summary["peer/adam_steps"] >= 4
+    with open(tmp_path / "sampling" / dompc.DATASET / f"data_{dompc.DATASET}_opt.pkl", "rb") as f:
+        u0 = np.concatenate(list(pickle.load(f)["u0"]))
+    assert np.allclose(np.sort(u0, 0), np.sort(u_c, 0))  # the target is u_c itself
+    check = common.export_folder(tr.policy, P, tmp_path / "ctrl", s, tr.own)
+    assert check["max_abs_err"] < 1e-4
+
+
 # ---- NeuroMANCER -----------------------------------------------------------------------------
 
 

@@ -148,6 +148,11 @@ def train_peer(ps: PeerSpec, work: Path, d: Any) -> Any:
 
     if ps.peer == "do_mpc":
         return dompc.train_end_to_end(f.system, f.expert, ps.settings, ps.box, work, ps.spec.seed)
+    if ps.peer == "do_mpc_like":  # pimpcs's network, u_c, the run's train.epochs / batch_size
+        t = ps.spec.train
+        return dompc.train_like_for_like(
+            f.system, f.expert, ps.settings, ps.box, work, ps.spec.seed, d, t.epochs, t.batch_size
+        )
     return dompc.train_on_dataset(f.system, f.expert, ps.settings, ps.box, work, ps.spec.seed, d)
 
 
@@ -201,7 +206,7 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
         "peer/export_max_abs_err": check["max_abs_err"],
         "latency/torchscript_us": torchscript_us(policy.model, starts),
     }
-    if ps.peer == "do_mpc_on_d":
+    if ps.peer in ("do_mpc_on_d", "do_mpc_like"):
         metrics["data/n_tuples"] = float(len(d))
     return metrics, ev, trained, key
 

@@ -105,8 +105,14 @@ def mpc(system: System, st: MPCSettings, setup: bool = True) -> Any:
     return c
 
 
-def approx_mpc(c: Any, st: DoMPCSettings, box: tuple[np.ndarray, np.ndarray]) -> Any:
-    """do-mpc's ``ApproxMPC`` of MPC ``c``, scaled on the state ``box`` (on the CPU)."""
+def approx_mpc(
+    c: Any,
+    st: DoMPCSettings,
+    box: tuple[np.ndarray, np.ndarray],
+    out_box: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Any:
+    """do-mpc's ``ApproxMPC`` of MPC ``c``, scaled on the state ``box`` (on the CPU); its
+    output scaled and clipped on ``out_box`` where given (default: the MPC's input limits)."""
     from do_mpc.approximateMPC import ApproxMPC
 
     a = ApproxMPC(c)
@@ -116,6 +122,9 @@ def approx_mpc(c: Any, st: DoMPCSettings, box: tuple[np.ndarray, np.ndarray]) ->
     a.settings.device = "cpu"
     a.settings.lbx = torch.tensor(box[0].reshape(-1, 1))
     a.settings.ubx = torch.tensor(box[1].reshape(-1, 1))
+    if out_box is not None:
+        a.settings.lbu = torch.tensor(np.asarray(out_box[0], float).reshape(-1, 1))
+        a.settings.ubu = torch.tensor(np.asarray(out_box[1], float).reshape(-1, 1))
     with contextlib.redirect_stdout(io.StringIO()):  # setup prints the network
         a.setup()
     return a
@@ -239,14 +248,15 @@ def train_end_to_end(
     return Trained(policy_of(a, system).eval(), own_forward(a), summary, history)
 
 
-def write_dataset(d: Any, system: System, work: Path) -> Path:
+def write_dataset(d: Any, system: System, work: Path, correction: bool = False) -> Path:
     """pimpcs's D in the file do-mpc's ``Trainer`` reads: one row per trajectory, its states
-    (``x0``) and the expert's total inputs (``u0 = u_e + K s + u_c``)."""
+    (``x0``) and the expert's total inputs (``u0 = u_e + K s + u_c``; ``correction``: the
+    correction ``u_c`` itself, pimpcs's target)."""
     import pandas as pd
 
     folder = work / "sampling" / DATASET
     folder.mkdir(parents=True, exist_ok=True)
-    u = system.u_e + d.s @ system.K.T + d.u_c
+    u = d.u_c if correction else system.u_e + d.s @ system.K.T + d.u_c
     rows = []
     for tr in np.unique(d.traj):
         i = np.flatnonzero(d.traj == tr)
@@ -281,3 +291,74 @@ def train_on_dataset(
     solves = len(d)  # the expert's solves that made D
     summary = _summary(a, history, wall, solves)
     return Trained(policy_of(a, system).eval(), own_forward(a), summary, history)
+
+
+# pimpcs's network (conf/model/mlp.yaml: 6-10-10-10-2, sigmoid, 312 parameters on the quadrotor)
+LIKE_NETWORK = {"n_hidden_layers": 3, "n_neurons": 10, "act_fn": "sigmoid"}
+
+
+class OnCorrection(torch.nn.Module):
+    """``sat(u_e + K s + c(s))``: a correction network on pimpcs's control law, as the total
+    input a peer's policy returns."""
+
+    def __init__(self, correction: torch.nn.Module, system: System) -> None:
+        super().__init__()
+        self.correction = correction
+        self.register_buffer("u_e", torch.as_tensor(system.u_e, dtype=torch.float32))
+        self.register_buffer("K_T", torch.as_tensor(system.K.T.copy(), dtype=torch.float32))
+        self.register_buffer("lo", torch.as_tensor(system.u_lower, dtype=torch.float32))
+        self.register_buffer("hi", torch.as_tensor(system.u_upper, dtype=torch.float32))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        u = self.u_e + s @ self.K_T + self.correction(s)
+        return torch.minimum(torch.maximum(u, self.lo), self.hi)
+
+
+def like_settings(st: DoMPCSettings, n_rows: int, epochs: int, batch_size: int) -> DoMPCSettings:
+    """``st`` with pimpcs's network and pimpcs's step budget: ``epochs`` x ceil(``n_rows`` /
+    ``batch_size``) Adam steps (a pimpcs run's), met by the Trainer's epochs over its training
+    share of the rows in batches of its own ``batch_size`` (rounded up to whole epochs);
+    do-mpc's learning rate, validation split and scheduler stay its own."""
+    from dataclasses import replace
+
+    budget = epochs * -(-n_rows // batch_size)
+    per_epoch = -(-int(round(n_rows * (1 - st.val))) // st.batch_size)
+    return replace(st, **LIKE_NETWORK, epochs=max(1, -(-budget // per_epoch)))
+
+
+def train_like_for_like(
+    system: System,
+    expert: MPCSettings,
+    st: DoMPCSettings,
+    box: tuple[np.ndarray, np.ndarray],
+    work: Path,
+    seed: int,
+    d: Any,
+    epochs: int,
+    batch_size: int,
+) -> Trained:
+    """``peer=do_mpc_like``: do-mpc's ``Trainer`` on D with pimpcs's network, the correction
+    ``u_c`` as its target (scaled and clipped on D's range of ``u_c``, widened by a tenth) and
+    the step budget of a pimpcs run of ``epochs`` at ``batch_size`` (:func:`like_settings`)."""
+    st = like_settings(st, len(d), epochs, batch_size)
+    c = mpc(system, expert, setup=False)
+    lo, hi = d.u_c.min(0), d.u_c.max(0)
+    pad = 0.1 * np.maximum(hi - lo, 1e-6)
+    a = approx_mpc(c, st, box, (lo - pad, hi + pad))
+    write_dataset(d, system, work, correction=True)
+    history, wall = _train(a, st, work, seed)
+    summary = _summary(a, history, wall, len(d))
+    steps = len(history) * -(-int(round(len(d) * (1 - st.val))) // st.batch_size)
+    summary |= {"peer/adam_steps": float(steps), "peer/budget_steps": float(
+        epochs * -(-len(d) // batch_size))}  # fmt: skip
+    net = ScaledClipped(a.net, a.x_shift.numpy(), a.x_range.numpy(), a.y_shift.numpy(),
+                        a.y_range.numpy(), lo - pad, hi + pad)  # fmt: skip
+    policy = OnCorrection(net, system).eval()
+    lo_u, hi_u = system.u_lower, system.u_upper
+
+    def own(s: np.ndarray) -> np.ndarray:  # ApproxMPC.make_step on the control law
+        u_c = own_forward(a)(s)
+        return np.clip(system.u_e + s @ system.K.T + u_c, lo_u, hi_u)
+
+    settings = {"network": LIKE_NETWORK, "epochs": st.epochs, "output": "u_c"}
+    return Trained(policy, own, summary, history, settings)
