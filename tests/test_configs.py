@@ -248,6 +248,8 @@ def test_the_sweeps_are_on_the_search_path_from_any_directory(tmp_path, monkeypa
 def test_every_experiment_composes_and_validates():
     for f in sorted((CONF / "experiment").glob("*.yaml")):
         build_spec(_compose([f"+experiment={f.stem}"]))
+    for f in sorted((CONF / "tuned").glob("*.yaml")):  # the exported trials kept
+        build_spec(_compose([f"+tuned={f.stem}"]))
 
 
 def test_data_scenarios_come_from_the_scenario_group_and_bad_names_are_named():

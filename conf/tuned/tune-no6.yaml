@@ -1,5 +1,7 @@
 # @package _global_
-# Trial 0 of Optuna study tune-no6 (./optuna.db); values [1.0, 1.0]
+# Generated (python -m pimpcs.tune export --study tune-no6), kept as the study's result: trial 0 of the
+# Optuna study tune-no6; values [1.0, 1.0]. Run as +tuned=tune-no6 (conf/tuned: exported trials, not
+# hand-written experiments).
 defaults:
   - override /controller: no6
 weights:
