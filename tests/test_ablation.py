@@ -80,7 +80,7 @@ def test_ray_launcher_gives_the_joblib_results(sweep, ray_sweep):
         if r.data.tags.get("role") != "sweep_parent"
     }
     jobs = [r for r in ray_runs if r.data.tags.get("role") != "sweep_parent"]
-    assert sorted(r.data.tags["controller"] for r in jobs) == ["1", "7"]
+    assert sorted(r.data.tags["controller"] for r in jobs) == ["no1", "no7"]
     for r in jobs:
         assert r.info.status == "FINISHED"
         want = by_key[(r.data.tags["controller"], "0")]
@@ -107,10 +107,10 @@ def test_server_on_postgres_holds_runs_artifacts_models_and_report(ray_sweep, ml
     m = parent.data.metrics
     assert m["runs/finished"] == 2 and m["runs/not_finished"] == 0
     vals = {r.data.tags["controller"]: r.data.metrics["suite_success_rate"] for r in jobs}
-    assert m["suite_success_rate"] == pytest.approx(sum(vals.values()) / 2)
-    assert m["no7/suite_success_rate"] == pytest.approx(vals["7"])
+    assert m["mean/suite_success_rate"] == pytest.approx(sum(vals.values()) / 2, rel=1e-3)
+    assert m["mean/no7/suite_success_rate"] == pytest.approx(vals["no7"], rel=1e-3)
     # artifacts went through the server into its artifact store on disk
-    job = next(r for r in jobs if r.data.tags["controller"] == "7")
+    job = next(r for r in jobs if r.data.tags["controller"] == "no7")
     assert job.info.artifact_uri.startswith("mlflow-artifacts:")
     on_disk = {
         f.relative_to(mlflow_pg.artifacts).parts[1] for f in mlflow_pg.artifacts.rglob("*.pt")
@@ -151,25 +151,40 @@ def test_every_run_is_in_mlflow_with_tags(sweep):
     pid, sid = parents[0].info.run_id, parents[0].data.tags["sweep_id"]
     assert len(children) == 4
     got = sorted((r.data.tags["controller"], r.data.tags["seed"]) for r in children)
-    assert got == [("1", "0"), ("1", "1"), ("7", "0"), ("7", "1")]
+    assert got == [("no1", "0"), ("no1", "1"), ("no7", "0"), ("no7", "1")]
     for r in children:
         assert r.info.status == "FINISHED"
         assert r.data.tags["mlflow.parentRunId"] == pid
         assert r.data.tags["sweep_id"] == sid
         assert r.data.tags["loss_set"] in {"l1", "l1_l2_l3aux"}
-        assert r.data.tags["aux"] == ("none" if r.data.tags["controller"] == "1" else "box")
+        assert r.data.tags["aux"] == ("none" if r.data.tags["controller"] == "no1" else "box")
+        assert r.data.tags["row_kind"] == "controller_run"
         assert r.data.tags["pimpcs.launch.train.threads"] == "1"  # a launch setting: a tag
-        assert r.data.params["controller"] in {"No. 1", "No. 7"}  # the varied factor: a param
-    # the parent reads like its children: their headline names (means), the sweep's overrides
-    # as parameters, Table I in its description
+        assert r.data.params["controller"] == r.data.tags["controller"]  # the varied factor
+        assert r.info.run_name.startswith(r.data.tags["controller"] + "-")  # one name
+    # the parent is an aggregate row: its means under mean/ (never a run's names, so it never
+    # sorts among them), 4 significant digits, the sweep's overrides as parameters, the
+    # verdicts first in its description
     parent = parents[0]
+    assert parent.data.tags["row_kind"] == "aggregate"
+    assert not set(parent.data.metrics) & set(children[0].data.metrics)
     want = np.mean([r.data.metrics["suite_success_rate"] for r in children])
-    assert parent.data.metrics["suite_success_rate"] == pytest.approx(want)
-    seven = [r.data.metrics["success_rate"] for r in children if r.data.tags["controller"] == "7"]
-    assert parent.data.metrics["no7/success_rate"] == pytest.approx(np.mean(seven))
+    assert parent.data.metrics["mean/suite_success_rate"] == pytest.approx(want, rel=1e-3)
+    seven = [r.data.metrics["success_rate"] for r in children if r.data.tags["controller"] == "no7"]
+    assert parent.data.metrics["mean/no7/success_rate"] == pytest.approx(np.mean(seven), rel=1e-3)
+    for k, v in parent.data.metrics.items():
+        assert v == float(f"{v:.4g}"), (k, v)  # rounded
+        assert not k.startswith("baseline/"), k  # the baselines: an artifact
+    # a mean over fewer runs than the sweep's is named so, beside how many
+    for k in parent.data.metrics:
+        if k.startswith("mean_where_defined/"):
+            n = parent.data.metrics["runs_defined/" + k.split("/", 1)[1]]
+            assert 0 < n < 4
     assert parent.data.params["controller"] == "no1,no7" and parent.data.params["seed"] == "0,1"
     note = parent.data.tags["mlflow.note.content"]
-    assert "python -m pimpcs -m" in note and "Table I" in note and "| 7 |" in note
+    assert "python -m pimpcs -m" in note and "Table I" in note and "| no7 |" in note
+    assert note.startswith("## Verdicts") and len(note) <= 8000
+    assert "report/table_I.md" in note.split("**Sweep")[0]  # the link before the rest
 
 
 def test_shared_artifacts_generated_once(sweep):
@@ -308,7 +323,7 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
         for r in runs
         if r.data.tags.get("role") != "sweep_parent"
     }
-    assert status == {"1": "FINISHED", "2": "FAILED", "7": "FAILED"}
+    assert status == {"no1": "FINISHED", "no2": "FAILED", "no7": "FAILED"}
     assert "3 runs as 2 jobs, 1 of them stacked ensembles" in p.stdout + p.stderr
     assert "runs trained one by one" in p.stdout + p.stderr
 
@@ -317,10 +332,19 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
 
 
 def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
-    """``python -m pimpcs.ui`` on the sweep's store, driven in Chromium: the runs table opens
-    on the headline columns with the children and the parent; a child's model page shows the
-    last epoch's loss (read from the metric history, not step 0's) and its episodes dataset;
-    the parent's page shows Table I; no console error comes from pimpcs's data."""
+    """``python -m pimpcs.ui`` on the sweep's store, driven in Chromium (issue 44's items):
+
+    - the printed link opens the ablation's view: the headline columns, the sort column
+      first, headers not cut; the aggregate (parent) row sorts after every controller run;
+    - the "Views" menu lists pimpcs's views, and from the plain runs page (where MLflow's
+      "Runs" breadcrumb lands) it brings the view back; the controller-runs-only view drops
+      the aggregate row;
+    - the parent's description leads with the verdicts and links the full report;
+    - the run's model is its output (not an input); the model page shows the last epoch's
+      loss and lists D and the test episodes as its datasets;
+    - one name per controller and loss term (``no7``, ``L3_aux``) on the pages;
+    - every plot artifact opens as an image;
+    - no console error comes from pimpcs's data."""
     import mlflow
 
     from tests.browser import Console, chromium, pimpcs_ui, shot
@@ -331,7 +355,7 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
     client, runs = mlflow_runs(d / "mlflow.db", "ablation")
     parent = next(r for r in runs if r.data.tags.get("role") == "sweep_parent")
     child = next(
-        r for r in runs if r.data.tags.get("controller") == "7" and r.data.tags["seed"] == "0"
+        r for r in runs if r.data.tags.get("controller") == "no7" and r.data.tags["seed"] == "0"
     )
     hist = sorted(client.get_metric_history(child.info.run_id, "train/loss"), key=lambda m: m.step)
     assert hist[0].value != hist[-1].value  # else the check below could not tell them apart
@@ -344,6 +368,22 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
         )
     finally:
         mlflow.set_tracking_uri(None)
+    assert lm.name == "no7-seed0"
+    got = client.get_run(child.info.run_id)
+    assert [o.model_id for o in got.outputs.model_outputs] == [lm.model_id]  # its output
+    assert not got.inputs.model_inputs  # not its input
+    data_name = next(
+        x.dataset.name for x in got.inputs.dataset_inputs if x.dataset.name[:2] == "D-"
+    )
+    pid = parent.info.run_id
+    plots = [(pid, a.path) for a in client.list_artifacts(pid, "report") if a.path.endswith(".png")]
+    plots += [
+        (child.info.run_id, a.path)
+        for a in [*client.list_artifacts(child.info.run_id), *client.list_artifacts(
+            child.info.run_id, "plots")]
+        if a.path.endswith(".png")
+    ]  # fmt: skip
+    assert any(p.endswith("diagnostics.png") for _, p in plots) and len(plots) >= 3, plots
     console = Console()
     with pimpcs_ui(["--tracking-uri", uri, "--port", str(free_port())], d) as ui, chromium() as b:
         link = ui.link("ablation")
@@ -351,34 +391,66 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
         page = b.new_page(viewport={"width": 1600, "height": 1000})
         console.attach(page)
         page.goto(link)
-        page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=120e3)
+        sort_head = page.get_by_role("columnheader", name="suite_success_rate").first
+        sort_head.wait_for(timeout=120e3)
         heads = set(page.get_by_role("columnheader").all_inner_texts())
-        for col in ("success_rate", "safe_rate", "suite_success_rate", "latency_ratio"):
-            assert col in heads, (col, heads)
-        assert "controller" in heads and "loss_set" in heads
+        for col in ("success_rate", "safe_rate", "suite_success_rate", "suite_safe_rate"):
+            assert col in heads, (col, heads)  # whole, not cut
+        x = {c: page.get_by_role("columnheader", name=c, exact=True).first.bounding_box()["x"]
+             for c in ("suite_success_rate", "suite_safe_rate", "success_rate")}  # fmt: skip
+        assert x["suite_success_rate"] < x["suite_safe_rate"] < x["success_rate"], x  # its order
         for r in runs:  # the four children and their parent
             page.get_by_text(r.info.run_name, exact=True).first.wait_for(timeout=60e3)
+        names = [
+            t for t in page.get_by_role("row").all_inner_texts() if "seed" in t or "sweep-" in t
+        ]
+        assert "sweep-" in names[-1] and all("sweep-" not in t for t in names[:-1]), names
+        assert any(t.startswith("no7-") for r in names for t in r.split("\n")), names
         shot(page, "mlflow-runs")
 
+        # the way back: MLflow's plain runs page (its "Runs" breadcrumb), then "Views"
         base = link.split("/#/")[0]
         eid = child.info.experiment_id
+        page.goto(f"{base}/#/experiments/{eid}/runs?workflowType=machine_learning")
+        page.get_by_test_id("saved-views-trigger").first.wait_for(timeout=120e3)
+        page.get_by_test_id("saved-views-trigger").first.click()
+        items = page.get_by_role("menuitem").all_inner_texts()
+        assert "pimpcs: ablation" in items and "pimpcs: ablation, controller runs only" in items
+        page.get_by_role("menuitem", name="pimpcs: ablation", exact=True).click()
+        page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=60e3)
+
+        # the controllers' runs only: the aggregate row filtered out by its tag
+        page.goto(link.replace("viewStateShareKey=pimpcs", "viewStateShareKey=pimpcs-runs"))
+        page.get_by_text(child.info.run_name, exact=True).first.wait_for(timeout=120e3)
+        assert not page.get_by_text(parent.info.run_name, exact=True).count()
+
         page.goto(f"{base}/#/experiments/{eid}/models/{lm.model_id}?workflowType=machine_learning")
         page.get_by_text(lm.name, exact=True).first.wait_for(timeout=120e3)
         row = page.get_by_role("row").filter(has_text="train/loss").first
         row.wait_for(timeout=60e3)
         assert str(hist[-1].value)[:6] in row.inner_text()  # the final loss
         assert str(hist[0].value)[:6] not in row.inner_text()
+        page.get_by_text("train/L3_aux").first.wait_for(timeout=60e3)  # the loss term's name
         page.get_by_text("episodes-test-n3-seed2").first.wait_for(timeout=60e3)
+        page.get_by_text(data_name).first.wait_for(timeout=60e3)  # D: a dataset of the model
         shot(page, "mlflow-model")
 
         page.goto(
             f"{base}/#/experiments/{eid}/runs/{parent.info.run_id}?workflowType=machine_learning"
         )
-        page.get_by_text("Table I regenerated").first.wait_for(timeout=120e3)
-        more = page.get_by_text("Show more")
-        if more.count():  # the description is folded after a few lines
-            more.first.click()
-        cells = page.get_by_role("cell").all_inner_texts()
-        assert "L1,L2,L3~" in cells and "L1" in cells  # Table I's rows, rendered as a table
+        page.get_by_text("Verdicts (nominal scenario, test split)").first.wait_for(timeout=120e3)
+        body = page.inner_text("body")
+        assert body.index("Verdicts (nominal scenario") < body.index("Reproduce")
+        assert "Table I in one line" in body and "no7" in body and "No. 7" not in body
+        report = page.get_by_role("link", name="report/table_I.md").first
+        assert report.get_attribute("href").endswith(
+            f"#/experiments/{eid}/runs/{parent.info.run_id}/artifacts/report/table_I.md"
+        )
         shot(page, "mlflow-sweep-parent")
+
+        for rid, path in plots:  # each plot opens as an image
+            r = page.goto(f"{base}/get-artifact?path={path}&run_uuid={rid}")
+            assert r.status == 200 and r.headers["content-type"].startswith("image/png"), path
+            w = page.evaluate("() => document.images[0] && document.images[0].naturalWidth")
+            assert w and w > 300, (path, w)
     assert not console.ours(), console.ours()

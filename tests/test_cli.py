@@ -43,14 +43,16 @@ def test_tracked_run_logs_everything(tiny_run):
     assert r.data.metrics["latency_ratio"] == pytest.approx(t)
     assert 0 <= r.data.metrics["success_rate"] <= 1
     assert r.data.params["seed"] == "1" and r.data.params["train.epochs"] == "4"
-    assert r.data.params["controller"] == "No. 7"
+    assert r.data.params["controller"] == "no7"  # one name: the tag's, the Hydra choice's
     # launch settings are tags under one prefix, not parameters; so is the process
     for k in ("cache_dir", "n_jobs", "backend", "tracking.uri", "run_name"):
         assert k not in r.data.params and f"pimpcs.launch.{k}" in r.data.tags, k
     assert "host" not in r.data.tags and r.data.tags["pimpcs.process.pid"].isdigit()
-    assert r.data.tags["controller"] == "7" and r.data.tags["aux"] == "box"
+    assert r.data.tags["controller"] == "no7" and r.data.tags["aux"] == "box"
+    assert r.data.tags["row_kind"] == "controller_run"
     note = r.data.tags["mlflow.note.content"]  # the description: what, how to reproduce
-    assert "Table I row 7" in note and "python -m pimpcs" in note and "seed=1" in note
+    assert "Table I row no7" in note and "L3_aux" in note and "L3~" not in note
+    assert "python -m pimpcs" in note and "seed=1" in note
     hist = client.get_metric_history(r.info.run_id, "train/loss")
     assert [m.step for m in hist] == [0, 1, 2, 3]
     arts = {a.path for a in client.list_artifacts(r.info.run_id)}

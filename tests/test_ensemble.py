@@ -124,12 +124,12 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
     client, ens = mlflow_runs(tmp_path / "mlflow.db", "ens")
     _, one = mlflow_runs(tmp_path / "mlflow.db", "one")
     assert sorted((x.data.tags["controller"], x.data.tags["seed"]) for x in ens) == [
-        ("1", "0"), ("1", "1"), ("7", "0"), ("7", "1"),
+        ("no1", "0"), ("no1", "1"), ("no7", "0"), ("no7", "1"),
     ]  # fmt: skip
     alone = {(x.data.tags["controller"], x.data.tags["seed"]): x.data.metrics for x in one}
     for x in ens:
         assert x.info.status == "FINISHED"
-        assert x.data.params["loss_set.name"] == ("l1" if x.data.tags["controller"] == "1"
+        assert x.data.params["loss_set.name"] == ("l1" if x.data.tags["controller"] == "no1"
                                                  else "l1_l2_l3aux")  # fmt: skip
         key = (x.data.tags["controller"], x.data.tags["seed"])
         if key not in alone:
