@@ -311,3 +311,27 @@ def test_the_command_trains_exports_benchmarks_and_logs_a_peer_run(tmp_path) -> 
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_the_peers_verdicts_pair_the_seeds_on_each_scope() -> None:
+    """Issue 41, item 6: do_mpc_like - No. 1 tested like the report's verdicts, on the suite,
+    its expert-solved part and beyond the expert, Holm over all, the family named."""
+    from pimpcs.peers.verdicts import comparisons, markdown
+    from tests.test_report import _paired_sweep
+
+    df, outcomes = _paired_sweep()
+    df["controller"] = df.controller.replace({"2": "do_mpc_like"})
+    for o in outcomes.values():
+        o["expert_split"] = {"expert_solved": ["nominal"], "beyond_expert": ["wind"]}
+    for col in ("suite_success_rate_expert_solved", "suite_success_rate_beyond_expert",
+                "suite_safe_rate"):  # fmt: skip
+        df[col] = 0.5
+    comps = comparisons(df, outcomes, "s")
+    assert [(c.treatment, c.control) for c in comps] == [("do_mpc_like", "1")] * 4
+    assert [c.metric for c in comps] == ["suite_success_rate", "suite_safe_rate",
+                                         "suite_success_rate_expert_solved",
+                                         "suite_success_rate_beyond_expert"]  # fmt: skip
+    assert all(c.family == "every peers comparison of study 's' (4 comparisons)" for c in comps)
+    solved = comps[2]
+    assert solved.effect == pytest.approx(0.2) and solved.n_seeds == 2
+    assert "1: 2 seeds" in markdown(df, comps)
