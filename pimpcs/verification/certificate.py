@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from pimpcs.verification.enclosure import ClosedLoop, Network, decrease_bounds, v_bounds
+from pimpcs.verification.frame import Frame, certify_invertible, frame_of, v_bounds_w
 from pimpcs.verification.intervals import TRANSCENDENTAL_ULPS
 from pimpcs.verification.loading import sha256, system_from_dict
 from pimpcs.verification.search import Shell
@@ -54,6 +55,7 @@ def save(path: Path, cl: ClosedLoop, proof: Any, system_json: dict, controller: 
         "P": proof.P,
         "u_tol": cl.tol,
         "center": cl.c,
+        "frame_T": proof.frame.T if proof.frame is not None else np.zeros((0, 0)),
     }
     arrays |= {f"net_{k}": v for k, v in cl.net.arrays().items()}
     for i, sh in enumerate(proof.shells):
@@ -78,6 +80,7 @@ class Loaded:
     cl: ClosedLoop
     P: np.ndarray
     shells: list[Shell]
+    T: np.ndarray | None = None
 
 
 def load(path: Path) -> Loaded:
@@ -101,7 +104,18 @@ def load(path: Path) -> Loaded:
                 *(a[f"s{i}_{k}"] for k in ("root_lo", "root_hi", "dim", "val", "child", "label")),
             )
         )
-    return Loaded(meta, cl, np.asarray(a["P"], float), shells)
+    T = a["frame_T"] if a["frame_T"].size else None
+    return Loaded(meta, cl, np.asarray(a["P"], float), shells, T)
+
+
+def state_box(lo: np.ndarray, hi: np.ndarray, T: np.ndarray | None, center: np.ndarray):
+    """A box of plant states containing ``s* + T w`` for ``w`` in ``[lo, hi]`` (outward)."""
+    from pimpcs.verification.intervals import Iv
+
+    W = Iv(lo, hi)
+    Z = W if T is None else W @ np.asarray(T, float).T
+    S = Z + center
+    return S.lo, S.hi
 
 
 def leaf_boxes(sh: Shell, nx: int) -> tuple[np.ndarray, np.ndarray, str]:
@@ -141,7 +155,13 @@ def leaf_boxes(sh: Shell, nx: int) -> tuple[np.ndarray, np.ndarray, str]:
 
 
 def check_shell(
-    cl: ClosedLoop, P: np.ndarray, alpha: float, sh: Shell, innermost: bool, batch: int = 4096
+    cl: ClosedLoop,
+    P: np.ndarray,
+    alpha: float,
+    sh: Shell,
+    innermost: bool,
+    batch: int = 4096,
+    frame: Frame | None = None,
 ) -> tuple[bool, str, int]:
     """Re-evaluate every leaf of one shell; ``(holds, why not, leaves)``."""
     lo, hi, err = leaf_boxes(sh, cl.nx)
@@ -150,7 +170,7 @@ def check_shell(
     a, b = sh.a, sh.b
     for j in range(0, len(lo), batch):
         L, H = lo[j : j + batch], hi[j : j + batch]
-        vl, vh = v_bounds(L, H, P)
+        vl, vh = v_bounds(L, H, P) if frame is None else v_bounds_w(L, H, frame)
         out = vl > b
         touches = (sh.root_lo >= L).any(1) | (sh.root_hi <= H).any(1)
         if (touches & ~out).any():
@@ -160,7 +180,7 @@ def check_shell(
         need = rest & ~inner if not innermost else rest
         ok = np.ones(len(L), bool)
         if need.any():
-            r = decrease_bounds(cl, P, alpha, L[need], H[need])
+            r = decrease_bounds(cl, P, alpha, L[need], H[need], frame)
             good = r["g_hi"] <= 0
             if innermost:
                 good |= inner[need] & (r["vf_hi"] <= b)
@@ -202,7 +222,7 @@ def check(path: Path, controller_dir: Path | None = None) -> dict[str, Any]:
     if any(s1.b != s2.a for s1, s2 in zip(sh, sh[1:])) or any(not (s.a < s.b) for s in sh):
         return no("the shells do not chain")
     if m.get("network_arithmetic", "float32") == "float32":
-        tol = c.cl.net.float32_error(sh[-1].root_lo, sh[-1].root_hi)
+        tol = c.cl.net.float32_error(*state_box(sh[-1].root_lo, sh[-1].root_hi, c.T, c.cl.c))
         if np.any(c.cl.tol < tol):
             return no(f"u_tol={c.cl.tol.tolist()} below the float32 error bound {tol.tolist()}")
     ctrl = m.get("controller") or {}
@@ -211,9 +231,14 @@ def check(path: Path, controller_dir: Path | None = None) -> dict[str, Any]:
         pt = d / "controller.pt"
         if pt.is_file() and ctrl.get("sha256") and sha256(pt) != ctrl["sha256"]:
             return no(f"{pt}: sha256 differs from the certificate's controller")
+    fr = None
+    if c.T is not None:  # boxes in w, z = T w: T must be invertible (every z is some T w)
+        if c.T.shape != P.shape or not certify_invertible(c.T):
+            return no("the frame T is not certified invertible")
+        fr = frame_of(c.T, P)
     leaves = 0
     for i, s in enumerate(sh):
-        ok, why, n = check_shell(c.cl, P, alpha, s, innermost=i == 0)
+        ok, why, n = check_shell(c.cl, P, alpha, s, innermost=i == 0, frame=fr)
         leaves += n
         if not ok:
             return no(f"shell {i} [{s.a:.6g}, {s.b:.6g}]: {why}")

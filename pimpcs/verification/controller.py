@@ -13,7 +13,9 @@ from typing import Any
 import numpy as np
 
 from pimpcs.verification import certificate
+from pimpcs.verification.certificate import state_box
 from pimpcs.verification.enclosure import ClosedLoop, Network, quad
+from pimpcs.verification.frame import make_frame
 from pimpcs.verification.loading import find_P, load_controller_dir, sha256
 from pimpcs.verification.region import (
     METHOD,
@@ -57,8 +59,10 @@ def prove_with(
         c_max = cm if c_max is None else c_max
     cl = cl0
     if float32:
-        lo, hi = root_box(P, c_max)
-        cl = dataclasses.replace(cl0, u_tol=cl0.net.float32_error(lo, hi))
+        # the plant states of the largest root box the proof can use (whitened coordinates)
+        T = make_frame(P).T if kw.get("frame", "whitened") == "whitened" else None
+        lo, hi = root_box(np.eye(len(P)) if T is not None else P, c_max)
+        cl = dataclasses.replace(cl0, u_tol=cl0.net.float32_error(*state_box(lo, hi, T, cl0.c)))
     left = time_limit - (time.perf_counter() - t0)
     pr = prove_region(cl, P, alpha, c_in=c_in, c_max=c_max, time_limit=left, **kw)
     return cl, pr

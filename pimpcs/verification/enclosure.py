@@ -22,6 +22,8 @@ import numpy as np
 
 from pimpcs.systems.base import System, rk4
 from pimpcs.verification.intervals import U64, Iv, clip, itanh, relu, sigmoid
+from pimpcs.verification.netjac import tight_jacobian
+from pimpcs.verification.taylor import linearised_upper, second_order_upper
 
 ACTS = ("sigmoid", "tanh", "relu", "identity")
 U32 = 2.0**-24  # unit roundoff of float32
@@ -181,17 +183,17 @@ class ClosedLoop:
         t = np.asarray(self.center, float)
         return np.zeros(self.nx) if t.size == 0 else t
 
-    def map(self, z: Any, delta: Any = None) -> Any:
+    def map(self, z: Any, delta: Any = None, tight: bool = False, frame: Any = None) -> Any:
         """``G(z) = F(z + s*) - s*``: the closed loop in coordinates centred at ``s*``."""
         c = self.c
         if not c.any():
-            return self.step(z, delta)
+            return self.step(z, delta, tight, frame)
         if type(z).__module__.startswith("torch"):
             import torch
 
             ct = torch.as_tensor(c, dtype=z.dtype)
             return self.step(z + ct, delta) - ct
-        return self.step(z + c, delta) - c
+        return self.step(z + c, delta, tight, frame) - c
 
     def fixed_point(self, iters: int = 30) -> np.ndarray:
         """A fixed point of ``F`` near the origin (Newton, torch float64), or the origin if
@@ -229,10 +231,22 @@ class ClosedLoop:
             return clip(u, sy.u_lower, sy.u_upper)
         return np.clip(u, sy.u_lower, sy.u_upper)
 
-    def step(self, s: Any, delta: Any = None) -> Any:
+    def step(self, s: Any, delta: Any = None, tight: bool = False, frame: Any = None) -> Any:
         """``F(s)`` for numpy (B, nx), torch (B, nx) or :class:`Iv` boxes (with ``delta`` the
-        network-output perturbation, an :class:`Iv` of shape (B, nu) or None)."""
+        network-output perturbation, an :class:`Iv` of shape (B, nu) or None). ``tight``: the
+        boxes are the independent variables (gradient = the identity on the first nx
+        directions); the network's Jacobian is then intersected with its centred form."""
         u_c = self.net(s)
+        if tight and isinstance(u_c, Iv) and u_c.has_d:
+            J = tight_jacobian(self.net, s.lo, s.hi)
+            n = self.nx
+            if J is not None and frame is not None:  # d/dw = d/dz T
+                J = J.contract(np.asarray(frame, float), "bik,kj->bij", n)
+            if J is not None:
+                dl, dh = u_c.dl.copy(), u_c.dh.copy()
+                dl[..., :n] = np.maximum(dl[..., :n], J.lo)
+                dh[..., :n] = np.minimum(dh[..., :n], J.hi)
+                u_c = Iv(u_c.lo, u_c.hi, dl, dh)
         if delta is not None:
             u_c = u_c + delta
         u = self._input(s, u_c)
@@ -242,6 +256,14 @@ class ClosedLoop:
             x = rk4(x, u, self.system, h)
         return x
 
+    def A_center(self) -> np.ndarray:
+        """:meth:`A_cl`, computed once per closed loop (the second-order bound's ``A``)."""
+        got = _A_CACHE.get(id(self))
+        if got is None or got[0] is not self:
+            got = (self, self.A_cl())
+            _A_CACHE[id(self)] = got
+        return got[1]
+
     def A_cl(self) -> np.ndarray:
         """The linearisation ``dF/ds`` at the centre ``s*`` (torch autograd, float64)."""
         import torch
@@ -249,6 +271,9 @@ class ClosedLoop:
         s = torch.as_tensor(self.c, dtype=torch.float64)
         J = torch.autograd.functional.jacobian(lambda x: self.step(x[None])[0], s)
         return J.numpy()
+
+
+_A_CACHE: dict[int, tuple[ClosedLoop, np.ndarray]] = {}
 
 
 def quad(x: Any, P: np.ndarray) -> Any:
@@ -288,30 +313,37 @@ def v_bounds(lo: np.ndarray, hi: np.ndarray, P: np.ndarray) -> tuple[np.ndarray,
 
 
 def decrease_bounds(
-    cl: ClosedLoop, P: np.ndarray, alpha: float, lo: np.ndarray, hi: np.ndarray
+    cl: ClosedLoop, P: np.ndarray, alpha: float, lo: np.ndarray, hi: np.ndarray, frame: Any = None
 ) -> dict[str, np.ndarray]:
-    """Sound enclosures over boxes (B, nx) of ``g(s) = V(F(s)) - (1-alpha) V(s)`` and of
-    ``V(F(s))``, each the intersection of the natural interval extension and the mean-value
-    form ``g(m, 0) + [dg/d(s, delta)](box) . (box - m, delta)``; also the gradient enclosure's
-    magnitude per state (the split heuristic)."""
+    """Sound enclosures over boxes (B, nx) of ``g = V(F(s)) - (1-alpha) V(s)`` (upper) and of
+    ``V(F(s))`` (upper): the least of the mean-value form ``g(m, 0) + [dg/d(s, delta)](box) .
+    (box - m, delta)``, the second-order form (:func:`.taylor.second_order_upper`, state
+    coordinates only) and the linearised form (:func:`.taylor.linearised_upper`). With a
+    ``frame`` (:class:`.frame.Frame`) the boxes are in ``w``, ``z = T w``. Also the gradient
+    enclosure's magnitude per coordinate (the split heuristic)."""
     B, n = lo.shape
     nu = cl.nu
     tol = cl.tol
-    # the box with gradient directions for the nx states and the nu network perturbations
+    T = None if frame is None else frame.T
     eye = np.eye(n + nu)
+    # the box with gradient directions for the nx coordinates and the nu network perturbations
     X = Iv(
         lo, hi, np.broadcast_to(eye[:n], (B, n, n + nu)), np.broadcast_to(eye[:n], (B, n, n + nu))
     )
+    Z = X if T is None else X @ T.T
     d0 = np.broadcast_to(eye[n:], (B, nu, n + nu))
     Dl = Iv(np.broadcast_to(-tol, (B, nu)), np.broadcast_to(tol, (B, nu)), d0, d0)
-    F = cl.map(X, Dl)
+    F = cl.map(Z, Dl, tight=True, frame=T)
     VF = quad(F, P)
-    g = VF - quad(X, P) * (1.0 - alpha)
-    # the centre, as a point (exact float) with delta = 0
+    g = VF - quad(Z, P) * (1.0 - alpha)
+    # the centre, as a point (exact float) with delta = 0, and the Jacobian there
     m = 0.5 * lo + 0.5 * hi
-    Fm = cl.map(Iv(m), None)
-    VFm = quad(Fm, P)
-    gm = VFm - quad(Iv(m), P) * (1.0 - alpha)
+    em = np.broadcast_to(np.eye(n), (B, n, n))
+    Zm = Iv(m, m, em, em)
+    Zm = Zm if T is None else Zm @ T.T
+    Fm = cl.map(Zm, None)
+    VFm = quad(Iv(Fm.lo, Fm.hi), P)
+    gm = VFm - quad(Iv(Zm.lo, Zm.hi), P) * (1.0 - alpha)
     dev_l = np.concatenate([lo - m, np.broadcast_to(-tol, (B, nu))], 1)
     dev_h = np.concatenate([hi - m, np.broadcast_to(tol, (B, nu))], 1)
     dev = Iv(np.nextafter(dev_l, -np.inf), np.nextafter(dev_h, np.inf))
@@ -322,8 +354,32 @@ def decrease_bounds(
 
     gmv = mean_value(gm, g).intersect(Iv(g.lo, g.hi))
     vmv = mean_value(VFm, VF).intersect(Iv(VF.lo, VF.hi))
+    r = np.maximum(dev.hi[:, :n], -dev.lo[:, :n])
+    A = cl.A_center()
+    g_hi = gmv.hi
+    if T is None:
+        Jm = 0.5 * Fm.dl + 0.5 * Fm.dh
+        g2 = second_order_upper(P, alpha, m, r, Iv(Fm.lo, Fm.hi), Jm, Iv(F.dl, F.dh), dev, A)
+        g_hi = np.minimum(g_hi, g2)
+        v_lo, v_hi = v_bounds(lo, hi, P)
+        A_in, P2 = A, None
+    else:
+        from pimpcs.verification.frame import v_bounds_w
+
+        v_lo, v_hi = v_bounds_w(lo, hi, frame)
+        A_in, P2 = A @ T, frame
+    g3, vf3 = linearised_upper(
+        P, alpha, lo, m, hi, v_lo, v_hi, Iv(Fm.lo, Fm.hi), Iv(F.dl, F.dh), dev, A_in, P2
+    )
+    g_hi = np.minimum(g_hi, g3)
     gmag = np.maximum(np.abs(g.dl[:, :n]), np.abs(g.dh[:, :n]))
-    return {"g_lo": gmv.lo, "g_hi": gmv.hi, "vf_hi": vmv.hi, "g_center_lo": gm.lo, "gmag": gmag}
+    return {
+        "g_lo": gmv.lo,
+        "g_hi": g_hi,
+        "vf_hi": np.minimum(vmv.hi, vf3),
+        "g_center_lo": gm.lo,
+        "gmag": gmag,
+    }
 
 
 __all__ = ["ClosedLoop", "Network", "decrease_bounds", "quad", "v_bounds"]

@@ -104,15 +104,16 @@ def mid_rad(lo, hi):
     return m, r
 
 
-def r_matvec(lo, hi, M, eq: str):
-    """``einsum(eq, x, M)`` for interval ``x`` and an exact float matrix ``M`` (midpoint-radius
-    with an a priori bound on the float error of both products)."""
+def r_matvec(lo, hi, M, eq: str, k: int | None = None):
+    """``einsum(eq, x, M)`` for interval ``x`` and exact float ``M`` contracting ``k`` terms
+    (default ``M.shape[0]``): midpoint-radius with an a priori bound on the float error of both
+    products."""
     m, r = mid_rad(lo, hi)
     A = np.abs(M)
     c = np.einsum(eq, m, M)
     rad = np.einsum(eq, r, A)
     mag = np.einsum(eq, np.abs(m), A) + rad  # >= the sum of |terms| of both products
-    k = M.shape[0] + 2
+    k = (M.shape[0] if k is None else k) + 2
     err = 2.0 * (2 * k * U64 * mag + k * _TINY)  # gamma_k (k u < 0.01) with 2x slack
     tot = up(up(rad + err) * (1 + 4 * U64))
     return _fix(down(c - tot), up(c + tot))
@@ -250,6 +251,10 @@ class Iv:
             return Iv(lo, hi)
         dl, dh = r_matvec(self.dl, self.dh, M, "...kn,km->...mn")
         return Iv(lo, hi, dl, dh)
+
+    def contract(self, M: np.ndarray, eq: str, k: int) -> Iv:
+        """``einsum(eq, x, M)`` of the value with an exact float array ``M`` (``k`` terms)."""
+        return Iv(*r_matvec(self.lo, self.hi, np.asarray(M, float), eq, k))
 
     # ---- indexing / stacking (what the plants' ``backend`` helpers use) -------------------
     def __getitem__(self, key: Any) -> Iv:

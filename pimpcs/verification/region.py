@@ -21,6 +21,7 @@ import numpy as np
 
 from pimpcs.verification.enclosure import ClosedLoop
 from pimpcs.verification.falsify import Counterexample, falsify, report_state, scan_levels
+from pimpcs.verification.frame import Frame, make_frame
 from pimpcs.verification.search import Shell, prove_shell
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,7 @@ class RegionProof:
     falsified: Counterexample | None = None  # the worst state found above the proved level
     failure: str = ""
     history: list[dict] = field(default_factory=list)  # per shell: levels, boxes, seconds, ok
+    frame: Frame | None = None  # the boxes' coordinates (None: z = s - s* itself)
 
     @property
     def inner_image_level(self) -> float:
@@ -90,6 +92,7 @@ def prove_region(
     time_limit: float = 600.0,
     batch: int = 4096,
     seed: int = 0,
+    frame: str = "whitened",
 ) -> RegionProof:
     """Prove the largest level it can (see the module docstring): ``c_in`` / ``c_max`` default
     to :func:`choose_band`'s; the inner level is raised (x rho, up to 4 times) while the
@@ -117,6 +120,7 @@ def prove_region(
         c_max = cm if c_max is None else c_max
     shells: list[Shell] = []
     history: list[dict] = []
+    fr = make_frame(P) if frame == "whitened" else None
     boxes, failure = 0, ""
     a, tries_in = c_in, 0
     step = rho
@@ -138,6 +142,7 @@ def prove_region(
             max_boxes=max_boxes,
             batch=batch,
             time_limit=remaining,
+            frame=fr,
         )
         boxes += res.boxes
         history.append(
@@ -185,9 +190,8 @@ def prove_region(
         fx = report_state(cl, P, alpha, cex)
     else:
         fx = falsify(cl, P, alpha, top, max(top * rho, c_max), seed=seed)
-    return RegionProof(
-        level, inner, alpha, P, shells, time.perf_counter() - t0, boxes, scan, fx, failure, history
-    )
+    wall = time.perf_counter() - t0
+    return RegionProof(level, inner, alpha, P, shells, wall, boxes, scan, fx, failure, history, fr)
 
 
 def fit_closed_loop_P(

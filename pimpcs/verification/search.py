@@ -18,13 +18,16 @@ to split is halved along the state whose gradient-enclosure magnitude times widt
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from pimpcs.verification.enclosure import ClosedLoop, decrease_bounds, v_bounds
+from pimpcs.verification.frame import v_bounds_w
 
+log = logging.getLogger(__name__)
 DEC, OUT, IN = 0, 1, 2
 ROOT_MARGIN = 1.02
 
@@ -59,6 +62,7 @@ class ShellResult:
     counterexample: np.ndarray | None = None
     boxes: int = 0
     wall_s: float = 0.0
+    pending: tuple[np.ndarray, np.ndarray] | None = None  # the undecided boxes at a failure
 
 
 def root_box(P: np.ndarray, b: float) -> tuple[np.ndarray, np.ndarray]:
@@ -107,20 +111,30 @@ def prove_shell(
     max_boxes: int = 2_000_000,
     batch: int = 4096,
     time_limit: float = np.inf,
+    frame=None,
 ) -> ShellResult:
     """Prove the decrease on ``a <= V <= b`` (and, if ``innermost``, that ``{V <= a}`` maps into
     ``{V <= b}``) by branch and bound; fails on a genuine violation at a box centre, on the
     box budget or on the time limit."""
     t0 = time.perf_counter()
-    lo0, hi0 = root_box(P, b)
+    lo0, hi0 = root_box(P if frame is None else np.eye(len(P)), b)
+    Pabs = np.abs(P) if frame is None else np.eye(len(P)) + frame.pw_rad
+
+    def vb(lo, hi):
+        return v_bounds(lo, hi, P) if frame is None else v_bounds_w(lo, hi, frame)
+
     width0 = hi0 - lo0
     tree = _Tree()
     pend_ids, pend_lo, pend_hi = [np.array([0])], [lo0[None]], [hi0[None]]
     evaluated, inner_image = 0, 0.0
+    last_log = t0
+
+    lo = hi = np.zeros((0, len(lo0)))
 
     def fail(reason: str, cex: np.ndarray | None = None) -> ShellResult:
         dt = time.perf_counter() - t0
-        return ShellResult(False, None, reason, cex, evaluated, dt)
+        pend = (np.concatenate(pend_lo + [lo]), np.concatenate(pend_hi + [hi]))
+        return ShellResult(False, None, reason, cex, evaluated, dt, pend)
 
     while pend_ids:
         ids, lo, hi = _take(pend_ids, pend_lo, pend_hi, batch)
@@ -129,7 +143,19 @@ def prove_shell(
             return fail(f"box budget {max_boxes} exhausted at levels [{a:.4g}, {b:.4g}]")
         if time.perf_counter() - t0 > time_limit:
             return fail(f"time limit {time_limit:.0f} s at levels [{a:.4g}, {b:.4g}]")
-        vl, vh = v_bounds(lo, hi, P)
+        if time.perf_counter() - last_log > 30:
+            last_log = time.perf_counter()
+            queued = sum(len(x) for x in pend_ids) + len(ids)
+            rate = evaluated / (last_log - t0)
+            log.info(
+                "shell [%.4g, %.4g]: %d boxes, %d queued, %.0f boxes/s",
+                a,
+                b,
+                evaluated,
+                queued,
+                rate,
+            )
+        vl, vh = vb(lo, hi)
         label = np.full(len(ids), -1, np.int8)
         label[vl > b] = OUT
         touches = (lo <= lo0).any(1) | (hi >= hi0).any(1)
@@ -139,7 +165,7 @@ def prove_shell(
         need = label < 0
         score = np.zeros(lo.shape)
         if need.any():
-            r = decrease_bounds(cl, P, alpha, lo[need], hi[need])
+            r = decrease_bounds(cl, P, alpha, lo[need], hi[need], frame)
             lab = np.full(need.sum(), -1, np.int8)
             lab[r["g_hi"] <= 0] = DEC
             if innermost:
@@ -150,15 +176,20 @@ def prove_shell(
             label[need] = lab
             # a genuine violation: the centre lies in the shell and g > 0 there for sure
             m = 0.5 * lo[need] + 0.5 * hi[need]
-            cvl, cvh = v_bounds(m, m, P)
+            cvl, cvh = vb(m, m)
             bad = (r["g_center_lo"] > 0) & (cvl >= a) & (cvh <= b)
             if bad.any():
-                return fail(
-                    f"V does not decrease at a state with V in [{a:.4g}, {b:.4g}]", m[bad][0]
-                )
+                cex = m[bad][0] if frame is None else frame.T @ m[bad][0]
+                return fail(f"V does not decrease at a state with V in [{a:.4g}, {b:.4g}]", cex)
             sc = r["gmag"] * (hi[need] - lo[need])
             sc = np.where(np.isfinite(sc), sc, 0.0)
             score[need] = sc
+        # a box across a level set is split where V changes most (its outer part then drops
+        # out as OUT, its inner part as IN): |dV/ds_j| <= 2 |P| |s| over the box, times width
+        across = (vh > b) | ((vl < a) & (not innermost))
+        if across.any():
+            mag = np.maximum(np.abs(lo[across]), np.abs(hi[across]))
+            score[across] += 2.0 * (mag @ Pabs) * (hi[across] - lo[across])
         # a leaf on the root's boundary must be OUT (so {V <= b} lies inside the root)
         label[touches & (label != OUT) & (label >= 0)] = -1
         split = label < 0

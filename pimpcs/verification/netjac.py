@@ -1,0 +1,106 @@
+"""A tight enclosure of the network's Jacobian over a box: the centred form
+``du/ds(X) in du/ds(m) + sum_k [d2u/ds ds_k](X) (X_k - m_k)`` with the Hessian enclosed by
+second-order forward-mode intervals.
+
+Why: the direct interval Jacobian sums ``|W| |sigma'-range| |W|`` over the hidden units, where
+the true variations over a small box are correlated and partly cancel (e.g. the two outputs'
+difference, which a plant may amplify); the centred form has the point Jacobian exact and only
+the Hessian's wrapping times the box radius. Smooth activations only (sigmoid, tanh, identity).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pimpcs.verification.intervals import Iv, down, itanh, sigmoid, up
+
+# where sigma'' has its extrema: sigmoid z = +-ln(2 + sqrt 3), tanh z = +-artanh(1/sqrt 3)
+_CRIT = {"sigmoid": 1.3169578969248166, "tanh": 0.6584789484624083}
+_SLACK = 1e-9
+
+
+def _second(act: str, z: Iv) -> tuple[Iv, Iv]:
+    """Enclosures of ``act'(z)`` and ``act''(z)`` over the intervals ``z``."""
+    if act == "identity":
+        one = np.ones_like(z.lo)
+        return Iv(one), Iv(np.zeros_like(z.lo))
+
+    def at(x: np.ndarray) -> tuple[Iv, Iv]:
+        if act == "sigmoid":
+            s = sigmoid(Iv(x))
+            d1 = s * (1.0 - s)
+            return d1, d1 * (1.0 - s * 2.0)
+        t = itanh(Iv(x))
+        d1 = 1.0 - t.sqr()
+        return d1, t * d1 * -2.0
+
+    a1, a2 = at(z.lo)
+    b1, b2 = at(z.hi)
+    # act' is unimodal (max at 0): the ends, and its top if 0 is inside
+    top = 0.25 if act == "sigmoid" else 1.0
+    d1_lo = np.minimum(a1.lo, b1.lo)
+    d1_hi = np.where((z.lo <= 0) & (z.hi >= 0), top, np.maximum(a1.hi, b1.hi))
+    # act'' is odd with one max at -c and one min at +c: the ends, and those if inside
+    c = _CRIT[act]
+    pk = at(np.array([-c]))[1]  # its maximum value (an enclosure of it)
+    d2_lo = np.minimum(a2.lo, b2.lo)
+    d2_hi = np.maximum(a2.hi, b2.hi)
+    has_max = (z.lo <= -c + _SLACK) & (z.hi >= -c - _SLACK)
+    has_min = (z.lo <= c + _SLACK) & (z.hi >= c - _SLACK)
+    d2_hi = np.where(has_max, np.maximum(d2_hi, pk.hi[0]), d2_hi)
+    d2_lo = np.where(has_min, np.minimum(d2_lo, -pk.hi[0]), d2_lo)
+    return Iv(np.maximum(d1_lo, 0.0), np.minimum(d1_hi, top)), Iv(d2_lo, d2_hi)
+
+
+def _layers(net, lo: np.ndarray, hi: np.ndarray, second: bool):
+    """Value, gradient and (if ``second``) Hessian enclosures of the outputs over boxes."""
+    B, n = lo.shape
+    z = (Iv(lo, hi) - net.s_mean) / net.s_std
+    inv = Iv(np.ones(n)) / net.s_std  # d z / d s = diag(1/std), outward
+    grad = Iv(
+        np.broadcast_to(np.diag(inv.lo), (B, n, n)), np.broadcast_to(np.diag(inv.hi), (B, n, n))
+    )
+    hess = Iv(np.zeros((B, n, n, n))) if second else None
+    last = len(net.layers) - 1
+    for j, (W, b) in enumerate(net.layers):
+        k = W.shape[1]
+        z = z @ W.T + b
+        grad = grad.contract(W, "bkn,mk->bmn", k)
+        if second:
+            hess = hess.contract(W, "bknq,mk->bmnq", k)
+        if j < last:
+            d1, d2 = _second(net.act, z)
+            if second:
+                outer = Iv(grad.lo[..., :, None], grad.hi[..., :, None]) * Iv(
+                    grad.lo[..., None, :], grad.hi[..., None, :]
+                )
+                hess = (
+                    Iv(d2.lo[..., None, None], d2.hi[..., None, None]) * outer
+                    + Iv(d1.lo[..., None, None], d1.hi[..., None, None]) * hess
+                )
+            grad = Iv(d1.lo[..., None], d1.hi[..., None]) * grad
+            z = {"sigmoid": sigmoid, "tanh": itanh}.get(net.act, lambda x: x)(z)
+    k = net.u_scale.shape[1]
+    grad = grad.contract(net.u_scale, "bkn,mk->bmn", k)
+    if second:
+        hess = hess.contract(net.u_scale, "bknq,mk->bmnq", k)
+    return grad, hess
+
+
+def tight_jacobian(net, lo: np.ndarray, hi: np.ndarray) -> Iv | None:
+    """(B, nu, nx) an enclosure of ``du/ds`` over the boxes (centred form), or None for an
+    activation that is not twice differentiable (relu)."""
+    if net.act not in ("sigmoid", "tanh", "identity"):
+        return None
+    m = 0.5 * lo + 0.5 * hi
+    gm, _ = _layers(net, m, m, second=False)
+    _, H = _layers(net, lo, hi, second=True)
+    dev = Iv(down(lo - m), up(hi - m))  # the exact deviations, outward
+    t = H * Iv(dev.lo[:, None, None, :], dev.hi[:, None, None, :])
+    acc = t[..., 0]
+    for q in range(1, t.shape[-1]):
+        acc = acc + t[..., q]
+    return gm + acc
+
+
+__all__ = ["tight_jacobian"]
