@@ -28,8 +28,6 @@ import numpy as np
 
 from pimpcs.verification.intervals import Iv, up
 
-_DEBUG: list = []  # tests/diagnostics: append the terms when non-empty
-
 
 def _sym(M: Iv) -> Iv:
     """The symmetric part ``(M + M')/2`` (what a quadratic form sees), outward rounded."""
@@ -103,16 +101,12 @@ def second_order_upper(
     JtP = Iv(np.swapaxes(Jm, 1, 2)) @ P
     JtPJ = JtP.contract(Jm, "bjk,bkl->bjl", n)
     AtPA, nsd = global_part(A, P, alpha)
-    if nsd:
-        Q = JtPJ - Iv(AtPA.lo, AtPA.hi)
-    else:
-        Q = JtPJ - Iv(P) * (1.0 - alpha)
+    # certified NSD: d'(A'PA - (1-alpha)P)d <= 0, the rest is J'PJ - A'PA; else all of it
+    Q = JtPJ - Iv(AtPA.lo, AtPA.hi) if nsd else JtPJ - Iv(P) * (1.0 - alpha)
     t2 = up(np.einsum("bj,bjl,bl->b", r, Q.mag(), r) * (1 + 4 * (n * n + 2) * 2.0**-53))
     Y = If + Iv(dev.lo[:, :n], dev.hi[:, :n]).contract(Jm, "bj,bij->bi", n)
     cross = _sum_last((Y @ P) * E) * 2.0
     ee = _quad(E, P)
-    if _DEBUG:
-        _DEBUG.append({"c0": c0.hi, "t1": t1, "t2": t2, "cross": cross.hi, "ee": ee.hi})
     total = c0.hi
     for t in (t1, t2, cross.hi, ee.hi):
         total = up(total + t)
