@@ -45,8 +45,8 @@ sim:
   steps: 300
   substeps: 10
 
-# Weights of w1 L1 + w2 L2 + w3 L3 + w4 L4 (paper: [1, 1000, 1, 100]); a term is used only if
-# the loss set names it.
+# Weights of w1 L1 + w2 L2 + w3 L3 + w4 L4; a term is used only if the loss set names it.
+# Declared (defaults, ranges) by pimpcs.learn.losses.Weights; these values are its defaults.
 weights:
   w1: 1.0
   w2: 1000.0

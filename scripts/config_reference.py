@@ -82,9 +82,9 @@ def covered(key: str, listed: set[str]) -> bool:
 def sections() -> dict[str, tuple[type, bool]]:
     """Config sections built without a ``_target_`` -> (their settings class, whether every
     field is a key); the others name their class in ``_target_``."""
-    from pimpcs.config import Cert, Learner, Top, Tracking, Weights
+    from pimpcs.config import Cert, Learner, Top, Tracking
     from pimpcs.evaluation.evaluate import EvalSettings
-    from pimpcs.learn.losses import LossSet
+    from pimpcs.learn.losses import LossSet, Weights
     from pimpcs.simulation.scenarios import Scenario, SplitSettings
 
     return {

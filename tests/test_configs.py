@@ -1,5 +1,6 @@
 """Every config composes and validates (the lightning-hydra-template habit)."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -243,6 +244,16 @@ def test_the_sweeps_are_on_the_search_path_from_any_directory(tmp_path, monkeypa
         # no group sweep there: Hydra takes the override as a plain value
         cfg = compose(config_name="config", overrides=["+sweep=tune"], return_hydra_config=True)
     assert cfg.sweep == "tune" and "search_space" not in cfg.hydra.sweeper
+
+
+def test_the_default_weights_are_their_declarations():
+    """conf/config.yaml repeats the defaults of pimpcs.learn.losses.Weights (Hydra needs the
+    keys); the two may not drift apart, nor LossSet's."""
+    from pimpcs.learn.losses import LossSet, Weights
+
+    assert dict(_compose([]).weights) == dataclasses.asdict(Weights())
+    ls = LossSet("x", ("L1",))
+    assert (ls.w1, ls.w2, ls.w3, ls.w4) == dataclasses.astuple(Weights())
 
 
 def test_every_experiment_composes_and_validates():

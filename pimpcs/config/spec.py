@@ -32,16 +32,6 @@ from pimpcs.util.schema import check, setting
 
 
 @dataclass(frozen=True)
-class Weights:
-    """``w1 L1 + w2 L2 + w3 L3 + w4 L4``; a term is used only if the loss set names it."""
-
-    w1: float = setting(1.0, ge=0)
-    w2: float = setting(1000.0, ge=0)
-    w3: float = setting(1.0, ge=0)
-    w4: float = setting(100.0, ge=0)
-
-
-@dataclass(frozen=True)
 class Learner:
     """``learner``: what the surrogate's input holds.
 
@@ -210,7 +200,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
     """Validate the whole config and build the run's dataclasses (no side effects)."""
     from pimpcs.analysis.table_i import term_from_label
     from pimpcs.learn.auxiliary import AuxSettings
-    from pimpcs.learn.losses import LossForms, LossSet
+    from pimpcs.learn.losses import LossForms, LossSet, Weights
 
     check_top_level_keys(cfg)
     foundation = build_foundation(cfg)

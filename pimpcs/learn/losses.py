@@ -96,15 +96,34 @@ PAPER_FORMS = LossForms()
 
 
 @dataclass(frozen=True)
+class Weights:
+    """``w1 L1 + w2 L2 + w3 L3 + w4 L4`` (the paper's 1, 1000, 1, 100); a term is used only if
+    the loss set names it. The one declaration of the defaults and their ranges
+    (``conf/config.yaml`` repeats the values for Hydra; tests/test_configs.py holds them equal)."""
+
+    w1: float = setting(1.0, ge=0)
+    w2: float = setting(1000.0, ge=0)
+    w3: float = setting(1.0, ge=0)
+    w4: float = setting(100.0, ge=0)
+
+    def __post_init__(self) -> None:
+        validate(self, "weights")
+
+
+_WEIGHTS = Weights()
+
+
+@dataclass(frozen=True)
 class LossSet:
-    """Which terms are on (names from :data:`TERMS`) and the weights ``w1..w4``."""
+    """Which terms are on (names from :data:`TERMS`) and the weights ``w1..w4``
+    (:class:`Weights`: their defaults and ranges)."""
 
     name: str
     terms: tuple[str, ...]
-    w1: float = 1.0
-    w2: float = 1000.0
-    w3: float = 1.0
-    w4: float = 100.0
+    w1: float = _WEIGHTS.w1
+    w2: float = _WEIGHTS.w2
+    w3: float = _WEIGHTS.w3
+    w4: float = _WEIGHTS.w4
     forms: LossForms = field(default_factory=LossForms)
 
     def __post_init__(self) -> None:
@@ -117,10 +136,7 @@ class LossSet:
             raise ValueError(
                 f"loss_set.terms={list(self.terms)}: use L3 or L3~ (L4 or L4~), not both"
             )
-        for w in ("w1", "w2", "w3", "w4"):
-            v = getattr(self, w)
-            if not (v >= 0 and v < float("inf")):
-                raise ValueError(f"weights.{w}={v!r} is invalid: must be finite and >= 0")
+        Weights(self.w1, self.w2, self.w3, self.w4)  # their ranges, declared on Weights
         object.__setattr__(self, "terms", tuple(self.terms))
         if all(self.weight(t) == 0 for t in self.terms):
             used = sorted({"w" + t[1] for t in self.terms})
