@@ -21,6 +21,7 @@ nav:
   - Results: results.md
   - Side by side with the peers: peers.md
   - Performance: performance.md
+  - Verification: verification.md
   - Configuration reference: configuration.md
   - Your data is safe: your-data.md
   - Python API: api.md

@@ -28,19 +28,6 @@ def build_safety(cfg: DictConfig) -> Any:
     st = build_node(cfg, "safety")
     if not isinstance(st, SafetySettings):
         raise ConfigError(f"safety must be a safety config; valid: {choices('safety')}")
-    m = st.state_margin
-    if (
-        isinstance(m, bool)
-        or not isinstance(m, int | float)
-        or not m == m
-        or abs(m) == float("inf")
-    ):
-        raise ConfigError(f"safety.state_margin={m!r} is invalid: a finite number >= 0")
-    if m < 0:  # a negative margin loosens g(s) <= 0 to g(s) <= |margin|
-        raise ConfigError(
-            f"safety.state_margin={m!r} is invalid: must be >= 0 (it tightens the state "
-            f"constraints; a negative value would loosen them)"
-        )
     return st
 
 

@@ -62,7 +62,9 @@ class SafetySettings:
 
     kind: str = setting("none", choices=("none", "filter"))
     horizon: int = setting(10, ge=1)  # periods forward-simulated with the nominal model
-    state_margin: float = 0.0  # tightening of the state constraints checked on the predictions
+    # tightening of the state constraints checked on the predictions (>= 0: a negative margin
+    # would loosen g(s) <= 0)
+    state_margin: float = setting(0.0, ge=0)
     margin: float = setting(0.0, ge=0, lt=1)  # required relative decrease of V per step
     goal_v: float | None = setting(None, ge=0)  # V below which no decrease is required
     input_tol: float = setting(0.02, ge=0)  # fraction of an input's range allowed past a limit
