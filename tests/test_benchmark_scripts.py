@@ -60,3 +60,12 @@ def test_disturbance_range_reports_the_observers_estimates_on_the_val_split() ->
     assert out["scenarios"]["nominal"]["max"] == [0.0, 0.0, 0.0]
     assert 0.8 < out["scenarios"]["strong_wind"]["max"][0] < 1.4
     assert out["suggested_bound"][0] == round(1.25 * out["suite_max"][0], 2)
+
+
+def test_bench_verify_prints_its_json() -> None:
+    out = run_json(
+        "bench_verify.py", "--tiny", "--growth", "1", "--shell-limit", "5", "--time-limit", "60"
+    )  # fmt: skip
+    p = out["proof"]
+    assert 0 < p["level"] and p["boxes"] > 0 and p["boxes_per_s"] > 0
+    assert len(out["growth"]) == 1 and out["growth"][0]["proved"]
