@@ -67,5 +67,5 @@ def test_bench_verify_prints_its_json() -> None:
         "bench_verify.py", "--tiny", "--growth", "1", "--shell-limit", "5", "--time-limit", "60"
     )  # fmt: skip
     p = out["proof"]
-    assert 0 < p["level"] and p["boxes"] > 0 and p["boxes_per_s"] > 0
+    assert p["level"] > 0 and p["boxes"] > 0 and p["boxes_per_s"] > 0
     assert len(out["growth"]) == 1 and out["growth"][0]["proved"]
