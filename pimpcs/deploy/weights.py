@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pimpcs.learn.model import MLP
+from pimpcs.learn.model import ACTIVATIONS, MLP
 
 # --------------------------------------------------------------------------------------------
 # Weights in float64, read once from the model
@@ -19,7 +19,7 @@ from pimpcs.learn.model import MLP
 class _Activation:
     """An elementwise activation with the constants torch uses for it."""
 
-    kind: str  # sigmoid | tanh | relu | elu | softplus
+    kind: str  # a key of pimpcs.learn.model.ACTIVATIONS
     alpha: float = 1.0  # elu
     beta: float = 1.0  # softplus
     threshold: float = 20.0  # softplus: linear above beta * x > threshold
@@ -50,17 +50,12 @@ class _Weights:
 
 
 def _activation(mod: nn.Module) -> _Activation:
-    if isinstance(mod, nn.Sigmoid):
-        return _Activation("sigmoid")
-    if isinstance(mod, nn.Tanh):
-        return _Activation("tanh")
-    if isinstance(mod, nn.ReLU):
-        return _Activation("relu")
-    if isinstance(mod, nn.ELU):
-        return _Activation("elu", alpha=float(mod.alpha))
-    if isinstance(mod, nn.Softplus):
-        return _Activation("softplus", beta=float(mod.beta), threshold=float(mod.threshold))
-    raise ValueError(f"cannot export activation {type(mod).__name__}")
+    """The kind (a key of :data:`~pimpcs.learn.model.ACTIVATIONS`) and parameters of ``mod``."""
+    kind = next((k for k, cls in ACTIVATIONS.items() if isinstance(mod, cls)), None)
+    if kind is None:
+        raise ValueError(f"cannot export activation {type(mod).__name__}")
+    params = {"elu": ("alpha",), "softplus": ("beta", "threshold")}.get(kind, ())
+    return _Activation(kind, **{p: float(getattr(mod, p)) for p in params})
 
 
 def _f64(t: torch.Tensor) -> np.ndarray:

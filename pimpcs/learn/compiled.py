@@ -44,6 +44,7 @@ from pimpcs.systems.base import (
 from pimpcs.util.ccompile import cached_library, cpu_id
 
 LANES = 16  # rows per SIMD block (16 floats: one AVX-512 register)
+# step_kernel.c's `#if ACT == n` branches: the kernel's own numbering of ACTIVATIONS (checked below)
 ACT_CODES = {"sigmoid": 0, "tanh": 1, "relu": 2, "elu": 3, "softplus": 4}
 # -fopenmp-simd: the lanes' activation loops call glibc's vector exp / tanh (a fully unrolled
 # loop would call the scalar ones); no OpenMP runtime is linked
