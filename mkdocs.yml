@@ -19,6 +19,7 @@ nav:
   - The MLflow UI: ui.md
   - What the losses do: losses.md
   - Results: results.md
+  - Results archive: results_archive.md
   - Side by side with the peers: peers.md
   - Performance: performance.md
   - Verification: verification.md

@@ -581,3 +581,22 @@ def test_scenarios_are_labelled_by_what_the_runs_trained_on():
     md, t = scenario_tables(df, {})
     assert "### wind (in-distribution)" in md and "### delay (held-out)" in md
     assert set(t.distribution) == {"in-distribution", "held-out"}
+
+
+def test_results_page_names_every_setting_off_the_defaults():
+    """Issue 41, item 9: the generated page labels a table measured with other settings."""
+    from pimpcs.analysis.pages import Source, other_settings, scenario_matrix
+
+    d = {"train.epochs": "200", "eval.test.n": "100", "seed": "0", "loss_set.name": "l1"}
+    p = {"train.epochs": "5", "eval.test.n": "100", "seed": "3", "loss_set.name": "l1_l2"}
+    assert other_settings(p, d) == ["`train.epochs=5` (default 200)"]
+    assert other_settings(d, d) == []
+    assert Source.parse("ablation:abc") == Source("ablation", "abc")
+    scen = pd.DataFrame([
+        {"scenario": "wind", "controller": "1", "success_rate": 0.5, "success_rate_ci95": 0.1,
+         "safe_rate": 1.0, "safe_rate_ci95": 0.0},
+        {"scenario": "wind", "controller": "mpc", "success_rate": 1.0, "safe_rate": 1.0},
+    ])  # fmt: skip
+    lines = scenario_matrix(scen, {"wind": "held-out"})
+    assert lines[0] == "| scenario | No. 1 | mpc |"
+    assert lines[2] == "| wind (held-out) | 0.50 ± 0.10 / 1.00 ± 0.00 | 1.00 / 1.00 |"
