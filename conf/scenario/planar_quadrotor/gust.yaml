@@ -1,8 +1,6 @@
 # @package scenario.gust
 # Gusty wind: a mean lateral force plus an Ornstein-Uhlenbeck gust on both axes
 # (std 0.4 N, correlation time 0.5 s).
-low: [-2.5, 3.5, 0.0, 0.0, 0.0, 0.0]
-high: [2.5, 6.5, 0.0, 0.0, 0.0, 0.0]
 wind: [0.2, 0.0]
 gust_std: 0.4
 gust_tau: 0.5

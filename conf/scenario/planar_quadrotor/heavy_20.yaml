@@ -2,8 +2,6 @@
 # A payload: the vehicle is 20% heavier than the model every controller was built for (the
 # hover thrust is 20% short; 1.22 of the 4x thrust margin). The harder suite
 # (+experiment=harder): magnitudes a real vehicle meets.
-low: [-2.5, 3.5, 0.0, 0.0, 0.0, 0.0]
-high: [2.5, 6.5, 0.0, 0.0, 0.0, 0.0]
 param_scale:
   m: [1.2, 1.2]
 seed: 110

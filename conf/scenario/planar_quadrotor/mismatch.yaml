@@ -1,8 +1,6 @@
 # @package scenario.mismatch
 # Model mismatch: the plant's mass, inertia and arm length differ from the model the
 # controllers (and the MPC) were built for, drawn per episode in the stated ranges.
-low: [-2.5, 3.5, 0.0, 0.0, 0.0, 0.0]
-high: [2.5, 6.5, 0.0, 0.0, 0.0, 0.0]
 param_scale:        # plant parameter / nominal, per episode
   m: [0.95, 1.05]
   J: [0.8, 1.2]
