@@ -2,5 +2,5 @@
 _target_: pimpcs.learn.model.ModelSettings
 hidden: 10
 depth: 3            # hidden layers; linear layers = depth + 1
-activation: sigmoid # a key of pimpcs.learn.model.ACTIVATIONS (docs/configuration.md lists them)
+activation: sigmoid # a key of pimpcs.learn.model.ACTIVATIONS
 normalize: true     # standardise inputs and outputs with the statistics of D (inside the model)
