@@ -4,8 +4,9 @@
 
 Prints JSON with the median latency of one control step (one state in, one correction out)
 for the paper's 6-10-10-10-2 sigmoid MLP (random init: latency does not depend on the weights)
-run as TorchScript, ONNX Runtime, numpy and C through ctypes, each called from Python on a
-(1, 6) float64 numpy state with conversions included, as in a Python control loop; the C
+run as TorchScript, ONNX Runtime, numpy and C through ctypes (``pimpcs.deploy.latency.runtimes``,
+what the runs time), each called from Python on a (1, 6) float64 numpy state with conversions
+included, as in a Python control loop; the C
 function called from a C loop (no Python; median over runs of the mean per call); and the
 median warm-started sqpmethod solve of the expert NMPC over one closed-loop landing from
 s0 = [2, 6, 0, 0, 0, 0] (``--mpc-steps`` solves), timed in the same process. ``mpc_over``
@@ -19,24 +20,18 @@ import argparse
 import json
 import os
 import platform
-import tempfile
-import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import torch
 
-from pimpcs.deploy.c_export import export_c, load_c_controller
 from pimpcs.deploy.c_latency import c_loop_latency
-from pimpcs.deploy.numpy_runtime import numpy_forward
-from pimpcs.deploy.onnx_export import export_onnx
+from pimpcs.deploy.latency import call_times_us, runtimes
 from pimpcs.expert import NMPC
-from pimpcs.learn.model import MLP, ModelSettings, export_torchscript
+from pimpcs.learn.model import MLP, ModelSettings
 from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.planar_quadrotor import QuadrotorParams
-from pimpcs.util.ccompile import compile_c
 
 
 def states(n: int, seed: int = 0) -> np.ndarray:
@@ -48,15 +43,8 @@ def states(n: int, seed: int = 0) -> np.ndarray:
 
 def median_us(step: Callable[[np.ndarray], object], s: np.ndarray, warmup: int = 200) -> dict:
     """Median and p95 of per-call wall time (us) of ``step`` on single rows of ``s``."""
-    for i in range(min(warmup, len(s))):
-        step(s[i : i + 1])
-    t = np.empty(len(s))
-    for i in range(len(s)):
-        row = s[i : i + 1]
-        t0 = time.perf_counter_ns()
-        step(row)
-        t[i] = time.perf_counter_ns() - t0
-    return {"median_us": float(np.median(t) / 1e3), "p95_us": float(np.percentile(t, 95) / 1e3)}
+    t = call_times_us(step, s, len(s), warmup)
+    return {"median_us": float(np.median(t)), "p95_us": float(np.percentile(t, 95))}
 
 
 def _round(x: object) -> object:
@@ -82,38 +70,12 @@ def main() -> None:
     model = MLP(ModelSettings(hidden=10, depth=3, activation="sigmoid"), p.nx, p.nu).eval()
     s = states(a.calls)
 
-    with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
-        export_torchscript(model, str(d / "controller.pt"))
-        export_onnx(model, d / "controller.onnx")
-        _, c_file = export_c(model, d)
-        so = compile_c(c_file, d / "controller.so")
-
-        ts = torch.jit.load(str(d / "controller.pt"))
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = opts.inter_op_num_threads = 1
-        sess = ort.InferenceSession(
-            str(d / "controller.onnx"), opts, providers=["CPUExecutionProvider"]
-        )
-        c_fn = load_c_controller(so, 6, 2)
-        np_fn = numpy_forward(model)
-
-        def ts_step(x: np.ndarray) -> np.ndarray:
-            with torch.inference_mode():
-                return ts(torch.from_numpy(x.astype(np.float32))).numpy()
-
-        def onnx_step(x: np.ndarray) -> np.ndarray:
-            return sess.run(["u_c"], {"s": x.astype(np.float32)})[0]
-
-        runtimes = {
-            "torchscript": ts_step,
-            "onnxruntime": onnx_step,
-            "numpy": np_fn,
-            "c_ctypes": c_fn,
-        }
-        ref = np_fn(s[:100])
-        agree = {k: float(np.max(np.abs(f(s[:100]) - ref))) for k, f in runtimes.items()}
-        latency = {k: median_us(f, s) for k, f in runtimes.items()}
+    # the runtimes the runs time (pimpcs.deploy.latency), here with p95 and several C loops
+    with runtimes(model, p.nx) as (fns, c_file):
+        ref = fns["numpy"](s[:100])
+        rows = {k: np.vstack([f(s[i : i + 1]) for i in range(100)]) for k, f in fns.items()}
+        agree = {k: float(np.max(np.abs(u - ref))) for k, u in rows.items()}
+        latency = {k: median_us(f, s) for k, f in fns.items()}
         # each run gives the mean over its loop; the median over runs resists interference
         runs = [c_loop_latency(c_file, a.c_calls) for _ in range(a.c_runs)]
         c_loop_ns = float(np.median(runs))

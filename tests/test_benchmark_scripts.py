@@ -28,7 +28,7 @@ def test_bench_controller_prints_its_json() -> None:
         "bench_controller.py", "--calls", "200", "--c-calls", "2000", "--c-runs", "1",
         "--mpc-steps", "5",
     )  # fmt: skip
-    assert set(out["mpc_over"]) == {"torchscript", "onnxruntime", "numpy", "c_ctypes", "c_loop"}
+    assert set(out["mpc_over"]) == {"torchscript", "onnx", "numpy", "c_ctypes", "c_loop"}
     # every runtime computes the same network as the numpy forward
     assert all(v <= 1e-5 for v in out["max_abs_diff_vs_numpy"].values())
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +28,13 @@ from pimpcs.util.ccompile import compile_c
 RUNTIMES = ("torchscript", "onnx", "numpy", "c_ctypes", "c_loop")
 
 
-def _median_us(fn: Callable[[np.ndarray], object], states: np.ndarray, n: int) -> float:
-    """Median wall time of ``n`` one-state calls (after 20 warm-up calls), in microseconds."""
+def call_times_us(
+    fn: Callable[[np.ndarray], object], states: np.ndarray, n: int, warmup: int = 20
+) -> np.ndarray:
+    """Wall time of ``n`` one-state calls of ``fn`` (after ``warmup`` calls), in microseconds;
+    the states cycle through the rows of ``states``."""
     k = len(states)
-    for i in range(20):
+    for i in range(warmup):
         fn(states[i % k : i % k + 1])
     t = np.empty(n)
     for i in range(n):
@@ -38,18 +42,17 @@ def _median_us(fn: Callable[[np.ndarray], object], states: np.ndarray, n: int) -
         t0 = time.perf_counter()
         fn(s)
         t[i] = time.perf_counter() - t0
-    return float(np.median(t) * 1e6)
+    return t * 1e6
 
 
-def runtime_latencies(model: MLP, states: np.ndarray, n_calls: int = 2000) -> dict[str, float]:
-    """``{runtime: median microseconds per single-state call}`` for every runtime in
-    :data:`RUNTIMES` (those whose tool is missing, e.g. no C compiler, are left out)."""
+@contextmanager
+def runtimes(model: MLP, nx: int) -> Iterator[tuple[dict[str, Callable], Path | None]]:
+    """Each runtime of :data:`RUNTIMES` called from Python, as a one-state callable
+    ``(1, nx) float64 -> u_c`` (conversions included, as in a Python control loop), and the
+    exported ``controller.c`` for :func:`~pimpcs.deploy.c_latency.c_loop_latency` (None, and no
+    ``c_ctypes``, without a C compiler); the exports live until the context ends."""
     import onnxruntime as ort
 
-    # a writable copy: torch.from_numpy warns on a read-only view (the cache's arrays are)
-    states = np.array(np.atleast_2d(states), dtype=np.float64, order="C", copy=True)
-    nx = states.shape[1]
-    out: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         export_torchscript(model, str(d / "controller.pt"))
@@ -61,22 +64,36 @@ def runtime_latencies(model: MLP, states: np.ndarray, n_calls: int = 2000) -> di
                 s32.copy_(torch.from_numpy(s))
                 return ts(s32).numpy()
 
-        out["torchscript"] = _median_us(torchscript, states, n_calls)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = opts.inter_op_num_threads = 1
         sess = ort.InferenceSession(
             str(export_onnx(model, d / "controller.onnx")), opts, ["CPUExecutionProvider"]
         )
-        out["onnx"] = _median_us(
-            lambda s: sess.run(None, {"s": s.astype(np.float32)}), states, n_calls
-        )
-        out["numpy"] = _median_us(numpy_forward(model), states, n_calls)
+        fns: dict[str, Callable] = {
+            "torchscript": torchscript,
+            "onnx": lambda s: sess.run(None, {"s": s.astype(np.float32)})[0],
+            "numpy": numpy_forward(model),
+        }
+        c: Path | None = None
         try:
             _, c = export_c(model, d)
             nu = int(model.u_mean.shape[0])
-            fn = load_c_controller(compile_c(c, d / "controller.so"), nx, nu)
-            out["c_ctypes"] = _median_us(fn, states, n_calls)
-            out["c_loop"] = c_loop_latency(c, max(100_000, 50 * n_calls)) / 1e3
+            fns["c_ctypes"] = load_c_controller(compile_c(c, d / "controller.so"), nx, nu)
         except RuntimeError:  # no C compiler on this machine
-            pass
+            c = None
+        yield fns, c
+
+
+def runtime_latencies(model: MLP, states: np.ndarray, n_calls: int = 2000) -> dict[str, float]:
+    """``{runtime: median microseconds per single-state call}`` for every runtime in
+    :data:`RUNTIMES` (those whose tool is missing, e.g. no C compiler, are left out)."""
+    # a writable copy: torch.from_numpy warns on a read-only view (the cache's arrays are)
+    states = np.array(np.atleast_2d(states), dtype=np.float64, order="C", copy=True)
+    with runtimes(model, states.shape[1]) as (fns, c):
+        out = {k: float(np.median(call_times_us(f, states, n_calls))) for k, f in fns.items()}
+        if c is not None:
+            out["c_loop"] = c_loop_latency(c, max(100_000, 50 * n_calls)) / 1e3
     return out
+
+
+__all__ = ["RUNTIMES", "call_times_us", "runtime_latencies", "runtimes"]
