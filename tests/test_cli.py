@@ -205,10 +205,14 @@ def test_diverged_training_is_a_failed_run(tmp_path):
         ("train.epochs=[1,", ["train.epochs=[1,"]),
     ],
 )
-def test_bad_config_fails_at_start(tmp_path, override, expect):
-    p = run_cli([*TINY, override], tmp_path, timeout=120)
-    assert p.returncode != 0
-    err = p.stderr
+def test_bad_config_fails_at_start(tmp_path, override, expect, monkeypatch, capsys):
+    # in this process (the command's own main, sys.argv set): tests/test_bad_inputs.py runs
+    # such refusals through a real subprocess too
+    from pimpcs.cli.main import main
+    from tests.test_bad_commands import _hydra
+
+    code, err = _hydra(main, "pimpcs", [*TINY, override], tmp_path, monkeypatch, capsys)
+    assert code != 0
     for e in expect:
         assert e in err, (e, err[-2000:])
     # nothing half-written: no run opened, no cache entry
