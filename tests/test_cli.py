@@ -79,7 +79,9 @@ def test_mlflow_model_dataset_input_and_ui_view(tiny_run):
     r = runs[0]
     exp = client.get_experiment(r.info.experiment_id)
     assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
-    view = json.loads(exp.tags["mlflow.sharedViewState.pimpcs"])  # the runs table's columns
+    saved = json.loads(exp.tags["mlflow.sharedViewState.pimpcs"])  # a saved view, by name
+    assert saved["name"] == "pimpcs: ablation"
+    view = json.loads(saved["state"])  # the runs table's columns
     assert "metrics.`suite_success_rate`" in view["selectedColumns"]
     (inp,) = [i for i in r.inputs.dataset_inputs if i.dataset.name.startswith("D-")]
     assert inp.dataset.name.startswith("D-planar_quadrotor-") and inp.dataset.digest
