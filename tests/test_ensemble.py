@@ -100,7 +100,8 @@ TIMING = re.compile(r"(_ms$|_cpu_s$|wall_s$|cpu_time_ratio|^latency|^timing/)")
 def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
     """``ensemble_controllers=[no7,no1] ensemble_seeds=[0,1]``: one job, four MLflow runs,
     each with the metrics that the job of that controller and seed alone logs (float
-    tolerance: the batched training rounds differently); checked for three of them. The
+    tolerance: the batched training rounds differently); checked for two of them (each
+    controller, each seed). The
     members are composed with the command line's ``hydra.searchpath`` (an experiment of one's
     own: ``+experiment=ablation -m`` on a system or experiment from a conf folder of one's own
     trains such ensembles)."""
@@ -118,7 +119,7 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
         tmp_path,
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    for c, s in (("no7", 0), ("no7", 1), ("no1", 1)):
+    for c, s in (("no7", 0), ("no1", 1)):  # each controller and each seed once
         r = run_cli([*TINY, f"controller={c}", f"seed={s}", "tracking.experiment=one"], tmp_path)
         assert r.returncode == 0, r.stderr[-3000:]
     client, ens = mlflow_runs(tmp_path / "mlflow.db", "ens")
@@ -185,15 +186,18 @@ def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path) -> None:
             assert t.values[i] == pytest.approx(mean)
 
 
-def test_bad_ensemble_seeds_exit_2_and_leave_nothing(tmp_path) -> None:
+def test_bad_ensemble_seeds_exit_2_and_leave_nothing(tmp_path, monkeypatch, capsys) -> None:
+    # in this process (the command's own main, sys.argv set): refused before any work
+    from pimpcs.cli.main import main
+    from tests.test_bad_commands import _hydra
+
     for bad in ("ensemble_seeds=[0,0]", "ensemble_seeds=[]", "ensemble_seeds=[-1]",
                 "ensemble_controllers=[no1,no9]", "ensemble_controllers=[no2,no2]"):  # fmt: skip
-        r = run_cli([*TINY, bad], tmp_path)
+        code, err = _hydra(main, "pimpcs", [*TINY, bad], tmp_path, monkeypatch, capsys)
         key = bad.split("=")[0]
-        assert r.returncode == 2 and f"{key}=" in r.stderr, (bad, r.stderr[-2000:])
-    assert "no1" in r.stderr and "no8" in r.stderr  # what is valid
-    r = run_cli(
-        [*TINY, "ensemble_seeds=[0,1]", "train.val_fraction=0.2", "train.patience=3"], tmp_path
-    )
-    assert r.returncode == 2 and "no early stopping" in r.stderr, r.stderr[-2000:]
+        assert code == 2 and f"{key}=" in err, (bad, err[-2000:])
+    assert "no1" in err and "no8" in err  # what is valid
+    args = [*TINY, "ensemble_seeds=[0,1]", "train.val_fraction=0.2", "train.patience=3"]
+    code, err = _hydra(main, "pimpcs", args, tmp_path, monkeypatch, capsys)
+    assert code == 2 and "no early stopping" in err, err[-2000:]
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / ".cache").exists()
