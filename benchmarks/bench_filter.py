@@ -13,8 +13,7 @@ Prints JSON, all timed in one process on one (1, 6) state per call (B = 1, as de
   ``fallback_rate`` and ``fallback_failures`` (failed fallback solves);
 - ``mpc``: the expert over the same landing, timed like the filter as a whole policy step
   (``step_*``: the call the controller makes) and as its solve alone (``warm_*``), with the
-  generated solver (the default, ``backend=auto``) and CasADi's interpreted one (the MPC
-  issue 25 measured at 1.3 ms);
+  generated solver (the default, ``backend=auto``) and CasADi's interpreted one;
 - ``deployed_c``: the exported files as a C user builds them (``filter_check.c``,
   ``mpc_fallback.c`` + ``mpc_expert.c``, ``-O2 -ffp-contract=off``), timed in a C program:
   ``<prefix>_filtered`` (a step that passes is exactly this call) on the landing's states and

@@ -4,7 +4,7 @@
 
 Runs the same warm job (default: the tiny study's job, No. 7, seed 0, 10 epochs, the full data
 and scenario suite, tracked in a fresh SQLite store) with ``python -m cProfile`` in this tree
-and in a ``git worktree`` of ``--baseline`` (default ``f37f43e``: the code before issue 11),
+and in a ``git worktree`` of ``--baseline`` (a revision; default ``HEAD``: the last commit),
 alternating so both see the same machine load, after one untimed run each that fills the
 cache. Reports each job's wall time and the cumulative seconds of its stages, found by
 function name in the profile (a stage a revision does not have is omitted):
@@ -95,7 +95,7 @@ def job(tree: Path, args: list[str], work: Path, prof: Path | None) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--baseline", default="f37f43e")
+    ap.add_argument("--baseline", default="HEAD", help="the revision to compare with")
     ap.add_argument("--cache-dir", default=".cache/pimpcs")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("args", nargs="*", help="overrides of the job (after --)")

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_sweeps.py [--cache-dir DIR] [--ablation]
 
-The tiny study of issue 11 (4 trials x 3 seeds x 10 epochs, full data and scenario suite) with
+A tiny study (4 trials x 3 seeds x 10 epochs, full data and scenario suite) with
 one job per seed and with each trial's seeds as one ensemble job (`hydra.sweeper.ensemble`),
 one after the other in fresh directories sharing ``--cache-dir`` (fill it first with one
 ``python -m pimpcs`` run); with ``--ablation`` also ``+experiment=ablation -m`` (2 ensemble jobs:

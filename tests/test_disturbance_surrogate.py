@@ -1,4 +1,4 @@
-"""The surrogate that carries the offset-free expert's disturbance estimate (issue 30, item 3):
+"""The surrogate that carries the offset-free expert's disturbance estimate:
 the augmented system ``(s, d)`` against the plant's own force model, the expert labelling an
 augmented state, the observer behind a policy against the closed-form estimate, and the whole
 run (``+experiment=offset_free_surrogate``) on tiny settings: D, training, the evaluation behind

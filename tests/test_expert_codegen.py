@@ -1,4 +1,4 @@
-"""The expert's generated solver against CasADi's interpreted one (issue 25, part 3).
+"""The expert's generated solver against CasADi's interpreted one.
 
 The reference is CasADi's own interpreted ``sqpmethod`` + ``qrqp`` (its virtual machine and its
 solver statistics), run on the same stored closed-loop states from the same warm starts; ipopt

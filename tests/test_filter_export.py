@@ -1,4 +1,4 @@
-"""The safety filter's check exported as C (issue 25, item 4): ``filter_check.c`` + ``.h``.
+"""The safety filter's check exported as C: ``filter_check.c`` + ``.h``.
 
 The exported files are compiled with the system compiler (a missing compiler is a failure, not
 a skip), called through ctypes on random states and on the states of a closed-loop rollout, and

@@ -1,4 +1,4 @@
-"""The main run's MPC references produced in the background (issue 25, part 5)."""
+"""The main run's MPC references produced in the background."""
 
 from tests.cli import TINY, mlflow_runs, run_cli
 

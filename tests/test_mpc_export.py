@@ -1,4 +1,4 @@
-"""The expert's MPC exported as C, the safety filter's fallback (issue 25, item 4):
+"""The expert's MPC exported as C, the safety filter's fallback:
 ``mpc_expert.c`` (CasADi's generated solver, ``generate_source``'s file) + ``mpc_fallback.c`` /
 ``.h`` (the API).
 

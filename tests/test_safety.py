@@ -183,7 +183,7 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path):
     assert (mf["settings"]["horizon"], mf["settings"]["max_iter"]) == (20, 50)  # the conf's
 
 
-# ---- the compiled check (issue 25, part 1) and the accountable fallback (part 2) -------------
+# ---- the compiled check and the accountable fallback -----------------------------------------
 
 
 def _mlp(seed=0, push=0.0):

@@ -169,7 +169,7 @@ def test_hull_against_delaunay_in_5d_near_the_boundary():
 
 def test_hull_rounds_exhausted_fall_back_to_the_exact_lp(monkeypatch):
     # one constraint-generation round cannot decide the queries near the boundary: the LP over
-    # all points must, and agree with qhull (issue 45: "hull test did not converge" crashed
+    # all points must, and agree with qhull ("hull test did not converge" crashed
     # expert=offset_free on the default suite)
     import pimpcs.simulation.scenarios as scenarios
 

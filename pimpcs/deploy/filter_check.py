@@ -1,4 +1,4 @@
-"""The safety filter's check as one compiled function (issue 25, part 1).
+"""The safety filter's check as one compiled function.
 
 :class:`CompiledCheck` builds, from the system's ``f`` (the CasADi backend of the one vector
 field) and the MLP's float64 weights (written with CasADi ops), one CasADi ``Function``

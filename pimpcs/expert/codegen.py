@@ -1,4 +1,4 @@
-"""The MPC expert's NLP solver as CasADi-generated C (issue 25, part 3).
+"""The MPC expert's NLP solver as CasADi-generated C.
 
 CasADi generates the whole ``sqpmethod`` + ``qrqp`` solver of an NLP as one C file (the SQP
 loop, the QP solver and the NLP's functions and derivatives as straight-line code); with it this

@@ -216,11 +216,11 @@ def _run_tags(cfg: DictConfig, spec, no: int | None, parent: dict[str, str] | No
         "controller": controller_label(no) if no else "custom",  # as controller=no7
         "loss_set": spec.loss_set.name,
         "loss_forms": spec.loss_set.forms.label,  # paper, or the acting forms' names
-        "l2_scaling": spec.train.l2_scaling,  # L2's units: paper = physical (issue 41, item 7)
+        "l2_scaling": spec.train.l2_scaling,  # L2's units: paper = physical
         # the scenarios its data were drawn under (pimpcs.analysis.distribution: the report
         # marks each test scenario in-distribution, same family or held-out)
         "trained_on": ",".join(spec.data.scenarios if spec.data.robust else ("nominal",)),
-        # the data-efficiency study: which subset of D (issue 41, item 8)
+        # the data-efficiency study: which subset of D
         **(
             {"subset_seed": str(spec.data.subset_seed_of(spec.seed))}
             if spec.data.trajectories is not None
