@@ -14,9 +14,10 @@ import torch
 
 from pimpcs.systems.base import System, backend
 from pimpcs.verification import certificate
+from pimpcs.verification.elementary import icos, iexp, isin, sigmoid
 from pimpcs.verification.enclosure import ClosedLoop, Network, quad
 from pimpcs.verification.falsify import falsify, in_set
-from pimpcs.verification.intervals import Iv, icos, iexp, isin, sigmoid
+from pimpcs.verification.intervals import Iv
 from pimpcs.verification.region import prove_region
 
 ALPHA = 1e-3

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from pimpcs.systems.base import System, rk4
-from pimpcs.verification.intervals import U64, Iv, clip, itanh, relu, sigmoid
+from pimpcs.verification.elementary import itanh, relu, sigmoid
+from pimpcs.verification.intervals import U64, Iv, clip
 from pimpcs.verification.netjac import tight_jacobian
 from pimpcs.verification.taylor import linearised_upper, second_order_upper
 

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pimpcs.verification.intervals import Iv, down, itanh, sigmoid, up
+from pimpcs.verification.elementary import itanh, sigmoid
+from pimpcs.verification.intervals import Iv, down, up
 
 # where sigma'' has its extrema: sigmoid z = +-ln(2 + sqrt 3), tanh z = +-artanh(1/sqrt 3)
 _CRIT = {"sigmoid": 1.3169578969248166, "tanh": 0.6584789484624083}

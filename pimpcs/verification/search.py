@@ -30,6 +30,7 @@ from pimpcs.verification.frame import v_bounds_w
 log = logging.getLogger(__name__)
 DEC, OUT, IN = 0, 1, 2
 ROOT_MARGIN = 1.02
+SPLIT = "gradient"  # or "widest"
 
 
 @dataclass
@@ -200,7 +201,7 @@ def prove_shell(
             continue
         s_lo, s_hi, s_ids = lo[split], hi[split], ids[split]
         w = s_hi - s_lo
-        sc = score[split] + 1e-12 * w / width0  # ties and zero gradients: the widest
+        sc = (score[split] + 1e-12 * w / width0) if SPLIT == "gradient" else w / width0
         d = np.argmax(sc, 1)
         rows = np.arange(len(d))
         mid = 0.5 * s_lo[rows, d] + 0.5 * s_hi[rows, d]
