@@ -11,6 +11,6 @@ largest provable level; the closed loop's own ``P``), :mod:`.falsify` (counterex
 counterexamples). See docs/verification.md.
 """
 
-from pimpcs.verification.controller import fraction_inside, verify_controller_dir
+from pimpcs.verification.controller import fraction_inside, fraction_proved, verify_controller_dir
 
-__all__ = ["fraction_inside", "verify_controller_dir"]
+__all__ = ["fraction_inside", "fraction_proved", "verify_controller_dir"]

@@ -35,6 +35,15 @@ def fraction_inside(states: np.ndarray, P: np.ndarray, level: float) -> float:
     return float((quad(s, P) <= level).mean()) if len(s) else float("nan")
 
 
+def fraction_proved(states: np.ndarray, summary: dict[str, Any]) -> float:
+    """The share of plant states (N, nx) inside the proved set of a
+    :func:`verify_controller_dir` summary (``V`` centred at its ``center``):
+    ``verify/fraction_of_D`` for D's states, or per scenario for its visited states."""
+    c = np.asarray(summary["center"], float)
+    P = np.asarray(summary["P"], float)
+    return fraction_inside(np.asarray(states, float) - c, P, float(summary["level"]))
+
+
 def log_volume(P: np.ndarray, level: float) -> float:
     """``log`` of the volume of ``{s'Ps <= level}`` up to the unit ball's constant (compares
     proved sets of different ``P``)."""
@@ -171,4 +180,11 @@ def verify_controller_dir(
     return top
 
 
-__all__ = ["fraction_inside", "log_volume", "prove_with", "summarize", "verify_controller_dir"]
+__all__ = [
+    "fraction_inside",
+    "fraction_proved",
+    "log_volume",
+    "prove_with",
+    "summarize",
+    "verify_controller_dir",
+]
