@@ -38,19 +38,21 @@ def default_goal_v(P: np.ndarray, system: System) -> float:
     return float(V(system.goal_corners(), P).max())
 
 
-def check_settings(st: Any, P: np.ndarray, system: System) -> dict[str, float | int]:
-    """The constants of the check from the filter's settings ``st``
+def check_settings(safety: Any, P: np.ndarray, system: System) -> dict[str, float | int]:
+    """The constants of the check from the filter's settings ``safety``
     (:class:`~pimpcs.evaluation.safety.SafetySettings`; ``goal_v`` resolved): the keywords of
     :class:`CompiledCheck` and of the C export's check
     (:func:`pimpcs.deploy.filter_export.export_filter_c`)."""
-    goal_v = default_goal_v(np.asarray(P), system) if st.goal_v is None else float(st.goal_v)
+    goal_v = (
+        default_goal_v(np.asarray(P), system) if safety.goal_v is None else float(safety.goal_v)
+    )
     return {
-        "horizon": int(st.horizon),
-        "substeps": int(st.substeps),
-        "margin": float(st.margin),
+        "horizon": int(safety.horizon),
+        "substeps": int(safety.substeps),
+        "margin": float(safety.margin),
         "goal_v": goal_v,
-        "state_margin": float(st.state_margin),
-        "input_tol": float(st.input_tol),
+        "state_margin": float(safety.state_margin),
+        "input_tol": float(safety.input_tol),
     }
 
 
@@ -265,8 +267,10 @@ def _from_torchscript(ts: Any) -> Any:
         hidden = set(widths[:-1])
         if len(hidden) != 1:
             return None
-        st = ModelSettings(hidden=hidden.pop(), depth=len(lin) - 1, activation=names[acts.pop()])
-        m = MLP(st, n_in, n_out).to(sd["net.0.weight"].dtype)
+        model_settings = ModelSettings(
+            hidden=hidden.pop(), depth=len(lin) - 1, activation=names[acts.pop()]
+        )
+        m = MLP(model_settings, n_in, n_out).to(sd["net.0.weight"].dtype)
         m.load_state_dict(sd, strict=True)
         m = m.double().eval()
         x = torch.as_tensor(np.random.default_rng(0).normal(size=(16, n_in)) * 2)

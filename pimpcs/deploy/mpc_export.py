@@ -85,22 +85,22 @@ def fallback_settings(system: Any, mpc: MPCSettings) -> MPCSettings:
     """The expert settings the C fallback bakes in: ``mpc`` for ``system`` with the generated
     ``sqpmethod`` solver (the only one CasADi generates as C) and no fallback solver (the
     safety filter's fallback never retries with ipopt)."""
-    st = mpc.for_system(system)
-    if st.solver != "sqpmethod":
+    expert_settings = mpc.for_system(system)
+    if expert_settings.solver != "sqpmethod":
         log.warning(
             "expert.solver=%s: the C fallback is the sqpmethod solver of the same NLP (CasADi "
             "generates no other as C)",
-            st.solver,
+            expert_settings.solver,
         )
-    if st.estimates:
+    if expert_settings.estimates:
         log.warning(
             "expert.disturbance_model=%s, expert.delay=%d: the C fallback is the nominal MPC "
             "(no disturbance observer or delay predictor in C)",
-            st.disturbance_model,
-            st.delay,
+            expert_settings.disturbance_model,
+            expert_settings.delay,
         )
     return replace(
-        st,
+        expert_settings,
         solver="sqpmethod",
         fallback=None,
         backend="generated",
@@ -135,18 +135,21 @@ def _check_names(n: MPCCNames, src: str) -> None:
             raise ValueError(f"the C name {name!r} is a symbol of the generated solver")
 
 
-def _sources(system: Any, st: MPCSettings, name: str) -> tuple[str, str, str, dict[str, int]]:
-    """(mpc_expert.c, mpc_fallback.h, mpc_fallback.c, sizes) of ``st`` (fallback settings):
-    CasADi's generated solver and the templates ``c/mpc_fallback.h`` / ``.c`` filled in."""
+def _sources(
+    system: Any, expert_settings: MPCSettings, name: str
+) -> tuple[str, str, str, dict[str, int]]:
+    """(mpc_expert.c, mpc_fallback.h, mpc_fallback.c, sizes) of ``expert_settings`` (the
+    fallback settings): CasADi's generated solver and the templates ``c/mpc_fallback.h`` /
+    ``.c`` filled in."""
     import casadi as ca
 
-    lbg, _, nw, lbx, ubx, _, src = _compiled(system, st)
+    lbg, _, nw, lbx, ubx, _, src = _compiled(system, expert_settings)
     if src is None:  # not reached with fallback_settings
         raise ValueError("the C fallback needs the generated sqpmethod solver")
     n = MPCCNames.of(name)
     _check_names(n, src)
     M, S = n.macro, codegen.NAME
-    nx, nu, N, ng = int(system.nx), int(system.nu), int(st.horizon), len(lbg)
+    nx, nu, N, ng = int(system.nx), int(system.nu), int(expert_settings.horizon), len(lbg)
     if nw != N * (nx + nu) + nx:
         raise RuntimeError(f"unexpected NLP size {nw} for horizon {N}")
     sizes = {"nx": nx, "nu": nu, "horizon": N, "nw": int(nw), "ng": ng}
@@ -155,20 +158,21 @@ def _sources(system: Any, st: MPCSettings, name: str) -> tuple[str, str, str, di
         solve=n.solve, rule=n.rule, nx=nx, nu=nu,
     )  # fmt: skip
     header = c_template("mpc_fallback.h").substitute(
-        common, N=N, nw=nw, ng=ng, max_iter=st.max_iter, tol=c_literal(codegen.TOL),
-        layout=LAYOUT, guard=f"{M}_FALLBACK_H", settings=_settings_comment(system, st),
+        common, N=N, nw=nw, ng=ng, max_iter=expert_settings.max_iter, tol=c_literal(codegen.TOL),
+        layout=LAYOUT, guard=f"{M}_FALLBACK_H", settings=_settings_comment(system, expert_settings),
     )  # fmt: skip
     parts = _solver_parts(system, src, N, lbx, ubx, M)
     c = c_template("mpc_fallback.c").substitute(common, **parts)
     return src, header, c, sizes
 
 
-def _settings_comment(system: Any, st: MPCSettings) -> str:
+def _settings_comment(system: Any, expert_settings: MPCSettings) -> str:
     """The expert settings baked into the solver, as the header's comment says them."""
+    e = expert_settings
     return (
-        f"horizon {st.horizon} periods of {system.dt_c!r} s, max_iter {st.max_iter}, q "
-        f"{list(st.q)!r},\n * r {list(st.r)!r}, terminal_lqr {st.terminal_lqr}, state_constraints "
-        f"{st.state_constraints}, constraint_margin {st.constraint_margin!r}"
+        f"horizon {e.horizon} periods of {system.dt_c!r} s, max_iter {e.max_iter}, q "
+        f"{list(e.q)!r},\n * r {list(e.r)!r}, terminal_lqr {e.terminal_lqr}, state_constraints "
+        f"{e.state_constraints}, constraint_margin {e.constraint_margin!r}"
     )
 
 
@@ -225,8 +229,8 @@ def export_mpc_c(
     ``mpc_fallback.c`` (the API, module doc) for ``system`` and the expert settings ``mpc``
     (:func:`fallback_settings`); no compiler is needed. Returns the paths ``(mpc_expert.c,
     mpc_fallback.h, mpc_fallback.c)``."""
-    st = fallback_settings(system, mpc)
-    src, header, c, _ = _sources(system, st, name)
+    expert_settings = fallback_settings(system, mpc)
+    src, header, c, _ = _sources(system, expert_settings, name)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = tuple(out / f for f in FILES)
@@ -240,9 +244,9 @@ def mpc_manifest(system: Any, mpc: MPCSettings, name: str = C_NAME) -> dict[str,
     expert settings and the success criterion baked into the C fallback, and its build."""
     import casadi as ca
 
-    st = fallback_settings(system, mpc)
+    expert_settings = fallback_settings(system, mpc)
     n = MPCCNames.of(name)
-    sizes = _sources(system, st, name)[-1]
+    sizes = _sources(system, expert_settings, name)[-1]
     return {
         "files": list(FILES),
         "api": {
@@ -271,13 +275,13 @@ def mpc_manifest(system: Any, mpc: MPCSettings, name: str = C_NAME) -> dict[str,
         "settings": {
             "solver": "sqpmethod",
             "run_solver": mpc.solver,
-            "horizon": int(st.horizon),
-            "q": list(st.q),
-            "r": list(st.r),
-            "terminal_lqr": bool(st.terminal_lqr),
-            "state_constraints": bool(st.state_constraints),
-            "constraint_margin": float(st.constraint_margin),
-            "max_iter": int(st.max_iter),
+            "horizon": int(expert_settings.horizon),
+            "q": list(expert_settings.q),
+            "r": list(expert_settings.r),
+            "terminal_lqr": bool(expert_settings.terminal_lqr),
+            "state_constraints": bool(expert_settings.state_constraints),
+            "constraint_margin": float(expert_settings.constraint_margin),
+            "max_iter": int(expert_settings.max_iter),
         },
         "success": {"pr_inf_below": codegen.TOL, "du_inf_below": codegen.TOL},
         "casadi": ca.__version__,

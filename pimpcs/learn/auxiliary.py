@@ -48,26 +48,28 @@ class AuxSettings:
         return self.kind != "none"
 
 
-def sample_aux(states: np.ndarray, st: AuxSettings, seed: int, system: System) -> np.ndarray:
+def sample_aux(states: np.ndarray, settings: AuxSettings, seed: int, system: System) -> np.ndarray:
     """Draw the auxiliary set from the states of D; empty (0, nx) for ``kind='none'``.
 
     The samples near the origin are reflected into the system's constraint box (states the
     plant may visit; a lower bound 0 maps ``y -> |y|``).
     """
     nx = system.nx
-    if not st.enabled:
+    if not settings.enabled:
         return np.empty((0, nx))
     rng = np.random.default_rng(seed)
-    if st.kind == "box":
+    if settings.kind == "box":
         lo, hi = states.min(0), states.max(0)
-        inner = rng.uniform(lo, hi, size=(st.n_in, nx))
+        inner = rng.uniform(lo, hi, size=(settings.n_in, nx))
     else:
-        idx = rng.integers(0, len(states), size=(st.n_in, st.hull_k))
-        w = rng.dirichlet(np.ones(st.hull_k), size=st.n_in)
+        idx = rng.integers(0, len(states), size=(settings.n_in, settings.hull_k))
+        w = rng.dirichlet(np.ones(settings.hull_k), size=settings.n_in)
         inner = np.einsum("nk,nkd->nd", w, states[idx])
-    hw = np.array(st.origin_halfwidth if st.origin_halfwidth is not None else system.aux_halfwidth)
+    hw = np.array(
+        settings.origin_halfwidth if settings.origin_halfwidth is not None else system.aux_halfwidth
+    )
     check_length("aux.origin_halfwidth", hw, nx, f"one per state of {system.name}")
-    near = rng.uniform(-hw, hw, size=(st.n_origin, nx))
+    near = rng.uniform(-hw, hw, size=(settings.n_origin, nx))
     for i in range(nx):
         lo_i, hi_i = system.state_lower[i], system.state_upper[i]
         if np.isfinite(lo_i):

@@ -74,22 +74,22 @@ def decrease_rate(s: np.ndarray, s_plus: np.ndarray, P: np.ndarray) -> float:
     return float(np.mean(V(s_plus, P) < V(s, P)))
 
 
-def fit_P(s: np.ndarray, s_plus: np.ndarray, st: LyapunovSettings = LyapunovSettings()):
+def fit_P(s: np.ndarray, s_plus: np.ndarray, settings: LyapunovSettings = LyapunovSettings()):
     """Solve the normalised profile program; returns a :class:`LyapunovFit`."""
     n = s.shape[-1]
-    st = st.for_states(n)
-    Phi = features(s_plus) - (1.0 - st.decrease) * features(s)
+    settings = settings.for_states(n)
+    Phi = features(s_plus) - (1.0 - settings.decrease) * features(s)
     scale = 1.0 / max(np.abs(Phi).max(), 1e-12)  # conditioning only; the argmin is unchanged
     P = cp.Variable((n, n), symmetric=True)
     p = cp.hstack([P[a, b] for a, b in zip(*np.triu_indices(n))])
     objective = cp.Minimize(cp.sum(cp.pos((Phi * scale) @ p)) / len(s))
-    cons = [P >> st.eps * np.eye(n), cp.trace(P) == st.trace]
+    cons = [P >> settings.eps * np.eye(n), cp.trace(P) == settings.trace]
     prob = cp.Problem(objective, cons)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         # cvxpy warns "Solution may be inaccurate" for status optimal_inaccurate: said below
         warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
-        prob.solve(solver=st.solver)
+        prob.solve(solver=settings.solver)
     dt = time.perf_counter() - t0
     if P.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
         raise RuntimeError(f"Lyapunov profile fit failed: cvxpy status {prob.status}")
@@ -99,7 +99,7 @@ def fit_P(s: np.ndarray, s_plus: np.ndarray, st: LyapunovSettings = LyapunovSett
             "on every expert D here: the mean hinge is flat near its minimum (%.3g per pair) and "
             "many P reach it, so the relative-gap test cannot be met; P is checked (symmetric, "
             "positive definite) before use and its decrease rate on D is logged",
-            st.solver,
+            settings.solver,
             prob.value / scale,
         )
     Pv = 0.5 * (P.value + P.value.T)

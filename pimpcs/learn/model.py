@@ -37,19 +37,19 @@ class ModelSettings:
         validate(self, "model")
 
 
-def parameter_count(st: ModelSettings, n_in: int, n_out: int) -> int:
-    """The number of weights and biases of :class:`MLP` ``(st, n_in, n_out)``, without making it
-    (a size check before anything is allocated)."""
-    widths = [n_in] + [st.hidden] * st.depth + [n_out]
+def parameter_count(settings: ModelSettings, n_in: int, n_out: int) -> int:
+    """The number of weights and biases of :class:`MLP` ``(settings, n_in, n_out)``, without
+    making it (a size check before anything is allocated)."""
+    widths = [n_in] + [settings.hidden] * settings.depth + [n_out]
     return sum(a * b + b for a, b in zip(widths[:-1], widths[1:]))
 
 
 class MLP(nn.Module):
     """``h_k o sigma o ... o sigma o h_1`` with affine input/output standardisation."""
 
-    def __init__(self, st: ModelSettings, n_in: int, n_out: int) -> None:
+    def __init__(self, settings: ModelSettings, n_in: int, n_out: int) -> None:
         super().__init__()
-        widths = [n_in] + [st.hidden] * st.depth + [n_out]
+        widths = [n_in] + [settings.hidden] * settings.depth + [n_out]
         layers: list[nn.Module] = []
         for a, b in zip(widths[:-1], widths[1:]):
             lin = nn.Linear(a, b)
@@ -57,7 +57,7 @@ class MLP(nn.Module):
             nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5))
             bound = 1 / math.sqrt(a)
             nn.init.uniform_(lin.bias, -bound, bound)
-            layers += [lin, ACTIVATIONS[st.activation]()]
+            layers += [lin, ACTIVATIONS[settings.activation]()]
         self.net = nn.Sequential(*layers[:-1])
         self.register_buffer("s_mean", torch.zeros(n_in))
         self.register_buffer("s_std", torch.ones(n_in))

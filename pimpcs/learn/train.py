@@ -83,19 +83,19 @@ class TrainResult:
 EpochCallback = Callable[[int, dict[str, float]], None]
 
 
-def _l2_scale(data: Dataset, ts: TrainSettings, dt: torch.dtype) -> torch.Tensor | None:
+def _l2_scale(data: Dataset, settings: TrainSettings, dt: torch.dtype) -> torch.Tensor | None:
     """``train.l2_scaling=increments``: the std of each component's one-step increment over D."""
-    if ts.l2_scaling != "increments":
+    if settings.l2_scaling != "increments":
         return None
     return torch.as_tensor(np.maximum((data.s_plus - data.s).std(0), 1e-8), dtype=dt)
 
 
-def _cosine(opt: torch.optim.Optimizer, ts: TrainSettings) -> Any:
+def _cosine(opt: torch.optim.Optimizer, settings: TrainSettings) -> Any:
     """``train.lr_schedule=cosine``: lr annealed to ``lr * min_lr_factor`` over the epochs."""
-    if ts.lr_schedule != "cosine":
+    if settings.lr_schedule != "cosine":
         return None
     return torch.optim.lr_scheduler.CosineAnnealingLR(
-        opt, T_max=ts.epochs, eta_min=ts.lr * ts.min_lr_factor
+        opt, T_max=settings.epochs, eta_min=settings.lr * settings.min_lr_factor
     )
 
 
@@ -105,19 +105,19 @@ def _weights(lss: Sequence[LossSet], terms: Sequence[str], dt: torch.dtype) -> t
                         dtype=dt)  # fmt: skip
 
 
-def _diagnose_now(ts: TrainSettings, epoch: int) -> bool:
-    every = ts.diagnostics_every
-    return every > 0 and (epoch % every == 0 or epoch == ts.epochs - 1)
+def _diagnose_now(settings: TrainSettings, epoch: int) -> bool:
+    every = settings.diagnostics_every
+    return every > 0 and (epoch % every == 0 or epoch == settings.epochs - 1)
 
 
 _FALLBACK: dict[Any, str] = {}  # kernel spec -> why it could not be built (logged once)
 
 
 def _compiled(
-    ts: TrainSettings,
+    settings: TrainSettings,
     stacked: StackedMLP,
     system: System,
-    ms: ModelSettings,
+    model_settings: ModelSettings,
     order: list[str],
     lss: list[LossSet],
     D: torch.Tensor,
@@ -126,13 +126,19 @@ def _compiled(
     l2_scale: torch.Tensor | None,
     kernel_cache: str | None,
 ) -> Any:
-    """The compiled step for this training (``ts.kernel == "compiled"``), else None."""
-    if ts.kernel != "compiled":
+    """The compiled step for this training (``settings.kernel == "compiled"``), else None."""
+    if settings.kernel != "compiled":
         return None
     wd = _weights(lss, ("L1", "L2", "L3", "L4"), D.dtype)  # the means over D
     wa = _weights(lss, ("L3~", "L4~"), D.dtype)  # the means over D and the auxiliary rows
     ks = KernelSpec(
-        system, ms.hidden, ms.depth, ms.activation, base_terms(order), ts.dtype, lss[0].forms
+        system,
+        model_settings.hidden,
+        model_settings.depth,
+        model_settings.activation,
+        base_terms(order),
+        settings.dtype,
+        lss[0].forms,
     )
     if ks in _FALLBACK:
         return None
@@ -147,9 +153,9 @@ def _compiled(
 def train(
     data: Dataset,
     system: System,
-    ls: LossSet,
-    ms: ModelSettings,
-    ts: TrainSettings,
+    loss_set: LossSet,
+    model_settings: ModelSettings,
+    settings: TrainSettings,
     seed: int,
     P: np.ndarray | None = None,
     aux: np.ndarray | None = None,
@@ -165,16 +171,26 @@ def train(
     train with torch's autograd).
     """
     return _fit(
-        data, system, [ls], ms, ts, [seed], P, [aux], [on_epoch], show_progress, kernel_cache
+        data,
+        system,
+        [loss_set],
+        model_settings,
+        settings,
+        [seed],
+        P,
+        [aux],
+        [on_epoch],
+        show_progress,
+        kernel_cache,
     )[0]
 
 
 def train_ensemble(
     data: Dataset,
     system: System,
-    ls: LossSet | Sequence[LossSet],
-    ms: ModelSettings,
-    ts: TrainSettings,
+    loss_set: LossSet | Sequence[LossSet],
+    model_settings: ModelSettings,
+    settings: TrainSettings,
     seeds: list[int],
     P: np.ndarray | None = None,
     aux: Sequence[np.ndarray | None] | None = None,
@@ -184,23 +200,24 @@ def train_ensemble(
 ) -> list[TrainResult]:
     """:func:`train` for several runs at once: one stacked ensemble, one optimiser step for all.
 
-    Member ``i`` trains with seed ``seeds[i]``, loss set ``ls[i]`` (or the one ``ls`` for all:
-    the seeds of a tuning trial; several: the controllers of the ablation) and auxiliary states
-    ``aux[i]``; the members share D, the architecture and the optimiser settings. Each keeps
-    its own initialisation, batch order and auxiliary states, drawn exactly as :func:`train`
-    draws them for that seed and loss set. The forward and backward passes run over the stacked
-    weights (:class:`~pimpcs.learn.model.StackedMLP`) and (M, B, nx) batches; every member
-    computes the union of the members' terms, weighted 0 where its loss set has none (an exact
-    zero in its gradient), and Adam works elementwise, so each member follows the update
-    :func:`train` would give it, up to float rounding of the batched kernels. Early stopping and
-    the plateau schedule stop members at different epochs: train those alone.
+    Member ``i`` trains with seed ``seeds[i]``, loss set ``loss_set[i]`` (or the one
+    ``loss_set`` for all: the seeds of a tuning trial; several: the controllers of the
+    ablation) and auxiliary states ``aux[i]``; the members share D, the architecture and the
+    optimiser settings. Each keeps its own initialisation, batch order and auxiliary states,
+    drawn exactly as :func:`train` draws them for that seed and loss set. The forward and
+    backward passes run over the stacked weights (:class:`~pimpcs.learn.model.StackedMLP`) and
+    (M, B, nx) batches; every member computes the union of the members' terms, weighted 0
+    where its loss set has none (an exact zero in its gradient), and Adam works elementwise, so
+    each member follows the update :func:`train` would give it, up to float rounding of the
+    batched kernels. Early stopping and the plateau schedule stop members at different epochs:
+    train those alone.
 
-    ``ts.kernel == "compiled"``: each step is one call of :class:`~pimpcs.learn.compiled.
+    ``settings.kernel == "compiled"``: each step is one call of :class:`~pimpcs.learn.compiled.
     CompiledStep` (built once, kept under ``kernel_cache``/kernels when given), which computes
     the same terms and gradients per member; torch's autograd where it cannot be built.
     ``on_epoch[i]``: member ``i``'s callback after each epoch, as in :func:`train`.
     """
-    if _alone(ts):
+    if _alone(settings):
         raise ValueError(
             "train_ensemble: train.val_fraction / patience / lr_schedule=plateau stop members at "
             "different epochs; train those runs one by one"
@@ -208,25 +225,41 @@ def train_ensemble(
     if not seeds:
         raise ValueError("train_ensemble: no seeds")
     M = len(seeds)
-    lss = list(ls) if isinstance(ls, (list, tuple)) else [ls] * M
+    lss = list(loss_set) if isinstance(loss_set, (list, tuple)) else [loss_set] * M
     auxs = list(aux) if aux is not None else [None] * M
     ons = list(on_epoch) if on_epoch is not None else [None] * M
     if len(lss) != M or len(auxs) != M:
         raise ValueError(f"train_ensemble: {M} seeds, {len(lss)} loss sets, {len(auxs)} aux sets")
-    return _fit(data, system, lss, ms, ts, seeds, P, auxs, ons, show_progress, kernel_cache)
+    return _fit(
+        data,
+        system,
+        lss,
+        model_settings,
+        settings,
+        seeds,
+        P,
+        auxs,
+        ons,
+        show_progress,
+        kernel_cache,
+    )
 
 
-def _alone(ts: TrainSettings) -> bool:
+def _alone(settings: TrainSettings) -> bool:
     """Settings that stop a run at its own epoch: a held-out split, early stopping, plateau."""
-    return ts.val_fraction > 0 or ts.patience is not None or ts.lr_schedule == "plateau"
+    return (
+        settings.val_fraction > 0
+        or settings.patience is not None
+        or settings.lr_schedule == "plateau"
+    )
 
 
-def _held_out(data: Dataset, ts: TrainSettings, seed: int) -> np.ndarray:
+def _held_out(data: Dataset, settings: TrainSettings, seed: int) -> np.ndarray:
     """The rows of D's held-out trajectories (``train.val_fraction`` of them, seeded)."""
     held = np.zeros(len(data.s), dtype=bool)
-    if ts.val_fraction > 0:
+    if settings.val_fraction > 0:
         trajs = np.unique(data.traj)
-        k = max(1, round(ts.val_fraction * len(trajs)))
+        k = max(1, round(settings.val_fraction * len(trajs)))
         pick = np.random.default_rng([seed, 2718]).choice(trajs, size=k, replace=False)
         held = np.isin(data.traj, pick)
     return held
@@ -245,24 +278,24 @@ def _aux_sets(lss: list[LossSet], auxs: list[np.ndarray | None]) -> tuple[list[b
     return uses, (n_aux.pop() if n_aux else None)
 
 
-def _scheduler(opt: torch.optim.Optimizer, ts: TrainSettings) -> Any:
+def _scheduler(opt: torch.optim.Optimizer, settings: TrainSettings) -> Any:
     """``train.lr_schedule``: None (constant), cosine, or plateau on the held-out loss."""
-    if ts.lr_schedule == "plateau":
+    if settings.lr_schedule == "plateau":
         return torch.optim.lr_scheduler.ReduceLROnPlateau(
             opt,
             factor=0.5,
-            patience=max(1, (ts.patience or 2) // 2),
-            min_lr=ts.lr * ts.min_lr_factor,
+            patience=max(1, (settings.patience or 2) // 2),
+            min_lr=settings.lr * settings.min_lr_factor,
         )
-    return _cosine(opt, ts)
+    return _cosine(opt, settings)
 
 
 def _fit(
     data: Dataset,
     system: System,
     lss: list[LossSet],
-    ms: ModelSettings,
-    ts: TrainSettings,
+    model_settings: ModelSettings,
+    settings: TrainSettings,
     seeds: list[int],
     P: np.ndarray | None,
     auxs: list[np.ndarray | None],
@@ -279,14 +312,14 @@ def _fit(
     uses, k_aux = _aux_sets(lss, auxs)
     union = set().union(*(q.terms for q in lss))
     order = [t for t in TERMS if t in union]
-    torch.set_num_threads(ts.threads)
+    torch.set_num_threads(settings.threads)
     torch.use_deterministic_algorithms(True)
-    dt = DTYPES[ts.dtype]
+    dt = DTYPES[settings.dtype]
     models, rngs = [], []
     for seed in seeds:  # each member's own initial weights and draws
         torch.manual_seed(seed)
-        m = MLP(ms, system.nx, system.nu).to(dt)
-        if ms.normalize:
+        m = MLP(model_settings, system.nx, system.nu).to(dt)
+        if model_settings.normalize:
             m.set_normalization(data.s, data.u_c)
         models.append(m)
         rngs.append(np.random.default_rng(seed))
@@ -297,11 +330,11 @@ def _fit(
 
     nx, nu = system.nx, system.nu
     # s | u_c | s+ side by side: one gather per batch; held-out rows apart (a run alone)
-    held = _held_out(data, ts, seeds[0])
+    held = _held_out(data, settings, seeds[0])
     D_all = torch.cat([T(data.s), T(data.u_c), T(data.s_plus)], 1)
     D, D_val = D_all[~held], D_all[held]
     Pt = T(P) if P is not None else None
-    l2_scale = _l2_scale(data, ts, dt)
+    l2_scale = _l2_scale(data, settings, dt)
     # per member and term: its weight, 0 where its loss set has no such term
     W = _weights(lss, order, dt)
     sa_flat = None
@@ -310,33 +343,45 @@ def _fit(
                              for a, u in zip(auxs, uses)])  # fmt: skip
         aux_base = (torch.arange(M) * k_aux)[:, None]  # member i's rows of sa_flat
     n = len(D)
-    n_batches = max(1, math.ceil(n / ts.batch_size))
+    n_batches = max(1, math.ceil(n / settings.batch_size))
 
     def rows(x: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
         """``x[i]`` for an (M, B) index: index_select, ~3x faster than advanced indexing."""
         return x.index_select(0, i.reshape(-1)).view(*i.shape, x.shape[-1])
 
     step = None  # the compiled step as before: not for the runs that hold out or plateau
-    if not _alone(ts):
+    if not _alone(settings):
         step = _compiled(
-            ts, stacked, system, ms, order, lss, D, sa_flat, Pt, l2_scale, kernel_cache
+            settings,
+            stacked,
+            system,
+            model_settings,
+            order,
+            lss,
+            D,
+            sa_flat,
+            Pt,
+            l2_scale,
+            kernel_cache,
         )
     # the diagnostic batch: the same rows of D for every member, each member's own aux states
-    dD = D[torch.as_tensor(diagnostic_rows(n, ts.diagnostics_rows, seeds[0]))].expand(M, -1, -1)
+    dD = D[torch.as_tensor(diagnostic_rows(n, settings.diagnostics_rows, seeds[0]))].expand(
+        M, -1, -1
+    )
     dsa = None
     if sa_flat is not None:
-        dsa = sa_flat.view(M, k_aux, nx)[:, : min(k_aux, ts.diagnostics_rows)]
+        dsa = sa_flat.view(M, k_aux, nx)[:, : min(k_aux, settings.diagnostics_rows)]
     np_dt, W_np = W.numpy().dtype.type, W.numpy()
-    opt = torch.optim.Adam(list(stacked.parameters()), lr=ts.lr, fused=True)
-    sched: Any = _scheduler(opt, ts)
+    opt = torch.optim.Adam(list(stacked.parameters()), lr=settings.lr, fused=True)
+    sched: Any = _scheduler(opt, settings)
     results = [TrainResult(model=m) for m in models]
     best, best_state, since = math.inf, None, 0
     names = sorted({q.name for q in lss})
     desc = f"train {names[0] if len(names) == 1 else f'{len(names)} loss sets'}"
     desc += f" x{M}" if M > 1 else ""
     t0 = time.perf_counter()
-    with progress(total=ts.epochs, desc=desc, unit="epoch", disable=not show_progress) as bar:
-        for epoch in range(ts.epochs):
+    with progress(total=settings.epochs, desc=desc, unit="epoch", disable=not show_progress) as bar:
+        for epoch in range(settings.epochs):
             perms = torch.stack([torch.as_tensor(r.permutation(n)) for r in rngs])
             aux_perms = None
             if sa_flat is not None:  # drawn only by members that use aux
@@ -346,7 +391,7 @@ def _fit(
                 ]) + aux_base  # fmt: skip
             sums = [dict[str, float]() for _ in range(M)]
             for b in range(n_batches):
-                idx = perms[:, b * ts.batch_size : (b + 1) * ts.batch_size]
+                idx = perms[:, b * settings.batch_size : (b + 1) * settings.batch_size]
                 aidx = None
                 if aux_perms is not None:
                     k = k_aux // n_batches
@@ -400,8 +445,8 @@ def _fit(
                     best_state = copy.deepcopy(models[0].state_dict())
                 else:
                     since += 1
-                    stop = ts.patience is not None and since >= ts.patience
-            if _diagnose_now(ts, epoch):
+                    stop = settings.patience is not None and since >= settings.patience
+            if _diagnose_now(settings, epoch):
                 dg = term_diagnostics(
                     stacked, system, lss, dD[..., :nx], dD[..., nx : nx + nu], dD[..., nx + nu :],
                     dsa, Pt, l2_scale,
@@ -426,7 +471,7 @@ def _fit(
                 break
     wall = time.perf_counter() - t0
     stacked.unstack(models)  # the trained weights back into each member's own module
-    if best_state is not None and ts.patience is not None:
+    if best_state is not None and settings.patience is not None:
         models[0].load_state_dict(best_state)  # the weights of the best held-out loss
     for m, r in zip(models, results):
         m.eval()
