@@ -24,6 +24,16 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(0)
 
 
+@pytest.fixture(scope="session")
+def tiny_cache(tmp_path_factory) -> str:
+    """``cache_dir=<one folder>`` for the commands run on tests/cli.py's TINY data: D, P, the
+    MPC references and the baselines are the same for all of them, so the first test that
+    needs them builds them and the others load them (a cold TINY run takes about twice a warm
+    one). Tests of the cache itself, of the data stage or of what a run leaves in its own
+    folder keep their own."""
+    return f"cache_dir={tmp_path_factory.mktemp('tiny-cache')}"
+
+
 # ---- real servers on 127.0.0.1 (tests/servers.py), started once per session when asked for ----
 @pytest.fixture(scope="session")
 def pg():

@@ -12,9 +12,10 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
+def tiny_run(tmp_path_factory, tiny_cache):
     d = tmp_path_factory.mktemp("run")
-    p = run_cli([*TINY, "seed=1", "train.epochs=4", "tracking.register_model=quadrotor"], d)
+    args = [*TINY, tiny_cache, "seed=1", "train.epochs=4", "tracking.register_model=quadrotor"]
+    p = run_cli(args, d)
     assert p.returncode == 0, p.stderr[-3000:]
     return d, p
 

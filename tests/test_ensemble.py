@@ -97,7 +97,7 @@ TIMING = re.compile(r"(_ms$|_cpu_s$|wall_s$|cpu_time_ratio|^latency|^timing/)")
 
 
 @pytest.mark.slow
-def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
+def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path, tiny_cache) -> None:
     """``ensemble_controllers=[no7,no1] ensemble_seeds=[0,1]``: one job, four MLflow runs,
     each with the metrics that the job of that controller and seed alone logs (float
     tolerance: the batched training rounds differently); checked for two of them (each
@@ -111,6 +111,7 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
     r = run_cli(
         [
             *TINY,
+            tiny_cache,
             "ensemble_controllers=[no7,no1]",
             "ensemble_seeds=[0,1]",
             f"hydra.searchpath=[file://{own.parent}]",
@@ -120,7 +121,8 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
     )
     assert r.returncode == 0, r.stderr[-3000:]
     for c, s in (("no7", 0), ("no1", 1)):  # each controller and each seed once
-        r = run_cli([*TINY, f"controller={c}", f"seed={s}", "tracking.experiment=one"], tmp_path)
+        args = [*TINY, tiny_cache, f"controller={c}", f"seed={s}", "tracking.experiment=one"]
+        r = run_cli(args, tmp_path)
         assert r.returncode == 0, r.stderr[-3000:]
     client, ens = mlflow_runs(tmp_path / "mlflow.db", "ens")
     _, one = mlflow_runs(tmp_path / "mlflow.db", "one")
@@ -153,12 +155,12 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path) -> None:
+def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path, tiny_cache) -> None:
     import optuna
 
     r = run_cli(
         [
-            "+sweep=tune", "-m", *TINY_TUNE, "hydra.sweeper.n_trials=2",
+            "+sweep=tune", "-m", *TINY_TUNE, tiny_cache, "hydra.sweeper.n_trials=2",
             "hydra.sweeper.n_parallel=1", "hydra.sweeper.seeds=[0,1]",
             "hydra.sweeper.ensemble=true",
             "hydra.sweeper.search_space.epochs.low=2", "hydra.sweeper.search_space.epochs.high=3",

@@ -303,16 +303,17 @@ def test_data_stage(cache_dir: Path, tmp_path: Path) -> None:
 
 
 def test_train_and_eval_stages(cache_dir: Path, tmp_path: Path) -> None:
-    """SIGINT and SIGTERM in training, then in evaluation (MPC references on the workers); the
-    evaluation command then succeeds on what the kills left in the cache."""
+    """SIGTERM in training (in this process: SIGINT takes the same handler there), then SIGINT
+    and SIGTERM in evaluation (MPC references on the workers: the process group, or the
+    process alone); the evaluation command then succeeds on what the kills left in the
+    cache."""
     base = [*TINY, *DATA, f"cache_dir={cache_dir}"]  # D and P from test_data_stage's cache
-    for sig in STOPS:
-        _stop("train", sig, [*base, *TRAIN], tmp_path)
+    _stop("train", signal.SIGTERM, [*base, *TRAIN], tmp_path)
     for sig in STOPS:
         _stop("eval", sig, [*base, *EVAL], tmp_path)
     _rerun([*base, *EVAL], tmp_path)
     _, runs = mlflow_runs(tmp_path / "mlflow.db")
-    assert sorted(r.info.status for r in runs) == ["FINISHED"] + ["KILLED"] * 4
+    assert sorted(r.info.status for r in runs) == ["FINISHED"] + ["KILLED"] * 3
 
 
 def test_sweep_stopped_by_sigterm(cache_dir: Path, tmp_path: Path) -> None:
@@ -372,7 +373,9 @@ def test_one_worker_sweep_stopped_after_its_first_job(cache_dir: Path, tmp_path:
     args = [
         *TINY,
         *DATA,
-        *TRAIN,
+        # the first job trains to the end: a few seconds of training, still long enough that
+        # the second job is running when its start is seen
+        "train.epochs=300",
         f"cache_dir={cache_dir}",
         "+experiment=ablation",
         "controller=no1,no7",
@@ -406,11 +409,11 @@ FIT += ["n_jobs=2"]
 
 def test_lyapunov_and_logging_stages(cache_dir: Path, tmp_path: Path) -> None:
     """SIGTERM inside the P fit (a C call that never yields to Python: served by waiting on it
-    in a thread) and SIGINT while metrics and artifacts are logged; then clean reruns."""
+    in a thread); the same command again gets past the fit and is stopped by SIGINT while
+    metrics and artifacts are logged; then a clean rerun."""
     fit = [*TINY, f"cache_dir={cache_dir}", *FIT]
     cli = _stop("lyapunov", signal.SIGTERM, fit, tmp_path)
     assert "Lyapunov profile P (" not in cli.log()  # the fit had not finished
+    cli = _stop("logging", signal.SIGINT, fit, tmp_path)
+    assert "Lyapunov profile P (" in cli.log()  # the interrupted fit done by the next command
     _rerun(fit, tmp_path)
-    base = [*TINY, f"cache_dir={cache_dir}"]
-    _stop("logging", signal.SIGINT, base, tmp_path)
-    _rerun(base, tmp_path)

@@ -43,11 +43,12 @@ def _trials(d):
 
 
 @pytest.fixture(scope="module")
-def resumed(tmp_path_factory):
+def resumed(tmp_path_factory, tiny_cache):
     d = tmp_path_factory.mktemp("tune")
     env = dict(os.environ, PIMPCS_PROGRESS="0", PYTHONWARNINGS="ignore")
+    study = [*STUDY, tiny_cache]  # D, P and the references loaded, not built, where shared
     p = subprocess.Popen(
-        [sys.executable, "-m", "pimpcs", *STUDY],
+        [sys.executable, "-m", "pimpcs", *study],
         cwd=d,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -66,7 +67,7 @@ def resumed(tmp_path_factory):
     os.killpg(p.pid, signal.SIGKILL)  # a crash: the driver and its workers die at once
     p.wait()
     before = _trials(d)
-    r = run_cli(STUDY, d, timeout=900)
+    r = run_cli(study, d, timeout=900)
     assert r.returncode == 0, r.stderr[-4000:]
     return d, before, _trials(d), r
 
