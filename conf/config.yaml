@@ -61,6 +61,17 @@ lyapunov:
   # acting 0.05, paper 0), the margin of both the fit of P and L3
   solver: CLARABEL
 
+# A proof of the learned closed loop after training (pimpcs.verification, docs/verification.md):
+# the largest level c with V(F(s)) <= (1 - alpha) V(s) on c_in <= V <= c, logged as verify/*
+verify:
+  _target_: pimpcs.verification.settings.VerifySettings
+  enabled: false     # true: prove after training (minutes; python -m pimpcs.verify does it later)
+  P: both            # run (the run's P) | fit (fitted to the learned loop) | both
+  alpha: 1.0e-3
+  time_limit: 300.0  # seconds for all proofs of the run
+  max_boxes: 2000000
+  float32: true      # cover torch's float32 evaluation of the network
+
 # Hydra's own settings checked before Hydra acts on them (output folders, launcher n_jobs)
 hydra:
   callbacks:

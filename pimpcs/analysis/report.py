@@ -158,6 +158,9 @@ def _fmt(m: float, h: float, prec: int) -> str:
 
 
 RATE_METRICS = ("success_rate", "safe_rate")
+# The formal columns (the run's verify stage, pimpcs.runs.proof): the proved region of
+# attraction's share of D and whether a level was proved at all; shown where a run has them
+FORMAL = {"verify/fraction_of_D": "Proved (D)", "verify/proved": "Proved runs"}
 
 
 def summarise(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) -> pd.DataFrame:
@@ -189,6 +192,9 @@ def summarise(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) 
                     row["rate_ci"] = dose.RANDOM
             if c.isdigit() and int(c) in PAPER and not prefix:
                 row["paper_" + m] = PAPER[int(c)][METRICS.index(m)]
+        for m in FORMAL if not prefix else ():  # over seeds: one proof per run
+            vals = sub[m].to_numpy(float) if m in sub else np.array([])
+            row[m], row[m + "_ci95"] = ci95(vals)
         out.append(row)
     return pd.DataFrame(out)
 
@@ -204,6 +210,8 @@ def markdown_table(t: pd.DataFrame, paper: bool) -> str:
     head = ["No.", "Losses", "Aux.", "seeds"]
     for m in METRICS:
         head += [LABELS[m]] + ([f"{LABELS[m]} (paper)"] if paper else [])
+    formal = [m for m in FORMAL if m in t and not t[m].isna().all()]
+    head += [FORMAL[m] for m in formal]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for _, r in t.iterrows():
         cells = [
@@ -222,6 +230,7 @@ def markdown_table(t: pd.DataFrame, paper: bool) -> str:
                 cells.append(
                     "" if pv is None or (isinstance(pv, float) and math.isnan(pv)) else f"{pv:g}"
                 )
+        cells += [_fmt(r[m], r[m + "_ci95"], 2) for m in formal]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -194,6 +194,7 @@ class RunSpec:
     data_scenarios: tuple[Any, ...] = ()  # the training-time perturbations it names
     ensemble_seeds: tuple[int, ...] = ()  # train these seeds together (pimpcs.learn.train)
     ensemble_controllers: tuple[str, ...] = ()  # ... and these controllers (conf/controller)
+    verify: Any = None  # pimpcs.verification.settings.VerifySettings: the proof stage
 
 
 def build_spec(cfg: DictConfig) -> RunSpec:
@@ -276,12 +277,27 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         data=data,
         data_scenarios=data_scenarios,
         safety=safety,
+        verify=_build_verify(cfg, foundation),
     )
     seeds, controllers = build_ensemble(cfg, spec)
     spec = replace(spec, ensemble_seeds=seeds, ensemble_controllers=controllers)
     _check_training_split(spec, data.trajectories or n_traj)
     _check_model_fits(spec)
     return spec
+
+
+def _build_verify(cfg: DictConfig, foundation: Built) -> Any:
+    """The proof stage's settings (None where the config has no ``verify`` node)."""
+    if OmegaConf.select(cfg, "verify") is None:
+        return None
+    v = build_node(cfg, "verify")
+    if v.enabled and foundation.learner is not None:
+        raise ConfigError(
+            "verify.enabled=true with learner.inputs=disturbance: the proof covers a controller "
+            "of the plant's state only (its closed loop under the nominal model); use "
+            "verify.enabled=false"
+        )
+    return v
 
 
 def _check_training_split(spec: RunSpec, n_traj: int) -> None:

@@ -139,6 +139,9 @@ class EvalResult:
     # the episodes' start states per split ({"test": (n, nx), "val": ...}): the datasets the
     # evaluation metrics were computed on (MLflow links them to the metrics)
     starts: dict = field(default_factory=dict)
+    # the test split's closed-loop states per scenario, (episodes, steps + 1, nx): where the
+    # proved region of attraction is measured against the landings (verify/<scenario>/...)
+    visited: dict = field(default_factory=dict)
 
 
 def lyapunov_decrease_rate(states: np.ndarray, P: np.ndarray) -> float:
@@ -351,7 +354,8 @@ def evaluate(
     outcomes["mpc_success"] = mpc_success  # the expert on these episodes: the report's split
     outcomes["expert_split"] = split
     starts = {k: np.concatenate([c.s0 for c in v]) for k, v in splits.items() if v}
-    return EvalResult(metrics, cases, bench, outcomes, starts)
+    visited = {c.name: r.states for c, r in zip(splits["test"], rolls)}
+    return EvalResult(metrics, cases, bench, outcomes, starts, visited)
 
 
 def state_axis(system: System, j: int) -> str:

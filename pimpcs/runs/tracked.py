@@ -326,6 +326,13 @@ def _log_outputs(
             mpc=spec.foundation.expert,
         )
         mlflow.log_artifacts(str(ctrl), "controller")
+        # the proof stage (verify.enabled): its metrics join the run's, linked to the model
+        from pimpcs.runs.proof import run_stage
+
+        proof, proof_dir = run_stage(spec, ctrl, stages.fit.P, stages.dataset.s, ev.visited, t)
+        metrics.update(proof)
+        if proof_dir is not None:
+            mlflow.log_artifacts(str(proof_dir), "verify")
         ex = stages.dataset.s[:5]
         with torch.inference_mode():
             u_ex = res.model(torch.as_tensor(ex, dtype=torch.float32)).numpy()
