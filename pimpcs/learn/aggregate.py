@@ -330,6 +330,70 @@ RoundCallback = Callable[[int, dict[str, float]], None]
 Trainer = Callable[[Dataset, int], Any]  # (data, epochs) -> a batch policy (B, 6) -> (B, 2)
 
 
+def _dagger_round(
+    cur: Dataset,
+    r: int,
+    budget: int | None,
+    fit_policy: Trainer,
+    cache: ArtifactCache,
+    system: System,
+    mpc: MPCSettings,
+    sim: SimSettings,
+    ds: DataSettings,
+    scenarios: tuple[Scenario, ...],
+    hull: np.ndarray,
+    n_jobs: int,
+    learner: System | None,
+) -> Labelled:
+    """One DAgger round of :func:`aggregate`: the learner trained on ``cur`` flies the round's
+    training draws, the expert labels the states it visits (at most ``budget`` solves)."""
+    t1 = time.perf_counter()
+    policy = fit_policy(cur, ds.round_epochs)
+    train_s = time.perf_counter() - t1
+    s0, real = training_draws(scenarios, ds.starts_per_round, ds.seed, r, sim.steps, system, hull)
+    if learner is None:
+        roll = simulate(policy, s0, system, sim, real)
+        states, labeller = roll.states, system
+    else:  # behind the observer; the labels at the visited (s, d_hat)
+        roll, states = _observed_rollouts(policy, learner, mpc, s0, system, sim, real)
+        labeller = learner
+    lab = label_rollouts(
+        states, labeller, mpc, sim, ds.stride, budget, n_jobs,
+        f"DAgger round {r} labels", str(cache.root),
+    )  # fmt: skip
+    lab.stats |= {
+        "learner_train_s": train_s,
+        "learner_success": float(successes(roll.states, system).mean()),
+        "learner_safe": float(safes(roll.states, system).mean()),
+    }
+    return lab
+
+
+def _observed_rollouts(
+    policy: Any,
+    learner: System,
+    mpc: MPCSettings,
+    s0: np.ndarray,
+    system: System,
+    sim: SimSettings,
+    real: Any,
+) -> tuple[Any, np.ndarray]:
+    """The learner on ``(s, d_hat)`` flying the plant behind the offset-free expert's observer:
+    the rollouts and the visited ``(s, d_hat)`` (the states after the last call, never
+    labelled: crashed, keep its estimate)."""
+    from pimpcs.expert.estimation import ObservedPolicy
+
+    observed = ObservedPolicy(policy, learner, mpc)
+    roll = simulate(observed, s0, system, sim, real)
+    nd = learner.nx - system.nx
+    est = np.zeros((len(s0), 1, nd))
+    if observed.estimates:  # (B, calls, nd); no calls once every episode crashed
+        est = np.stack(observed.estimates, axis=1)
+    pad = roll.states.shape[1] - est.shape[1]
+    est = np.concatenate([est, np.repeat(est[:, -1:], pad, axis=1)], axis=1)
+    return roll, np.concatenate([roll.states, est], axis=-1)
+
+
 def aggregate(
     cache: ArtifactCache,
     d: Dataset,
@@ -403,38 +467,10 @@ def aggregate(
         cur = d
 
         def produce(cur: Dataset = cur, r: int = r, budget: int | None = budget) -> Labelled:
-            t1 = time.perf_counter()
-            policy = fit_policy(cur, ds.round_epochs)
-            train_s = time.perf_counter() - t1
-            s0, real = training_draws(
-                scenarios, ds.starts_per_round, ds.seed, r, sim.steps, system, hull
-            )
-            if learner is None:
-                roll = simulate(policy, s0, system, sim, real)
-                states, labeller = roll.states, system
-            else:  # behind the observer; the labels at the visited (s, d_hat)
-                from pimpcs.expert.estimation import ObservedPolicy
-
-                observed = ObservedPolicy(policy, learner, mpc)
-                roll = simulate(observed, s0, system, sim, real)
-                nd = learner.nx - system.nx
-                est = np.zeros((len(s0), 1, nd))
-                if observed.estimates:  # (B, calls, nd); no calls once every episode crashed
-                    est = np.stack(observed.estimates, axis=1)
-                # the states after the last call (never labelled: crashed) keep its estimate
-                pad = roll.states.shape[1] - est.shape[1]
-                est = np.concatenate([est, np.repeat(est[:, -1:], pad, axis=1)], axis=1)
-                states, labeller = np.concatenate([roll.states, est], axis=-1), learner
-            lab = label_rollouts(
-                states, labeller, mpc, sim, ds.stride, budget, n_jobs,
-                f"DAgger round {r} labels", str(cache.root),
+            return _dagger_round(
+                cur, r, budget, fit_policy, cache, system, mpc, sim, ds, scenarios, hull,
+                n_jobs, learner,
             )  # fmt: skip
-            lab.stats |= {
-                "learner_train_s": train_s,
-                "learner_success": float(successes(roll.states, system).mean()),
-                "learner_safe": float(safes(roll.states, system).mean()),
-            }
-            return lab
 
         lab, entry, hit = cache.get_or_create(
             "dagger_round", settings, produce, Labelled.save, Labelled.load
