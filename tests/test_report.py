@@ -591,6 +591,7 @@ def test_results_page_names_every_setting_off_the_defaults():
     p = {"train.epochs": "5", "eval.test.n": "100", "seed": "3", "loss_set.name": "l1_l2"}
     assert other_settings(p, d) == ["`train.epochs=5` (default 200)"]
     assert other_settings(d, d) == []
+    assert other_settings(p | {"verify.P": "x"}, d) == ["`train.epochs=5` (default 200)"]
     assert Source.parse("ablation:abc") == Source("ablation", "abc")
     scen = pd.DataFrame([
         {"scenario": "wind", "controller": "1", "success_rate": 0.5, "success_rate_ci95": 0.1,

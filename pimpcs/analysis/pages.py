@@ -26,7 +26,6 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 # settings the sweep varies on purpose (not "other settings"), and bookkeeping
@@ -68,16 +67,22 @@ def default_settings(experiment_overrides: list[str]) -> dict[str, str]:
 
 
 def other_settings(params: dict[str, str], defaults: dict[str, str]) -> list[str]:
-    """``key=value (default d)`` for every parameter of a run that differs from ``defaults``
-    (those the sweep varies on purpose left out)."""
+    """``key=value (default d)`` for every parameter a run shares with ``defaults`` whose value
+    differs (those the sweep varies on purpose left out). Keys on one side only (a setting
+    added to the config since the run, or one the run's pipeline filled in) are not values
+    the run was measured with differently: :func:`unmatched` counts them."""
     out = []
-    for k in sorted(set(params) | set(defaults)):
-        if _varied(k):
-            continue
-        a, b = params.get(k), defaults.get(k)
-        if a != b:
-            out.append(f"`{k}={a}` (default {b})" if b is not None else f"`{k}={a}` (new)")
+    for k in sorted(set(params) & set(defaults)):
+        if not _varied(k) and params[k] != defaults[k]:
+            out.append(f"`{k}={params[k]}` (default {defaults[k]})")
     return out
+
+
+def unmatched(params: dict[str, str], defaults: dict[str, str]) -> tuple[int, int]:
+    """How many keys only the run has, and only the current defaults have."""
+    a = {k for k in set(params) - set(defaults) if not _varied(k)}
+    b = {k for k in set(defaults) - set(params) if not _varied(k)}
+    return len(a), len(b)
 
 
 def _fmt(m: float, h: float) -> str:
@@ -176,8 +181,9 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
     )
     ok = df[df.status == "FINISHED"]
     child = client.get_run(ok.run_id.iloc[0]).data.params if len(ok) else {}
-    others = other_settings(dict(child), default_settings(
-        [f"+experiment={exp_name}"] if exp_name else []))  # fmt: skip
+    defaults = default_settings([f"+experiment={exp_name}"] if exp_name else [])
+    others = other_settings(dict(child), defaults)
+    only_run, only_default = unmatched(dict(child), defaults)
     from pimpcs.analysis.report import load_outcomes
 
     outcomes = load_outcomes(uri, list(ok.run_id))
@@ -200,6 +206,12 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
             else "measured with settings other than the current defaults: "
             + ", ".join(others)
             + ". These numbers are not the defaults' results."
+        )
+        + (
+            f" (Compared on the settings both have; {only_run} of the run's and "
+            f"{only_default} of today's config keys exist on one side only.)"
+            if only_run or only_default
+            else ""
         ),
         f"- **Full report** (every scenario, every comparison): `{out}/table_I.md`, "
         f"`comparisons.csv` (`python -m pimpcs.report --experiment {source.experiment} "
@@ -241,7 +253,8 @@ def _split_frame(split: pd.DataFrame) -> pd.DataFrame:
 
 
 def _verdict_bullets(comp_csv: Path, rep) -> list[str]:
-    """Per claim and scope, its verdict (counts of comparisons significant after Holm)."""
+    """Per claim and scope, its verdict: counts of comparisons significant after Holm, and
+    those comparisons (every one, significant or not: the report's ``comparisons.csv``)."""
     comp = pd.read_csv(comp_csv) if comp_csv.exists() and comp_csv.stat().st_size > 1 else None
     if comp is None or comp.empty:
         return ["No comparison: the sweep lacks the controllers the claims compare."]
@@ -250,15 +263,15 @@ def _verdict_bullets(comp_csv: Path, rep) -> list[str]:
     for (scope, claim), g in comp.groupby(["scope", "claim"], sort=False):
         sig = g[g.p_holm < 0.05] if "p_holm" in g else g.iloc[0:0]
         up, down = int((sig.effect > 0).sum()), int((sig.effect < 0).sum())
-        eff = ", ".join(
+        eff = "; ".join(
             f"{r.metric} No.{r.treatment} - No.{r.control} = {r.effect:+.3f} "
             f"[{r.ci_low:+.3f}, {r.ci_high:+.3f}], Holm p {r.p_holm:.2g}"
-            for r in g.itertuples()
-            if not (isinstance(r.p_holm, float) and np.isnan(r.p_holm))
+            for r in sig.itertuples()
         )
+        tested = int(g.p_holm.notna().sum()) if "p_holm" in g else 0
         out.append(
-            f"- *{scope}*, {claim}: {len(g)} comparisons, {up} significantly higher and "
-            f"{down} lower after Holm" + (f" ({eff})" if eff else " (no test: one seed)")
+            f"- *{scope}*, {claim}: {len(g)} comparisons ({tested} with a test), {up} "
+            f"significantly higher and {down} lower after Holm" + (f": {eff}" if eff else "")
         )
     if fam:
         out += ["", "Holm family: " + "; ".join(f"*{f}*" for f in fam) + "."]
