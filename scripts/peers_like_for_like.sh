@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Like-for-like peers (issue 41, item 6; docs/peers.md): pimpcs's No. 1 and No. 7 beside do-mpc's
+# Like-for-like peers (docs/peers.md): pimpcs's No. 1 and No. 7 beside do-mpc's
 # Trainer on D twice, with its own defaults (peer=do_mpc_on_d: 3 x 50 tanh, the total input,
 # ON_D_EPOCHS epochs) and with pimpcs's network, target and step budget (peer=do_mpc_like: 3 x 10
 # sigmoid = 312 parameters, u_c, train.epochs x batches of train.batch_size = 16,000 steps),

@@ -1,4 +1,4 @@
-"""Regenerate docs/results.md from the stored runs (issue 41, item 9; pimpcs.analysis.pages).
+"""Regenerate docs/results.md from the stored runs (pimpcs.analysis.pages).
 
     python scripts/results_pages.py [--tracking-uri URI] [--source EXPERIMENT[:SWEEP_ID]]...
                                     [--out docs/results.md] [--reports reports/results]

@@ -285,7 +285,7 @@ def test_paper_regime_expert_has_no_ground_constraint():
 
 
 def test_paper_forms_are_the_papers_units_and_the_increments_knob_is_named():
-    """Issue 41, item 7: loss_forms=paper is the paper exactly (L2 in physical units);
+    """Loss_forms=paper is the paper exactly (L2 in physical units);
     loss_forms=paper_increments is the former meaning, by name."""
     paper = build_spec(_compose(["loss_forms=paper"]))
     assert paper.loss_set.forms.is_paper and paper.train.l2_scaling == "physical"
@@ -297,7 +297,7 @@ def test_paper_forms_are_the_papers_units_and_the_increments_knob_is_named():
 
 
 def test_data_efficiency_draws_each_seeds_own_subset_and_never_stacks_it():
-    """Issue 41, item 8: data.subset_seed null -> the run's seed (>= 5 subsets per size),
+    """Data.subset_seed null -> the run's seed (>= 5 subsets per size),
     one job per run (a stacked ensemble shares one D)."""
     from pimpcs.config import ensemble_refusal
 
@@ -315,7 +315,7 @@ def test_data_efficiency_draws_each_seeds_own_subset_and_never_stacks_it():
 
 
 def test_robust_lofo_leaves_one_family_out_per_job():
-    """Issue 41, item 5: each job's training scenarios lack exactly one family of the
+    """Each job's training scenarios lack exactly one family of the
     recipe's; the test suite is unchanged."""
     from pimpcs.analysis.distribution import HELD_OUT, IN, family, label
 

@@ -309,7 +309,7 @@ L1J = LossForms(l1="jacobian")
 
 @pytest.mark.parametrize("succ", ["euler", "rk4"])
 def test_jacobian_l1_equals_the_matched_l2_of_a_linear_plant(succ) -> None:
-    """Issue 41, item 4: on a plant linear in (s, u) inside its limits the matched L2 is
+    """On a plant linear in (s, u) inside its limits the matched L2 is
     ``du' J' S^-2 J du`` with J the input Jacobian of one step (Euler: dt B; RK4: its
     polynomial in A times B), which the Jacobian-weighted L1 computes without the model's
     prediction of the network's action."""

@@ -215,7 +215,7 @@ def test_do_mpc_trainer_reads_d_as_states_and_the_experts_total_inputs(tmp_path)
 
 
 def test_do_mpc_like_for_like_is_pimpcs_network_on_u_c_with_its_step_budget(tmp_path) -> None:
-    """Issue 41, item 6: do-mpc's Trainer with pimpcs's network (312 parameters, sigmoid), the
+    """Do-mpc's Trainer with pimpcs's network (312 parameters, sigmoid), the
     correction u_c as its target and a pimpcs run's step budget; exported on the control law."""
     pytest.importorskip("do_mpc")
     from pimpcs.expert.data import Dataset
@@ -314,7 +314,7 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 def test_the_peers_verdicts_pair_the_seeds_on_each_scope() -> None:
-    """Issue 41, item 6: do_mpc_like - No. 1 tested like the report's verdicts, on the suite,
+    """Do_mpc_like - No. 1 tested like the report's verdicts, on the suite,
     its expert-solved part and beyond the expert, Holm over all, the family named."""
     from pimpcs.peers.verdicts import comparisons, markdown
     from tests.test_report import _paired_sweep

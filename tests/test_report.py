@@ -502,7 +502,7 @@ def test_dose_and_table_i_intervals_with_seeds_and_episodes_random(tmp_path):
 
 
 def test_suite_split_by_what_the_expert_solves():
-    """Issue 41, item 3: the suite apart where the MPC lands >= 0.9 (measured in the run)."""
+    """The suite apart where the MPC lands >= 0.9 (measured in the run)."""
     from pimpcs.analysis.report import suite_split
     from pimpcs.analysis.verdicts import PREFIXES, base_metric, column
     from pimpcs.simulation.metrics import expert_split, split_means
@@ -550,7 +550,7 @@ def test_suite_split_by_what_the_expert_solves():
 
 
 def test_controls_are_labelled_rows_with_their_own_claims(tmp_path):
-    """Issue 41, item 4: No. 1w / 1t are tested against No. 2 and labelled as controls."""
+    """No. 1w / 1t are tested against No. 2 and labelled as controls."""
     df, outcomes = _paired_sweep()
     df["controller"] = df.controller.replace({"1": "1w"})
     v = verdicts(df)
@@ -564,7 +564,7 @@ def test_controls_are_labelled_rows_with_their_own_claims(tmp_path):
 
 
 def test_scenarios_are_labelled_by_what_the_runs_trained_on():
-    """Issue 41, item 5: the report marks each scenario in-distribution / same family /
+    """The report marks each scenario in-distribution / same family /
     held-out from the runs' `trained_on` tags."""
     from pimpcs.analysis.distribution import scenario_labels
 
@@ -584,7 +584,7 @@ def test_scenarios_are_labelled_by_what_the_runs_trained_on():
 
 
 def test_results_page_names_every_setting_off_the_defaults():
-    """Issue 41, item 9: the generated page labels a table measured with other settings."""
+    """The generated page labels a table measured with other settings."""
     from pimpcs.analysis.pages import Source, other_settings, scenario_matrix
 
     d = {"train.epochs": "200", "eval.test.n": "100", "seed": "0", "loss_set.name": "l1"}

@@ -1,5 +1,5 @@
 # @package _global_
-# Control for Table I (issue 41, item 4), "No. 1t": L1 alone with its own learning rate, epochs
+# Control for Table I, "No. 1t": L1 alone with its own learning rate, epochs
 # and schedule chosen on the VALIDATION split within Table I's budget (<= 200 epochs at batch
 # 1024): the Optuna study sweeps/sweep/tune_l1.yaml (study tune-no1). An L1 that is merely
 # under-tuned at the paper's lr and epochs would make any added term look useful; a verdict

@@ -2,7 +2,7 @@
 # Data efficiency: Table I's 8 controllers x 10 seeds trained on 3, 5, 10, 20, 50, 100 and all
 # 273 of D's trajectories (P fitted on the subset), where imitation alone does not pin the
 # control down everywhere. Each training seed draws its own subset (data.subset_seed: null ->
-# the run's seed; issue 41, item 8), the same for every controller of that seed: 10 subsets per
+# the run's seed), the same for every controller of that seed: 10 subsets per
 # size, and the report's verdicts, paired by seed, count the subsets as random with the seeds
 # (the between-seed variance holds the subsets'). The runs carry the tags `cell`
 # (n<trajectories>) and `subset_seed`. Seed-dependent data cannot share a stacked ensemble:

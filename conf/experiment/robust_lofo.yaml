@@ -1,5 +1,5 @@
 # @package _global_
-# The robust recipe with held-out perturbation families (issue 41, item 5): leave-one-family-out.
+# The robust recipe with held-out perturbation families: leave-one-family-out.
 # +experiment=robust draws its DAgger / domain-randomisation rollouts from 8 of the 10 test
 # scenarios' own definitions (conf/data/dagger.yaml), so on those the suite is an in-distribution
 # test. Here each job trains without one family (its scenarios left out of data.scenarios) and

@@ -5,7 +5,7 @@ from scenario definitions that are also test scenarios (no episode reused, the d
 the same), so for it part of the suite is an in-distribution test; Table I's rows trained on the
 nominal plant only. Each run carries the tag ``trained_on`` (the scenarios its data were drawn
 under, ``nominal`` for the paper's D; :mod:`pimpcs.runs.tracked`) and the report labels each
-test scenario by :func:`label` (issue 41, item 5). The families group scenarios that perturb the
+test scenario by :func:`label`. The families group scenarios that perturb the
 plant the same way (a constant wind and gusts; a scaled mass or inertia; a weak rotor):
 leave-one-family-out trains without a whole family (``conf/experiment/robust_lofo.yaml``).
 """

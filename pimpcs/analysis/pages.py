@@ -1,6 +1,6 @@
 """The results page (docs/results.md) regenerated from the stored runs (scripts/results_pages.py).
 
-Issue 41, item 9: one script writes the page from the MLflow store, nothing typed by hand. For
+One script writes the page from the MLflow store, nothing typed by hand. For
 each source (an experiment and its sweep, the latest by default) it reads the sweep's runs back
 (:func:`pimpcs.analysis.report.load_runs`), builds the full report into ``--reports`` (Table I,
 every scenario, the verdicts; :func:`~pimpcs.analysis.report.build_report`) and puts on the

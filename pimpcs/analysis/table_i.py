@@ -28,7 +28,7 @@ ROWS: dict[int, Row] = {
     7: Row(("L1", "L2", "L3~"), True, (1.00, 0.61, 6.26, 0.013)),
     8: Row(("L1", "L3~"), True, (0.87, 0.53, 6.74, 0.043)),
 }
-# Controls beside Table I's rows (issue 41, item 4; conf/controller/no1w.yaml, no1t.yaml): their
+# Controls beside Table I's rows (conf/controller/no1w.yaml, no1t.yaml): their
 # run tag ``controller`` read back without its ``no`` and the report's label. Not rows of the
 # paper: no printed values.
 CONTROLS: dict[str, str] = {

@@ -78,7 +78,7 @@ class DataSettings:
     # for every controller and seed of a run's settings; P is fitted on them); null: all
     trajectories: int | None = setting(None, ge=1)
     # the subset's seed; null: the run's training seed (each seed its own subset, so a study
-    # over seeds is one over subsets too: issue 41, item 8; such runs never share an ensemble)
+    # over seeds is one over subsets too; such runs never share an ensemble)
     subset_seed: int | None = setting(0, ge=0)
 
     def subset_seed_of(self, seed: int) -> int:

@@ -20,7 +20,7 @@ group ``loss_forms``: ``paper`` reproduces the paper, ``acting`` is the default)
   the paper's form keeps the Euler-vs-plant mismatch as a floor the network cannot change.
 - L3 ``ratio``: ``max(V(s^+) / (V(s) + eps tr P) - (1 - margin), 0)^2``: invariant to P's
   scale (P is fitted only up to one), with the decrease margin the fit required.
-- L1 ``jacobian`` (a control, issue 41 item 4): ``||S^-1 J (h(s) - u_c)||^2`` with ``J = d s^+ /
+- L1 ``jacobian`` (a control): ``||S^-1 J (h(s) - u_c)||^2`` with ``J = d s^+ /
   d v`` the input Jacobian of the successor (the chosen one: Euler or RK4) at the expert's
   applied input ``v_e = sat(u_e + K s + u_c)`` and ``S`` the L2 scaling (``train.l2_scaling``),
   ``J`` held fixed (no gradient). It is the matched L2's metric without the model's prediction

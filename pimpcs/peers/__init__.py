@@ -4,7 +4,7 @@ measured by pimpcs's benchmark (``python -m pimpcs.peers peer=<name>``, docs/pee
 - ``do_mpc``: do-mpc's approximate MPC end to end (its MPC, ``AMPCSampler``, ``Trainer``,
   ``ApproxMPC``), :mod:`pimpcs.peers.dompc`;
 - ``do_mpc_on_d``: do-mpc's ``Trainer`` and ``ApproxMPC`` on pimpcs's data set D;
-- ``do_mpc_like``: like for like with pimpcs's No. 1 (issue 41, item 6): do-mpc's ``Trainer``
+- ``do_mpc_like``: like for like with pimpcs's No. 1: do-mpc's ``Trainer``
   on D with pimpcs's network (3 x 10 sigmoid, 312 parameters), the correction ``u_c`` as its
   output and the run's own step budget (``train.epochs`` x batches of ``train.batch_size``);
 - ``neuromancer``: NeuroMANCER's differentiable predictive control, :mod:`pimpcs.peers.dpc`.

@@ -1,6 +1,6 @@
 """``python -m pimpcs.peers.verdicts --uri URI --study TAG``: the peers' paired verdicts.
 
-Issue 41, item 6: a like-for-like comparison of pimpcs with do-mpc over several seeds, tested
+A like-for-like comparison of pimpcs with do-mpc over several seeds, tested
 as the report tests Table I (:func:`pimpcs.analysis.verdicts.compare`: rates with the training
 seeds and the test episodes random, paired by seed on the same test episodes, from the runs'
 ``outcomes.json``; two-sided; Holm over every comparison printed here, the family named). The

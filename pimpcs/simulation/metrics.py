@@ -115,7 +115,7 @@ def scenario_metrics(
     return out
 
 
-# The suite split by what the expert does (issue 41, item 3): a scenario is *expert-solved* where
+# The suite split by what the expert does: a scenario is *expert-solved* where
 # the MPC lands at least EXPERT_SOLVED of the same test episodes the run was scored on (its
 # ``mpc/<scenario>/success_rate``, measured in the run), else *beyond the expert*. The headline
 # ``suite_<rate>`` mixes the two; ``suite_<rate>_expert_solved`` is the imitation question (does

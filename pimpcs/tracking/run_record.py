@@ -139,7 +139,7 @@ def experiment_description(name: str) -> str:
 # says which; a sweep, a study or a peer run sets it, a plain run keeps it)
 KIND_TAG = "pimpcs.kind"
 KINDS = ("ablation", "dose", "data_efficiency", "tuning", "peers")
-# the suite, then apart where the MPC lands >= 0.9 and beyond the expert (issue 41, item 3)
+# the suite, then apart where the MPC lands >= 0.9 and beyond the expert
 _SUITE = (
     "suite_success_rate",
     "suite_safe_rate",

@@ -1,5 +1,5 @@
 # @package _global_
-# The tuned-L1 control (issue 41, item 4; conf/controller/no1t.yaml): No. 1 (L1 alone) given its
+# The tuned-L1 control (conf/controller/no1t.yaml): No. 1 (L1 alone) given its
 # own learning rate and epochs, chosen on the VALIDATION split (val/success_rate, val/safe_rate,
 # the means over the scenarios; never the test split), within Table I's budget: at most its 200
 # epochs at batch 1024, so never more gradient steps than the rows it is compared with.
