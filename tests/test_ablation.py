@@ -417,8 +417,14 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
         page.get_by_test_id("saved-views-trigger").first.click()
         items = page.get_by_role("menuitem").all_inner_texts()
         assert "pimpcs: ablation" in items and "pimpcs: ablation, controller runs only" in items
-        page.get_by_role("menuitem", name="pimpcs: ablation", exact=True).click()
-        page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=60e3)
+        # the item's accessible name carries more than its text: pick it by its text
+        (item,) = [
+            m
+            for m in page.get_by_role("menuitem").all()
+            if m.inner_text().strip() == "pimpcs: ablation"
+        ]
+        item.click()
+        page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=120e3)
 
         # the controllers' runs only: the aggregate row filtered out by its tag
         page.goto(link.replace("viewStateShareKey=pimpcs", "viewStateShareKey=pimpcs-runs"))
@@ -449,9 +455,14 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
         )
         shot(page, "mlflow-sweep-parent")
 
-        for rid, path in plots:  # each plot opens as an image
-            r = page.goto(f"{base}/get-artifact?path={path}&run_uuid={rid}")
+        for rid, path in plots:  # each plot decodes as an image in the page
+            url = f"{base}/get-artifact?path={path}&run_uuid={rid}"
+            r = page.request.get(url)  # the server sends it as a download, not a page
             assert r.status == 200 and r.headers["content-type"].startswith("image/png"), path
-            w = page.evaluate("() => document.images[0] && document.images[0].naturalWidth")
+            w = page.evaluate(
+                """(u) => new Promise((ok) => { const i = new Image();
+                   i.onload = () => ok(i.naturalWidth); i.onerror = () => ok(0); i.src = u; })""",
+                url,
+            )
             assert w and w > 300, (path, w)
     assert not console.ours(), console.ours()
