@@ -54,6 +54,7 @@ from pimpcs.analysis.verdicts import (
     verdict_lines,
 )
 from pimpcs.simulation.metrics import EXPERT_SOLVED, SUITE_SPLITS
+from pimpcs.util.outputs import atomic_write
 
 METRICS = ("success_rate", "safe_rate", "landing_time", "tracking_error")
 LABELS = {
@@ -626,9 +627,9 @@ def write_report(
     text = "\n".join(md) + "\n"
     t, tood, scen, comp, split = (pd.concat(frames[k], ignore_index=True) for k in frames)
     head = [out / n for n in REPORT_TABLES]
-    head[0].write_text(text)
+    atomic_write(head[0], text)  # each file whole or not at all (a crash mid-report)
     for f, path in zip((t, tood, df, scen, comp, split), head[1:]):
-        f.to_csv(path, index=False)
+        atomic_write(path, f.to_csv(index=False))
     return Report(t, tood, verdict_list, text, head + pngs + files)
 
 
