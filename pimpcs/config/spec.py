@@ -132,21 +132,23 @@ def build_learner(cfg: DictConfig, system: Any, expert: Any) -> Any:
     from pimpcs.systems.augmented import DisturbanceAugmented
 
     node = OmegaConf.select(cfg, "learner")
-    ls = section(cfg, "learner", Learner) if node is not None else Learner()
-    if ls.inputs == "state":
+    learner_settings = section(cfg, "learner", Learner) if node is not None else Learner()
+    if learner_settings.inputs == "state":
         return None
     if not expert.disturbance_model:
         raise ConfigError(
             "learner.inputs=disturbance carries the offset-free expert's disturbance estimate: "
             "it needs expert=offset_free (expert.disturbance_model=true)"
         )
-    if ls.disturbance_bound is None:
+    if learner_settings.disturbance_bound is None:
         raise ConfigError(
             "learner.inputs=disturbance needs learner.disturbance_bound: one bound per "
             f"velocity state of {system.name} (see conf/experiment/offset_free_surrogate.yaml)"
         )
     try:
-        return DisturbanceAugmented(base=system, bound=tuple(map(float, ls.disturbance_bound)))
+        return DisturbanceAugmented(
+            base=system, bound=tuple(map(float, learner_settings.disturbance_bound))
+        )
     except ValueError as e:
         raise ConfigError(str(e)) from None
 
@@ -244,7 +246,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
             f"which need auxiliary states, but aux=none; pick aux from "
             f"{[c for c in choices('aux') if c != 'none']} or a loss set without '~' terms"
         )
-    es = build_eval(cfg, foundation.system)
+    eval_settings = build_eval(cfg, foundation.system)
     data, data_scenarios = build_data(cfg, foundation.system)
     if foundation.learner is not None and data.expert_starts:
         raise ConfigError(
@@ -272,7 +274,7 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         aux=aux,
         model=build_node(cfg, "model"),
         train=build_node(cfg, "train"),
-        eval=es,
+        eval=eval_settings,
         seed=seed,
         data=data,
         data_scenarios=data_scenarios,

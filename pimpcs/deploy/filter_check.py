@@ -247,16 +247,16 @@ def network_of(policy: Any) -> Any:
     return None
 
 
-def _from_torchscript(ts: Any) -> Any:
-    """An :class:`~pimpcs.learn.model.MLP` with ``ts``'s weights where ``ts`` is the TorchScript
-    export of one (same layers, same outputs on test states), else ``None``."""
+def _from_torchscript(scripted: Any) -> Any:
+    """An :class:`~pimpcs.learn.model.MLP` with ``scripted``'s weights where ``scripted`` is the
+    TorchScript export of one (same layers, same outputs on test states), else ``None``."""
     import torch
 
     from pimpcs.learn.model import ACTIVATIONS, MLP, ModelSettings
 
     try:
-        sd = {k: v.detach() for k, v in ts.state_dict().items()}
-        kids = [c.original_name for c in ts.net.children()]
+        sd = {k: v.detach() for k, v in scripted.state_dict().items()}
+        kids = [c.original_name for c in scripted.net.children()]
         lin = [k for k in range(0, len(kids), 2)]
         acts = {kids[k] for k in range(1, len(kids), 2)}
         names = {cls.__name__: key for key, cls in ACTIVATIONS.items()}
@@ -275,7 +275,7 @@ def _from_torchscript(ts: Any) -> Any:
         m = m.double().eval()
         x = torch.as_tensor(np.random.default_rng(0).normal(size=(16, n_in)) * 2)
         with torch.inference_mode():
-            want = ts(x.to(sd["net.0.weight"].dtype)).double()
+            want = scripted(x.to(sd["net.0.weight"].dtype)).double()
             if not torch.allclose(m(x), want, rtol=1e-4, atol=1e-5):
                 return None
         return m

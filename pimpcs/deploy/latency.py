@@ -56,13 +56,13 @@ def runtimes(model: MLP, nx: int) -> Iterator[tuple[dict[str, Callable], Path | 
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         export_torchscript(model, str(d / "controller.pt"))
-        ts = torch.jit.load(str(d / "controller.pt")).eval()
+        torchscript_module = torch.jit.load(str(d / "controller.pt")).eval()
         s32 = torch.zeros(1, nx)
 
         def torchscript(s: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
                 s32.copy_(torch.from_numpy(s))
-                return ts(s32).numpy()
+                return torchscript_module(s32).numpy()
 
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = opts.inter_op_num_threads = 1

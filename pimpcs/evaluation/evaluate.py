@@ -214,7 +214,7 @@ def mpc_references(
     system: System,
     sim: SimSettings,
     mpc: MPCSettings,
-    es: EvalSettings,
+    eval_settings: EvalSettings,
     cache: ArtifactCache,
     cases: list[Case],
     n_jobs: int = 2,
@@ -227,11 +227,11 @@ def mpc_references(
     can compute them before its jobs start.
     """
     refs = {c.name: mpc_rollouts(cache, system, mpc, sim, c, n_jobs) for c in cases}
-    base = baselines(cache, system, mpc, sim, cases, P, n_jobs, es.delta)
+    base = baselines(cache, system, mpc, sim, cases, P, n_jobs, eval_settings.delta)
     tc = None
-    if es.test_cases:
+    if eval_settings.test_cases:
         tc, _, _ = expert_rollouts(
-            cache, system, mpc, sim, np.array(es.test_cases), 1, desc="MPC test cases"
+            cache, system, mpc, sim, np.array(eval_settings.test_cases), 1, desc="MPC test cases"
         )
     return refs, tc, base
 
@@ -246,7 +246,7 @@ def evaluate(
     system: System,
     sim: SimSettings,
     mpc: MPCSettings,
-    es: EvalSettings,
+    eval_settings: EvalSettings,
     cache: ArtifactCache,
     hull_points: np.ndarray,
     n_jobs: int = 2,
@@ -289,11 +289,17 @@ def evaluate(
             )
         P = None if P is None else np.asarray(P)[: system.nx, : system.nx]
     policy = fresh()
-    splits = es.draw(system, sim, hull_points, train_seed)  # per_seed splits: the seed's own
-    refs, tc, base = mpc_references(system, sim, mpc, es, cache, splits["test"], n_jobs, P)
-    test, rolls = benchmark_policy(policy, splits["test"], system, mpc, sim, refs, P, es.delta)
+    splits = eval_settings.draw(
+        system, sim, hull_points, train_seed
+    )  # per_seed splits: the seed's own
+    refs, tc, base = mpc_references(
+        system, sim, mpc, eval_settings, cache, splits["test"], n_jobs, P
+    )
+    test, rolls = benchmark_policy(
+        policy, splits["test"], system, mpc, sim, refs, P, eval_settings.delta
+    )
     policy = fresh()
-    val, _ = benchmark_policy(policy, splits["val"], system, mpc, sim, None, P, es.delta)
+    val, _ = benchmark_policy(policy, splits["val"], system, mpc, sim, None, P, eval_settings.delta)
     metrics: dict[str, float] = {}
     unfiltered = None
     if safety is not None and safety.enabled:
@@ -302,7 +308,7 @@ def evaluate(
         # the run's controller is the filtered one; the network alone is logged beside it
         unfiltered = test
         filt = SafetyFilter(policy, system, mpc, P, safety, cache_root=str(cache.root))
-        test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, es.delta)
+        test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, eval_settings.delta)
         for name, m in unfiltered.items():
             metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
         metrics["filter/fallback_rate"] = _mean(test, "fallback_rate")
@@ -335,19 +341,21 @@ def evaluate(
             (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), tc)
             for i in range(len(tc.s0))
         ]
-    timing_starts = np.array(es.test_cases) if es.test_cases else splits["test"][0].s0
+    timing_starts = (
+        np.array(eval_settings.test_cases) if eval_settings.test_cases else splits["test"][0].s0
+    )
     timing = time_controllers(
-        fresh, system, sim, mpc, timing_starts, es.timing_runs, str(cache.root)
+        fresh, system, sim, mpc, timing_starts, eval_settings.timing_runs, str(cache.root)
     )
     metrics |= {f"timing/{k}": v for k, v in timing.items()}
     if timing:
         metrics["latency_ratio"] = timing["surrogate_step_ms"] / timing["mpc_step_ms"]
-    if es.runtime_latency and es.timing_runs and timing:
+    if eval_settings.runtime_latency and eval_settings.timing_runs and timing:
         states = splits["test"][0].s0
         if learner is not None:  # the model's input: the state and a zero estimate
             states = np.hstack([states, np.zeros((len(states), learner.nx - system.nx))])
         metrics |= runtime_metrics(model, states, timing["mpc_step_ms"])
-    bench = {"split": "test", "scenarios": test, "baselines": base, "delta": es.delta}
+    bench = {"split": "test", "scenarios": test, "baselines": base, "delta": eval_settings.delta}
     if unfiltered is not None:
         bench["unfiltered"] = unfiltered
     outcomes = episode_outcomes(splits["test"], rolls, system)

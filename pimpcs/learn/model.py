@@ -109,10 +109,10 @@ class StackedMLP(nn.Module):
         k = len(lins[0])
         # nn.Linear's (out, in) weights and (out, 1) biases, stacked over the members
         self.weights = nn.ParameterList(
-            torch.stack([ls[j].weight.detach() for ls in lins]).contiguous() for j in range(k)
+            torch.stack([layer[j].weight.detach() for layer in lins]).contiguous() for j in range(k)
         )
         self.biases = nn.ParameterList(
-            torch.stack([ls[j].bias.detach() for ls in lins])[:, :, None].contiguous()
+            torch.stack([layer[j].bias.detach() for layer in lins])[:, :, None].contiguous()
             for j in range(k)
         )
         # the activation (depth >= 1: there is one); stateless, so a copy of member 0's
