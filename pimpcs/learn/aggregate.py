@@ -378,9 +378,8 @@ def _observed_rollouts(
     sim: SimSettings,
     real: Any,
 ) -> tuple[Any, np.ndarray]:
-    """The learner on ``(s, d_hat)`` flying the plant behind the offset-free expert's observer:
-    the rollouts and the visited ``(s, d_hat)`` (the states after the last call, never
-    labelled: crashed, keep its estimate)."""
+    """The learner on ``(s, d_hat)`` behind the offset-free expert's observer: the rollouts and
+    the visited ``(s, d_hat)`` (states after the last call, never labelled, keep its estimate)."""
     from pimpcs.expert.estimation import ObservedPolicy
 
     observed = ObservedPolicy(policy, learner, mpc)
@@ -487,16 +486,9 @@ def aggregate(
         log.info(
             "DAgger round %d (%s cache %s): learner lands %.2f / safe %.2f on its training "
             "rollouts; +%d tuples -> %d; %d expert solves (%d failed)",
-            r,
-            "from" if hit else "new",
-            entry.name,
-            rec["learner_success"],
-            rec["learner_safe"],
-            len(add),
-            len(d),
-            rec["expert_queries"],
-            rec["failed_solves"],
-        )
+            r, "from" if hit else "new", entry.name, rec["learner_success"], rec["learner_safe"],
+            len(add), len(d), rec["expert_queries"], rec["failed_solves"],
+        )  # fmt: skip
         if on_round:
             on_round(r, rec)
     return d, records
