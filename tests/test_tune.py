@@ -250,7 +250,16 @@ def test_concurrent_first_use_of_a_new_sqlite_storage(tmp_path):
         p.start()
     for p in procs:
         p.join(300)
-    assert [p.exitcode for p in procs] == [0] * 4
+    codes = [p.exitcode for p in procs]
+    # the spawn context's barrier started multiprocessing's resource tracker: the barrier
+    # released, the tracker stopped, so the session's end finds no process of the tests alive
+    import gc
+    from multiprocessing import resource_tracker
+
+    del barrier, procs
+    gc.collect()
+    resource_tracker._resource_tracker._stop()
+    assert codes == [0] * 4
     with closing(sqlite3.connect(db)) as con:
         assert con.execute("PRAGMA integrity_check").fetchone() == ("ok",)
     assert optuna.get_all_study_names(f"sqlite:///{db}") == ["c"]
