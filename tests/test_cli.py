@@ -175,9 +175,9 @@ def test_pyfunc_model_loads_without_pimpcs(tiny_run):
     np.testing.assert_array_equal(np.load(d / "u.npy"), ts(torch.from_numpy(s)).detach().numpy())
 
 
-def test_second_run_reuses_cache(tiny_run):
+def test_second_run_reuses_cache(tiny_run, tiny_cache):
     d, _ = tiny_run
-    p = run_cli([*TINY, "seed=2", "train.epochs=1"], d)
+    p = run_cli([*TINY, tiny_cache, "seed=2", "train.epochs=1"], d)  # the cache tiny_run used
     assert p.returncode == 0, p.stderr[-3000:]
     assert "cache miss" not in p.stderr + p.stdout  # data, P and MPC references all reused
 
