@@ -221,14 +221,15 @@ def test_report_from_sqlite(sweep):
     assert {"success_rate", "success_rate_ci95", "paper_success_rate"} <= set(t.columns)
     assert t.paper_success_rate.tolist() == [0.76, 1.0]
     md = (out / "table_I.md").read_text()
-    assert "| 1 | L1 |" in md and "| 7 | L1,L2,L3~ | Yes |" in md
+    assert "| no1 | L1 |" in md and "| no7 | L1,L2,L3_aux | Yes |" in md
     assert "Out of distribution" in md and "physics-informed losses" in md
     assert "test split" in md
     # one table per scenario, the sweep's controllers then the three baselines as rows
     for sc in ("nominal", "ood", "wind", "low_fast"):
-        block = re.split(r"\n##", md.split(f"### {sc}\n")[1])[0]  # to the next heading
+        # to the next heading; the heading says whether training saw the scenario's family
+        block = re.split(r"\n##", re.split(rf"### {sc}( \([a-z -]+\))?\n", md)[2])[0]
         rows = [r.split("|")[1].strip() for r in block.splitlines() if r.startswith("| ")][1:]
-        assert rows == ["No. 1", "No. 7", "mpc (baseline)", "lqr (baseline)", "zero (baseline)"]
+        assert rows == ["no1", "no7", "mpc (baseline)", "lqr (baseline)", "zero (baseline)"]
     sc = pd.read_csv(out / "scenarios.csv", dtype={"controller": str})
     mpc = sc[(sc.scenario == "nominal") & (sc.controller == "mpc")]
     assert mpc.cost_ratio.tolist() == [1.0]

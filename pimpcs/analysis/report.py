@@ -461,7 +461,7 @@ def split_markdown(t: pd.DataFrame) -> list[str]:
             head.append(f"{SCOPE_NAMES[p]}: {LABELS[m]}")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for _, r in t.iterrows():
-        cells = [str(r.controller), str(r.n_seeds)]
+        cells = [_label(r.controller), str(r.n_seeds)]
         for p in SPLIT_COLUMNS:
             for m in RATE_METRICS:
                 k = f"{p.rstrip('_')}/{m}"
