@@ -6,7 +6,7 @@ the same), so for it part of the suite is an in-distribution test; Table I's row
 nominal plant only. Each run carries the tag ``trained_on`` (the scenarios its data were drawn
 under, ``nominal`` for the paper's D; :mod:`pimpcs.runs.tracked`) and the report labels each
 test scenario by :func:`label`. The families group scenarios that perturb the
-plant the same way (a constant wind and gusts; a scaled mass or inertia; a weak rotor):
+plant the same way (:data:`pimpcs.systems.scenario_families.FAMILIES`):
 leave-one-family-out trains without a whole family (``conf/experiment/robust_lofo.yaml``).
 """
 
@@ -14,18 +14,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-# family -> its scenarios (both systems' suites; conf/scenario/<system>/)
-FAMILIES: dict[str, tuple[str, ...]] = {
-    "nominal": ("nominal",),
-    "ood": ("ood",),
-    "wind": ("wind", "gust", "strong_wind"),
-    "mass": ("mismatch", "heavy_20", "heavy_30", "light_20", "light_30"),
-    "rotor": ("rotor_fault", "rotor_loss", "actuator_fault"),
-    "noise": ("noise",),
-    "lag": ("lag",),
-    "delay": ("delay",),
-    "low_fast": ("low_fast",),
-}
+from pimpcs.systems.scenario_families import FAMILIES
+
 FAMILY_OF = {sc: fam for fam, scs in FAMILIES.items() for sc in scs}
 IN, FAMILY, HELD_OUT = "in-distribution", "same family", "held-out"
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pimpcs.learn.losses import term_from_label, term_label  # noqa: F401 - the report reads them here
+
 
 @dataclass(frozen=True)
 class Row:
@@ -36,17 +38,6 @@ CONTROLS: dict[str, str] = {
     "1t": "control: L1, lr / epochs / schedule tuned on val (same budget)",
 }
 TABLE_I = {no: (r.terms, r.aux) for no, r in ROWS.items()}  # number -> (terms, uses aux)
-
-
-def term_label(term: str) -> str:
-    """A loss term's one name wherever a person reads it (tags, parameters, metrics, reports,
-    plots, docs): ``L3~`` -> ``L3_aux`` (MLflow's metric names cannot hold ``~``)."""
-    return term.replace("~", "_aux")
-
-
-def term_from_label(name: str) -> str:
-    """The term a name means, either spelling: ``L3_aux`` or ``L3~`` -> ``L3~``."""
-    return name[: -len("_aux")] + "~" if name.endswith("_aux") else name
 
 
 def controller_label(no: int | str) -> str:

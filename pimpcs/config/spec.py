@@ -201,9 +201,8 @@ class RunSpec:
 
 def build_spec(cfg: DictConfig) -> RunSpec:
     """Validate the whole config and build the run's dataclasses (no side effects)."""
-    from pimpcs.analysis.table_i import term_from_label
     from pimpcs.learn.auxiliary import AuxSettings
-    from pimpcs.learn.losses import LossForms, LossSet, Weights
+    from pimpcs.learn.losses import LossForms, LossSet, Weights, term_from_label
 
     check_top_level_keys(cfg)
     foundation = build_foundation(cfg)

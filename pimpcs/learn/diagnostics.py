@@ -117,7 +117,7 @@ def plot_shares(history: Sequence[dict[str, float]], path, title: str = ""):
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    from pimpcs.analysis.table_i import term_label
+    from pimpcs.learn.losses import term_label
 
     epochs = np.array([h["epoch"] for h in history], dtype=int)
     terms = [t for t in TERMS if any(f"{t}/grad_share" in h for h in history)]

@@ -26,7 +26,7 @@ group ``loss_forms``: ``paper`` reproduces the paper, ``acting`` is the default)
   ``J`` held fixed (no gradient). It is the matched L2's metric without the model's prediction
   of the network's action: to first order in ``h - u_c`` the matched L2 *is* this re-weighted
   L1, exactly so for a plant linear in the input inside its limits (``tests/test_loss_forms.py``
-  checks equality on a linear plant and agreement to second order on the quadrotor). A verdict
+  checks equality on a linear plant and agreement to second order on the default plant). A verdict
   "L2 helps" that this control matches is "a better imitation metric", not physics.
 - L4 ``cbf``: the discrete-time barrier condition ``b(s^+) >= (1 - gamma) b(s)`` with
   ``b = -g(s + tau f(s, u))`` (for ``y >= 0``: ``b = y + tau ydot``), a condition on the next
@@ -58,6 +58,17 @@ from pimpcs.systems.base import (
 from pimpcs.util.schema import setting, validate
 
 TERMS = ("L1", "L2", "L3", "L3~", "L4", "L4~")
+
+
+def term_label(term: str) -> str:
+    """A loss term's one name wherever a person reads it (tags, parameters, metrics, reports,
+    plots, docs): ``L3~`` -> ``L3_aux`` (MLflow's metric names cannot hold ``~``)."""
+    return term.replace("~", "_aux")
+
+
+def term_from_label(name: str) -> str:
+    """The term a name means, either spelling: ``L3_aux`` or ``L3~`` -> ``L3~``."""
+    return name[: -len("_aux")] + "~" if name.endswith("_aux") else name
 
 
 @dataclass(frozen=True)

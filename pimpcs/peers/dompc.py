@@ -293,7 +293,7 @@ def train_on_dataset(
     return Trained(policy_of(a, system).eval(), own_forward(a), summary, history)
 
 
-# pimpcs's network (conf/model/mlp.yaml: 6-10-10-10-2, sigmoid, 312 parameters on the quadrotor)
+# pimpcs's network (conf/model/mlp.yaml: 6-10-10-10-2, sigmoid, 312 parameters on the default plant)
 LIKE_NETWORK = {"n_hidden_layers": 3, "n_neurons": 10, "act_fn": "sigmoid"}
 
 

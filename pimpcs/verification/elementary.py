@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from pimpcs.verification import intervals
 from pimpcs.verification.intervals import Iv, widen_ulps
 
 
@@ -143,3 +144,6 @@ _UNARY = {
 
 
 __all__ = ["icos", "iexp", "isin", "itanh", "relu", "sigmoid"]
+
+intervals.UFUNCS_UNARY.update(_UNARY)
+intervals.UFUNCS_BINARY.update(_BINARY)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pimpcs.verification.intervals import Iv, down, up
+from pimpcs.verification.quadratic import v_bounds
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,9 +61,7 @@ def certify_invertible(T: np.ndarray) -> bool:
 
 def v_bounds_w(lo: np.ndarray, hi: np.ndarray, fr: Frame) -> tuple[np.ndarray, np.ndarray]:
     """Sound bounds of ``V = w'(T'PT)w`` over boxes in ``w``: ``|w|^2 +- |w|'R|w|`` with
-    ``R >= |T'PT - I|`` (the ``|w|^2`` part exactly by :func:`~.enclosure.v_bounds`)."""
-    from pimpcs.verification.enclosure import v_bounds
-
+    ``R >= |T'PT - I|`` (the ``|w|^2`` part exactly by :func:`~.quadratic.v_bounds`)."""
     n = lo.shape[-1]
     vl, vh = v_bounds(lo, hi, np.eye(n))
     mag = np.maximum(np.abs(lo), np.abs(hi))

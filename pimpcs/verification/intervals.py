@@ -119,6 +119,12 @@ def r_matvec(lo, hi, M, eq: str, k: int | None = None):
     return _fix(down(c - tot), up(c + tot))
 
 
+# numpy's ufuncs on an Iv, by name: filled by :mod:`.elementary` (exp, sin, ...) when it is
+# imported (the package imports it), so this module needs nothing from it
+UFUNCS_UNARY: dict[str, Any] = {}
+UFUNCS_BINARY: dict[str, Any] = {}
+
+
 class Iv:
     """A batch of intervals (and optionally enclosures of their gradients)."""
 
@@ -272,14 +278,12 @@ class Iv:
     def __array_ufunc__(self, ufunc, method, *args, **kwargs):
         if method != "__call__" or kwargs.get("out") is not None:
             return NotImplemented
-        from pimpcs.verification.elementary import _BINARY, _UNARY
-
         name = ufunc.__name__
-        if name in _BINARY:
+        if name in UFUNCS_BINARY:
             a, b = args
-            return _BINARY[name](a, b)
-        if name in _UNARY and len(args) == 1:
-            return _UNARY[name](args[0])
+            return UFUNCS_BINARY[name](a, b)
+        if name in UFUNCS_UNARY and len(args) == 1:
+            return UFUNCS_UNARY[name](args[0])
         return NotImplemented
 
     def __array_function__(self, func, types, args, kwargs):
