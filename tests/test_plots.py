@@ -75,10 +75,14 @@ def test_diagnostics_plot_integer_epochs_legend_outside_zero_norms_marked(tmp_pa
     assert "training data" in fig._suptitle.get_text()
 
 
-def test_default_diagnostics_every_epoch():
-    from pimpcs.learn.train import TrainSettings
+def test_default_diagnostics_give_a_trend_over_the_default_epochs():
+    # the default run's 200 epochs: enough diagnostic points to read a trend (>= 20, the first
+    # and the last epoch among them), at whole epochs
+    from pimpcs.learn.train import TrainSettings, _diagnose_now
 
-    assert TrainSettings().diagnostics_every == 1  # enough points to read a trend
+    st = TrainSettings(epochs=200)
+    at = [e for e in range(st.epochs) if _diagnose_now(st, e)]
+    assert len(at) >= 20 and at[0] == 0 and at[-1] == 199
 
 
 def test_pareto_plot_axis_titles_and_labels_off_the_markers(tmp_path, figures):

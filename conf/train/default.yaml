@@ -22,5 +22,5 @@ min_lr_factor: 0.01   # cosine / plateau floor: lr * min_lr_factor
 kernel: compiled
 # per-term diagnostics (value, active rows, gradient norm and share; pimpcs.learn.diagnostics)
 # every this many epochs and at the last, on a fixed batch of diagnostics_rows rows; 0: off
-diagnostics_every: 1
+diagnostics_every: 5
 diagnostics_rows: 2048

@@ -55,7 +55,7 @@ class TrainSettings:
     kernel: str = setting("compiled", choices=("compiled", "torch"))
     # per-term diagnostics (pimpcs.learn.diagnostics) every this many epochs and at the last
     # one, on a fixed batch of `diagnostics_rows` rows of D (and as many auxiliary states); 0: off
-    diagnostics_every: int = setting(1, ge=0)
+    diagnostics_every: int = setting(5, ge=0)
     diagnostics_rows: int = setting(2048, ge=1)
 
     def __post_init__(self) -> None:
