@@ -10,7 +10,6 @@ option, the value and what exists.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sqlite3
 import sys
@@ -27,6 +26,7 @@ from pimpcs.plugins.tuning.storage import (
     rdb_storage,
     sqlite_path,
 )
+from pimpcs.tracking.store import store_tables
 
 if TYPE_CHECKING:
     import optuna
@@ -78,12 +78,7 @@ def open_existing_storage(url: str) -> optuna.storages.RDBStorage:
                 "directory: run from where the study was started or pass --storage)",
             )
         try:
-            with contextlib.closing(
-                sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
-            ) as con:
-                tables = {
-                    r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
-                }
+            tables = store_tables(path)  # read only: the file is left as it was
         except sqlite3.Error as e:
             raise LookupFailed("--storage", url, f"not an SQLite database ({e})") from None
         if not OPTUNA_TABLES.issubset(tables):

@@ -15,6 +15,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pimpcs.tracking.store import store_tables
+
 if TYPE_CHECKING:
     import optuna
 
@@ -66,12 +68,7 @@ def check_study_storage(url: str, key: str = "hydra.sweeper.storage") -> None:
     if path.stat().st_size == 0:
         return
     try:
-        with contextlib.closing(
-            sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
-        ) as con:
-            tables = {
-                r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
-            }
+        tables = store_tables(path)  # read only: the file is left as it was
     except sqlite3.Error as e:
         raise ForeignStorage(
             f"{key}={url!r} is invalid: {path} is not an SQLite database ({e}); give {valid}"
