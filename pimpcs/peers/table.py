@@ -40,21 +40,26 @@ def _label(controller: str) -> str:
     return LABELS.get(controller, controller)
 
 
-def runs(uri: str, study: str, experiment: str = "pimpcs") -> list[Any]:
-    """The study's FINISHED runs, the newest per column (:func:`_key`), in :data:`ORDER` (others
-    after)."""
+def study_runs(uri: str, study: str, experiment: str = "pimpcs") -> list[Any]:
+    """Every FINISHED run tagged ``study``, newest first (ValueError: no such experiment)."""
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         raise ValueError(f"--uri {uri}: no experiment {experiment!r} in this store")
-    found = client.search_runs(
+    return client.search_runs(
         [exp.experiment_id],
         f"tags.study = '{study}' and attributes.status = 'FINISHED'",
         order_by=["attributes.start_time DESC"],
-        max_results=1000,
+        max_results=5000,
     )
+
+
+def runs(uri: str, study: str, experiment: str = "pimpcs") -> list[Any]:
+    """The study's FINISHED runs, the newest per column (:func:`_key`), in :data:`ORDER` (others
+    after)."""
+    found = study_runs(uri, study, experiment)
     newest: dict[str, Any] = {}
     for r in found:
         newest.setdefault(_key(r), r)

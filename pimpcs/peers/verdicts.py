@@ -33,19 +33,10 @@ METRICS = ("success_rate", "safe_rate")
 def frame(uri: str, study: str, experiment: str = "pimpcs") -> pd.DataFrame:
     """The study's FINISHED runs as the report's frame (run_id, status, controller, seed and
     every metric)."""
-    import mlflow
-
     from pimpcs.analysis.table_i import controller_number_of
+    from pimpcs.peers.table import study_runs
 
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        raise ValueError(f"--uri {uri}: no experiment {experiment!r} in this store")
-    found = client.search_runs(
-        [exp.experiment_id],
-        f"tags.study = '{study}' and attributes.status = 'FINISHED'",
-        max_results=5000,
-    )
+    found = study_runs(uri, study, experiment)
     rows = []
     for r in found:
         t = r.data.tags
