@@ -10,20 +10,19 @@ import pytest
 from scipy import stats
 from scipy.special import expit
 
+from pimpcs.analysis.bootstrap import pigeonhole
 from pimpcs.analysis.inference import (
     CEILING,
     MOMENTS,
     NESTED,
     PIGEONHOLE,
-    EpisodeMismatch,
     compare,
     holm,
-    mde,
-    outcome_tables,
-    pigeonhole,
     rate,
     verdict,
 )
+from pimpcs.analysis.outcome_tables import EpisodeMismatch, outcome_tables
+from pimpcs.analysis.power import mde
 
 S, N = 10, 100
 

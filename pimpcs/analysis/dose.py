@@ -25,6 +25,7 @@ import pandas as pd
 from scipy import stats
 
 from pimpcs.analysis import inference
+from pimpcs.analysis.outcome_tables import EpisodeMismatch, outcome_tables
 from pimpcs.analysis.paired import OUTCOMES, ci95
 
 RATES = {  # the test split's headline rates: the nominal scenario, then the whole suite's mean
@@ -65,8 +66,8 @@ def rate_interval(
     own, field = OUTCOME_OF[metric]
     scenarios = scenarios or own or sorted(got[0]["scenarios"])
     try:
-        tabs, _, shared = inference.outcome_tables(got, got, scenarios, field)
-    except inference.EpisodeMismatch:
+        tabs, _, shared = outcome_tables(got, got, scenarios, field)
+    except EpisodeMismatch:
         return None
     r = inference.rate(tabs, shared_episodes=shared)
     half = r.se * float(stats.t.ppf(0.975, r.df)) if r.df >= 1 else math.nan

@@ -36,7 +36,7 @@ import numpy as np
 from scipy import stats
 
 from pimpcs.analysis import inference
-from pimpcs.analysis.inference import EpisodeMismatch  # runs whose episodes cannot be paired
+from pimpcs.analysis.outcome_tables import EpisodeMismatch  # runs whose episodes cannot be paired
 
 ALPHA, POWER = 0.05, 0.8
 OUTCOMES = "outcomes.json"  # the run artifact

@@ -17,6 +17,7 @@ from dataclasses import asdict
 import pandas as pd
 
 from pimpcs.analysis import inference, paired
+from pimpcs.analysis.outcome_tables import outcome_tables
 from pimpcs.analysis.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
 from pimpcs.simulation.metrics import SUITE_SPLITS
 
@@ -132,7 +133,7 @@ def compare(
             return unpaired(f"runs without {OUTCOMES}")
         oa, ob = [outcomes[x] for x in runs_a], [outcomes[x] for x in runs_b]
         try:
-            ta, tb, shared = inference.outcome_tables(
+            ta, tb, shared = outcome_tables(
                 oa, ob, _scenarios(prefix, oa + ob), paired.BINARY[metric], paired_seeds=by_seed
             )
         except EpisodeMismatch as e:
