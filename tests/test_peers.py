@@ -317,9 +317,9 @@ def test_the_peers_verdicts_pair_the_seeds_on_each_scope() -> None:
     """Do_mpc_like - No. 1 tested like the report's verdicts, on the suite,
     its expert-solved part and beyond the expert, Holm over all, the family named."""
     from pimpcs.peers.verdicts import comparisons, markdown
-    from tests.test_report import _paired_sweep
+    from tests.report_runs import paired_sweep
 
-    df, outcomes = _paired_sweep()
+    df, outcomes = paired_sweep()
     df["controller"] = df.controller.replace({"2": "do_mpc_like"})
     for o in outcomes.values():
         o["expert_split"] = {"expert_solved": ["nominal"], "beyond_expert": ["wind"]}

@@ -46,7 +46,8 @@ def test_the_proved_set_measured_against_d_and_the_landings():
 
 
 def test_table_i_shows_the_proved_share_where_runs_have_it():
-    from pimpcs.analysis.report import markdown_table, summarise
+    from pimpcs.analysis.markdown_tables import markdown_table
+    from pimpcs.analysis.summaries import summarise
 
     frac = {"2": [0.1, 0.3, 0.2], "4": [0.5, 0.7, 0.6]}
     rows = [

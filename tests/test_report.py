@@ -1,4 +1,5 @@
-"""Report formatting on hand-made run tables (no MLflow)."""
+"""Report formatting on hand-made run tables (no MLflow): Table I, the scenario tables, the
+verdicts and the suite split (the cells and the dose-response: tests/test_report_cells.py)."""
 
 import json
 import math
@@ -10,19 +11,14 @@ from scipy import stats
 
 from pimpcs.analysis import dose
 from pimpcs.analysis.inference import MOMENTS, NESTED
+from pimpcs.analysis.markdown_tables import fmt_interval, markdown_table, scenario_tables
 from pimpcs.analysis.paired import RANDOM, random_effects
-from pimpcs.analysis.report import (
-    PAPER,
-    _fmt,
-    build_report,
-    cell_key,
-    load_outcomes,
-    markdown_table,
-    scenario_tables,
-    summarise,
-    write_report,
-)
+from pimpcs.analysis.report import write_report
+from pimpcs.analysis.summaries import summarise
+from pimpcs.analysis.sweep_records import load_outcomes
+from pimpcs.analysis.table_i import PAPER
 from pimpcs.analysis.verdicts import verdict_legend, verdict_sets, verdict_table, verdicts
+from tests.report_runs import P_RANDOM, SE_RANDOM, outcome, paired_sweep
 
 
 def _runs(rows):
@@ -42,7 +38,7 @@ def test_custom_controller_tag_and_one_seed():
     tuned = t[t.controller == "tuned"].iloc[0]
     assert tuned.aux == "" and tuned.losses == "tuned" and tuned.n_seeds == 1
     assert math.isnan(tuned.success_rate_ci95)
-    assert _fmt(tuned.success_rate, tuned.success_rate_ci95, 2) == "0.90 ± n/a (1 seed)"
+    assert fmt_interval(tuned.success_rate, tuned.success_rate_ci95, 2) == "0.90 ± n/a (1 seed)"
     seven = t[t.controller == "7"].iloc[0]
     # two seeds: t(0.975, 1) * sd / sqrt(2) = 12.706 * 0.1414 / 1.414
     assert np.isclose(seven.success_rate_ci95, 12.7062 * 0.1)
@@ -99,54 +95,8 @@ def test_scenario_table_rows_are_controllers_then_baselines():
     assert list(t[t.scenario == "wind"].controller) == ["1", "mpc"]
 
 
-def _outcome(key, success, safe):
-    return {
-        "format": 1,
-        "split": "test",
-        "scenarios": {
-            "nominal": {"key": key, "n": len(success), "success": success, "safe": safe},
-            "wind": {"key": key + "w", "n": len(success), "success": safe, "safe": safe},
-        },
-    }
-
-
-def _paired_sweep(keys=("k", "k")):
-    """No. 1 and 2 over 2 seeds on the same 10 episodes; No. 2 lands 4 more and loses 1 in
-    seed 0, lands 2 more and loses 1 in seed 1 (n10 = 6, n01 = 2 over the seeds; per-seed
-    differences 0.3 and 0.1), equal safe outcomes."""
-    b = [1, 1, 1, 1, 1, 0, 0, 0, 0, 0]
-    a = {"0": [0, 1, 1, 1, 1, 1, 1, 1, 1, 0], "1": [0, 1, 1, 1, 1, 1, 1, 0, 0, 0]}
-    rows, outcomes = [], {}
-    for seed in ("0", "1"):
-        for c, x, key in (("1", b, keys[0]), ("2", a[seed], keys[1])):
-            rid = f"r{c}{seed}"
-            rows.append(
-                {
-                    "run_id": rid,
-                    "controller": c,
-                    "seed": seed,
-                    "status": "FINISHED",
-                    "success_rate": np.mean(x),
-                    "safe_rate": 1.0,
-                    "suite_success_rate": np.mean(x) / 2 + 0.5,
-                    "tracking_error": 0.1 if c == "1" else 0.05 + 0.01 * int(seed),
-                }
-            )
-            outcomes[rid] = _outcome(key, x, [1] * 10)
-    return pd.DataFrame(rows), outcomes
-
-
-# seeds and episodes random on _paired_sweep's outcomes (2 seeds x 10 episodes): the two-way
-# mean squares of the differences D (seed, episode) are MS_seed = 10 * var(0.3, 0.1) = 0.2,
-# MS_episode = 2 * var(episode means -1, 0, 0, 0, 0, 1, 1, .5, .5, 0) = 0.68889 and
-# MS_res = 0.8 / 9; Var = (max(0, MS_s - MS_r) + max(0, MS_e - MS_r) + MS_r) / 20 = 0.04:
-# se 0.2, t = 0.2 / 0.2 = 1 on min(2, 10) - 1 = 1 dof (Cauchy): p = 0.5
-P_RANDOM = 0.5
-SE_RANDOM = 0.2
-
-
 def test_verdicts_with_seeds_and_episodes_random_with_holm():
-    df, outcomes = _paired_sweep()
+    df, outcomes = paired_sweep()
     v, v_all = verdict_sets(df, ["", "suite_"], outcomes)
     (c,) = v[0]["tests"]  # claim 1 with No. 1 and 2 only: success No. 2 - No. 1
     assert random_effects(c) and (c.n10, c.n01, c.n_pairs, c.n_seeds) == (6, 2, 20, 2)
@@ -186,8 +136,8 @@ def test_verdicts_with_seeds_and_episodes_random_with_holm():
 
 def test_the_ceiling_is_said_in_the_report():
     # both controllers land every episode of every seed: at the ceiling, no MDE of 0
-    df, outcomes = _paired_sweep()
-    one = {rid: _outcome("k", [1] * 10, [1] * 10) for rid in outcomes}
+    df, outcomes = paired_sweep()
+    one = {rid: outcome("k", [1] * 10, [1] * 10) for rid in outcomes}
     df = df.assign(success_rate=1.0)
     (c,) = verdicts(df, "", one)[0]["tests"]
     assert c.at_ceiling and math.isnan(c.mde) and c.p == 1.0
@@ -198,13 +148,13 @@ def test_the_ceiling_is_said_in_the_report():
 
 def test_seeds_in_common_or_not():
     # no seed in common: the two controllers' seeds are independent draws, the episodes shared
-    df, outcomes = _paired_sweep()
+    df, outcomes = paired_sweep()
     df.loc[df.controller == "2", "seed"] = ["7", "8"]
     (c,) = verdicts(df, "", outcomes)[0]["tests"]
     assert c.test == f"{RANDOM} ({MOMENTS}, unpaired seeds)" and c.n_pairs == 0
     assert c.effect == pytest.approx(0.2) and math.isnan(c.p_episodes)
     # each seed its own episodes, the two controllers' seed s alike: nested
-    df, outcomes = _paired_sweep()
+    df, outcomes = paired_sweep()
     for rid in outcomes:
         for o in outcomes[rid]["scenarios"].values():
             o["key"] += rid[-1]  # the seed's own episodes
@@ -229,7 +179,7 @@ def _sweep_of(flips: list[tuple[int, int]], n: int = 100):
             rid = f"r{c}{seed}"
             rows.append({"run_id": rid, "controller": c, "seed": str(seed), "status": "FINISHED",
                          "success_rate": x.mean(), "safe_rate": 1.0})  # fmt: skip
-            outcomes[rid] = _outcome("k", x.astype(int).tolist(), [1] * n)
+            outcomes[rid] = outcome("k", x.astype(int).tolist(), [1] * n)
     return pd.DataFrame(rows), outcomes
 
 
@@ -277,11 +227,11 @@ def test_continuous_metric_is_paired_over_seeds():
 
 
 def test_runs_without_outcomes_or_with_other_episodes_fall_back_to_welch():
-    df, outcomes = _paired_sweep()
+    df, outcomes = paired_sweep()
     (c,) = verdicts(df, "", {})[0]["tests"]  # old runs: no outcomes.json
     assert c.test == "Welch (unpaired)" and c.note == "runs without outcomes.json"
     assert "Welch (unpaired) (runs without outcomes.json)" in verdicts(df)[0]["evidence"][0]
-    df, outcomes = _paired_sweep(keys=("k", "other"))
+    df, outcomes = paired_sweep(keys=("k", "other"))
     (c,) = verdicts(df, "", outcomes)[0]["tests"]
     assert c.test == "Welch (unpaired)" and c.note.startswith("not paired: scenario nominal")
     # Welch on the per-seed rates 0.8, 0.6 against 0.5, 0.5
@@ -314,196 +264,15 @@ def test_load_outcomes_from_mlflow(tmp_path):
     client = mlflow.MlflowClient(uri)
     exp = client.create_experiment("t", artifact_location=str(tmp_path / "art"))
     new, old = client.create_run(exp), client.create_run(exp)
-    o = _outcome("k", [1, 0], [1, 1])
+    o = outcome("k", [1, 0], [1, 1])
     client.log_text(new.info.run_id, json.dumps(o), "outcomes.json")
     got = load_outcomes(uri, [new.info.run_id, old.info.run_id])
     assert got == {new.info.run_id: o, old.info.run_id: None}
 
 
-def test_cells_are_sorted_by_their_number():
-    assert sorted(["n10", "n273", "n3"], key=cell_key) == ["n3", "n10", "n273"]
-    ws = ["w4=1", "w4=0", "w4=10000", "w4=1e-3", "w4=0.1", "w4=100.0"]
-    assert sorted(ws, key=cell_key) == ["w4=0", "w4=1e-3", "w4=0.1", "w4=1", "w4=100.0", "w4=10000"]
-
-
-def test_one_table_and_verdicts_per_cell(tmp_path):
-    df, outcomes = _paired_sweep()
-    plain = write_report(df, outcomes, {}, tmp_path / "plain")
-    # runs without a cell tag: --by cell is the plain report
-    same = write_report(df, outcomes, {}, tmp_path / "same", by="cell")
-    assert same.markdown == plain.markdown and "## Cell" not in plain.markdown
-    assert "cell" not in pd.read_csv(tmp_path / "same" / "table_I.csv").columns
-    assert [f.name for f in same.files][-1] == "rates.png"
-    # two cells: n10 (a copy of the sweep, its own runs) and n3
-    other = df.assign(run_id=df.run_id + "b")
-    outcomes |= {rid + "b": o for rid, o in outcomes.items()}
-    cells = pd.concat([other.assign(cell="n10"), df.assign(cell="n3")], ignore_index=True)
-    rep = write_report(cells, outcomes, {}, tmp_path / "cells", by="cell")
-    md = rep.markdown
-    assert md.index("## Cell `n3` (4 runs)") < md.index("## Cell `n10` (4 runs)")
-    assert md.count("### The paper's conclusions") == 2 and md.count("## How the verdicts") == 1
-    assert "### Scenarios" in md and "within each of the 2 cells (4 in all)" in md
-    t = pd.read_csv(tmp_path / "cells" / "table_I.csv", dtype={"controller": str})
-    assert list(t.columns[:2]) == ["cell", "controller"]
-    assert list(zip(t.cell, t.controller)) == [("n3", "1"), ("n3", "2"), ("n10", "1"), ("n10", "2")]
-    comp = pd.read_csv(tmp_path / "cells" / "comparisons.csv")
-    assert list(comp.cell) == ["n3", "n3", "n10", "n10"] and list(comp.scope[:2]) == [
-        "nominal",
-        "all",
-    ]
-    # Holm within each cell (one Table I): 2 equal p-values per cell, each min(1, 2 p)
-    assert comp.p_holm.tolist() == pytest.approx([min(1.0, 2 * P_RANDOM)] * 4)
-    assert comp.p.tolist() == pytest.approx([P_RANDOM] * 4)
-    assert comp.family.str.contains("of cell `n3`").tolist() == [True, True, False, False]
-    assert {"rates_n3.png", "rates_n10.png"} <= {f.name for f in rep.files}
-    assert all(f.exists() for f in rep.files)
-
-
-def _dose_runs():
-    """No. 3 with w4 off, 1 and 100 in two loss forms, 3 seeds each; one failed run."""
-    rates = {  # (forms, weight) -> per-seed (success, safe)
-        ("acting", "0"): [(0.5, 0.4), (0.7, 0.6), (0.6, 0.5)],
-        ("acting", "1.0"): [(0.6, 0.8), (0.8, 0.8), (0.7, 0.8)],
-        ("acting", "100.0"): [(0.2, 1.0), (0.4, 1.0), (0.6, 1.0)],
-        ("paper", "0"): [(0.5, 0.4)],
-        ("paper", "100.0"): [(0.1, 0.9), (0.3, 0.7), (0.2, 0.8)],
-    }
-    rows = [
-        {"run_id": f"{forms}{w}{s}", "controller": "3", "seed": str(s), "status": "FINISHED",
-         "success_rate": suc, "safe_rate": safe, "suite_success_rate": suc / 2,
-         "suite_safe_rate": safe / 2, "cell": f"w4={w}", "dose_factor": "w4",
-         "dose_weight": w, "loss_forms": forms}
-        for (forms, w), per in rates.items()
-        for s, (suc, safe) in enumerate(per)
-    ]  # fmt: skip
-    rows.append(rows[0] | {"run_id": "failed", "status": "FAILED", "success_rate": 0.0})
-    return pd.DataFrame(rows)
-
-
-def test_the_dose_is_chosen_on_the_validation_split_by_hand():
-    """val/success_rate per seed; the weight with the best mean wins, ties go to the smaller
-    weight, and a higher test figure elsewhere does not matter."""
-    rows = []
-    val = {("a", 0.0): [0.5, 0.5], ("a", 1.0): [0.7, 0.6], ("a", 100.0): [0.6, 0.7],
-           ("b", 0.0): [0.4, 0.4], ("b", 10.0): [0.3, 0.5]}  # fmt: skip
-    for (forms, w), vs in val.items():
-        for seed, v in enumerate(vs):
-            test = 0.9 if (forms, w) == ("a", 0.0) else 0.1  # the test's best is never chosen
-            rates = {"success_rate": test, "safe_rate": 1.0, "suite_success_rate": test,
-                     "suite_safe_rate": 1.0}  # fmt: skip
-            rows.append({"run_id": f"{forms}{w}{seed}", "status": "FINISHED",
-                         "controller": "3", "dose_factor": "w4", "dose_weight": str(w),
-                         "loss_forms": forms, "val/success_rate": v, **rates})  # fmt: skip
-    t = dose.dose_table(pd.DataFrame(rows))
-    ch = dose.chosen_on_validation(t)
-    assert list(zip(ch.loss_forms, ch.weight)) == [("a", 1.0), ("b", 0.0)]  # a: 0.65 tie
-    assert ch.val_success_rate.tolist() == pytest.approx([0.65, 0.4])
-    md = "\n".join(dose.section(t))
-    assert "w4 = 1 for a forms" in md and "w4 = off for b forms" in md
-
-
-def test_dose_response_table_by_hand(tmp_path):
-    df = _dose_runs()
-    t = dose.dose_table(df)
-    assert list(zip(t.loss_forms, t.weight)) == [
-        ("acting", 0.0), ("acting", 1.0), ("acting", 100.0), ("paper", 0.0), ("paper", 100.0)
-    ]  # fmt: skip
-    assert list(t.n_seeds) == [3, 3, 3, 1, 3]  # the failed run is left out
-    t975 = 4.302653  # t_{0.975, 2}; sd 0.1 over 3 seeds: half-width t975 * 0.1 / sqrt 3
-    row = t.iloc[0]  # acting, off: success 0.5, 0.7, 0.6; safe 0.4, 0.6, 0.5
-    assert row.success_rate == pytest.approx(0.6) and row.safe_rate == pytest.approx(0.5)
-    assert row.success_rate_ci95 == pytest.approx(t975 * 0.1 / math.sqrt(3), rel=1e-6)
-    row = t.iloc[2]  # acting, 100: success 0.2, 0.4, 0.6 (sd 0.2); safe all 1 (sd 0)
-    assert row.success_rate == pytest.approx(0.4)
-    assert row.success_rate_ci95 == pytest.approx(t975 * 0.2 / math.sqrt(3), rel=1e-6)
-    assert row.safe_rate == 1.0 and row.safe_rate_ci95 == 0.0
-    assert row.suite_success_rate == pytest.approx(0.2)  # the suite's: 0.1, 0.2, 0.3
-    assert row.suite_success_rate_ci95 == pytest.approx(t975 * 0.1 / math.sqrt(3), rel=1e-6)
-    row = t.iloc[3]  # paper, off: one seed, no interval
-    assert row.success_rate == 0.5 and math.isnan(row.success_rate_ci95)
-    row = t.iloc[4]  # paper, 100: safe 0.9, 0.7, 0.8
-    assert row.safe_rate == pytest.approx(0.8)
-    assert row.safe_rate_ci95 == pytest.approx(t975 * 0.1 / math.sqrt(3), rel=1e-6)
-    # the report writes it beside the cells' tables, with the figure
-    rep = write_report(df, {}, {}, tmp_path, by="cell")
-    csv = pd.read_csv(tmp_path / "dose_response.csv")
-    assert csv.weight.tolist() == [0.0, 1.0, 100.0, 0.0, 100.0]
-    assert csv.success_rate.tolist() == pytest.approx(t.success_rate.tolist())
-    assert (tmp_path / "dose_response.png").stat().st_size > 5000
-    assert {"dose_response.csv", "dose_response.png"} <= {f.name for f in rep.files}
-    md = rep.markdown
-    assert (
-        "## Dose-response" in md
-        and "| w4 | acting | 3 | 100 | 3 | 0.40 ± 0.50 | 1.00 ± 0.00 | 0.20 ± 0.25 | 0.50 ± 0.00 |"
-        in md
-    )
-    assert "| w4 | paper | 3 | off | 1 | 0.50 ± n/a (1 seed) |" in md
-    assert (
-        md.index("## Cell `w4=0`") < md.index("## Cell `w4=1.0`") < md.index("## Cell `w4=100.0`")
-    )
-    # without the tags: no dose-response
-    plain = write_report(df.drop(columns=["dose_weight"]), {}, {}, tmp_path / "plain")
-    assert not {"dose_response.csv", "dose_response.png"} & {f.name for f in plain.files}
-
-
-def test_report_from_mlflow_reads_the_cell_and_dose_tags(tmp_path):
-    import mlflow
-
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
-    client = mlflow.MlflowClient(uri)
-    exp = client.create_experiment("dose", artifact_location=str(tmp_path / "art"))
-    parent = client.create_run(exp, tags={"sweep_id": "s1", "role": "sweep_parent"})
-    for _, r in _dose_runs().iterrows():
-        tags = {k: r[k] for k in ("controller", "seed", "cell", "dose_factor", "dose_weight")}
-        run = client.create_run(exp, tags={"sweep_id": "s1", "loss_forms": r.loss_forms, **tags})
-        for m in ("success_rate", "safe_rate"):
-            client.log_metric(run.info.run_id, m, r[m])
-        client.set_terminated(run.info.run_id, r.status)
-    rep = build_report(uri, "dose", None, tmp_path / "out", by="cell")
-    assert rep.markdown.startswith("# Table I regenerated (sweep s1, experiment dose)")
-    t = pd.read_csv(tmp_path / "out" / "dose_response.csv")
-    assert t.success_rate.tolist() == pytest.approx(
-        dose.dose_table(_dose_runs()).success_rate.tolist()
-    )
-    runs = pd.read_csv(tmp_path / "out" / "runs.csv")
-    assert {"cell", "dose_factor", "dose_weight", "loss_forms"} <= set(runs.columns)
-    assert parent.info.run_id not in set(runs.run_id)
-
-
-def test_dose_and_table_i_intervals_with_seeds_and_episodes_random(tmp_path):
-    """Runs with per-episode outcomes: the dose points' and Table I's rate intervals are the
-    seeds-and-episodes-random ones (inference.rate on the runs' tables); without: t over seeds."""
-    from pimpcs.analysis.inference import rate
-
-    df = _dose_runs()
-    outcomes = {}
-    for rid, r in zip(df.run_id, df.itertuples()):
-        x = (np.arange(20) < round(20 * r.success_rate)).astype(int).tolist()
-        outcomes[rid] = _outcome("k", x, x)
-    df = df.assign(success_rate=[np.mean(outcomes[r]["scenarios"]["nominal"]["success"])
-                                 for r in df.run_id])  # fmt: skip
-    t = dose.dose_table(df, outcomes)
-    assert set(t.ci) == {dose.RANDOM}
-    row = t.iloc[2]  # acting, 100: 3 seeds
-    runs = df[(df.dose_weight == "100.0") & (df.loss_forms == "acting")].run_id
-    tab = np.array([outcomes[r]["scenarios"]["nominal"]["success"] for r in runs])
-    want = rate(tab)
-    assert row.success_rate == pytest.approx(want.estimate)
-    assert row.success_rate_ci95 == pytest.approx(stats.t.ppf(0.975, want.df) * want.se)
-    assert "seeds and episodes random" in "\n".join(dose.section(t))
-    # no outcomes: the t interval over seeds, said so
-    t0 = dose.dose_table(df)
-    assert set(t0.ci) == {dose.OVER_SEEDS} and "t over seeds" in "\n".join(dose.section(t0))
-    # Table I
-    s = summarise(df[df.cell == "w4=100.0"], "", outcomes)
-    assert set(s.rate_ci) == {dose.RANDOM}
-    rep = write_report(df, outcomes, {}, tmp_path, by="cell")
-    assert "success and safe rates with seeds and episodes random" in rep.markdown
-
-
 def test_suite_split_by_what_the_expert_solves():
     """The suite apart where the MPC lands >= 0.9 (measured in the run)."""
-    from pimpcs.analysis.report import suite_split
+    from pimpcs.analysis.summaries import suite_split
     from pimpcs.analysis.verdicts import PREFIXES, base_metric, column
     from pimpcs.simulation.metrics import expert_split, split_means
 
@@ -523,7 +292,7 @@ def test_suite_split_by_what_the_expert_solves():
     assert base_metric("suite_success_rate") == "success_rate"
     assert PREFIXES == ["", "suite_", "expert_solved", "beyond_expert"]
     # the report: nominal is the expert's (solved), wind beyond it; the verdicts per part
-    df, outcomes = _paired_sweep()
+    df, outcomes = paired_sweep()
     for o in outcomes.values():
         o["expert_split"] = {"expert_solved": ["nominal"], "beyond_expert": ["wind"]}
     for i, r in df.iterrows():
@@ -551,7 +320,7 @@ def test_suite_split_by_what_the_expert_solves():
 
 def test_controls_are_labelled_rows_with_their_own_claims(tmp_path):
     """No. 1w / 1t are tested against No. 2 and labelled as controls."""
-    df, outcomes = _paired_sweep()
+    df, outcomes = paired_sweep()
     df["controller"] = df.controller.replace({"1": "1w"})
     v = verdicts(df)
     by = {x["claim"][:2]: x for x in v}

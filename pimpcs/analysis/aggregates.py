@@ -45,8 +45,8 @@ def _label(c) -> str:
 
 
 def summary_metrics(df: pd.DataFrame) -> dict[str, float]:
-    """A sweep parent's metrics from its runs (:func:`pimpcs.analysis.report.load_runs`): the
-    number of FINISHED and other runs (``runs/finished``, ``runs/not_finished``) and, per
+    """A sweep parent's metrics from its runs (:func:`pimpcs.analysis.sweep_records.load_runs`):
+    the number of FINISHED and other runs (``runs/finished``, ``runs/not_finished``) and, per
     headline metric, the mean over the FINISHED runs (module docstring for the names), to four
     significant digits. A mean with no defined value is not logged."""
     done = df[df.status == "FINISHED"] if "status" in df else df

@@ -2,9 +2,9 @@
 
 One script writes the page from the MLflow store, nothing typed by hand. For
 each source (an experiment and its sweep, the latest by default) it reads the sweep's runs back
-(:func:`pimpcs.analysis.report.load_runs`), builds the full report into ``--reports`` (Table I,
-every scenario, the verdicts; :func:`~pimpcs.analysis.report.build_report`) and puts on the
-page, per source:
+(:func:`pimpcs.analysis.sweep_records.load_runs`), builds the full report into ``--reports``
+(Table I, every scenario, the verdicts; :func:`~pimpcs.analysis.report.build_report`) and puts
+on the page, per source:
 
 - where the numbers come from: the command that launched the sweep (its parent's parameters),
   its date, the store, the split (test), how many seeds per controller and episodes per
@@ -156,17 +156,9 @@ def design(df: pd.DataFrame, outcomes: dict) -> str:
     )
 
 
-def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tuple[list[str], dict]:
-    """One source's part of the page and what it was made from."""
-    import mlflow
-
-    from pimpcs.analysis.distribution import scenario_labels
-    from pimpcs.analysis.report import build_report, load_runs, markdown_table, split_markdown
-
-    df, sweep_id, parent = load_runs(uri, source.experiment, source.sweep_id)
-    out = reports / f"{source.experiment}-{sweep_id}"
-    rep = build_report(uri, source.experiment, sweep_id, out)
-    client = mlflow.MlflowClient(uri)
+def _launch(client, parent: str | None) -> tuple[str, str, str | None]:
+    """``(command, date, experiment)``: how the sweep was launched, from its parent run's
+    parameters and start time (``unknown`` without a parent)."""
     p = client.get_run(parent) if parent else None
     params = dict(p.data.params) if p else {}
     exp_name = params.pop("experiment", None)
@@ -179,26 +171,12 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
         if p
         else "unknown"
     )
-    ok = df[df.status == "FINISHED"]
-    child = client.get_run(ok.run_id.iloc[0]).data.params if len(ok) else {}
-    defaults = default_settings([f"+experiment={exp_name}"] if exp_name else [])
-    others = other_settings(dict(child), defaults)
-    only_run, only_default = unmatched(dict(child), defaults)
-    from pimpcs.analysis.report import load_outcomes
+    return cmd, when, exp_name
 
-    outcomes = load_outcomes(uri, list(ok.run_id))
-    scen = with_random_intervals(pd.read_csv(out / "scenarios.csv"), ok, outcomes)
-    split = pd.read_csv(out / "suite_split.csv")
-    trained = list(ok.trained_on) if "trained_on" in ok else []
-    labels = scenario_labels(trained, list(dict.fromkeys(scen.scenario)))
-    status = "the current defaults" if not others else "**other settings** (see below)"
-    md = [
-        f"{heading} `{source.experiment}`: sweep {sweep_id} ({status})",
-        "",
-        f"- **Command**: `{cmd}` ({when}; store `{uri}`).",
-        f"- **Design**: test split; {design(df, outcomes)}; {len(ok)} FINISHED runs"
-        + (f", {len(df) - len(ok)} not finished" if len(df) > len(ok) else "")
-        + ".",
+
+def _settings_line(others: list[str], only_run: int, only_default: int) -> str:
+    """The page's **Settings** bullet: the current defaults, or the settings that differ."""
+    return (
         "- **Settings**: "
         + (
             "the current defaults of this experiment."
@@ -212,11 +190,17 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
             f"{only_default} of today's config keys exist on one side only.)"
             if only_run or only_default
             else ""
-        ),
-        f"- **Full report** (every scenario, every comparison): `{out}/table_I.md`, "
-        f"`comparisons.csv` (`python -m pimpcs.report --experiment {source.experiment} "
-        f"--sweep-id {sweep_id}`).",
-        "",
+        )
+    )
+
+
+def _tables(
+    heading: str, rep, split: pd.DataFrame, scen: pd.DataFrame, labels: dict, verdicts: Path
+) -> list[str]:
+    """The source's tables: Table I, the suite split, the scenarios and the verdicts."""
+    from pimpcs.analysis.markdown_tables import markdown_table, split_markdown
+
+    return [
         f"{heading}# Table I (nominal scenario, test split)",
         "",
         markdown_table(rep.table, paper=True),
@@ -236,8 +220,48 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
         "",
         f"{heading}# The paper's conclusions (verdicts; test split)",
         "",
-        *_verdict_bullets(out / "comparisons.csv", rep),
+        *_verdict_bullets(verdicts, rep),
         "",
+    ]
+
+
+def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tuple[list[str], dict]:
+    """One source's part of the page and what it was made from."""
+    import mlflow
+
+    from pimpcs.analysis.distribution import scenario_labels
+    from pimpcs.analysis.report import build_report
+    from pimpcs.analysis.sweep_records import load_outcomes, load_runs
+
+    df, sweep_id, parent = load_runs(uri, source.experiment, source.sweep_id)
+    out = reports / f"{source.experiment}-{sweep_id}"
+    rep = build_report(uri, source.experiment, sweep_id, out)
+    client = mlflow.MlflowClient(uri)
+    cmd, when, exp_name = _launch(client, parent)
+    ok = df[df.status == "FINISHED"]
+    child = client.get_run(ok.run_id.iloc[0]).data.params if len(ok) else {}
+    defaults = default_settings([f"+experiment={exp_name}"] if exp_name else [])
+    others = other_settings(dict(child), defaults)
+    only_run, only_default = unmatched(dict(child), defaults)
+    outcomes = load_outcomes(uri, list(ok.run_id))
+    scen = with_random_intervals(pd.read_csv(out / "scenarios.csv"), ok, outcomes)
+    split = pd.read_csv(out / "suite_split.csv")
+    trained = list(ok.trained_on) if "trained_on" in ok else []
+    labels = scenario_labels(trained, list(dict.fromkeys(scen.scenario)))
+    status = "the current defaults" if not others else "**other settings** (see below)"
+    md = [
+        f"{heading} `{source.experiment}`: sweep {sweep_id} ({status})",
+        "",
+        f"- **Command**: `{cmd}` ({when}; store `{uri}`).",
+        f"- **Design**: test split; {design(df, outcomes)}; {len(ok)} FINISHED runs"
+        + (f", {len(df) - len(ok)} not finished" if len(df) > len(ok) else "")
+        + ".",
+        _settings_line(others, only_run, only_default),
+        f"- **Full report** (every scenario, every comparison): `{out}/table_I.md`, "
+        f"`comparisons.csv` (`python -m pimpcs.report --experiment {source.experiment} "
+        f"--sweep-id {sweep_id}`).",
+        "",
+        *_tables(heading, rep, split, scen, labels, out / "comparisons.csv"),
     ]
     info = {"sweep_id": sweep_id, "command": cmd, "date": when, "other_settings": others}
     return md, info

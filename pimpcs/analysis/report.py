@@ -20,6 +20,11 @@ per cell, as sections of ``table_I.md``, a ``cell`` column in the CSVs and ``rat
 without ``cell`` tags the report is the plain one. Runs tagged ``dose_factor`` and
 ``dose_weight`` also get ``dose_response.csv`` and ``dose_response.png``
 (:mod:`pimpcs.analysis.dose`).
+
+Its parts: the sweep read back from the store (:mod:`pimpcs.analysis.sweep_records`), Table I's
+numbers (:mod:`pimpcs.analysis.summaries`) and their markdown
+(:mod:`pimpcs.analysis.markdown_tables`), the verdicts (:mod:`pimpcs.analysis.verdicts`); here
+the sections, the figure and the files.
 """
 
 from __future__ import annotations
@@ -33,43 +38,25 @@ import numpy as np
 import pandas as pd
 
 from pimpcs.analysis import distribution, dose
-from pimpcs.analysis.aggregates import is_aggregate
-from pimpcs.analysis.paired import OUTCOMES, ci95
-from pimpcs.analysis.table_i import (
-    CONTROLS,
-    LOSSES,
-    PAPER,
-    controller_label,
-    controller_number_of,
+from pimpcs.analysis.markdown_tables import (
+    markdown_table,
+    row_label,
+    scenario_tables,
+    split_markdown,
 )
+from pimpcs.analysis.paired import OUTCOMES
+from pimpcs.analysis.summaries import suite_split, summarise
+from pimpcs.analysis.sweep_records import TAGS, load_baselines, load_outcomes, load_runs
 from pimpcs.analysis.verdicts import (
     PREFIXES,
-    SCOPE_NAMES,
-    SplitMismatch,
-    column,
     comparison_rows,
-    split_scenarios,
     verdict_cells,
     verdict_legend,
     verdict_lines,
 )
-from pimpcs.simulation.metrics import EXPERT_SOLVED, SUITE_SPLITS
+from pimpcs.simulation.metrics import SUITE_SPLITS
 from pimpcs.util.outputs import atomic_write
 
-METRICS = ("success_rate", "safe_rate", "landing_time", "tracking_error")
-LABELS = {
-    "success_rate": "Suc.",
-    "safe_rate": "Safe",
-    "landing_time": "Time",
-    "tracking_error": "Tracking",
-}
-HIGHER_IS_BETTER = {
-    "success_rate": True,
-    "safe_rate": True,
-    "landing_time": False,
-    "tracking_error": False,
-}
-TAGS = ("cell", "dose_factor", "dose_weight", "loss_forms", "l2_scaling", "trained_on", "held_out")
 # the tables write_report writes into its folder (beside rates*.png and dose_response.*)
 REPORT_TABLES = (
     "table_I.md",
@@ -88,60 +75,6 @@ REPORT_FILES = (
 )  # columns only where a run has them
 
 
-def load_runs(
-    uri: str, experiment: str, sweep_id: str | None = None, tags: tuple[str, ...] = TAGS
-) -> tuple[pd.DataFrame, str, str | None]:
-    """Child runs of the sweep as a frame (one row per run); returns (frame, sweep_id, parent).
-    Besides the controller tags, each of ``tags`` a run carries is a column."""
-    import mlflow
-
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        raise SystemExit(f"pimpcs.analysis.report: no experiment {experiment!r} in {uri}")
-    parents = client.search_runs(
-        [exp.experiment_id],
-        "tags.role = 'sweep_parent'",
-        order_by=["attributes.start_time DESC"],
-        max_results=1000,
-    )
-    if sweep_id is None:
-        if not parents:
-            raise SystemExit(f"pimpcs.analysis.report: no sweep found in experiment {experiment!r}")
-        sweep_id = parents[0].data.tags["sweep_id"]
-    parent = next((p.info.run_id for p in parents if p.data.tags.get("sweep_id") == sweep_id), None)
-    runs = client.search_runs(
-        [exp.experiment_id], f"tags.sweep_id = '{sweep_id}'", max_results=5000
-    )
-    rows, tag_names = [], set()
-    for r in runs:
-        if is_aggregate(r.data.tags):  # the sweep's parent: its means, not a controller's run
-            continue
-        tag_names |= {k for k in r.data.tags if not k.startswith(("mlflow.", "pimpcs.process"))}
-        row = {
-            "run_id": r.info.run_id,
-            "status": r.info.status,
-            # "no7" (older runs: "7") read as the row's number, the report's key
-            "controller": controller_number_of(r.data.tags.get("controller")),
-            "seed": r.data.tags.get("seed"),
-            "loss_set": r.data.tags.get("loss_set"),
-            "aux": r.data.tags.get("aux"),
-        }
-        row |= {k: r.data.tags[k] for k in tags if k in r.data.tags}
-        row |= {k: v for k, v in r.data.metrics.items()}
-        rows.append(row)
-    df = pd.DataFrame(rows)
-    if not rows:
-        raise SystemExit(f"pimpcs.analysis.report: sweep {sweep_id} has no runs")
-    df.attrs["tags"] = sorted(tag_names)  # every tag its runs carry (--by checks against them)
-    return df, sweep_id, parent
-
-
-def _label(c) -> str:
-    """A controller's name in the report: a row's ``no7``, any other tag as it is."""
-    return controller_label(c) if str(c).isdigit() else str(c)
-
-
 @dataclass
 class Report:
     table: pd.DataFrame
@@ -149,112 +82,6 @@ class Report:
     verdicts: list[dict]
     markdown: str
     files: list[Path] = field(default_factory=list)
-
-
-def _fmt(m: float, h: float, prec: int) -> str:
-    """``mean ± half-width``; a single seed has no interval: ``mean ± n/a (1 seed)``."""
-    if math.isnan(m):
-        return "n/a"
-    return f"{m:.{prec}f} ± {h:.{prec}f}" if not math.isnan(h) else f"{m:.{prec}f} ± n/a (1 seed)"
-
-
-RATE_METRICS = ("success_rate", "safe_rate")
-# The formal columns (the run's verify stage, pimpcs.runs.proof): the proved region of
-# attraction's share of D and whether a level was proved at all; shown where a run has them
-FORMAL = {"verify/fraction_of_D": "Proved (D)", "verify/proved": "Proved runs"}
-
-
-def summarise(df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None) -> pd.DataFrame:
-    """Per controller the mean and 95% half-width (``<metric>_ci95``) of each metric over its
-    FINISHED runs: the rates of the nominal (``prefix`` ""), or ``ood/``, scenario with seeds
-    and episodes random where every run has ``outcomes`` (``rate_ci``: which), else t over
-    seeds."""
-    ok = df[df.status == "FINISHED"]
-    scen = {"": "nominal", "ood/": "ood"}.get(prefix)
-    out = []
-    for c in sorted(df.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3))):
-        sub = ok[ok.controller == c]
-        row = {
-            "controller": c,
-            "losses": LOSSES.get(int(c), "") if c.isdigit() else CONTROLS.get(c, c),
-            "aux": "Yes" if c.isdigit() and int(c) >= 6 else "",
-            "n_seeds": len(sub),
-            "n_failed": int((df[df.controller == c].status != "FINISHED").sum()),
-        }
-        row["rate_ci"] = dose.OVER_SEEDS
-        for m in METRICS:
-            col = prefix + m
-            vals = sub[col].to_numpy(float) if col in sub else np.array([])
-            row[m], row[m + "_ci95"] = ci95(vals)
-            if m in RATE_METRICS and scen and col in sub and "run_id" in sub and len(sub):
-                crossed = dose.rate_interval(list(sub.run_id), m, outcomes, [scen])
-                if crossed is not None:
-                    row[m], row[m + "_ci95"] = crossed
-                    row["rate_ci"] = dose.RANDOM
-            if c.isdigit() and int(c) in PAPER and not prefix:
-                row["paper_" + m] = PAPER[int(c)][METRICS.index(m)]
-        for m in FORMAL if not prefix else ():  # over seeds: one proof per run
-            vals = sub[m].to_numpy(float) if m in sub else np.array([])
-            row[m], row[m + "_ci95"] = ci95(vals)
-        out.append(row)
-    return pd.DataFrame(out)
-
-
-def markdown_table(t: pd.DataFrame, paper: bool) -> str:
-    prec = {"success_rate": 2, "safe_rate": 2, "landing_time": 2, "tracking_error": 4}
-    best = {}
-    for m in METRICS:
-        v = t[m].to_numpy(float)
-        if np.all(np.isnan(v)):
-            continue
-        best[m] = np.nanmax(v) if HIGHER_IS_BETTER[m] else np.nanmin(v)
-    head = ["No.", "Losses", "Aux.", "seeds"]
-    for m in METRICS:
-        head += [LABELS[m]] + ([f"{LABELS[m]} (paper)"] if paper else [])
-    formal = [m for m in FORMAL if m in t and not t[m].isna().all()]
-    head += [FORMAL[m] for m in formal]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for _, r in t.iterrows():
-        cells = [
-            _label(r.controller),
-            r.losses,
-            r.aux,
-            f"{r.n_seeds}" + (f" ({r.n_failed} failed)" if r.n_failed else ""),
-        ]
-        for m in METRICS:
-            s = _fmt(r[m], r[m + "_ci95"], prec[m])
-            if m in best and not math.isnan(r[m]) and np.isclose(r[m], best[m]):
-                s = f"**{s}**"
-            cells.append(s)
-            if paper:
-                pv = r.get("paper_" + m, math.nan)
-                cells.append(
-                    "" if pv is None or (isinstance(pv, float) and math.isnan(pv)) else f"{pv:g}"
-                )
-        cells += [_fmt(r[m], r[m + "_ci95"], 2) for m in formal]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def load_outcomes(uri: str, run_ids: list[str]) -> dict[str, dict | None]:
-    """Each run's ``outcomes.json`` (None for a run that has none: logged before it existed)."""
-    import json
-    import os
-    import tempfile
-    from unittest import mock
-
-    import mlflow
-
-    client = mlflow.MlflowClient(uri)
-    out: dict[str, dict | None] = {}
-    quiet = {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}  # one bar per run otherwise
-    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(os.environ, quiet):
-        for rid in run_ids:
-            if OUTCOMES not in {a.path for a in client.list_artifacts(rid)}:
-                out[rid] = None
-                continue
-            out[rid] = json.loads(Path(client.download_artifacts(rid, OUTCOMES, tmp)).read_text())
-    return out
 
 
 def plot_rates(
@@ -301,7 +128,7 @@ def plot_rates(
                 zorder=3,
                 label="paper" if k == 0 else None,
             )
-    ax.set_xticks(x, [_label(c) for c in t.controller])
+    ax.set_xticks(x, [row_label(c) for c in t.controller])
     ax.set_ylim(0, 1.1)
     ax.set_ylabel("fraction of episodes (mean, 95% CI)")
     ax.set_title(
@@ -315,82 +142,6 @@ def plot_rates(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-SCENARIO_COLUMNS = ("success_rate", "safe_rate", "cost_ratio", "max_violation", "final_error")
-
-
-def scenario_names(df: pd.DataFrame) -> list[str]:
-    """Scenarios the runs were benchmarked on, from their ``<scenario>/success_rate`` metrics."""
-    return [
-        c.split("/")[0]
-        for c in df.columns
-        if c.endswith("/success_rate") and c.count("/") == 1 and not c.startswith("val/")
-    ]
-
-
-BASELINES = "baselines.json"  # the sweep parent's artifact: the baselines on the test split
-
-
-def load_baselines(uri: str, parent: str | None) -> dict[str, dict[str, dict[str, float]]]:
-    """``{baseline: {scenario: {metric: value}}}`` from the parent's artifact ``baselines.json``
-    (older sweeps: its ``baseline/<baseline>/<scenario>/<metric>`` metrics)."""
-    import json
-    import tempfile
-
-    import mlflow
-
-    if parent is None:
-        return {}
-    client = mlflow.MlflowClient(uri)
-    if BASELINES in {a.path for a in client.list_artifacts(parent)}:
-        with tempfile.TemporaryDirectory() as tmp:
-            return json.loads(Path(client.download_artifacts(parent, BASELINES, tmp)).read_text())
-    out: dict[str, dict[str, dict[str, float]]] = {}
-    for k, v in client.get_run(parent).data.metrics.items():
-        parts = k.split("/")
-        if len(parts) == 4 and parts[0] == "baseline":
-            out.setdefault(parts[1], {}).setdefault(parts[2], {})[parts[3]] = v
-    return out
-
-
-def scenario_tables(df: pd.DataFrame, base: dict, heading: str = "###") -> tuple[str, pd.DataFrame]:
-    """One table per scenario (test split, heading level ``heading``): controllers (mean ± CI
-    over seeds), then baselines."""
-    ok = df[df.status == "FINISHED"]
-    prec = {"success_rate": 2, "safe_rate": 2}
-    md, rows = [], []
-    trained = list(ok.trained_on) if "trained_on" in ok else []
-    dist = distribution.scenario_labels(trained, scenario_names(df))
-    for sc in scenario_names(df):
-        head = ["controller", "seeds", *SCENARIO_COLUMNS]
-        title = f"{heading} {sc}" + (f" ({dist[sc]})" if sc in dist else "")
-        md += [title, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        ctrls = sorted(ok.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3)))
-        for c in ctrls:
-            sub = ok[ok.controller == c]
-            cells, row = [_label(c), str(len(sub))], {"scenario": sc}
-            row |= {"controller": c, "n_seeds": len(sub)}
-            for m in SCENARIO_COLUMNS:
-                col = f"{sc}/{m}"
-                vals = sub[col].to_numpy(float) if col in sub else np.array([])
-                mean, h = ci95(vals)
-                row[m], row[m + "_ci95"] = mean, h
-                cells.append(_fmt(mean, h, prec.get(m, 3)))
-            rows.append(row | {"distribution": dist.get(sc, "")})
-            md.append("| " + " | ".join(cells) + " |")
-        for b, per in base.items():
-            mm = per.get(sc, {})
-            cells = [f"{b} (baseline)", "-"]
-            for m in SCENARIO_COLUMNS:
-                v = mm.get(m, math.nan)
-                cells.append("n/a" if math.isnan(v) else f"{v:.{prec.get(m, 3)}f}")
-            rows.append(
-                {"scenario": sc, "controller": b, **{m: mm.get(m) for m in SCENARIO_COLUMNS}}
-            )
-            md.append("| " + " | ".join(cells) + " |")
-        md.append("")
-    return "\n".join(md), pd.DataFrame(rows)
 
 
 def cell_key(cell: str) -> tuple:
@@ -407,84 +158,6 @@ def split_cells(df: pd.DataFrame, by: str | None) -> list[tuple[str | None, pd.D
         return [(None, df)]
     col = df[by].fillna("none").astype(str)
     return [(c, df[col == c]) for c in sorted(col.unique(), key=cell_key)]
-
-
-SPLIT_COLUMNS = ("suite_", *SUITE_SPLITS)  # the suite table's scopes, in its column order
-
-
-def suite_split(df: pd.DataFrame, outcomes: dict | None = None) -> pd.DataFrame:
-    """Per controller its suite success and safe rate over every scenario, over the scenarios
-    the expert solves and beyond the expert (:func:`~pimpcs.simulation.metrics.expert_split`,
-    from the runs' own MPC on the same test episodes): mean and 95% half-width, seeds and
-    episodes random where every run has ``outcomes`` with one split (``rate_ci``), else t over
-    the seeds' logged values; ``expert_solved`` / ``beyond_expert``: the scenarios of each part
-    (where the runs agree)."""
-    ok = df[df.status == "FINISHED"]
-    out = []
-    for c in sorted(df.controller.dropna().unique(), key=lambda v: (not v.isdigit(), v.zfill(3))):
-        sub = ok[ok.controller == c]
-        row: dict = {"controller": c, "n_seeds": len(sub), "rate_ci": dose.OVER_SEEDS}
-        outs = [(outcomes or {}).get(r) for r in sub.run_id] if "run_id" in sub else []
-        have = bool(outs) and all(o is not None for o in outs)
-        for part in SUITE_SPLITS:
-            try:
-                row[part] = ",".join(split_scenarios(part, outs)) if have else ""
-            except SplitMismatch:
-                row[part] = "(the runs differ)"
-        for p in SPLIT_COLUMNS:
-            for m in RATE_METRICS:
-                col = column(p, m)
-                key = f"{p.rstrip('_')}/{m}"
-                vals = sub[col].to_numpy(float) if col in sub else np.array([])
-                row[key], row[key + "_ci95"] = ci95(vals)
-                if have and col in sub:
-                    try:
-                        scen = sorted(outs[0]["scenarios"]) if p == "suite_" else (
-                            split_scenarios(p, outs))  # fmt: skip
-                    except SplitMismatch:
-                        continue
-                    crossed = dose.rate_interval(list(sub.run_id), m, outcomes, scen)
-                    if crossed is not None:
-                        row[key], row[key + "_ci95"] = crossed
-                        row["rate_ci"] = dose.RANDOM
-        out.append(row)
-    return pd.DataFrame(out)
-
-
-def split_markdown(t: pd.DataFrame) -> list[str]:
-    """:func:`suite_split` as a markdown table and a line naming each part's scenarios."""
-    if t.empty:
-        return []
-    head = ["No.", "seeds"]
-    for p in SPLIT_COLUMNS:
-        for m in RATE_METRICS:
-            head.append(f"{SCOPE_NAMES[p]}: {LABELS[m]}")
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for _, r in t.iterrows():
-        cells = [_label(r.controller), str(r.n_seeds)]
-        for p in SPLIT_COLUMNS:
-            for m in RATE_METRICS:
-                k = f"{p.rstrip('_')}/{m}"
-                cells.append(_fmt(r[k], r[k + "_ci95"], 2))
-        lines.append("| " + " | ".join(cells) + " |")
-    parts = {p: sorted(set(t[p].dropna())) for p in SUITE_SPLITS if p in t}
-    names = "; ".join(
-        f"{SCOPE_NAMES[p]}: " + (", ".join(f"`{x or '(none)'}`" for x in v) or "n/a")
-        for p, v in parts.items()
-    )
-    return [
-        *lines,
-        "",
-        f"The split is the runs' own: a scenario is expert-solved where the MPC lands >= "
-        f"{EXPERT_SOLVED:g} of the same test episodes (`mpc/<scenario>/success_rate` of the run), "
-        f"else beyond the expert. Scenarios: {names}. Intervals: "
-        + (
-            "seeds and episodes random."
-            if len(t) and (t.rate_ci == dose.RANDOM).all()
-            else "seeds and episodes random where every run of a controller has per-episode "
-            "outcomes with one split (`rate_ci` in `suite_split.csv`), else t over seeds."
-        ),
-    ]
 
 
 def _distribution_lines(df: pd.DataFrame) -> list[str]:
@@ -590,9 +263,9 @@ def write_report(
     title: str = "# Table I regenerated",
     by: str | None = None,
 ) -> Report:
-    """The report of the runs ``df`` (:func:`load_runs`) into ``out``: one Table I and its
-    verdicts, or one per cell (:func:`split_cells`; Holm over all of them), and the
-    dose-response where the runs carry its tags (:mod:`pimpcs.analysis.dose`)."""
+    """The report of the runs ``df`` (:func:`~pimpcs.analysis.sweep_records.load_runs`) into
+    ``out``: one Table I and its verdicts, or one per cell (:func:`split_cells`; Holm over all
+    of them), and the dose-response where the runs carry its tags (:mod:`pimpcs.analysis.dose`)."""
     out.mkdir(parents=True, exist_ok=True)
     cells = split_cells(df, by)
     sets = verdict_cells([g for _, g in cells], PREFIXES, outcomes, [c for c, _ in cells])

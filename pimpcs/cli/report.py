@@ -10,7 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from pimpcs.analysis.report import build_report, load_runs
+from pimpcs.analysis.report import build_report
+from pimpcs.analysis.sweep_records import load_runs
 
 
 class _BadArgument(ValueError):

@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--study", required=True)
     ap.add_argument("--experiment", default="pimpcs")
     a = ap.parse_args(argv)
-    from pimpcs.analysis.report import load_outcomes
+    from pimpcs.analysis.sweep_records import load_outcomes
 
     try:
         df = frame(a.uri, a.study, a.experiment)

@@ -91,7 +91,8 @@ class MLflowSweepCallback(Callback):
         log.info("sweep %s: MLflow parent run %s in %s", self.sweep_id, self.run_id, self.uri)
         if self.prewarm:
             try:
-                from pimpcs.analysis.report import BASELINES, SCENARIO_COLUMNS
+                from pimpcs.analysis.summaries import SCENARIO_COLUMNS
+                from pimpcs.analysis.sweep_records import BASELINES
 
                 with interrupts.worker_watchdog():  # its rollout workers die with this process
                     base = prewarm(config)
@@ -200,7 +201,7 @@ class MLflowSweepCallback(Callback):
         import mlflow
 
         from pimpcs.analysis.aggregates import summary_metrics
-        from pimpcs.analysis.report import load_runs
+        from pimpcs.analysis.sweep_records import load_runs
 
         try:
             df, _, _ = load_runs(self.uri, config.tracking.experiment, self.sweep_id)
