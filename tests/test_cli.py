@@ -212,9 +212,9 @@ def test_bad_config_fails_at_start(tmp_path, override, expect, monkeypatch, caps
     # in this process (the command's own main, sys.argv set): tests/test_bad_inputs.py runs
     # such refusals through a real subprocess too
     from pimpcs.cli.main import main
-    from tests.test_bad_commands import _hydra
+    from tests.refusals import run_hydra
 
-    code, err = _hydra(main, "pimpcs", [*TINY, override], tmp_path, monkeypatch, capsys)
+    code, err = run_hydra(main, "pimpcs", [*TINY, override], tmp_path, monkeypatch, capsys)
     assert code != 0
     for e in expect:
         assert e in err, (e, err[-2000:])

@@ -191,15 +191,15 @@ def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path, tiny_cache) -> Non
 def test_bad_ensemble_seeds_exit_2_and_leave_nothing(tmp_path, monkeypatch, capsys) -> None:
     # in this process (the command's own main, sys.argv set): refused before any work
     from pimpcs.cli.main import main
-    from tests.test_bad_commands import _hydra
+    from tests.refusals import run_hydra
 
     for bad in ("ensemble_seeds=[0,0]", "ensemble_seeds=[]", "ensemble_seeds=[-1]",
                 "ensemble_controllers=[no1,no9]", "ensemble_controllers=[no2,no2]"):  # fmt: skip
-        code, err = _hydra(main, "pimpcs", [*TINY, bad], tmp_path, monkeypatch, capsys)
+        code, err = run_hydra(main, "pimpcs", [*TINY, bad], tmp_path, monkeypatch, capsys)
         key = bad.split("=")[0]
         assert code == 2 and f"{key}=" in err, (bad, err[-2000:])
     assert "no1" in err and "no8" in err  # what is valid
     args = [*TINY, "ensemble_seeds=[0,1]", "train.val_fraction=0.2", "train.patience=3"]
-    code, err = _hydra(main, "pimpcs", args, tmp_path, monkeypatch, capsys)
+    code, err = run_hydra(main, "pimpcs", args, tmp_path, monkeypatch, capsys)
     assert code == 2 and "no early stopping" in err, err[-2000:]
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / ".cache").exists()

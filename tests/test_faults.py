@@ -3,8 +3,8 @@
 Every case asserts the exit code, the message (the key or option, the value, what is valid),
 no traceback on the console, and that nothing was written or changed: no MLflow store, no cache
 entry, no output, and every file the user had byte for byte as it was. The commands run in this
-process with ``sys.argv`` set (tests/test_bad_commands.py's helpers), on tiny settings; each case
-fails before any simulation.
+process with ``sys.argv`` set (tests/refusals.py's helpers), on tiny settings; each case fails
+before any simulation.
 """
 
 from __future__ import annotations
@@ -15,16 +15,16 @@ import sqlite3
 import pytest
 
 from tests.cli import TINY
-from tests.test_bad_commands import (
+from tests.refusals import (
     PROC,
-    _argparse,
-    _assert_refused,
-    _hydra,
-    _sysjson,
+    assert_refused,
     assert_unchanged,
     controller_dir,
     make_files,
+    run_argparse,
+    run_hydra,
     sha,
+    sysjson_with,
 )
 
 
@@ -45,7 +45,7 @@ def _tree(d) -> dict[str, str]:
 def _main(tmp_path, args, monkeypatch, capsys):
     from pimpcs.cli.main import main
 
-    return _hydra(main, "pimpcs", args, tmp_path, monkeypatch, capsys)
+    return run_hydra(main, "pimpcs", args, tmp_path, monkeypatch, capsys)
 
 
 NO_START = [a for a in TINY if not a.startswith("start_states")]
@@ -101,7 +101,7 @@ MAIN = [
 @pytest.mark.parametrize("override,expect", MAIN, ids=[c[0][:60] for c in MAIN])
 def test_main_run_refuses_at_start(tmp_path, files, monkeypatch, capsys, override, expect):
     code, err = _main(tmp_path, [*TINY, *override.split()], monkeypatch, capsys)
-    _assert_refused(code, err, expect, override)
+    assert_refused(code, err, expect, override)
     assert len(err.strip().splitlines()) == 1, err  # one line
     assert_unchanged(tmp_path, files)
 
@@ -110,7 +110,7 @@ def test_a_huge_start_grid_is_counted_not_allocated(tmp_path, files, monkeypatch
     # numpy would be asked for ~150e9 x 6 doubles at config time
     args = [*NO_START, "start_states=grid", "start_states.spacing=0.00001"]
     code, err = _main(tmp_path, args, monkeypatch, capsys)
-    _assert_refused(code, err, ["start_states.spacing=1e-05", "starts", "larger spacing"], args)
+    assert_refused(code, err, ["start_states.spacing=1e-05", "starts", "larger spacing"], args)
     assert_unchanged(tmp_path, files)
 
 
@@ -118,7 +118,7 @@ def test_an_explicit_generated_backend_without_a_compiler(tmp_path, files, monke
     monkeypatch.setenv("CC", "/nonexistent/cc")
     args = [*TINY[:-1], "expert.backend=generated"]
     code, err = _main(tmp_path, args, monkeypatch, capsys)
-    _assert_refused(code, err, ["expert.backend=generated", "/nonexistent/cc", "auto"], args)
+    assert_refused(code, err, ["expert.backend=generated", "/nonexistent/cc", "auto"], args)
     assert_unchanged(tmp_path, files)
 
 
@@ -131,7 +131,7 @@ def test_a_parent_run_missing_from_an_existing_store(tmp_path, files, monkeypatc
     before = _tree(store.parent)
     args = [*TINY, f"tracking.uri=sqlite:///{store}", "tracking.parent_run_id=feedface"]
     code, err = _main(tmp_path, args, monkeypatch, capsys)
-    _assert_refused(code, err, ["tracking.parent_run_id='feedface'", "no such"], args)
+    assert_refused(code, err, ["tracking.parent_run_id='feedface'", "no such"], args)
     assert _tree(store.parent) == before
 
 
@@ -142,7 +142,7 @@ def test_a_cache_whose_folders_are_files(tmp_path, files, monkeypatch, capsys, g
     (cache / group).write_text("not a folder")
     before = _tree(cache)
     code, err = _main(tmp_path, [*TINY, f"cache_dir={cache}"], monkeypatch, capsys)
-    _assert_refused(code, err, ["cache_dir", group, "not a pimpcs cache"], group)
+    assert_refused(code, err, ["cache_dir", group, "not a pimpcs cache"], group)
     assert _tree(cache) == before
     assert_unchanged(tmp_path, files)
 
@@ -160,7 +160,7 @@ def test_a_sweep_refuses_its_launcher_and_folder(
 ):
     args = ["-m", *TINY, "seed=0,1", "hydra/launcher=joblib", override]
     code, err = _main(tmp_path, args, monkeypatch, capsys)
-    _assert_refused(code, err, expect, override)
+    assert_refused(code, err, expect, override)
     assert_unchanged(tmp_path, files)
     assert not (tmp_path / "multirun").exists()
 
@@ -189,7 +189,7 @@ def test_the_tuning_sweeper_refuses_a_foreign_storage(
     args = ["-m", "+sweep=tune", *TINY_TUNE, *TINY_SPACE, f"hydra.sweeper.storage=sqlite:///{db}",
             "hydra.sweeper.n_trials=1", *extra]  # fmt: skip
     code, err = _main(tmp_path, args, monkeypatch, capsys)
-    _assert_refused(code, err, expect, db)
+    assert_refused(code, err, expect, db)
     assert_unchanged(tmp_path, files)  # other.db, junk.db byte for byte; no mlflow.db
     assert not (tmp_path / "both.db").exists()
 
@@ -200,7 +200,9 @@ def test_the_tuning_sweeper_refuses_a_foreign_storage(
 def _bench(tmp_path, args, monkeypatch, capsys):
     from pimpcs.cli.commands import benchmark_main
 
-    return _hydra(benchmark_main, "pimpcs.benchmark", [*TINY, *args], tmp_path, monkeypatch, capsys)
+    return run_hydra(
+        benchmark_main, "pimpcs.benchmark", [*TINY, *args], tmp_path, monkeypatch, capsys
+    )
 
 
 @pytest.mark.parametrize(
@@ -231,7 +233,7 @@ def test_benchmark_out_never_overwrites_what_it_reads(tmp_path, monkeypatch, cap
     con.close()
     before = _tree(tmp_path)
     code, err = _bench(tmp_path, [f"controller_dir={d}", f"out={out}"], monkeypatch, capsys)
-    _assert_refused(code, err, expect, out)
+    assert_refused(code, err, expect, out)
     assert _tree(tmp_path) == before
 
 
@@ -246,9 +248,9 @@ def test_benchmark_out_never_overwrites_what_it_reads(tmp_path, monkeypatch, cap
     ],
 )
 def test_benchmark_system_json_that_disagrees(tmp_path, files, monkeypatch, capsys, change, expect):
-    d = controller_dir(tmp_path / "ctrl", sysjson=_sysjson(**change))
+    d = controller_dir(tmp_path / "ctrl", sysjson=sysjson_with(**change))
     code, err = _bench(tmp_path, [f"controller_dir={d}"], monkeypatch, capsys)
-    _assert_refused(code, err, expect, change)
+    assert_refused(code, err, expect, change)
     assert_unchanged(tmp_path, files)
     assert not (d / "benchmark.json").exists()
 
@@ -270,8 +272,8 @@ def test_data_export_never_lands_in_a_store(tmp_path, files, monkeypatch, capsys
     (tmp_path / "mlartifacts").mkdir()
     (tmp_path / "c" / "rollouts").mkdir(parents=True)
     before = _tree(tmp_path)
-    code, err = _hydra(data_main, "pimpcs.data", [*TINY, *args], tmp_path, monkeypatch, capsys)
-    _assert_refused(code, err, expect, args)
+    code, err = run_hydra(data_main, "pimpcs.data", [*TINY, *args], tmp_path, monkeypatch, capsys)
+    assert_refused(code, err, expect, args)
     assert _tree(tmp_path) == before
 
 
@@ -288,8 +290,10 @@ def test_experts_out_never_onto_a_store(tmp_path, monkeypatch, capsys, out, expe
     (tmp_path / "mlflow.db").write_bytes(b"")
     (tmp_path / "mlartifacts").mkdir()
     before = _tree(tmp_path)
-    code, err = _hydra(main, "pimpcs.experts", [*TINY, f"out={out}"], tmp_path, monkeypatch, capsys)
-    _assert_refused(code, err, expect, out)
+    code, err = run_hydra(
+        main, "pimpcs.experts", [*TINY, f"out={out}"], tmp_path, monkeypatch, capsys
+    )
+    assert_refused(code, err, expect, out)
     assert _tree(tmp_path) == before
 
 
@@ -328,8 +332,8 @@ def test_report_refuses(tmp_path, sweep_store, monkeypatch, capsys, extra, expec
     argv = ["--tracking-uri", f"sqlite:///{sweep_store / 'mlflow.db'}", "--no-log", *extra]
     if "--out" not in extra:
         argv += ["--out", "rep"]
-    code, err = _argparse(main, argv, tmp_path, monkeypatch, capsys)
-    _assert_refused(code, err, expect, extra)
+    code, err = run_argparse(main, argv, tmp_path, monkeypatch, capsys)
+    assert_refused(code, err, expect, extra)
     assert _tree(sweep_store) == before
     assert not (tmp_path / "rep").exists()
 
@@ -354,8 +358,8 @@ def test_ui_refuses_a_foreign_study_storage(tmp_path, files, monkeypatch, capsys
     store.parent.mkdir()
     ensure_experiment(f"sqlite:///{store}", "pimpcs")
     argv = ["--tracking-uri", f"sqlite:///{store}", "--optuna-storage", storage, "--port", "1"]
-    code, err = _argparse(main, argv, tmp_path, monkeypatch, capsys)
-    _assert_refused(code, err, expect, storage)
+    code, err = run_argparse(main, argv, tmp_path, monkeypatch, capsys)
+    assert_refused(code, err, expect, storage)
     assert_unchanged(tmp_path, files)
     assert not (tmp_path / "missing.db").exists()
 
@@ -393,7 +397,7 @@ def test_an_unexpected_error_of_an_argparse_command(tmp_path, monkeypatch, capsy
         for t in ("studies", "trials", "version_info"):
             con.execute(f"CREATE TABLE {t} (a)")
     con.close()
-    code, err = _argparse(tune.main, ["show", "--study", "x"], tmp_path, monkeypatch, capsys)
+    code, err = run_argparse(tune.main, ["show", "--study", "x"], tmp_path, monkeypatch, capsys)
     assert code == 1 and "Traceback" not in err, err
     assert "pimpcs.tune show: unexpected error: KeyError" in err
     log = err.split("the traceback is in ", 1)[1].split(";")[0]
