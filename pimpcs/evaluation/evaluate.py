@@ -240,6 +240,119 @@ def _mean(per: dict[str, dict[str, float]], metric: str) -> float:
     return float(np.mean([m[metric] for m in per.values()]))
 
 
+def _plant_P(
+    P: np.ndarray | None, system: System, learner: System | None, safety: SafetySettings | None
+) -> np.ndarray | None:
+    """``P`` on the plant's states: an augmented learner's ``P`` is its block on them (``d =
+    0``); the safety filter is refused for that learner (its surrogate is not evaluated)."""
+    if learner is None:
+        return P
+    if safety is not None and safety.enabled:
+        raise ValueError(
+            "safety=filter with learner.inputs=disturbance: the filtered surrogate that "
+            "carries the disturbance estimate is not evaluated here; use safety=none"
+        )
+    return None if P is None else np.asarray(P)[: system.nx, : system.nx]
+
+
+def _unfiltered_metrics(
+    unfiltered: dict[str, dict[str, float]], filtered: dict[str, dict[str, float]]
+) -> dict[str, float]:
+    """The network alone beside the filtered controller (``unfiltered/<scenario>/<metric>``)
+    and how often the filter fell back (``filter/fallback_rate``)."""
+    out: dict[str, float] = {}
+    for name, m in unfiltered.items():
+        out |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
+    out["filter/fallback_rate"] = _mean(filtered, "fallback_rate")
+    return out
+
+
+def _split_metrics(
+    test: dict[str, dict[str, float]], val: dict[str, dict[str, float]]
+) -> dict[str, float]:
+    """``<scenario>/<metric>`` (test split), ``val/<scenario>/<metric>``, the suite's means of
+    both splits and the nominal scenario's headline figures."""
+    out: dict[str, float] = {}
+    for name, m in test.items():
+        out |= {f"{name}/{k}": v for k, v in m.items()}
+    for name, m in val.items():
+        out |= {f"val/{name}/{k}": v for k, v in m.items()}
+    for k in ("success_rate", "safe_rate"):
+        out[f"suite_{k}"] = _mean(test, k)
+        out[f"val/{k}"] = _mean(val, k)
+    if "nominal" in test:  # the paper's evaluation: the headline figures
+        out |= {k: test["nominal"][k] for k in NOMINAL_HEADLINE}
+    return out
+
+
+def _expert_metrics(
+    test: dict[str, dict[str, float]], base: dict
+) -> tuple[dict[str, float], dict[str, float], dict[str, list[str]]]:
+    """The MPC beside the surrogate (``mpc/<scenario>/<metric>``: its headline on nominal and
+    ood, its rates on every scenario's same test episodes) and the suite split by what it
+    solves; returns ``(metrics, the MPC's success rate per scenario, the split)``."""
+    out: dict[str, float] = {}
+    for name in ("nominal", "ood"):
+        if name in test:
+            out |= {f"mpc/{name}/{k}": base["mpc"][name][k] for k in NOMINAL_HEADLINE[:3]}
+    mpc_success = {name: base["mpc"][name]["success_rate"] for name in test if name in base["mpc"]}
+    for name in mpc_success:
+        out |= {f"mpc/{name}/{k}": base["mpc"][name][k] for k in ("success_rate", "safe_rate")}
+    split = expert_split(mpc_success)
+    out |= split_means(test, split)
+    return out, mpc_success, split
+
+
+def _lyapunov_metrics(
+    P: np.ndarray | None, test: dict, cases: list[Case], rolls: list[Rollout], refs: dict
+) -> dict[str, float]:
+    """The fraction of decreasing steps of ``V`` on the nominal scenario, the surrogate's
+    (``lyapunov/decrease_rate``) and the MPC's (none without ``P`` or a nominal scenario)."""
+    if P is None or "nominal" not in test:
+        return {}
+    i = [c.name for c in cases].index("nominal")
+    return {
+        "lyapunov/decrease_rate": lyapunov_decrease_rate(rolls[i].states, P),
+        "mpc/lyapunov_decrease_rate": lyapunov_decrease_rate(refs["nominal"].states, P),
+    }
+
+
+def _case_rollouts(
+    fresh: Callable[[], Any], tc: ExpertRollouts | None, system: System, sim: SimSettings
+) -> list[tuple[Rollout, ExpertRollouts]]:
+    """The surrogate (a ``fresh()`` policy) from the plotted test cases, one rollout per case
+    beside the MPC's (none without test cases)."""
+    if tc is None:
+        return []
+    roll = simulate(fresh(), tc.s0, system, sim)
+    return [
+        (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), tc)
+        for i in range(len(tc.s0))
+    ]
+
+
+def _timing_metrics(
+    model: torch.nn.Module, fresh: Callable[[], Any], system: System, sim: SimSettings,
+    mpc: MPCSettings, eval_settings: EvalSettings, cache_root: str, test_starts: np.ndarray,
+    learner: System | None,
+) -> dict[str, float]:  # fmt: skip
+    """``timing/``, ``latency_ratio`` and ``latency/`` (:func:`time_controllers` from the test
+    cases or the first test scenario's starts, :func:`runtime_metrics` on those starts)."""
+    starts = np.array(eval_settings.test_cases) if eval_settings.test_cases else test_starts
+    timing = time_controllers(
+        fresh, system, sim, mpc, starts, eval_settings.timing_runs, cache_root
+    )
+    out = {f"timing/{k}": v for k, v in timing.items()}
+    if timing:
+        out["latency_ratio"] = timing["surrogate_step_ms"] / timing["mpc_step_ms"]
+    if eval_settings.runtime_latency and eval_settings.timing_runs and timing:
+        states = test_starts
+        if learner is not None:  # the model's input: the state and a zero estimate
+            states = np.hstack([states, np.zeros((len(states), learner.nx - system.nx))])
+        out |= runtime_metrics(model, states, timing["mpc_step_ms"])
+    return out
+
+
 def evaluate(
     model: torch.nn.Module,
     P: np.ndarray | None,
@@ -281,25 +394,15 @@ def evaluate(
         """The policy of one simulation (behind new estimators where the model takes d_hat)."""
         return surrogate if learner is None else ObservedPolicy(surrogate, learner, mpc)
 
-    if learner is not None:
-        if safety is not None and safety.enabled:
-            raise ValueError(
-                "safety=filter with learner.inputs=disturbance: the filtered surrogate that "
-                "carries the disturbance estimate is not evaluated here; use safety=none"
-            )
-        P = None if P is None else np.asarray(P)[: system.nx, : system.nx]
-    policy = fresh()
-    splits = eval_settings.draw(
-        system, sim, hull_points, train_seed
-    )  # per_seed splits: the seed's own
+    P = _plant_P(P, system, learner, safety)
+    delta = eval_settings.delta
+    splits = eval_settings.draw(system, sim, hull_points, train_seed)  # per_seed: the seed's own
     refs, tc, base = mpc_references(
         system, sim, mpc, eval_settings, cache, splits["test"], n_jobs, P
     )
-    test, rolls = benchmark_policy(
-        policy, splits["test"], system, mpc, sim, refs, P, eval_settings.delta
-    )
+    test, rolls = benchmark_policy(fresh(), splits["test"], system, mpc, sim, refs, P, delta)
     policy = fresh()
-    val, _ = benchmark_policy(policy, splits["val"], system, mpc, sim, None, P, eval_settings.delta)
+    val, _ = benchmark_policy(policy, splits["val"], system, mpc, sim, None, P, delta)
     metrics: dict[str, float] = {}
     unfiltered = None
     if safety is not None and safety.enabled:
@@ -308,56 +411,20 @@ def evaluate(
         # the run's controller is the filtered one; the network alone is logged beside it
         unfiltered = test
         filt = SafetyFilter(policy, system, mpc, P, safety, cache_root=str(cache.root))
-        test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, eval_settings.delta)
-        for name, m in unfiltered.items():
-            metrics |= {f"unfiltered/{name}/{k}": v for k, v in m.items()}
-        metrics["filter/fallback_rate"] = _mean(test, "fallback_rate")
-    for name, m in test.items():
-        metrics |= {f"{name}/{k}": v for k, v in m.items()}
-    for name, m in val.items():
-        metrics |= {f"val/{name}/{k}": v for k, v in m.items()}
-    for k in ("success_rate", "safe_rate"):
-        metrics[f"suite_{k}"] = _mean(test, k)
-        metrics[f"val/{k}"] = _mean(val, k)
-    if "nominal" in test:  # the paper's evaluation: the headline figures
-        metrics |= {k: test["nominal"][k] for k in NOMINAL_HEADLINE}
-    for name in ("nominal", "ood"):
-        if name in test:
-            metrics |= {f"mpc/{name}/{k}": base["mpc"][name][k] for k in NOMINAL_HEADLINE[:3]}
+        test, rolls = benchmark_filtered(filt, splits["test"], mpc, sim, refs, delta)
+        metrics |= _unfiltered_metrics(unfiltered, test)
+    metrics |= _split_metrics(test, val)
     # the MPC on every scenario's same test episodes, and the suite split by what it solves
-    mpc_success = {name: base["mpc"][name]["success_rate"] for name in test if name in base["mpc"]}
-    for name in mpc_success:
-        metrics |= {f"mpc/{name}/{k}": base["mpc"][name][k] for k in ("success_rate", "safe_rate")}
-    split = expert_split(mpc_success)
-    metrics |= split_means(test, split)
-    if P is not None and "nominal" in test:
-        i = [c.name for c in splits["test"]].index("nominal")
-        metrics["lyapunov/decrease_rate"] = lyapunov_decrease_rate(rolls[i].states, P)
-        metrics["mpc/lyapunov_decrease_rate"] = lyapunov_decrease_rate(refs["nominal"].states, P)
-    cases = []
-    if tc is not None:
-        roll = simulate(fresh(), tc.s0, system, sim)
-        cases = [
-            (Rollout(roll.states[i : i + 1], roll.u_c[i : i + 1], roll.u[i : i + 1], roll.dt), tc)
-            for i in range(len(tc.s0))
-        ]
-    timing_starts = (
-        np.array(eval_settings.test_cases) if eval_settings.test_cases else splits["test"][0].s0
-    )
-    timing = time_controllers(
-        fresh, system, sim, mpc, timing_starts, eval_settings.timing_runs, str(cache.root)
-    )
-    metrics |= {f"timing/{k}": v for k, v in timing.items()}
-    if timing:
-        metrics["latency_ratio"] = timing["surrogate_step_ms"] / timing["mpc_step_ms"]
-    if eval_settings.runtime_latency and eval_settings.timing_runs and timing:
-        states = splits["test"][0].s0
-        if learner is not None:  # the model's input: the state and a zero estimate
-            states = np.hstack([states, np.zeros((len(states), learner.nx - system.nx))])
-        metrics |= runtime_metrics(model, states, timing["mpc_step_ms"])
-    bench = {"split": "test", "scenarios": test, "baselines": base, "delta": eval_settings.delta}
-    if unfiltered is not None:
-        bench["unfiltered"] = unfiltered
+    mpc_metrics, mpc_success, split = _expert_metrics(test, base)
+    metrics |= mpc_metrics
+    metrics |= _lyapunov_metrics(P, test, splits["test"], rolls, refs)
+    cases = _case_rollouts(fresh, tc, system, sim)
+    metrics |= _timing_metrics(
+        model, fresh, system, sim, mpc, eval_settings, str(cache.root), splits["test"][0].s0,
+        learner,
+    )  # fmt: skip
+    bench = {"split": "test", "scenarios": test, "baselines": base, "delta": delta}
+    bench |= {"unfiltered": unfiltered} if unfiltered is not None else {}
     outcomes = episode_outcomes(splits["test"], rolls, system)
     outcomes["mpc_success"] = mpc_success  # the expert on these episodes: the report's split
     outcomes["expert_split"] = split
