@@ -102,6 +102,94 @@ class _Tree:
         return out
 
 
+def _classify(
+    cl: ClosedLoop, P: np.ndarray, alpha: float, a: float, b: float, lo: np.ndarray,
+    hi: np.ndarray, root: tuple[np.ndarray, np.ndarray], innermost: bool, frame, vb, Pabs,
+) -> tuple[np.ndarray, np.ndarray, float | None, np.ndarray | None]:  # fmt: skip
+    """One batch of boxes: ``(labels, split scores, the largest bound of V(F) over its new IN
+    boxes or None, a genuine violation or None)``. The bounds of ``V`` decide ``OUT`` (above
+    ``b``) and ``IN`` (below ``a``; the innermost shell's IN needs ``V(F)`` too), the decrease
+    bounds the rest (:func:`_decrease_labels`); -1: to be split, as is a leaf on the root's
+    boundary that is not ``OUT`` (so ``{V <= b}`` lies inside the root)."""
+    vl, vh = vb(lo, hi)
+    label = np.full(len(lo), -1, np.int8)
+    label[vl > b] = OUT
+    cand_in = vh < a
+    if not innermost:
+        label[cand_in & (label < 0)] = IN
+    need = label < 0
+    score = np.zeros(lo.shape)
+    image = None
+    if need.any():
+        lab, sc, image, cex = _decrease_labels(
+            cl, P, alpha, a, b, lo[need], hi[need], cand_in[need], innermost, frame, vb
+        )
+        label[need] = lab
+        if cex is not None:
+            return label, score, image, cex
+        score[need] = sc
+    # a box across a level set is split where V changes most (its outer part then drops
+    # out as OUT, its inner part as IN): |dV/ds_j| <= 2 |P| |s| over the box, times width
+    across = (vh > b) | ((vl < a) & (not innermost))
+    if across.any():
+        mag = np.maximum(np.abs(lo[across]), np.abs(hi[across]))
+        score[across] += 2.0 * (mag @ Pabs) * (hi[across] - lo[across])
+    touches = (lo <= root[0]).any(1) | (hi >= root[1]).any(1)
+    label[touches & (label != OUT) & (label >= 0)] = -1
+    return label, score, image, None
+
+
+def _decrease_labels(
+    cl: ClosedLoop, P: np.ndarray, alpha: float, a: float, b: float, lo: np.ndarray,
+    hi: np.ndarray, cand_in: np.ndarray, innermost: bool, frame, vb,
+) -> tuple[np.ndarray, np.ndarray | None, float | None, np.ndarray | None]:  # fmt: skip
+    """The boxes ``lo``/``hi`` the levels left undecided, labelled by the decrease bounds:
+    ``(labels, split scores, the largest bound of V(F) over the new IN boxes, a genuine
+    violation)``: ``DEC`` where ``g <= 0`` for sure, ``IN`` (innermost shell) where ``V <= a``
+    maps into ``V <= b``, else -1; the scores are the gradient magnitudes times the widths (None
+    with a violation); no IN box: None; the violation a box centre in the shell where ``g > 0``
+    for sure, in the state's coordinates (None if there is none)."""
+    r = decrease_bounds(cl, P, alpha, lo, hi, frame)
+    lab = np.full(len(lo), -1, np.int8)
+    lab[r["g_hi"] <= 0] = DEC
+    image = None
+    if innermost:
+        ok_in = cand_in & (r["vf_hi"] <= b)
+        lab[ok_in] = IN
+        if ok_in.any():
+            image = float(r["vf_hi"][ok_in].max())
+    # a genuine violation: the centre lies in the shell and g > 0 there for sure
+    m = 0.5 * lo + 0.5 * hi
+    cvl, cvh = vb(m, m)
+    bad = (r["g_center_lo"] > 0) & (cvl >= a) & (cvh <= b)
+    if bad.any():
+        return lab, None, image, m[bad][0] if frame is None else frame.T @ m[bad][0]
+    sc = r["gmag"] * (hi - lo)
+    return lab, np.where(np.isfinite(sc), sc, 0.0), image, None
+
+
+def _bisect(
+    lo: np.ndarray, hi: np.ndarray, score: np.ndarray, width0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Each box halved along its highest-scoring coordinate (:data:`SPLIT`): ``(dim, mid,
+    children's lo, children's hi)``, the two halves of box ``i`` at rows ``2i`` and ``2i + 1``;
+    None where a box is at floating-point resolution (its midpoint not strictly inside)."""
+    w = hi - lo
+    sc = (score + 1e-12 * w / width0) if SPLIT == "gradient" else w / width0
+    d = np.argmax(sc, 1)
+    rows = np.arange(len(d))
+    mid = 0.5 * lo[rows, d] + 0.5 * hi[rows, d]
+    if not ((mid > lo[rows, d]) & (mid < hi[rows, d])).all():
+        return None
+    lo_a, hi_a = lo.copy(), hi.copy()
+    hi_a[rows, d] = mid
+    lo_b, hi_b = lo.copy(), hi.copy()
+    lo_b[rows, d] = mid
+    kid_lo = np.stack([lo_a, lo_b], 1).reshape(-1, lo.shape[1])
+    kid_hi = np.stack([hi_a, hi_b], 1).reshape(-1, lo.shape[1])
+    return d, mid, kid_lo, kid_hi
+
+
 def prove_shell(
     cl: ClosedLoop,
     P: np.ndarray,
@@ -148,76 +236,29 @@ def prove_shell(
             last_log = time.perf_counter()
             queued = sum(len(x) for x in pend_ids) + len(ids)
             rate = evaluated / (last_log - t0)
-            log.info(
-                "shell [%.4g, %.4g]: %d boxes, %d queued, %.0f boxes/s",
-                a,
-                b,
-                evaluated,
-                queued,
-                rate,
-            )
-        vl, vh = vb(lo, hi)
-        label = np.full(len(ids), -1, np.int8)
-        label[vl > b] = OUT
-        touches = (lo <= lo0).any(1) | (hi >= hi0).any(1)
-        cand_in = vh < a
-        if not innermost:
-            label[cand_in & (label < 0)] = IN
-        need = label < 0
-        score = np.zeros(lo.shape)
-        if need.any():
-            r = decrease_bounds(cl, P, alpha, lo[need], hi[need], frame)
-            lab = np.full(need.sum(), -1, np.int8)
-            lab[r["g_hi"] <= 0] = DEC
-            if innermost:
-                ok_in = cand_in[need] & (r["vf_hi"] <= b)
-                lab[ok_in] = IN
-                if ok_in.any():
-                    inner_image = max(inner_image, float(r["vf_hi"][ok_in].max()))
-            label[need] = lab
-            # a genuine violation: the centre lies in the shell and g > 0 there for sure
-            m = 0.5 * lo[need] + 0.5 * hi[need]
-            cvl, cvh = vb(m, m)
-            bad = (r["g_center_lo"] > 0) & (cvl >= a) & (cvh <= b)
-            if bad.any():
-                cex = m[bad][0] if frame is None else frame.T @ m[bad][0]
-                return fail(f"V does not decrease at a state with V in [{a:.4g}, {b:.4g}]", cex)
-            sc = r["gmag"] * (hi[need] - lo[need])
-            sc = np.where(np.isfinite(sc), sc, 0.0)
-            score[need] = sc
-        # a box across a level set is split where V changes most (its outer part then drops
-        # out as OUT, its inner part as IN): |dV/ds_j| <= 2 |P| |s| over the box, times width
-        across = (vh > b) | ((vl < a) & (not innermost))
-        if across.any():
-            mag = np.maximum(np.abs(lo[across]), np.abs(hi[across]))
-            score[across] += 2.0 * (mag @ Pabs) * (hi[across] - lo[across])
-        # a leaf on the root's boundary must be OUT (so {V <= b} lies inside the root)
-        label[touches & (label != OUT) & (label >= 0)] = -1
+            log.info("shell [%.4g, %.4g]: %d boxes, %d queued, %.0f boxes/s", a, b, evaluated,
+                     queued, rate)  # fmt: skip
+        label, score, image, cex = _classify(
+            cl, P, alpha, a, b, lo, hi, (lo0, hi0), innermost, frame, vb, Pabs
+        )
+        if image is not None:
+            inner_image = max(inner_image, image)
+        if cex is not None:
+            return fail(f"V does not decrease at a state with V in [{a:.4g}, {b:.4g}]", cex)
         split = label < 0
         tree.record(
             ids, np.full(len(ids), -1, np.int8), np.zeros(len(ids)), np.full(len(ids), -1), label
         )
         if not split.any():
             continue
-        s_lo, s_hi, s_ids = lo[split], hi[split], ids[split]
-        w = s_hi - s_lo
-        sc = (score[split] + 1e-12 * w / width0) if SPLIT == "gradient" else w / width0
-        d = np.argmax(sc, 1)
-        rows = np.arange(len(d))
-        mid = 0.5 * s_lo[rows, d] + 0.5 * s_hi[rows, d]
-        if not ((mid > s_lo[rows, d]) & (mid < s_hi[rows, d])).all():
+        halves = _bisect(lo[split], hi[split], score[split], width0)
+        if halves is None:
             return fail("boxes at floating-point resolution: not provable")
+        d, mid, kid_lo, kid_hi = halves
         first = tree.n + 2 * np.arange(len(d))
         tree.n += 2 * len(d)
-        tree.record(s_ids, d.astype(np.int8), mid, first, np.full(len(d), -1, np.int8))
-        lo_a, hi_a = s_lo.copy(), s_hi.copy()
-        hi_a[rows, d] = mid
-        lo_b, hi_b = s_lo.copy(), s_hi.copy()
-        lo_b[rows, d] = mid
-        kid_ids = np.stack([first, first + 1], 1).ravel()
-        kid_lo = np.stack([lo_a, lo_b], 1).reshape(-1, lo.shape[1])
-        kid_hi = np.stack([hi_a, hi_b], 1).reshape(-1, lo.shape[1])
-        pend_ids.append(kid_ids)
+        tree.record(ids[split], d.astype(np.int8), mid, first, np.full(len(d), -1, np.int8))
+        pend_ids.append(np.stack([first, first + 1], 1).ravel())
         pend_lo.append(kid_lo)
         pend_hi.append(kid_hi)
     dim, val, child, label = tree.arrays()
