@@ -5,7 +5,8 @@ import pytest
 
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import expert_rollouts
-from pimpcs.learn.aggregate import DataSettings, label_rollouts, to_dataset, training_draws
+from pimpcs.learn.aggregate import DataSettings, training_draws
+from pimpcs.learn.expert_labels import label_rollouts, to_dataset
 from pimpcs.simulation.scenarios import Scenario, SplitSettings, draw
 from pimpcs.simulation.simulate import SimSettings
 from pimpcs.systems.planar_quadrotor import total_thrust

@@ -16,32 +16,28 @@ would do. The remedies:
 
 Every added tuple ``(s, u_c, s+)`` carries the expert's first correction at ``s`` and, since L2
 needs a successor, the *nominal* model's one-period successor under that correction: the
-perturbed plant's own successor would teach L2 a model the controller is not told about.
+perturbed plant's own successor would teach L2 a model the controller is not told about
+(the labelling itself: :mod:`pimpcs.learn.expert_labels`).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from joblib import delayed
 
-from pimpcs.expert import NMPC, MPCSettings
+from pimpcs.expert import MPCSettings
 from pimpcs.expert.data import Dataset, expert_rollouts
-from pimpcs.expert.mpc import for_workers
+from pimpcs.learn.expert_labels import Labelled, before_failure, concat, label_rollouts, to_dataset
 from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.scenarios import Realization, Scenario, draw_starts
 from pimpcs.simulation.simulate import SimSettings, plant_step, simulate
-from pimpcs.systems.base import System, satisfied
+from pimpcs.systems.base import System
 from pimpcs.util.cache import ArtifactCache
-from pimpcs.util.parallel import pool
-from pimpcs.util.progress import progress
 from pimpcs.util.schema import setting, validate
 
 log = logging.getLogger(__name__)
@@ -105,81 +101,6 @@ class DataSettings:
         return self.rounds > 0 or self.expert_starts > 0
 
 
-@dataclass
-class Labelled:
-    """Expert-labelled tuples added to D, with where they came from and what they cost."""
-
-    s: np.ndarray  # (n, nx) visited states
-    u_c: np.ndarray  # (n, nu) the expert's first correction there
-    s_plus: np.ndarray  # (n, nx) nominal successor under it
-    episode: np.ndarray  # (n,) which rollout of the round
-    k: np.ndarray  # (n,) step index in that rollout
-    stats: dict[str, float]
-
-    def save(self, path: Path) -> None:
-        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "stats"}
-        np.savez(path / "labelled.npz", **arrays)
-        (path / "stats.json").write_text(json.dumps(self.stats))
-
-    @classmethod
-    def load(cls, path: Path) -> Labelled:
-        with np.load(path / "labelled.npz", allow_pickle=False) as z:
-            arrays = {f.name: z[f.name] for f in fields(cls) if f.name != "stats"}
-        out = cls(**arrays, stats=json.loads((path / "stats.json").read_text()))
-        n = len(out.s)
-        nx = out.s.shape[-1] if out.s.ndim == 2 else -1
-        if out.s.ndim != 2 or out.u_c.shape[0] != n or out.s_plus.shape != (n, nx):
-            raise ValueError(f"labelled.npz arrays do not fit together: {out.s.shape}")
-        return out
-
-
-def _label_chunk(
-    system: System, mpc: MPCSettings, seqs: list[np.ndarray], library: str | None = None
-) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Expert corrections along each state sequence, warm-started along it (one MPC)."""
-    expert = NMPC(system, mpc, library=library)
-    out = []
-    for seq in seqs:
-        expert.reset()
-        u = np.empty((len(seq), system.nu))
-        ok = np.empty(len(seq), dtype=bool)
-        ms = np.empty(len(seq))
-        for i, s in enumerate(seq):
-            u[i], st = expert.solve(s)
-            ok[i], ms[i] = st.success, st.wall_s * 1e3
-        out.append((u, ok, ms))
-    return out
-
-
-def label_states(
-    system: System,
-    mpc: MPCSettings,
-    seqs: list[np.ndarray],
-    n_jobs: int = 2,
-    desc: str = "expert labels",
-    cache_root: str | None = None,
-) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """The MPC's first correction at every state of each sequence ``(m_i, 6)``.
-
-    Consecutive states of a sequence are close (a rollout), so each solve is warm-started from
-    the previous one's shifted plan, as in closed loop; sequences run in parallel (joblib).
-    Returns per sequence ``(u_c (m_i, 2), ok (m_i,), solve_ms (m_i,))``. The generated solver
-    comes from the cache under ``cache_root`` (see :func:`pimpcs.expert.mpc.for_workers`).
-    """
-    mpc, library = for_workers(system, mpc, cache_root)
-    chunk = max(1, min(8, len(seqs) // max(1, 2 * n_jobs)))
-    groups = [list(range(i, min(i + chunk, len(seqs)))) for i in range(0, len(seqs), chunk)]
-    par = pool(n_jobs, return_as="generator")  # loky processes, or Ray tasks
-    res: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    total = sum(len(s) for s in seqs)
-    with progress(total=total, desc=desc, unit="solve") as bar:
-        jobs = (delayed(_label_chunk)(system, mpc, [seqs[i] for i in g], library) for g in groups)
-        for part, g in zip(par(jobs), groups):
-            res += part
-            bar.update(sum(len(seqs[i]) for i in g))
-    return [r[0] for r in res], [r[1] for r in res], [r[2] for r in res]
-
-
 def training_draws(
     scenarios: tuple[Scenario, ...],
     n: int,
@@ -210,63 +131,6 @@ def training_draws(
     return np.concatenate(s0s), Realization.concat(reals)
 
 
-def _alive(states: np.ndarray, system: System) -> np.ndarray:
-    """(B, T+1) samples before the first one outside the constraint box or with control lost.
-
-    Those are the states worth an expert label: outside the box the expert's problem (the box
-    on its predictions) is infeasible, every solve fails after the fallback's full time
-    budget, and the episode has failed anyway.
-    """
-    bad = ~satisfied(states, system) | system.lost(states)
-    return ~np.logical_or.accumulate(bad, axis=1)
-
-
-def label_rollouts(
-    states: np.ndarray,
-    system: System,
-    mpc: MPCSettings,
-    sim: SimSettings,
-    stride: int,
-    budget: int | None,
-    n_jobs: int,
-    desc: str,
-    cache_root: str | None = None,
-) -> Labelled:
-    """Expert labels on the visited states of rollouts ``(B, T+1, nx)`` (every ``stride``-th
-    period before a crash or flip, at most ``budget`` in all)."""
-    t0 = time.perf_counter()
-    alive = _alive(states[:, :-1], system)
-    seqs, idx = [], []
-    left = np.inf if budget is None else budget
-    for e in range(len(states)):
-        ks = np.flatnonzero(alive[e])[::stride]
-        ks = ks[: int(min(len(ks), left))]
-        if len(ks) == 0:
-            continue
-        seqs.append(states[e, ks])
-        idx.append((e, ks))
-        left -= len(ks)
-    if not seqs:
-        z = np.empty(0, dtype=int)
-        stats = {"expert_queries": 0.0, "failed_solves": 0.0, "solve_s_total": 0.0}
-        nx, nu = system.nx, system.nu
-        return Labelled(np.empty((0, nx)), np.empty((0, nu)), np.empty((0, nx)), z, z, stats)
-    labels, oks, ms = label_states(system, mpc, seqs, n_jobs, desc, cache_root)
-    s, u, ok, ms_all = (np.concatenate(a) for a in (seqs, labels, oks, ms))
-    ep = np.concatenate([np.full(len(ks), e) for e, ks in idx])
-    kk = np.concatenate([ks for _, ks in idx])
-    sp = plant_step(s, u, system, sim.substeps)[0]
-    stats = {
-        "expert_queries": float(len(s)),
-        "failed_solves": float((~ok).sum()),
-        "solve_ms_median": float(np.median(ms_all)),
-        "solve_s_total": float(ms_all.sum() / 1e3),
-        "wall_s": time.perf_counter() - t0,
-    }
-    # a failed solve is no label
-    return Labelled(s[ok], u[ok], sp[ok], ep[ok].astype(int), kk[ok].astype(int), stats)
-
-
 def perturbed_expert_data(
     cache: ArtifactCache,
     system: System,
@@ -286,7 +150,7 @@ def perturbed_expert_data(
         cache, system, mpc, sim, s0, n_jobs, desc="perturbed expert rollouts", real=real,
         dart_std=ds.dart_std, dart_seed=ds.seed,
     )  # fmt: skip
-    alive = _alive(r.states[:, :-1], system) & r.solve_ok
+    alive = before_failure(r.states[:, :-1], system) & r.solve_ok
     e, k = np.nonzero(alive)
     s = r.states[e, k]
     u = r.u_c[e, k]
@@ -297,33 +161,6 @@ def perturbed_expert_data(
         "solve_s_total": float(r.solve_ms.sum() / 1e3),
     }
     return Labelled(s, u, sp, e, k, stats)
-
-
-def to_dataset(parts: list[Labelled], first_traj: int) -> Dataset:
-    """Labelled tuples as D-shaped tuples; each rollout its own trajectory index."""
-    s, u, sp, tr, kk = [], [], [], [], []
-    nxt = first_traj
-    for part in parts:
-        if not len(part.s):
-            continue
-        _, inv = np.unique(part.episode, return_inverse=True)
-        s.append(part.s)
-        u.append(part.u_c)
-        sp.append(part.s_plus)
-        tr.append(nxt + inv)
-        kk.append(part.k)
-        nxt += int(inv.max()) + 1
-    if not s:
-        return Dataset(
-            *(np.empty((0, a.shape[1])) for a in (parts[0].s, parts[0].u_c, parts[0].s_plus)),
-            np.empty(0, int),
-            np.empty(0, int),
-        )
-    return Dataset(*(np.concatenate(a) for a in (s, u, sp, tr, kk)))
-
-
-def concat(a: Dataset, b: Dataset) -> Dataset:
-    return Dataset(*(np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(a)))
 
 
 RoundCallback = Callable[[int, dict[str, float]], None]
@@ -393,6 +230,66 @@ def _observed_rollouts(
     return roll, np.concatenate([roll.states, est], axis=-1)
 
 
+def _check_learner_data(ds: DataSettings, learner: System | None) -> None:
+    """Perturbed expert rollouts are not built for a learner that takes the estimate."""
+    if learner is not None and ds.expert_starts:
+        raise ValueError(
+            f"data.expert_starts={ds.expert_starts} with learner.inputs=disturbance: perturbed "
+            "expert rollouts for the surrogate that carries the estimate are not built; use "
+            "DAgger rounds (data=dagger, data.expert_starts=0)"
+        )
+
+
+def _grow(d: Dataset, lab: Labelled, n_traj: int) -> tuple[Dataset, Dataset, int]:
+    """``(D with lab's tuples, the tuples added, the next free trajectory index)``: each of
+    ``lab``'s rollouts a new trajectory from ``n_traj`` on."""
+    add = to_dataset([lab], n_traj)
+    return concat(d, add), add, n_traj + len(np.unique(add.traj))
+
+
+def _expert_round(
+    cache: ArtifactCache, d: Dataset, n_traj: int, system: System, mpc: MPCSettings,
+    sim: SimSettings, ds: DataSettings, scenarios: tuple[Scenario, ...], hull: np.ndarray,
+    n_jobs: int,
+) -> tuple[Dataset, int, dict[str, float]]:  # fmt: skip
+    """Round 0 of :func:`aggregate`: D grown by the perturbed expert rollouts; returns ``(D, the
+    next free trajectory index, the round's record)``."""
+    t0 = time.perf_counter()
+    extra = perturbed_expert_data(cache, system, mpc, sim, ds, scenarios, hull, n_jobs)
+    d, add, n_traj = _grow(d, extra, n_traj)
+    rec = {"round": 0.0, "n_dataset": float(len(d)), "added": float(len(add))}
+    rec |= extra.stats | {"wall_s": time.perf_counter() - t0}
+    return d, n_traj, rec
+
+
+def _round_settings(
+    base: dict[str, Any], ds: DataSettings, r: int, learner_key: dict[str, Any]
+) -> dict[str, Any]:
+    """What DAgger round ``r`` is cached by: the base data and settings, the round, the data
+    settings it depends on and the learner's."""
+    return base | {
+        "round": r,
+        "expert_starts": ds.expert_starts,
+        "starts_per_round": ds.starts_per_round,
+        "stride": ds.stride,
+        "max_queries": ds.max_queries,
+        "round_epochs": ds.round_epochs,
+        "learner": learner_key,
+    }
+
+
+def _round_record(
+    r: int, d: Dataset, add: Dataset, lab: Labelled, t0: float, hit: bool
+) -> dict[str, float]:
+    """DAgger round ``r``'s record: D's size, the tuples added, the round's statistics, its
+    wall time since ``t0`` and whether it came from the cache."""
+    rec = {"round": float(r), "n_dataset": float(len(d)), "added": float(len(add))}
+    rec |= {k: float(v) for k, v in lab.stats.items()}
+    rec["wall_s"] = time.perf_counter() - t0
+    rec["cached"] = float(hit)
+    return rec
+
+
 def aggregate(
     cache: ArtifactCache,
     d: Dataset,
@@ -423,25 +320,16 @@ def aggregate(
     ``(s, d_hat)``: its solve from ``s`` with the learner's estimate as the known disturbance,
     the successor the augmented model's. Perturbed expert rollouts are not built for it.
     """
-    if learner is not None and ds.expert_starts:
-        raise ValueError(
-            f"data.expert_starts={ds.expert_starts} with learner.inputs=disturbance: perturbed "
-            "expert rollouts for the surrogate that carries the estimate are not built; use "
-            "DAgger rounds (data=dagger, data.expert_starts=0)"
-        )
+    _check_learner_data(ds, learner)
     base = {"format": AGGREGATE_FORMAT, "data": data_key, "sim": sim, "expert": mpc}
     base |= {"scenarios": scenarios, "dart_std": ds.dart_std, "seed": ds.seed}
     hull = d.s[:, : system.nx]  # the plant's states (of an augmented learner's D too)
     records: list[dict[str, float]] = []
     n_traj = int(d.traj.max()) + 1 if len(d) else 0
     if ds.expert_starts:
-        t0 = time.perf_counter()
-        extra = perturbed_expert_data(cache, system, mpc, sim, ds, scenarios, hull, n_jobs)
-        add = to_dataset([extra], n_traj)
-        n_traj += len(np.unique(add.traj))
-        d = concat(d, add)
-        rec = {"round": 0.0, "n_dataset": float(len(d)), "added": float(len(add))}
-        rec |= extra.stats | {"wall_s": time.perf_counter() - t0}
+        d, n_traj, rec = _expert_round(
+            cache, d, n_traj, system, mpc, sim, ds, scenarios, hull, n_jobs
+        )
         records.append(rec)
         if on_round:
             on_round(0, rec)
@@ -453,15 +341,7 @@ def aggregate(
                 "DAgger: expert budget of %d solves spent after round %d", ds.max_queries, r - 1
             )
             break
-        settings = base | {
-            "round": r,
-            "expert_starts": ds.expert_starts,
-            "starts_per_round": ds.starts_per_round,
-            "stride": ds.stride,
-            "max_queries": ds.max_queries,
-            "round_epochs": ds.round_epochs,
-            "learner": learner_key,
-        }
+        settings = _round_settings(base, ds, r, learner_key)
         t0 = time.perf_counter()
         cur = d
 
@@ -474,14 +354,9 @@ def aggregate(
         lab, entry, hit = cache.get_or_create(
             "dagger_round", settings, produce, Labelled.save, Labelled.load
         )
-        add = to_dataset([lab], n_traj)
-        n_traj += len(np.unique(add.traj))
-        d = concat(d, add)
+        d, add, n_traj = _grow(d, lab, n_traj)
         used += int(lab.stats["expert_queries"])
-        rec = {"round": float(r), "n_dataset": float(len(d)), "added": float(len(add))}
-        rec |= {k: float(v) for k, v in lab.stats.items()}
-        rec["wall_s"] = time.perf_counter() - t0
-        rec["cached"] = float(hit)
+        rec = _round_record(r, d, add, lab, t0, hit)
         records.append(rec)
         log.info(
             "DAgger round %d (%s cache %s): learner lands %.2f / safe %.2f on its training "
