@@ -91,26 +91,12 @@ def _starts(box: tuple[np.ndarray, np.ndarray], n: int, rng: np.random.Generator
     return torch.tensor(rng.uniform(box[0], box[1], size=(n, 1, len(box[0]))), dtype=torch.float32)
 
 
-def train(
-    system: System,
-    expert: MPCSettings,
-    st: DPCSettings,
-    box: tuple[np.ndarray, np.ndarray],
-    seed: int,
-) -> Trained:
-    """``peer=neuromancer``: a DPC policy trained with NeuroMANCER's API."""
-    from neuromancer.callbacks import Callback
-    from neuromancer.constraint import variable
-    from neuromancer.dataset import DictDataset
-    from neuromancer.loss import PenaltyLoss
+def _policy(system: System, st: DPCSettings) -> tuple[nn.Module, Any]:
+    """The policy network (``blocks.MLP_bounds``: its output within the input limits) and the
+    ``Node`` that calls it on ``x``."""
     from neuromancer.modules import blocks
-    from neuromancer.problem import Problem
     from neuromancer.system import Node
-    from neuromancer.system import System as Loop
-    from neuromancer.trainer import Trainer
 
-    torch.manual_seed(seed)
-    rng = np.random.default_rng([seed, 27])
     net = blocks.MLP_bounds(
         insize=system.nx,
         outsize=system.nu,
@@ -119,7 +105,19 @@ def train(
         min=torch.as_tensor(system.u_lower, dtype=torch.float32),
         max=torch.as_tensor(system.u_upper, dtype=torch.float32),
     )
-    policy = Node(net, ["x"], ["u"], name="policy")
+    return net, Node(net, ["x"], ["u"], name="policy")
+
+
+def _problem(system: System, expert: MPCSettings, st: DPCSettings, policy: Any) -> Any:
+    """The DPC ``Problem``: the policy, the stage and the nominal model closed in a ``System``
+    over ``st.nsteps`` periods; the expert's stage and terminal cost (x ``st.cost_scale``) as
+    objectives and the tightened state constraints as a penalty."""
+    from neuromancer.constraint import variable
+    from neuromancer.loss import PenaltyLoss
+    from neuromancer.problem import Problem
+    from neuromancer.system import Node
+    from neuromancer.system import System as Loop
+
     stage = Node(_Stage(system, expert), ["x", "u"], ["cost", "g"], name="stage")
     model = Node(_Step(system), ["x", "u"], ["x"], name="model")
     loop = Loop([policy, stage, model], nsteps=st.nsteps, name="closed_loop")
@@ -133,19 +131,56 @@ def train(
         terminal.minimize(weight=st.cost_scale / st.nsteps, name="terminal_cost"),
     ]
     constraints = [st.constraint_weight * (g <= 0.0)] if st.constraint_weight > 0 else []
-    problem = Problem([loop], PenaltyLoss(objectives, constraints))
+    return Problem([loop], PenaltyLoss(objectives, constraints))
 
-    def loader(n: int, name: str, shuffle: bool) -> Any:
-        data = DictDataset({"x": _starts(box, n, rng)}, name=name)
-        return torch.utils.data.DataLoader(
-            data,
-            batch_size=st.batch_size,
-            collate_fn=data.collate_fn,
-            shuffle=shuffle,
-            generator=torch.Generator().manual_seed(seed),
-        )
 
-    train_data, dev_data = loader(st.n_samples, "train", True), loader(st.n_dev, "dev", False)
+def _loader(
+    box: tuple[np.ndarray, np.ndarray], n: int, name: str, shuffle: bool, st: DPCSettings,
+    rng: np.random.Generator, seed: int,
+) -> Any:  # fmt: skip
+    """``n`` starts drawn uniformly from ``box`` as NeuroMANCER's ``DictDataset`` in batches."""
+    from neuromancer.dataset import DictDataset
+
+    data = DictDataset({"x": _starts(box, n, rng)}, name=name)
+    return torch.utils.data.DataLoader(
+        data,
+        batch_size=st.batch_size,
+        collate_fn=data.collate_fn,
+        shuffle=shuffle,
+        generator=torch.Generator().manual_seed(seed),
+    )
+
+
+def _summary(wall: float, net: nn.Module, history: list[dict[str, float]]) -> dict[str, float]:
+    """The trained peer's run metrics: wall time, size, epochs and the last epoch's losses."""
+    last = history[-1] if history else {}
+    return {
+        "train/wall_s": wall,
+        "peer/expert_solves": 0.0,
+        "model/n_parameters": float(n_parameters(net)),
+        "train/epochs": float(len(history)),
+        "peer/final_train_loss": last.get("train_loss", float("nan")),
+        "peer/final_val_loss": last.get("dev_loss", float("nan")),
+    }
+
+
+def train(
+    system: System,
+    expert: MPCSettings,
+    st: DPCSettings,
+    box: tuple[np.ndarray, np.ndarray],
+    seed: int,
+) -> Trained:
+    """``peer=neuromancer``: a DPC policy trained with NeuroMANCER's API."""
+    from neuromancer.callbacks import Callback
+    from neuromancer.trainer import Trainer
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng([seed, 27])
+    net, policy = _policy(system, st)
+    problem = _problem(system, expert, st, policy)
+    train_data = _loader(box, st.n_samples, "train", True, st, rng, seed)
+    dev_data = _loader(box, st.n_dev, "dev", False, st, rng, seed)
     history: list[dict[str, float]] = []
 
     class Record(Callback):  # the epoch's mean losses
@@ -179,13 +214,4 @@ def train(
         with torch.no_grad():
             return policy({"x": torch.as_tensor(s, dtype=torch.float32)})["u"].double().numpy()
 
-    last = history[-1] if history else {}
-    summary = {
-        "train/wall_s": wall,
-        "peer/expert_solves": 0.0,
-        "model/n_parameters": float(n_parameters(net)),
-        "train/epochs": float(len(history)),
-        "peer/final_train_loss": last.get("train_loss", float("nan")),
-        "peer/final_val_loss": last.get("dev_loss", float("nan")),
-    }
-    return Trained(net, own, summary, history)
+    return Trained(net, own, _summary(wall, net, history), history)
