@@ -199,14 +199,11 @@ class RunSpec:
     verify: Any = None  # pimpcs.verification.settings.VerifySettings: the proof stage
 
 
-def build_spec(cfg: DictConfig) -> RunSpec:
-    """Validate the whole config and build the run's dataclasses (no side effects)."""
-    from pimpcs.learn.auxiliary import AuxSettings
+def _build_losses(cfg: DictConfig, foundation: Built) -> tuple[Any, Any]:
+    """``(lyapunov, loss_set)``: the Lyapunov settings on the plant's states and the loss set
+    (its terms, the loss forms and the weights)."""
     from pimpcs.learn.losses import LossForms, LossSet, Weights, term_from_label
 
-    check_top_level_keys(cfg)
-    foundation = build_foundation(cfg)
-    seed = section(cfg, None, Top).seed
     w = section(cfg, "weights", Weights)
     check_tracking(section(cfg, "tracking", Tracking, skip=("tags",)))
     ls_node = OmegaConf.select(cfg, "loss_set")
@@ -232,6 +229,13 @@ def build_spec(cfg: DictConfig) -> RunSpec:
         )
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    return lyap, loss_set
+
+
+def _build_aux(cfg: DictConfig, foundation: Built, loss_set: Any) -> Any:
+    """The auxiliary sampler, checked against the learner's states and the loss set's terms."""
+    from pimpcs.learn.auxiliary import AuxSettings
+
     aux = build_node(cfg, "aux")
     if not isinstance(aux, AuxSettings):
         raise ConfigError(f"aux must be an auxiliary sampler config; valid: {choices('aux')}")
@@ -245,7 +249,12 @@ def build_spec(cfg: DictConfig) -> RunSpec:
             f"which need auxiliary states, but aux=none; pick aux from "
             f"{[c for c in choices('aux') if c != 'none']} or a loss set without '~' terms"
         )
-    eval_settings = build_eval(cfg, foundation.system)
+    return aux
+
+
+def _build_data(cfg: DictConfig, foundation: Built) -> tuple[Any, Any, int]:
+    """``(data, data_scenarios, n_traj)``: the data settings, their scenarios and D's number
+    of trajectories, checked against the learner and the start states."""
     data, data_scenarios = build_data(cfg, foundation.system)
     if foundation.learner is not None and data.expert_starts:
         raise ConfigError(
@@ -260,12 +269,30 @@ def build_spec(cfg: DictConfig) -> RunSpec:
             f"data.trajectories={data.trajectories} is invalid: D has {n_traj} trajectories "
             f"(start_states={foundation.start_states.kind}); use 1..{n_traj} or null"
         )
+    return data, data_scenarios, n_traj
+
+
+def _build_safety(cfg: DictConfig, foundation: Built) -> Any:
+    """The safety settings; the filter is refused for a learner that takes the estimate."""
     safety = build_safety(cfg)
     if foundation.learner is not None and safety.enabled:
         raise ConfigError(
             "safety=filter with learner.inputs=disturbance: the filtered surrogate that carries "
             "the disturbance estimate is not evaluated; use safety=none"
         )
+    return safety
+
+
+def build_spec(cfg: DictConfig) -> RunSpec:
+    """Validate the whole config and build the run's dataclasses (no side effects)."""
+    check_top_level_keys(cfg)
+    foundation = build_foundation(cfg)
+    seed = section(cfg, None, Top).seed
+    lyap, loss_set = _build_losses(cfg, foundation)
+    aux = _build_aux(cfg, foundation, loss_set)
+    eval_settings = build_eval(cfg, foundation.system)
+    data, data_scenarios, n_traj = _build_data(cfg, foundation)
+    safety = _build_safety(cfg, foundation)
     spec = RunSpec(
         foundation=foundation,
         lyapunov=lyap,
