@@ -219,6 +219,61 @@ def _round(x: object) -> object:
     return x
 
 
+def _check_timings(fast: SafetyFilter, slow: SafetyFilter, policy, s, py_calls, build_s) -> dict:
+    """``check_us``: the compiled check and the Python reference on the random states ``s``
+    (the reference on the first ``py_calls``), whether their verdicts agree, the build time."""
+    u, ok, _ = fast.compiled(s[:py_calls])
+    agree = bool((ok == slow.check(s[:py_calls], policy(s[:py_calls]))).all())
+    return {
+        "compiled": per_call_us(fast.compiled, s),
+        "python": per_call_us(lambda y: slow.check(y, policy(y)), s[:py_calls], 20),
+        "compiled_is_c": fast.compiled.compiled,
+        "verdicts_agree": agree,
+        "build_s": build_s,
+    }
+
+
+def _closed_loop(filters: dict[str, SafetyFilter], real, sim: SimSettings) -> dict:
+    """``closed_loop``: one filtered landing from ``S0`` per filter, with its fallbacks."""
+    loop = {}
+    for name, filt in filters.items():
+        m = filter_latency(filt, S0, real, sim)
+        m["fallback_rate"] = filt.fallback_rate()
+        m["fallback_failures"] = filt.fallback_failures()
+        m["fallback_solves"] = len(filt.solves)
+        loop[name] = m
+    return loop
+
+
+def _targets(check_us: dict, c: dict, mpc: dict[str, dict], cdep: dict) -> dict:
+    """``targets``: check <= 50 us, and the MPC step (each MPC, and in C) >= 20 x the filter's
+    step that passes."""
+    pass_us = c["filter_pass_us_median"]
+    targets = {
+        "check_us_median_compiled": check_us["compiled"]["median"],
+        "check_us_median_closed_loop": c["filter_check_us_median"],
+        "check_le_50us": max(check_us["compiled"]["median"], c["filter_check_us_median"]) <= 50,
+        "python_over_compiled_check": check_us["python"]["median"] / check_us["compiled"]["median"],
+    }
+    for name, m in mpc.items():
+        targets[f"{name}_mpc_step_over_pass_step"] = m["step_median_us"] / pass_us
+        targets[f"pass_step_ge_20x_below_{name}_mpc"] = m["step_median_us"] / pass_us >= 20.0
+    ratio_c = cdep["mpc_solve_median_us"] / cdep["check_median_us"]
+    targets["c_mpc_solve_over_c_check"] = ratio_c
+    targets["c_check_ge_20x_below_c_mpc"] = ratio_c >= 20.0
+    return targets
+
+
+def _machine() -> dict:
+    """The machine the timings ran on (compare within one run only)."""
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "load_1min": os.getloadavg()[0],
+        "python": platform.python_version(),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--calls", type=int, default=3000, help="timed calls of the compiled check")
@@ -245,60 +300,25 @@ def main() -> None:
     slow = SafetyFilter(policy, p, mpc_st, P, st, compiled=False)
     assert isinstance(fast.compiled, CompiledCheck)
 
-    s = states(a.calls)
-    u, ok, _ = fast.compiled(s[: a.py_calls])
-    agree = bool((ok == slow.check(s[: a.py_calls], policy(s[: a.py_calls]))).all())
-    check_us = {
-        "compiled": per_call_us(fast.compiled, s),
-        "python": per_call_us(lambda y: slow.check(y, policy(y)), s[: a.py_calls], 20),
-        "compiled_is_c": fast.compiled.compiled,
-        "verdicts_agree": agree,
-        "build_s": build_s,
-    }
-
+    check_us = _check_timings(fast, slow, policy, states(a.calls), a.py_calls, build_s)
     sim = SimSettings(steps=a.steps)
-    real = Realization.nominal(1, sim.steps, p)
-    loop = {}
-    for name, filt in (("compiled", fast), ("python", slow)):
-        m = filter_latency(filt, S0, real, sim)
-        m["fallback_rate"] = filt.fallback_rate()
-        m["fallback_failures"] = filt.fallback_failures()
-        m["fallback_solves"] = len(filt.solves)
-        loop[name] = m
-
+    loop = _closed_loop(
+        {"compiled": fast, "python": slow}, Realization.nominal(1, sim.steps, p), sim
+    )
     mpc: dict[str, dict] = {}
     mpc["generated"], landing = mpc_steps(p, replace(mpc_st, backend="auto"), sim)
     mpc["interpreted"], _ = mpc_steps(p, replace(mpc_st, backend="interpreted"), sim)
-    c = loop["compiled"]
-    pass_us = c["filter_pass_us_median"]
     cdep = deployed_c(model, p, P, st, mpc_st, landing, a.c_repeats)
-    targets = {
-        "check_us_median_compiled": check_us["compiled"]["median"],
-        "check_us_median_closed_loop": c["filter_check_us_median"],
-        "check_le_50us": max(check_us["compiled"]["median"], c["filter_check_us_median"]) <= 50,
-        "python_over_compiled_check": check_us["python"]["median"] / check_us["compiled"]["median"],
-    }
-    for name, m in mpc.items():
-        targets[f"{name}_mpc_step_over_pass_step"] = m["step_median_us"] / pass_us
-        targets[f"pass_step_ge_20x_below_{name}_mpc"] = m["step_median_us"] / pass_us >= 20.0
-    ratio_c = cdep["mpc_solve_median_us"] / cdep["check_median_us"]
-    targets["c_mpc_solve_over_c_check"] = ratio_c
-    targets["c_check_ge_20x_below_c_mpc"] = ratio_c >= 20.0
     out = {
         "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "machine": {
-            "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(),
-            "load_1min": os.getloadavg()[0],
-            "python": platform.python_version(),
-        },
+        "machine": _machine(),
         "model": "6-10-10-10-2 sigmoid MLP (random init, output layer x0.01), float64",
         "horizon": a.horizon,
         "check_us": check_us,
         "closed_loop": loop,
         "mpc": mpc,
         "deployed_c": cdep,
-        "targets": targets,
+        "targets": _targets(check_us, loop["compiled"], mpc, cdep),
     }
     print(json.dumps(_round(out), indent=2))
 
