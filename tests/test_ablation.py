@@ -332,6 +332,115 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
 # ---- the MLflow UI in a real browser -------------------------------------------------------------
 
 
+def _logged_model(uri: str, child):
+    """The logged model whose source run is ``child``."""
+    import mlflow
+
+    mlflow.set_tracking_uri(uri)
+    try:
+        (lm,) = mlflow.search_logged_models(
+            experiment_ids=[child.info.experiment_id],
+            filter_string=f"source_run_id = '{child.info.run_id}'",
+            output_format="list",
+        )
+    finally:
+        mlflow.set_tracking_uri(None)
+    return lm
+
+
+def _plots(client, parent, child) -> list[tuple[str, str]]:
+    """``(run id, path)`` of every PNG: the parent's report's, the child's and its plots'."""
+    pid, cid = parent.info.run_id, child.info.run_id
+    plots = [(pid, a.path) for a in client.list_artifacts(pid, "report") if a.path.endswith(".png")]
+    plots += [
+        (cid, a.path)
+        for a in [*client.list_artifacts(cid), *client.list_artifacts(cid, "plots")]
+        if a.path.endswith(".png")
+    ]
+    return plots
+
+
+def _check_the_view(page, link: str, runs) -> None:
+    """The printed link: the headline columns in the view's order, headers not cut, every run,
+    the aggregate (parent) row after every controller run."""
+    page.goto(link)
+    sort_head = page.get_by_role("columnheader", name="suite_success_rate").first
+    sort_head.wait_for(timeout=120e3)
+    # the grid draws only the columns in sight: the first two, whole (not cut), in order
+    page.get_by_role("columnheader", name="suite_safe_rate").first.wait_for(timeout=60e3)
+    heads = page.get_by_role("columnheader").all_inner_texts()
+    assert "suite_success_rate" in heads and "suite_safe_rate" in heads, heads
+    x = {c: page.get_by_role("columnheader", name=c).first.bounding_box()["x"]
+         for c in ("suite_success_rate", "suite_safe_rate")}  # fmt: skip
+    assert x["suite_success_rate"] < x["suite_safe_rate"], x  # the view's order
+    for r in runs:  # the four children and their parent
+        page.get_by_text(r.info.run_name, exact=True).first.wait_for(timeout=60e3)
+    names = [t for t in page.get_by_role("row").all_inner_texts() if "seed" in t or "sweep-" in t]
+    assert "sweep-" in names[-1] and all("sweep-" not in t for t in names[:-1]), names
+    assert any(t.startswith("no7-") for r in names for t in r.split("\n")), names
+
+
+def _check_the_views_menu(page, base: str, eid: str, link: str, child, parent) -> None:
+    """The way back from MLflow's plain runs page (its "Runs" breadcrumb): the "Views" menu;
+    the controller runs only: the aggregate row filtered out by its tag."""
+    page.goto(f"{base}/#/experiments/{eid}/runs?workflowType=machine_learning")
+    page.get_by_test_id("saved-views-trigger").first.wait_for(timeout=120e3)
+    page.get_by_test_id("saved-views-trigger").first.click()
+    items = page.get_by_role("menuitem").all_inner_texts()
+    assert "pimpcs: ablation" in items and "pimpcs: ablation, controller runs only" in items
+    # the item's accessible name carries more than its text: pick it by its text
+    (item,) = [
+        m
+        for m in page.get_by_role("menuitem").all()
+        if m.inner_text().strip() == "pimpcs: ablation"
+    ]
+    item.click()
+    page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=120e3)
+    page.goto(link.replace("viewStateShareKey=pimpcs", "viewStateShareKey=pimpcs-runs"))
+    page.get_by_text(child.info.run_name, exact=True).first.wait_for(timeout=120e3)
+    assert not page.get_by_text(parent.info.run_name, exact=True).count()
+
+
+def _check_the_model_page(page, base: str, eid: str, lm, hist, data_name: str) -> None:
+    """The model's page: the last epoch's loss, the loss term's name, its datasets."""
+    page.goto(f"{base}/#/experiments/{eid}/models/{lm.model_id}?workflowType=machine_learning")
+    page.get_by_text(lm.name, exact=True).first.wait_for(timeout=120e3)
+    row = page.get_by_role("row").filter(has_text="train/loss").first
+    row.wait_for(timeout=60e3)
+    assert str(hist[-1].value)[:6] in row.inner_text()  # the final loss
+    assert str(hist[0].value)[:6] not in row.inner_text()
+    page.get_by_text("train/L3_aux").first.wait_for(timeout=60e3)  # the loss term's name
+    page.get_by_text("episodes-test-n3-seed2").first.wait_for(timeout=60e3)
+    page.get_by_text(data_name).first.wait_for(timeout=60e3)  # D: a dataset of the model
+
+
+def _check_the_parent_page(page, base: str, eid: str, parent) -> None:
+    """The parent's description: the verdicts first, one name per controller, the report."""
+    page.goto(f"{base}/#/experiments/{eid}/runs/{parent.info.run_id}?workflowType=machine_learning")
+    page.get_by_text("Verdicts (nominal scenario, test split)").first.wait_for(timeout=120e3)
+    body = page.inner_text("body")
+    assert body.index("Verdicts (nominal scenario") < body.index("Reproduce")
+    assert "Table I in one line" in body and "no7" in body and "No. 7" not in body
+    report = page.get_by_role("link", name="report/table_I.md").first
+    assert report.get_attribute("href").endswith(
+        f"#/experiments/{eid}/runs/{parent.info.run_id}/artifacts/report/table_I.md"
+    )
+
+
+def _check_the_plots_are_images(page, base: str, plots: list[tuple[str, str]]) -> None:
+    """Every plot artifact is served as a PNG and opens as an image in the page."""
+    for rid, path in plots:  # each plot decodes as an image in the page
+        url = f"{base}/get-artifact?path={path}&run_uuid={rid}"
+        r = page.request.get(url)  # the server sends it as a download, not a page
+        assert r.status == 200 and r.headers["content-type"].startswith("image/png"), path
+        w = page.evaluate(
+            """(u) => new Promise((ok) => { const i = new Image();
+               i.onload = () => ok(i.naturalWidth); i.onerror = () => ok(0); i.src = u; })""",
+            url,
+        )
+        assert w and w > 300, (path, w)
+
+
 def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
     """``python -m pimpcs.ui`` on the sweep's store, driven in Chromium (issue 44's items):
 
@@ -346,8 +455,6 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
     - one name per controller and loss term (``no7``, ``L3_aux``) on the pages;
     - every plot artifact opens as an image;
     - no console error comes from pimpcs's data."""
-    import mlflow
-
     from tests.browser import Console, chromium, pimpcs_ui, shot
     from tests.servers import free_port
 
@@ -360,15 +467,7 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
     )
     hist = sorted(client.get_metric_history(child.info.run_id, "train/loss"), key=lambda m: m.step)
     assert hist[0].value != hist[-1].value  # else the check below could not tell them apart
-    mlflow.set_tracking_uri(uri)
-    try:
-        (lm,) = mlflow.search_logged_models(
-            experiment_ids=[child.info.experiment_id],
-            filter_string=f"source_run_id = '{child.info.run_id}'",
-            output_format="list",
-        )
-    finally:
-        mlflow.set_tracking_uri(None)
+    lm = _logged_model(uri, child)
     assert lm.name == "no7-seed0"
     got = client.get_run(child.info.run_id)
     assert [o.model_id for o in got.outputs.model_outputs] == [lm.model_id]  # its output
@@ -376,14 +475,7 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
     data_name = next(
         x.dataset.name for x in got.inputs.dataset_inputs if x.dataset.name[:2] == "D-"
     )
-    pid = parent.info.run_id
-    plots = [(pid, a.path) for a in client.list_artifacts(pid, "report") if a.path.endswith(".png")]
-    plots += [
-        (child.info.run_id, a.path)
-        for a in [*client.list_artifacts(child.info.run_id), *client.list_artifacts(
-            child.info.run_id, "plots")]
-        if a.path.endswith(".png")
-    ]  # fmt: skip
+    plots = _plots(client, parent, child)
     assert any(p.endswith("diagnostics.png") for _, p in plots) and len(plots) >= 3, plots
     console = Console()
     with pimpcs_ui(["--tracking-uri", uri, "--port", str(free_port())], d) as ui, chromium() as b:
@@ -391,79 +483,13 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
         assert "workflowType=machine_learning" in link and "viewStateShareKey=pimpcs" in link
         page = b.new_page(viewport={"width": 1600, "height": 1000})
         console.attach(page)
-        page.goto(link)
-        sort_head = page.get_by_role("columnheader", name="suite_success_rate").first
-        sort_head.wait_for(timeout=120e3)
-        # the grid draws only the columns in sight: the first two, whole (not cut), in order
-        page.get_by_role("columnheader", name="suite_safe_rate").first.wait_for(timeout=60e3)
-        heads = page.get_by_role("columnheader").all_inner_texts()
-        assert "suite_success_rate" in heads and "suite_safe_rate" in heads, heads
-        x = {c: page.get_by_role("columnheader", name=c).first.bounding_box()["x"]
-             for c in ("suite_success_rate", "suite_safe_rate")}  # fmt: skip
-        assert x["suite_success_rate"] < x["suite_safe_rate"], x  # the view's order
-        for r in runs:  # the four children and their parent
-            page.get_by_text(r.info.run_name, exact=True).first.wait_for(timeout=60e3)
-        names = [
-            t for t in page.get_by_role("row").all_inner_texts() if "seed" in t or "sweep-" in t
-        ]
-        assert "sweep-" in names[-1] and all("sweep-" not in t for t in names[:-1]), names
-        assert any(t.startswith("no7-") for r in names for t in r.split("\n")), names
+        _check_the_view(page, link, runs)
         shot(page, "mlflow-runs")
-
-        # the way back: MLflow's plain runs page (its "Runs" breadcrumb), then "Views"
-        base = link.split("/#/")[0]
-        eid = child.info.experiment_id
-        page.goto(f"{base}/#/experiments/{eid}/runs?workflowType=machine_learning")
-        page.get_by_test_id("saved-views-trigger").first.wait_for(timeout=120e3)
-        page.get_by_test_id("saved-views-trigger").first.click()
-        items = page.get_by_role("menuitem").all_inner_texts()
-        assert "pimpcs: ablation" in items and "pimpcs: ablation, controller runs only" in items
-        # the item's accessible name carries more than its text: pick it by its text
-        (item,) = [
-            m
-            for m in page.get_by_role("menuitem").all()
-            if m.inner_text().strip() == "pimpcs: ablation"
-        ]
-        item.click()
-        page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=120e3)
-
-        # the controllers' runs only: the aggregate row filtered out by its tag
-        page.goto(link.replace("viewStateShareKey=pimpcs", "viewStateShareKey=pimpcs-runs"))
-        page.get_by_text(child.info.run_name, exact=True).first.wait_for(timeout=120e3)
-        assert not page.get_by_text(parent.info.run_name, exact=True).count()
-
-        page.goto(f"{base}/#/experiments/{eid}/models/{lm.model_id}?workflowType=machine_learning")
-        page.get_by_text(lm.name, exact=True).first.wait_for(timeout=120e3)
-        row = page.get_by_role("row").filter(has_text="train/loss").first
-        row.wait_for(timeout=60e3)
-        assert str(hist[-1].value)[:6] in row.inner_text()  # the final loss
-        assert str(hist[0].value)[:6] not in row.inner_text()
-        page.get_by_text("train/L3_aux").first.wait_for(timeout=60e3)  # the loss term's name
-        page.get_by_text("episodes-test-n3-seed2").first.wait_for(timeout=60e3)
-        page.get_by_text(data_name).first.wait_for(timeout=60e3)  # D: a dataset of the model
+        base, eid = link.split("/#/")[0], child.info.experiment_id
+        _check_the_views_menu(page, base, eid, link, child, parent)
+        _check_the_model_page(page, base, eid, lm, hist, data_name)
         shot(page, "mlflow-model")
-
-        page.goto(
-            f"{base}/#/experiments/{eid}/runs/{parent.info.run_id}?workflowType=machine_learning"
-        )
-        page.get_by_text("Verdicts (nominal scenario, test split)").first.wait_for(timeout=120e3)
-        body = page.inner_text("body")
-        assert body.index("Verdicts (nominal scenario") < body.index("Reproduce")
-        assert "Table I in one line" in body and "no7" in body and "No. 7" not in body
-        report = page.get_by_role("link", name="report/table_I.md").first
-        assert report.get_attribute("href").endswith(
-            f"#/experiments/{eid}/runs/{parent.info.run_id}/artifacts/report/table_I.md"
-        )
+        _check_the_parent_page(page, base, eid, parent)
         shot(page, "mlflow-sweep-parent")
-
-        for rid, path in plots:  # each plot decodes as an image in the page
-            url = f"{base}/get-artifact?path={path}&run_uuid={rid}"
-            r = page.request.get(url)  # the server sends it as a download, not a page
-            assert r.status == 200 and r.headers["content-type"].startswith("image/png"), path
-            w = page.evaluate(
-                """(u) => new Promise((ok) => { const i = new Image();
-                   i.onload = () => ok(i.naturalWidth); i.onerror = () => ok(0); i.src = u; })""",
-                url,
-            )
-            assert w and w > 300, (path, w)
+        _check_the_plots_are_images(page, base, plots)
     assert not console.ours(), console.ours()
