@@ -3,9 +3,10 @@
 defaults:
   - expert: nmpc
   - data: plain          # how D grows: plain | dagger | dart (conf/data)
+  # train before controller: a controller may set training keys (the control No. 1t does)
+  - train: default
   - controller: no7      # the Table I row: selects loss_set and aux (conf/controller)
   - model: mlp
-  - train: default
   - eval: default
   - safety: none         # none | filter: runtime safety filter with MPC fallback (conf/safety)
   - tracking: mlflow
