@@ -152,6 +152,7 @@ class Trials(Recovery):
         """The MLflow run of an asked trial and the job overrides that run its seeds."""
         run = self._trial_run(client, exp_id, parent, trial)
         trial.set_user_attr("mlflow_run_id", run.info.run_id)
+        _link_note(trial, exp_id, run.info.run_id, parent)
         common = [
             *arguments,
             *(f"{k}={v}" for k, v in trial.params.items()),
@@ -268,3 +269,26 @@ def job_values(r: Any, objectives: Sequence[str]) -> dict[str, float] | None:
         return None
     ok = all(isinstance(v.get(k), float) and math.isfinite(v[k]) for k in objectives)
     return v if ok else None
+
+
+# The MLflow UI address under ``python -m pimpcs.ui``'s default host and port (pimpcs.cli.ui)
+UI_BASE = "http://127.0.0.1:5000"
+
+
+def _link_note(trial, exp_id: str, run_id: str, parent: str) -> None:
+    """optuna-dashboard's note of a trial (Markdown, rendered on the trial's page): links to the
+    trial's MLflow run and the study's parent run. A user attribute is shown as plain text, so
+    the link lives in the note; optuna-dashboard is an optional extra (``scale``): without it
+    the trial keeps only ``mlflow_run_id``."""
+    try:
+        from optuna_dashboard import save_note
+    except ImportError:
+        return
+    run = f"{UI_BASE}/#/experiments/{exp_id}/runs/{run_id}"
+    study = f"{UI_BASE}/#/experiments/{exp_id}/runs/{parent}"
+    save_note(
+        trial,
+        f"MLflow run of this trial: [{run_id}]({run}) (its seeds' runs are its children); "
+        f"the study's parent run: [{parent}]({study}). The links open under "
+        f"`python -m pimpcs.ui` on its default address ({UI_BASE}).",
+    )
