@@ -106,7 +106,9 @@ def sound_on_samples(cl: ClosedLoop, pr, n: int = 1_000_000, seed: int = 0) -> t
     vf = quad(cl.map(z), P)
     ann = v >= pr.inner_level
     bad = ann & (vf > (1 - pr.alpha) * v + 1e-12 * v)
-    bad |= ~ann & (vf > pr.shells[0].b * (1 + 1e-12))
+    # the inner set maps into the first shell's top, or into itself where it is the ball
+    inner_map = pr.inner_level if pr.ball is not None else pr.shells[0].b
+    bad |= ~ann & (vf > inner_map * (1 + 1e-12))
     return int(bad.sum()), n
 
 
@@ -203,7 +205,21 @@ def test_certificate_check_and_tampering(linear_proof, tmp_path: Path) -> None:
     def weights(a):
         a["net_W0"] *= -1.0  # the feedback's sign flipped: the claim is false
 
+    def ball_R(a):  # the ball grown into the saturation, its recorded levels kept
+        m = json.loads(str(a["meta"]))
+        m["ball"]["R"] *= 1.5
+        a["meta"] = np.array(json.dumps(m))
+
+    def ball_level(a):  # the ball's level raised with the shell that starts there
+        m = json.loads(str(a["meta"]))
+        m["ball"]["level"] *= 1.2
+        a["s0_levels"][0] = m["ball"]["level"]
+        a["meta"] = np.array(json.dumps(m))
+
+    assert json.loads(str(np.load(f)["meta"]))["ball"] is not None  # the ball, then shells
     for name, edit in [
+        ("ball_R", ball_R),
+        ("ball_level", ball_level),
         ("level", raise_level),
         ("level_shell", raise_level_and_shell),
         ("root", shrink_root),
@@ -214,6 +230,35 @@ def test_certificate_check_and_tampering(linear_proof, tmp_path: Path) -> None:
         g = tampered(name, edit)
         assert not certificate.check(g)["holds"], name
         assert main([f"check={g}"]) != 0, name
+
+
+def test_ball_on_the_linear_loop_stops_at_saturation(linear_proof) -> None:
+    """The ball's bound is exact on a linear loop (remainder 0) until the clip may act: for
+    u = clip(-2 x1, -3 x2) on |u_i| <= 1 and V = x1^2 + 2 x2^2 the cube around the ball (the
+    sub-boxes' hull, ``|w_i| <= R``, ``x1 = w1``, ``x2 = w2 / sqrt 2``) is free of saturation
+    iff R <= min(1/2, sqrt 2 / 3), i.e. up to the level 2/9; the ball proves within 5% of it and
+    never beyond, and the shells carry on to the closed form's c*."""
+    _, _, pr, cstar = linear_proof
+    assert pr.ball is not None and pr.ball.ok
+    assert 0.95 * 2 / 9 <= pr.ball.level <= 2 / 9
+    assert pr.ball.bound.L < 1e-12 and pr.inner_level < 1e-100
+    assert pr.shells and pr.shells[0].a == pr.ball.level and pr.level >= 0.95 * cstar
+
+
+def test_ball_stops_short_of_the_planted_hole(hole_proof, tmp_path: Path) -> None:
+    """The hole's network is smooth, so the ball holds near the centre, and its level stays
+    below the hole's (V >= 0.16); its certificate re-checks, and grown over the hole it fails."""
+    cl, pr = hole_proof
+    assert pr.ball is not None and 0.05 < pr.ball.level < 0.4**2
+    f = certificate.save(tmp_path / "h.cert.npz", cl, pr, sysjson(Integrators()), {})
+    assert certificate.check(f)["holds"]
+    with np.load(f) as z:
+        a = {k: z[k].copy() for k in z.files}
+    m = json.loads(str(a["meta"]))
+    m["ball"]["R"] = 0.45  # reaches into the hole
+    a["meta"] = np.array(json.dumps(m))
+    np.savez(tmp_path / "grown.cert.npz", **a)
+    assert not certificate.check(tmp_path / "grown.cert.npz")["holds"]
 
 
 def _node_box(a: dict, k: int, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -46,6 +46,18 @@ def save(path: Path, cl: ClosedLoop, proof: Any, system_json: dict, controller: 
         "controller": controller,
         "transcendental_ulps": TRANSCENDENTAL_ULPS,
         "shells": len(proof.shells),
+        # the ball around the centre (ball.py): its half-width R and sub-boxes per axis k; the
+        # check recomputes its bounds from these two numbers alone
+        "ball": (
+            {
+                "R": proof.ball.bound.R,
+                "k": proof.ball.bound.k,
+                "level": proof.ball.level,
+                "inner_level": proof.ball.inner_level,
+            }
+            if getattr(proof, "ball", None) is not None and proof.ball.ok
+            else None
+        ),  # fmt: skip
         # float32: the proof covers torch's float32 evaluation of the network (u_tol >= its
         # error bound); real: the network in exact arithmetic (u_tol = 0)
         "network_arithmetic": "float32" if np.any(cl.tol > 0) else "real",
@@ -212,17 +224,29 @@ def check(path: Path, controller_dir: Path | None = None) -> dict[str, Any]:
 
     if not (0 <= alpha < 1):
         return no(f"alpha={alpha} outside [0, 1)")
-    if not sh:
-        return no("no shells: nothing is proved")
+    ball = m.get("ball")
+    if not sh and not ball:
+        return no("no shells and no ball: nothing is proved")
     P = c.P
     if not (np.allclose(P, P.T, rtol=0, atol=0) and np.linalg.eigvalsh(P).min() > 0):
         return no("P is not symmetric positive definite")
-    if sh[0].a != m["inner_level"] or sh[-1].b != m["level"] or not (sh[0].a > 0):
+    # the chain of levels: [inner, ball] (if a ball), then the shells, the last one's top
+    chain = ([(float(ball["inner_level"]), float(ball["level"]))] if ball else []) + [
+        (s.a, s.b) for s in sh
+    ]
+    if chain[0][0] != m["inner_level"] or chain[-1][1] != m["level"] or not (chain[0][0] > 0):
         return no("the levels do not match the shells")
-    if any(s1.b != s2.a for s1, s2 in zip(sh, sh[1:])) or any(not (s.a < s.b) for s in sh):
+    if any(x[1] != y[0] for x, y in zip(chain, chain[1:])) or any(not (a < b) for a, b in chain):
         return no("the shells do not chain")
+    if ball and c.T is None:
+        return no("a ball needs the whitened frame T")
     if m.get("network_arithmetic", "float32") == "float32":
-        tol = c.cl.net.float32_error(*state_box(sh[-1].root_lo, sh[-1].root_hi, c.T, c.cl.c))
+        if sh:
+            box = state_box(sh[-1].root_lo, sh[-1].root_hi, c.T, c.cl.c)
+        else:
+            R = float(ball["R"])
+            box = state_box(np.full(len(P), -R), np.full(len(P), R), c.T, c.cl.c)
+        tol = c.cl.net.float32_error(*box)
         if np.any(c.cl.tol < tol):
             return no(f"u_tol={c.cl.tol.tolist()} below the float32 error bound {tol.tolist()}")
     ctrl = m.get("controller") or {}
@@ -237,8 +261,20 @@ def check(path: Path, controller_dir: Path | None = None) -> dict[str, Any]:
             return no("the frame T is not certified invertible")
         fr = frame_of(c.T, P)
     leaves = 0
+    if ball:  # recomputed from R and k alone: the bounds a, e, L and the levels they give
+        from pimpcs.verification.ball import ball_bound
+
+        b = ball_bound(c.cl, P, alpha, fr, float(ball["R"]), int(ball["k"]))
+        if not b.holds(alpha):
+            return no(f"the ball R={ball['R']:.6g}: a + L >= beta or rho_in^2 >= its level")
+        if b.level < float(ball["level"]) or b.inner_level(alpha) > float(ball["inner_level"]):
+            return no(
+                f"the ball proves levels [{b.inner_level(alpha):.6g}, {b.level:.6g}], not the "
+                f"recorded [{ball['inner_level']:.6g}, {ball['level']:.6g}]"
+            )
+        leaves += b.boxes
     for i, s in enumerate(sh):
-        ok, why, n = check_shell(c.cl, P, alpha, s, innermost=i == 0, frame=fr)
+        ok, why, n = check_shell(c.cl, P, alpha, s, innermost=i == 0 and not ball, frame=fr)
         leaves += n
         if not ok:
             return no(f"shell {i} [{s.a:.6g}, {s.b:.6g}]: {why}")

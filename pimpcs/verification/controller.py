@@ -81,7 +81,7 @@ def summarize(pr: RegionProof, cl: ClosedLoop, states: np.ndarray | None) -> dic
     out = {
         "level": pr.level,
         "inner_level": pr.inner_level,
-        "inner_image_level": pr.inner_image_level if pr.shells else None,
+        "inner_image_level": pr.inner_image_level if pr.proved else None,
         "alpha": pr.alpha,
         "P": pr.P.tolist(),
         "boxes": pr.boxes,
@@ -91,6 +91,21 @@ def summarize(pr: RegionProof, cl: ClosedLoop, states: np.ndarray | None) -> dic
         "u_tol": cl.tol.tolist(),
         "center": cl.c.tolist(),
         "failure": pr.failure,
+        "ball": (
+            {
+                "level": pr.ball.level,
+                "inner_level": pr.ball.inner_level,
+                "R": pr.ball.bound.R,
+                "k": pr.ball.bound.k,
+                "a": pr.ball.bound.a,
+                "e": pr.ball.bound.e,
+                "L": pr.ball.bound.L,
+                "wall_s": pr.ball.wall_s,
+                "boxes": pr.ball.boxes,
+            }
+            if pr.ball is not None
+            else None
+        ),  # fmt: skip
         "shells": [
             {k: (float(v) if isinstance(v, np.floating) else v) for k, v in h.items()}
             for h in pr.history
@@ -143,7 +158,7 @@ def verify_controller_dir(
             cl0, P, alpha, float32, budget, c_in=c_in, c_max=c_max, max_boxes=max_boxes, seed=seed
         )
         r = summarize(pr, cl, states) | {"P_source": src}
-        if pr.shells:
+        if pr.proved:
             path = Path(f"{cert_base}.{name}.cert.npz")
             certificate.save(path, cl, pr, sysd, ctrl)
             r["certificate"] = str(path)
@@ -171,7 +186,8 @@ def verify_controller_dir(
             "results": results,
             "claim": (
                 "for every s with inner_level <= V(s) <= level: V(F(s)) <= (1 - alpha) V(s); "
-                "{V <= inner_level} maps into {V <= shells[0].b}; V(s) = (s - center)' P "
+                "{V <= inner_level} maps into {V <= shells[0].b} (into itself where the innermost "
+                "set is the ball); V(s) = (s - center)' P "
                 "(s - center), F one control "
                 "period of the nominal plant (RK4 substeps) under clip(u_e + K s + pi(s))"
             ),

@@ -24,7 +24,7 @@ from pimpcs.systems.base import System, rk4
 from pimpcs.verification.elementary import itanh, relu, sigmoid
 from pimpcs.verification.frame import v_bounds_w
 from pimpcs.verification.intervals import U64, Iv, clip
-from pimpcs.verification.netjac import tight_jacobian
+from pimpcs.verification.netjac import first_layer, tight_jacobian
 from pimpcs.verification.quadratic import _sum_last, quad, v_bounds
 from pimpcs.verification.taylor import linearised_upper, second_order_upper
 
@@ -152,7 +152,62 @@ class Network:
         gam = k * U32 / (1 - k * U32)
         zmag = z.mag() + e
         e = np.abs(self.u_scale) @ e + gam * (np.abs(self.u_scale) @ zmag + np.abs(self.u_mean))
-        return 2.0 * e * (1 + 8 * U64) + 1e-30
+        crude = 2.0 * e * (1 + 8 * U64) + 1e-30
+        return np.minimum(crude, self._float32_error_telescoped(lo, hi))
+
+    def _float32_error_telescoped(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The same bound by telescoping: with ``y_j`` torch's values after stage ``j`` (the
+        input's normalisation, each affine layer, each activation, the output scaling) and
+        ``Phi_j`` the exact rest of the network from stage ``j``, ``u_hat - u = sum_j
+        Phi_j(y_j) - Phi_j(f_j(y_{j-1}))``, and each term is at most ``|[dPhi_j](hull)|
+        delta_j`` (mean value; ``delta_j`` the stage's own rounding, ``hull`` the stage's
+        range widened by the a priori accumulated error, so it holds both arguments). The
+        tail Jacobians are interval products over the box, so the signs of the weights
+        cancel where the a priori ``|W|`` products cannot; a smooth activation only."""
+        lip = {"sigmoid": 0.25, "tanh": 1.0, "relu": 1.0, "identity": 1.0}[self.act]
+        if self.act == "relu":
+            return np.full(len(self.u_mean), np.inf)
+        from pimpcs.verification.netjac import _second
+
+        x = Iv(np.asarray(lo, float), np.asarray(hi, float))
+        stages: list[tuple[str, Any, np.ndarray]] = []  # (kind, what, local rounding bound)
+        acc = 3 * U32 * (x.mag() + np.abs(self.s_mean)) / self.s_std * 2  # a priori, so far
+        stages.append(("in", None, acc.copy()))
+        z = (x - self.s_mean) / self.s_std
+        last = len(self.layers) - 1
+        for j, (W, b) in enumerate(self.layers):
+            k = W.shape[1] + 1
+            gam = k * U32 / (1 - k * U32)
+            d = gam * (np.abs(W) @ (z.mag() + acc) + np.abs(b))
+            acc = np.abs(W) @ acc + d
+            z = z @ W.T + b
+            stages.append(("affine", W, d))
+            if j < last:
+                hull = Iv(z.lo - acc, z.hi + acc)
+                d1 = (
+                    _second(self.act, hull)[0] if self.act != "identity" else Iv(np.ones_like(z.lo))
+                )
+                dact = np.full_like(acc, ACT_ULPS32 * U32)
+                acc = np.minimum(lip, d1.hi) * acc + dact
+                z = self._act(z)
+                stages.append(("act", d1, dact))
+        k = self.u_scale.shape[1] + 1
+        gam = k * U32 / (1 - k * U32)
+        d_out = gam * (np.abs(self.u_scale) @ (z.mag() + acc) + np.abs(self.u_mean))
+        # backwards: the tail Jacobian from each stage's output to u, then its effect
+        J = Iv(np.asarray(self.u_scale, float))  # du/dz of the output scaling
+        total = d_out.copy()
+        for kind, what, d in reversed(stages):
+            if kind == "affine":
+                total = total + J.mag() @ d
+                J = J.contract(np.asarray(what, float), "ik,kj->ij", what.shape[0])
+            elif kind == "act":
+                total = total + J.mag() @ d
+                J = J * Iv(what.lo[None, :], what.hi[None, :])
+            else:
+                total = total + J.mag() @ d
+        # the bound's own float64 rounding: a few dozen operations per entry, relative 2^-53
+        return total * (1 + 256 * U64) + 1e-30
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,17 +241,22 @@ class ClosedLoop:
         t = np.asarray(self.center, float)
         return np.zeros(self.nx) if t.size == 0 else t
 
-    def map(self, z: Any, delta: Any = None, tight: bool = False, frame: Any = None) -> Any:
-        """``G(z) = F(z + s*) - s*``: the closed loop in coordinates centred at ``s*``."""
+    def map(
+        self, z: Any, delta: Any = None, tight: bool = False, frame: Any = None, wbox: Any = None
+    ) -> Any:
+        """``G(z) = F(z + s*) - s*``: the closed loop in coordinates centred at ``s*``.
+        ``wbox``: the boxes ``(lo, hi)`` in whitened coordinates ``w`` (``z = T w``, ``T`` the
+        ``frame``) that ``z`` encloses; the network's Jacobian is then taken over them
+        directly (:func:`.netjac.first_layer`), not over ``z``'s bounding boxes."""
         c = self.c
         if not c.any():
-            return self.step(z, delta, tight, frame)
+            return self.step(z, delta, tight, frame, wbox)
         if type(z).__module__.startswith("torch"):
             import torch
 
             ct = torch.as_tensor(c, dtype=z.dtype)
             return self.step(z + ct, delta) - ct
-        return self.step(z + c, delta, tight, frame) - c
+        return self.step(z + c, delta, tight, frame, wbox) - c
 
     def fixed_point(self, iters: int = 30) -> np.ndarray:
         """A fixed point of ``F`` near the origin (Newton, torch float64), or the origin if
@@ -234,17 +294,24 @@ class ClosedLoop:
             return clip(u, sy.u_lower, sy.u_upper)
         return np.clip(u, sy.u_lower, sy.u_upper)
 
-    def step(self, s: Any, delta: Any = None, tight: bool = False, frame: Any = None) -> Any:
+    def step(
+        self, s: Any, delta: Any = None, tight: bool = False, frame: Any = None, wbox: Any = None
+    ) -> Any:
         """``F(s)`` for numpy (B, nx), torch (B, nx) or :class:`Iv` boxes (with ``delta`` the
         network-output perturbation, an :class:`Iv` of shape (B, nu) or None). ``tight``: the
         boxes are the independent variables (gradient = the identity on the first nx
-        directions); the network's Jacobian is then intersected with its centred form."""
+        directions); the network's Jacobian is then intersected with its centred form (over
+        ``wbox`` in whitened coordinates where given, see :meth:`map`)."""
         u_c = self.net(s)
         if tight and isinstance(u_c, Iv) and u_c.has_d:
-            J = tight_jacobian(self.net, s.lo, s.hi)
             n = self.nx
-            if J is not None and frame is not None:  # d/dw = d/dz T
-                J = J.contract(np.asarray(frame, float), "bik,kj->bij", n)
+            if wbox is not None and frame is not None:  # du/dw over the w boxes themselves
+                first = _first_layer(self, np.asarray(frame, float))
+                J = tight_jacobian(self.net, wbox[0], wbox[1], first)
+            else:
+                J = tight_jacobian(self.net, s.lo, s.hi)
+                if J is not None and frame is not None:  # d/dw = d/dz T
+                    J = J.contract(np.asarray(frame, float), "bik,kj->bij", n)
             if J is not None:
                 dl, dh = u_c.dl.copy(), u_c.dh.copy()
                 dl[..., :n] = np.maximum(dl[..., :n], J.lo)
@@ -277,6 +344,17 @@ class ClosedLoop:
 
 
 _A_CACHE: dict[int, tuple[ClosedLoop, np.ndarray]] = {}
+_FIRST_CACHE: dict[tuple[int, bytes], tuple[ClosedLoop, Any]] = {}
+
+
+def _first_layer(cl: ClosedLoop, T: np.ndarray) -> Any:
+    """:func:`.netjac.first_layer` of the loop's network for ``s = s* + T w`` (cached)."""
+    key = (id(cl), np.ascontiguousarray(T).tobytes())
+    got = _FIRST_CACHE.get(key)
+    if got is None or got[0] is not cl:
+        got = (cl, first_layer(cl.net, T, cl.c))
+        _FIRST_CACHE[key] = got
+    return got[1]
 
 
 def decrease_bounds(
@@ -300,7 +378,7 @@ def decrease_bounds(
     Z = X if T is None else X @ T.T
     d0 = np.broadcast_to(eye[n:], (B, nu, n + nu))
     Dl = Iv(np.broadcast_to(-tol, (B, nu)), np.broadcast_to(tol, (B, nu)), d0, d0)
-    F = cl.map(Z, Dl, tight=True, frame=T)
+    F = cl.map(Z, Dl, tight=True, frame=T, wbox=None if T is None else (lo, hi))
     VF = quad(F, P)
     g = VF - quad(Z, P) * (1.0 - alpha)
     # the centre, as a point (exact float) with delta = 0, and the Jacobian there

@@ -53,22 +53,60 @@ def _second(act: str, z: Iv) -> tuple[Iv, Iv]:
     return Iv(np.maximum(d1_lo, 0.0), np.minimum(d1_hi, top)), Iv(d2_lo, d2_hi)
 
 
-def _layers(net, lo: np.ndarray, hi: np.ndarray, second: bool):
-    """Value, gradient and (if ``second``) Hessian enclosures of the outputs over boxes."""
+def first_layer(net, T: np.ndarray, c: np.ndarray) -> tuple[Iv, Iv]:
+    """The first affine layer as a function of whitened coordinates ``w`` (``s = c + T w``):
+    ``C w + d`` with ``C = W0 diag(1/std) T`` and ``d = W0 (c - mean)/std + b0`` enclosed as
+    intervals (outward; ``W0``, ``T`` exact, the division not)."""
+    W0, b0 = net.layers[0]
+    h, n = W0.shape
+    inv = Iv(np.ones(len(net.s_std))) / net.s_std
+    WD = Iv(np.asarray(W0, float)) * Iv(inv.lo[None, :], inv.hi[None, :])
+    C = WD.contract(np.asarray(T, float), "ik,kj->ij", n)
+    x = (Iv(np.asarray(c, float)) - net.s_mean) / net.s_std
+    d = x @ np.asarray(W0, float).T + b0
+    return C, d
+
+
+def _matvec(M: Iv, x: Iv) -> Iv:
+    """``M x`` for interval matrices (..., m, k) and vectors (..., k), outward."""
+    t = Iv(M.lo, M.hi) * Iv(x.lo[..., None, :], x.hi[..., None, :])
+    out = t[..., 0]
+    for q in range(1, t.shape[-1]):
+        out = out + t[..., q]
+    return out
+
+
+def _layers(net, lo: np.ndarray, hi: np.ndarray, second: bool, first: tuple | None = None):
+    """Value, gradient and (if ``second``) Hessian enclosures of the outputs over boxes; with
+    ``first`` (:func:`first_layer`) the boxes are in whitened coordinates ``w``: the first
+    layer's pre-activations over the box are then exact linear ranges of ``w`` (no bounding
+    box of the correlated plant states in between)."""
     B, n = lo.shape
-    z = (Iv(lo, hi) - net.s_mean) / net.s_std
-    inv = Iv(np.ones(n)) / net.s_std  # d z / d s = diag(1/std), outward
-    grad = Iv(
-        np.broadcast_to(np.diag(inv.lo), (B, n, n)), np.broadcast_to(np.diag(inv.hi), (B, n, n))
-    )
     hess = Iv(np.zeros((B, n, n, n))) if second else None
     last = len(net.layers) - 1
+    if first is None:
+        z = (Iv(lo, hi) - net.s_mean) / net.s_std
+        inv = Iv(np.ones(n)) / net.s_std  # d z / d s = diag(1/std), outward
+        grad = Iv(
+            np.broadcast_to(np.diag(inv.lo), (B, n, n)),
+            np.broadcast_to(np.diag(inv.hi), (B, n, n)),
+        )
+    else:
+        C, d = first
     for j, (W, b) in enumerate(net.layers):
         k = W.shape[1]
-        z = z @ W.T + b
-        grad = grad.contract(W, "bkn,mk->bmn", k)
-        if second:
-            hess = hess.contract(W, "bknq,mk->bmnq", k)
+        if j == 0 and first is not None:
+            z = _matvec(Iv(C.lo[None], C.hi[None]), Iv(lo, hi)) + d
+            grad = Iv(
+                np.broadcast_to(C.lo, (B, *C.lo.shape)), np.broadcast_to(C.hi, (B, *C.hi.shape))
+            )
+            if second:  # affine in w: no curvature yet
+                hess = Iv(np.zeros((B, W.shape[0], n, n)))
+        else:
+            z = z @ W.T + b
+            grad = grad.contract(W, "bkn,mk->bmn", k)
+            if second:
+                hess = hess.contract(W, "bknq,mk->bmnq", k)
         if j < last:
             d1, d2 = _second(net.act, z)
             if second:
@@ -88,14 +126,15 @@ def _layers(net, lo: np.ndarray, hi: np.ndarray, second: bool):
     return grad, hess
 
 
-def tight_jacobian(net, lo: np.ndarray, hi: np.ndarray) -> Iv | None:
+def tight_jacobian(net, lo: np.ndarray, hi: np.ndarray, first: tuple | None = None) -> Iv | None:
     """(B, nu, nx) an enclosure of ``du/ds`` over the boxes (centred form), or None for an
-    activation that is not twice differentiable (relu)."""
+    activation that is not twice differentiable (relu). With ``first`` (:func:`first_layer`)
+    the boxes are in whitened coordinates and the result is ``du/dw``."""
     if net.act not in ("sigmoid", "tanh", "identity"):
         return None
     m = 0.5 * lo + 0.5 * hi
-    gm, _ = _layers(net, m, m, second=False)
-    _, H = _layers(net, lo, hi, second=True)
+    gm, _ = _layers(net, m, m, second=False, first=first)
+    _, H = _layers(net, lo, hi, second=True, first=first)
     dev = Iv(down(lo - m), up(hi - m))  # the exact deviations, outward
     t = H * Iv(dev.lo[:, None, None, :], dev.hi[:, None, None, :])
     acc = t[..., 0]
@@ -104,4 +143,4 @@ def tight_jacobian(net, lo: np.ndarray, hi: np.ndarray) -> Iv | None:
     return gm + acc
 
 
-__all__ = ["tight_jacobian"]
+__all__ = ["first_layer", "tight_jacobian"]
