@@ -150,7 +150,8 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
     parent = _parent(cfg)
     no = controller_number(spec.loss_set.terms, spec.aux.enabled)
     tags = _run_tags(cfg, spec, no, parent)
-    label = controller_label(no) if no else "custom"
+    # one name everywhere: the tag (a control such as no1t / no1w names itself in its config)
+    label = tags["controller"]
     name = cfg.run_name or f"{label}-{spec.loss_set.name}-{spec.aux.kind}-seed{spec.seed}"
     cache = ArtifactCache(spec.foundation.cache_dir)
     resolved = OmegaConf.to_container(cfg, resolve=True)
@@ -232,8 +233,6 @@ def _run_tags(cfg: DictConfig, spec, no: int | None, parent: dict[str, str] | No
         ROW_KIND: CONTROLLER_RUN,  # not an aggregate (pimpcs.analysis.aggregates)
         **{str(k): str(v) for k, v in (cfg.tracking.get("tags") or {}).items()},
     }
-    if parent:
-        tags["sweep_id"] = parent["sweep_id"]
     if parent:
         tags["sweep_id"] = parent["sweep_id"]
     return tags
