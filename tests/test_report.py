@@ -368,5 +368,5 @@ def test_results_page_names_every_setting_off_the_defaults():
         {"scenario": "wind", "controller": "mpc", "success_rate": 1.0, "safe_rate": 1.0},
     ])  # fmt: skip
     lines = scenario_matrix(scen, {"wind": "held-out"})
-    assert lines[0] == "| scenario | No. 1 | mpc |"
+    assert lines[0] == "| scenario | no1 | mpc |"  # the one name, as tags and params
     assert lines[2] == "| wind (held-out) | 0.50 ± 0.10 / 1.00 ± 0.00 | 1.00 / 1.00 |"

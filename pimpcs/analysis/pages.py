@@ -97,7 +97,9 @@ def scenario_matrix(scen: pd.DataFrame, labels: dict[str, str] | None = None) ->
     if scen.empty:
         return []
     ctrls = list(dict.fromkeys(scen.controller))
-    head = ["scenario", *(f"No. {c}" if str(c)[:1].isdigit() else str(c) for c in ctrls)]
+    from pimpcs.analysis.table_i import controller_label
+
+    head = ["scenario", *(controller_label(c) if str(c)[:1].isdigit() else str(c) for c in ctrls)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for sc, g in scen.groupby("scenario", sort=False):
         cells = [f"{sc} ({labels[sc]})" if labels and sc in labels else str(sc)]
