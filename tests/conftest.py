@@ -90,3 +90,13 @@ def pytest_sessionfinish(session, exitstatus):
             _stop_processes_naming(m)
         print(f"\nprocesses the tests started are still running after the run:\n  {names}")
         session.exitstatus = 1
+
+
+def pytest_runtest_logreport(report):
+    """With ``PIMPCS_DURATIONS_LOG=FILE``, each test phase's wall time appended as it ends
+    (``--durations`` prints only when the session finishes; a run stopped by a timeout keeps
+    these)."""
+    path = os.environ.get("PIMPCS_DURATIONS_LOG")
+    if path and report.when in ("setup", "call", "teardown"):
+        with open(path, "a") as f:
+            f.write(f"{report.duration:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")
