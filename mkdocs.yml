@@ -19,6 +19,9 @@ nav:
   - The MLflow UI: ui.md
   - What the losses do: losses.md
   - Results: results.md
+  - "Results: the loss and expert studies": results_studies.md
+  - "Results: the peers": results_peers.md
+  - "Results: speed figures": results_performance.md
   - Results archive: results_archive.md
   - Side by side with the peers: peers.md
   - Performance: performance.md

@@ -1,12 +1,15 @@
-# python -m pimpcs.peers peer=do_mpc|do_mpc_on_d|neuromancer: a peer package's controller,
-# trained with its own API on the configured plant, exported as a controller folder and measured
-# on the scenario benchmark like pimpcs's runs (an MLflow run tagged peer=<name>; docs/peers.md).
+# python -m pimpcs.peers peer=do_mpc|do_mpc_on_d|do_mpc_like|neuromancer: a peer package's
+# controller, trained with its own API on the configured plant, exported as a controller folder
+# and measured on the scenario benchmark like pimpcs's runs (an MLflow run tagged peer=<name>;
+# docs/peers.md).
 # Needs the peers extra: pip install -c constraints.txt -e ".[peers]".
 defaults:
   - config
   - _self_
 
-peer: ???       # do_mpc (its sampler and MPC) | do_mpc_on_d (its Trainer on D) | neuromancer (DPC)
+# do_mpc (its sampler and MPC) | do_mpc_on_d (its Trainer on D) | do_mpc_like (its Trainer on D
+# with pimpcs's network, target and step budget) | neuromancer (DPC)
+peer: ???
 out_dir: null   # the controller folder (controller.pt + system.json); null: <run dir>/controller
 
 peers:

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The side-by-side of docs/peers.md: pimpcs's No. 7, No. 1 and robust recipe (+experiment=robust:
-# No. 8 + DAgger, tagged recipe=robust) and the three peers (seed 0) on the
+# The side-by-side of docs/peers.md (measured: docs/results_peers.md): pimpcs's No. 7, No. 1
+# and robust recipe (+experiment=robust: No. 8 + DAgger, tagged recipe=robust) and the three
+# peers (seed 0) on the
 # benchmark (the paper's D, the 10 scenarios, TEST_N test episodes each: 30 fit a shared 2-core
 # machine, the default suite has 100), each an MLflow run in one store tagged study=$STUDY, then
 # the table (python -m pimpcs.peers.table). The six runs at once; the MPC's episodes are made

@@ -8,5 +8,5 @@ defaults:
   - nmpc
   - _self_
 disturbance_model: true
-observer_gain: 0.2   # chosen on the validation split of the harder suite (docs/experts.md)
+observer_gain: 0.2   # chosen on the harder suite's validation split (docs/results_studies.md)
 delay: 0

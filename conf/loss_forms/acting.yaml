@@ -10,6 +10,6 @@ loss_forms:
   l3_eps: 1.0e-4
   l4: cbf              # max((1 - gamma) b(s) - b(s^+), 0)^2, b = -g(s + tau f(s, u))
   cbf_tau: 0.5
-  cbf_gamma: 0.025     # binds on ~3% of D (each descent's first steps); val: docs/losses.md
+  cbf_gamma: 0.025     # binds on ~3% of D (each descent's first steps); docs/results_studies.md
 lyapunov:
   decrease: 0.05       # V(s+) <= 0.95 V(s) in the fit of P and as L3's margin

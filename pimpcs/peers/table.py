@@ -1,6 +1,6 @@
-"""``python -m pimpcs.peers.table --uri URI --study TAG``: the side-by-side table of docs/peers.md
-from the FINISHED MLflow runs tagged ``study=TAG`` (pimpcs's runs and the peers'), with the MPC
-and the LQR from the benchmark those runs share.
+"""``python -m pimpcs.peers.table --uri URI --study TAG``: the side-by-side table of
+docs/results_peers.md from the FINISHED MLflow runs tagged ``study=TAG`` (pimpcs's runs and the
+peers'), with the MPC and the LQR from the benchmark those runs share.
 
 Two tables: per scenario, each controller's success / safe rate on the test split with the exact
 (Clopper-Pearson) lower bounds; per controller, what it cost (training wall time, expert solves,
