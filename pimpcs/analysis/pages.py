@@ -232,6 +232,7 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
     import mlflow
 
     from pimpcs.analysis.distribution import scenario_labels
+    from pimpcs.analysis.held_out import held_out_section
     from pimpcs.analysis.report import build_report
     from pimpcs.analysis.sweep_records import load_outcomes, load_runs
 
@@ -264,6 +265,7 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
         f"--sweep-id {sweep_id}`).",
         "",
         *_tables(heading, rep, split, scen, labels, out / "comparisons.csv"),
+        *held_out_section(ok, outcomes, heading + "#"),
     ]
     info = {"sweep_id": sweep_id, "command": cmd, "date": when, "other_settings": others}
     return md, info
