@@ -341,11 +341,12 @@ def test_network_reads_the_exported_mlp(tmp_path: Path) -> None:
     assert (U.lo <= net(s)).all() and (U.hi >= net(s)).all()
 
 
-def test_cegis_grows_the_proved_level() -> None:
+def cegis_toy():
+    """The planted hole in a trainable MLP on the integrators: ``(model, system, D, loss set,
+    P, aux)`` (also ``benchmarks/bench_cegis.py --tiny``)."""
     from pimpcs.expert.data import Dataset
     from pimpcs.learn.losses import LossSet
     from pimpcs.learn.model import MLP, ModelSettings
-    from pimpcs.verification.cegis import cegis
 
     sy = Integrators()
     torch.manual_seed(0)
@@ -363,13 +364,39 @@ def test_cegis_grows_the_proved_level() -> None:
     data = Dataset(s, np.zeros((2000, 2)), s, np.zeros(2000, int), np.zeros(2000, int))
     ls = LossSet("cegis", ("L1", "L3~"), w1=1.0, w3=100.0)
     aux = rng.uniform(-0.1, 0.1, (500, 2))
+    return m, sy, data, ls, np.eye(2), aux
+
+
+def test_cegis_grows_the_proved_level() -> None:
+    from pimpcs.verification.cegis import cegis
+
+    m, sy, data, ls, P, aux = cegis_toy()
     res = cegis(
-        m, sy, data, ls, np.eye(2), aux, rounds=2, epochs=20, lr=0.05, n_cex=64,
-        c_in=1e-3, c_max=1.0, prove={"refine": 2, "max_boxes": 50_000},
+        m, sy, data, ls, P, aux, rounds=2, epochs=20, lr=0.05, n_cex=64,
+        c_in=1e-3, c_max=1.0, prove={"refine": 2, "max_boxes": 50_000}, prove_P="train",
     )  # fmt: skip
     lv = res.levels
     assert len(lv) == 3 and lv[0] < 0.16  # round 0: the hole bounds the proof
     assert lv[-1] > lv[0] and res.rounds[0]["counterexamples"] > 0
+    r0 = res.rounds[0]
+    assert r0["P"] == "train" and r0["worst_ratio"] > 1 - ALPHA  # the hole, above the level
+    assert 0 < np.abs(r0["center"]).max() < 1e-3  # the fixed point, near the origin
+
+
+def test_bench_cegis_tiny(capsys) -> None:
+    """``benchmarks/bench_cegis.py --tiny``: one round on the planted hole, JSON per round."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_cegis.py"
+    spec = importlib.util.spec_from_file_location("bench_cegis", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = mod.main(["--tiny", "--rounds", "1"])
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["levels"] == out["levels"] and len(out["levels"]) == 2
+    for key in ("level", "inner_level", "boxes", "prove_s", "counterexamples", "wall_s"):
+        assert key in printed["rounds"][0]
+    assert out["levels"][1] > out["levels"][0]
 
 
 def test_command_rejects_bad_input_and_writes_nothing(tmp_path: Path, capsys) -> None:
