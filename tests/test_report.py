@@ -329,7 +329,7 @@ def test_controls_are_labelled_rows_with_their_own_claims(tmp_path):
     t = summarise(df, "", outcomes)
     assert t[t.controller == "1w"].losses.iloc[0].startswith("control: L1 Jacobian")
     rep = write_report(df, outcomes, {}, tmp_path)
-    assert "| 1w | control: L1 Jacobian-weighted" in rep.markdown
+    assert "| no1w | control: L1 Jacobian-weighted" in rep.markdown
 
 
 def test_scenarios_are_labelled_by_what_the_runs_trained_on():

@@ -40,7 +40,7 @@ HIGHER_IS_BETTER = {
 
 def row_label(c) -> str:
     """A controller's name in the report: a row's ``no7``, any other tag as it is."""
-    return controller_label(c) if str(c).isdigit() else str(c)
+    return controller_label(c) if str(c)[:1].isdigit() else str(c)
 
 
 def fmt_interval(m: float, h: float, prec: int) -> str:

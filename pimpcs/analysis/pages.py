@@ -45,6 +45,20 @@ class Source:
         return cls(exp, sweep or None)
 
 
+def _name(c: object) -> str:
+    """A comparison's side as the controller's one name (``no8``, ``no1t``)."""
+    from pimpcs.analysis.table_i import controller_label
+
+    return controller_label(c) if str(c)[:1].isdigit() else str(c)
+
+
+def _controllers() -> set[str]:
+    """The ``controller`` group's options (``conf/controller/*.yaml``)."""
+    from pimpcs.config.nodes import CONF
+
+    return {p.stem for p in (CONF / "controller").glob("*.yaml")}
+
+
 def _varied(key: str) -> bool:
     return any(key == v or key.startswith(v) for v in VARIED)
 
@@ -242,8 +256,12 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
     client = mlflow.MlflowClient(uri)
     cmd, when, exp_name = _launch(client, parent)
     ok = df[df.status == "FINISHED"]
-    child = client.get_run(ok.run_id.iloc[0]).data.params if len(ok) else {}
-    defaults = default_settings([f"+experiment={exp_name}"] if exp_name else [])
+    first = client.get_run(ok.run_id.iloc[0]).data if len(ok) else None
+    child = first.params if first else {}
+    # the defaults of that run's controller (a control such as no1t sets training keys)
+    ctrl = first.tags.get("controller") if first else None
+    picked = [f"controller={ctrl}"] if ctrl and ctrl in _controllers() else []
+    defaults = default_settings(([f"+experiment={exp_name}"] if exp_name else []) + picked)
     others = other_settings(dict(child), defaults)
     only_run, only_default = unmatched(dict(child), defaults)
     outcomes = load_outcomes(uri, list(ok.run_id))
@@ -292,7 +310,7 @@ def _verdict_bullets(comp_csv: Path, rep) -> list[str]:
         sig = g[g.p_holm < 0.05] if "p_holm" in g else g.iloc[0:0]
         up, down = int((sig.effect > 0).sum()), int((sig.effect < 0).sum())
         eff = "; ".join(
-            f"{r.metric} No.{r.treatment} - No.{r.control} = {r.effect:+.3f} "
+            f"{r.metric} {_name(r.treatment)} - {_name(r.control)} = {r.effect:+.3f} "
             f"[{r.ci_low:+.3f}, {r.ci_high:+.3f}], Holm p {r.p_holm:.2g}"
             for r in sig.itertuples()
         )

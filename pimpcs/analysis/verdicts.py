@@ -85,12 +85,12 @@ CONCLUSIONS = [
     ),
     # the controls (pimpcs.analysis.table_i.CONTROLS): tested only where the sweep ran them
     (
-        "5. (control) L2 helps beyond a re-weighted imitation metric: No. 2 over No. 1w "
+        "5. (control) L2 helps beyond a re-weighted imitation metric: no2 over no1w "
         "(L1 weighted by the matched L2's metric)",
         [("success_rate", +1, [(2, "1w")]), ("safe_rate", +1, [(2, "1w")])],
     ),
     (
-        "6. (control) the physics-informed rows beat an L1 given its own tuning (No. 1t)",
+        "6. (control) the physics-informed rows beat an L1 given its own tuning (no1t)",
         [("success_rate", +1, [(k, "1t") for k in range(2, 9)])],
     ),
 ]
