@@ -21,6 +21,7 @@ nav:
   - Results: results.md
   - "Results: the loss and expert studies": results_studies.md
   - "Results: the peers": results_peers.md
+  - "Results: verification": results_verification.md
   - "Results: speed figures": results_performance.md
   - Results archive: results_archive.md
   - Side by side with the peers: peers.md
