@@ -29,7 +29,11 @@ def main(argv: list[str] | None = None) -> int:
 
     uri = resolve_uri(a.tracking_uri)
     sources = [Source.parse(s) for s in (a.source or ["ablation"])]
-    text = write_page(sources, uri, Path(a.out), Path(a.reports), argv)
+    try:
+        text = write_page(sources, uri, Path(a.out), Path(a.reports), argv)
+    except ValueError as e:  # a source that names no usable sweep: the page is left as it was
+        print(f"results_pages: {e}", file=sys.stderr)
+        return 2
     print(text)
     return 0
 

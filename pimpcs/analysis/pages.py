@@ -251,6 +251,12 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
     from pimpcs.analysis.sweep_records import load_outcomes, load_runs
 
     df, sweep_id, parent = load_runs(uri, source.experiment, source.sweep_id)
+    if not (df.status == "FINISHED").any():
+        raise ValueError(
+            f"--source {source.experiment}:{sweep_id}: no FINISHED run in that sweep "
+            f"({len(df)} runs: {', '.join(sorted(set(df.status)))}); name a finished sweep "
+            f"as {source.experiment}:<sweep id>"
+        )
     out = reports / f"{source.experiment}-{sweep_id}"
     rep = build_report(uri, source.experiment, sweep_id, out)
     client = mlflow.MlflowClient(uri)
