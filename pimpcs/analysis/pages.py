@@ -52,6 +52,16 @@ def _name(c: object) -> str:
     return controller_label(c) if str(c)[:1].isdigit() else str(c)
 
 
+def _varying(client, run_ids: list[str], first: dict[str, str]) -> set[str]:
+    """The parameters whose value differs between the sweep's runs: the sweep's own factors
+    (beyond :data:`VARIED`), never "other settings"."""
+    out: set[str] = set()
+    for rid in run_ids[1:]:
+        p = client.get_run(rid).data.params
+        out |= {k for k in set(first) | set(p) if p.get(k) != first.get(k)}
+    return out
+
+
 def _controllers() -> set[str]:
     """The ``controller`` group's options (``conf/controller/*.yaml``)."""
     from pimpcs.config.nodes import CONF
@@ -268,7 +278,9 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
     ctrl = first.tags.get("controller") if first else None
     picked = [f"controller={ctrl}"] if ctrl and ctrl in _controllers() else []
     defaults = default_settings(([f"+experiment={exp_name}"] if exp_name else []) + picked)
-    others = other_settings(dict(child), defaults)
+    # what the sweep itself varies between its runs (e.g. the left-out family's data.scenarios)
+    varying = _varying(client, list(ok.run_id), dict(child))
+    others = other_settings({k: v for k, v in child.items() if k not in varying}, defaults)
     only_run, only_default = unmatched(dict(child), defaults)
     outcomes = load_outcomes(uri, list(ok.run_id))
     scen = with_random_intervals(pd.read_csv(out / "scenarios.csv"), ok, outcomes)
