@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python scripts/results_pages.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--tracking-uri", default=None, help="default: sqlite:///./mlflow.db")
-    ap.add_argument("--source", action="append", default=None, metavar="EXPERIMENT[:SWEEP]")
+    ap.add_argument("--source", action="append", default=None, metavar="EXPERIMENT[:SWEEP][@TAG]")
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--reports", default="reports/results")
     a = ap.parse_args(argv)

@@ -362,6 +362,8 @@ def test_results_page_names_every_setting_off_the_defaults():
     assert other_settings(d, d) == []
     assert other_settings(p | {"verify.P": "x"}, d) == ["`train.epochs=5` (default 200)"]
     assert Source.parse("ablation:abc") == Source("ablation", "abc")
+    assert Source.parse("data-efficiency@cell") == Source("data-efficiency", None, "cell")
+    assert Source.parse("e:s1@cell") == Source("e", "s1", "cell")
     scen = pd.DataFrame([
         {"scenario": "wind", "controller": "1", "success_rate": 0.5, "success_rate_ci95": 0.1,
          "safe_rate": 1.0, "safe_rate_ci95": 0.0},

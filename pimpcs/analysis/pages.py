@@ -38,11 +38,15 @@ VARIED = ("controller", "seed", "loss_set.", "aux.", "tracking.", "run_name", "e
 class Source:
     experiment: str
     sweep_id: str | None = None
+    by: str | None = None  # a run tag the sweep's runs are cells of (data efficiency: cell)
 
     @classmethod
     def parse(cls, s: str) -> Source:
+        """``EXPERIMENT[:SWEEP][@TAG]``: the latest sweep or the one named; ``@TAG``: the
+        report per value of the run tag (``@cell``: one Table I per data size)."""
+        s, _, by = s.partition("@")
         exp, _, sweep = s.partition(":")
-        return cls(exp, sweep or None)
+        return cls(exp, sweep or None, by or None)
 
 
 def _name(c: object) -> str:
@@ -50,6 +54,13 @@ def _name(c: object) -> str:
     from pimpcs.analysis.table_i import controller_label
 
     return controller_label(c) if str(c)[:1].isdigit() else str(c)
+
+
+def _cells(report_md: str, heading: str) -> list[str]:
+    """A per-cell report (``@TAG``) on the page: its text without its title, every heading one
+    level below the section's."""
+    lines = report_md.splitlines()[1:]
+    return [("#" * (len(heading) - 1) + ln) if ln.startswith("#") else ln for ln in lines]
 
 
 def _varying(client, run_ids: list[str], first: dict[str, str]) -> set[str]:
@@ -268,7 +279,9 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
             f"as {source.experiment}:<sweep id>"
         )
     out = reports / f"{source.experiment}-{sweep_id}"
-    rep = build_report(uri, source.experiment, sweep_id, out)
+    rep = build_report(
+        uri, source.experiment, sweep_id, out, by=source.by, strict_by=bool(source.by)
+    )
     client = mlflow.MlflowClient(uri)
     cmd, when, exp_name = _launch(client, parent)
     ok = df[df.status == "FINISHED"]
@@ -300,7 +313,11 @@ def section(source: Source, uri: str, reports: Path, heading: str = "##") -> tup
         f"`comparisons.csv` (`python -m pimpcs.report --experiment {source.experiment} "
         f"--sweep-id {sweep_id}`).",
         "",
-        *_tables(heading, rep, split, scen, labels, out / "comparisons.csv"),
+        *(
+            _cells(rep.markdown, heading)
+            if source.by
+            else _tables(heading, rep, split, scen, labels, out / "comparisons.csv")
+        ),
         *held_out_section(ok, outcomes, heading + "#"),
     ]
     info = {"sweep_id": sweep_id, "command": cmd, "date": when, "other_settings": others}
