@@ -110,8 +110,7 @@ def sub_boxes(R: float, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
     edges[0], edges[-1] = -R, R
     idx = np.array(list(itertools.product(range(k), repeat=n)), dtype=np.int64)
     lo, hi = edges[idx], edges[idx + 1]
-    near = np.where(lo > 0, lo, np.where(hi < 0, -hi, 0.0))
-    keep = down((near * near).sum(1) * (1 - 4 * n * EPS)) <= R * R
+    keep = nearest(lo, hi) <= R
     return lo[keep], hi[keep]
 
 
