@@ -33,8 +33,9 @@ def test_held_out_table_on_hand_made_runs() -> None:
     assert left_out(tuple(no_wind.split(","))) == "wind"
     assert left_out(tuple(no_rotor.split(","))) == "rotor"
     md = "\n".join(held_out_section(ok, outcomes))
-    assert "| wind (2) | **0.38 / 0.62** (held-out) | **0.75 / 1.00** (held-out) |" in md
-    assert "| rotor (1) | 1.00 / 1.00 (in-distribution) |  | **0.33 / 0.67** (held-out) |" in md
+    # Clopper-Pearson (scipy, exact): 3 of 8 [0.085, 0.755]; 4 of 4 [0.398, 1]
+    assert "| wind (2) | **0.38 / 0.62** (held-out) [0.09, 0.76] | **0.75 / 1.00** (held-out)" in md
+    assert "| rotor (1) | 1.00 / 1.00 (in-distribution) [0.40, 1.00] |  | **0.33 / 0.67**" in md
 
 
 def test_one_training_set_gives_no_table() -> None:

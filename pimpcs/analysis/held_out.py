@@ -57,7 +57,8 @@ def held_out_rows(ok: pd.DataFrame, outcomes: dict[str, dict | None]) -> list[di
 
 def held_out_table(rows: list[dict[str, Any]]) -> list[str]:
     """Markdown: training sets down (named by the families they leave out), scenarios across,
-    ``success / safe`` with the label; held-out cells in bold."""
+    ``success / safe`` with the label and the success rate's 95% interval; held-out cells in
+    bold."""
     if not rows:
         return []
     df = pd.DataFrame(rows)
@@ -73,7 +74,9 @@ def held_out_table(rows: list[dict[str, Any]]) -> list[str]:
                 cells.append("")
                 continue
             s = f"{r.success / r.n:.2f} / {r.safe / r.n:.2f}"
-            cells.append(f"**{s}** (held-out)" if r.label == "held-out" else f"{s} ({r.label})")
+            ci = f"[{r.success_ci[0]:.2f}, {r.success_ci[1]:.2f}]"
+            lab = f"**{s}** (held-out)" if r.label == "held-out" else f"{s} ({r.label})"
+            cells.append(f"{lab} {ci}")
         out.append(f"| {lo} ({runs}) | " + " | ".join(cells) + " |")
     return out
 
@@ -92,9 +95,9 @@ def held_out_section(
         "Each row is one training set, named by the perturbation families it leaves out; "
         "each cell the success / safe rate on that test scenario, pooled over the row's runs' "
         f"test episodes ({', '.join(map(str, n))} per cell), labelled by what the training "
-        "saw; **bold**: held-out. The intervals are Clopper-Pearson over the episodes (the "
-        "trained controllers fixed; `comparisons.csv` of the full report has them): "
-        "`pimpcs.analysis.held_out`.",
+        "saw; **bold**: held-out; in brackets the success rate's 95% Clopper-Pearson interval "
+        "over the episodes (the trained controllers fixed: with one seed per row it holds for "
+        "that controller, not for retraining the recipe): `pimpcs.analysis.held_out`.",
         "",
         *held_out_table(rows),
         "",
