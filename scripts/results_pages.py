@@ -28,6 +28,19 @@ def main(argv: list[str] | None = None) -> int:
     from pimpcs.tracking.store import resolve_uri
 
     uri = resolve_uri(a.tracking_uri)
+    from pimpcs.tracking.store import sqlite_file
+    from pimpcs.util.outputs import Output, OutputClash, check_outputs, sqlite_store
+
+    db = sqlite_file(uri)
+    try:  # never into the store it reads (its file, journals, mlartifacts/)
+        check_outputs(
+            [Output("--out", a.out, Path(a.out)), Output("--reports", a.reports, Path(a.reports),
+                                                         "dir", ("*",))],
+            [sqlite_store("--tracking-uri", a.tracking_uri or uri, db, mlflow=True)] if db else [],
+        )  # fmt: skip
+    except OutputClash as e:
+        print(f"results_pages: {e}", file=sys.stderr)
+        return 2
     sources = [Source.parse(s) for s in (a.source or ["ablation"])]
     try:
         text = write_page(sources, uri, Path(a.out), Path(a.reports), argv)

@@ -41,3 +41,27 @@ def test_held_out_table_on_hand_made_runs() -> None:
 def test_one_training_set_gives_no_table() -> None:
     ok = pd.DataFrame({"run_id": ["a"], "trained_on": ["nominal"]})
     assert held_out_section(ok, {"a": _oc(wind=([1], [1]))}) == []
+
+
+def test_results_pages_refuses_to_write_over_its_store(tmp_path) -> None:
+    """scripts/results_pages.py: --out or --reports naming the store it reads exits 2 and the
+    store keeps its bytes (checked before anything is read or written)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "scripts" / "results_pages.py"
+    spec = importlib.util.spec_from_file_location("results_pages", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    db = tmp_path / "mlflow.db"
+    db.write_bytes(b"not touched")
+    uri = f"sqlite:///{db}"
+    assert mod.main(["--tracking-uri", uri, "--out", str(db)]) == 2
+    assert (
+        mod.main(
+            ["--tracking-uri", uri, "--out", str(tmp_path / "p.md"), "--reports", str(tmp_path)]
+        )
+        == 2
+    )
+    assert db.read_bytes() == b"not touched"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mlflow.db"]
