@@ -100,3 +100,21 @@ def pytest_runtest_logreport(report):
     if path and report.when in ("setup", "call", "teardown"):
         with open(path, "a") as f:
             f.write(f"{report.duration:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")
+
+
+# ---- two workers (pytest-xdist, ``-n 2`` in pyproject.toml's addopts) ----
+# the session fixtures that start a Ray cluster or PostgreSQL: one worker holds them all
+CLUSTER_FIXTURES = {"ray_head", "pg", "mlflow_pg"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Each test module runs whole on one worker (``--dist loadgroup``), so its module fixtures
+    are built once and its tests keep their order; the modules whose tests use a cluster fixture
+    share one group, so one worker starts the Ray cluster and the servers, once."""
+    clustered = {
+        item.module.__name__ for item in items if CLUSTER_FIXTURES & set(item.fixturenames)
+    }
+    for item in items:
+        name = item.module.__name__
+        group = "clusters" if name in clustered else name
+        item.add_marker(pytest.mark.xdist_group(group))
