@@ -1,5 +1,6 @@
 """Report formatting on hand-made run tables (no MLflow): Table I, the scenario tables, the
-verdicts and the suite split (the cells and the dose-response: tests/test_report_cells.py)."""
+verdicts (with the formal claim where runs proved their controllers) and the suite split (the
+cells and the dose-response: tests/test_report_cells.py)."""
 
 import json
 import math
@@ -17,7 +18,13 @@ from pimpcs.analysis.report import write_report
 from pimpcs.analysis.summaries import summarise
 from pimpcs.analysis.sweep_records import load_outcomes
 from pimpcs.analysis.table_i import PAPER
-from pimpcs.analysis.verdicts import verdict_legend, verdict_sets, verdict_table, verdicts
+from pimpcs.analysis.verdicts import (
+    CONCLUSIONS,
+    verdict_legend,
+    verdict_sets,
+    verdict_table,
+    verdicts,
+)
 from tests.report_runs import P_RANDOM, SE_RANDOM, outcome, paired_sweep
 
 
@@ -372,3 +379,81 @@ def test_results_page_names_every_setting_off_the_defaults():
     lines = scenario_matrix(scen, {"wind": "held-out"})
     assert lines[0] == "| scenario | no1 | mpc |"  # the one name, as tags and params
     assert lines[2] == "| wind (held-out) | 0.50 ± 0.10 / 1.00 ± 0.00 | 1.00 / 1.00 |"
+
+
+# ---- the formal claim (the run's verify stage) in the verdicts ----
+FRAC = "verify/fraction_of_D"
+
+
+def _t_half(x: list[float]) -> float:
+    """The 95% t half-width over seeds, by its formula."""
+    n = len(x)
+    sd = math.sqrt(sum((v - sum(x) / n) ** 2 for v in x) / (n - 1))
+    return stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n)
+
+
+def _ablation(formal: bool = True) -> pd.DataFrame:
+    """no2 and no4 on 4 seeds: rates without outcomes (Welch), the proved share paired by seed."""
+    succ = {"2": [0.5, 0.6, 0.7, 0.6], "4": [0.6, 0.5, 0.7, 0.8]}
+    frac = {"2": [0.1, 0.2, 0.25, 0.3], "4": [0.5, 0.6, 0.7, 0.65]}
+    rows = [
+        {"run_id": f"{c}-{s}", "controller": c, "seed": str(s), "status": "FINISHED",
+         "success_rate": succ[c][s], "suite_success_rate": succ[c][s] / 2,
+         **({FRAC: frac[c][s]} if formal else {})}
+        for c in ("2", "4") for s in range(4)
+    ]  # fmt: skip
+    return pd.DataFrame(rows), succ, frac
+
+
+def _holm(p: list[float]) -> list[float]:
+    """Holm's step-down adjustment, by its definition."""
+    order = sorted(range(len(p)), key=lambda i: p[i])
+    out, run = [0.0] * len(p), 0.0
+    for rank, i in enumerate(order):
+        run = max(run, min(1.0, (len(p) - rank) * p[i]))
+        out[i] = run
+    return out
+
+
+def test_the_formal_claim_is_a_paired_t_over_seeds_in_the_holm_family():
+    df, succ, frac = _ablation()
+    nominal, suite = verdict_sets(df, ["", "suite_"], {})
+    assert len(nominal) == len(CONCLUSIONS) + 1 and len(suite) == len(CONCLUSIONS)
+    formal = nominal[-1]
+    assert formal["claim"].startswith("7. (formal)")
+    (c,) = formal["tests"]
+    d = np.subtract(frac["4"], frac["2"])  # 0.4, 0.4, 0.45, 0.35
+    tt = d.mean() / (d.std(ddof=1) / math.sqrt(4))
+    p_formal = 2 * stats.t.sf(abs(tt), 3)
+    assert (c.metric, c.treatment, c.control, c.n_seeds) == (FRAC, "4", "2", 4)
+    assert c.effect == pytest.approx(0.4) and c.p == pytest.approx(p_formal)
+    assert c.ci[1] - c.effect == pytest.approx(_t_half(list(d)))
+    # Holm over the family: the nominal and suite success comparisons (Welch, no outcomes) and it
+    welch = [
+        stats.ttest_ind(
+            np.multiply(succ["4"], f), np.multiply(succ["2"], f), equal_var=False
+        ).pvalue
+        for f in (1.0, 0.5)
+    ]
+    (n_succ,) = nominal[1]["tests"]  # claim 2: L3 raises success, no4 over no2
+    (s_succ,) = suite[1]["tests"]
+    want = _holm([*welch, p_formal])
+    assert [n_succ.p_holm, s_succ.p_holm, c.p_holm] == pytest.approx(want)
+    assert formal["verdict"] == "supported" and want[2] < 0.05
+    legend = "\n".join(verdict_legend([*nominal, *suite]))
+    assert "`verify/fraction_of_D`, 1 comparisons" in legend and "Tracking error" not in legend
+
+
+def test_without_proofs_the_verdicts_are_unchanged():
+    df, succ, _ = _ablation(formal=False)
+    nominal, suite = verdict_sets(df, ["", "suite_"], {})
+    assert len(nominal) == len(suite) == len(CONCLUSIONS)
+    welch = [
+        stats.ttest_ind(
+            np.multiply(succ["4"], f), np.multiply(succ["2"], f), equal_var=False
+        ).pvalue
+        for f in (1.0, 0.5)
+    ]
+    assert [nominal[1]["tests"][0].p_holm, suite[1]["tests"][0].p_holm] == pytest.approx(
+        _holm(welch)
+    )

@@ -1,5 +1,6 @@
 """The report's cells (one Table I and its verdicts per value of a run tag) and its
-dose-response, on hand-made run tables (and one MLflow store)."""
+dose-response, with its formal columns where the runs proved their controllers, on hand-made
+run tables (and one MLflow store)."""
 
 import math
 
@@ -193,3 +194,75 @@ def test_dose_and_table_i_intervals_with_seeds_and_episodes_random(tmp_path):
     assert set(s.rate_ci) == {dose.RANDOM}
     rep = write_report(df, outcomes, {}, tmp_path, by="cell")
     assert "success and safe rates with seeds and episodes random" in rep.markdown
+
+
+# ---- the formal columns (the run's verify stage) in the dose-response ----
+FRAC, LEVEL = "verify/fraction_of_D", "verify/level"
+
+
+def _half(x: list[float]) -> float:
+    """The 95% t half-width over seeds, by its formula."""
+    n = len(x)
+    sd = math.sqrt(sum((v - sum(x) / n) ** 2 for v in x) / (n - 1))
+    return stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n)
+
+
+# per weight, per seed: (proved share of D, proved level); None: a run without the stage
+PROOFS = {
+    "0": [(0.1, 0.0), (0.2, 1e-3), (0.3, 2e-3)],
+    "1.0": [(0.4, 0.01), (0.6, 0.03), (0.8, 0.05)],
+    "100.0": [(0.5, 0.02), None, (0.7, 0.04)],
+}
+VAL = {"0": 0.5, "1.0": 0.9, "100.0": 0.7}  # val/success_rate: 1.0 is chosen
+
+
+def _proved_dose_runs(formal: bool = True) -> pd.DataFrame:
+    rows = []
+    for w, per in PROOFS.items():
+        for s, proof in enumerate(per):
+            r = {"run_id": f"{w}-{s}", "controller": "4", "seed": str(s), "status": "FINISHED",
+                 "dose_factor": "w3", "dose_weight": w, "loss_forms": "acting",
+                 "success_rate": 0.5, "safe_rate": 1.0, "suite_success_rate": 0.4,
+                 "suite_safe_rate": 0.9, "val/success_rate": VAL[w]}  # fmt: skip
+            if formal and proof is not None:
+                r |= {FRAC: proof[0], LEVEL: proof[1]}
+            rows.append(r)
+    return pd.DataFrame(rows)
+
+
+def test_the_dose_table_gains_the_proved_share_and_level_over_seeds(tmp_path):
+    t = dose.dose_table(_proved_dose_runs())
+    assert list(t.weight) == [0.0, 1.0, 100.0] and list(t.n_seeds) == [3, 3, 3]
+    for (w, per), (_, row) in zip(PROOFS.items(), t.iterrows()):
+        got = [p for p in per if p is not None]  # over the seeds that logged a proof
+        for k, m in enumerate((FRAC, LEVEL)):
+            x = [p[k] for p in got]
+            assert row[m] == pytest.approx(sum(x) / len(x)), (w, m)
+            assert row[m + "_ci95"] == pytest.approx(_half(x)), (w, m)
+    # 100: two seeds, 0.5 and 0.7: sd 0.1 sqrt 2, half-width t_{0.975, 1} * 0.1
+    assert t[FRAC + "_ci95"].iloc[2] == pytest.approx(stats.t.ppf(0.975, 1) * 0.1)
+    md = "\n".join(dose.section(t))
+    head = next(line for line in md.splitlines() if line.startswith("| factor"))
+    assert "proved (share of D)" in head and "proved level" in head
+    assert f"| 0.60 ± {_half([0.4, 0.6, 0.8]):.2f} | 0.03 ± {_half([0.01, 0.03, 0.05]):.3g} |" in md
+    assert "t over seeds: one proof per run, so the seeds are the only random factor" in md
+    # the weight chosen on validation (1.0) states its proved share beside its test figures
+    assert f"proved (share of D) 0.60 ± {_half([0.4, 0.6, 0.8]):.2f}" in md
+    # the report writes them into dose_response.csv, and the figure gains a third row
+    write_report(_proved_dose_runs(), {}, {}, tmp_path / "with", by="cell")
+    csv = pd.read_csv(tmp_path / "with" / "dose_response.csv")
+    assert csv[FRAC].tolist() == pytest.approx([0.2, 0.6, 0.6])
+    write_report(_proved_dose_runs(False), {}, {}, tmp_path / "without", by="cell")
+    from matplotlib import image
+
+    rows = {
+        k: image.imread(tmp_path / k / "dose_response.png").shape[0] for k in ("with", "without")
+    }
+    assert rows == {"with": round(3 * 3.6 * 120), "without": round(2 * 3.6 * 120)}
+
+
+def test_without_proofs_the_dose_table_is_unchanged():
+    t = dose.dose_table(_proved_dose_runs(False))
+    rates = [f"{m}{s}" for m in dose.RATES for s in ("", "_ci95")]
+    assert list(t.columns) == [*dose.KEYS, "weight", "n_seeds", *rates, "val_success_rate", "ci"]
+    assert "proved" not in "\n".join(dose.section(t))

@@ -9,6 +9,11 @@ over the scenario suite, where the controllers differ: nominal is at the ceiling
 the half-width of the 95% t interval over seeds; :func:`plot_dose` draws them
 against the weight on a log axis, weight 0 as a separate marker at the left ("off").
 
+Where the runs carry the proof stage's metrics (``verify.enabled=true``,
+:mod:`pimpcs.runs.proof`), the table gains :data:`FORMAL`: the proved region of attraction's
+share of D and its level, mean over seeds with the 95% t half-width over seeds (one proof per
+run: the seeds are the only random factor), and the plot a panel of the proved share.
+
 The intervals: where every run of a point logged its per-episode outcomes (``outcomes.json``),
 the 95% interval of the rate with the seeds and the test episodes both random
 (:func:`pimpcs.analysis.inference.rate`); otherwise the t interval over the seeds' rates, which
@@ -42,6 +47,10 @@ OUTCOME_OF = {
     "suite_safe_rate": (None, "safe"),
 }
 RANDOM, OVER_SEEDS = "seeds and episodes random", "t over seeds"  # the ci column's values
+# The formal columns (the run's verify stage), shown where a run has them; their intervals are
+# always t over seeds (one proof per run), whatever ``ci`` says of the rates. The level is in
+# the units of each run's own V (its P), the share of D comparable across runs.
+FORMAL = {"verify/fraction_of_D": "proved (share of D)", "verify/level": "proved level"}
 KEYS = ["dose_factor", "loss_forms", "controller"]  # one line per value of these
 # what a weight is chosen on: the validation split's suite mean (the tuning study's objective),
 # never a test figure
@@ -51,6 +60,11 @@ VAL = "val/success_rate"
 def has_dose(df: pd.DataFrame) -> bool:
     """Whether some run carries the ``dose_weight`` tag."""
     return "dose_weight" in df and df["dose_weight"].notna().any()
+
+
+def formal_metrics(df: pd.DataFrame) -> list[str]:
+    """The :data:`FORMAL` metrics some row of ``df`` has (runs or a dose table)."""
+    return [m for m in FORMAL if m in df and df[m].notna().any()]
 
 
 def rate_interval(
@@ -78,9 +92,12 @@ def dose_table(df: pd.DataFrame, outcomes: dict | None = None) -> pd.DataFrame:
     """Per ``KEYS`` and weight (ascending), over the FINISHED runs tagged ``dose_weight``:
     ``n_seeds`` and each rate's mean and 95% half-width (``<rate>_ci95``): seeds and episodes
     random where every run has ``outcomes`` (:func:`rate_interval`), else the t interval over
-    seeds; ``ci`` says which (one value where every rate of the point agrees)."""
+    seeds; ``ci`` says which (one value where every rate of the point agrees). Where runs have
+    them, each :data:`FORMAL` metric's mean and t half-width over the seeds that logged it
+    (one proof per run: the seeds the only random factor, whatever ``ci`` says)."""
     ok = df[df["dose_weight"].notna()]
     ok = ok[ok["status"] == "FINISHED"] if "status" in ok else ok
+    formal = formal_metrics(ok)
     ok = ok.assign(
         weight=ok["dose_weight"].astype(float),
         **{k: ok[k].fillna("").astype(str) if k in ok else "" for k in KEYS},
@@ -99,9 +116,12 @@ def dose_table(df: pd.DataFrame, outcomes: dict | None = None) -> pd.DataFrame:
                 row[m], row[m + "_ci95"] = crossed
             kinds.add(OVER_SEEDS if crossed is None else RANDOM)
         row["ci"] = kinds.pop() if len(kinds) == 1 else "mixed"
+        for m in formal:  # over seeds: one proof per run
+            row[m], row[m + "_ci95"] = ci95(g[m].to_numpy(float))
         row["val_success_rate"] = ci95(g[VAL].to_numpy(float) if VAL in g else np.array([]))[0]
         rows.append(row)
-    cols = [*KEYS, "weight", "n_seeds", *(f"{m}{s}" for m in RATES for s in ("", "_ci95"))]
+    cols = [*KEYS, "weight", "n_seeds"]
+    cols += [f"{m}{s}" for m in [*RATES, *formal] for s in ("", "_ci95")]
     return pd.DataFrame(rows, columns=[*cols, "val_success_rate", "ci"])
 
 
@@ -124,9 +144,31 @@ def _label(key: tuple[str, str, str], many_controllers: bool) -> str:
     return name + (f", no{controller}" if many_controllers else "")
 
 
+def _panel(ax, groups: list, m: str, x_off: float, many: bool) -> None:
+    """The column ``m`` of each ``KEYS`` group against the weight: points with their 95%
+    half-width and a band, side by side; weight 0 as an open marker at ``x_off``."""
+    for i, (key, g) in enumerate(groups):
+        dodge = 10 ** (0.04 * (i - (len(groups) - 1) / 2))  # lines side by side, not on top
+        color, half = f"C{i}", np.nan_to_num(g[m + "_ci95"].to_numpy(float))
+        on, y = (g.weight > 0).to_numpy(), g[m].to_numpy(float)
+        x = g.weight.to_numpy(float)[on] * dodge
+        ax.errorbar(
+            x, y[on], yerr=half[on], fmt="o-", color=color, capsize=2, elinewidth=0.8,
+            label=_label(key, many),
+        )  # fmt: skip
+        lo, hi = np.clip(y - half, 0, 1), np.clip(y + half, 0, 1)
+        ax.fill_between(x, lo[on], hi[on], color=color, alpha=0.15, lw=0)
+        if (~on).any():
+            ax.errorbar(
+                np.full((~on).sum(), x_off * dodge), y[~on], yerr=half[~on], fmt="s",
+                color=color, mfc="white", capsize=3,
+            )  # fmt: skip
+
+
 def plot_dose(t: pd.DataFrame, path: Path) -> Path:
     """Success and safe rate against the weight (log axis), one line per ``KEYS`` value with a
-    95% CI band; weight 0 drawn at the left as a separate open marker labelled "off"."""
+    95% CI band; weight 0 drawn at the left as a separate open marker labelled "off". Where
+    the table has ``verify/fraction_of_D``, a panel of the proved share of D (t over seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -135,43 +177,34 @@ def plot_dose(t: pd.DataFrame, path: Path) -> Path:
     pos = np.unique(t.weight[t.weight > 0])
     x_off = pos[0] / 10**1.5 if len(pos) else 1.0
     many = t.controller.nunique() > 1
-    rates = {m: lab for m, lab in RATES.items() if t[m].notna().any()} or dict(RATES)
-    rows = math.ceil(len(rates) / 2)
+    how = "seeds and episodes random" if (t.ci == RANDOM).all() else "over seeds"
+    shown = [m for m in RATES if t[m].notna().any()] or list(RATES)
+    panels = {m: (f"{RATES[m]} (test split)", f"rate (mean, 95% CI: {how})") for m in shown}
+    if "verify/fraction_of_D" in formal_metrics(t):
+        panels["verify/fraction_of_D"] = (
+            "proved share of D (verify stage)",
+            "share of D (mean, 95% CI: t over seeds)",
+        )
+    rows = math.ceil(len(panels) / 2)
     fig, axes = plt.subplots(rows, 2, figsize=(9.5, 3.6 * rows), sharey=True, squeeze=False)
     axes = axes.ravel()
     groups = list(t.groupby(KEYS, sort=True))
-    for ax in axes[len(rates) :]:
+    for ax in axes[len(panels) :]:
         ax.set_visible(False)
-    for ax, (m, lab) in zip(axes, rates.items()):
-        for i, (key, g) in enumerate(groups):
-            dodge = 10 ** (0.04 * (i - (len(groups) - 1) / 2))  # lines side by side, not on top
-            color, half = f"C{i}", np.nan_to_num(g[m + "_ci95"].to_numpy(float))
-            on, y = (g.weight > 0).to_numpy(), g[m].to_numpy(float)
-            x = g.weight.to_numpy(float)[on] * dodge
-            ax.errorbar(
-                x, y[on], yerr=half[on], fmt="o-", color=color, capsize=2, elinewidth=0.8,
-                label=_label(key, many),
-            )  # fmt: skip
-            lo, hi = np.clip(y - half, 0, 1), np.clip(y + half, 0, 1)
-            ax.fill_between(x, lo[on], hi[on], color=color, alpha=0.15, lw=0)
-            if (~on).any():
-                ax.errorbar(
-                    np.full((~on).sum(), x_off * dodge), y[~on], yerr=half[~on], fmt="s",
-                    color=color, mfc="white", capsize=3,
-                )  # fmt: skip
+    factors = ", ".join(sorted(set(t.dose_factor) - {""})) or "weight"
+    for k, (ax, (m, (title, ylabel))) in enumerate(zip(axes, panels.items())):
+        _panel(ax, groups, m, x_off, many)
         ax.set_xscale("log")
         if len(pos):
             ax.axvline(x_off * 10**0.75, color="0.7", ls=":", lw=1)
         ticks = [x_off, *pos] if (t.weight == 0).any() else list(pos)
         ax.set_xticks(ticks, ["off" if x == x_off else f"{x:g}" for x in ticks])
         ax.minorticks_off()
-        factors = ", ".join(sorted(set(t.dose_factor) - {""})) or "weight"
         ax.set_xlabel(f"{factors} (log scale; off: the term's weight 0)")
-        ax.set_title(f"{lab} (test split)")
+        ax.set_title(title)
         ax.set_ylim(-0.03, 1.03)
-    how = "seeds and episodes random" if (t.ci == RANDOM).all() else "over seeds"
-    for ax in axes[::2]:
-        ax.set_ylabel(f"rate (mean, 95% CI: {how})")
+        if k % 2 == 0:
+            ax.set_ylabel(ylabel)
     axes[0].legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -188,10 +221,28 @@ def write(df: pd.DataFrame, csv: Path, png: Path, outcomes: dict | None = None) 
     return t
 
 
-def _cell(m: float, h: float) -> str:
+def _cell(m: float, h: float, spec: str = ".2f") -> str:
     if math.isnan(m):
         return "n/a"
-    return f"{m:.2f} ± {h:.2f}" if not math.isnan(h) else f"{m:.2f} ± n/a (1 seed)"
+    return f"{m:{spec}} ± {h:{spec}}" if not math.isnan(h) else f"{m:{spec}} ± n/a (1 seed)"
+
+
+FORMAT = {"verify/fraction_of_D": ".2f", "verify/level": ".3g"}  # the formal cells' format
+
+
+def _formal_lines(t: pd.DataFrame) -> list[str]:
+    """What the formal columns are, where the table has them."""
+    formal = formal_metrics(t)
+    if not formal:
+        return []
+    names = " and ".join(f"*{FORMAL[m]}* (`{m}`)" for m in formal)
+    return [
+        "",
+        f"{names}: the run's proof stage (`verify.enabled=true`), mean ± 95% CI, t over "
+        "seeds: one proof per run, so the seeds are the only random factor; a run that proved "
+        "nothing counts as 0. The level is in the units of each run's own V (its P); the "
+        "share of D compares across weights.",
+    ]
 
 
 def _how(t: pd.DataFrame) -> str:
@@ -209,8 +260,9 @@ def _how(t: pd.DataFrame) -> str:
 
 def section(t: pd.DataFrame, h: str = "##") -> list[str]:
     """The dose-response table as markdown lines (heading level ``h``)."""
+    formal = formal_metrics(t)
     head = ["factor", "loss forms", "controller", "weight", "seeds", *RATES.values()]
-    head += ["val success (suite)"]
+    head += [*(FORMAL[m] for m in formal), "val success (suite)"]
     md = [
         f"{h} Dose-response",
         "",
@@ -218,6 +270,7 @@ def section(t: pd.DataFrame, h: str = "##") -> list[str]:
         "scenario suite) against the loss term's weight, mean ± 95% CI, two-sided: "
         + _how(t)
         + "; weight 0: the term off (`dose_response.png`, `dose_response.csv`).",
+        *_formal_lines(t),
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
@@ -226,6 +279,7 @@ def section(t: pd.DataFrame, h: str = "##") -> list[str]:
         cells = [r.dose_factor, r.loss_forms or "-", r.controller or "-"]
         cells += ["off" if r.weight == 0 else f"{r.weight:g}", str(r.n_seeds)]
         cells += [_cell(r[m], r[m + "_ci95"]) for m in RATES]
+        cells += [_cell(r[m], r[m + "_ci95"], FORMAT[m]) for m in formal]
         v = r.val_success_rate
         cells += ["n/a" if math.isnan(v) else f"{v:.3f}"]
         md.append("| " + " | ".join(cells) + " |")
@@ -238,6 +292,8 @@ def section(t: pd.DataFrame, h: str = "##") -> list[str]:
             f"{'no' + r.controller if r.controller else '-'} "
             f"(validation {r.val_success_rate:.3f}); the test split at "
             f"that weight: suite success {_cell(r.suite_success_rate, r.suite_success_rate_ci95)}"
-            f", suite safe {_cell(r.suite_safe_rate, r.suite_safe_rate_ci95)}.",
+            f", suite safe {_cell(r.suite_safe_rate, r.suite_safe_rate_ci95)}"
+            + "".join(f", {FORMAL[m]} {_cell(r[m], r[m + '_ci95'], FORMAT[m])}" for m in formal)
+            + ".",
         ]
     return [*md, ""]

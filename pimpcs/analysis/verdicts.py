@@ -4,7 +4,10 @@ Each conclusion is a set of (treatment, control) controller pairs on a metric; e
 :class:`~pimpcs.analysis.paired.Comparison`. Rates are tested with the training seeds and the
 test episodes both random, two-sided (:func:`pimpcs.analysis.paired.binary`, from the runs'
 per-episode ``outcomes.json``; runs without it: Welch over seeds); continuous metrics with a
-paired t test over seeds. Holm over every comparison of one report (of one cell), the family
+paired t test over seeds. Where the runs carry the proof stage's ``verify/fraction_of_D``
+(``verify.enabled=true``), a formal claim (:data:`FORMAL_CONCLUSIONS`) on the nominal scope: a
+paired t test over seeds of the runs' proved share of D (one proof per run, so the seeds are the
+only random factor). Holm over every comparison of one report (of one cell), the family
 named on each comparison. A conclusion is *supported* (*contradicted*) where more than half of
 its comparisons are significant after Holm in (against) the claimed direction.
 """
@@ -96,6 +99,28 @@ CONCLUSIONS = [
 ]
 
 
+# The formal claims (the run's verify stage, pimpcs.runs.proof), as CONCLUSIONS: tested where
+# some run carries the metric, on the nominal scope only (a run has one proof, not one per
+# scenario), with a paired t test over seeds (pimpcs.analysis.paired.paired_seeds)
+FORMAL_CONCLUSIONS = [
+    (
+        "7. (formal) the Lyapunov loss L3 enlarges the proved region of attraction (its share "
+        "of D, vs no2, L1+L2)",
+        [("verify/fraction_of_D", +1, [(k, 2) for k in (3, 4, 5, 6, 7, 8)])],
+    ),
+]
+FORMAL_METRICS = {m for _, parts in FORMAL_CONCLUSIONS for m, _, _ in parts}
+
+
+def conclusions(df: pd.DataFrame, prefix: str = "") -> list[tuple]:
+    """The claims tested on ``prefix`` for the runs ``df``: :data:`CONCLUSIONS`, and on the
+    nominal scope (``prefix`` "") each formal claim whose metric some FINISHED run has."""
+    ok = df[df.status == "FINISHED"]
+    has = {m for m in FORMAL_METRICS if m in ok and ok[m].notna().any()}
+    formal = [c for c in FORMAL_CONCLUSIONS if not prefix and {m for m, _, _ in c[1]} & has]
+    return CONCLUSIONS + formal
+
+
 def _scenarios(prefix: str, outcomes: dict | list[dict]) -> list[str]:
     """The scenarios whose episodes a metric prefix averages (``suite_``: every one; a part of
     the expert split: its scenarios, alike in every run of ``outcomes``)."""
@@ -164,14 +189,15 @@ def compare(
 
 
 def claim_comparisons(
-    df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None
+    df: pd.DataFrame, prefix: str = "", outcomes: dict | None = None, claims: list | None = None
 ) -> list[list[Comparison]]:
-    """Per claim of CONCLUSIONS, its comparisons on ``prefix + metric`` (``suite_``: the suite's
-    means); a metric the runs do not have, or a controller missing, is left out."""
+    """Per claim (``claims``, default :func:`conclusions`), its comparisons on ``prefix +
+    metric`` (``suite_``: the suite's means); a metric the runs do not have, or a controller
+    missing, is left out."""
     ok = df[df.status == "FINISHED"]
     present = set(ok.controller.dropna())
     out = []
-    for _, parts in CONCLUSIONS:
+    for _, parts in conclusions(df, prefix) if claims is None else claims:
         out.append(
             [
                 compare(ok, str(a), str(b), metric, prefix, outcomes)
@@ -210,12 +236,13 @@ def evidence(c: Comparison) -> str:
     return txt
 
 
-def judge(per_claim: list[list[Comparison]]) -> list[dict]:
-    """The verdict of each claim from its comparisons' Holm-corrected p-values
-    (``p_holm``; never McNemar's ``p_episodes``): supported (contradicted) where more than half
-    are significant in (against) the claimed direction."""
+def judge(per_claim: list[list[Comparison]], claims: list | None = None) -> list[dict]:
+    """The verdict of each claim (``claims``, default :data:`CONCLUSIONS`) from its
+    comparisons' Holm-corrected p-values (``p_holm``; never McNemar's ``p_episodes``):
+    supported (contradicted) where more than half are significant in (against) the claimed
+    direction."""
     out = []
-    for (claim, parts), comps in zip(CONCLUSIONS, per_claim):
+    for (claim, parts), comps in zip(CONCLUSIONS if claims is None else claims, per_claim):
         sig = [c for c in comps if not math.isnan(c.p_holm) and c.p_holm < paired.ALPHA]
         # the claimed direction of each comparison's metric (prefix + metric)
         sign = {m: s for m, s, _ in parts}
@@ -261,10 +288,11 @@ def verdict_cells(
     Table I: a cell, e.g. one data size, is its own question), the family named."""
     out = []
     for f, name in zip(frames, names or [None] * len(frames)):
-        cell = [claim_comparisons(f, p, outcomes) for p in prefixes]
+        claims = [conclusions(f, p) for p in prefixes]
+        cell = [claim_comparisons(f, p, outcomes, c) for p, c in zip(prefixes, claims)]
         comps = [c for s in cell for cl in s for c in cl]
         flat = iter(with_holm(comps, family(len(comps), prefixes, name)))
-        out.append([judge([[next(flat) for _ in cl] for cl in s]) for s in cell])
+        out.append([judge([[next(flat) for _ in cl] for cl in s], c) for s, c in zip(cell, claims)])
     return out
 
 
@@ -287,7 +315,8 @@ def verdict_legend(vs: list[dict], n_cells: int = 1) -> list[str]:
     comps = [c for x in vs for c in x["tests"]]
     n_welch = sum(c.test == paired.WELCH for c in comps)
     n_random = sum(paired.random_effects(c) for c in comps)
-    n_seeds_t = sum(c.test == paired.SEEDS for c in comps)
+    n_formal = sum(c.metric in FORMAL_METRICS for c in comps)
+    n_seeds_t = sum(c.test == paired.SEEDS and c.metric not in FORMAL_METRICS for c in comps)
     fams = sorted({c.family for c in comps if c.family})
     cells = f", within each of the {n_cells} cells" if n_cells > 1 else ""
     fam = "; ".join(f"*{f}*" for f in fams) if fams else "none"
@@ -317,6 +346,14 @@ def verdict_legend(vs: list[dict], n_cells: int = 1) -> list[str]:
             f"Tracking error ({n_seeds_t} comparisons): a paired t test over seeds of the runs' "
             f"values, two-sided; the runs log no per-episode values, so these hold the episodes "
             f"fixed.",
+        ]
+    if n_formal:
+        lines += [
+            "",
+            f"The proved share of D (`verify/fraction_of_D`, {n_formal} comparisons; the runs' "
+            f"proof stage, `verify.enabled=true`): a paired t test over seeds of the runs' "
+            f"values, two-sided, in the same Holm family; one proof per run, so the seeds are "
+            f"the only random factor (a run that proved nothing counts as 0).",
         ]
     if n_welch:
         lines += [
