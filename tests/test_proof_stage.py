@@ -91,3 +91,38 @@ def test_a_tracked_run_with_the_verify_stage(tmp_path):
     with open(local) as fh:
         summary = json.load(fh)
     assert summary["level"] == m["verify/level"] and summary["P_used"] == "fit"
+
+
+def test_a_loop_without_a_fitted_p_is_proved_with_the_runs(tmp_path, monkeypatch):
+    """``verify.P`` both or fit on a loop whose linearisation has spectral radius >= 1 (no
+    fitted P): the stage proves with the run's P and says why, so the run keeps its proof (level
+    0 where nothing is proved) instead of failing after training; ``P=run`` is unchanged."""
+    from types import SimpleNamespace
+
+    import pimpcs.verification as verification
+    from pimpcs.runs.proof import prove
+    from pimpcs.verification.region import UnstableLoop
+
+    why = "the linearised closed loop has spectral radius 1 >= 1: no P"
+    calls = []
+
+    def fake(ctrl, base, which, **kw):
+        calls.append(which)
+        if which != "run":
+            raise UnstableLoop(why)
+        return _summary(0.0) | {"P_used": "run"}
+
+    monkeypatch.setattr(verification, "verify_controller_dir", fake)
+    for which in ("both", "fit"):
+        calls.clear()
+        settings = SimpleNamespace(P=which, alpha=1e-3, time_limit=5.0, max_boxes=10, float32=True)
+        s = prove(tmp_path / "ctrl", tmp_path / which, settings, 0)
+        assert calls == [which, "run"] and s["P_used"] == "run" and s["fit_refused"] == why
+        assert json.loads((tmp_path / which / "verify.json").read_text())["fit_refused"] == why
+        assert metrics(s, np.zeros((3, 2)), {})["verify/proved"] == 0.0
+    calls.clear()
+    s = prove(
+        tmp_path / "ctrl", tmp_path / "run", SimpleNamespace(**{**vars(settings), "P": "run"}), 0
+    )
+    assert calls == ["run"] and "fit_refused" not in s
+    assert issubclass(UnstableLoop, ValueError)  # callers catching ValueError still do

@@ -1,4 +1,5 @@
-"""``python -m pimpcs.tune show/export`` look-ups through the real command line.
+"""``python -m pimpcs.tune show/export`` look-ups through the real command line, and studies
+tuned on the formal metric (the run's verify stage; at the end of the file).
 
 A failed look-up must exit 2 with one line naming the option, the value and what is valid, and
 create nothing: no ``./optuna.db`` (opening a missing SQLite file creates it), no tables in a
@@ -11,11 +12,13 @@ from __future__ import annotations
 import shutil
 import sqlite3
 from pathlib import Path
+from types import SimpleNamespace
 
 import optuna
 import pytest
 
-from tests.cli import run_cli
+from pimpcs.plugins.tuning.trials import objective_error, returned_metrics
+from tests.cli import TINY_SPACE, TINY_TUNE, mlflow_runs, run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 SOURCE_EXPERIMENTS = ROOT / "conf" / "experiment"
@@ -222,3 +225,137 @@ def test_export_trial_to_out(storage: Path, tmp_path: Path) -> None:
     r = run_cli([*argv, "--trial", "1", "--out", str(out)], tmp_path, module="pimpcs.tune")
     assert r.returncode == 0, r.stderr
     assert "hidden: 12" in out.read_text()
+
+
+# ---- tuning on the formal metric: hydra.sweeper.objectives naming verify/fraction_of_D on tiny
+# settings (an ensemble job, whose members each prove their own controller, and one job per
+# seed), the refusals of objectives no job can return, the error's parts on hand-made results
+FORMAL = "hydra.sweeper.objectives=[val/success_rate,verify/fraction_of_D]"
+# the proof stage small enough for seconds (tests/test_proof_stage.py's settings), and the
+# search space's activations those the proof encloses (elu is refused)
+VERIFY = ["verify.enabled=true", "verify.time_limit=20", "verify.P=fit",
+          "hydra.sweeper.search_space.activation.choices=[sigmoid,tanh]"]  # fmt: skip
+
+
+def _study(tmp_path, name: str, *extra: str) -> list[str]:
+    return [
+        "+sweep=tune", "-m", *TINY_TUNE, *TINY_SPACE, f"hydra.sweeper.study_name={name}",
+        "hydra.sweeper.n_trials=1", "hydra.sweeper.n_parallel=1", *extra,
+    ]  # fmt: skip
+
+
+def _seed_runs(db, trial_number: int):
+    _, runs = mlflow_runs(db, "tune")
+    trial = next(r for r in runs if r.data.tags.get("role") == "trial"
+                 and r.data.tags["optuna_trial"] == str(trial_number))  # fmt: skip
+    seeds = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == trial.info.run_id]
+    return trial, sorted(seeds, key=lambda r: r.data.tags["seed"])
+
+
+def _tuned_on_the_proved_share(tmp_path, tiny_cache, name: str, seeds: list[int], *extra):
+    """A one-trial study on val/success_rate and verify/fraction_of_D: the trial COMPLETE,
+    each seed's run with its own proof's metrics, the trial told (and its MLflow run given)
+    the mean over its seeds of what the seeds' runs logged."""
+    seeds_arg = f"hydra.sweeper.seeds=[{','.join(map(str, seeds))}]"
+    r = run_cli([*_study(tmp_path, name, FORMAL, *VERIFY, seeds_arg, *extra), tiny_cache], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    study = optuna.load_study(study_name=name, storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    (t,) = study.trials
+    assert t.state.name == "COMPLETE"
+    trial, runs = _seed_runs(tmp_path / "mlflow.db", t.number)
+    assert [x.data.tags["seed"] for x in runs] == [str(s) for s in seeds]
+    for x in runs:  # each seed's run proved its own controller
+        m = x.data.metrics
+        assert {"verify/level", "verify/proved", "verify/fraction_of_D"} <= set(m)
+        assert 0 <= m["verify/fraction_of_D"] <= 1
+    for i, k in enumerate(("val/success_rate", "verify/fraction_of_D")):
+        want = sum(x.data.metrics[k] for x in runs) / len(runs)
+        assert t.values[i] == pytest.approx(want) and trial.data.metrics[k] == pytest.approx(want)
+        for x in runs:
+            got = trial.data.metrics[f"seed{x.data.tags['seed']}_{k}"]
+            assert got == pytest.approx(x.data.metrics[k])
+
+
+@pytest.mark.slow
+def test_an_ensemble_study_tunes_on_each_members_proof(tmp_path, tiny_cache):
+    """The default: one job trains seeds 0 and 1 together; each member proves its own
+    controller and returns ``seed<s>/verify/*``."""
+    _tuned_on_the_proved_share(tmp_path, tiny_cache, "ens", [0, 1])
+
+
+@pytest.mark.slow
+def test_a_study_of_one_job_per_seed_tunes_on_its_proof(tmp_path, tiny_cache):
+    """``hydra.sweeper.ensemble=false``: the job's run returns its ``verify/*``."""
+    _tuned_on_the_proved_share(
+        tmp_path, tiny_cache, "per-seed", [0], "hydra.sweeper.ensemble=false"
+    )
+
+
+def test_a_study_whose_proof_stage_cannot_run_is_refused(tmp_path):
+    """Exit 2 before any study or run exists, naming the option, the value and what works:
+    verify/* objectives with ``verify.enabled=false`` (the default); the stage on with the
+    default search space, whose ``elu`` the proof does not enclose."""
+    cases = [
+        ([FORMAL], "hydra.sweeper.objectives=[val/success_rate,verify/fraction_of_D]",
+         ["verify.enabled=false", "add verify.enabled=true"]),
+        ([FORMAL, "verify.enabled=true"],
+         "hydra.sweeper.search_space.activation.choices=[sigmoid,tanh,elu] is invalid",
+         ["not elu", "e.g. hydra.sweeper.search_space.activation.choices=[sigmoid,tanh]"]),
+    ]  # fmt: skip
+    for extra, option, parts in cases:
+        r = run_cli(_study(tmp_path, "off", *extra), tmp_path)
+        assert r.returncode == 2, r.stderr[-2000:]
+        assert option in r.stderr and all(p in r.stderr for p in parts), r.stderr[-2000:]
+        assert "Traceback" not in r.stderr
+        assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "mlflow.db").exists()
+
+
+def test_a_run_proving_an_activation_the_proof_does_not_enclose_is_refused(
+    tmp_path, monkeypatch, capsys
+):
+    """``verify.enabled=true model.activation=elu``: exit 2 at the start, not after training."""
+    from pimpcs.cli.main import main
+    from tests.cli import TINY
+    from tests.refusals import run_hydra
+
+    args = [*TINY, "verify.enabled=true", "model.activation=elu"]
+    code, err = run_hydra(main, "pimpcs", args, tmp_path, monkeypatch, capsys)
+    assert code == 2 and "model.activation=elu" in err and "sigmoid, tanh" in err, err[-2000:]
+    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / ".cache").exists()
+
+
+def _job(value) -> SimpleNamespace:
+    return SimpleNamespace(return_value=value)
+
+
+class _Failed:
+    @property
+    def return_value(self):
+        raise RuntimeError("the job raised")
+
+
+def test_the_metrics_each_seed_returned_by_hand():
+    ens = _job({"seed0/a": 1.0, "seed0/verify/level": 0.5, "seed2/a": 3.0})
+    assert returned_metrics([ens], [0, 1, 2], True) == [
+        {"a": 1.0, "verify/level": 0.5}, None, {"a": 3.0}
+    ]  # fmt: skip
+    assert returned_metrics([_Failed()], [0, 1], True) == [None, None]
+    per_seed = [_job({"a": 1.0}), _Failed(), _job(None), _job({})]
+    assert returned_metrics(per_seed, [0, 1, 2, 3], False) == [{"a": 1.0}, None, None, None]
+
+
+def test_an_objective_no_finished_job_returned_is_named_with_what_they_did():
+    returned = [{"val/success_rate": 1.0, "val/safe_rate": 1.0, "success_rate": 0.5,
+                 "data/n_aux": 100.0}, None]  # fmt: skip
+    assert objective_error(["val/success_rate", "val/safe_rate"], returned, 3) is None
+    assert objective_error(["val/success_rate"], [None, None], 3) is None  # failed: not told why
+    why = objective_error(["val/success_rate", "verify/fraction_of_D"], returned, 3)
+    assert why.startswith(
+        "hydra.sweeper.objectives=[val/success_rate,verify/fraction_of_D] is invalid"
+    )
+    assert "trial 3 returned no verify/fraction_of_D" in why and "verify.enabled=true" in why
+    assert "4 metrics: " in why and "at the top level success_rate" in why
+    assert "the groups data/*, val/*" in why
+    typo = objective_error(["val/sucess_rate"], returned, 0)
+    assert "returned no val/sucess_rate;" in typo and "the closest val/success_rate" in typo
+    assert "verify.enabled" not in typo

@@ -325,6 +325,15 @@ def _build_verify(cfg: DictConfig, foundation: Built) -> Any:
             "of the plant's state only (its closed loop under the nominal model); use "
             "verify.enabled=false"
         )
+    act = OmegaConf.select(cfg, "model.activation")
+    if v.enabled and act is not None:
+        from pimpcs.verification.enclosure import ACTS
+
+        if act not in ACTS:  # refused now, not after training
+            raise ConfigError(
+                f"verify.enabled=true with model.activation={act}: the proof stage encloses "
+                f"{', '.join(ACTS)}; use one of them or verify.enabled=false"
+            )
     return v
 
 

@@ -24,20 +24,34 @@ log = logging.getLogger(__name__)
 
 def prove(ctrl: Path, out: Path, settings: Any, seed: int) -> dict[str, Any]:
     """Prove the folder ``ctrl``'s closed loop (its ``P`` beside it as ``P.npy``); the
-    certificates and ``verify.json`` are written in ``out``."""
+    certificates and ``verify.json`` are written in ``out``. Where no ``P`` can be fitted to
+    the loop (``verify.P`` fit or both; its linearisation has spectral radius >= 1), the proof
+    uses the run's ``P`` (``fit_refused`` says why): the run keeps its proof, level 0 where
+    nothing is proved, instead of failing after training."""
     from pimpcs.verification import verify_controller_dir
+    from pimpcs.verification.region import UnstableLoop
 
     out.mkdir(parents=True, exist_ok=True)
-    summary = verify_controller_dir(
-        ctrl,
-        out / "roa",
-        which=settings.P,
-        alpha=settings.alpha,
-        time_limit=settings.time_limit,
-        max_boxes=settings.max_boxes,
-        float32=settings.float32,
-        seed=seed,
-    )
+
+    def run(which: str) -> dict[str, Any]:
+        return verify_controller_dir(
+            ctrl,
+            out / "roa",
+            which=which,
+            alpha=settings.alpha,
+            time_limit=settings.time_limit,
+            max_boxes=settings.max_boxes,
+            float32=settings.float32,
+            seed=seed,
+        )
+
+    try:
+        summary = run(settings.P)
+    except UnstableLoop as e:
+        if settings.P == "run":
+            raise
+        log.warning("verify: P=fit refused (%s); proving with the run's P", e)
+        summary = run("run") | {"fit_refused": str(e)}
     (out / "verify.json").write_text(json.dumps(summary, indent=1, default=float))
     return summary
 

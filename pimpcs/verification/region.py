@@ -232,6 +232,10 @@ def _ball_first(
     return ball if ball.ok else None
 
 
+class UnstableLoop(ValueError):
+    """The learned closed loop's linearisation has spectral radius >= 1: no fitted ``P``."""
+
+
 def fit_closed_loop_P(
     cl: ClosedLoop, Q: np.ndarray | None = None, trace: float | None = None
 ) -> np.ndarray:
@@ -247,11 +251,18 @@ def fit_closed_loop_P(
     Q = np.eye(cl.nx) if Q is None else Q
     rho = float(np.max(np.abs(np.linalg.eigvals(A))))
     if rho >= 1:
-        raise ValueError(f"the linearised closed loop has spectral radius {rho:.4g} >= 1: no P")
+        raise UnstableLoop(f"the linearised closed loop has spectral radius {rho:.4g} >= 1: no P")
     gamma = 0.5 * (1 + rho)
     P = scipy.linalg.solve_discrete_lyapunov((A / gamma).T, Q)
     P = 0.5 * (P + P.T)
     return P * ((trace or cl.nx) / np.trace(P))
 
 
-__all__ = ["METHOD", "RegionProof", "choose_band", "fit_closed_loop_P", "prove_region"]
+__all__ = [
+    "METHOD",
+    "RegionProof",
+    "UnstableLoop",
+    "choose_band",
+    "fit_closed_loop_P",
+    "prove_region",
+]

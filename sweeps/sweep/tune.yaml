@@ -4,6 +4,11 @@
 # its seeds as one stacked ensemble; hydra.sweeper.ensemble=false: one job per seed).
 #   python -m pimpcs +sweep=tune -m [hydra.sweeper.n_trials=60] [hydra.sweeper.study_name=NAME]
 #   narrow or widen a range: hydra.sweeper.search_space.w4.high=1e5
+#   on the proved share of D too (the verify stage; elu is not enclosed by the proof):
+#     python -m pimpcs +sweep=tune -m verify.enabled=true \
+#       'hydra.sweeper.objectives=[val/success_rate,verify/fraction_of_D]' \
+#       'hydra.sweeper.search_space.activation.choices=[sigmoid,tanh]' \
+#       hydra.sweeper.study_name=tune-no6-formal
 defaults:
   - override /controller: no6
   - override /hydra/sweeper: pimpcs_optuna

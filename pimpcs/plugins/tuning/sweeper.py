@@ -110,8 +110,10 @@ class OptunaSweeper(Scheduling, Sweeper):
 
         assert self.config is not None and self.launcher is not None
         clashes = overridden_dimensions(self.space, arguments)
-        if clashes:  # before anything is written: no study, no run
-            print("pimpcs: configuration error: " + "\n  ".join(clashes), file=sys.stderr)
+        formal = self._formal_refusal(arguments)
+        if clashes or formal:  # before anything is written: no study, no run
+            why = [*clashes, *([formal] if formal else [])]
+            print("pimpcs: configuration error: " + "\n  ".join(why), file=sys.stderr)
             sys.exit(2)
         cfg = self.config
         self.storage = self.storage or default_storage()
@@ -177,6 +179,41 @@ class OptunaSweeper(Scheduling, Sweeper):
             return ensemble_refusal(build_spec(loader.load_sweep_config(self.config, arguments)))
         except Exception:  # a bad config: each job reports it
             return None
+
+    def _formal_refusal(self, arguments: list[str]) -> str | None:
+        """Why the study's proof stage could not give its results, or None: ``verify/*``
+        objectives with the stage off (it is part of a tracked run: ``verify.enabled`` and
+        ``tracking.enabled``), or the stage on with activations in the search space that it
+        does not enclose (those trials would fail). An objective that no job returns
+        otherwise stops the study at its first trial
+        (:class:`~pimpcs.plugins.tuning.trials.ObjectiveNotReturned`)."""
+        from pimpcs.verification.enclosure import ACTS
+
+        formal = [k for k in self.objectives if k.startswith("verify/")]
+        try:
+            cfg = self.hydra_context.config_loader.load_sweep_config(self.config, arguments)
+        except Exception:  # a bad config: each job reports it
+            return None
+        off = [k for k in ("verify.enabled", "tracking.enabled")
+               if not OmegaConf.select(cfg, k, default=False)]  # fmt: skip
+        if formal and off:
+            return (
+                f"hydra.sweeper.objectives=[{','.join(self.objectives)}] is invalid: "
+                f"{', '.join(formal)} {'is' if len(formal) == 1 else 'are'} logged only by "
+                f"the proof stage of a tracked run, and the jobs would run with "
+                f"{', '.join(k + '=false' for k in off)}: add " + " ".join(k + "=true" for k in off)
+            )
+        for name, d in self.space.items() if "verify.enabled" not in off else ():
+            choices = list(d.get("choices", ())) if d.get("key") == "model.activation" else []
+            if bad := [c for c in choices if c not in ACTS]:
+                return (
+                    f"hydra.sweeper.search_space.{name}.choices=[{','.join(choices)}] is "
+                    f"invalid with verify.enabled=true: the proof stage encloses "
+                    f"{', '.join(ACTS)}, not "
+                    f"{', '.join(bad)}; e.g. hydra.sweeper.search_space.{name}.choices="
+                    f"[{','.join(c for c in choices if c in ACTS)}]"
+                )
+        return None
 
 
 def _not_the_tracking_store(storage: str, tracking_uri: str | None) -> None:

@@ -3,15 +3,19 @@ mean over seeds of the objectives, and mirrored in MLflow.
 
 MLflow gets one parent run per study, a child run per trial (parameters, per-seed and mean
 metrics, ``optuna_trial``), the seeds' own runs nested under the trial, and the Pareto front as
-a table and a plot on the parent. A trial with any failed seed is told FAIL and the study goes on.
+a table and a plot on the parent. A trial with any failed seed is told FAIL and the study goes on;
+an objective that a finished job did not return at all is a configuration error
+(:class:`ObjectiveNotReturned`): the trial is told FAIL and the study stops.
 """
 
 from __future__ import annotations
 
+import difflib
 import logging
 import math
 import os
 import socket
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +29,15 @@ if TYPE_CHECKING:
     import optuna
 
 log = logging.getLogger(__name__)
+
+
+class ObjectiveNotReturned(SystemExit):
+    """An objective of ``hydra.sweeper.objectives`` that the trial's finished jobs did not
+    return: every trial would lack it, so the study stops (exit 2) with the message."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
 
 
 class Trials(Recovery):
@@ -170,7 +183,19 @@ class Trials(Recovery):
         return run.info.run_id, jobs
 
     def _told(self, study, client, trial, run_id: str, results: Sequence[Any]) -> None:
-        """Tell a trial the results of its jobs and stop its heartbeat."""
+        """Tell a trial the results of its jobs and stop its heartbeat; an objective that a
+        finished job did not return: the trial told FAIL, then :class:`ObjectiveNotReturned`."""
+        import optuna
+
+        returned = returned_metrics(results, self.seeds, self.ensemble)
+        why = objective_error(self.objectives, returned, trial.number)
+        if why is not None:
+            if self._tell_optuna(study, trial, state=optuna.trial.TrialState.FAIL):
+                client.set_tag(run_id, "failure_reason", why[:5000])
+                client.set_terminated(run_id, "FAILED")
+            self.beat.discard(self._trial_id(trial.number))
+            print(f"pimpcs: configuration error: {why}", file=sys.stderr)
+            raise ObjectiveNotReturned(why)
         if self.ensemble:
             per_seed = ensemble_values(results[0], self.seeds, self.objectives)
         else:
@@ -239,6 +264,61 @@ class Trials(Recovery):
         client.set_tag(parent, "mlflow.note.content", note)
         client.set_terminated(parent, "FINISHED")
         print((out / "pareto.md").read_text())
+
+
+def returned_metrics(
+    results: Sequence[Any], seeds: Sequence[int], ensemble: bool
+) -> list[dict[str, Any] | None]:
+    """Per seed, the metrics its job returned (an ensemble job's ``seed<s>/<metric>`` without
+    the prefix), or None where the job failed or returned nothing for that seed."""
+
+    def value(r: Any) -> dict | None:
+        try:
+            v = r.return_value
+        except Exception:  # the job raised
+            return None
+        return v if isinstance(v, dict) and v else None
+
+    if not ensemble:
+        return [value(r) for r in results]
+    v = value(results[0]) if results else None
+    per = [
+        {k[len(f"seed{s}/") :]: x for k, x in v.items() if k.startswith(f"seed{s}/")} if v else {}
+        for s in seeds
+    ]
+    return [m or None for m in per]
+
+
+def objective_error(
+    objectives: Sequence[str], returned: Sequence[dict | None], trial: int
+) -> str | None:
+    """Why ``objectives`` cannot be told, where a finished job (``returned``: per seed its
+    metrics, None where it failed) lacks one: the option, its value, what is missing and the
+    metrics the jobs did return; None where every finished job has every objective."""
+    got = [m for m in returned if m is not None]
+    missing = [k for k in objectives if any(k not in m for m in got)]
+    if not missing:
+        return None
+    names = sorted(set().union(*got))
+    hint = ""
+    if any(k.startswith("verify/") for k in missing) and not any(
+        n.startswith("verify/") for n in names
+    ):
+        hint = (
+            " (the verify/* metrics come from the proof stage of a tracked run: add "
+            "verify.enabled=true)"
+        )
+    close = dict.fromkeys(c for k in missing for c in difflib.get_close_matches(k, names, 4, 0.6))
+    parts = [f"the closest {', '.join(close)}"] if close else []
+    parts += [f"at the top level {', '.join(n for n in names if '/' not in n)}"]
+    parts += [
+        f"the groups {', '.join(sorted({n.split('/')[0] + '/*' for n in names if '/' in n}))}"
+    ]
+    return (
+        f"hydra.sweeper.objectives=[{','.join(objectives)}] is invalid: the jobs of trial "
+        f"{trial} returned no {', '.join(missing)}{hint}; they returned {len(names)} metrics: "
+        + "; ".join(parts)
+    )
 
 
 def ensemble_values(
