@@ -1,16 +1,19 @@
 """The ablation through the real command line, its MLflow records and the report."""
 
+import json
 import re
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from pimpcs.tracking.run_record import CHART_SECTION, KINDS, view_state
 from tests.cli import TINY, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
@@ -329,6 +332,65 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
     assert "runs trained one by one" in p.stdout + p.stderr
 
 
+# ---- the saved views' state against the installed MLflow UI (no server) -------------------------
+
+SPACE = ("weights.w2", "train.lr")  # a tuning study's search space
+
+
+def _bundles() -> str:
+    import mlflow
+
+    js = Path(mlflow.__file__).parent / "server/js/build/static/js"
+    return "".join(p.read_text(errors="replace") for p in sorted(js.glob("*.js")))
+
+
+def _kept() -> set[str]:
+    """The keys of a shared view's state MLflow's runs page applies: the search facets, and
+    the UI state's keys less the ones it leaves out (the runs' expansion, pins, visibility)."""
+    src = _bundles()
+    facets = re.search(r'(\["searchFilter","orderByKey"[^\]]*\])', src)
+    ui = re.search(r'(\["selectedColumns","columnOrder"[^\]]*\]),\w+=(\[[^\]]*\])', src)
+    assert facets and ui, "MLflow's UI no longer lists a shared view's keys this way"
+    return {*json.loads(facets[1]), *(set(json.loads(ui[1])) - set(json.loads(ui[2])))}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_view_sets_only_what_a_shared_view_keeps(kind):
+    kept = _kept()
+    for only_runs in (False, True):
+        state = view_state(kind, (), only_runs, SPACE if kind == "tuning" else ())
+        assert set(state) <= kept, set(state) - kept
+        assert {"compareRunCharts", "compareRunSections", "isAccordionReordered"} <= set(state)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_chart_view_opens_on_the_view_metrics(kind):
+    """One first section, open, its order kept; a bar chart per metric column in the columns'
+    order; a parallel-coordinates chart where the kind's varied parameters are known."""
+    params = SPACE if kind == "tuning" else ()
+    state = view_state(kind, params=params)
+    (section,) = state["compareRunSections"]
+    assert section["name"] == CHART_SECTION and section["display"]
+    assert state["isAccordionReordered"]
+    charts = state["compareRunCharts"]
+    assert {c["metricSectionId"] for c in charts} == {section["uuid"]}
+    assert len({c["uuid"] for c in charts}) == len(charts)
+    cols = [c.split("`")[1] for c in state["columnOrder"] if c.startswith("metrics.")]
+    bars = [c for c in charts if c["type"] == "BAR"]
+    assert [c["metricKey"] for c in bars] == cols == [c["displayName"] for c in bars]
+    assert charts[: len(bars)] == bars  # the bars first
+    parallel = [c for c in charts if c["type"] == "PARALLEL"]
+    sort = state["orderByKey"].split("`")[1]
+    if kind in ("dose", "peers"):
+        assert not parallel
+    else:
+        (p,) = parallel
+        assert p["selectedMetrics"] == [sort] and p["selectedParams"]
+        assert not any(k.startswith(("aux.", "optuna_trial")) for k in p["selectedParams"])
+    if kind == "tuning":
+        assert parallel[0]["selectedParams"] == list(SPACE)
+
+
 # ---- the MLflow UI in a real browser -------------------------------------------------------------
 
 
@@ -401,6 +463,46 @@ def _check_the_views_menu(page, base: str, eid: str, link: str, child, parent) -
     assert not page.get_by_text(parent.info.run_name, exact=True).count()
 
 
+def _chart_titles(page, stop: str, steps: int = 40) -> list[str]:
+    """The chart view's card titles from the top, in order, until a card titled ``stop``
+    (MLflow draws only the cards in sight: the chart area is scrolled down to it)."""
+    area = page.get_by_test_id("experiment-view-compare-runs-chart-area")
+    cards = page.get_by_test_id("experiment-view-compare-runs-card")
+    titles: list[str] = []
+    for _ in range(steps):
+        for t in cards.all_inner_texts():
+            if t.split("\n")[0] not in titles:
+                titles.append(t.split("\n")[0])
+        if stop in titles:
+            break
+        area.evaluate("e => e.scrollBy(0, 300)")
+        page.wait_for_timeout(300)
+    return titles
+
+
+def _check_the_chart_view(page, link: str, runs) -> None:
+    """The view's chart view (the runs table's "Chart" toggle): its first section holds a bar
+    chart per metric column of the view, in the columns' order (those some run logged: MLflow
+    hides empty charts), then the parallel-coordinates chart of the controller against the
+    sort metric; no chart of another metric (``baseline/``, ``diag/``, ...) comes before."""
+    page.goto(link)
+    page.get_by_role("columnheader", name="suite_success_rate").first.wait_for(timeout=120e3)
+    page.locator('label:has(input[value="CHART"])').first.click()  # the toggle's radio
+    logged = {k for r in runs for k in r.data.metrics}
+    cols = [c.split("`")[1] for c in view_state()["columnOrder"] if c.startswith("metrics.")]
+    want = [k for k in cols if k in logged]
+    assert len(want) >= 4, (want, sorted(logged)[:20])  # else the check below says little
+    area = page.get_by_test_id("experiment-view-compare-runs-chart-area")
+    cards = page.get_by_test_id("experiment-view-compare-runs-card")
+    cards.first.wait_for(timeout=120e3)
+    assert area.inner_text().startswith(CHART_SECTION), area.inner_text()[:200]
+    titles = _chart_titles(page, "Parallel Coordinates")
+    assert titles[: len(want) + 1] == [*want, "Parallel Coordinates"], titles[:20]
+    par = cards.filter(has_text="Parallel Coordinates").first
+    par.scroll_into_view_if_needed()  # drawn once in sight: its axes, then the runs
+    par.get_by_text("controller", exact=True).first.wait_for(timeout=60e3)
+
+
 def _check_the_model_page(page, base: str, eid: str, lm, hist, data_name: str) -> None:
     """The model's page: the last epoch's loss, the loss term's name, its datasets."""
     page.goto(f"{base}/#/experiments/{eid}/models/{lm.model_id}?workflowType=machine_learning")
@@ -449,6 +551,8 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
     - the "Views" menu lists pimpcs's views, and from the plain runs page (where MLflow's
       "Runs" breadcrumb lands) it brings the view back; the controller-runs-only view drops
       the aggregate row;
+    - the view's chart view opens on the headline metrics, in the view's order, and the
+      controller's parallel-coordinates chart, before any other metric's chart;
     - the parent's description leads with the verdicts and links the full report;
     - the run's model is its output (not an input); the model page shows the last epoch's
       loss and lists D and the test episodes as its datasets;
@@ -487,6 +591,7 @@ def test_mlflow_ui_shows_the_curated_runs_in_a_browser(sweep):
         shot(page, "mlflow-runs")
         base, eid = link.split("/#/")[0], child.info.experiment_id
         _check_the_views_menu(page, base, eid, link, child, parent)
+        _check_the_chart_view(page, link, runs)
         _check_the_model_page(page, base, eid, lm, hist, data_name)
         shot(page, "mlflow-model")
         _check_the_parent_page(page, base, eid, parent)
