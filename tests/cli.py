@@ -16,6 +16,10 @@ TINY = [
     "eval.test.n=3",
     "eval.val.n=2",
     "eval.timing_runs=1",
+    # what no test of a TINY run reads unless it asks (+PLOTS): the runtimes' latencies (exports,
+    # gcc, 2,000 calls each: ~1.5 s a run) and the plots (~1.5 s)
+    "eval.runtime_latency=false",
+    "eval.plots=false",
     "aux.n_in=200",
     "aux.n_origin=100",
     "n_jobs=1",
@@ -23,6 +27,9 @@ TINY = [
     # solver (~8 s) in every fresh cache (tests/test_expert_codegen.py tests the generated one)
     "expert.backend=interpreted",
 ]
+
+# a TINY run that draws its plots (the case plots and diagnostics.png)
+PLOTS = ["eval.plots=true"]
 
 # TINY for a tuning study: without the keys its search space sets (overriding those is an error)
 TINY_TUNE = [a for a in TINY if a.split("=")[0] not in ("train.epochs", "aux.n_in")]

@@ -97,6 +97,8 @@ def pytest_runtest_logreport(report):
     (``--durations`` prints only when the session finishes; a run stopped by a timeout keeps
     these)."""
     path = os.environ.get("PIMPCS_DURATIONS_LOG")
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        return  # the controller gets each worker's reports too: logged there, once
     if path and report.when in ("setup", "call", "teardown"):
         with open(path, "a") as f:
             f.write(f"{report.duration:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from pimpcs.tracking.run_record import CHART_SECTION, KINDS, view_state
-from tests.cli import TINY, mlflow_runs, run_cli
+from tests.cli import PLOTS, TINY, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -29,6 +29,7 @@ def sweep(tmp_path_factory):
             "controller=no1,no7",
             "seed=0,1",
             *TINY,
+            *PLOTS,  # the browser test opens each run's plots
             "hydra.sweep.dir=multirun/tiny",
         ],
         d,

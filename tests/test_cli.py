@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.cli import TINY, mlflow_runs, run_cli
+from tests.cli import PLOTS, TINY, mlflow_runs, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -14,7 +14,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, tiny_cache):
     d = tmp_path_factory.mktemp("run")
-    args = [*TINY, tiny_cache, "seed=1", "train.epochs=4", "tracking.register_model=quadrotor"]
+    args = [*TINY, *PLOTS, tiny_cache, "seed=1", "train.epochs=4"]
+    args += ["tracking.register_model=quadrotor"]
     p = run_cli(args, d)
     assert p.returncode == 0, p.stderr[-3000:]
     return d, p

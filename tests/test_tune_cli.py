@@ -231,9 +231,9 @@ def test_export_trial_to_out(storage: Path, tmp_path: Path) -> None:
 # settings (an ensemble job, whose members each prove their own controller, and one job per
 # seed), the refusals of objectives no job can return, the error's parts on hand-made results
 FORMAL = "hydra.sweeper.objectives=[val/success_rate,verify/fraction_of_D]"
-# the proof stage small enough for seconds (tests/test_proof_stage.py's settings), and the
+# the proof stage cut to 5 s (its result only has to be told, not large), and the
 # search space's activations those the proof encloses (elu is refused)
-VERIFY = ["verify.enabled=true", "verify.time_limit=20", "verify.P=fit",
+VERIFY = ["verify.enabled=true", "verify.time_limit=5", "verify.P=fit",
           "hydra.sweeper.search_space.activation.choices=[sigmoid,tanh]"]  # fmt: skip
 
 

@@ -10,4 +10,4 @@ test: {n: 100, seed: 2, per_seed: false}
 test_cases: null
 timing_runs: 3   # closed-loop 15 s runs timed per controller (CPU time)
 runtime_latency: true  # latency/<runtime>_us of TorchScript, ONNX, numpy, C (~3 s per run)
-plots: true
+plots: true  # the case plots and the loss terms' diagnostics.png

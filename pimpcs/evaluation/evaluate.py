@@ -54,7 +54,7 @@ class EvalSettings:
     timing_runs: int = setting(3, ge=0)
     # latency of every deployable runtime beside the MPC (~3 s per run: exports, gcc, timing)
     runtime_latency: bool = True
-    plots: bool = True
+    plots: bool = True  # the case plots and the loss terms' diagnostics.png
     delta: float = setting(0.05, gt=0, lt=1)  # cert.delta: bounds hold at confidence 1 - delta
     cert_target: float = setting(0.95, gt=0, lt=1)  # cert.target: bound to size the test for
 

@@ -382,7 +382,7 @@ def _log_files(
     mlflow.log_artifact(str(t / "P.npy"))
     mlflow.log_artifact(str(t / "P.json"))
     if res.diagnostics:  # what each loss term did (pimpcs.learn.diagnostics)
-        _log_diagnostics(run_id, uri, res.diagnostics, t, name)
+        _log_diagnostics(run_id, uri, res.diagnostics, t, name, spec.eval.plots)
     (t / "benchmark.json").write_text(to_json(ev.benchmark))
     (t / "benchmark.md").write_text(markdown(ev.benchmark) + "\n")
     mlflow.log_artifact(str(t / "benchmark.json"))
@@ -425,15 +425,16 @@ def _overrides(spec) -> list[str]:
     return [*out, f"seed={spec.seed}"]
 
 
-def _log_diagnostics(run_id: str, uri: str, diag: list[dict], tmp: Path, title: str) -> None:
+def _log_diagnostics(
+    run_id: str, uri: str, diag: list[dict], tmp: Path, title: str, plot: bool
+) -> None:
     """``diag/<term>/<stat>`` metrics at each diagnosed epoch, the last ones also without a
-    step, ``diagnostics.json`` and the plot ``diagnostics.png`` (gradient shares over epochs)."""
+    step, ``diagnostics.json`` and, with ``plot`` (``eval.plots``), the plot
+    ``diagnostics.png`` (gradient shares over epochs)."""
     import json
 
     import mlflow
     from mlflow.entities import Metric
-
-    from pimpcs.learn.diagnostics import plot_shares
 
     now = int(time.time() * 1000)
 
@@ -451,7 +452,10 @@ def _log_diagnostics(run_id: str, uri: str, diag: list[dict], tmp: Path, title: 
         client.log_batch(run_id, metrics=ms[i : i + 1000], synchronous=True)
     (tmp / "diagnostics.json").write_text(json.dumps(diag, indent=1))
     mlflow.log_artifact(str(tmp / "diagnostics.json"))
-    mlflow.log_artifact(str(plot_shares(diag, tmp / "diagnostics.png", f"{title}: loss terms")))
+    if plot:
+        from pimpcs.learn.diagnostics import plot_shares
+
+        mlflow.log_artifact(str(plot_shares(diag, tmp / "diagnostics.png", f"{title}: loss terms")))
 
 
 def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:
