@@ -17,15 +17,18 @@ per control step either way.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 from typing import Any
 
 import casadi as ca
 import numpy as np
+import torch
 
 from pimpcs.deploy.weights import _Activation, _weights
 from pimpcs.learn.lyapunov import V
+from pimpcs.learn.model import ACTIVATIONS, MLP, ModelSettings
 from pimpcs.simulation.simulate import _plant
 from pimpcs.systems.base import System, constraint_values, quadratic_form, total_input
 from pimpcs.util.ccompile import SHARED_FLAGS, cached_library
@@ -140,8 +143,6 @@ class _CKernel:
     function's own evaluation here)."""
 
     def __init__(self, so: str, F: ca.Function) -> None:
-        import ctypes
-
         self._lib = ctypes.CDLL(so)  # kept alive with the function pointer
         self._fn = getattr(self._lib, F.name())
         dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_longlong)
@@ -237,8 +238,6 @@ def network_of(policy: Any) -> Any:
     """The :class:`pimpcs.learn.model.MLP` behind a policy (``policy.model``, or the policy
     itself; a TorchScript export of one is rebuilt from its weights and checked against it), or
     ``None`` where there is none to compile (any other callable)."""
-    from pimpcs.learn.model import MLP
-
     for m in (policy, getattr(policy, "model", None)):
         if isinstance(m, MLP):
             return m
@@ -250,10 +249,6 @@ def network_of(policy: Any) -> Any:
 def _from_torchscript(scripted: Any) -> Any:
     """An :class:`~pimpcs.learn.model.MLP` with ``scripted``'s weights where ``scripted`` is the
     TorchScript export of one (same layers, same outputs on test states), else ``None``."""
-    import torch
-
-    from pimpcs.learn.model import ACTIVATIONS, MLP, ModelSettings
-
     try:
         sd = {k: v.detach() for k, v in scripted.state_dict().items()}
         kids = [c.original_name for c in scripted.net.children()]

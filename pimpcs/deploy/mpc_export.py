@@ -43,6 +43,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from pimpcs.deploy.c_source import C_NAME, c_base, c_literal, c_template, c_vector, macro_prefix
@@ -141,8 +142,6 @@ def _sources(
     """(mpc_expert.c, mpc_fallback.h, mpc_fallback.c, sizes) of ``expert_settings`` (the
     fallback settings): CasADi's generated solver and the templates ``c/mpc_fallback.h`` /
     ``.c`` filled in."""
-    import casadi as ca
-
     lbg, _, nw, lbx, ubx, _, src = _compiled(system, expert_settings)
     if src is None:  # not reached with fallback_settings
         raise ValueError("the C fallback needs the generated sqpmethod solver")
@@ -242,8 +241,6 @@ def export_mpc_c(
 def mpc_manifest(system: Any, mpc: MPCSettings, name: str = C_NAME) -> dict[str, Any]:
     """``system.json``'s ``mpc_fallback``: the files, the C API, the sizes, the layout, the
     expert settings and the success criterion baked into the C fallback, and its build."""
-    import casadi as ca
-
     expert_settings = fallback_settings(system, mpc)
     n = MPCCNames.of(name)
     sizes = _sources(system, expert_settings, name)[-1]

@@ -19,9 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from pimpcs.evaluation.baselines import BASELINES, batch_baseline
-from pimpcs.evaluation.safety import SafetyFilter, certificate, filter_latency
+from pimpcs.evaluation.safety import SafetyFilter, certificate, episodes_needed, filter_latency
 from pimpcs.expert import MPCSettings
 from pimpcs.expert.data import ExpertRollouts, expert_rollouts
 from pimpcs.simulation.metrics import SCENARIO_METRICS, safes, scenario_metrics, successes
@@ -275,8 +276,6 @@ def markdown(result: dict[str, Any], label: str = "controller", split: str = "te
 def certificate_summary(result: dict[str, Any], delta: float, target: float) -> str:
     """Per scenario: the bounds at ``1 - delta`` and the episodes a bound of ``target`` needs
     at the observed rate (``-`` where the observed rate is at or below the target)."""
-    from pimpcs.evaluation.safety import episodes_needed
-
     lines = [
         f"Certificate (exact Clopper-Pearson, confidence {1 - delta:.2f}): lower bounds on the "
         f"success and safe probabilities; episodes for a bound of {target}",
@@ -307,8 +306,6 @@ class ControllerPolicy:
         self.nonfinite_calls = 0
 
     def __call__(self, s: np.ndarray) -> np.ndarray:
-        import torch
-
         s = np.atleast_2d(np.asarray(s, dtype=float))
         try:
             with torch.inference_mode():
@@ -335,8 +332,6 @@ class ControllerPolicy:
 
 def _probe(model: Any, pt: Path, system: System) -> None:
     """The controller's output on a probe batch of the system's states is (batch, nu)."""
-    import torch
-
     b = 3
     probe = np.zeros((b, system.nx)) + np.linspace(-0.01, 0.01, b)[:, None]  # near the origin
     try:
@@ -377,8 +372,6 @@ def load_controller(controller_dir: Path, system: System) -> ControllerPolicy:
     ``controller.pt`` must load as TorchScript and return (batch, nu) on a probe batch; every
     failure is a ValueError naming the file and what was expected.
     """
-    import torch
-
     pt, sj = controller_dir / "controller.pt", controller_dir / "system.json"
     for f in (pt, sj):
         if not f.is_file():

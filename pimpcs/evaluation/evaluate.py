@@ -28,6 +28,7 @@ from pimpcs.evaluation.benchmark import (
 from pimpcs.evaluation.safety import SafetyFilter, SafetySettings
 from pimpcs.expert import NMPC, MPCSettings
 from pimpcs.expert.data import ExpertRollouts, expert_rollouts
+from pimpcs.expert.estimation import ObservedPolicy
 from pimpcs.expert.mpc import solver_library
 from pimpcs.learn.lyapunov import V
 from pimpcs.simulation.metrics import NOMINAL_HEADLINE, expert_split, split_means
@@ -386,8 +387,6 @@ def evaluate(
     estimators for each simulation), and ``P`` (on the augmented state) enters the plant's
     metrics and baselines as its block on the plant's states (``d = 0``).
     """
-    from pimpcs.expert.estimation import ObservedPolicy
-
     surrogate = SurrogatePolicy(model)
 
     def fresh() -> Any:

@@ -25,6 +25,7 @@ from pimpcs.simulation.scenarios import Realization
 from pimpcs.simulation.simulate import SimSettings, simulate
 from pimpcs.systems.base import System, check_length
 from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.outputs import atomic_path
 from pimpcs.util.parallel import pool
 from pimpcs.util.progress import progress
 from pimpcs.util.schema import setting, validate
@@ -365,8 +366,6 @@ EXPORT_FILES = ("dataset.npz", "system.json")  # what :func:`export` writes
 def export(dataset: Dataset, system: System, out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``dataset.npz`` and ``system.json`` into ``out_dir``, each through a temporary
     file renamed into place (a crash never leaves half a file)."""
-    from pimpcs.util.outputs import atomic_path
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     npz, sysjson = (out / f for f in EXPORT_FILES)

@@ -29,6 +29,9 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from pimpcs.expert import codegen
+from pimpcs.expert.estimation import Estimator, rk4_disturbed
+from pimpcs.systems.augmented import DisturbanceAugmented, plant
 from pimpcs.systems.base import System, check_length, rk4
 from pimpcs.util import interrupts
 from pimpcs.util.schema import setting, validate
@@ -166,8 +169,6 @@ def _nlp(system: System, st: MPCSettings) -> tuple[dict, np.ndarray, np.ndarray,
     xs = ca.SX.sym("s", nx)
     vs = ca.SX.sym("v", nu)
     if st.disturbance_model:
-        from pimpcs.expert.estimation import rk4_disturbed
-
         d = ca.SX.sym("d", len(system.velocity_states))
         x_t, v_t = ca.SX.sym("x_s", nx), ca.SX.sym("v_s", nu)
         fd = ca.Function("step", [xs, vs, d], [rk4_disturbed(system, xs, vs, d, system.dt_c)])
@@ -237,8 +238,6 @@ def _compiled(system: System, st: MPCSettings) -> tuple:
 def generated_source(nlp: dict, max_iter: int, reuse_factorization: bool = True) -> str:
     """The C source of ``nlp``'s sqpmethod + qrqp solver with its success check
     (:func:`pimpcs.expert.codegen.generate_source`)."""
-    from pimpcs.expert import codegen
-
     plugin, opts = _solver_options("sqpmethod", max_iter)
     solver = ca.nlpsol(codegen.NAME, plugin, nlp, opts)
     check = codegen.check_function(codegen.kkt_function(nlp))
@@ -250,15 +249,11 @@ def solver_library(system: System, settings: MPCSettings, cache_root: str | None
     cache under ``cache_root`` (built there on a miss; once per process without one); None
     where the settings use the interpreted solver or no solver can be built (logged once).
     Call it where workers are started, and give them the path (``NMPC(library=...)``)."""
-    from pimpcs.systems.augmented import plant
-
     system = plant(system)  # an augmented state's MPC is its base's
     st = settings.for_system(system)
     src = _compiled(system, st)[-1]
     if src is None:
         return None
-    from pimpcs.expert import codegen
-
     lib = codegen.library(src, cache_root)
     if lib is None and st.backend == "generated":
         raise RuntimeError(
@@ -289,8 +284,6 @@ class NMPC:
     library: str | None = None
 
     def __post_init__(self) -> None:
-        from pimpcs.systems.augmented import DisturbanceAugmented
-
         # an augmented system's state (s, d) (a surrogate's input, learner.inputs=disturbance):
         # the offset-free MPC of its base solves from s with d known instead of estimated
         self.augmented: DisturbanceAugmented | None = None
@@ -306,8 +299,6 @@ class NMPC:
         self.estimator = None  # set below; reset() needs the attribute
         st = self.settings
         if st.estimates:
-            from pimpcs.expert.estimation import Estimator
-
             self.estimator = Estimator(self.params, st)
         self.reset()
 
@@ -325,8 +316,6 @@ class NMPC:
         self._lbg, self._ubg, self._nw, self._lbx, self._ubx, self._solvers, src = built
         self._generated = None
         if src is not None:
-            from pimpcs.expert import codegen
-
             lib = self.library or codegen.library(src, None)
             if lib is None and st.backend == "generated":
                 raise RuntimeError(

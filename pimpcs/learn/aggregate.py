@@ -32,6 +32,7 @@ import numpy as np
 
 from pimpcs.expert import MPCSettings
 from pimpcs.expert.data import Dataset, expert_rollouts
+from pimpcs.expert.estimation import ObservedPolicy
 from pimpcs.learn.expert_labels import Labelled, before_failure, concat, label_rollouts, to_dataset
 from pimpcs.simulation.metrics import safes, successes
 from pimpcs.simulation.scenarios import Realization, Scenario, draw_starts
@@ -217,8 +218,6 @@ def _observed_rollouts(
 ) -> tuple[Any, np.ndarray]:
     """The learner on ``(s, d_hat)`` behind the offset-free expert's observer: the rollouts and
     the visited ``(s, d_hat)`` (states after the last call, never labelled, keep its estimate)."""
-    from pimpcs.expert.estimation import ObservedPolicy
-
     observed = ObservedPolicy(policy, learner, mpc)
     roll = simulate(observed, s0, system, sim, real)
     nd = learner.nx - system.nx

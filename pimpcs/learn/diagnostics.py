@@ -26,7 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from pimpcs.learn.losses import HINGES, TERMS, LossSet, term_rows
+from pimpcs.learn.losses import HINGES, TERMS, LossSet, term_label, term_rows
 from pimpcs.systems.base import System
 
 STATS = ("value", "active", "grad_norm", "grad_share", "grad_cos")
@@ -116,8 +116,6 @@ def plot_shares(history: Sequence[dict[str, float]], path, title: str = ""):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
-
-    from pimpcs.learn.losses import term_label
 
     epochs = np.array([h["epoch"] for h in history], dtype=int)
     terms = [t for t in TERMS if any(f"{t}/grad_share" in h for h in history)]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -150,8 +151,6 @@ def export_torchscript(model: MLP, path: str) -> None:
     The exported module is a float32 copy; it equals the in-process model exactly when that
     was trained in float32 (the default), up to rounding otherwise.
     """
-    import warnings
-
     m = copy.deepcopy(model).float().eval()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # TorchScript is deprecated in torch 2.13 but works

@@ -16,6 +16,7 @@ from typing import Any
 
 import mlflow
 import numpy as np
+from mlflow.models import infer_signature
 
 # the model as code (MLflow's models-from-code), loaded by MLflow, not imported here
 CONTROLLER_MODEL_CODE = Path(__file__).with_name("controller_pyfunc.py")
@@ -58,7 +59,6 @@ def _log(
     registered: str | None,
 ) -> Any:
     import torch
-    from mlflow.models import infer_signature
 
     return mlflow.pyfunc.log_model(
         name=name,

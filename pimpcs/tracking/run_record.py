@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import shlex
+import time
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -360,8 +361,6 @@ def set_view(
     """Give the experiment the runs views of ``kind`` (tuning: with the study's objectives
     and search-space parameters as columns) and record the kind and the columns, so that the
     runs that follow keep them (:func:`pimpcs.tracking.store.ensure_experiment`)."""
-    import time
-
     import mlflow
 
     client = mlflow.MlflowClient(uri)

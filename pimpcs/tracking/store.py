@@ -23,6 +23,8 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from pimpcs.util import interrupts
+
 log = logging.getLogger(__name__)
 
 
@@ -348,8 +350,6 @@ def tracked_run(
     signal cannot leave a run created but not yet guarded.
     """
     import mlflow
-
-    from pimpcs.util import interrupts
 
     mlflow.set_tracking_uri(uri)
     exp_id = ensure_experiment(uri, experiment, default_kind=default_kind)

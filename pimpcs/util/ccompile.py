@@ -21,6 +21,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from pimpcs.util.cache import ArtifactCache
+
 # a shared library for ctypes or CasADi's external: the C export's and the plant's flags
 SHARED_FLAGS = ("-std=c99", "-O2", "-shared", "-fPIC")
 STDERR_TAIL = 4000  # characters of the compiler's messages kept in the error
@@ -121,7 +123,6 @@ def cached_library(
             c.write_text(src)
             build([c], out, flags)
         return out
-    from pimpcs.util.cache import ArtifactCache
 
     def produce() -> bytes:
         with tempfile.TemporaryDirectory(prefix=f"pimpcs-{group}-") as d:

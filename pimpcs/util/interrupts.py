@@ -21,14 +21,17 @@ their parent's death and kept solving (then idled 300 s). Here:
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import ctypes
 import logging
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import FrameType
@@ -103,8 +106,6 @@ def _in_critical(frame: FrameType | None) -> bool:
 
 def _redeliver(signum: int) -> None:
     """Timer thread: hand a held-back signal to the main thread again (soon outside the call)."""
-    import _thread
-
     with _lock:
         if _state.active and _state.pending is not None:
             _state.redeliveries += 1
@@ -308,8 +309,6 @@ def install_exit_handlers() -> dict[int, object]:
         global last_signal
         last_signal = signum
         if _in_critical(frame):  # not inside a database call: re-delivered right after it
-            import _thread
-
             t = threading.Timer(REDELIVER_S, _thread.interrupt_main, args=(signum,))
             t.daemon = True
             t.start()
@@ -384,8 +383,6 @@ def _watch_parent(parent_pid: int, grace_s: float | None) -> None:
     while os.getppid() == parent_pid:
         time.sleep(POLL_S)
     if grace_s is not None and _state.active:
-        import _thread
-
         _state.detail = f"parent process {parent_pid} is gone"
         _thread.interrupt_main(signal.SIGTERM)
         t_end = time.monotonic() + grace_s
@@ -421,9 +418,6 @@ def crash_report(prog: str, exc: BaseException, inputs: str, log_dir: str | None
     """An unexpected exception as one line on stderr (the command, the error, its input and
     where the traceback is) and the traceback in ``<log_dir>/<prog>-error.log`` (a new file in
     the temporary directory without one); returns the exit code 1."""
-    import tempfile
-    import traceback
-
     text = "".join(traceback.format_exception(exc))
     name = prog.replace(" ", "-").replace("python -m ", "")
     try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -89,8 +90,6 @@ def check_ray_reachable(address: str | None, setting: str, timeout: float = 5.0)
     """Whether something listens at an explicit ``host:port``: Ray 2.61 answers an address
     where nothing listens with an authentication error, which would send a user after a token.
     Raises :class:`RayUnreachable` naming ``setting`` and the value; ``auto``/null: no check."""
-    import socket
-
     ep = ray_endpoint(address) if address else None
     if ep is None:
         return

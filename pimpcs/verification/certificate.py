@@ -24,9 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from pimpcs.verification.ball import ball_bound
 from pimpcs.verification.enclosure import ClosedLoop, Network, decrease_bounds, v_bounds
 from pimpcs.verification.frame import Frame, certify_invertible, frame_of, v_bounds_w
-from pimpcs.verification.intervals import TRANSCENDENTAL_ULPS
+from pimpcs.verification.intervals import TRANSCENDENTAL_ULPS, Iv
 from pimpcs.verification.loading import sha256, system_from_dict
 from pimpcs.verification.search import Shell
 
@@ -122,8 +123,6 @@ def load(path: Path) -> Loaded:
 
 def state_box(lo: np.ndarray, hi: np.ndarray, T: np.ndarray | None, center: np.ndarray):
     """A box of plant states containing ``s* + T w`` for ``w`` in ``[lo, hi]`` (outward)."""
-    from pimpcs.verification.intervals import Iv
-
     W = Iv(lo, hi)
     Z = W if T is None else W @ np.asarray(T, float).T
     S = Z + center
@@ -262,8 +261,6 @@ def check(path: Path, controller_dir: Path | None = None) -> dict[str, Any]:
         fr = frame_of(c.T, P)
     leaves = 0
     if ball:  # recomputed from R and k alone: the bounds a, e, L and the levels they give
-        from pimpcs.verification.ball import ball_bound
-
         b = ball_bound(c.cl, P, alpha, fr, float(ball["R"]), int(ball["k"]))
         if not b.holds(alpha):
             return no(f"the ball R={ball['R']:.6g}: a + L >= beta or rho_in^2 >= its level")

@@ -24,7 +24,7 @@ from pimpcs.systems.base import System, rk4
 from pimpcs.verification.elementary import itanh, relu, sigmoid
 from pimpcs.verification.frame import v_bounds_w
 from pimpcs.verification.intervals import U64, Iv, clip
-from pimpcs.verification.netjac import first_layer, tight_jacobian
+from pimpcs.verification.netjac import _second, first_layer, tight_jacobian
 from pimpcs.verification.quadratic import _sum_last, quad, v_bounds
 from pimpcs.verification.taylor import linearised_upper, second_order_upper
 
@@ -167,8 +167,6 @@ class Network:
         lip = {"sigmoid": 0.25, "tanh": 1.0, "relu": 1.0, "identity": 1.0}[self.act]
         if self.act == "relu":
             return np.full(len(self.u_mean), np.inf)
-        from pimpcs.verification.netjac import _second
-
         x = Iv(np.asarray(lo, float), np.asarray(hi, float))
         stages: list[tuple[str, Any, np.ndarray]] = []  # (kind, what, local rounding bound)
         acc = 3 * U32 * (x.mag() + np.abs(self.s_mean)) / self.s_std * 2  # a priori, so far

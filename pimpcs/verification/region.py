@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pimpcs.verification.ball import BallProof, prove_ball
-from pimpcs.verification.enclosure import ClosedLoop
+from pimpcs.verification.enclosure import ClosedLoop, quad
 from pimpcs.verification.falsify import Counterexample, falsify, report_state, scan_levels
 from pimpcs.verification.frame import Frame, make_frame
 from pimpcs.verification.search import Shell, prove_shell
@@ -101,8 +101,6 @@ class _Outward:
 
 def _near_inner_end(cex: np.ndarray | None, P: np.ndarray, a: float, b: float) -> bool:
     """A violation nearer the shell's inner level than its outer one (in log scale)."""
-    from pimpcs.verification.enclosure import quad
-
     return cex is not None and quad(cex, P) < np.sqrt(a * b)
 
 
