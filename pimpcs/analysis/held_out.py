@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 import pandas as pd
+from scipy.stats import binomtest
 
 from pimpcs.analysis.distribution import FAMILIES, label, parse
 
@@ -26,8 +27,6 @@ def left_out(trained: tuple[str, ...], families: dict[str, tuple[str, ...]] = FA
 
 
 def _ci(k: int, n: int) -> tuple[float, float]:
-    from scipy.stats import binomtest
-
     ci = binomtest(k, n).proportion_ci(0.95, method="exact")
     return float(ci.low), float(ci.high)
 

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from pimpcs.tracking.store import flatten
+
 # settings the sweep varies on purpose (not "other settings"), and bookkeeping
 VARIED = ("controller", "seed", "loss_set.", "aux.", "tracking.", "run_name", "ensemble_",
           "hydra.", "cache_dir", "n_jobs", "backend", "ray_address", "train.threads",
@@ -92,7 +94,6 @@ def default_settings(experiment_overrides: list[str]) -> dict[str, str]:
     from omegaconf import OmegaConf
 
     from pimpcs.config.nodes import CONF
-    from pimpcs.tracking.store import flatten
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(str(CONF), version_base=None):

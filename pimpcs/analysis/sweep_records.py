@@ -8,7 +8,11 @@ command line, :mod:`pimpcs.cli.report`, prints them without it).
 
 from __future__ import annotations
 
+import json
+import os
+import tempfile
 from pathlib import Path
+from unittest import mock
 
 import pandas as pd
 
@@ -70,11 +74,6 @@ def load_runs(
 
 def load_outcomes(uri: str, run_ids: list[str]) -> dict[str, dict | None]:
     """Each run's ``outcomes.json`` (None for a run that has none: logged before it existed)."""
-    import json
-    import os
-    import tempfile
-    from unittest import mock
-
     import mlflow
 
     client = mlflow.MlflowClient(uri)
@@ -95,9 +94,6 @@ BASELINES = "baselines.json"  # the sweep parent's artifact: the baselines on th
 def load_baselines(uri: str, parent: str | None) -> dict[str, dict[str, dict[str, float]]]:
     """``{baseline: {scenario: {metric: value}}}`` from the parent's artifact ``baselines.json``
     (older sweeps: its ``baseline/<baseline>/<scenario>/<metric>`` metrics)."""
-    import json
-    import tempfile
-
     import mlflow
 
     if parent is None:

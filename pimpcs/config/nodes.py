@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -94,8 +95,6 @@ def known_top_level_keys() -> set[str]:
 def check_top_level_keys(cfg: DictConfig) -> None:
     """A top-level key no pimpcs config defines (``+sed=3`` for ``seed=3``) is refused, with
     the nearest known keys: Hydra's ``+`` adds any key, which pimpcs would silently ignore."""
-    import difflib
-
     known = known_top_level_keys()
     unknown = sorted(k for k in cfg if k not in known)
     if unknown:

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import socket
+import sqlite3
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from hydra.utils import to_absolute_path
 
 from pimpcs.config.nodes import ConfigError
+from pimpcs.tracking.store import ForeignStore, check_store, resolve_uri, sqlite_file
+from pimpcs.util.outputs import OutputClash, Source, check_outputs, sqlite_store
 
 TRACKING_SCHEMES = ("sqlite", "http", "https", "postgresql", "postgresql+psycopg2", "mysql")
 
@@ -56,10 +61,6 @@ def _check_model_name(name: str) -> None:
 
 def _check_parent(t: Tracking) -> None:
     """The parent run exists in the store (read only for SQLite: a missing store has none)."""
-    import sqlite3
-
-    from pimpcs.tracking.store import resolve_uri, sqlite_file
-
     uri = resolve_uri(t.uri)
     db = sqlite_file(uri)
     found: bool | None = None
@@ -111,16 +112,11 @@ def _check_uri(t: Tracking) -> None:
                 f"tracking.uri={t.uri!r} is invalid: cannot create files in {path.parent} "
                 f"({e.strerror}); give a writable path, e.g. sqlite:////abs/dir/mlflow.db"
             ) from None
-        from pimpcs.tracking.store import ForeignStore, check_store
-
         try:  # an Optuna study or any other program's database: MLflow must not touch it
             check_store(f"sqlite:///{path}", value=t.uri)
         except ForeignStore as e:
             raise ConfigError(str(e)) from None
     elif scheme in ("http", "https"):  # MLflow's client retries a closed port for minutes
-        import socket
-        from urllib.parse import urlsplit
-
         u = urlsplit(t.uri)
         try:
             port = u.port or (443 if scheme == "https" else 80)
@@ -186,9 +182,6 @@ def store_sources(cache_dir: str | None, tracking_uri: str | None, tracking_key:
     """The stores a command uses, as :class:`pimpcs.util.outputs.Source`: the artifact cache
     (its whole folder) and the MLflow store (``tracking_uri``; None: ``./mlflow.db``, the
     default every command resolves) with its companions and ``mlartifacts/``."""
-    from pimpcs.tracking.store import resolve_uri, sqlite_file
-    from pimpcs.util.outputs import Source, sqlite_store
-
     out = []
     if cache_dir:
         d = Path(to_absolute_path(str(cache_dir)))
@@ -202,8 +195,6 @@ def store_sources(cache_dir: str | None, tracking_uri: str | None, tracking_key:
 
 def check_writes(outputs: list, sources: list) -> None:
     """:func:`pimpcs.util.outputs.check_outputs` as a :class:`ConfigError` (exit 2 at start)."""
-    from pimpcs.util.outputs import OutputClash, check_outputs
-
     try:
         check_outputs(outputs, sources)
     except OutputClash as e:

@@ -3,6 +3,7 @@ losses, the model and training, the evaluation; validated at start, before any s
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ from pimpcs.config.paths import (
     writable_file,
 )
 from pimpcs.config.suite import build_data, build_eval, build_safety
+from pimpcs.util.ccompile import c_compiler
 from pimpcs.util.outputs import Output, read_dir
 from pimpcs.util.schema import check, setting
 
@@ -99,8 +101,6 @@ def build_foundation(cfg: DictConfig) -> Built:
     except ValueError as e:
         raise ConfigError(str(e)) from None
     if expert.backend == "generated":  # asked for explicitly: never quietly interpreted
-        from pimpcs.util.ccompile import c_compiler
-
         try:
             c_compiler()
         except RuntimeError as e:
@@ -352,8 +352,6 @@ def _check_model_fits(spec: RunSpec) -> None:
     """The networks' training memory (weights, gradients, Adam's two moments, and a batch's
     activations forward and back), estimated before anything is allocated, against half of
     this machine's memory."""
-    import os
-
     from pimpcs.learn.model import parameter_count
 
     sys_ = spec.foundation.learner_system

@@ -6,6 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.config.nodes import (
@@ -82,8 +84,6 @@ def build_data(cfg: DictConfig, system: Any) -> tuple[Any, tuple[Any, ...]]:
 
 def _task_overrides(cfg: DictConfig) -> list[str]:
     """The command line's overrides: from Hydra's runtime, else a composed config's node."""
-    from hydra.core.hydra_config import HydraConfig
-
     try:
         return list(HydraConfig.get().overrides.task)
     except ValueError:
@@ -93,8 +93,6 @@ def _task_overrides(cfg: DictConfig) -> list[str]:
 
 def _no_duplicate_choices(cfg: DictConfig, group: str) -> None:
     """``group=[a,a]``: Hydra merges the two into one config entry; refuse it, naming the key."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     try:
         parsed = OverridesParser.create().parse_overrides(_task_overrides(cfg))
     except Exception:  # Hydra accepted them already; nothing more to say here

@@ -28,6 +28,8 @@ from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf
 
+from pimpcs.config import ConfigError, build_spec, ensemble_refusal
+
 log = logging.getLogger(__name__)
 
 MEMBER_KEYS = ("controller", "seed")
@@ -63,8 +65,6 @@ def merge_jobs(
 def _merge_group(
     jobs: list[list[str]], compose: Callable[[list[str]], DictConfig]
 ) -> list[list[str]]:
-    from pimpcs.config import ConfigError, build_spec, ensemble_refusal
-
     ctrls = [_value(j, "controller") for j in jobs]
     seeds = [_value(j, "seed") for j in jobs]
     cs, ss = _unique(ctrls), _unique(seeds)

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from hydra.core.hydra_config import HydraConfig
 from hydra.core.singleton import Singleton
 from hydra.core.utils import JobReturn, filter_overrides, run_job, setup_globals
 from hydra.plugins.launcher import Launcher
@@ -41,8 +42,6 @@ def _run_on_worker(
     singleton_state: dict[Any, Any],
 ) -> JobReturn:
     """One Hydra job inside a Ray worker: Hydra's globals restored, then ``run_job``."""
-    from hydra.core.hydra_config import HydraConfig
-
     setup_globals()
     Singleton.set_state(singleton_state)
     HydraConfig.instance().set_config(sweep_config)

@@ -12,6 +12,9 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from pimpcs.config import ConfigError, check_writes, store_sources, writable_dir
+from pimpcs.util.outputs import Output
+
 
 def _refuse(message: str) -> None:
     print(f"pimpcs: configuration error: {message}", file=sys.stderr)
@@ -21,9 +24,6 @@ def _refuse(message: str) -> None:
 def _folder(config: DictConfig, key: str) -> None:
     """``key``'s folder can be made, and it is not inside a store the run uses (the cache,
     the MLflow store's files and artifacts): Hydra writes its ``.hydra/`` and log there."""
-    from pimpcs.config import ConfigError, check_writes, store_sources, writable_dir
-    from pimpcs.util.outputs import Output
-
     try:
         value = OmegaConf.select(config, key)
     except Exception as e:  # an interpolation that does not resolve

@@ -10,7 +10,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,7 @@ from pimpcs.expert.data import Dataset, ExpertRollouts, expert_rollouts
 from pimpcs.expert.feasibility import filter_dataset
 from pimpcs.expert.mpc import for_workers
 from pimpcs.learn.aggregate import RoundCallback, aggregate
-from pimpcs.learn.auxiliary import sample_aux
+from pimpcs.learn.auxiliary import AuxSettings, sample_aux
 from pimpcs.learn.lyapunov import LyapunovFit, fit_P
 from pimpcs.learn.train import EpochCallback, TrainResult, train, train_ensemble
 from pimpcs.util.cache import ArtifactCache
@@ -149,8 +149,6 @@ def lyapunov_profile(spec: RunSpec, cache: ArtifactCache, d: Dataset, data_key: 
 
 def _train(spec: RunSpec, d: Dataset, fit: LyapunovFit, on_epoch=None, epochs=None, quiet=False):
     """The run's training on ``d`` (its aux states drawn from ``d``'s box)."""
-    from dataclasses import replace
-
     ts = spec.train if epochs is None else replace(spec.train, epochs=epochs)
     system = spec.foundation.learner_system
     aux = sample_aux(d.s, spec.aux, spec.seed, system) if spec.loss_set.uses_aux else None
@@ -179,10 +177,6 @@ def robust_data(
     on_round: RoundCallback | None = None,
 ) -> tuple[Dataset, list[dict[str, float]]]:
     """D grown by perturbed expert rollouts and DAgger rounds (:mod:`pimpcs.learn.aggregate`)."""
-    from dataclasses import replace
-
-    from pimpcs.learn.auxiliary import AuxSettings
-
     f, ds = spec.foundation, spec.data
     if not ds.robust:
         return d, []
@@ -291,8 +285,6 @@ def train_together(specs: list[RunSpec], prep: Prepared) -> list[tuple[TrainResu
     rows), nothing else. ValueError where ensemble training is not the same as training each
     alone: robust data (D then depends on the seed), or runs that differ in more.
     """
-    from dataclasses import replace
-
     s0 = specs[0]
     for sp in specs[1:]:
         if replace(sp, seed=s0.seed, loss_set=s0.loss_set, aux=s0.aux) != s0:

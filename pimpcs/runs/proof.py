@@ -12,6 +12,7 @@ certificates (``verify/*.cert.npz``) are re-checked by ``python -m pimpcs.verify
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -91,8 +92,6 @@ def plot_slices(summary: dict[str, Any], ctrl: Path, path: Path, n: int = 61) ->
     """2-D slices of the proved set (its boundary ``V = level`` and the inner level) through
     the centre, over the sampled decrease ratio ``V(F(s)) / V(s)`` of the closed loop: one panel
     per pair of consecutive states, the others at the centre."""
-    import dataclasses
-
     import matplotlib
 
     matplotlib.use("Agg")

@@ -23,7 +23,13 @@ from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
+from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
+
+from pimpcs.config import build_spec
+from pimpcs.tracking.store import close_stale_runs, ensure_experiment, process_tags, resolve_uri
+from pimpcs.util import interrupts
+from pimpcs.util.cache import ArtifactCache
 
 log = logging.getLogger(__name__)
 
@@ -40,14 +46,11 @@ class MLflowSweepCallback(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         import mlflow
-        from hydra.utils import to_absolute_path
 
         _joblib_sequential_progress_fix()
 
         from pimpcs.analysis.aggregates import AGGREGATE, ROW_KIND
         from pimpcs.tracking.run_record import set_view, split_settings, sweep_kind
-        from pimpcs.tracking.store import ensure_experiment, process_tags, resolve_uri
-        from pimpcs.util import interrupts
 
         if not config.tracking.enabled:
             return
@@ -118,9 +121,6 @@ class MLflowSweepCallback(Callback):
             return
         import mlflow
 
-        from pimpcs.tracking.store import close_stale_runs
-        from pimpcs.util import interrupts
-
         client = mlflow.MlflowClient(self.uri)
         signum = interrupts.last_signal if signum is None else signum
         if client.get_run(self.run_id).info.status == "RUNNING":
@@ -144,8 +144,6 @@ class MLflowSweepCallback(Callback):
             return
         import mlflow
 
-        from pimpcs.util import interrupts
-
         # Hydra calls this from a `finally`: a sweep stopped by a signal (here, or in a job that
         # exited 130/143) is being unwound; it gets no report and ends KILLED, with its jobs.
         signum = interrupts.stopping_signal(sys.exc_info()[1])
@@ -165,8 +163,6 @@ class MLflowSweepCallback(Callback):
         status = "FINISHED"
         self._log_summary(client, config)
         if self.report:
-            from hydra.utils import to_absolute_path
-
             from pimpcs.analysis.report import build_report
 
             out = Path(to_absolute_path(config.hydra.sweep.dir)) / "report"
@@ -332,10 +328,8 @@ def prewarm(config: DictConfig) -> dict:
 
     Returns the baselines of the test split ``{baseline: {scenario: metrics}}``.
     """
-    from pimpcs.config import build_spec
     from pimpcs.evaluation.evaluate import mpc_references
     from pimpcs.runs.pipeline import hull_points, load_data, lyapunov_profile
-    from pimpcs.util.cache import ArtifactCache
 
     spec = build_spec(config)
     f = spec.foundation

@@ -5,18 +5,39 @@ The command that calls them is :mod:`pimpcs.cli.main` (``python -m pimpcs``)."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+import numpy as np
+import torch
+from hydra import compose
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import get_original_cwd
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from pimpcs.analysis.table_i import controller_label, controller_number, term_label
 from pimpcs.config import build_spec
+from pimpcs.deploy.export import export_all
+from pimpcs.learn.diagnostics import plot_shares
+from pimpcs.learn.model import n_parameters
+from pimpcs.runs.proof import run_stage
 from pimpcs.simulation.metrics import HEADLINE
-from pimpcs.tracking.run_record import CONTROLLER_RUN, ROW_KIND
+from pimpcs.tracking.run_record import (
+    CONTROLLER_RUN,
+    ROW_KIND,
+    by_split,
+    defined,
+    run_description,
+    split_settings,
+)
+from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
+from pimpcs.util.cache import ArtifactCache
 
 log = logging.getLogger("pimpcs")
 
@@ -26,8 +47,6 @@ def _log_metrics(metrics: dict[str, float]) -> None:
 
 
 def is_multirun() -> bool:
-    from hydra.core.hydra_config import HydraConfig
-
     try:
         return HydraConfig.get().mode.name == "MULTIRUN"
     except ValueError:
@@ -37,10 +56,6 @@ def is_multirun() -> bool:
 def _sweep_parent() -> dict[str, str] | None:
     """The sweep's parent MLflow run, written by
     :class:`pimpcs.runs.sweep.MLflowSweepCallback`."""
-    import json
-
-    from hydra.core.hydra_config import HydraConfig
-
     try:
         f = Path(HydraConfig.get().sweep.dir) / "mlflow_parent.json"
     except ValueError:
@@ -52,9 +67,6 @@ def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:
     """The runs of an ensemble job: ``ensemble_controllers`` (each composed as
     ``controller=<name>`` with the job's other overrides) x ``ensemble_seeds``, as
     (config, spec) pairs. Raises ConfigError before anything is written."""
-    from dataclasses import replace
-
-    from omegaconf import open_dict
 
     def plain(c: DictConfig) -> DictConfig:  # without the hydra node: not resolvable here
         return OmegaConf.create(OmegaConf.to_container(c))
@@ -62,9 +74,6 @@ def ensemble_members(cfg: DictConfig, spec) -> list[tuple[DictConfig, Any]]:
     if not spec.ensemble_controllers:
         pairs = [(plain(cfg), spec)]
     else:
-        from hydra import compose
-        from hydra.core.hydra_config import HydraConfig
-
         ov = HydraConfig.get().overrides
         task = [o for o in ov.task if o.split("=")[0] != "controller"]
         # the command line's search path (a system's or experiment's conf folder of one's own)
@@ -96,7 +105,6 @@ def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict
     raises the first failure."""
     from pimpcs.learn.train import TrainingDiverged
     from pimpcs.runs import pipeline
-    from pimpcs.util.cache import ArtifactCache
 
     specs = [sp for _, sp in members]
     cache = ArtifactCache(specs[0].foundation.cache_dir)
@@ -132,13 +140,8 @@ def run_tracked(cfg: DictConfig, spec, prepared=None, trained=None) -> dict[str,
     ``trained``: an ensemble's shared stages and this run's member)."""
 
     import mlflow
-    from hydra.utils import get_original_cwd
 
-    from pimpcs.learn.model import n_parameters
     from pimpcs.runs import pipeline
-    from pimpcs.tracking.run_record import split_settings
-    from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
-    from pimpcs.util.cache import ArtifactCache
 
     try:
         base = get_original_cwd()
@@ -248,8 +251,6 @@ class _TrainingLog:
 
     @staticmethod
     def _metrics(terms: dict[str, float]) -> dict[str, float]:
-        from pimpcs.tracking.run_record import defined
-
         return defined({f"train/{term_label(k)}": v for k, v in terms.items()})
 
     def on_epoch(self, epoch: int, terms: dict[str, float]) -> None:
@@ -300,14 +301,9 @@ def _log_outputs(
     """The run's outputs into its MLflow run: the controller in every deployable form, the
     logged model, the metrics linked to it and their data, P, diagnostics, the benchmark, the
     outcomes and the plots."""
-    import tempfile
-
     import mlflow
-    import torch
 
-    from pimpcs.deploy.export import export_all
     from pimpcs.tracking.mlflow_model import episodes_dataset, log_controller_model, log_dataset
-    from pimpcs.tracking.run_record import by_split, defined, run_description
 
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
@@ -326,8 +322,6 @@ def _log_outputs(
         )
         mlflow.log_artifacts(str(ctrl), "controller")
         # the proof stage (verify.enabled): its metrics join the run's, linked to the model
-        from pimpcs.runs.proof import run_stage
-
         proof, proof_dir = run_stage(spec, ctrl, stages.fit.P, stages.dataset.s, ev.visited, t)
         metrics.update(proof)
         if proof_dir is not None:
@@ -369,10 +363,7 @@ def _log_files(
 ) -> None:
     """P, the per-term diagnostics, the benchmark, the outcomes and the plots, written in ``t``
     and logged as the run's artifacts."""
-    import json
-
     import mlflow
-    import numpy as np
 
     from pimpcs.evaluation.benchmark import markdown, to_json
     from pimpcs.evaluation.evaluate import plot_case
@@ -409,8 +400,6 @@ def _run_summary(spec, no: int | None) -> str:
 def _overrides(spec) -> list[str]:
     """The command-line overrides that reproduce this run (an ensemble member's: its own
     controller and seed in place of the ensemble's lists)."""
-    from hydra.core.hydra_config import HydraConfig
-
     try:
         task = list(HydraConfig.get().overrides.task)
     except ValueError:
@@ -431,8 +420,6 @@ def _log_diagnostics(
     """``diag/<term>/<stat>`` metrics at each diagnosed epoch, the last ones also without a
     step, ``diagnostics.json`` and, with ``plot`` (``eval.plots``), the plot
     ``diagnostics.png`` (gradient shares over epochs)."""
-    import json
-
     import mlflow
     from mlflow.entities import Metric
 
@@ -453,15 +440,12 @@ def _log_diagnostics(
     (tmp / "diagnostics.json").write_text(json.dumps(diag, indent=1))
     mlflow.log_artifact(str(tmp / "diagnostics.json"))
     if plot:
-        from pimpcs.learn.diagnostics import plot_shares
-
         mlflow.log_artifact(str(plot_shares(diag, tmp / "diagnostics.png", f"{title}: loss terms")))
 
 
 def run_untracked(spec, prepared=None, trained=None) -> dict[str, float]:
     """``tracking.enabled=false``: the same pipeline, metrics to the log only."""
     from pimpcs.runs import pipeline
-    from pimpcs.util.cache import ArtifactCache
 
     cache = ArtifactCache(spec.foundation.cache_dir)
     _, _, ev, summary = pipeline.run(spec, cache, prepared=prepared, trained=trained)

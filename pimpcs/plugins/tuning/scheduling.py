@@ -3,10 +3,13 @@
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from typing import Any
 
 from pimpcs.plugins.tuning.trials import Trials
+from pimpcs.util import interrupts
 
 
 class Scheduling(Trials):
@@ -54,9 +57,6 @@ class Scheduling(Trials):
         generation while no trial fails (a failed one does not count towards its generation);
         a TPE study (single-objective) proposes from whatever is told by then.
         """
-        import queue
-        import threading
-
         done: queue.Queue = queue.Queue()
         inflight: dict[int, tuple[Any, str]] = {}  # trial number -> (trial, its MLflow run)
         generation = getattr(study.sampler, "population_size", None)
@@ -103,8 +103,6 @@ class Scheduling(Trials):
         except BaseException:
             # SIGINT / SIGTERM (SystemExit) or a failed launch: stop the other trials' jobs,
             # as a launcher stops its own batch when interrupted in the calling thread
-            from pimpcs.util import interrupts
-
             if inflight:
                 cancel = getattr(self.launcher, "cancel", None)
                 if cancel is not None:

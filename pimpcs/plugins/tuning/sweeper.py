@@ -17,10 +17,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from hydra.core.plugins import Plugins
 from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf
 
+from pimpcs.config import build_spec, ensemble_refusal
 from pimpcs.plugins.tuning.recovery import terminate_if_running
 from pimpcs.plugins.tuning.scheduling import Scheduling
 from pimpcs.plugins.tuning.space import distributions, overridden_dimensions
@@ -31,6 +33,10 @@ from pimpcs.plugins.tuning.storage import (
     first_use_lock,
     sqlite_path,
 )
+from pimpcs.runs.sweep import prewarm
+from pimpcs.tracking.run_record import command_line, set_view
+from pimpcs.tracking.store import ensure_experiment, resolve_uri, sqlite_file
+from pimpcs.verification.enclosure import ACTS
 
 log = logging.getLogger(__name__)
 
@@ -95,8 +101,6 @@ class OptunaSweeper(Scheduling, Sweeper):
     def setup(
         self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig
     ) -> None:
-        from hydra.core.plugins import Plugins
-
         self.hydra_context, self.config = hydra_context, config
         self.launcher = Plugins.instance().instantiate_launcher(
             hydra_context=hydra_context, task_function=task_function, config=config
@@ -104,9 +108,6 @@ class OptunaSweeper(Scheduling, Sweeper):
 
     def sweep(self, arguments: list[str]) -> Any:
         import mlflow
-
-        from pimpcs.tracking.run_record import command_line, set_view
-        from pimpcs.tracking.store import ensure_experiment, resolve_uri
 
         assert self.config is not None and self.launcher is not None
         clashes = overridden_dimensions(self.space, arguments)
@@ -142,8 +143,6 @@ class OptunaSweeper(Scheduling, Sweeper):
         sweep_dir = Path(cfg.hydra.sweep.dir)
         sweep_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, sweep_dir / "multirun.yaml")
-        from pimpcs.runs.sweep import prewarm
-
         prewarm(cfg)  # D, P and MPC references once, before parallel jobs
         log.info(
             "study %s in %s: %d of %d trials done; MLflow parent run %s",
@@ -167,8 +166,6 @@ class OptunaSweeper(Scheduling, Sweeper):
     def _no_ensemble(self, arguments: list[str]) -> str | None:
         """Why a trial's seeds cannot be one stacked ensemble (data that depends on the seed,
         early stopping: :func:`~pimpcs.config.ensemble_refusal`), or None."""
-        from pimpcs.config import build_spec, ensemble_refusal
-
         keys = ("train.val_fraction", "train.patience", "train.lr_schedule")
         dims = [str(d.get("key", "")) for d in self.space.values()]
         varied = [k for k in dims if k in keys or k.startswith("data.")]
@@ -187,8 +184,6 @@ class OptunaSweeper(Scheduling, Sweeper):
         does not enclose (those trials would fail). An objective that no job returns
         otherwise stops the study at its first trial
         (:class:`~pimpcs.plugins.tuning.trials.ObjectiveNotReturned`)."""
-        from pimpcs.verification.enclosure import ACTS
-
         formal = [k for k in self.objectives if k.startswith("verify/")]
         try:
             cfg = self.hydra_context.config_loader.load_sweep_config(self.config, arguments)
@@ -218,8 +213,6 @@ class OptunaSweeper(Scheduling, Sweeper):
 
 def _not_the_tracking_store(storage: str, tracking_uri: str | None) -> None:
     """The study's storage and MLflow's store are two files: one program's tables each."""
-    from pimpcs.tracking.store import resolve_uri, sqlite_file
-
     db, mlflow_db = sqlite_path(storage), sqlite_file(resolve_uri(tracking_uri))
     if db is not None and mlflow_db is not None and db.resolve() == mlflow_db.resolve():
         raise ForeignStorage(
