@@ -18,7 +18,12 @@ import warnings
 from collections.abc import Callable
 from typing import Any
 
+from hydra.core.hydra_config import HydraConfig
+from omegaconf.errors import OmegaConfBaseException
+
 from pimpcs.config import CONF as _CONF
+from pimpcs.config import ConfigError
+from pimpcs.util.interrupts import crash_report
 
 CONF = str(_CONF)  # the Hydra commands' config_path
 # Hydra 1.4 instantiates the callbacks of conf/ without an execution whitelist (its own call,
@@ -41,9 +46,6 @@ def guarded(prog: str) -> Callable[[Callable[[Any], Any]], Callable[[Any], Any]]
     an unresolved interpolation) is one line and exit 2; an unexpected exception is one line
     naming the command, the overrides and the log file holding the traceback (the job's
     output folder), exit 1. Never a traceback on the console."""
-    from omegaconf.errors import OmegaConfBaseException
-
-    from pimpcs.config import ConfigError
 
     def wrap(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
         @functools.wraps(fn)
@@ -60,12 +62,8 @@ def guarded(prog: str) -> Callable[[Callable[[Any], Any]], Callable[[Any], Any]]
                 print(f"{prog}: configuration error: {where}{first}", file=sys.stderr)
                 sys.exit(2)
             except Exception as e:
-                from pimpcs.util.interrupts import crash_report
-
                 inputs, out = "", None
                 try:
-                    from hydra.core.hydra_config import HydraConfig
-
                     hc = HydraConfig.get()
                     inputs, out = " ".join(hc.overrides.task), hc.runtime.output_dir
                 except Exception:  # no Hydra context (a direct call)

@@ -14,7 +14,17 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.cli import CONF, exit_on_config_error, guarded
-from pimpcs.config import ConfigError, build_foundation
+from pimpcs.config import (
+    ConfigError,
+    build_benchmark,
+    build_foundation,
+    check_writes,
+    store_sources,
+    writable_dir,
+)
+from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.interrupts import Interrupted, interruptible
+from pimpcs.util.outputs import Output, atomic_write
 
 log = logging.getLogger("pimpcs")
 
@@ -27,11 +37,8 @@ def _uri(cfg: DictConfig) -> str | None:
 @hydra.main(config_path=CONF, config_name="data_export")
 @guarded("pimpcs.data")
 def data_main(cfg: DictConfig) -> None:
-    from pimpcs.config import check_writes, store_sources, writable_dir
     from pimpcs.expert.data import EXPORT_FILES, export
     from pimpcs.runs.pipeline import load_data
-    from pimpcs.util.cache import ArtifactCache
-    from pimpcs.util.outputs import Output
 
     try:
         b = build_foundation(cfg)
@@ -45,8 +52,6 @@ def data_main(cfg: DictConfig) -> None:
         )
     except ConfigError as e:
         exit_on_config_error(e)
-    from pimpcs.util.interrupts import Interrupted, interruptible
-
     try:
         with interruptible(), b.parallel():
             rollouts, d, key, _ = load_data(b, ArtifactCache(b.cache_dir))
@@ -70,14 +75,10 @@ def data_main(cfg: DictConfig) -> None:
 @guarded("pimpcs.benchmark")
 def benchmark_main(cfg: DictConfig) -> None:
     """``python -m pimpcs.benchmark controller_dir=DIR``: see :mod:`pimpcs.evaluation.benchmark`."""
-    from pimpcs.config import build_benchmark
-
     try:
         build_benchmark(cfg)  # validate everything before any cache entry is written
     except ConfigError as e:
         exit_on_config_error(e)
-    from pimpcs.util.interrupts import Interrupted, interruptible
-
     try:
         with interruptible():  # Ctrl-C / SIGTERM: exit 130 / 143, no traceback
             run_benchmark(cfg)
@@ -126,7 +127,6 @@ def _nonfinite(res: dict, cases, policy, who: str, rolls=None, system=None, delt
 
 def run_benchmark(cfg: DictConfig) -> dict:
     """The benchmark command once the config is validated (see :func:`benchmark_main`)."""
-    from pimpcs.config import build_benchmark
     from pimpcs.evaluation.benchmark import (
         baselines,
         benchmark_filtered,
@@ -139,8 +139,6 @@ def run_benchmark(cfg: DictConfig) -> dict:
     )
     from pimpcs.evaluation.safety import SafetyFilter
     from pimpcs.runs.pipeline import hull_points, load_data, lyapunov_profile
-    from pimpcs.util.cache import ArtifactCache
-    from pimpcs.util.outputs import atomic_write
 
     t0 = time.perf_counter()
     spec, controller_dir, out, split = build_benchmark(cfg)

@@ -23,8 +23,12 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.cli import CONF, exit_on_config_error, guarded
-from pimpcs.config import ConfigError, build_spec
+from pimpcs.config import ConfigError, build_spec, check_writes, store_sources, writable_file
+from pimpcs.evaluation.baselines import BASELINES, batch_baseline
 from pimpcs.expert import MPCSettings
+from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.interrupts import Interrupted, interruptible
+from pimpcs.util.outputs import Output, atomic_write
 
 COLUMNS = ("success_rate", "success_lcb", "safe_rate", "tracking_error", "failed_solve_rate")
 
@@ -61,9 +65,6 @@ def variants(cfg: DictConfig, base: MPCSettings) -> dict[str, tuple[MPCSettings,
 def check(cfg: DictConfig) -> tuple:
     """The whole command line validated before anything is simulated or cached: ``(spec,
     variants, split, out)``; a bad value raises ConfigError naming its key."""
-    from pimpcs.config import check_writes, store_sources, writable_file
-    from pimpcs.util.outputs import Output
-
     spec = build_spec(cfg)
     experts = variants(cfg, spec.foundation.expert)
     names = [sc.name for sc in spec.eval.scenarios]
@@ -92,10 +93,8 @@ def _failed_rate(r) -> float:
 
 def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
     """The command on ``cfg`` (``checked``: :func:`check`'s result, if already made)."""
-    from pimpcs.evaluation.baselines import BASELINES, batch_baseline
     from pimpcs.evaluation.benchmark import case_metrics, mpc_rollouts, run_cases
     from pimpcs.runs.pipeline import hull_points, load_data
-    from pimpcs.util.cache import ArtifactCache
 
     spec, experts, split, out = checked or check(cfg)
     f = spec.foundation
@@ -124,8 +123,6 @@ def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
             }
     result["wall_s"] = time.perf_counter() - t0
     out.parent.mkdir(parents=True, exist_ok=True)
-    from pimpcs.util.outputs import atomic_write
-
     atomic_write(out, json.dumps(result, indent=1, default=float))
     print(markdown(result))
     print(f"wrote {out} in {result['wall_s']:.1f} s", file=sys.stderr)
@@ -164,8 +161,6 @@ def markdown(result: dict[str, Any]) -> str:
 @hydra.main(config_path=CONF, config_name="experts")
 @guarded("pimpcs.experts")
 def main(cfg: DictConfig) -> None:
-    from pimpcs.util.interrupts import Interrupted, interruptible
-
     try:
         checked = check(cfg)
     except ConfigError as e:

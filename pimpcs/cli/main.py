@@ -18,6 +18,7 @@ from pimpcs.runs.tracked import (
     run_tracked,
     run_untracked,
 )
+from pimpcs.util.interrupts import Interrupted, exit_now_if_abandoned, interruptible
 
 log = logging.getLogger("pimpcs")
 
@@ -31,8 +32,6 @@ def main(cfg: DictConfig) -> dict[str, float] | None:
         members = ensemble_members(cfg, spec) if spec.ensemble_seeds else None
     except ConfigError as e:
         exit_on_config_error(e)
-    from pimpcs.util.interrupts import Interrupted, exit_now_if_abandoned, interruptible
-
     try:
         # SIGINT/SIGTERM end the run KILLED and stop the workers
         with interruptible(), spec.foundation.parallel():

@@ -10,8 +10,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from pimpcs.analysis.report import build_report
+from pimpcs.analysis.report import REPORT_FILES, build_report
 from pimpcs.analysis.sweep_records import load_runs
+from pimpcs.config import ConfigError, writable_dir
+from pimpcs.tracking.store import ForeignStore, check_store, resolve_uri, sqlite_file
+from pimpcs.util.interrupts import command
+from pimpcs.util.outputs import Output, OutputClash, check_outputs, sqlite_store
 
 
 class _BadArgument(ValueError):
@@ -22,16 +26,10 @@ def _check_arguments(a: argparse.Namespace, uri: str) -> None:
     """Before MLflow opens anything: the store exists and is MLflow's (a report reads, so it
     never creates one, nor adds MLflow's tables to another program's database), ``--out`` is
     a directory that can be made."""
-    from pimpcs.tracking.store import ForeignStore, check_store, sqlite_file
-
     try:
         check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
     except ForeignStore as e:
         raise _BadArgument(str(e)) from None
-    from pimpcs.analysis.report import REPORT_FILES
-    from pimpcs.config import ConfigError, writable_dir
-    from pimpcs.util.outputs import Output, OutputClash, check_outputs, sqlite_store
-
     try:  # the main run's check of a folder that can be made, under the flag's name
         out = writable_dir("--out", a.out)
     except ConfigError as e:
@@ -62,14 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         "--by", default=None, metavar="TAG", help="one Table I per value of this run tag (cell)"
     )
     a = ap.parse_args(argv)
-    from pimpcs.util.interrupts import command
-
     return command(ap.prog, lambda: _run(ap, a))
 
 
 def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
-    from pimpcs.tracking.store import resolve_uri
-
     uri = resolve_uri(a.tracking_uri)
     try:
         _check_arguments(a, uri)

@@ -13,12 +13,14 @@ import argparse
 import json
 import sqlite3
 import sys
+import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from omegaconf import OmegaConf
 
+from pimpcs.config import CONF
 from pimpcs.plugins.tuning.results import front_trials
 from pimpcs.plugins.tuning.storage import (
     OPTUNA_TABLES,
@@ -27,6 +29,8 @@ from pimpcs.plugins.tuning.storage import (
     sqlite_path,
 )
 from pimpcs.tracking.store import store_tables
+from pimpcs.util.interrupts import command
+from pimpcs.util.outputs import Output, OutputClash, atomic_write, check_outputs, sqlite_store
 
 if TYPE_CHECKING:
     import optuna
@@ -162,8 +166,6 @@ def export_trial(
     )
     if base:
         header += f"defaults:\n  - override /controller: {base}\n"
-    from pimpcs.util.outputs import atomic_write
-
     return atomic_write(out, header + OmegaConf.to_yaml(OmegaConf.create(nested)))
 
 
@@ -178,8 +180,6 @@ def default_export(study_name: str, base: str | Path | None = None) -> Path:
 def _run_hint(path: Path) -> str:
     """How to run an exported config: the search path its ``experiment/`` folder needs."""
     path = path.resolve()
-    from pimpcs.config import CONF
-
     conf = CONF
     cmd = f"python -m pimpcs +experiment={path.stem}"
     if path.parent == conf / "experiment":
@@ -208,8 +208,6 @@ def check_export_args(
     """``--out`` a file that can be written (not a directory, its folder creatable), never the
     study's own storage (or its companions), and ``--base`` a controller config that exists,
     or the written file could not be composed."""
-    from pimpcs.util.outputs import Output, OutputClash, check_outputs, sqlite_store
-
     db = sqlite_path(storage) if storage else None
     if db is not None:
         try:
@@ -218,10 +216,6 @@ def check_export_args(
             )
         except OutputClash as e:
             raise LookupFailed("--out", str(out), str(e).split(" is invalid: ", 1)[1]) from None
-    import tempfile
-
-    from pimpcs.config import CONF
-
     conf = CONF / "controller"
     valid = sorted(p.stem for p in conf.glob("*.yaml"))
     if base and base not in valid:
@@ -259,8 +253,6 @@ def main(argv: list[str] | None = None) -> int:
     sh.add_argument("--study", required=True)
     sh.add_argument("--storage", default=None, help="default: sqlite:///./optuna.db")
     a = ap.parse_args(argv)
-    from pimpcs.util.interrupts import command
-
     return command(f"{ap.prog} {a.cmd}", lambda: _run(ap, a))
 
 

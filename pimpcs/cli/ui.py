@@ -24,8 +24,11 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from urllib.parse import urlsplit
 
+from pimpcs.plugins.tuning.storage import ForeignStorage, check_study_storage, sqlite_path
 from pimpcs.tracking.run_record import runs_view_url
+from pimpcs.tracking.store import ForeignStore, check_store, resolve_uri
 
 
 class BadArgument(ValueError):
@@ -63,8 +66,6 @@ def _wait(url: str, proc: subprocess.Popen, what: str, timeout: float = 120.0) -
 def _optuna_storage(url: str) -> None:
     """A study storage that exists and is Optuna's: optuna-dashboard would create a missing
     SQLite file and add its tables to another program's."""
-    from pimpcs.plugins.tuning.storage import ForeignStorage, check_study_storage, sqlite_path
-
     try:
         check_study_storage(url, "--optuna-storage")
         path = sqlite_path(url)
@@ -172,8 +173,6 @@ def stop(procs: list[subprocess.Popen]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pimpcs.tracking.store import ForeignStore, check_store, resolve_uri
-
     ap = argparse.ArgumentParser(prog="python -m pimpcs.ui", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--tracking-uri", default=None, help="default: sqlite:///./mlflow.db")
@@ -186,8 +185,6 @@ def main(argv: list[str] | None = None) -> int:
     uri = resolve_uri(a.tracking_uri)
     scheme = uri.split("://", 1)[0]
     if scheme in ("http", "https"):  # a tracking server serves its own UI: the links only
-        from urllib.parse import urlsplit
-
         u = urlsplit(uri)
         try:  # first a plain connection: MLflow's client retries a closed port for minutes
             port = u.port or (443 if scheme == "https" else 80)

@@ -24,11 +24,18 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import get_original_cwd
 from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.cli import CONF, guarded
 from pimpcs.config import ConfigError, build_spec, writable_dir
 from pimpcs.peers import PACKAGES, PEERS
+from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
+from pimpcs.util import interrupts
+from pimpcs.util.cache import ArtifactCache
+from pimpcs.util.interrupts import Interrupted, interruptible
+from pimpcs.util.schema import check
 
 log = logging.getLogger("pimpcs")
 EXTRA = 'pip install -c constraints.txt -e ".[peers]"'
@@ -46,8 +53,6 @@ class PeerSpec:
 
 
 def _settings(cfg: DictConfig, key: str, cls: type) -> Any:
-    from pimpcs.util.schema import check
-
     node = OmegaConf.select(cfg, key)
     if node is None:
         raise ConfigError(f"missing config key '{key}'")
@@ -169,8 +174,6 @@ def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, A
         lyapunov_profile,
         subset_trajectories,
     )
-    from pimpcs.util import interrupts
-    from pimpcs.util.cache import ArtifactCache
 
     spec, f = ps.spec, ps.spec.foundation
     system = f.system
@@ -224,11 +227,8 @@ def run_tracked(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> dict[str, float
     from pimpcs.evaluation.benchmark import markdown, to_json
     from pimpcs.evaluation.evaluate import plot_case
     from pimpcs.tracking.run_record import CONTROLLER_RUN, ROW_KIND, defined
-    from pimpcs.tracking.store import flatten, resolve_uri, tracked_run
 
     try:
-        from hydra.utils import get_original_cwd
-
         base = get_original_cwd()
     except ValueError:
         base = None
@@ -297,10 +297,6 @@ def main(cfg: DictConfig) -> None:
     except ConfigError as e:
         print(f"pimpcs.peers: configuration error: {e}", file=sys.stderr)
         sys.exit(2)
-    from hydra.core.hydra_config import HydraConfig
-
-    from pimpcs.util.interrupts import Interrupted, interruptible
-
     out_dir = ps.out_dir or Path(HydraConfig.get().runtime.output_dir) / "controller"
     try:
         with interruptible(), ps.spec.foundation.parallel():

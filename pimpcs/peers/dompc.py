@@ -30,10 +30,11 @@ import io
 import logging
 import pickle
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import casadi as ca
 import numpy as np
 import torch
 
@@ -80,7 +81,6 @@ def model(system: System) -> Any:
 
 def mpc(system: System, st: MPCSettings, setup: bool = True) -> Any:
     """The expert's problem as a do-mpc MPC (see the module's docstring)."""
-    import casadi as ca
     import do_mpc
 
     m = model(system)
@@ -319,8 +319,6 @@ def like_settings(st: DoMPCSettings, n_rows: int, epochs: int, batch_size: int) 
     ``batch_size``) Adam steps (a pimpcs run's), met by the Trainer's epochs over its training
     share of the rows in batches of its own ``batch_size`` (rounded up to whole epochs);
     do-mpc's learning rate, validation split and scheduler stay its own."""
-    from dataclasses import replace
-
     budget = epochs * -(-n_rows // batch_size)
     per_epoch = -(-int(round(n_rows * (1 - st.val))) // st.batch_size)
     return replace(st, **LIKE_NETWORK, epochs=max(1, -(-budget // per_epoch)))

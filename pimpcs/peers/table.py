@@ -19,6 +19,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from pimpcs.tracking.store import ForeignStore, check_store
+
 LABELS = {
     "do_mpc": "do-mpc",
     "do_mpc_on_d": "do-mpc on D",
@@ -172,8 +174,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--experiment", default="pimpcs")
     a = ap.parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    from pimpcs.tracking.store import ForeignStore, check_store
-
     try:
         check_store(a.uri, key="--uri", must_exist=True)
         print(table(a.uri, a.study, a.experiment))

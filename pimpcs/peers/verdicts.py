@@ -25,6 +25,8 @@ import sys
 
 import pandas as pd
 
+from pimpcs.peers.table import study_runs
+
 PAIRS = (("do_mpc_like", "1"), ("do_mpc_like", "do_mpc_on_d"), ("7", "do_mpc_like"))
 SCOPES = ("suite_", "expert_solved", "beyond_expert")
 METRICS = ("success_rate", "safe_rate")
@@ -34,7 +36,6 @@ def frame(uri: str, study: str, experiment: str = "pimpcs") -> pd.DataFrame:
     """The study's FINISHED runs as the report's frame (run_id, status, controller, seed and
     every metric)."""
     from pimpcs.analysis.table_i import controller_number_of
-    from pimpcs.peers.table import study_runs
 
     found = study_runs(uri, study, experiment)
     rows = []
