@@ -112,11 +112,19 @@ CLUSTER_FIXTURES = {"ray_head", "pg", "mlflow_pg"}
 def pytest_collection_modifyitems(config, items):
     """Each test module runs whole on one worker (``--dist loadgroup``), so its module fixtures
     are built once and its tests keep their order; the modules whose tests use a cluster fixture
-    share one group, so one worker starts the Ray cluster and the servers, once."""
+    share one group, so one worker starts the Ray cluster and the servers, once; the groups
+    with the most end-to-end tests come first."""
     clustered = {
         item.module.__name__ for item in items if CLUSTER_FIXTURES & set(item.fixturenames)
     }
+    group = {}
     for item in items:
         name = item.module.__name__
-        group = "clusters" if name in clustered else name
-        item.add_marker(pytest.mark.xdist_group(group))
+        group[item] = "clusters" if name in clustered else name
+        item.add_marker(pytest.mark.xdist_group(group[item]))
+    # the groups with most end-to-end (slow) tests first: the workers take groups in this order,
+    # so the long ones start early and the short ones fill in at the end (longest first)
+    weight: dict[str, int] = {}
+    for item in items:
+        weight[group[item]] = weight.get(group[item], 0) + bool(item.get_closest_marker("slow"))
+    items.sort(key=lambda item: -weight[group[item]])  # stable: each module's own order kept
