@@ -69,18 +69,3 @@ def test_early_stopping_needs_a_held_out_split() -> None:
         TrainSettings(patience=5)
     with pytest.raises(ValueError, match="plateau"):
         TrainSettings(lr_schedule="plateau")
-
-
-def test_deterministic_algorithms_sets_torchs_flag_without_loading_inductor() -> None:
-    """The training loop's switch is torch's own flag (what ``are_deterministic_algorithms_
-    enabled`` reads), set in a fresh process without importing ``torch._inductor``."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, torch; from pimpcs.learn.train import deterministic_algorithms; "
-        "assert not torch.are_deterministic_algorithms_enabled(); deterministic_algorithms(); "
-        "print(torch.are_deterministic_algorithms_enabled(), 'torch._inductor' in sys.modules)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["True", "False"]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import logging
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -291,16 +290,6 @@ def _scheduler(opt: torch.optim.Optimizer, settings: TrainSettings) -> Any:
     return _cosine(opt, settings)
 
 
-def deterministic_algorithms() -> None:
-    """``torch.use_deterministic_algorithms(True)`` without the import of ``torch._inductor``
-    that the public call makes to set inductor's flag too (~1.5 s in every process that trains;
-    pimpcs compiles nothing with inductor). Once inductor is loaded, the public call."""
-    if "torch._inductor.config" in sys.modules:
-        torch.use_deterministic_algorithms(True)
-    else:  # the flag the public call sets for eager and TorchScript ops, torch pinned (2.13)
-        torch._C._set_deterministic_algorithms(True, warn_only=False)
-
-
 def _fit(
     data: Dataset,
     system: System,
@@ -324,7 +313,7 @@ def _fit(
     union = set().union(*(q.terms for q in lss))
     order = [t for t in TERMS if t in union]
     torch.set_num_threads(settings.threads)
-    deterministic_algorithms()
+    torch.use_deterministic_algorithms(True)
     dt = DTYPES[settings.dtype]
     models, rngs = [], []
     for seed in seeds:  # each member's own initial weights and draws
