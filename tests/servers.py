@@ -155,7 +155,12 @@ def ray_cluster(num_cpus: int = 2) -> Iterator[RayCluster]:
     token.chmod(0o600)
     cluster = RayCluster(f"127.0.0.1:{port}", tmp, token)
     CLUSTER_DIRS.append(str(tmp))
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PIMPCS_PROGRESS="0", **cluster.env)
+    # workers at the tests' own priority: Ray's default niceness 15 starves them behind the
+    # other test worker's commands (pytest-xdist on 2 cores: a tiny Ray sweep took 3x longer)
+    env = dict(
+        os.environ, RAY_USAGE_STATS_ENABLED="0", PIMPCS_PROGRESS="0", RAY_worker_niceness="0",
+        **cluster.env,
+    )  # fmt: skip
     ray = [str(BIN / "ray")]
     cmd = [
         *ray, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
