@@ -125,6 +125,8 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def run_verify(cfg: dict[str, Any]) -> dict[str, Any]:
+    # scipy is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     from pimpcs.verification import verify_controller_dir
 
     out = Path(cfg["out"]).resolve()

@@ -131,3 +131,99 @@ def test_no_module_outside_systems_names_a_plant() -> None:
             if plants.search(line):
                 bad.append(f"{f.relative_to(ROOT)}:{i}: {line.strip()}")
     assert not bad, "\n".join(bad[:40]) + f"\n... {len(bad)} lines"
+
+
+# Imports inside functions (docs/development.md, "Imports"): a module imports at its top, and
+# defers only what its importers' start must not load: the heavy or optional third-party
+# packages below, or a pimpcs module that brings one of them (at its own top, or through the
+# modules it imports there) where the importing module does not already load it.
+DEFERRED = frozenset(
+    {
+        # heavy: each takes 0.1-1.5 s to import (torch, mlflow, optuna, casadi, cvxpy, ...), and
+        # the commands refuse a bad input before loading them
+        *("torch", "mlflow", "optuna", "casadi", "cvxpy", "clarabel", "matplotlib"),
+        *("scipy", "pandas", "statsmodels", "sqlalchemy", "joblib", "hydra", "omegaconf"),
+        *("onnx", "onnxruntime"),
+        # optional: the extras (scale, peers, browser) that may be missing
+        *("ray", "optuna_dashboard", "psycopg", "do_mpc", "neuromancer", "wandb", "playwright"),
+    }
+)
+# pimpcs modules imported inside a function for another reason than DEFERRED:
+# {(importing module, imported module): why}
+DEFERRED_PIMPCS: dict[tuple[str, str], str] = {}
+_FUNCS = (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)
+
+
+def _walk_imports(tree: ast.AST):
+    """(import node, inside a function) for every import but those under ``if TYPE_CHECKING``."""
+
+    def walk(node: ast.AST, infunc: bool):
+        for ch in ast.iter_child_nodes(node):
+            if isinstance(ch, ast.If) and "TYPE_CHECKING" in ast.unparse(ch.test):
+                continue
+            if isinstance(ch, (ast.Import, ast.ImportFrom)):
+                yield ch, infunc
+            yield from walk(ch, infunc or isinstance(ch, _FUNCS))
+
+    yield from walk(tree, False)
+
+
+def _import_targets(node: ast.Import | ast.ImportFrom, mods: dict[str, Path]) -> tuple[set, set]:
+    """The pimpcs modules an import runs (with their packages) and the other top-level names."""
+    if isinstance(node, ast.Import):
+        names = [a.name for a in node.names]
+    else:
+        names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+    pim, other = set(), set()
+    for i, n in enumerate(names):
+        parts = n.split(".")
+        if parts[0] == "pimpcs":
+            pim |= {m for k in range(1, len(parts) + 1) if (m := ".".join(parts[:k])) in mods}
+        elif isinstance(node, ast.Import) or i == 0:
+            other.add(parts[0])
+    return pim, other
+
+
+def _loads_at_start(mods: dict[str, Path]) -> dict[str, set[str]]:
+    """Each pimpcs module's third-party top-level packages imported when it is imported: its own
+    module-level imports and those of the pimpcs modules (and packages) they run."""
+    direct: dict[str, tuple[set, set]] = {}
+    for m, f in mods.items():
+        parts = m.split(".")
+        pim = {a for k in range(1, len(parts)) if (a := ".".join(parts[:k])) in mods}
+        other: set[str] = set()
+        for node, infunc in _walk_imports(ast.parse(f.read_text())):
+            if not infunc:
+                p, o = _import_targets(node, mods)
+                pim, other = pim | p, other | o
+        direct[m] = (pim - {m}, other)
+    out: dict[str, set[str]] = {}
+    for m in mods:
+        seen, todo, found = {m}, [m], set()
+        while todo:
+            pim, other = direct[todo.pop()]
+            found |= other
+            todo += [p for p in pim if p not in seen]
+            seen |= pim
+        out[m] = found
+    return out
+
+
+def test_imports_inside_functions_only_defer_what_a_start_must_not_load() -> None:
+    mods = _modules()
+    start = _loads_at_start(mods)
+    bad = []
+    for mod, f in mods.items():
+        for node, infunc in _walk_imports(ast.parse(f.read_text())):
+            if not infunc:
+                continue
+            pim, other = _import_targets(node, mods)
+            ancestors = {p for p in pim if mod.startswith(p + ".")}
+            if pim - ancestors:  # the packages of the module itself are imported already
+                brings = set().union(*(start[p] for p in pim - ancestors)) - start[mod]
+                ok = brings & DEFERRED or any((mod, p) in DEFERRED_PIMPCS for p in pim)
+            else:
+                ok = other and other <= DEFERRED
+            if not ok:
+                bad.append(f"{f.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}")
+    assert not bad, "imports inside functions with no reason to wait:\n" + "\n".join(bad)

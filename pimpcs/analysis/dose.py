@@ -169,6 +169,8 @@ def plot_dose(t: pd.DataFrame, path: Path) -> Path:
     """Success and safe rate against the weight (log axis), one line per ``KEYS`` value with a
     95% CI band; weight 0 drawn at the left as a separate open marker labelled "off". Where
     the table has ``verify/fraction_of_D``, a panel of the proved share of D (t over seeds)."""
+    # matplotlib is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import matplotlib
 
     matplotlib.use("Agg")

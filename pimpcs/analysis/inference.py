@@ -336,6 +336,8 @@ def verdict(r: Inference) -> str:
 def holm(results: Sequence[Inference], family: str) -> list[Inference]:
     """``results`` with ``p_holm`` (Holm's step-down, statsmodels ``multipletests``) over all of
     them, one family named ``family``; a result without a p-value (NaN) is not counted."""
+    # statsmodels is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     from statsmodels.stats.multitest import multipletests
 
     p = np.array([r.p for r in results], float)

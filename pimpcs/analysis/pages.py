@@ -53,6 +53,8 @@ class Source:
 
 def _name(c: object) -> str:
     """A comparison's side as the controller's one name (``no8``, ``no1t``)."""
+    # hydra, mlflow, omegaconf, scipy and torch are imported where used: a command's config check
+    # and --help run without them (docs/development.md, Imports)
     from pimpcs.analysis.table_i import controller_label
 
     return controller_label(c) if str(c)[:1].isdigit() else str(c)

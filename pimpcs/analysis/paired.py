@@ -122,6 +122,8 @@ def mde(sd: float, k: int, alpha: float = ALPHA, power: float = POWER) -> float:
 def holm(p: list[float]) -> list[float]:
     """Holm's step-down adjusted p-values (``statsmodels`` ``multipletests``); NaN stays NaN and
     is not counted in the family."""
+    # statsmodels is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     from statsmodels.stats.multitest import multipletests
 
     p = np.asarray(p, float)

@@ -90,6 +90,8 @@ def plot_rates(
     """Success and safe rate per controller on the nominal scenario (test split): mean bars,
     95% CI, each seed as a dot, the paper's as x; the title names the scenario, the split and
     the cell, the legend sits outside the bars."""
+    # matplotlib is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import matplotlib
 
     matplotlib.use("Agg")

@@ -28,6 +28,8 @@ def load_runs(
 ) -> tuple[pd.DataFrame, str, str | None]:
     """Child runs of the sweep as a frame (one row per run); returns (frame, sweep_id, parent).
     Besides the controller tags, each of ``tags`` a run carries is a column."""
+    # mlflow is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=uri)

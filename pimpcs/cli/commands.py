@@ -11,6 +11,7 @@ import time
 from typing import Any
 
 import hydra
+import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from pimpcs.cli import CONF, exit_on_config_error, guarded
@@ -37,6 +38,8 @@ def _uri(cfg: DictConfig) -> str | None:
 @hydra.main(config_path=CONF, config_name="data_export")
 @guarded("pimpcs.data")
 def data_main(cfg: DictConfig) -> None:
+    # casadi, cvxpy, joblib, scipy and torch are imported where used: a command's config check and
+    # --help run without them (docs/development.md, Imports)
     from pimpcs.expert.data import EXPORT_FILES, export
     from pimpcs.runs.pipeline import load_data
 
@@ -96,8 +99,6 @@ def _nonfinite(res: dict, cases, policy, who: str, rolls=None, system=None, delt
     fails: it counts as neither successful nor safe in ``success_rate``, ``safe_rate`` and the
     certificate (the simulator would otherwise saturate the NaN command to an input bound and
     fly on). A warning names each scenario where it happened: never a silent zero violation."""
-    import numpy as np
-
     rows = policy.nonfinite_rows()
     i = 0
     for k, c in enumerate(cases):

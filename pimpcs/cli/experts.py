@@ -93,6 +93,8 @@ def _failed_rate(r) -> float:
 
 def run(cfg: DictConfig, checked: tuple | None = None) -> dict[str, Any]:
     """The command on ``cfg`` (``checked``: :func:`check`'s result, if already made)."""
+    # cvxpy, joblib and torch are imported where used: a command's config check and --help run
+    # without them (docs/development.md, Imports)
     from pimpcs.evaluation.benchmark import case_metrics, mpc_rollouts, run_cases
     from pimpcs.runs.pipeline import hull_points, load_data
 

@@ -69,6 +69,8 @@ def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         _check_arguments(a, uri)
         rep = build_report(uri, a.experiment, a.sweep_id, Path(a.out), a.by, strict_by=True)
         if not a.no_log:
+            # mlflow is imported where used: a command's config check and --help run without it
+            # (docs/development.md, Imports)
             import mlflow
 
             _, sweep_id, parent = load_runs(uri, a.experiment, a.sweep_id)

@@ -65,6 +65,8 @@ def open_existing_storage(url: str) -> optuna.storages.RDBStorage:
     read only), since opening a missing file would create it and opening another database
     (MLflow's, say) would add Optuna's tables to it.
     """
+    # optuna and sqlalchemy are imported where used: a command's config check and --help run without
+    # them (docs/development.md, Imports)
     from sqlalchemy.exc import ArgumentError
 
     try:

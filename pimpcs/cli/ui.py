@@ -80,6 +80,8 @@ def _optuna_storage(url: str) -> None:
 
 def experiment_links(uri: str, base: str) -> list[tuple[str, str]]:
     """``(experiment name, runs-view link)`` of every experiment of the store with runs."""
+    # mlflow is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import mlflow
 
     client = mlflow.MlflowClient(uri)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+import yaml
 from hydra.utils import get_class
 from omegaconf import DictConfig, OmegaConf
 
@@ -83,8 +84,6 @@ def choices(group: str) -> list[str]:
 def known_top_level_keys() -> set[str]:
     """The top-level keys some pimpcs config defines: the primary configs' own keys (the main
     run's and every command's), the config groups, and Hydra's node."""
-    import yaml
-
     keys = {"hydra"} | {p.name for p in CONF.iterdir() if p.is_dir()}
     for f in CONF.glob("*.yaml"):
         node = yaml.safe_load(f.read_text()) or {}

@@ -42,6 +42,8 @@ def check_tracking(t: Tracking) -> None:
 
 
 def _check_model_name(name: str) -> None:
+    # mlflow is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     from mlflow.exceptions import MlflowException
     from mlflow.utils.validation import _validate_model_name  # MLflow's own rule
 

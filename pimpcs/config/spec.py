@@ -71,6 +71,8 @@ class Built:
 
     def parallel(self):
         """The process pool the expert's rollouts use inside (``backend``: loky or Ray)."""
+        # joblib, scipy and torch are imported where used: a command's config check and --help run
+        # without them (docs/development.md, Imports)
         from pimpcs.util.parallel import backend
 
         return backend(self.backend, self.ray_address)

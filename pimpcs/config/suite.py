@@ -23,6 +23,8 @@ from pimpcs.util.schema import check
 
 def build_safety(cfg: DictConfig) -> Any:
     """``safety=none|filter`` (conf/safety)."""
+    # casadi, cvxpy, joblib, scipy and torch are imported where used: a command's config check and
+    # --help run without them (docs/development.md, Imports)
     from pimpcs.evaluation.safety import SafetySettings
 
     if OmegaConf.select(cfg, "safety") is None:

@@ -83,6 +83,8 @@ def export_all(
             model, system, P, safety, out
         )
         if mpc is not None:
+            # casadi and scipy are imported where used: importing this module does not load them
+            # (docs/development.md, Imports)
             from pimpcs.deploy.mpc_export import export_mpc_c
 
             paths["mpc_solver"], paths["mpc_header"], paths["mpc_source"] = export_mpc_c(

@@ -44,6 +44,8 @@ class FilterCNames:
 def filter_manifest(system: Any, P: np.ndarray, safety: Any, name: str = C_NAME) -> dict[str, Any]:
     """``system.json``'s ``safety_filter``: the files, the C API, the tests and the settings
     baked into ``filter_check.c`` (``goal_v`` resolved) with ``P``."""
+    # casadi, cvxpy and scipy are imported where used: importing this module does not load them
+    # (docs/development.md, Imports)
     from pimpcs.deploy.filter_check import check_settings
 
     n = FilterCNames.of(name)

@@ -51,6 +51,8 @@ def runtimes(model: MLP, nx: int) -> Iterator[tuple[dict[str, Callable], Path | 
     ``(1, nx) float64 -> u_c`` (conversions included, as in a Python control loop), and the
     exported ``controller.c`` for :func:`~pimpcs.deploy.c_latency.c_loop_latency` (None, and no
     ``c_ctypes``, without a C compiler); the exports live until the context ends."""
+    # onnxruntime is imported where used: importing this module does not load it
+    # (docs/development.md, Imports)
     import onnxruntime as ort
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -22,6 +22,8 @@ def export_onnx(model: MLP, path: str | os.PathLike[str], opset: int = 17) -> Pa
     is exactly what the legacy exporter handles well. Opset 17 keeps older runtimes able to read
     it. The file is validated with ``onnx.checker`` before returning.
     """
+    # onnx is imported where used: importing this module does not load it (docs/development.md,
+    # Imports)
     import onnx
 
     path = Path(path)

@@ -442,6 +442,8 @@ def state_axis(system: System, j: int) -> str:
 def plot_case(sur: Rollout, ref: ExpertRollouts, i: int, path: Path, system: System) -> Path:
     """The system's plotted states over time and its phase plane (``plot_components``) with
     the goal box and the state constraints, surrogate vs MPC, for test case ``i``."""
+    # matplotlib is imported where used: importing this module does not load it
+    # (docs/development.md, Imports)
     import matplotlib
 
     matplotlib.use("Agg")

@@ -71,6 +71,8 @@ def _row_functions(
     (:func:`~pimpcs.systems.base.saturate`): the value is the plant's clip, the gradient that of
     the unclipped input, so the gradient is taken with respect to the saturated input ``v``.
     """
+    # casadi is imported where used: importing this module does not load it (docs/development.md,
+    # Imports)
     import casadi as ca
 
     nx, nu = system.nx, system.nu

@@ -111,6 +111,8 @@ def plot_shares(history: Sequence[dict[str, float]], path, title: str = ""):
     the epoch, from the ``diagnostics`` of a :class:`~pimpcs.learn.train.TrainResult`: integer
     epoch ticks, legends outside the axes, a norm of exactly 0 drawn as an open marker on the
     axis's floor (a log axis has no 0)."""
+    # matplotlib is imported where used: importing this module does not load it
+    # (docs/development.md, Imports)
     import matplotlib
 
     matplotlib.use("Agg")

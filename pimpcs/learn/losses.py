@@ -172,6 +172,8 @@ class LossSet:
 
 def _sumsq(x):
     if array_kind(x) == "casadi":  # a CasADi column is one row
+        # casadi is imported where used: importing this module does not load it
+        # (docs/development.md, Imports)
         import casadi as ca
 
         return ca.sumsqr(x)

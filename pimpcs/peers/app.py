@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import get_original_cwd
 from omegaconf import DictConfig, OmegaConf
@@ -67,8 +68,8 @@ def _settings(cfg: DictConfig, key: str, cls: type) -> Any:
 
 
 def _box(cfg: DictConfig, system: Any) -> tuple[Any, Any]:
-    import numpy as np
-
+    # casadi, cvxpy, joblib, mlflow, scipy and torch are imported where used: a command's config
+    # check and --help run without them (docs/development.md, Imports)
     from pimpcs.peers.common import state_box
 
     given = {}
@@ -163,8 +164,6 @@ def train_peer(ps: PeerSpec, work: Path, d: Any) -> Any:
 
 def run_peer(cfg: DictConfig, ps: PeerSpec, out_dir: Path) -> tuple[dict, Any, Any, str]:
     """Data (for D, P and the OOD hull), the peer's training, its export and the benchmark."""
-    import numpy as np
-
     from pimpcs.evaluation.benchmark import load_controller
     from pimpcs.evaluation.evaluate import evaluate
     from pimpcs.peers.common import export_folder, torchscript_us

@@ -69,6 +69,8 @@ class DoMPCSettings:
 
 def model(system: System) -> Any:
     """The plant as a do-mpc continuous model: state ``s`` (nx), input ``u`` (nu, total)."""
+    # pandas is imported where used: a command's config check and --help run without it; do_mpc
+    # comes from the peers extra, which may be missing (docs/development.md, Imports)
     import do_mpc
 
     m = do_mpc.model.Model("continuous", "SX")

@@ -94,6 +94,7 @@ def _starts(box: tuple[np.ndarray, np.ndarray], n: int, rng: np.random.Generator
 def _policy(system: System, st: DPCSettings) -> tuple[nn.Module, Any]:
     """The policy network (``blocks.MLP_bounds``: its output within the input limits) and the
     ``Node`` that calls it on ``x``."""
+    # neuromancer comes from the peers extra, which may be missing (docs/development.md, Imports)
     from neuromancer.modules import blocks
     from neuromancer.system import Node
 

@@ -44,6 +44,8 @@ def _label(controller: str) -> str:
 
 def study_runs(uri: str, study: str, experiment: str = "pimpcs") -> list[Any]:
     """Every FINISHED run tagged ``study``, newest first (ValueError: no such experiment)."""
+    # mlflow is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=uri)

@@ -35,6 +35,8 @@ METRICS = ("success_rate", "safe_rate")
 def frame(uri: str, study: str, experiment: str = "pimpcs") -> pd.DataFrame:
     """The study's FINISHED runs as the report's frame (run_id, status, controller, seed and
     every metric)."""
+    # scipy and torch are imported where used: a command's config check and --help run without them
+    # (docs/development.md, Imports)
     from pimpcs.analysis.table_i import controller_number_of
 
     found = study_runs(uri, study, experiment)

@@ -112,6 +112,8 @@ class RayLauncher(Launcher):
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
 
     def _connect(self) -> None:
+        # joblib is imported where used: a command's config check and --help run without it; ray
+        # comes from the scale extra, which may be missing (docs/development.md, Imports)
         import ray
 
         with self._lock:

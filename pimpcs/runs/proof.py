@@ -29,6 +29,8 @@ def prove(ctrl: Path, out: Path, settings: Any, seed: int) -> dict[str, Any]:
     the loop (``verify.P`` fit or both; its linearisation has spectral radius >= 1), the proof
     uses the run's ``P`` (``fit_refused`` says why): the run keeps its proof, level 0 where
     nothing is proved, instead of failing after training."""
+    # matplotlib and scipy are imported where used: a command's config check and --help run without
+    # them (docs/development.md, Imports)
     from pimpcs.verification import verify_controller_dir
     from pimpcs.verification.region import UnstableLoop
 

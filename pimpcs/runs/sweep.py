@@ -45,6 +45,8 @@ class MLflowSweepCallback(Callback):
         self._handlers: dict[int, object] = {}
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        # casadi, cvxpy, joblib, mlflow, pandas, scipy and torch are imported where used: a
+        # command's config check and --help run without them (docs/development.md, Imports)
         import mlflow
 
         _joblib_sequential_progress_fix()

@@ -103,6 +103,8 @@ def run_ensemble(cfg: DictConfig, members: list[tuple[DictConfig, Any]]) -> dict
     Where a member diverges, the runs are trained one by one instead, each in its own run as
     its own job would be: the diverging ones end FAILED, the others FINISHED; then the job
     raises the first failure."""
+    # casadi, cvxpy, joblib and mlflow are imported where used: a command's config check and --help
+    # run without them (docs/development.md, Imports)
     from pimpcs.learn.train import TrainingDiverged
     from pimpcs.runs import pipeline
 

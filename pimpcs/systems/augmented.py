@@ -111,6 +111,8 @@ class DisturbanceAugmented(System):
         nx = self.base.nx
         kind = array_kind(s)
         if kind == "casadi":
+            # casadi and torch are imported where used: importing this module does not load them
+            # (docs/development.md, Imports)
             import casadi as ca
 
             xdot = self.base.f(s[:nx], u, w, q) + ca.DM(self._E) @ s[nx:]

@@ -40,6 +40,8 @@ def backend(s: Any) -> tuple[Any, Any, Any, Any]:
     """``(sin, cos, component getter, stacker)`` for numpy arrays, torch tensors or CasADi."""
     mod = type(s).__module__
     if mod.startswith("torch"):
+        # casadi and torch are imported where used: importing this module does not load them
+        # (docs/development.md, Imports)
         import torch
 
         return torch.sin, torch.cos, (lambda a, i: a[..., i]), (lambda xs: torch.stack(xs, -1))

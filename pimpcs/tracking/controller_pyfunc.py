@@ -15,6 +15,8 @@ class ControllerModel(mlflow.pyfunc.PythonModel):
     """``u_c = h(s)`` from the run's ``controller.pt`` (TorchScript, float32)."""
 
     def load_context(self, context):
+        # torch is imported where used: a command's config check and --help run without it
+        # (docs/development.md, Imports)
         import torch
 
         self._torch = torch

@@ -58,6 +58,8 @@ def _log(
     step: int,
     registered: str | None,
 ) -> Any:
+    # torch is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import torch
 
     return mlflow.pyfunc.log_model(

@@ -361,6 +361,8 @@ def set_view(
     """Give the experiment the runs views of ``kind`` (tuning: with the study's objectives
     and search-space parameters as columns) and record the kind and the columns, so that the
     runs that follow keep them (:func:`pimpcs.tracking.store.ensure_experiment`)."""
+    # mlflow is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import mlflow
 
     client = mlflow.MlflowClient(uri)

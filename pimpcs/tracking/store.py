@@ -141,6 +141,8 @@ def experiment_tags(
 ) -> dict[str, str]:
     """What every pimpcs experiment carries: its MLflow kind, its description, its pimpcs
     kind (ablation, dose, ...) and that kind's saved runs views."""
+    # mlflow and scipy are imported where used: a command's config check and --help run without them
+    # (docs/development.md, Imports)
     from pimpcs.tracking.run_record import KIND_TAG, experiment_description, view_tags
 
     return {

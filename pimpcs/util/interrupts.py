@@ -286,6 +286,8 @@ def call_interruptibly(fn: Callable[..., T], *args: Any) -> T:
 def stop_workers() -> None:
     """Kill the workers of joblib's reusable loky pool, if one exists (idle ones included)."""
     try:
+        # joblib is imported where used: importing this module does not load it
+        # (docs/development.md, Imports)
         from joblib.externals.loky import reusable_executor
     except ImportError:  # pragma: no cover - joblib without loky
         return

@@ -47,6 +47,7 @@ def ray_backend(address: str | None = "auto") -> Iterator[None]:
     """Run the pools opened inside on Ray: the cluster at ``address`` (``auto``: this machine's
     or ``$RAY_ADDRESS``; null: a local one), joined here unless this process is already in one
     (a Ray launcher's job)."""
+    # ray comes from the scale extra, which may be missing (docs/development.md, Imports)
     import ray
     from ray.util.joblib import register_ray
 

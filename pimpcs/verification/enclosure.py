@@ -94,6 +94,8 @@ class Network:
         if isinstance(z, Iv):
             return {"sigmoid": sigmoid, "tanh": itanh, "relu": relu}.get(self.act, lambda x: x)(z)
         if type(z).__module__.startswith("torch"):
+            # torch is imported where used: importing this module does not load it
+            # (docs/development.md, Imports)
             import torch
 
             f = {"sigmoid": torch.sigmoid, "tanh": torch.tanh, "relu": torch.relu}

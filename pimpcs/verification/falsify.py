@@ -76,6 +76,8 @@ def refine(
 ) -> np.ndarray:
     """Gradient ascent of ``V(F(s))/V(s)`` from the rows of ``s0``, each kept on its level
     (rescaled to ``V(s0)`` after every step); returns the final states."""
+    # torch is imported where used: importing this module does not load it (docs/development.md,
+    # Imports)
     import torch
 
     Pt = torch.as_tensor(P, dtype=torch.float64)

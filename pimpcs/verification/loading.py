@@ -59,6 +59,8 @@ def find_P(controller_dir: Path) -> tuple[np.ndarray | None, str]:
 
 def load_controller_dir(controller_dir: Path) -> tuple[System, Any, dict[str, Any]]:
     """``(system, TorchScript module, system.json dict)`` of an exported folder."""
+    # torch is imported where used: importing this module does not load it (docs/development.md,
+    # Imports)
     import torch
 
     d = Path(controller_dir)

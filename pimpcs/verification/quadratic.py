@@ -15,6 +15,8 @@ def quad(x: Any, P: np.ndarray) -> Any:
     if isinstance(x, Iv):
         return _sum_last(x * (x @ P))
     if type(x).__module__.startswith("torch"):
+        # torch is imported where used: importing this module does not load it (docs/development.md,
+        # Imports)
         import torch
 
         return ((x @ torch.as_tensor(P, dtype=x.dtype)) * x).sum(-1)

@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 
 from pimpcs.verification.ball import BallProof, prove_ball
 from pimpcs.verification.enclosure import ClosedLoop, quad
@@ -243,8 +244,6 @@ def fit_closed_loop_P(
     best the linearisation allows (``gamma = 1``, the plain ``A'PA - P = -Q``, leaves a margin
     of only ``lambda_min(Q) / lambda_max(P)``, which a slow mode makes tiny); scaled to
     ``trace(P) = nx`` like the run's."""
-    import scipy.linalg
-
     A = cl.A_cl()
     Q = np.eye(cl.nx) if Q is None else Q
     rho = float(np.max(np.abs(np.linalg.eigvals(A))))

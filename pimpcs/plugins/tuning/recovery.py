@@ -65,6 +65,8 @@ def interrupted_trials(trials: Iterable[optuna.trial.FrozenTrial]) -> set[int]:
     or (retries exhausted, or a retry killed before it started) it still carries the
     ``interrupted`` marker the driver sets when a trial starts and clears just before telling it.
     """
+    # optuna is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import optuna
 
     trials = list(trials)  # all of the study's: the retries (WAITING or later) carry the history

@@ -10,6 +10,8 @@ from pathlib import Path
 def study_summary(study, objectives: Sequence[str], directions: Sequence[str]) -> dict:
     """The study parent run's metrics: trial counts by state and, per objective, the best value
     of a COMPLETE trial (``best/<objective>``; one weighted objective: ``best/objective``)."""
+    # matplotlib, optuna and pandas are imported where used: a command's config check and --help run
+    # without them (docs/development.md, Imports)
     import optuna
 
     S = optuna.trial.TrialState

@@ -10,6 +10,8 @@ TYPES = ("float", "int", "categorical")
 
 def distributions(space: dict[str, Any]) -> dict[str, Any]:
     """Optuna distributions keyed by the config key each parameter overrides."""
+    # optuna is imported where used: a command's config check and --help run without it
+    # (docs/development.md, Imports)
     import optuna.distributions as od
 
     out = {}

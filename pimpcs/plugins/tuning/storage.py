@@ -17,6 +17,11 @@ from typing import TYPE_CHECKING, Any
 
 from pimpcs.tracking.store import store_tables
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: sqlite storages are created without the lock
+    fcntl = None  # type: ignore[assignment]
+
 if TYPE_CHECKING:
     import optuna
 
@@ -33,6 +38,8 @@ def sqlite_path(url: str) -> Path | None:
 
     None also for in-memory SQLite: there is no file to lock or to look for.
     """
+    # optuna and sqlalchemy are imported where used: a command's config check and --help run without
+    # them (docs/development.md, Imports)
     from sqlalchemy.engine import make_url
 
     u = make_url(url)
@@ -103,10 +110,6 @@ def first_use_lock(url: str) -> Iterator[None]:
             yield
         return
     path = sqlite_path(url)
-    try:
-        import fcntl
-    except ImportError:  # not POSIX
-        fcntl = None  # type: ignore[assignment]
     if path is None or fcntl is None:
         yield
         return

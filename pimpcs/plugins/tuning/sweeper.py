@@ -107,6 +107,8 @@ class OptunaSweeper(Scheduling, Sweeper):
         )
 
     def sweep(self, arguments: list[str]) -> Any:
+        # mlflow is imported where used: a command's config check and --help run without it
+        # (docs/development.md, Imports)
         import mlflow
 
         assert self.config is not None and self.launcher is not None

@@ -59,6 +59,9 @@ class Trials(Recovery):
 
     def _study(self) -> optuna.Study:
         """Create or load the study on a heartbeat storage whose stale trials are retried."""
+        # optuna is imported where used: a command's config check and --help run without it;
+        # optuna_dashboard comes from the scale extra, which may be missing (docs/development.md,
+        # Imports)
         import optuna
 
         self.storage = self.storage or default_storage()
