@@ -223,7 +223,8 @@ def test_imports_inside_functions_only_defer_what_a_start_must_not_load() -> Non
                 brings = set().union(*(start[p] for p in pim - ancestors)) - start[mod]
                 ok = brings & DEFERRED or any((mod, p) in DEFERRED_PIMPCS for p in pim)
             else:
-                ok = other and other <= DEFERRED
+                # a deferred package the module already imports at its top waits for nothing
+                ok = other and other <= DEFERRED and not other & start[mod]
             if not ok:
                 bad.append(f"{f.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}")
     assert not bad, "imports inside functions with no reason to wait:\n" + "\n".join(bad)
