@@ -293,7 +293,10 @@ def test_optuna_dashboard_shows_the_study_in_a_browser(resumed):
         for t in study.trials:
             page.get_by_text(f"Trial {t.number}", exact=False).first.wait_for(timeout=60e3)
         # the selected trial's note links its MLflow run (a user attribute would be plain text)
-        runs = {t.user_attrs["mlflow_run_id"] for t in study.trials}
+        # (a trial the kill caught between ask and its run's start has none)
+        runs = {
+            t.user_attrs["mlflow_run_id"] for t in study.trials if "mlflow_run_id" in t.user_attrs
+        }
         link = page.locator('a[href^="http://127.0.0.1:5000/#/experiments/"]').first
         link.wait_for(timeout=60e3)
         assert link.get_attribute("href").rsplit("/runs/", 1)[1] in runs
