@@ -30,7 +30,13 @@ def tiny_cache(tmp_path_factory) -> str:
     MPC references and the baselines are the same for all of them, so the first test that
     needs them builds them and the others load them (a cold TINY run takes about twice a warm
     one). Tests of the cache itself, of the data stage or of what a run leaves in its own
-    folder keep their own."""
+    folder keep their own. Under xdist both workers share the one folder (beside their own
+    base temporary folders): the cache's lock per key lets one producer build an entry while
+    the other waits for it, as parallel sweep jobs do."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        d = tmp_path_factory.getbasetemp().parent / "tiny-cache"
+        d.mkdir(exist_ok=True)
+        return f"cache_dir={d}"
     return f"cache_dir={tmp_path_factory.mktemp('tiny-cache')}"
 
 

@@ -210,7 +210,10 @@ def test_shared_artifacts_generated_once(sweep):
     assert len(misses) == 2, misses
 
 
-def test_report_from_sqlite(sweep):
+@pytest.fixture(scope="module")
+def sqlite_report(sweep) -> Path:
+    """The report of the sweep's SQLite store, logged to its parent run: read by the test of
+    its contents and compared with the same report read through a tracking server."""
     d, _ = sweep
     out = d / "report"
     p = run_cli(
@@ -219,6 +222,12 @@ def test_report_from_sqlite(sweep):
         module="pimpcs.report",
     )
     assert p.returncode == 0, p.stderr[-3000:]
+    return out
+
+
+def test_report_from_sqlite(sweep, sqlite_report):
+    d, _ = sweep
+    out = sqlite_report
     t = pd.read_csv(out / "table_I.csv", dtype={"controller": str})
     assert list(t.controller) == ["1", "7"]
     assert list(t.n_seeds) == [2, 2]
@@ -251,7 +260,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_report_from_tracking_server(sweep):
+def test_report_from_tracking_server(sweep, sqlite_report):
     d, _ = sweep
     port = _free_port()
     srv = subprocess.Popen(
@@ -284,12 +293,13 @@ def test_report_from_tracking_server(sweep):
                 if time.monotonic() > deadline:
                     pytest.fail("mlflow server did not answer /health in 300 s")
                 time.sleep(0.5)
-        a, b = d / "rep_sqlite", d / "rep_http"
-        for uri, out in ((f"sqlite:///{d / 'mlflow.db'}", a), (f"http://127.0.0.1:{port}", b)):
-            p = run_cli(
-                ["--tracking-uri", uri, "--out", str(out), "--no-log"], d, module="pimpcs.report"
-            )
-            assert p.returncode == 0, p.stderr[-3000:]
+        a, b = sqlite_report, d / "rep_http"
+        p = run_cli(
+            ["--tracking-uri", f"http://127.0.0.1:{port}", "--out", str(b), "--no-log"],
+            d,
+            module="pimpcs.report",
+        )
+        assert p.returncode == 0, p.stderr[-3000:]
         pd.testing.assert_frame_equal(
             pd.read_csv(a / "table_I.csv"), pd.read_csv(b / "table_I.csv")
         )
@@ -305,7 +315,7 @@ def test_report_from_tracking_server(sweep):
         srv.wait(timeout=30)
 
 
-def test_failed_run_does_not_stop_the_sweep(tmp_path):
+def test_failed_run_does_not_stop_the_sweep(tmp_path, tiny_cache):
     # w2 = 1e38 overflows float32 for No. 2 and No. 7 (use L2); No. 1 ignores L2 and must still
     # finish, also beside No. 2 in their ensemble job (it diverges: the two trained one by one)
     p = run_cli(
@@ -315,6 +325,7 @@ def test_failed_run_does_not_stop_the_sweep(tmp_path):
             "controller=no1,no2,no7",
             "seed=0",
             *TINY,
+            tiny_cache,
             "weights.w2=1e38",
             "hydra.sweep.dir=multirun/fail",
         ],

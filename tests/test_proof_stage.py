@@ -76,8 +76,9 @@ def test_table_i_shows_the_proved_share_where_runs_have_it():
 
 
 @pytest.mark.slow
-def test_a_tracked_run_with_the_verify_stage(tmp_path):
-    p = run_cli([*TINY, "verify.enabled=true", "verify.time_limit=20", "verify.P=fit"], tmp_path)
+def test_a_tracked_run_with_the_verify_stage(tmp_path, tiny_cache):
+    args = [*TINY, tiny_cache, "verify.enabled=true", "verify.time_limit=5", "verify.P=fit"]
+    p = run_cli(args, tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     client, (r,) = mlflow_runs(tmp_path / "mlflow.db")
     m = r.data.metrics

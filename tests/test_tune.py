@@ -26,11 +26,12 @@ STUDY = [
     "hydra.sweeper.seeds=[0,1]",
     *TINY_SPACE,
     "hydra.sweeper.study_name=t",
-    # short heartbeats: the resume right after the kill waits for them to go stale (~30 s);
+    # short heartbeats: the resume right after the kill waits for them to go stale (~20 s);
     # a live driver's beat lagged past 10 s under a load average of ~10 on 2 cores (a fresh
-    # clone's suite beside studies and a CPU burner: its own live trial then counted as dead)
+    # clone's suite beside studies and a CPU burner: its own live trial then counted as dead),
+    # twice what the suite's two workers make
     "+hydra.sweeper.heartbeat_interval=1",
-    "+hydra.sweeper.grace_period=30",
+    "+hydra.sweeper.grace_period=20",
 ]
 SPACE = {"w2": {"key": "weights.w2", "type": "float", "low": 1, "high": 10}}
 
