@@ -141,7 +141,9 @@ def test_ui_refuses_store(tmp_path, files, monkeypatch, capsys, args):
     assert not (tmp_path / "missing.db").exists() and not (tmp_path / "mlartifacts").exists()
 
 
-@pytest.mark.parametrize("which", ["--port", "--optuna-port", "range", "scheme", "server"])
+@pytest.mark.parametrize(
+    "which", ["--port", "--optuna-port", "range", "scheme", "server", "--workers"]
+)
 def test_ui_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, which):
     """A port in use (a listening socket on 127.0.0.1) or out of range, a URI that is no store,
     or a tracking server that does not answer (a closed port) is refused before any server
@@ -157,6 +159,7 @@ def test_ui_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, whi
         "range": ["--port", "70000"],
         "server": ["--tracking-uri", "http://127.0.0.1:1"],
         "scheme": ["--tracking-uri", "file:///tmp/mlruns"],
+        "--workers": ["--workers", "0"],
     }[which]
     expect = {
         "--port": ["--port", str(busy), "in use"],
@@ -164,6 +167,7 @@ def test_ui_bad_argument(tmp_path, files, mlflow_store, monkeypatch, capsys, whi
         "range": ["--port", "70000", "1..65535"],
         "server": ["--tracking-uri", "http://127.0.0.1:1", "did not answer"],
         "scheme": ["--tracking-uri", "file:///tmp/mlruns", "database store"],
+        "--workers": ["--workers", "0", ">= 1"],
     }[which]
     try:
         code, err = run_argparse(main, argv, tmp_path, monkeypatch, capsys)

@@ -100,19 +100,24 @@ def serve(
     optuna: str | None,
     optuna_port: int,
     artifacts: str | None,
+    workers: int = 1,
 ) -> list[str]:
     """Start ``mlflow server`` (and optuna-dashboard), appending each to ``procs`` as it starts
-    (the caller stops them, whatever happens); returns the lines to print once both answer."""
+    (the caller stops them, whatever happens); returns the lines to print once both answer.
+    ``workers``: the server's uvicorn worker processes (MLflow's own default is 4, each
+    importing MLflow: on 2 cores the start-up takes about three times one worker's, and one
+    person's browser is served by one)."""
     bin_dir = Path(sys.executable).parent
     mlflow_bin = shutil.which("mlflow", path=str(bin_dir)) or "mlflow"
     cmd = [mlflow_bin, "server", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    cmd += ["--workers", str(workers)]
     if artifacts:
         cmd += ["--artifacts-destination", artifacts]
     base = f"http://{host}:{port}"
     lines = []
     start(procs, cmd)
+    links = experiment_links(uri, base)  # read from the store while the server starts
     _wait(f"{base}/health", procs[0], "mlflow server")
-    links = experiment_links(uri, base)
     lines.append(f"MLflow UI on {uri}: {base}")
     lines += [f"  {name}: {link}" for name, link in links] or ["  (no runs yet)"]
     if optuna:
@@ -183,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--artifacts", default=None, help="artifact root of a store without one")
     ap.add_argument("--optuna-storage", default=None, help="also serve these tuning studies")
     ap.add_argument("--optuna-port", type=int, default=8080)
+    ap.add_argument("--workers", type=int, default=1,
+                    help="the MLflow server's worker processes (default 1: one user)")  # fmt: skip
     a = ap.parse_args(argv)
     uri = resolve_uri(a.tracking_uri)
     scheme = uri.split("://", 1)[0]
@@ -209,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         check_store(uri, "--tracking-uri", must_exist=True, value=a.tracking_uri or uri)
         _port("--port", a.port, a.host)
+        if a.workers < 1:
+            raise BadArgument(f"--workers={a.workers} is invalid: a whole number >= 1")
         if a.optuna_storage:
             _optuna_storage(a.optuna_storage)
             _port("--optuna-port", a.optuna_port, a.host)
@@ -223,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     procs: list[subprocess.Popen] = []
     try:
         try:
-            lines = serve(procs, uri, a.host, a.port, a.optuna_storage, a.optuna_port, a.artifacts)
+            lines = serve(procs, uri, a.host, a.port, a.optuna_storage, a.optuna_port,
+                          a.artifacts, a.workers)  # fmt: skip
         except RuntimeError as e:
             print(f"pimpcs.ui: {e}", file=sys.stderr)
             return 1
