@@ -12,7 +12,7 @@ from pimpcs.learn.losses import LossSet
 from pimpcs.learn.lyapunov import LyapunovSettings, fit_P
 from pimpcs.learn.model import ModelSettings
 from pimpcs.learn.train import TrainSettings, train, train_ensemble
-from tests.cli import TINY, TINY_TUNE, mlflow_runs, run_cli
+from tests.cli import TINY, mlflow_runs, run_cli
 from tests.test_train_schedule import P, _data
 
 MS = ModelSettings(hidden=8, depth=2, activation="sigmoid")
@@ -154,38 +154,8 @@ def test_ensemble_job_logs_the_runs_of_separate_jobs(tmp_path, tiny_cache) -> No
             assert np.allclose([m.value for m in h], [m.value for m in w], 1e-3, 1e-6)
 
 
-@pytest.mark.slow
-def test_ensemble_study_tells_the_mean_of_its_seeds(tmp_path, tiny_cache) -> None:
-    import optuna
-
-    r = run_cli(
-        [
-            "+sweep=tune", "-m", *TINY_TUNE, tiny_cache, "hydra.sweeper.n_trials=2",
-            "hydra.sweeper.n_parallel=1", "hydra.sweeper.seeds=[0,1]",
-            "hydra.sweeper.ensemble=true",
-            "hydra.sweeper.search_space.epochs.low=2", "hydra.sweeper.search_space.epochs.high=3",
-            "hydra.sweeper.search_space.epochs.step=1", "hydra.sweeper.search_space.n_aux.low=100",
-            "hydra.sweeper.search_space.n_aux.high=200",
-            "hydra.sweeper.search_space.n_aux.step=100",
-            "hydra.sweeper.study_name=e",
-        ],
-        tmp_path,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
-    study = optuna.load_study(study_name="e", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
-    assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
-    _, runs = mlflow_runs(tmp_path / "mlflow.db", "tune")
-    for t in study.trials:
-        trial_run = next(
-            x
-            for x in runs
-            if x.data.tags.get("role") == "trial" and x.data.tags["optuna_trial"] == str(t.number)
-        )
-        seeds = [x for x in runs if x.data.tags.get("mlflow.parentRunId") == trial_run.info.run_id]
-        assert sorted(x.data.tags["seed"] for x in seeds) == ["0", "1"]
-        for i, k in enumerate(("val/success_rate", "val/safe_rate")):
-            mean = sum(x.data.metrics[k] for x in seeds) / 2
-            assert t.values[i] == pytest.approx(mean)
+# A tuning study of ensemble jobs tells each trial the mean over its seeds' runs (and logs it
+# on the trial's run): tests/test_tune_cli.py::test_an_ensemble_study_tunes_on_each_members_proof
 
 
 def test_bad_ensemble_seeds_exit_2_and_leave_nothing(tmp_path, monkeypatch, capsys) -> None:
