@@ -183,9 +183,9 @@ def test_second_run_reuses_cache(tiny_run, tiny_cache):
     assert "cache miss" not in p.stderr + p.stdout  # data, P and MPC references all reused
 
 
-def test_diverged_training_is_a_failed_run(tmp_path):
+def test_diverged_training_is_a_failed_run(tmp_path, tiny_cache):
     # w2 = 1e38 overflows float32: the loss is inf at the first batch
-    p = run_cli([*TINY, "weights.w2=1e38"], tmp_path)
+    p = run_cli([*TINY, tiny_cache, "weights.w2=1e38"], tmp_path)
     assert p.returncode != 0
     assert "TrainingDiverged" in p.stderr
     _, runs = mlflow_runs(tmp_path / "mlflow.db")
