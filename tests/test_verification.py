@@ -322,6 +322,135 @@ def test_mean_value_bound_encloses_the_decrease() -> None:
     assert (r["g_lo"] <= g.min(0)).all() and (r["g_hi"] >= g.max(0)).all()
 
 
+def _quadrotor_loop():
+    """A planar quadrotor under a sigmoid network: six units nearly linear (small input
+    weights, so ``u ~ G s`` with ``G`` a discrete LQR gain of the hover linearisation, the
+    plant's own stabiliser leaving the position marginal) and four random ones; centred at
+    its fixed point, with a float32-sized ``u_tol``; its fitted ``P`` and whitened frame."""
+    import scipy.linalg
+
+    from pimpcs.systems.planar_quadrotor import PlanarQuadrotor
+    from pimpcs.verification.frame import make_frame
+    from pimpcs.verification.region import fit_closed_loop_P
+
+    sy = PlanarQuadrotor()
+    lin = ClosedLoop(sy, Network.linear(np.zeros((2, 6))), 10)
+    A0 = lin.A_cl()
+    eps = 1e-6
+    F0 = lin.step(np.zeros((1, 6)))
+    B0 = np.stack([(lin.step(np.zeros((1, 6)), eps * np.eye(2)[j][None]) - F0)[0] / eps
+                   for j in range(2)], 1)  # fmt: skip
+    X = scipy.linalg.solve_discrete_are(A0, B0, np.eye(6), np.eye(2))
+    G = -np.linalg.solve(np.eye(2) + B0.T @ X @ B0, B0.T @ X @ A0)
+    rng = np.random.default_rng(5)
+    e = 0.2
+    W1 = np.concatenate([e * np.eye(6), rng.normal(0, 1.0, (4, 6))])
+    b1 = np.concatenate([np.zeros(6), rng.normal(0, 0.5, 4)])
+    W2 = np.concatenate([G * 4 / e, rng.normal(0, 0.2, (2, 4))], 1)
+    b2 = -W2[:, :6] @ np.full(6, 0.5) - W2[:, 6:] @ (1 / (1 + np.exp(-b1[6:])))
+    net = Network(np.zeros(6), np.ones(6), np.zeros(2), np.eye(2), ((W1, b1), (W2, b2)), "sigmoid")
+    cl = ClosedLoop(sy, net, 10, u_tol=np.array([1e-5, 1e-5]))
+    cl = ClosedLoop(sy, net, 10, u_tol=cl.u_tol, center=cl.fixed_point())
+    P = fit_closed_loop_P(cl)
+    return cl, P, make_frame(P)
+
+
+def test_whitened_bounds_enclose_sampled_values(monkeypatch) -> None:
+    """Each bound of the whitened boxes, alone, is at least every sampled value on random
+    boxes near and far from the centre of a nonlinear loop (the quadrotor), with the
+    network's output perturbed within ``u_tol``: the closed loop's Jacobian through the hidden
+    units (``ClosedLoop._step_split``) contains the sampled Jacobians, and the second-order
+    form, the linearised form (its modal quadratic bound and centred cross term) and their
+    minimum bound the decrease ``V(F) - (1-alpha) V``; the modal bound alone bounds the linear
+    part."""
+    from pimpcs.verification import enclosure, taylor
+    from pimpcs.verification.enclosure import decrease_bounds
+
+    cl, P, fr = _quadrotor_loop()
+    T, n = fr.T, 6
+    rng = np.random.default_rng(7)
+    nb, ns = 120, 48
+    u = rng.normal(size=(nb, n))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    m = u * np.exp(rng.uniform(np.log(1e-3), np.log(0.3), (nb, 1)))
+    rel = np.where(np.arange(nb)[:, None] < nb // 2, 0.03, 0.3)  # half small, half large
+    h = np.linalg.norm(m, axis=1, keepdims=True) * rel * rng.uniform(0.3, 1, (nb, n))
+    lo, hi = m - h, m + h
+    got: dict[str, np.ndarray] = {}
+    so, li = taylor.second_order_upper, taylor.linearised_upper
+
+    def spy_so(*a, **k):
+        got["second"] = so(*a, **k)
+        return got["second"]
+
+    def spy_li(*a, **k):
+        g, vf = li(*a, **k)
+        got["lin"] = g
+        return g, vf
+
+    monkeypatch.setattr(enclosure, "second_order_upper", spy_so)
+    monkeypatch.setattr(enclosure, "linearised_upper", spy_li)
+    r = decrease_bounds(cl, P, ALPHA, lo, hi, fr)
+    w = lo[:, None] + (hi - lo)[:, None] * rng.random((nb, ns, n))
+    w[:, 0], w[:, 1] = lo, hi  # two corners
+    z = w.reshape(-1, n) @ T.T
+    dl = cl.tol * rng.uniform(-1, 1, (len(z), 2))
+    g = quad(cl.map(z, dl), P) - (1 - ALPHA) * quad(z, P)
+    g = g.reshape(nb, ns).max(1)
+    for name in ("second", "lin"):
+        assert (got[name] >= g).all(), name
+        assert (np.isfinite(got[name]) & (got[name] < 0)).mean() > 0.3, name  # not vacuous
+    assert (r["g_hi"] >= g).all()
+    # the bounds are near the sampled values where boxes are small next to their distance
+    small = (np.arange(nb) < nb // 2) & (np.linalg.norm(m, axis=1) < 0.03)
+    V = (m * m).sum(1)
+    gap = (r["g_hi"] - g)[small] / V[small]
+    assert small.sum() > 10 and gap.max() < 0.02, gap.max()
+    # the modal bound of the linear part alone
+    A = cl.A_center() @ T
+    q = taylor.quadratic_upper(A, P, ALPHA, fr, lo, hi)
+    zw = w.reshape(-1, n)
+    qs = quad(zw @ A.T, P) - (1 - ALPHA) * quad(zw @ T.T, P)
+    assert (q >= qs.reshape(nb, ns).max(1)).all()
+    # the Jacobian enclosure (d/dw and d/ddelta) contains sampled Jacobians
+    B = len(lo)
+    eye = np.eye(n + 2)
+    d1 = np.broadcast_to(eye[:n], (B, n, n + 2))
+    d0 = np.broadcast_to(eye[n:], (B, 2, n + 2))
+    tol = cl.tol
+    Dl = Iv(np.broadcast_to(-tol, (B, 2)), np.broadcast_to(tol, (B, 2)), d0, d0)
+    F = cl.map(Iv(lo, hi, d1, d1) @ T.T, Dl, tight=True, frame=T, wbox=(lo, hi))
+    Tt = torch.as_tensor(T)
+    for i in range(0, B, 12):
+        for j in range(4):
+            x = torch.as_tensor(w[i, j])
+            d = torch.as_tensor(dl.reshape(nb, ns, 2)[i, j])
+            Jw, Jd = torch.autograd.functional.jacobian(
+                lambda a, b: cl.map((a @ Tt.T)[None], b[None])[0], (x, d)
+            )
+            J = np.concatenate([Jw.numpy(), Jd.numpy()], 1)
+            assert (F.dl[i] <= J + 1e-12).all() and (F.dh[i] >= J - 1e-12).all()
+
+
+def test_root_box_contains_the_level_set() -> None:
+    """The whitened root box is certified to contain ``{V <= b}`` (so no leaf need be OUT on
+    its boundary); a box a hair smaller is not, and the check then asks for OUT leaves
+    there."""
+    from pimpcs.verification.frame import contains_level, level_halfwidth
+
+    _, P, fr = _quadrotor_loop()
+    b = 1e-3
+    h = level_halfwidth(fr, b)
+    assert h >= np.sqrt(b)
+    assert contains_level(fr, b, np.full(6, -h), np.full(6, h))
+    assert not contains_level(fr, b, np.full(6, -h * (1 - 1e-6)), np.full(6, h))
+    # states on the level set V = b, in whitened coordinates, lie inside
+    v = np.random.default_rng(0).normal(size=(10000, 6))
+    Pw = fr.T.T @ P @ fr.T
+    w = v * np.sqrt(b / np.einsum("bi,ij,bj->b", v, Pw, v))[:, None]
+    assert np.abs(w).max() <= h
+
+
 def test_network_reads_the_exported_mlp(tmp_path: Path) -> None:
     from pimpcs.learn.model import MLP, ModelSettings, export_torchscript
 

@@ -201,10 +201,11 @@ def radial_mean(Lj: np.ndarray, near: np.ndarray, R: float) -> float:
 
 def prove_ball(
     cl: ClosedLoop, P: np.ndarray, alpha: float, frame: Frame, *, c_max: float,
-    k: int = 3, steps: int = 24, time_limit: float = 120.0,
+    k: int = 3, steps: int = 24, time_limit: float = 120.0, scan: int = 16,
 ) -> BallProof:  # fmt: skip
     """The largest ball it proves: bisection of ``log R`` between ``R = sqrt(c_max) 1e-4`` and
-    ``sqrt(c_max)`` (the ball's level ``c <= c_max``)."""
+    ``sqrt(c_max)`` (the ball's level ``c <= c_max``); where neither end holds, a scan of
+    ``scan`` radii in between (log spaced, from the top) finds one that does first."""
     t0 = time.perf_counter()
     tried: list[dict] = []
     hi_R = float(np.sqrt(c_max / (1.0 - float(frame.pw_rad.sum(1).max()))))
@@ -221,9 +222,23 @@ def prove_ball(
             best = b
         return ok
 
+    ok_lo = False
     if attempt(hi_R):
         lo_R = hi_R
     elif attempt(lo_R):
+        ok_lo = True
+    else:
+        # with a perturbation (float32) the provable radii are a window [R1, R2] that need not
+        # reach down to lo_R (rho_in ~ e / slack exceeds a small ball): a coarse scan in log R
+        # from the top, then the bisection above the largest radius that holds
+        grid = np.geomspace(hi_R, lo_R, scan + 2)[1:-1]
+        for i, R in enumerate(grid):
+            if time.perf_counter() - t0 > time_limit:
+                break
+            if attempt(float(R)):
+                lo_R, hi_R, ok_lo = float(R), float(grid[i - 1]) if i else hi_R, True
+                break
+    if ok_lo:
         for _ in range(steps):
             if time.perf_counter() - t0 > time_limit:
                 break

@@ -26,7 +26,13 @@ import numpy as np
 
 from pimpcs.verification.ball import ball_bound
 from pimpcs.verification.enclosure import ClosedLoop, Network, decrease_bounds, v_bounds
-from pimpcs.verification.frame import Frame, certify_invertible, frame_of, v_bounds_w
+from pimpcs.verification.frame import (
+    Frame,
+    certify_invertible,
+    contains_level,
+    frame_of,
+    v_bounds_w,
+)
 from pimpcs.verification.intervals import TRANSCENDENTAL_ULPS, Iv
 from pimpcs.verification.loading import sha256, system_from_dict
 from pimpcs.verification.search import Shell
@@ -179,12 +185,14 @@ def check_shell(
     if err:
         return False, err, 0
     a, b = sh.a, sh.b
+    # the root contains {V <= b} (whitened frame, certified) or its boundary leaves are OUT
+    contained = frame is not None and contains_level(frame, b, sh.root_lo, sh.root_hi)
     for j in range(0, len(lo), batch):
         L, H = lo[j : j + batch], hi[j : j + batch]
         vl, vh = v_bounds(L, H, P) if frame is None else v_bounds_w(L, H, frame)
         out = vl > b
         touches = (sh.root_lo >= L).any(1) | (sh.root_hi <= H).any(1)
-        if (touches & ~out).any():
+        if not contained and (touches & ~out).any():
             return False, f"a leaf on the root box's boundary may have V <= {b:.6g}", len(lo)
         rest = ~out
         inner = rest & (vh < a)

@@ -27,6 +27,7 @@ from pimpcs.verification.region import (
 from pimpcs.verification.search import root_box
 
 log = logging.getLogger(__name__)
+FLOAT32_CAPS = (1e-3, 1e-2, 1e-1, 1.0)  # the float32 proof's caps, times choose_band's c_max
 
 
 def fraction_inside(states: np.ndarray, P: np.ndarray, level: float) -> float:
@@ -66,15 +67,30 @@ def prove_with(
             return cl0, pr
         c_in = ci if c_in is None else c_in
         c_max = cm if c_max is None else c_max
-    cl = cl0
-    if float32:
-        # the plant states of the largest root box the proof can use (whitened coordinates)
-        T = make_frame(P).T if kw.get("frame", "whitened") == "whitened" else None
-        lo, hi = root_box(np.eye(len(P)) if T is not None else P, c_max)
+    if not float32:
+        left = time_limit - (time.perf_counter() - t0)
+        return cl0, prove_region(cl0, P, alpha, c_in=c_in, c_max=c_max, time_limit=left, **kw)
+    # float32: u_tol bounds the network's float32 error over the largest root box the proof
+    # may use, and it grows with that box (default controller: 1.7e-5 N at V <= 3e-5, 9.5e-5
+    # at V <= 0.04) while near the centre the decrease has room for a perturbation of only
+    # ~ (1 - sqrt(1 - alpha - mu)) |z|: so caps from FLOAT32_CAPS[0] c_max upwards (x10), each
+    # with its own u_tol, for as long as the proof reaches its cap; the largest proved level
+    T = make_frame(P).T if kw.get("frame", "whitened") == "whitened" else None
+    best: tuple[ClosedLoop, RegionProof] | None = None
+    caps = [c_max * f for f in FLOAT32_CAPS if c_max * f > 1.5 * c_in] or [c_max]
+    for cap in caps:
+        left = time_limit - (time.perf_counter() - t0)
+        if left <= 0 and best is not None:
+            break
+        lo, hi = root_box(np.eye(len(P)) if T is not None else P, cap)
         cl = dataclasses.replace(cl0, u_tol=cl0.net.float32_error(*state_box(lo, hi, T, cl0.c)))
-    left = time_limit - (time.perf_counter() - t0)
-    pr = prove_region(cl, P, alpha, c_in=c_in, c_max=c_max, time_limit=left, **kw)
-    return cl, pr
+        pr = prove_region(cl, P, alpha, c_in=c_in, c_max=cap, time_limit=max(left, 1.0), **kw)
+        log.info("float32 cap %.4g (u_tol %s): level %.4g", cap, cl.tol.tolist(), pr.level)
+        if best is None or pr.level > best[1].level:
+            best = (cl, pr)
+        if pr.level < 0.5 * cap:  # stopped below its cap: a larger one will not do better
+            break
+    return best  # type: ignore[return-value]  # caps is never empty
 
 
 def summarize(pr: RegionProof, cl: ClosedLoop, states: np.ndarray | None) -> dict[str, Any]:

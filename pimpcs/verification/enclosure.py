@@ -24,12 +24,13 @@ from pimpcs.systems.base import System, rk4
 from pimpcs.verification.elementary import itanh, relu, sigmoid
 from pimpcs.verification.frame import v_bounds_w
 from pimpcs.verification.intervals import U64, Iv, clip
-from pimpcs.verification.netjac import _second, first_layer, tight_jacobian
+from pimpcs.verification.netjac import _second, first_layer, tight_jacobian, tight_product
 from pimpcs.verification.quadratic import _sum_last, quad, v_bounds
 from pimpcs.verification.taylor import linearised_upper, second_order_upper
 
 ACTS = ("sigmoid", "tanh", "relu", "identity")
 U32 = 2.0**-24  # unit roundoff of float32
+SPLIT_JACOBIAN = True  # the network's Jacobian through dF/du_c (ClosedLoop._step_split)
 ACT_ULPS32 = 16  # torch's float32 sigmoid/tanh: a few ulps; 16 of magnitude <= 1, absolute
 
 
@@ -303,6 +304,13 @@ class ClosedLoop:
         directions); the network's Jacobian is then intersected with its centred form (over
         ``wbox`` in whitened coordinates where given, see :meth:`map`)."""
         u_c = self.net(s)
+        split = (
+            tight and isinstance(u_c, Iv) and u_c.has_d and wbox is not None and frame is not None
+            and isinstance(delta, Iv) and delta.has_d
+            and self.net.act in ("sigmoid", "tanh", "identity") and SPLIT_JACOBIAN
+        )  # fmt: skip
+        if split:
+            return self._step_split(s, u_c, delta, np.asarray(frame, float), wbox)
         if tight and isinstance(u_c, Iv) and u_c.has_d:
             n = self.nx
             if wbox is not None and frame is not None:  # du/dw over the w boxes themselves
@@ -325,6 +333,32 @@ class ClosedLoop:
         for _ in range(self.substeps):
             x = rk4(x, u, self.system, h)
         return x
+
+    def _step_split(self, s: Iv, u_c: Iv, delta: Iv, T: np.ndarray, wbox: Any) -> Iv:
+        """:meth:`step` over whitened boxes with the network's Jacobian applied by
+        :func:`.netjac.tight_product`: the loop is run with the network's output held (its
+        derivative along the boxes' directions set to 0, so the result's derivative is the
+        partial ``dF/ds T`` through the state, the linear feedback and the clip), its
+        derivative along the perturbation directions ``delta`` is ``dF/du_c`` (``delta`` is
+        added to ``u_c`` before the clip); the chain rule ``dF/dw = dF/ds T + dF/du_c du_c/dw``
+        (a.e. along segments, the clip's derivative inside ``[0, 1]``) with the second
+        product enclosed as one matrix over the hidden units."""
+        n = self.nx
+        nd = u_c.dl.shape[-1]
+        dl, dh = u_c.dl.copy(), u_c.dh.copy()
+        dl[..., :n] = 0.0
+        dh[..., :n] = 0.0
+        u = self._input(s, Iv(u_c.lo, u_c.hi, dl, dh) + delta)
+        h = self.system.dt_c / self.substeps
+        x = s
+        for _ in range(self.substeps):
+            x = rk4(x, u, self.system, h)
+        S = Iv(x.dl[..., n:nd], x.dh[..., n:nd])  # dF/du_c over the box
+        Ju = tight_product(self.net, wbox[0], wbox[1], _first_layer(self, T), S)
+        Js = Iv(x.dl[..., :n], x.dh[..., :n]) + Ju
+        ol, oh = x.dl.copy(), x.dh.copy()
+        ol[..., :n], oh[..., :n] = Js.lo, Js.hi
+        return Iv(x.lo, x.hi, ol, oh)
 
     def A_center(self) -> np.ndarray:
         """:meth:`A_cl`, computed once per closed loop (the second-order bound's ``A``)."""
@@ -362,8 +396,8 @@ def decrease_bounds(
 ) -> dict[str, np.ndarray]:
     """Sound enclosures over boxes (B, nx) of ``g = V(F(s)) - (1-alpha) V(s)`` (upper) and of
     ``V(F(s))`` (upper): the least of the mean-value form ``g(m, 0) + [dg/d(s, delta)](box) .
-    (box - m, delta)``, the second-order form (:func:`.taylor.second_order_upper`, state
-    coordinates only) and the linearised form (:func:`.taylor.linearised_upper`). With a
+    (box - m, delta)``, the second-order form (:func:`.taylor.second_order_upper`) and the
+    linearised form (:func:`.taylor.linearised_upper`). With a
     ``frame`` (:class:`.frame.Frame`) the boxes are in ``w``, ``z = T w``. Also the gradient
     enclosure's magnitude per coordinate (the split heuristic)."""
     B, n = lo.shape
@@ -403,14 +437,14 @@ def decrease_bounds(
     A = cl.A_center()
     g_hi = gmv.hi
     if T is None:
-        Jm = 0.5 * Fm.dl + 0.5 * Fm.dh
-        g2 = second_order_upper(P, alpha, m, r, Iv(Fm.lo, Fm.hi), Jm, Iv(F.dl, F.dh), dev, A)
-        g_hi = np.minimum(g_hi, g2)
         v_lo, v_hi = v_bounds(lo, hi, P)
         A_in, P2 = A, None
     else:
         v_lo, v_hi = v_bounds_w(lo, hi, frame)
         A_in, P2 = A @ T, frame
+    Jm = 0.5 * Fm.dl + 0.5 * Fm.dh  # dF/d(s or w) at m: any float matrix will do
+    g2 = second_order_upper(P, alpha, m, r, Iv(Fm.lo, Fm.hi), Jm, Iv(F.dl, F.dh), dev, A_in, P2)
+    g_hi = np.minimum(g_hi, g2)
     g3, vf3 = linearised_upper(
         P, alpha, lo, m, hi, v_lo, v_hi, Iv(Fm.lo, Fm.hi), Iv(F.dl, F.dh), dev, A_in, P2
     )

@@ -69,4 +69,28 @@ def v_bounds_w(lo: np.ndarray, hi: np.ndarray, fr: Frame) -> tuple[np.ndarray, n
     return np.maximum(down(vl - e), 0.0), up(vh + e)
 
 
-__all__ = ["Frame", "certify_invertible", "frame_of", "make_frame", "v_bounds_w"]
+def level_halfwidth(fr: Frame, b: float) -> float:
+    """An upper bound of ``max |w_i|`` over ``{w'(T'PT)w <= b}``: ``T'PT >= (1 - r) I`` with
+    ``r >= ||T'PT - I||_inf`` (Gershgorin: every eigenvalue within ``r`` of 1), so ``|w_i|^2
+    <= |w|^2 <= b / (1 - r)``; ``inf`` if ``r >= 1``."""
+    r = float(up(fr.pw_rad.sum(1).max()))
+    if not r < 1:
+        return float("inf")
+    return float(up(np.sqrt(up(b / down(1.0 - r))) * (1 + 4 * 2.0**-52)))
+
+
+def contains_level(fr: Frame, b: float, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the box ``[lo, hi]`` contains ``{V <= b}`` (:func:`level_halfwidth`)."""
+    h = level_halfwidth(fr, b)
+    return bool(np.isfinite(h) and (np.asarray(lo) <= -h).all() and (np.asarray(hi) >= h).all())
+
+
+__all__ = [
+    "Frame",
+    "certify_invertible",
+    "contains_level",
+    "frame_of",
+    "level_halfwidth",
+    "make_frame",
+    "v_bounds_w",
+]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from pimpcs.verification.elementary import itanh, sigmoid
-from pimpcs.verification.intervals import Iv, down, up
+from pimpcs.verification.intervals import Iv, down, r_matvec, up
 
 # where sigma'' has its extrema: sigmoid z = +-ln(2 + sqrt 3), tanh z = +-artanh(1/sqrt 3)
 _CRIT = {"sigmoid": 1.3169578969248166, "tanh": 0.6584789484624083}
@@ -76,11 +76,15 @@ def _matvec(M: Iv, x: Iv) -> Iv:
     return out
 
 
-def _layers(net, lo: np.ndarray, hi: np.ndarray, second: bool, first: tuple | None = None):
+def _layers(
+    net, lo: np.ndarray, hi: np.ndarray, second: bool, first: tuple | None = None,
+    hidden: bool = False,
+):  # fmt: skip
     """Value, gradient and (if ``second``) Hessian enclosures of the outputs over boxes; with
     ``first`` (:func:`first_layer`) the boxes are in whitened coordinates ``w``: the first
     layer's pre-activations over the box are then exact linear ranges of ``w`` (no bounding
-    box of the correlated plant states in between)."""
+    box of the correlated plant states in between). ``hidden``: those of the last hidden
+    layer's outputs, before the output scaling."""
     B, n = lo.shape
     hess = Iv(np.zeros((B, n, n, n))) if second else None
     last = len(net.layers) - 1
@@ -119,6 +123,8 @@ def _layers(net, lo: np.ndarray, hi: np.ndarray, second: bool, first: tuple | No
                 )
             grad = Iv(d1.lo[..., None], d1.hi[..., None]) * grad
             z = {"sigmoid": sigmoid, "tanh": itanh}.get(net.act, lambda x: x)(z)
+    if hidden:
+        return grad, hess
     k = net.u_scale.shape[1]
     grad = grad.contract(net.u_scale, "bkn,mk->bmn", k)
     if second:
@@ -143,4 +149,54 @@ def tight_jacobian(net, lo: np.ndarray, hi: np.ndarray, first: tuple | None = No
     return gm + acc
 
 
-__all__ = ["first_layer", "tight_jacobian"]
+def tight_product(net, lo: np.ndarray, hi: np.ndarray, first: tuple | None, S: Iv) -> Iv | None:
+    """(B, m, nx) an enclosure of ``S(x) du/ds(x)`` over the boxes, for any ``S(x)`` in the
+    interval matrices ``S`` (B, m, nu): the matrix that maps the network's output on (the
+    closed loop's ``dF/du``) applied to the hidden units before their sum. With ``u =
+    u_mean + u_scale h(x)`` (``h`` the last hidden layer) and ``S_m`` the float midpoint of
+    ``[S u_scale]`` (computed in intervals): ``S du/ds = S_m dh/ds + (S u_scale - S_m) dh/ds``,
+    the first in the centred form ``S_m dh/ds(m) + sum_q (S_m [d2h/ds ds_q]) (x_q - m_q)``
+    (``S_m`` exact, so the hidden units' contributions cancel where their weights do: a
+    difference of two outputs that the plant amplifies is enclosed through the difference of
+    their weights, not as the sum of two widths), the second (a thin interval times the hidden
+    Jacobian) in intervals. None for an activation that is not twice
+    differentiable."""
+    if net.act not in ("sigmoid", "tanh", "identity"):
+        return None
+    m = 0.5 * lo + 0.5 * hi
+    gm, _ = _layers(net, m, m, second=False, first=first, hidden=True)  # (B, k, n)
+    gbox, H = _layers(net, lo, hi, second=True, first=first, hidden=True)  # (B,k,n), (B,k,n,n)
+    k = net.u_scale.shape[1]
+    nu = net.u_scale.shape[0]
+    SU = S.contract(np.asarray(net.u_scale, float), "bmj,jk->bmk", nu)  # [S u_scale]
+    Sm = 0.5 * SU.lo + 0.5 * SU.hi
+    R = SU - Sm  # thin
+    dev = Iv(down(lo - m), up(hi - m))
+    t = H * Iv(dev.lo[:, None, None, :], dev.hi[:, None, None, :])
+    acc = t[..., 0]
+    for q in range(1, t.shape[-1]):
+        acc = acc + t[..., q]  # (B, k, n): the centred hidden Jacobian's deviation part
+    cen = Iv(gm.lo, gm.hi) + acc  # dh/ds over the box, centred
+    Jh = cen.intersect(Iv(gbox.lo, gbox.hi))
+    main = Iv(*_contract_b(gm, Sm, k)) + Iv(*_contract_b(acc, Sm, k))
+    # the same product over the direct enclosure (tighter for large boxes of steep units)
+    main = main.intersect(Iv(*_contract_b(Jh, Sm, k)))
+    rest = _matmul_iv(R, Jh)
+    return main + rest
+
+
+def _contract_b(x: Iv, M: np.ndarray, k: int):
+    """``sum_k M[b, m, k] x[b, k, n]`` for interval ``x`` and exact float ``M`` (outward)."""
+    return r_matvec(x.lo, x.hi, M, "bkn,bmk->bmn", k)
+
+
+def _matmul_iv(R: Iv, J: Iv) -> Iv:
+    """``R J`` for interval matrices (B, m, k) and (B, k, n), outward."""
+    t = Iv(R.lo[..., :, :, None], R.hi[..., :, :, None]) * Iv(J.lo[:, None], J.hi[:, None])
+    out = t[..., 0, :]
+    for q in range(1, t.shape[-2]):
+        out = out + t[..., q, :]
+    return out
+
+
+__all__ = ["first_layer", "tight_jacobian", "tight_product"]

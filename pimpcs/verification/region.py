@@ -30,9 +30,10 @@ log = logging.getLogger(__name__)
 METHOD = (
     "a ball around the centre from one bound of the linearisation's remainder (the induced "
     "P-norm of [dF/ds] - A over sub-boxes), then "
-    "branch-and-bound over boxes; sound interval bounds (numpy float64, outward rounding) of "
-    "V(F(s)) - (1-alpha) V(s): natural extension intersected with the mean-value form "
-    "(forward-mode interval gradients through the network, the clip and the RK4 substeps)"
+    "branch-and-bound over boxes in whitened coordinates; sound interval bounds (numpy "
+    "float64, outward rounding) of V(F(s)) - (1-alpha) V(s): the least of the mean-value, "
+    "second-order and linearised forms (forward-mode interval gradients through the clip and "
+    "the RK4 substeps, the network's Jacobian applied through dF/du over its hidden units)"
 )
 
 

@@ -1,19 +1,22 @@
 """Branch-and-bound proof of the decrease on one shell ``a <= V(s) <= b``, and the shells up to
 the largest provable level.
 
-One shell's proof is a bisection tree over the root box ``R`` (the bounding box of
-``{V <= b}``, 2% larger): every leaf is
+One shell's proof is a bisection tree over the root box ``R`` (in plant coordinates the
+bounding box of ``{V <= b}``, 2% larger; in whitened coordinates the cube of half-width
+:func:`.frame.level_halfwidth`, certified to contain ``{V <= b}``): every leaf is
 
 - ``OUT``: a sound lower bound of ``V`` over the leaf exceeds ``b``;
 - ``IN``: a sound upper bound of ``V`` is below ``a`` (and, for the innermost shell, a sound
   upper bound of ``V(F(s))`` is at most ``b``: ``{V <= a}`` maps into ``{V <= b}``);
 - ``DEC``: a sound upper bound of ``g(s) = V(F(s)) - (1-alpha) V(s)`` is ``<= 0``.
 
-The leaves tile ``R`` by construction (each split halves a box at one coordinate), every leaf
-touching ``R``'s boundary is then ``OUT`` (``V > b`` there), so the convex ``{V <= b}``, which
-contains the origin, lies inside ``R``; every state of the shell is in a leaf that is neither
-``OUT`` nor ``IN``, i.e. ``DEC``. Boxes are processed in batches (vectorised bounds); the one
-to split is halved along the state whose gradient-enclosure magnitude times width is largest.
+The leaves tile ``R`` by construction (each split halves a box at one coordinate), and
+``{V <= b}`` lies inside ``R``: certified for the whitened cube (:func:`.frame.contains_level`),
+else every leaf touching ``R``'s boundary must be ``OUT`` (``V > b`` there; then the convex
+``{V <= b}``, which contains the origin, lies inside ``R``); every state of the shell is in a
+leaf that is neither ``OUT`` nor ``IN``, i.e. ``DEC``. Boxes are processed in batches
+(vectorised bounds); the one to split is halved along the state whose gradient-enclosure
+magnitude times width is largest.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pimpcs.verification.enclosure import ClosedLoop, decrease_bounds, v_bounds
-from pimpcs.verification.frame import v_bounds_w
+from pimpcs.verification.frame import contains_level, level_halfwidth, v_bounds_w
 
 log = logging.getLogger(__name__)
 DEC, OUT, IN = 0, 1, 2
@@ -105,12 +108,15 @@ class _Tree:
 def _classify(
     cl: ClosedLoop, P: np.ndarray, alpha: float, a: float, b: float, lo: np.ndarray,
     hi: np.ndarray, root: tuple[np.ndarray, np.ndarray], innermost: bool, frame, vb, Pabs,
+    contained: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, float | None, np.ndarray | None]:  # fmt: skip
     """One batch of boxes: ``(labels, split scores, the largest bound of V(F) over its new IN
     boxes or None, a genuine violation or None)``. The bounds of ``V`` decide ``OUT`` (above
     ``b``) and ``IN`` (below ``a``; the innermost shell's IN needs ``V(F)`` too), the decrease
     bounds the rest (:func:`_decrease_labels`); -1: to be split, as is a leaf on the root's
-    boundary that is not ``OUT`` (so ``{V <= b}`` lies inside the root)."""
+    boundary that is not ``OUT`` (so ``{V <= b}`` lies inside the root), unless ``contained``:
+    the root is certified to contain ``{V <= b}`` (whitened frame:
+    :func:`.frame.contains_level`)."""
     vl, vh = vb(lo, hi)
     label = np.full(len(lo), -1, np.int8)
     label[vl > b] = OUT
@@ -134,8 +140,9 @@ def _classify(
     if across.any():
         mag = np.maximum(np.abs(lo[across]), np.abs(hi[across]))
         score[across] += 2.0 * (mag @ Pabs) * (hi[across] - lo[across])
-    touches = (lo <= root[0]).any(1) | (hi >= root[1]).any(1)
-    label[touches & (label != OUT) & (label >= 0)] = -1
+    if not contained:  # else the root box provably contains {V <= b} (frame.contains_level)
+        touches = (lo <= root[0]).any(1) | (hi >= root[1]).any(1)
+        label[touches & (label != OUT) & (label >= 0)] = -1
     return label, score, image, None
 
 
@@ -206,7 +213,12 @@ def prove_shell(
     ``{V <= b}``) by branch and bound; fails on a genuine violation at a box centre, on the
     box budget or on the time limit."""
     t0 = time.perf_counter()
-    lo0, hi0 = root_box(P if frame is None else np.eye(len(P)), b)
+    if frame is None:
+        lo0, hi0 = root_box(P, b)
+    else:  # {V <= b} lies in [-h, h]^n: no leaf need be OUT on the root's boundary
+        h = level_halfwidth(frame, b) * (1 + 1e-9)
+        lo0, hi0 = np.full(len(P), -h), np.full(len(P), h)
+    contained = frame is not None and contains_level(frame, b, lo0, hi0)
     Pabs = np.abs(P) if frame is None else np.eye(len(P)) + frame.pw_rad
 
     def vb(lo, hi):
@@ -239,7 +251,7 @@ def prove_shell(
             log.info("shell [%.4g, %.4g]: %d boxes, %d queued, %.0f boxes/s", a, b, evaluated,
                      queued, rate)  # fmt: skip
         label, score, image, cex = _classify(
-            cl, P, alpha, a, b, lo, hi, (lo0, hi0), innermost, frame, vb, Pabs
+            cl, P, alpha, a, b, lo, hi, (lo0, hi0), innermost, frame, vb, Pabs, contained
         )
         if image is not None:
             inner_image = max(inner_image, image)

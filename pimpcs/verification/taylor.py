@@ -26,7 +26,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from pimpcs.verification.intervals import Iv, up
+from pimpcs.verification.intervals import Iv, down, up
 
 
 def _sym(M: Iv) -> Iv:
@@ -81,11 +81,17 @@ def second_order_upper(
     JX: Iv,
     dev: Iv,
     A: np.ndarray,
+    frame=None,
 ) -> np.ndarray:
     """(B,) sound upper bounds of ``g`` over the boxes ``m +- r`` (see the module docstring).
 
     ``Fm`` (B, n) encloses ``F(m)``; ``Jm`` (B, n, n) floats; ``JX`` (B, n, n + nu) encloses
-    ``d F / d(s, delta)`` over the box; ``dev`` (B, n + nu) the deviations ``(d, delta)``."""
+    ``d F / d(s, delta)`` over the box; ``dev`` (B, n + nu) the deviations ``(d, delta)``.
+    With a ``frame`` (:class:`.frame.Frame`) the boxes are in whitened coordinates ``w``
+    (``z = T w``): ``m``, ``r``, the derivatives and ``A`` (then ``dF/dz(0) T``) are in ``w``,
+    ``V(z) = w'(T'PT)w`` with ``T'PT`` enclosed through ``T m`` and ``P`` (no ``T'PT``
+    is assumed), and ``A'PA - (1-alpha) T'PT`` is certified NSD by
+    :func:`certified_margin` (``mu >= 0``)."""
     B, n = m.shape
     f = 0.5 * Fm.lo + 0.5 * Fm.hi
     Jpad = np.concatenate([Jm, np.zeros((B, n, JX.lo.shape[-1] - n))], -1)
@@ -93,16 +99,25 @@ def second_order_upper(
     E = _sum_last(Ed * Iv(dev.lo[:, None, :], dev.hi[:, None, :]))
     E = E + (Fm - f)
     If, Im = Iv(f), Iv(m)
-    c0 = _quad(If, P) - _quad(Im, P) * (1.0 - alpha)
-    Pf, Pm = If @ P, Im @ P
+    Zm = Im if frame is None else Im @ frame.T.T  # T m
+    c0 = _quad(If, P) - _quad(Zm, P) * (1.0 - alpha)
+    Pf, Pm = If @ P, Zm @ P
+    if frame is not None:  # the gradient of V(T w) at m: 2 T'P(T m)
+        Pm = Pm @ frame.T
     JtPf = Pf.contract(Jm, "bk,bkj->bj", n)
     b = (JtPf - Pm * (1.0 - alpha)) * 2.0
     t1 = up((b.mag() * r).sum(-1) * (1 + 4 * (n + 2) * 2.0**-53))
     JtP = Iv(np.swapaxes(Jm, 1, 2)) @ P
     JtPJ = JtP.contract(Jm, "bjk,bkl->bjl", n)
-    AtPA, nsd = global_part(A, P, alpha)
+    if frame is None:
+        AtPA, nsd = global_part(A, P, alpha)
+        P2 = Iv(P)
+    else:
+        AtPA = Iv(A.T).contract(P, "ik,kj->ij", n).contract(A, "ik,kj->ij", n)
+        nsd = certified_margin(A, P, alpha, frame) >= 0
+        P2 = Iv(np.eye(n) - frame.pw_rad, np.eye(n) + frame.pw_rad)  # T'PT
     # certified NSD: d'(A'PA - (1-alpha)P)d <= 0, the rest is J'PJ - A'PA; else all of it
-    Q = JtPJ - Iv(AtPA.lo, AtPA.hi) if nsd else JtPJ - Iv(P) * (1.0 - alpha)
+    Q = JtPJ - Iv(AtPA.lo, AtPA.hi) if nsd else JtPJ - P2 * (1.0 - alpha)
     t2 = up(np.einsum("bj,bjl,bl->b", r, Q.mag(), r) * (1 + 4 * (n * n + 2) * 2.0**-53))
     Y = If + Iv(dev.lo[:, :n], dev.hi[:, :n]).contract(Jm, "bj,bij->bi", n)
     cross = _sum_last((Y @ P) * E) * 2.0
@@ -175,8 +190,14 @@ def linearised_upper(
     frame=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Upper bounds over the boxes of ``g`` and of ``V(F)`` from ``F(s) = A s + N(s)``:
-    ``g <= -mu V(s) + 2 (As)'P N(s) + N'PN`` with ``mu`` :func:`certified_margin` and ``N``
-    enclosed by ``N(m) + ([dF/ds](box) - A) d + [dF/ddelta](box) delta`` (mean value). The
+    ``g = [V(As) - (1-alpha) V(s)] + 2 (As)'P N(s) + N'PN``.
+
+    The linear part is at most ``-mu V(s)`` (``mu`` :func:`certified_margin`) and at most
+    :func:`quadratic_upper` (its range over the box in the directions of ``A``'s modes: fast
+    modes decrease much more than ``mu``). ``N`` is enclosed by the mean value theorem,
+    ``N(s) = N(m) + D (d, delta)`` with ``D`` inside ``[dF/d(s, delta)](box) - [A, 0]``;
+    the cross term is the smaller of the interval product and of its centred expansion
+    (:func:`_cross_centred`: the parts linear in ``d`` as exact linear ranges). The
     remainder is ``O(|s| r)``: near the centre whole shells fit in a few boxes."""
     B, n = m.shape
     mu = certified_margin(A, P, alpha, frame)
@@ -186,12 +207,88 @@ def linearised_upper(
     Apad = np.concatenate([A, np.zeros((n, JX.lo.shape[-1] - n))], -1)
     Nm = Fm - Iv(m) @ A.T
     Nd = Iv(JX.lo, JX.hi) - Apad
-    N = Nm + _sum_last(Nd * Iv(dev.lo[:, None, :], dev.hi[:, None, :]))
+    E = _sum_last(Nd * Iv(dev.lo[:, None, :], dev.hi[:, None, :]))
+    N = Nm + E
     AX = Iv(lo, hi) @ A.T
-    rem = _sum_last((AX @ P) * N) * 2.0 + _quad(N, P)
-    g = up(-mu * v_lo + rem.hi)
-    vf = up(up((1.0 - alpha - mu) * v_hi) + rem.hi)
+    nn = _quad(N, P).hi
+    rem = up(_sum_last((AX @ P) * N).hi * 2.0 + nn)
+    rem = np.minimum(rem, up(_cross_centred(P, m, Nm, Nd, E, dev, A) + nn))
+    g = np.minimum(up(-mu * v_lo + rem), up(quadratic_upper(A, P, alpha, frame, lo, hi) + rem))
+    vf = up(up((1.0 - alpha - mu) * v_hi) + rem)
     return np.where(np.isfinite(g), g, np.inf), np.where(np.isfinite(vf), vf, np.inf)
+
+
+def _cross_centred(
+    P: np.ndarray, m: np.ndarray, Nm: Iv, Nd: Iv, E: Iv, dev: Iv, A: np.ndarray
+) -> np.ndarray:
+    """(B,) an upper bound of ``2 (A s)'P N(s)`` over the boxes ``s = m + d``, ``N(s) = N(m) +
+    D (d, delta)``, ``D`` in ``Nd``, ``E = [D (d, delta)]``: the sum of
+    ``2 (Am)'P N(m)`` (a point, in intervals), ``2 (A'P N(m))'d`` (linear in ``d``: its
+    exact range ``2 |A'P N(m)|' r``), ``2 ((Am)'P D) (d, delta)`` (the row ``(Am)'P D``
+    enclosed first, then linear: ``2 |row|' r``) and ``2 (Ad)'P E`` (second order, in
+    intervals). Every ``s`` in the box has its ``(d, delta, D)`` inside these enclosures."""
+    B, n = m.shape
+    nd = Nd.lo.shape[-1]
+    r = np.maximum(dev.hi, -dev.lo)  # >= |(d, delta)|
+    PAm = (Iv(m) @ A.T) @ P  # (P A m)', P symmetric
+    t1 = _sum_last(PAm * Nm).hi
+    b2 = (Nm @ P) @ A  # (A'P N(m))'
+    t2 = up((b2.mag() * r[:, :n]).sum(-1) * (1 + 4 * (n + 2) * 2.0**-53))
+    Pl = np.broadcast_to(PAm.lo[:, :, None], Nd.lo.shape)
+    Ph = np.broadcast_to(PAm.hi[:, :, None], Nd.lo.shape)
+    prod = Iv(Pl, Ph) * Nd  # (B, n, nd): (PAm)_i D_ik
+    row = prod[:, 0, :]
+    for i in range(1, n):
+        row = row + prod[:, i, :]
+    t3 = up((row.mag() * r).sum(-1) * (1 + 4 * (nd + 2) * 2.0**-53))
+    Ad = Iv(dev.lo[:, :n], dev.hi[:, :n]) @ A.T
+    t4 = _sum_last((Ad @ P) * E).hi
+    total = up(up(up(t1 + t2) + t3) + t4) * 2.0
+    return np.where(np.isfinite(total), total, np.inf)
+
+
+@lru_cache(maxsize=32)
+def _sqrt_form(key: bytes, n: int, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(L, |Delta|)`` with ``-(A'PA - (1-alpha) P2) = L'L + Delta`` (symmetric parts): ``L``
+    a float square root of the midpoint (its eigen-decomposition), ``Delta`` enclosed in
+    intervals, so the identity holds for the exact matrix whatever ``L`` is."""
+    k = n * n
+    A = np.frombuffer(key[: 8 * k]).reshape(n, n)
+    P = np.frombuffer(key[8 * k : 16 * k]).reshape(n, n)
+    rest = key[16 * k :]
+    AtPA = Iv(A.T).contract(P, "ik,kj->ij", n).contract(A, "ik,kj->ij", n)
+    if rest:  # V in frame coordinates: T'PT = I + [-R, R]
+        R = np.frombuffer(rest).reshape(n, n)
+        P2 = Iv(np.eye(n) - R, np.eye(n) + R)
+    else:
+        P2 = Iv(P)
+    neg = _sym(P2 * (1.0 - alpha) - AtPA)  # -(A'PA - (1-alpha) P2)
+    mid = 0.5 * (neg.lo + neg.hi)
+    lam, Q = np.linalg.eigh(0.5 * (mid + mid.T))
+    L = np.sqrt(np.maximum(lam, 0.0))[:, None] * Q.T
+    LtL = Iv(L.T).contract(L, "ik,kj->ij", n)
+    return L, (neg - LtL).mag()
+
+
+def quadratic_upper(
+    A: np.ndarray, P: np.ndarray, alpha: float, frame, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
+    """(B,) upper bounds of ``q(s) = V(As) - (1-alpha) V(s)`` over the boxes ``[lo, hi]``
+    (``s`` and ``A`` in the frame's coordinates where given, ``V = s'(T'PT)s``): ``-q(s) =
+    |Ls|^2 + s'Delta s`` (:func:`_sqrt_form`), so ``q <= -sum_i dist(0, [Ls]_i)^2 + |s|'
+    |Delta| |s|`` with ``[Ls]`` the exact linear ranges over the box (outward): the modes'
+    own rates, where ``-mu V`` has the slowest one's for every direction."""
+    n = lo.shape[-1]
+    key = np.ascontiguousarray(A, float).tobytes() + np.ascontiguousarray(P, float).tobytes()
+    if frame is not None:
+        key += np.ascontiguousarray(frame.pw_rad, float).tobytes()
+    L, Dm = _sqrt_form(key, n, float(alpha))
+    Ls = Iv(lo, hi) @ L.T
+    dist = np.maximum(np.maximum(Ls.lo, -Ls.hi), 0.0)
+    sq = np.maximum(down((dist * dist).sum(-1) * (1 - 4 * (n + 2) * 2.0**-53)), 0.0)
+    mag = np.maximum(np.abs(lo), np.abs(hi))
+    e = up(np.einsum("bi,ij,bj->b", mag, Dm, mag) * (1 + 4 * (n * n + 2) * 2.0**-53))
+    return up(e - sq)
 
 
 __all__ = [
@@ -199,5 +296,6 @@ __all__ = [
     "certify_nsd",
     "global_part",
     "linearised_upper",
+    "quadratic_upper",
     "second_order_upper",
 ]
