@@ -305,7 +305,12 @@ def _log_outputs(
     outcomes and the plots."""
     import mlflow
 
-    from pimpcs.tracking.mlflow_model import episodes_dataset, log_controller_model, log_dataset
+    from pimpcs.tracking.mlflow_model import (
+        episodes_dataset,
+        log_controller_model,
+        log_dataset,
+        retry_dataset_race,
+    )
 
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
@@ -352,7 +357,9 @@ def _log_outputs(
         split_sets = {k: episodes_dataset(v, k, spec.eval) for k, v in ev.starts.items()}
         split_sets["train"] = ds
         for split, ms in by_split(defined(metrics)).items():
-            mlflow.log_metrics(ms, model_id=model_id, dataset=split_sets.get(split))
+            retry_dataset_race(
+                mlflow.log_metrics, ms, model_id=model_id, dataset=split_sets.get(split)
+            )
         mlflow.set_tag(
             "mlflow.note.content",
             run_description(name, _run_summary(spec, no), _overrides(spec), metrics),
