@@ -148,6 +148,9 @@ DEFERRED = frozenset(
         *("ray", "optuna_dashboard", "psycopg", "do_mpc", "neuromancer", "wandb", "playwright"),
     }
 )
+# packages whose subpackages load separately (``import scipy`` loads none of them; scipy.stats
+# takes ~0.5 s where scipy.linalg is already loaded): the unit of loading is the subpackage
+SUBPACKAGED = frozenset({"scipy"})
 # pimpcs modules imported inside a function for another reason than DEFERRED:
 # {(importing module, imported module): why}
 DEFERRED_PIMPCS: dict[tuple[str, str], str] = {}
@@ -179,9 +182,16 @@ def _import_targets(node: ast.Import | ast.ImportFrom, mods: dict[str, Path]) ->
         parts = n.split(".")
         if parts[0] == "pimpcs":
             pim |= {m for k in range(1, len(parts) + 1) if (m := ".".join(parts[:k])) in mods}
+        elif parts[0] in SUBPACKAGED and (len(parts) > 1 or isinstance(node, ast.Import)):
+            if isinstance(node, ast.Import) or i == 0 or node.module == parts[0]:
+                other.add(".".join(parts[:2]))
         elif isinstance(node, ast.Import) or i == 0:
             other.add(parts[0])
     return pim, other
+
+
+def _top(names: set[str]) -> set[str]:
+    return {n.split(".")[0] for n in names}
 
 
 def _loads_at_start(mods: dict[str, Path]) -> dict[str, set[str]]:
@@ -221,10 +231,10 @@ def test_imports_inside_functions_only_defer_what_a_start_must_not_load() -> Non
             ancestors = {p for p in pim if mod.startswith(p + ".")}
             if pim - ancestors:  # the packages of the module itself are imported already
                 brings = set().union(*(start[p] for p in pim - ancestors)) - start[mod]
-                ok = brings & DEFERRED or any((mod, p) in DEFERRED_PIMPCS for p in pim)
+                ok = _top(brings) & DEFERRED or any((mod, p) in DEFERRED_PIMPCS for p in pim)
             else:
                 # a deferred package the module already imports at its top waits for nothing
-                ok = other and other <= DEFERRED and not other & start[mod]
+                ok = other and _top(other) <= DEFERRED and not other & start[mod]
             if not ok:
                 bad.append(f"{f.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}")
     assert not bad, "imports inside functions with no reason to wait:\n" + "\n".join(bad)

@@ -44,7 +44,6 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.stats import binomtest
 
 from pimpcs.deploy.filter_check import CompiledCheck, check_settings, network_of
 from pimpcs.expert import NMPC, MPCSettings
@@ -279,6 +278,10 @@ def lower_bound(k: int, n: int, delta: float) -> float:
     """Exact one-sided Clopper-Pearson bound, ``P(p >= bound) >= 1 - delta``, from k of n."""
     if n <= 0:
         return 0.0
+    # scipy.stats is imported where used: a run's config check (which loads this module) refuses
+    # a bad input without it (docs/development.md, Imports)
+    from scipy.stats import binomtest
+
     return float(
         binomtest(int(k), int(n), alternative="greater").proportion_ci(1 - delta, "exact").low
     )

@@ -18,7 +18,6 @@ import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-from scipy.optimize import linprog
 
 from pimpcs.systems.base import System, check_length
 from pimpcs.util.schema import setting, validate
@@ -229,6 +228,10 @@ def outside_hull(points: np.ndarray, queries: np.ndarray, tol: float = 1e-9) -> 
     points decides. Exact, and a few ms per query; a query beyond the points' support along one
     of a few hundred fixed directions is outside without an LP.
     """
+    # scipy.optimize is imported where used: a run's config check (which loads this module)
+    # refuses a bad input without it (docs/development.md, Imports)
+    from scipy.optimize import linprog
+
     P = np.ascontiguousarray(points, dtype=float)
     Q = np.asarray(queries, dtype=float)
     d = P.shape[1]
