@@ -17,17 +17,20 @@ DAGGER = [
 ]
 
 
-def test_dagger_run_logs_rounds_and_resumes_from_its_cache(tmp_path):
-    p1 = run_cli([*DAGGER, "data.rounds=1"], tmp_path)
+def test_dagger_run_logs_rounds_and_resumes_from_its_cache(tmp_path, tiny_cache):
+    # D, P and the references from the tiny cache; the rounds are this test's own (no other
+    # test runs these DAgger settings)
+    dagger = [*DAGGER, tiny_cache]
+    p1 = run_cli([*dagger, "data.rounds=1"], tmp_path)
     assert p1.returncode == 0, p1.stderr[-3000:]
     assert "DAgger round 1 (new cache" in p1.stdout + p1.stderr
     # two rounds: round 1 is read back, only round 2 is computed
-    p2 = run_cli([*DAGGER, "data.rounds=2"], tmp_path)
+    p2 = run_cli([*dagger, "data.rounds=2"], tmp_path)
     assert p2.returncode == 0, p2.stderr[-3000:]
     assert "DAgger round 1 (from cache" in p2.stdout + p2.stderr
     assert "DAgger round 2 (new cache" in p2.stdout + p2.stderr
     # the same command again: every round from the cache, the same run
-    p3 = run_cli([*DAGGER, "data.rounds=2"], tmp_path)
+    p3 = run_cli([*dagger, "data.rounds=2"], tmp_path)
     assert p3.returncode == 0, p3.stderr[-3000:]
     out3 = p3.stdout + p3.stderr
     assert "DAgger round 2 (from cache" in out3 and "new cache" not in out3

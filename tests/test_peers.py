@@ -30,6 +30,7 @@ TINY = [
     "eval.val.n=2",
     "eval.timing_runs=1",
     "eval.plots=false",
+    "eval.runtime_latency=false",  # no test here reads the runtimes' latencies (~3 s a run)
     "n_jobs=1",
     "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]",
 ]

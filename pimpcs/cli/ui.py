@@ -105,8 +105,7 @@ def serve(
     """Start ``mlflow server`` (and optuna-dashboard), appending each to ``procs`` as it starts
     (the caller stops them, whatever happens); returns the lines to print once both answer.
     ``workers``: the server's uvicorn worker processes (MLflow's own default is 4, each
-    importing MLflow: on 2 cores the start-up takes about three times one worker's, and one
-    person's browser is served by one)."""
+    importing MLflow at start; one person's browser is served by one)."""
     bin_dir = Path(sys.executable).parent
     mlflow_bin = shutil.which("mlflow", path=str(bin_dir)) or "mlflow"
     cmd = [mlflow_bin, "server", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
