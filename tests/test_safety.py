@@ -139,8 +139,12 @@ def test_tracked_run_with_the_filter_logs_fallback_latency_and_bounds(tmp_path, 
     from tests.cli import TINY, mlflow_runs, run_cli
 
     p = run_cli(
-        [*TINY, tiny_cache, "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]",
-         "safety=filter"],
+        [
+            *TINY,
+            tiny_cache,
+            "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]",
+            "safety=filter",
+        ],
         tmp_path,
     )
     assert p.returncode == 0, p.stderr[-3000:]
