@@ -139,18 +139,23 @@ def _quad(x: Iv, P: np.ndarray) -> Iv:
     return _sum_last(x * (x @ P))
 
 
-@lru_cache(maxsize=32)
-def _mu(key: bytes, n: int, alpha: float) -> float:
+def _forms(key: bytes, n: int) -> tuple[Iv, Iv]:
+    """``(A'PA, P2)`` in intervals from a cache key ``A | P [| R]`` (float64 bytes): ``P2`` is
+    ``P``, or in frame coordinates ``T'PT = I + [-R, R]``."""
     k = n * n
     A = np.frombuffer(key[: 8 * k]).reshape(n, n)
     P = np.frombuffer(key[8 * k : 16 * k]).reshape(n, n)
     rest = key[16 * k :]
     AtPA = Iv(A.T).contract(P, "ik,kj->ij", n).contract(A, "ik,kj->ij", n)
-    if rest:  # V in frame coordinates: T'PT = I + [-R, R]
+    if rest:
         R = np.frombuffer(rest).reshape(n, n)
-        P2 = Iv(np.eye(n) - R, np.eye(n) + R)
-    else:
-        P2 = Iv(P)
+        return AtPA, Iv(np.eye(n) - R, np.eye(n) + R)
+    return AtPA, Iv(P)
+
+
+@lru_cache(maxsize=32)
+def _mu(key: bytes, n: int, alpha: float) -> float:
+    AtPA, P2 = _forms(key, n)
 
     def ok(mu: float) -> bool:
         return certify_nsd(_sym(AtPA - P2 * (1.0 - alpha - mu)))
@@ -252,16 +257,7 @@ def _sqrt_form(key: bytes, n: int, alpha: float) -> tuple[np.ndarray, np.ndarray
     """``(L, |Delta|)`` with ``-(A'PA - (1-alpha) P2) = L'L + Delta`` (symmetric parts): ``L``
     a float square root of the midpoint (its eigen-decomposition), ``Delta`` enclosed in
     intervals, so the identity holds for the exact matrix whatever ``L`` is."""
-    k = n * n
-    A = np.frombuffer(key[: 8 * k]).reshape(n, n)
-    P = np.frombuffer(key[8 * k : 16 * k]).reshape(n, n)
-    rest = key[16 * k :]
-    AtPA = Iv(A.T).contract(P, "ik,kj->ij", n).contract(A, "ik,kj->ij", n)
-    if rest:  # V in frame coordinates: T'PT = I + [-R, R]
-        R = np.frombuffer(rest).reshape(n, n)
-        P2 = Iv(np.eye(n) - R, np.eye(n) + R)
-    else:
-        P2 = Iv(P)
+    AtPA, P2 = _forms(key, n)
     neg = _sym(P2 * (1.0 - alpha) - AtPA)  # -(A'PA - (1-alpha) P2)
     mid = 0.5 * (neg.lo + neg.hi)
     lam, Q = np.linalg.eigh(0.5 * (mid + mid.T))
