@@ -103,13 +103,13 @@ def retry_dataset_race(call: Any, *args: Any, attempts: int = 3, **kwargs: Any) 
     dataset: MLflow logs the metrics' inputs before the metrics themselves, so a refused call
     logged nothing), repeated while it fails with :func:`is_dataset_race`, at most
     ``attempts`` times in all."""
-    for i in range(attempts):
+    for _ in range(attempts - 1):
         try:
             return call(*args, **kwargs)
         except Exception as e:
-            if i == attempts - 1 or not is_dataset_race(e):
+            if not is_dataset_race(e):
                 raise
-    raise AssertionError("unreachable")
+    return call(*args, **kwargs)
 
 
 def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, source: Path) -> Any:
