@@ -215,6 +215,47 @@ def test_do_mpc_trainer_reads_d_as_states_and_the_experts_total_inputs(tmp_path)
     assert tr.summary["peer/expert_solves"] == n and len(tr.history) == 2
 
 
+def test_the_batched_fetch_gives_do_mpcs_trainer_the_same_batches_in_the_same_order(
+    tmp_path,
+) -> None:
+    """do-mpc's own loaders (one row at a time) against :func:`dompc.batched_fetch`, on the same
+    split seed: every batch of two epochs equal, and no device mode left on the process."""
+    pytest.importorskip("do_mpc")
+    from do_mpc.approximateMPC import Trainer
+    from torch.overrides import _get_current_function_mode_stack
+
+    from pimpcs.expert.data import Dataset
+    from pimpcs.peers import dompc
+
+    rng = np.random.default_rng(3)
+    n = 57  # batches of 8: a short last batch
+    s = rng.normal(size=(n, P.nx)) * 0.3
+    d = Dataset(s, rng.normal(size=(n, P.nu)), s, np.arange(n), np.zeros(n, int))
+    dompc.write_dataset(d, P, tmp_path)
+    st = dompc.DoMPCSettings(batch_size=8, n_hidden_layers=1, n_neurons=3)
+    a = dompc.approx_mpc(dompc.mpc(P, EXPERT, setup=False), st, common.state_box(P, None, None))
+    assert _get_current_function_mode_stack() == []  # ApproxMPC.setup's device mode undone
+    epochs = []
+    for make in (Trainer, dompc.trainer):
+        t = make(a)
+        t.settings.dataset_name = dompc.DATASET
+        t.settings.data_dir = str(tmp_path / "sampling")
+        t.settings.batch_size = st.batch_size
+        t.settings.n_epochs = 2
+        t.setup()
+        t.generator.manual_seed(11)
+        train, val, _ = t.load_data()
+        epochs.append([[b for b in loader] for loader in (train, val, train, val)])
+    original, batched = epochs
+    assert [len(e) for e in original] == [6, 2, 6, 2]  # 46 training rows, 11 validation rows
+    for e0, e1 in zip(original, batched):
+        assert len(e0) == len(e1)
+        for (x0, y0), (x1, y1) in zip(e0, e1):
+            assert torch.equal(x0, x1) and torch.equal(y0, y1)
+    assert not torch.equal(original[0][0][0], original[2][0][0])  # shuffled anew each epoch
+    torch.set_default_device(None)  # Trainer.setup's, outside dompc._train
+
+
 def test_do_mpc_like_for_like_is_pimpcs_network_on_u_c_with_its_step_budget(tmp_path) -> None:
     """Do-mpc's Trainer with pimpcs's network (312 parameters, sigmoid), the
     correction u_c as its target and a pimpcs run's step budget; exported on the control law."""

@@ -129,7 +129,15 @@ def approx_mpc(
         a.settings.ubu = torch.tensor(np.asarray(out_box[1], float).reshape(-1, 1))
     with contextlib.redirect_stdout(io.StringIO()):  # setup prints the network
         a.setup()
+    _cpu_without_device_mode()
     return a
+
+
+def _cpu_without_device_mode() -> None:
+    """Undo the ``torch.set_default_device("cpu")`` that ``ApproxMPC.setup`` and
+    ``Trainer.setup`` make: on the CPU it changes no tensor, but its mode intercepts every torch
+    call of the process in Python (half the Trainer's step time, and the evaluation's after it)."""
+    torch.set_default_device(None)
 
 
 def policy_of(a: Any, system: System) -> ScaledClipped:
@@ -154,12 +162,49 @@ def own_forward(a: Any):
     return forward
 
 
-def _train(a: Any, st: DoMPCSettings, work: Path, seed: int) -> tuple[list[dict], float]:
-    """do-mpc's ``Trainer`` on ``work/sampling/<DATASET>/data_<DATASET>_opt.pkl``."""
+class _Rows(torch.utils.data.TensorDataset):
+    """A ``TensorDataset`` that hands torch's ``DataLoader`` a batch's rows in one indexing
+    (``__getitems__``) where the default fetch indexes and stacks them one by one."""
+
+    def __getitems__(self, rows: list[int]) -> list[tuple[torch.Tensor, ...]]:
+        i = torch.as_tensor(rows)
+        return [tuple(t[i] for t in self.tensors)]
+
+
+def _one_batch(batch: list[tuple[torch.Tensor, ...]]) -> tuple[torch.Tensor, ...]:
+    return batch[0]
+
+
+def batched_fetch(loader: torch.utils.data.DataLoader) -> torch.utils.data.DataLoader:
+    """``loader`` (do-mpc's: a ``DataLoader`` over a ``random_split`` ``Subset`` of a
+    ``TensorDataset``) fetching each batch's rows at once. Its sampler, shuffling and random
+    generator are untouched, so it yields the same batches in the same order (the default
+    collate stacks the same rows; tests/test_peers.py compares them batch by batch). With
+    :func:`_cpu_without_device_mode` it makes the Trainer's epoch on D about 8 times faster
+    (``benchmarks/bench_dompc_trainer.py``)."""
+    subset = loader.dataset
+    subset.dataset = _Rows(*subset.dataset.tensors)
+    loader.collate_fn = _one_batch  # read by each new iterator's fetcher
+    return loader
+
+
+def trainer(a: Any) -> Any:
+    """do-mpc's ``Trainer`` of ``a`` with its data loaders on :func:`batched_fetch`."""
     from do_mpc.approximateMPC import Trainer
 
+    class BatchedTrainer(Trainer):
+        def load_data(self):  # do-mpc's: the split, the loaders and the optimizer
+            train, val, optimizer = super().load_data()
+            return batched_fetch(train), batched_fetch(val), optimizer
+
+    return BatchedTrainer(a)
+
+
+def _train(a: Any, st: DoMPCSettings, work: Path, seed: int) -> tuple[list[dict], float]:
+    """do-mpc's ``Trainer`` on ``work/sampling/<DATASET>/data_<DATASET>_opt.pkl`` (its rows
+    fetched a batch at once: :func:`batched_fetch`)."""
     torch.manual_seed(seed)
-    t = Trainer(a)
+    t = trainer(a)
     t.settings.dataset_name = DATASET
     t.settings.data_dir = str(work / "sampling")
     t.settings.results_dir = str(work / "training")
@@ -170,6 +215,7 @@ def _train(a: Any, st: DoMPCSettings, work: Path, seed: int) -> tuple[list[dict]
     t.settings.scheduler_flag = st.scheduler
     t.settings.print_frequency = max(1, st.epochs // 10)
     t.setup()
+    _cpu_without_device_mode()
     t.generator.manual_seed(seed)  # its random split and shuffling
     t0 = time.perf_counter()
     out = io.StringIO()
