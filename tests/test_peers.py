@@ -7,6 +7,7 @@ the control law, the box, the table and the refusals need neither peer.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import pickle
 import sys
@@ -290,7 +291,8 @@ def test_do_mpc_like_for_like_is_pimpcs_network_on_u_c_with_its_step_budget(tmp_
 
 @pytest.mark.parametrize("system", _systems(), ids=lambda x: x.name)
 def test_neuromancer_dpc_on_a_tiny_budget(tmp_path, system) -> None:
-    pytest.importorskip("neuromancer")
+    if importlib.util.find_spec("neuromancer") is None:  # importorskip would load its plots
+        pytest.skip("neuromancer (the peers extra) is not installed")
     from pimpcs.peers import dpc
 
     expert = MPCSettings().for_system(system)

@@ -19,7 +19,9 @@ drawn uniformly from the state box (:func:`pimpcs.peers.common.state_box`); the 
 from __future__ import annotations
 
 import logging
+import sys
 import time
+import types
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,6 +87,28 @@ class _Stage(nn.Module):
         cost = (self.q * s * s).sum(-1, keepdim=True) + (self.r * u_c * u_c).sum(-1, keepdim=True)
         g = constraint_values(s, self.system) + self.margin
         return cost, g
+
+
+class _NotLoaded(types.ModuleType):
+    """Stands in for ``neuromancer.plot``: each name asked of it is an error that says why."""
+
+    def __getattr__(self, name: str) -> Any:
+        raise AttributeError(
+            f"neuromancer.plot.{name}: pimpcs imports neuromancer without its plot module "
+            f"(pimpcs.peers.dpc.import_without_plots); import neuromancer before pimpcs's DPC "
+            f"runs to have it"
+        )
+
+
+def import_without_plots() -> None:
+    """Import ``neuromancer`` without ``neuromancer.plot``, which its package ``__init__``
+    imports and nothing pimpcs calls uses: the plot module imports ``pyts``, whose numba
+    functions are compiled eagerly (explicit signatures, no cache) on every import, 30-90 s on
+    a 2-core machine. Where neuromancer is already imported, nothing changes."""
+    if "neuromancer" in sys.modules:
+        return
+    sys.modules.setdefault("neuromancer.plot", _NotLoaded("neuromancer.plot"))
+    import neuromancer  # noqa: F401
 
 
 def _starts(box: tuple[np.ndarray, np.ndarray], n: int, rng: np.random.Generator) -> torch.Tensor:
@@ -173,6 +197,7 @@ def train(
     seed: int,
 ) -> Trained:
     """``peer=neuromancer``: a DPC policy trained with NeuroMANCER's API."""
+    import_without_plots()
     from neuromancer.callbacks import Callback
     from neuromancer.trainer import Trainer
 
