@@ -241,6 +241,7 @@ def test_the_batched_fetch_gives_do_mpcs_trainer_the_same_batches_in_the_same_or
         t = make(a)
         t.settings.dataset_name = dompc.DATASET
         t.settings.data_dir = str(tmp_path / "sampling")
+        t.settings.results_dir = str(tmp_path / "training")  # its default: ./training
         t.settings.batch_size = st.batch_size
         t.settings.n_epochs = 2
         t.setup()
