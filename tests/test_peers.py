@@ -379,4 +379,6 @@ def test_the_peers_verdicts_pair_the_seeds_on_each_scope() -> None:
     assert all(c.family == "every peers comparison of study 's' (4 comparisons)" for c in comps)
     solved = comps[2]
     assert solved.effect == pytest.approx(0.2) and solved.n_seeds == 2
-    assert "1: 2 seeds" in markdown(df, comps)
+    table = markdown(df, comps)
+    assert "1: 2 seeds" in table
+    assert "| suite_success_rate do_mpc_like - no1 |" in table  # a peer by its own name

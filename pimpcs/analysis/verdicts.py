@@ -22,6 +22,7 @@ import pandas as pd
 from pimpcs.analysis import inference, paired
 from pimpcs.analysis.outcome_tables import outcome_tables
 from pimpcs.analysis.paired import OUTCOMES, Comparison, EpisodeMismatch, with_holm
+from pimpcs.analysis.table_i import controller_label
 from pimpcs.simulation.metrics import SUITE_SPLITS
 
 # the nominal scenario (the paper's evaluation), the whole suite, and the suite split by what the
@@ -219,13 +220,20 @@ def _mde(c: Comparison, spec: str = ".2g") -> str:
     return inference.CEILING if c.at_ceiling else _g(c.mde, spec)
 
 
+def side(key: str) -> str:
+    """A comparison's side as named everywhere else: a Table I row or control by its
+    controller name (``7`` -> ``no7``, ``1w`` -> ``no1w``), a peer by its own (``do_mpc_like``)."""
+    return controller_label(key) if str(key)[:1].isdigit() else str(key)
+
+
 def evidence(c: Comparison) -> str:
     """One comparison as a line: effect, CI, test, raw and Holm p, MDE, pairs, seeds."""
     lo, hi = c.ci
     ci = "n/a" if math.isnan(lo) else f"[{lo:+.3g}, {hi:+.3g}]"
     mde = inference.CEILING if c.at_ceiling else f"MDE {_g(c.mde)}"
     txt = (
-        f"{c.metric} no{c.treatment} - no{c.control} = {_g(c.effect, '+.3g')} {ci}; {c.test}"
+        f"{c.metric} {side(c.treatment)} - {side(c.control)} = {_g(c.effect, '+.3g')} {ci}; "
+        f"{c.test}"
         + (f" ({c.note})" if c.note else "")
         + f": p={_g(c.p)}, Holm p={_g(c.p_holm)}, {mde}, "
         f"{c.n_pairs} paired episodes, {c.n_seeds} seeds"
@@ -376,7 +384,7 @@ def verdict_table(comps: list[Comparison]) -> list[str]:
         lo, hi = c.ci
         by_episode = c.test == paired.SEEDS_EPISODES or (paired.random_effects(c) and c.n_pairs)
         cells = [
-            f"{c.metric} no{c.treatment} - no{c.control}",
+            f"{c.metric} {side(c.treatment)} - {side(c.control)}",
             c.test + (f": {c.note}" if c.note else ""),
             _g(c.effect, "+.3f"),
             "n/a" if math.isnan(lo) else f"[{lo:+.3f}, {hi:+.3f}]",
