@@ -31,9 +31,8 @@ def epoch_seconds(make, d, system, expert, epochs: int) -> tuple[float, list[tor
         work = Path(w)
         dompc.write_dataset(d, system, work)
         st = dompc.DoMPCSettings(n_hidden_layers=3, n_neurons=10, act_fn="sigmoid")
-        torch.manual_seed(0)
         a = dompc.approx_mpc(dompc.mpc(system, expert, setup=False), st,
-                             common.state_box(system, None, None))  # fmt: skip
+                             common.state_box(system, None, None), seed=0)  # fmt: skip
         t = make(a)
         t.settings.dataset_name = dompc.DATASET
         t.settings.data_dir = str(work / "sampling")

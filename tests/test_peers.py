@@ -234,8 +234,15 @@ def test_the_batched_fetch_gives_do_mpcs_trainer_the_same_batches_in_the_same_or
     d = Dataset(s, rng.normal(size=(n, P.nu)), s, np.arange(n), np.zeros(n, int))
     dompc.write_dataset(d, P, tmp_path)
     st = dompc.DoMPCSettings(batch_size=8, n_hidden_layers=1, n_neurons=3)
-    a = dompc.approx_mpc(dompc.mpc(P, EXPERT, setup=False), st, common.state_box(P, None, None))
+    box = common.state_box(P, None, None)
+    a = dompc.approx_mpc(dompc.mpc(P, EXPERT, setup=False), st, box, seed=0)
     assert _get_current_function_mode_stack() == []  # ApproxMPC.setup's device mode undone
+    # the seed draws the initial weights: the same seed the same, another seed others
+    again, other = (dompc.approx_mpc(dompc.mpc(P, EXPERT, setup=False), st, box, seed=s)
+                    for s in (0, 1))  # fmt: skip
+    w = [list(x.net.parameters()) for x in (a, again, other)]
+    assert all(torch.equal(p, q) for p, q in zip(w[0], w[1]))
+    assert not any(torch.equal(p, q) for p, q in zip(w[0], w[2]))
     epochs = []
     for make in (Trainer, dompc.trainer):
         t = make(a)

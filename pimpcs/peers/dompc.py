@@ -112,9 +112,13 @@ def approx_mpc(
     st: DoMPCSettings,
     box: tuple[np.ndarray, np.ndarray],
     out_box: tuple[np.ndarray, np.ndarray] | None = None,
+    *,
+    seed: int,
 ) -> Any:
     """do-mpc's ``ApproxMPC`` of MPC ``c``, scaled on the state ``box`` (on the CPU); its
-    output scaled and clipped on ``out_box`` where given (default: the MPC's input limits)."""
+    output scaled and clipped on ``out_box`` where given (default: the MPC's input limits);
+    its initial weights drawn from torch's generator seeded with ``seed`` (do-mpc draws them
+    in ``setup`` from the global generator)."""
     from do_mpc.approximateMPC import ApproxMPC
 
     a = ApproxMPC(c)
@@ -127,6 +131,7 @@ def approx_mpc(
     if out_box is not None:
         a.settings.lbu = torch.tensor(np.asarray(out_box[0], float).reshape(-1, 1))
         a.settings.ubu = torch.tensor(np.asarray(out_box[1], float).reshape(-1, 1))
+    torch.manual_seed(seed)
     with contextlib.redirect_stdout(io.StringIO()):  # setup prints the network
         a.setup()
     _cpu_without_device_mode()
@@ -252,7 +257,7 @@ def train_end_to_end(
     from do_mpc.approximateMPC import AMPCSampler
 
     c = mpc(system, expert)
-    a = approx_mpc(c, st, box)
+    a = approx_mpc(c, st, box, seed=seed)
     smp = AMPCSampler(c)
     smp.settings.closed_loop_flag = True
     smp.settings.trajectory_length = st.trajectory_length
@@ -333,7 +338,7 @@ def train_on_dataset(
 ) -> Trained:
     """``peer=do_mpc_on_d``: do-mpc's ``Trainer`` and ``ApproxMPC`` on pimpcs's D (``d``)."""
     c = mpc(system, expert, setup=False)  # ApproxMPC reads its sizes and bounds only
-    a = approx_mpc(c, st, box)
+    a = approx_mpc(c, st, box, seed=seed)
     write_dataset(d, system, work)
     history, wall = _train(a, st, work, seed)
     solves = len(d)  # the expert's solves that made D
@@ -390,7 +395,7 @@ def train_like_for_like(
     c = mpc(system, expert, setup=False)
     lo, hi = d.u_c.min(0), d.u_c.max(0)
     pad = 0.1 * np.maximum(hi - lo, 1e-6)
-    a = approx_mpc(c, st, box, (lo - pad, hi + pad))
+    a = approx_mpc(c, st, box, (lo - pad, hi + pad), seed=seed)
     write_dataset(d, system, work, correction=True)
     history, wall = _train(a, st, work, seed)
     summary = _summary(a, history, wall, len(d))
