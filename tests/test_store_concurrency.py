@@ -18,12 +18,12 @@ def _worker(uri: str, barrier, i: int, q) -> None:
         with tracked_run(uri, "concurrent", f"run{i}", {"i": str(i)}):
             import mlflow
 
-            from pimpcs.tracking.mlflow_model import retry_dataset_race
+            from pimpcs.tracking.races import retry_insert_race
 
             mlflow.log_metric("m", float(i))
             ds = mlflow.data.from_numpy(np.arange(12.0).reshape(4, 3), name="episodes-same")
             barrier.wait(timeout=60)  # the same dataset, logged by all four at once
-            retry_dataset_race(mlflow.log_input, ds, context="test")
+            retry_insert_race(mlflow.log_input, ds, context="test")
         q.put((i, "ok"))
     except Exception as e:  # reported to the parent, which fails the test
         q.put((i, f"{type(e).__name__}: {e}"))
@@ -89,13 +89,44 @@ def _sqlite_race(tmp_path) -> Exception:
     raise AssertionError("SQLite accepted a second dataset row with the same key")
 
 
+# two tuning drivers giving a new experiment its view at once, on PostgreSQL (as the MLflow
+# server returned it to the second driver of a shared study: set_experiment_tag's merge)
+PG_TAG_RACE = (
+    "BAD_REQUEST: (psycopg.errors.UniqueViolation) duplicate key value violates unique "
+    'constraint "experiment_tag_pk"\nDETAIL:  Key (key, experiment_id)=(pimpcs.view_columns, 2) '
+    "already exists."
+)
+
+
+def _sqlite_tag_race(tmp_path) -> Exception:
+    """SQLite's own refusal of a second experiment tag with the same key (the row an MLflow
+    store wrote, inserted once more)."""
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'tags.db'}"
+    client = mlflow.MlflowClient(uri)
+    client.set_experiment_tag(client.create_experiment("tags"), "k", "v")
+    with sqlite3.connect(tmp_path / "tags.db") as db:
+        row = db.execute("select key, value, experiment_id from experiment_tags").fetchone()
+        try:
+            db.execute("insert into experiment_tags (key, value, experiment_id) values (?,?,?)",
+                       row)  # fmt: skip
+        except sqlite3.IntegrityError as e:
+            return Exception(str(e))
+    raise AssertionError("SQLite accepted a second experiment tag with the same key")
+
+
 def test_a_dataset_another_run_inserted_first_is_logged_on_the_retry(tmp_path):
-    from pimpcs.tracking.mlflow_model import is_dataset_race, retry_dataset_race
+    from pimpcs.tracking.races import is_insert_race, retry_insert_race
 
     sqlite_race = _sqlite_race(tmp_path)
-    assert is_dataset_race(sqlite_race) and is_dataset_race(Exception(PG_RACE))
-    other = Exception("UNIQUE constraint failed: experiments.name")  # not a dataset
-    assert not is_dataset_race(other) and not is_dataset_race(ValueError("boom"))
+    assert is_insert_race(sqlite_race) and is_insert_race(Exception(PG_RACE))
+    # the same race on an experiment's tags (set_experiment_tag looks the tag up, then inserts)
+    assert is_insert_race(_sqlite_tag_race(tmp_path)) and is_insert_race(Exception(PG_TAG_RACE))
+    other = Exception("UNIQUE constraint failed: experiments.name")  # not an idempotent row
+    assert not is_insert_race(other) and not is_insert_race(ValueError("boom"))
+    assert not is_insert_race(Exception("Duplicate entry 'x' for key 'experiments.name'"))
+    assert is_insert_race(Exception("Duplicate entry '2-k' for key 'experiment_tags.PRIMARY'"))
     calls = []
 
     def refused_once(x, y=0):
@@ -104,7 +135,7 @@ def test_a_dataset_another_run_inserted_first_is_logged_on_the_retry(tmp_path):
             raise sqlite_race
         return x + y
 
-    assert retry_dataset_race(refused_once, 2, y=3) == 5 and calls == [2, 2]
+    assert retry_insert_race(refused_once, 2, y=3) == 5 and calls == [2, 2]
 
     def always(e):
         def f():
@@ -115,9 +146,9 @@ def test_a_dataset_another_run_inserted_first_is_logged_on_the_retry(tmp_path):
 
     calls.clear()
     with pytest.raises(Exception, match="dataset_pk"):
-        retry_dataset_race(always(Exception(PG_RACE)), attempts=3)
+        retry_insert_race(always(Exception(PG_RACE)), attempts=3)
     assert calls == ["x"] * 3  # three tries, then the error
     calls.clear()
     with pytest.raises(ValueError):
-        retry_dataset_race(always(ValueError("boom")))
+        retry_insert_race(always(ValueError("boom")))
     assert calls == ["x"]  # any other error at once

@@ -28,6 +28,7 @@ from pimpcs.learn.diagnostics import plot_shares
 from pimpcs.learn.model import n_parameters
 from pimpcs.runs.proof import run_stage
 from pimpcs.simulation.metrics import HEADLINE
+from pimpcs.tracking.races import retry_insert_race
 from pimpcs.tracking.run_record import (
     CONTROLLER_RUN,
     ROW_KIND,
@@ -309,7 +310,6 @@ def _log_outputs(
         episodes_dataset,
         log_controller_model,
         log_dataset,
-        retry_dataset_race,
     )
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -357,7 +357,7 @@ def _log_outputs(
         split_sets = {k: episodes_dataset(v, k, spec.eval) for k, v in ev.starts.items()}
         split_sets["train"] = ds
         for split, ms in by_split(defined(metrics)).items():
-            retry_dataset_race(
+            retry_insert_race(
                 mlflow.log_metrics, ms, model_id=model_id, dataset=split_sets.get(split)
             )
         mlflow.set_tag(

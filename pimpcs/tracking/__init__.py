@@ -5,5 +5,6 @@
 - :mod:`.run_record`: what a run records beside its metrics (parameters and launch tags, its
   description, the runs table's default view);
 - :mod:`.mlflow_model`: the controller logged as an MLflow model, its data set and episodes;
+- :mod:`.races`: the retry of a row two processes insert into the store at once;
 - :mod:`.controller_pyfunc`: the model's code, as MLflow loads it.
 """

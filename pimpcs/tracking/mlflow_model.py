@@ -18,6 +18,8 @@ import mlflow
 import numpy as np
 from mlflow.models import infer_signature
 
+from pimpcs.tracking.races import retry_insert_race
+
 # the model as code (MLflow's models-from-code), loaded by MLflow, not imported here
 CONTROLLER_MODEL_CODE = Path(__file__).with_name("controller_pyfunc.py")
 
@@ -78,40 +80,6 @@ def _log(
     )
 
 
-# MLflow's log_inputs looks an experiment's dataset up by (name, digest) and inserts it when it
-# is missing, in one transaction that does not expect a concurrent insert: two runs of one
-# experiment logging the same dataset at the same moment (parallel jobs or drivers on one
-# store: the same D, the same test episodes) get a unique-key violation from the database,
-# and the run failed. The transaction is rolled back, and on a second try the dataset exists.
-_DATASET_RACE = (
-    "dataset_pk",  # PostgreSQL (psycopg UniqueViolation on the datasets table's primary key)
-    "unique constraint failed: datasets",  # SQLite
-    "duplicate entry",  # MySQL, with "datasets" below
-)
-
-
-def is_dataset_race(e: BaseException) -> bool:
-    """``e`` is the database's refusal of a dataset another run inserted first."""
-    text = str(e).lower()
-    return any(m in text for m in _DATASET_RACE[:2]) or (
-        _DATASET_RACE[2] in text and "datasets" in text
-    )
-
-
-def retry_dataset_race(call: Any, *args: Any, attempts: int = 3, **kwargs: Any) -> Any:
-    """``call(*args, **kwargs)`` (``mlflow.log_input``, or ``mlflow.log_metrics`` with a
-    dataset: MLflow logs the metrics' inputs before the metrics themselves, so a refused call
-    logged nothing), repeated while it fails with :func:`is_dataset_race`, at most
-    ``attempts`` times in all."""
-    for _ in range(attempts - 1):
-        try:
-            return call(*args, **kwargs)
-        except Exception as e:
-            if not is_dataset_race(e):
-                raise
-    return call(*args, **kwargs)
-
-
 def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, source: Path) -> Any:
     """D as the run's training input (MLflow computes its digest from the arrays); ``source``
     is the cache entry it was built from. Returns the dataset (for the model's input)."""
@@ -124,7 +92,7 @@ def log_dataset(states: np.ndarray, u_c: np.ndarray, key: str, system: str, sour
             source=str(source),
         )  # fmt: skip
     tags = {"cache_key": key, "system": system}
-    retry_dataset_race(mlflow.log_input, ds, context="training", tags=tags)
+    retry_insert_race(mlflow.log_input, ds, context="training", tags=tags)
     return ds
 
 

@@ -30,6 +30,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from pimpcs.simulation.metrics import HEADLINE
+from pimpcs.tracking.races import retry_insert_race
 
 LAUNCH_PREFIX = "pimpcs.launch."
 # Settings that say how and where a run was launched, not what it computed (flattened keys;
@@ -372,8 +373,8 @@ def set_view(
         VIEW_COLUMNS_TAG: json.dumps({"objectives": list(objectives), "params": list(params)}),
         **view_tags(kind, objectives, int(time.time() * 1000), params),
     }
-    for k, v in changed_tags(tags, want).items():
-        client.set_experiment_tag(experiment_id, k, v)
+    for k, v in changed_tags(tags, want).items():  # two drivers may give a new study its view
+        retry_insert_race(client.set_experiment_tag, experiment_id, k, v)
 
 
 def view_columns(tags: Mapping[str, str]) -> tuple[tuple[str, ...], tuple[str, ...]]:

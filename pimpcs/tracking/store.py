@@ -23,6 +23,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from pimpcs.tracking.races import retry_insert_race
 from pimpcs.util import interrupts
 
 log = logging.getLogger(__name__)
@@ -181,7 +182,7 @@ def ensure_experiment(
         want = experiment_tags(name, kind, objectives, params)
         # made before a tag was set, or another version's view: the current one
         for k, v in changed_tags(exp.tags, want).items():
-            client.set_experiment_tag(exp.experiment_id, k, v)
+            retry_insert_race(client.set_experiment_tag, exp.experiment_id, k, v)
         return exp.experiment_id
     root = artifact_root(uri)
     try:
