@@ -129,12 +129,19 @@ def test_filtered_always_failing_controller_is_the_mpc_with_bounds(zero_bench):
         (["eval.test.n=0"], ["eval.test.n", "0"]),
     ],
 )
-def test_bad_benchmark_input(zero_bench, tmp_path, args, expect):
+def test_bad_benchmark_input(zero_bench, tmp_path, args, expect, monkeypatch, capsys):
+    """Refused at start with exit 2, the key named, no cache made: the command's entry point
+    in this process (``sys.argv`` set, tests/refusals.py)."""
+    from pimpcs.cli.commands import benchmark_main
+    from tests.refusals import run_hydra
+
     _, d, _ = zero_bench
-    p = run_cli([*SUITE, f"controller_dir={d}", *args], tmp_path, module="pimpcs.benchmark")
-    assert p.returncode == 2, p.stderr[-2000:]
+    argv = [*SUITE, f"controller_dir={d}", *args]
+    code, err = run_hydra(benchmark_main, "pimpcs.benchmark", argv, tmp_path, monkeypatch, capsys)
+    assert code == 2, err[-2000:]
     for e in expect:
-        assert e in p.stderr, (e, p.stderr[-2000:])
+        assert e in err, (e, err[-2000:])
+    assert "Traceback" not in err
     assert not (tmp_path / ".cache").exists()
 
 

@@ -185,10 +185,18 @@ def test_the_run_trains_on_the_augmented_state_and_exports_take_the_estimate(tmp
         (["data=dart"], ["data.expert_starts=280", "learner.inputs=disturbance", "dagger"]),
     ],
 )
-def test_bad_learner_settings_are_named_before_anything_is_written(tmp_path, args, words):
-    p = run_cli([*RUN, *args], tmp_path)
-    assert p.returncode != 0
-    line = p.stderr.strip().splitlines()[-1]
+def test_bad_learner_settings_are_named_before_anything_is_written(
+    tmp_path, args, words, monkeypatch, capsys
+):
+    """The main command's entry point in this process (``sys.argv`` set, tests/refusals.py);
+    the run above is the process end to end."""
+    from pimpcs.cli.main import main
+    from tests.refusals import run_hydra
+
+    code, err = run_hydra(main, "pimpcs", [*RUN, *args], tmp_path, monkeypatch, capsys)
+    assert code == 2, err[-2000:]
+    assert "Traceback" not in err
+    line = err.strip().splitlines()[-1]
     for w in words:
         assert w in line, line
     assert not (tmp_path / ".cache").exists() and not (tmp_path / "mlflow.db").exists()

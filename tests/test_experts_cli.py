@@ -57,19 +57,26 @@ def test_the_variants_run_on_the_same_episodes_and_the_delay_aware_ones_where_as
     assert fe["offset_free"] < 0.5 * fe["nmpc"], fe
 
 
-def _bad(tmp_path, args):
-    p = run_cli([*HARDER, *args], tmp_path, module="pimpcs.experts")
-    assert p.returncode == 2, p.stderr[-2000:]
-    assert not (tmp_path / ".cache").exists() and not (tmp_path / "experts.json").exists()
-    return p.stderr.strip().splitlines()[-1]
+def test_a_bad_variant_is_named_before_anything_is_simulated(tmp_path, monkeypatch, capsys):
+    """Exit 2 with the key named, no cache and no experts.json: the command's entry point in
+    this process (``sys.argv`` set, tests/refusals.py; the other tests here run it as a
+    process)."""
+    from pimpcs.cli.experts import main
+    from tests.refusals import run_hydra
 
+    def bad(args):
+        code, err = run_hydra(main, "pimpcs.experts", [*HARDER, *args], tmp_path, monkeypatch,
+                              capsys)  # fmt: skip
+        assert code == 2, err[-2000:]
+        assert "Traceback" not in err
+        assert not (tmp_path / ".cache").exists() and not (tmp_path / "experts.json").exists()
+        return err.strip().splitlines()[-1]
 
-def test_a_bad_variant_is_named_before_anything_is_simulated(tmp_path):
-    line = _bad(tmp_path, ["+variants.mine={horizn: 3}"])
+    line = bad(["+variants.mine={horizn: 3}"])
     assert "variants.mine" in line and "horizn" in line and "horizon" in line
-    line = _bad(tmp_path, ["+variants.mine={observer_gain: 2.0}"])
+    line = bad(["+variants.mine={observer_gain: 2.0}"])
     assert "variants.mine" in line and "observer_gain" in line
-    line = _bad(tmp_path, ["variants.delay_aware.scenarios=[dely]"])
+    line = bad(["variants.delay_aware.scenarios=[dely]"])
     assert "variants.delay_aware.scenarios" in line and "dely" in line and "delay" in line
-    line = _bad(tmp_path, ["split=train"])
+    line = bad(["split=train"])
     assert "split='train'" in line

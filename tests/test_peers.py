@@ -105,15 +105,22 @@ BAD = [
 
 
 @pytest.mark.parametrize("override,expect", BAD, ids=[b[0] for b in BAD])
-def test_the_command_refuses_bad_settings(tmp_path, override, expect) -> None:
+def test_the_command_refuses_bad_settings(tmp_path, override, expect, monkeypatch, capsys):
+    """Exit 2, the key, the value and what is valid named, nothing left: the command's entry
+    point in this process (``sys.argv`` set, tests/refusals.py; the end-to-end test below runs
+    it as a process)."""
+    from pimpcs.peers.app import main
+    from tests.refusals import run_hydra
+
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "x").write_text("keep")
     (tmp_path / "afile").write_text("not a directory")
-    r = run_cli([*TINY, *override.split(), "hydra.run.dir=run"], tmp_path, "pimpcs.peers")
-    assert r.returncode == 2, (override, r.returncode, r.stderr[-2000:])
+    argv = [*TINY, *override.split(), "hydra.run.dir=run"]
+    code, err = run_hydra(main, "pimpcs.peers", argv, tmp_path, monkeypatch, capsys)
+    assert code == 2, (override, code, err[-2000:])
     for e in expect:
-        assert e in r.stderr, (override, e, r.stderr[-2000:])
-    assert "Traceback" not in r.stderr
+        assert e in err, (override, e, err[-2000:])
+    assert "Traceback" not in err
     for left in ("mlflow.db", ".cache", "mlartifacts", "run/controller"):
         assert not (tmp_path / left).exists(), (override, left)
     assert [p.name for p in (tmp_path / "full").iterdir()] == ["x"]

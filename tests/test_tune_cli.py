@@ -291,7 +291,7 @@ def test_a_study_of_one_job_per_seed_tunes_on_its_proof(tmp_path, tiny_cache):
     )
 
 
-def test_a_study_whose_proof_stage_cannot_run_is_refused(tmp_path):
+def test_a_study_whose_proof_stage_cannot_run_is_refused(tmp_path, monkeypatch, capsys):
     """Exit 2 before any study or run exists, naming the option, the value and what works:
     verify/* objectives with ``verify.enabled=false`` (the default); the stage on with the
     default search space, whose ``elu`` the proof does not enclose."""
@@ -302,11 +302,15 @@ def test_a_study_whose_proof_stage_cannot_run_is_refused(tmp_path):
          "hydra.sweeper.search_space.activation.choices=[sigmoid,tanh,elu] is invalid",
          ["not elu", "e.g. hydra.sweeper.search_space.activation.choices=[sigmoid,tanh]"]),
     ]  # fmt: skip
-    for extra, option, parts in cases:
-        r = run_cli(_study(tmp_path, "off", *extra), tmp_path)
-        assert r.returncode == 2, r.stderr[-2000:]
-        assert option in r.stderr and all(p in r.stderr for p in parts), r.stderr[-2000:]
-        assert "Traceback" not in r.stderr
+    from pimpcs.cli.main import main
+    from tests.refusals import run_hydra
+
+    for extra, option, parts in cases:  # the entry point in this process (sys.argv set)
+        code, err = run_hydra(main, "pimpcs", _study(tmp_path, "off", *extra), tmp_path,
+                              monkeypatch, capsys)  # fmt: skip
+        assert code == 2, err[-2000:]
+        assert option in err and all(p in err for p in parts), err[-2000:]
+        assert "Traceback" not in err
         assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "mlflow.db").exists()
 
 
