@@ -185,7 +185,7 @@ def batched_fetch(loader: torch.utils.data.DataLoader) -> torch.utils.data.DataL
     ``TensorDataset``) fetching each batch's rows at once. Its sampler, shuffling and random
     generator are untouched, so it yields the same batches in the same order (the default
     collate stacks the same rows; tests/test_peers.py compares them batch by batch). With
-    :func:`_cpu_without_device_mode` it makes the Trainer's epoch on D about 8 times faster
+    :func:`_cpu_without_device_mode` it makes the Trainer's epoch on D about 7 times faster
     (``benchmarks/bench_dompc_trainer.py``)."""
     subset = loader.dataset
     subset.dataset = _Rows(*subset.dataset.tensors)
