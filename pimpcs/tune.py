@@ -3,7 +3,9 @@
 
 import sys
 
-from pimpcs.cli.tune import main
-
 if __name__ == "__main__":
+    from pimpcs.util.heap import imports_kept
+
+    with imports_kept():  # start-up's objects kept out of the collector's work
+        from pimpcs.cli.tune import main
     sys.exit(main())

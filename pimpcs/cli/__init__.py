@@ -23,6 +23,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from pimpcs.config import CONF as _CONF
 from pimpcs.config import ConfigError
+from pimpcs.util.heap import skip_final_collection
 from pimpcs.util.interrupts import crash_report
 
 CONF = str(_CONF)  # the Hydra commands' config_path
@@ -50,6 +51,8 @@ def guarded(prog: str) -> Callable[[Callable[[Any], Any]], Callable[[Any], Any]]
     def wrap(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
         @functools.wraps(fn)
         def body(cfg: Any) -> Any:
+            # a job in a joblib worker of Hydra's launcher: its exit without the final scan
+            skip_final_collection()
             try:
                 return fn(cfg)
             except ConfigError as e:

@@ -95,4 +95,7 @@ def _run(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
+    from pimpcs.util.heap import skip_final_collection
+
+    skip_final_collection()
     sys.exit(main())

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import Any, TypeVar
 
+from pimpcs.util.heap import skip_final_collection
+
 log = logging.getLogger(__name__)
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -359,6 +361,7 @@ def worker_init(parent_pid: int) -> None:
     does not print its own KeyboardInterrupt traceback.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    skip_final_collection()  # the worker's exit, not a scan of its imports (pimpcs.util.heap)
     _die_with_parent()
     if os.getppid() != parent_pid:  # died before prctl took effect
         os._exit(1)
