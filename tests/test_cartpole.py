@@ -69,7 +69,7 @@ def test_mpc_respects_the_track_where_the_lqr_does_not() -> None:
 
 
 @pytest.mark.slow
-def test_cartpole_run_and_benchmark_through_the_command_line(tmp_path) -> None:
+def test_cartpole_run_and_benchmark_through_the_command_line(tmp_path, monkeypatch, capsys):
     p = run_cli(["dynamics=cartpole", *TINY, "seed=3"], tmp_path)
     assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
     client, runs = mlflow_runs(tmp_path / "mlflow.db")
@@ -98,7 +98,12 @@ def test_cartpole_run_and_benchmark_through_the_command_line(tmp_path) -> None:
         for k in ("success_rate", "safe_rate"):
             assert ours[k] == base[k], (name, k)
         np.testing.assert_allclose(ours["final_error"], base["final_error"], rtol=1e-3)
-    # a cart-pole controller is refused by the quadrotor's benchmark, naming the system
-    q = run_cli([*suite, "n_jobs=1", f"controller_dir={d}"], tmp_path, module="pimpcs.benchmark")
-    assert q.returncode != 0 and "dynamics=cartpole" in q.stdout + q.stderr
+    # a cart-pole controller is refused by the quadrotor's benchmark, naming the system (the
+    # command's entry point in this process: tests/refusals.py)
+    from pimpcs.cli.commands import benchmark_main
+    from tests.refusals import run_hydra
+
+    argv = [*suite, "n_jobs=1", f"controller_dir={d}"]
+    code, err = run_hydra(benchmark_main, "pimpcs.benchmark", argv, tmp_path, monkeypatch, capsys)
+    assert code != 0 and "dynamics=cartpole" in err, err[-2000:]
     assert art

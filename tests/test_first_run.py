@@ -9,6 +9,8 @@ def test_references_in_the_background_give_the_same_run(tmp_path):
     in the evaluation (one worker: no background), to the last digit: the same episodes, the
     same solves, each chunk computed alone."""
     base = [a for a in TINY if not a.startswith("n_jobs")]
+    # two scenarios: the background's work is the same per scenario, a fifth of the suite's
+    base += ["scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]"]
     metrics = {}
     for n in (1, 2):
         d = tmp_path / f"n{n}"

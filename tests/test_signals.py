@@ -20,8 +20,11 @@ from tests.cli import TINY, mlflow_runs
 pytestmark = pytest.mark.slow
 
 STOPS = [signal.SIGINT, signal.SIGTERM]
+# two scenarios of the suite: every stage and its signal handling are the same as with ten,
+# the MPC references (the evaluation's work on the workers) a fifth
+SUITE = ["scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]"]
 # data, evaluation: long enough and on 2 workers, so the signal meets busy workers
-DATA = ["start_states.n=12", "start_states.seed=7", "n_jobs=2"]
+DATA = ["start_states.n=12", "start_states.seed=7", "n_jobs=2", *SUITE]
 EVAL = ["eval.test.n=6", "eval.val.n=4", "n_jobs=2"]
 TRAIN = ["train.epochs=2000"]
 
@@ -404,7 +407,7 @@ def test_one_worker_sweep_stopped_after_its_first_job(cache_dir: Path, tmp_path:
 # The Lyapunov fit on 16 trajectories of 300 steps (4,800 pairs) with a required decrease
 # takes a few seconds: long enough to be signalled inside the solve.
 FIT = ["start_states.n=16", "start_states.seed=11", "sim.steps=300", "lyapunov.decrease=0.05"]
-FIT += ["n_jobs=2"]
+FIT += ["n_jobs=2", *SUITE]
 
 
 def test_lyapunov_and_logging_stages(cache_dir: Path, tmp_path: Path) -> None:

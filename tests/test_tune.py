@@ -21,7 +21,7 @@ STUDY = [
     "+sweep=tune",
     "-m",
     *TINY_TUNE,
-    "hydra.sweeper.n_trials=4",
+    "hydra.sweeper.n_trials=3",  # two done before the kill, the third caught running
     "hydra.sweeper.n_parallel=2",
     "hydra.sweeper.seeds=[0,1]",
     *TINY_SPACE,
@@ -80,7 +80,7 @@ def test_resume_loses_and_duplicates_nothing(resumed):
     assert interrupted, "the kill should have caught a trial running"
     done_before = {t.number: t for t in before if t.state == S.COMPLETE}
     complete = [t for t in after if t.state == S.COMPLETE]
-    assert len(complete) == 4  # the study's n_trials, no more, no fewer
+    assert len(complete) == 3  # the study's n_trials, no more, no fewer
     for n, t in done_before.items():  # finished trials are kept, not redone
         assert after[n].state == S.COMPLETE and after[n].values == t.values
     failed = [t for t in after if t.state == S.FAIL]

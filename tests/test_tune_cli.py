@@ -181,22 +181,43 @@ ERRORS = [
     ("argv", "option", "value", "valid"), [e[1:] for e in ERRORS], ids=[e[0] for e in ERRORS]
 )
 def test_failed_lookup_exits_2_and_creates_nothing(
-    storage: Path, tmp_path: Path, argv: list[str], option: str, value: str, valid: str
+    storage, tmp_path, argv, option, value, valid, monkeypatch, capsys
 ) -> None:
-    link = storage / "link.db"
-    if not link.exists():
-        link.symlink_to(storage / "optuna.db")
-    argv = [a.format(db=storage / "optuna.db", plain=storage / "plain.db", link=link) for a in argv]
+    """The command's entry point in this process (tests/refusals.py; the next test runs one
+    case through a fresh interpreter)."""
+    from pimpcs.cli.tune import main
+    from tests.refusals import run_argparse
+
+    argv = _lookup_argv(storage, argv)
     studies, source = _tree(storage), _source_experiments()
-    r = run_cli(argv, tmp_path, module="pimpcs.tune")
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1, r.stderr  # one line, no traceback
-    assert f"error: {option} " in lines[0] and value in lines[0] and valid in lines[0], lines[0]
+    code, err = run_argparse(main, argv, tmp_path, monkeypatch, capsys)
+    _assert_refused(code, err, option, value, valid)
     assert not list(tmp_path.iterdir())  # no ./optuna.db, no ./tuned, nothing
     assert _tree(storage) == studies  # the storages (and plain.db's tables) untouched
     assert _source_experiments() == source
     assert not (SOURCE_EXPERIMENTS / f"tuned_{STUDY}.yaml").exists()
+
+
+def test_failed_lookup_through_the_command_line(storage: Path, tmp_path: Path) -> None:
+    _, argv, option, value, valid = next(e for e in ERRORS if e[0] == "not-optuna")
+    studies = _tree(storage)
+    r = run_cli(_lookup_argv(storage, argv), tmp_path, module="pimpcs.tune")
+    _assert_refused(r.returncode, r.stderr, option, value, valid)
+    assert not list(tmp_path.iterdir()) and _tree(storage) == studies
+
+
+def _lookup_argv(storage: Path, argv: list[str]) -> list[str]:
+    link = storage / "link.db"
+    if not link.exists():
+        link.symlink_to(storage / "optuna.db")
+    return [a.format(db=storage / "optuna.db", plain=storage / "plain.db", link=link) for a in argv]
+
+
+def _assert_refused(code, err: str, option: str, value: str, valid: str) -> None:
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err  # one line, no traceback
+    assert f"error: {option} " in lines[0] and value in lines[0] and valid in lines[0], lines[0]
 
 
 def test_show_prints_the_front(storage: Path, tmp_path: Path) -> None:
