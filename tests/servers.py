@@ -102,6 +102,13 @@ class MlflowServer:
     artifacts: Path
 
 
+def server_env() -> dict[str, str]:
+    """This environment for a tracking server without MLflow's server-side jobs (GenAI scorers,
+    prompt optimisation; a job runner and eight Huey consumer processes at start), as
+    pimpcs.ui serves a store."""
+    return {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
 @contextlib.contextmanager
 def mlflow_server(backend: str, workdir: Path) -> Iterator[MlflowServer]:
     """``mlflow server`` on ``backend`` serving artifacts from ``workdir/artifacts``."""
@@ -114,7 +121,9 @@ def mlflow_server(backend: str, workdir: Path) -> Iterator[MlflowServer]:
         "--workers", "1",
     ]  # fmt: skip
     with open(log, "w") as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=server_env()
+        )
     try:
         _wait_http(f"http://127.0.0.1:{port}/health", proc, 120, log)
         yield MlflowServer(f"http://127.0.0.1:{port}", backend, art)

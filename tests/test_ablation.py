@@ -15,6 +15,7 @@ import pytest
 
 from pimpcs.tracking.run_record import CHART_SECTION, KINDS, view_state
 from tests.cli import PLOTS, TINY, mlflow_runs, run_cli
+from tests.servers import server_env
 
 pytestmark = pytest.mark.slow
 
@@ -280,6 +281,7 @@ def test_report_from_tracking_server(sweep, sqlite_report):
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        env=server_env(),
     )
     try:
         deadline = time.monotonic() + 300  # awaited: /health answers (start-up is slow on load)

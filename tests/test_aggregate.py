@@ -84,7 +84,7 @@ def test_plant_only_draws_drop_sensor_noise_and_delay(params):
 
 def test_dart_labels_are_clean_while_the_executed_action_is_noisy(params, tmp_path):
     s0 = np.array([[1.0, 4.0, 0.0, 0.0, 0.0, 0.0]])
-    mpc = MPCSettings()
+    mpc = MPCSettings(backend="interpreted")  # no solver compiled into the fresh cache
     r, _, _ = expert_rollouts(
         ArtifactCache(tmp_path), params, mpc, SIM, s0, 1, dart_std=(0.3, 0.3), dart_seed=0
     )
@@ -114,14 +114,13 @@ def test_perturbed_expert_data_labels_and_nominal_successors(params, tmp_path):
     sim = SimSettings(steps=20)
     sc = Scenario(name="mismatch", param_scale={"m": (0.9, 1.1)}, wind=(0.2, 0.0), seed=3)
     ds = DataSettings(scenarios=("mismatch",), expert_starts=2, dart_std=(0.2, 0.2))
-    lab = perturbed_expert_data(
-        ArtifactCache(tmp_path), params, MPCSettings(), sim, ds, (sc,), None, 1
-    )
+    mpc = MPCSettings(backend="interpreted")  # no solver compiled into the fresh cache
+    lab = perturbed_expert_data(ArtifactCache(tmp_path), params, mpc, sim, ds, (sc,), None, 1)
     assert len(lab.s) == 2 * sim.steps and set(lab.episode.tolist()) == {0, 1}
     # the visited states come from the perturbed plant under the noisy actions ...
     sp, _ = plant_step_numpy(lab.s, lab.u_c, params, sim.substeps)
     np.testing.assert_allclose(lab.s_plus, sp, atol=1e-9)  # ... the successors are nominal
     nxt = lab.s[1:][lab.episode[1:] == lab.episode[:-1]]
     assert np.abs(nxt - lab.s_plus[:-1][lab.episode[1:] == lab.episode[:-1]]).max() > 1e-3
-    direct, _ = NMPC(params, MPCSettings()).solve(lab.s[7])
+    direct, _ = NMPC(params, mpc).solve(lab.s[7])
     np.testing.assert_allclose(lab.u_c[7], direct, atol=1e-3)  # the clean label

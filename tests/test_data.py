@@ -3,6 +3,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,6 +15,9 @@ from pimpcs.systems.planar_quadrotor import QuadrotorParams
 from pimpcs.util.cache import ArtifactCache
 
 SIM = SimSettings(steps=40)
+# the cache's and the data set's logic under test: CasADi's interpreter, not a generated solver
+# compiled into each test's fresh cache (~8 s each; tests/test_expert_codegen.py tests that one)
+MPC = MPCSettings(backend="interpreted")
 
 
 def _s0():
@@ -22,7 +26,7 @@ def _s0():
 
 def test_cache_returns_identical_arrays(params, tmp_path, monkeypatch):
     cache = ArtifactCache(tmp_path)
-    r1, d1, hit1 = expert_rollouts(cache, params, MPCSettings(), SIM, _s0(), n_jobs=1)
+    r1, d1, hit1 = expert_rollouts(cache, params, MPC, SIM, _s0(), n_jobs=1)
     # a hit loads and solves nothing: shown by an expert that fails if called, not by a clock
     with monkeypatch.context() as m:
 
@@ -30,17 +34,17 @@ def test_cache_returns_identical_arrays(params, tmp_path, monkeypatch):
             raise AssertionError("a cache hit ran the expert")
 
         m.setattr("pimpcs.expert.data.generate_rollouts", no_solve)
-        r2, d2, hit2 = expert_rollouts(cache, params, MPCSettings(), SIM, _s0(), n_jobs=1)
+        r2, d2, hit2 = expert_rollouts(cache, params, MPC, SIM, _s0(), n_jobs=1)
     assert (hit1, hit2) == (False, True) and d1 == d2
     for name in ("states", "u_c", "solve_ok", "iterations"):
         np.testing.assert_array_equal(getattr(r1, name), getattr(r2, name))
     # a different setting is a different entry
-    _, d3, hit3 = expert_rollouts(cache, params, MPCSettings(horizon=10), SIM, _s0(), n_jobs=1)
+    _, d3, hit3 = expert_rollouts(cache, params, replace(MPC, horizon=10), SIM, _s0(), n_jobs=1)
     assert not hit3 and d3 != d1
 
 
 def test_dataset_tuples_are_consecutive_states(params, tmp_path):
-    r, _, _ = expert_rollouts(ArtifactCache(tmp_path), params, MPCSettings(), SIM, _s0(), 1)
+    r, _, _ = expert_rollouts(ArtifactCache(tmp_path), params, MPC, SIM, _s0(), 1)
     d = Dataset.from_rollouts(r)
     assert len(d) == 2 * SIM.steps
     same = d.traj[1:] == d.traj[:-1]
@@ -49,7 +53,7 @@ def test_dataset_tuples_are_consecutive_states(params, tmp_path):
 
 
 def test_npz_and_system_json_round_trip(params, tmp_path):
-    r, _, _ = expert_rollouts(ArtifactCache(tmp_path / "c"), params, MPCSettings(), SIM, _s0(), 1)
+    r, _, _ = expert_rollouts(ArtifactCache(tmp_path / "c"), params, MPC, SIM, _s0(), 1)
     d = Dataset.from_rollouts(r)
     npz, sj = export(d, params, tmp_path / "out")
     d2 = Dataset.load_npz(npz)

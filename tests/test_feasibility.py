@@ -73,7 +73,10 @@ def test_resolve_continues_with_the_constrained_expert(params, tmp_path):
     """A real aggressive expert without the constraint, then the filter re-solves."""
     cache = ArtifactCache(tmp_path)
     sim = SimSettings(steps=30)
-    paper = MPCSettings(q=(1, 20, 10, 1, 0.5, 0.5), r=(0.5, 0.5), state_constraints=False)
+    # CasADi's interpreter: no solver compiled into the fresh cache for each expert
+    paper = MPCSettings(
+        q=(1, 20, 10, 1, 0.5, 0.5), r=(0.5, 0.5), state_constraints=False, backend="interpreted"
+    )
     s0 = np.array([[0.0, 0.6, 0.0, 0.0, -2.0, 0.0], [0.5, 6.0, 0.0, 0.0, 0.0, 0.0]])
     r, _, _ = expert_rollouts(cache, params, paper, sim, s0, 1)
     bad = infeasible_successors(r, params)
@@ -87,7 +90,8 @@ def test_resolve_continues_with_the_constrained_expert(params, tmp_path):
     np.testing.assert_array_equal(d.s[early], r.states[0, :k0])
     # from there: the constrained expert's closed loop from the same state
     c, _, _ = expert_rollouts(
-        cache, params, MPCSettings(q=paper.q, r=paper.r), SimSettings(steps=30 - k0),
+        cache, params, MPCSettings(q=paper.q, r=paper.r, backend="interpreted"),
+        SimSettings(steps=30 - k0),
         r.states[0, k0][None], 1,
     )  # fmt: skip
     late = t0 & (d.k >= k0)

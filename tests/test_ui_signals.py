@@ -34,6 +34,23 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _group_commands(pgid: int) -> list[str]:
+    """The command lines of the live processes of process group ``pgid``."""
+    out = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            stat = (p / "stat").read_text()
+            cmd = (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[2]) == pgid and fields[0] not in "ZX":
+            out.append(cmd)
+    return out
+
+
 def _answers(port: int) -> bool:
     import urllib.request
 
@@ -105,6 +122,10 @@ def test_a_signal_at_each_start_up_phase_stops_every_server(tmp_path, store, pha
             line = ""
             while "Ctrl-C stops" not in line and time.monotonic() < deadline:
                 line = ui.stdout.readline()
+            # serving runs: MLflow's uvicorn workers, not its server-side jobs' Huey consumers
+            group = _group_commands(pgid)
+            assert any("uvicorn" in c for c in group), group
+            assert not any("huey" in c or "_job_runner" in c for c in group), group
         os.kill(ui.pid, sig)
         _, err = ui.communicate(timeout=90)
     finally:

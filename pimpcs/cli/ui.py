@@ -114,7 +114,11 @@ def serve(
         cmd += ["--artifacts-destination", artifacts]
     base = f"http://{host}:{port}"
     lines = []
-    start(procs, cmd)
+    # MLflow's server-side jobs (GenAI scorers, prompt optimisation: none of pimpcs's) start a
+    # job runner and eight Huey consumers by default, each a Python importing MLflow (~25 CPU-s
+    # of the start-up); off unless the user's environment says otherwise
+    env = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **os.environ}
+    start(procs, cmd, env)
     links = experiment_links(uri, base)  # read from the store while the server starts
     _wait(f"{base}/health", procs[0], "mlflow server")
     lines.append(f"MLflow UI on {uri}: {base}")
@@ -143,11 +147,12 @@ def _raise_stopped(signum, frame):
     raise Stopped(signum)
 
 
-def start(procs: list[subprocess.Popen], cmd: list[str]) -> None:
-    """Start ``cmd`` in a session of its own (its workers too) and append it to ``procs`` with
-    the stopping signals blocked meanwhile: a signal arriving during the start is delivered
-    once the server is in ``procs``, so the handler's unwinding always finds it to stop. The
-    child unblocks them before it runs (it inherits the mask otherwise). Logs go to stderr."""
+def start(procs: list[subprocess.Popen], cmd: list[str], env: dict | None = None) -> None:
+    """Start ``cmd`` (in ``env``, default this process's environment) in a session of its own
+    (its workers too) and append it to ``procs`` with the stopping signals blocked meanwhile:
+    a signal arriving during the start is delivered once the server is in ``procs``, so the
+    handler's unwinding always finds it to stop. The child unblocks them before it runs (it
+    inherits the mask otherwise). Logs go to stderr."""
 
     def child() -> None:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, STOPPING)
@@ -157,7 +162,7 @@ def start(procs: list[subprocess.Popen], cmd: list[str]) -> None:
         procs.append(
             subprocess.Popen(
                 cmd, stdin=subprocess.DEVNULL, stdout=sys.stderr, start_new_session=True,
-                preexec_fn=child,
+                preexec_fn=child, env=env,
             )
         )  # fmt: skip
     finally:
