@@ -5,7 +5,7 @@ command's default) and on (``MLFLOW_SERVER_ENABLE_JOB_EXECUTION=true``, MLflow's
 
 Serves an empty SQLite store on a free port, alternating the two arms ``--repeats`` times.
 Prints JSON: per arm the wall-clock seconds to the "Ctrl-C stops" line, the CPU seconds of the
-command and every process of the servers' sessions (read from /proc just before the stop), the
+command and every process of the servers' sessions (read from /proc 5 s after that line), the
 number of those processes, and the medians; then the ratios. Wall-clock on this machine: compare
 within one run.
 """
@@ -69,7 +69,7 @@ def one(store: Path, jobs: bool) -> dict[str, float]:
         else:
             raise SystemExit(f"pimpcs.ui exited {ui.wait()} before serving")
         wall = time.perf_counter() - t0
-        time.sleep(1.0)  # the job runner's consumers start after the server answers
+        time.sleep(5.0)  # the job runner's consumers finish starting after the server answers
         cpu, n = _tree_cpu(ui.pid)
     finally:
         ui.send_signal(signal.SIGINT)
