@@ -21,6 +21,7 @@ SUITE = [
     "eval.val.n=2",
     "n_jobs=1",
     "scenario=[planar_quadrotor/nominal,planar_quadrotor/ood,planar_quadrotor/wind]",
+    "expert.backend=interpreted",  # as tests/cli.py's TINY: no solver compiled per fresh cache
 ]
 
 

@@ -56,7 +56,7 @@ def test_mpc_respects_the_track_where_the_lqr_does_not() -> None:
     from pimpcs.expert import NMPC
 
     s0 = np.array([[0.7, 0.2, 0.0, 0.0]])
-    mpc = MPCSettings().for_system(P)
+    mpc = MPCSettings(backend="interpreted").for_system(P)  # the constraint, not the backend
     sim = SimSettings(steps=120)
     r = simulate(NMPC(P, mpc), s0, P, sim)
     assert safes(r.states, P)[0] and successes(r.states, P)[0]
@@ -88,7 +88,7 @@ def test_cartpole_run_and_benchmark_through_the_command_line(tmp_path, monkeypat
     torch.jit.save(torch.jit.script(linear_controller(lqr.K, lqr.s_ref)), str(d / "controller.pt"))
     P.write_system_json(d / "system.json")
     suite = ["start_states=random", "start_states.n=3", "sim.steps=60"]
-    suite += ["eval.test.n=4", "eval.val.n=2"]
+    suite += ["eval.test.n=4", "eval.val.n=2", "expert.backend=interpreted"]
     args = ["dynamics=cartpole", *suite, "n_jobs=1", "scenario=[cartpole/nominal,cartpole/wind]"]
     b = run_cli([*args, f"controller_dir={d}"], tmp_path, module="pimpcs.benchmark")
     assert b.returncode == 0, (b.stdout + b.stderr)[-3000:]

@@ -34,6 +34,7 @@ TINY = [
     "eval.runtime_latency=false",  # no test here reads the runtimes' latencies (~3 s a run)
     "n_jobs=1",
     "scenario=[planar_quadrotor/nominal,planar_quadrotor/wind]",
+    "expert.backend=interpreted",  # as tests/cli.py's TINY: no solver compiled per fresh cache
 ]
 
 

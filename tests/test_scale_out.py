@@ -196,6 +196,7 @@ def test_rollouts_on_ray_equal_loky(tmp_path, ray_head):
     """D generated as Ray tasks (joblib's Ray backend) is the same array for array as with
     loky processes; each from its own empty cache."""
     args = ["start_states=random", "start_states.n=4", "sim.steps=60", "n_jobs=2"]
+    args += ["expert.backend=interpreted"]  # the backend of the pool under test, not the solver's
     out = {}
     for b in ("loky", "ray"):
         r = run_cli(
