@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -24,13 +23,12 @@ import tempfile
 import time
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.servers import free_port  # noqa: E402
+
 TICK = os.sysconf("SC_CLK_TCK")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _stat(pid: int) -> tuple[int, int, float] | None:
@@ -53,13 +51,13 @@ def _tree_cpu(root: int) -> tuple[float, int]:
 
 
 def one(store: Path, jobs: bool) -> dict[str, float]:
-    env = dict(os.environ, MLFLOW_SERVER_ENABLE_JOB_EXECUTION="true" if jobs else "false")
-    if not jobs:
-        env.pop("MLFLOW_SERVER_ENABLE_JOB_EXECUTION")  # the command's own default
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_SERVER_ENABLE_JOB_EXECUTION"}
+    if jobs:  # else the command's own default
+        env["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] = "true"
     cmd = [sys.executable, "-m", "pimpcs.ui", "--tracking-uri", f"sqlite:///{store}"]
     t0 = time.perf_counter()
     ui = subprocess.Popen(
-        [*cmd, "--port", str(_free_port())],
+        [*cmd, "--port", str(free_port())],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
     )  # fmt: skip
     try:

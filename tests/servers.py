@@ -26,6 +26,8 @@ from pathlib import Path
 
 import pytest
 
+from pimpcs.cli.ui import server_env
+
 BIN = Path(sys.executable).parent
 
 
@@ -102,13 +104,6 @@ class MlflowServer:
     artifacts: Path
 
 
-def server_env() -> dict[str, str]:
-    """This environment for a tracking server without MLflow's server-side jobs (GenAI scorers,
-    prompt optimisation; a job runner and eight Huey consumer processes at start), as
-    pimpcs.ui serves a store."""
-    return {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-
-
 @contextlib.contextmanager
 def mlflow_server(backend: str, workdir: Path) -> Iterator[MlflowServer]:
     """``mlflow server`` on ``backend`` serving artifacts from ``workdir/artifacts``."""
@@ -121,6 +116,7 @@ def mlflow_server(backend: str, workdir: Path) -> Iterator[MlflowServer]:
         "--workers", "1",
     ]  # fmt: skip
     with open(log, "w") as out:
+        # as pimpcs.ui serves a store: without MLflow's server-side jobs
         proc = subprocess.Popen(
             cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=server_env()
         )

@@ -13,9 +13,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pimpcs.cli.ui import server_env
 from pimpcs.tracking.run_record import CHART_SECTION, KINDS, view_state
 from tests.cli import PLOTS, TINY, mlflow_runs, run_cli
-from tests.servers import server_env
 
 pytestmark = pytest.mark.slow
 

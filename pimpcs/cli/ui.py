@@ -92,6 +92,14 @@ def experiment_links(uri: str, base: str) -> list[tuple[str, str]]:
     return out
 
 
+def server_env() -> dict[str, str]:
+    """This process's environment for ``mlflow server``, with MLflow's server-side jobs (GenAI
+    scorers, prompt optimisation: none of pimpcs's; a job runner and eight Huey consumers, each
+    a Python importing MLflow, about 19 CPU-s of a start) off unless the environment sets
+    ``MLFLOW_SERVER_ENABLE_JOB_EXECUTION``."""
+    return {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **os.environ}
+
+
 def serve(
     procs: list[subprocess.Popen],
     uri: str,
@@ -114,11 +122,7 @@ def serve(
         cmd += ["--artifacts-destination", artifacts]
     base = f"http://{host}:{port}"
     lines = []
-    # MLflow's server-side jobs (GenAI scorers, prompt optimisation: none of pimpcs's) start a
-    # job runner and eight Huey consumers by default, each a Python importing MLflow (~25 CPU-s
-    # of the start-up); off unless the user's environment says otherwise
-    env = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **os.environ}
-    start(procs, cmd, env)
+    start(procs, cmd, server_env())
     links = experiment_links(uri, base)  # read from the store while the server starts
     _wait(f"{base}/health", procs[0], "mlflow server")
     lines.append(f"MLflow UI on {uri}: {base}")
